@@ -1,0 +1,3 @@
+//! The networks both the actor (inference) and the learner (training) use.
+
+pub mod extractor;
