@@ -1,0 +1,3 @@
+//! The headless lunar grasping simulator and the acting loop.
+
+pub mod vision;
