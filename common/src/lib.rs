@@ -1,5 +1,6 @@
 //! Types shared by two or more of the `actor`, `replay` and `learner` crates.
 
+pub mod auth;
 pub mod config;
 #[cfg(feature = "nn")]
 pub mod nn;
