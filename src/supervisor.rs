@@ -1,0 +1,196 @@
+//! Starts the training processes of a local run, keeps their logs, restarts crashed actors
+//! with backoff, and stops everything in order (SIGTERM, then SIGKILL after a grace period).
+
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+
+/// What to start: a program with its arguments; `restart` for processes whose crash the run
+/// survives (actors).
+#[derive(Clone, Debug)]
+pub struct ProcessSpec {
+    pub name: String,
+    pub program: PathBuf,
+    pub args: Vec<String>,
+    pub restart: bool,
+}
+
+struct Running {
+    spec: ProcessSpec,
+    child: Option<Child>,
+    restarts: u32,
+    next_start: Option<Instant>,
+}
+
+/// The processes of one run.
+pub struct Supervisor {
+    log_dir: PathBuf,
+    procs: Vec<Running>,
+}
+
+/// A process that is not restartable exited; the run cannot go on.
+#[derive(Debug)]
+pub struct Fatal {
+    pub name: String,
+    pub status: std::process::ExitStatus,
+}
+
+fn spawn(spec: &ProcessSpec, log_dir: &Path) -> anyhow::Result<Child> {
+    let log = File::options()
+        .create(true)
+        .append(true)
+        .open(log_dir.join(format!("{}.log", spec.name)))
+        .with_context(|| format!("opening log of {}", spec.name))?;
+    Command::new(&spec.program)
+        .args(&spec.args)
+        .stdin(Stdio::null())
+        .stdout(log.try_clone()?)
+        .stderr(log)
+        .spawn()
+        .with_context(|| format!("starting {} ({})", spec.name, spec.program.display()))
+}
+
+fn signal(child: &Child, sig: i32) {
+    // SAFETY: kill(2) on a pid we own; at worst it fails with ESRCH.
+    unsafe {
+        libc::kill(child.id() as i32, sig);
+    }
+}
+
+impl Supervisor {
+    pub fn new(log_dir: &Path) -> anyhow::Result<Self> {
+        std::fs::create_dir_all(log_dir)?;
+        Ok(Self { log_dir: log_dir.to_path_buf(), procs: Vec::new() })
+    }
+
+    pub fn start(&mut self, spec: ProcessSpec) -> anyhow::Result<()> {
+        tracing::info!(name = %spec.name, "starting");
+        let child = spawn(&spec, &self.log_dir)?;
+        self.procs.push(Running { spec, child: Some(child), restarts: 0, next_start: None });
+        Ok(())
+    }
+
+    /// Reaps exited processes and restarts the restartable ones (backoff 1, 2, 4 .. 30 s).
+    /// Returns the first non-restartable process that exited.
+    pub fn poll(&mut self) -> Result<(), Fatal> {
+        for p in &mut self.procs {
+            if let Some(child) = &mut p.child {
+                if let Ok(Some(status)) = child.try_wait() {
+                    p.child = None;
+                    if !p.spec.restart {
+                        return Err(Fatal { name: p.spec.name.clone(), status });
+                    }
+                    let backoff = Duration::from_secs((1u64 << p.restarts.min(5)).min(30));
+                    tracing::warn!(name = %p.spec.name, %status, ?backoff, "process exited; restarting");
+                    p.next_start = Some(Instant::now() + backoff);
+                }
+            } else if p.next_start.is_some_and(|t| Instant::now() >= t) {
+                p.next_start = None;
+                p.restarts += 1;
+                match spawn(&p.spec, &self.log_dir) {
+                    Ok(child) => p.child = Some(child),
+                    Err(e) => tracing::error!(name = %p.spec.name, "restart failed: {e:#}"),
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Number of processes currently running.
+    pub fn running(&self) -> usize {
+        self.procs.iter().filter(|p| p.child.is_some()).count()
+    }
+
+    /// Stops processes whose names start with each prefix in turn (e.g. actors first, then the
+    /// learner, then replay), SIGTERM first and SIGKILL after `grace`.
+    pub fn stop(&mut self, order: &[&str], grace: Duration) {
+        for prefix in order {
+            let group: Vec<&mut Running> =
+                self.procs.iter_mut().filter(|p| p.spec.name.starts_with(prefix)).collect();
+            for p in &group {
+                if let Some(c) = &p.child {
+                    signal(c, libc::SIGTERM);
+                }
+            }
+            let deadline = Instant::now() + grace;
+            for p in group {
+                p.next_start = None;
+                if let Some(mut c) = p.child.take() {
+                    loop {
+                        match c.try_wait() {
+                            Ok(Some(_)) => break,
+                            _ if Instant::now() >= deadline => {
+                                tracing::warn!(name = %p.spec.name, "did not stop in time; killing");
+                                let _ = c.kill();
+                                let _ = c.wait();
+                                break;
+                            }
+                            _ => std::thread::sleep(Duration::from_millis(50)),
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+impl Drop for Supervisor {
+    fn drop(&mut self) {
+        for p in &mut self.procs {
+            if let Some(c) = &mut p.child {
+                let _ = c.kill();
+                let _ = c.wait();
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sh(name: &str, script: &str, restart: bool) -> ProcessSpec {
+        ProcessSpec {
+            name: name.into(),
+            program: "/bin/sh".into(),
+            args: vec!["-c".into(), script.into()],
+            restart,
+        }
+    }
+
+    #[test]
+    fn crashed_restartable_process_comes_back_and_fatal_exit_is_reported() {
+        let dir = std::env::temp_dir().join(format!("supervisor-test-{}", std::process::id()));
+        let mut sup = Supervisor::new(&dir).unwrap();
+        sup.start(sh("actor-0", "echo started; exit 3", true)).unwrap();
+        sup.start(sh("learner", "sleep 30", false)).unwrap();
+        let deadline = Instant::now() + Duration::from_secs(5);
+        while Instant::now() < deadline {
+            sup.poll().unwrap();
+            let log = std::fs::read_to_string(dir.join("actor-0.log")).unwrap_or_default();
+            if log.matches("started").count() >= 2 {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        let log = std::fs::read_to_string(dir.join("actor-0.log")).unwrap();
+        assert!(log.matches("started").count() >= 2, "actor was not restarted: {log:?}");
+        sup.stop(&["actor", "learner"], Duration::from_secs(2));
+        assert_eq!(sup.running(), 0);
+        sup.start(sh("replay", "exit 7", false)).unwrap();
+        let deadline = Instant::now() + Duration::from_secs(5);
+        let fatal = loop {
+            if let Err(f) = sup.poll() {
+                break f;
+            }
+            assert!(Instant::now() < deadline, "exit not seen");
+            std::thread::sleep(Duration::from_millis(20));
+        };
+        assert_eq!(fatal.name, "replay");
+        assert_eq!(fatal.status.code(), Some(7));
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}
