@@ -1,15 +1,192 @@
-//! Camera and observation settings (owned by the vision work; placeholder until it lands).
+//! Camera and visual-observation settings; defaults are the reference's (drl_grasping).
 
 use serde::{Deserialize, Serialize};
 
-use super::{ConfigError, Validate};
+use super::{check_range, join, ConfigError, Validate};
 
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+/// What the visual part of a frame is.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ObservationKind {
+    /// Octree of depth 4 with [nx, ny, nz, d, r, g, b] per leaf (the reference).
+    #[default]
+    Octree,
+    /// A fixed-size point cloud (XYZ or XYZRGB).
+    PointCloud,
+    /// No visual input (proprioception only); nothing is rendered.
+    None,
+}
+
+/// How a point-cloud observation is acquired (the thesis' future-work variants).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Acquisition {
+    /// Area-weighted samples of the simulated surfaces inside the observation cube that the
+    /// camera sees (a perfect sensor without pixel grid).
+    Surface,
+    /// Depth image -> point cloud -> crop -> uniform random subset.
+    DepthRandom,
+    /// Depth image -> point cloud -> crop -> farthest point sampling.
+    #[default]
+    DepthFps,
+}
+
+/// How point normals are estimated for the octree.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum NormalMethod {
+    /// From the image organisation: the fan of the 8 neighbouring pixels (fast).
+    #[default]
+    Image,
+    /// The reference's: PCA of the nearest neighbours within `normal_radius` (at most
+    /// `normal_max_neighbours`), like Open3D's hybrid search.
+    Radius,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
-pub struct VisionConfig {}
+pub struct VisionConfig {
+    /// Image width and height in pixels.
+    pub width: usize,
+    pub height: usize,
+    /// Horizontal field of view (degrees); the vertical one follows from the aspect ratio
+    /// with square pixels.
+    pub fov_deg: f32,
+    /// Depth clip range (m): nearer or farther surfaces give no return.
+    pub near: f32,
+    pub far: f32,
+    /// Gaussian noise on depth (m) and on colour (in [0, 1] units).
+    pub depth_noise_std: f32,
+    pub color_noise_std: f32,
+    /// Add the noise above (switch off for noise-free observations).
+    pub noise: bool,
+    /// Candidate camera positions in the arm base frame (m); one is drawn per episode.
+    pub mounts: Vec<[f32; 3]>,
+    /// Draw the mount at random; otherwise always use `mounts[fixed_mount]`.
+    pub randomize_camera: bool,
+    pub fixed_mount: usize,
+    /// The point every camera is aimed at (the object spawn centre), arm base frame.
+    pub target: [f32; 3],
+    /// Observation cube: minimum corner and edge (m), arm base frame.
+    pub volume_min: [f32; 3],
+    pub volume_edge: f32,
+    pub observation: ObservationKind,
+    /// Points of a point-cloud observation.
+    pub points: usize,
+    /// Colour channels: XYZRGB point clouds, octree rgb (zeros when off).
+    pub color: bool,
+    pub acquisition: Acquisition,
+    /// Farthest point sampling starts from at most this many random candidates (0: all).
+    pub fps_max_candidates: usize,
+    pub normals: NormalMethod,
+    /// Neighbour radius (m) of both normal methods and neighbour limit of the radius method.
+    pub normal_radius: f32,
+    pub normal_max_neighbours: usize,
+}
+
+impl Default for VisionConfig {
+    fn default() -> Self {
+        let mut mounts = Vec::with_capacity(9);
+        for y in [-0.05, 0.0, 0.05] {
+            for z in [0.06, 0.07, 0.08] {
+                mounts.push([0.13, y, z]);
+            }
+        }
+        Self {
+            width: 128,
+            height: 128,
+            fov_deg: 90.0,
+            near: 0.05,
+            far: 10.0,
+            depth_noise_std: 0.001,
+            color_noise_std: 0.001,
+            noise: true,
+            mounts,
+            randomize_camera: true,
+            fixed_mount: 4,
+            target: [0.5, 0.0, -0.12],
+            volume_min: [0.3, -0.2, -0.28],
+            volume_edge: 0.4,
+            observation: ObservationKind::Octree,
+            points: 1024,
+            color: true,
+            acquisition: Acquisition::DepthFps,
+            fps_max_candidates: 4096,
+            normals: NormalMethod::Image,
+            normal_radius: 0.05,
+            normal_max_neighbours: 10,
+        }
+    }
+}
 
 impl Validate for VisionConfig {
-    fn validate(&self, _prefix: &str) -> Result<(), ConfigError> {
+    fn validate(&self, prefix: &str) -> Result<(), ConfigError> {
+        check_range(prefix, "width", self.width, 8, 1024)?;
+        check_range(prefix, "height", self.height, 8, 1024)?;
+        check_range(prefix, "fov_deg", self.fov_deg, 10.0, 170.0)?;
+        check_range(prefix, "near", self.near, 0.001, 1.0)?;
+        check_range(prefix, "far", self.far, self.near + 0.01, 100.0)?;
+        check_range(prefix, "depth_noise_std", self.depth_noise_std, 0.0, 0.1)?;
+        check_range(prefix, "color_noise_std", self.color_noise_std, 0.0, 0.5)?;
+        if self.mounts.is_empty() {
+            return Err(ConfigError::invalid(join(prefix, "mounts"), "[]", "must list at least one position"));
+        }
+        for (i, m) in self.mounts.iter().enumerate() {
+            let field = format!("mounts[{i}]");
+            for v in m {
+                check_range(prefix, &field, *v, -5.0, 5.0)?;
+            }
+            let d: f32 = (0..3).map(|a| (m[a] - self.target[a]).powi(2)).sum::<f32>().sqrt();
+            if d < 0.05 {
+                return Err(ConfigError::invalid(
+                    join(prefix, &field),
+                    format!("{m:?}"),
+                    "must be at least 0.05 m from `target`",
+                ));
+            }
+        }
+        check_range(prefix, "fixed_mount", self.fixed_mount, 0, self.mounts.len() - 1)?;
+        for v in self.target.iter().chain(&self.volume_min) {
+            if !v.is_finite() {
+                return Err(ConfigError::invalid(join(prefix, "target / volume_min"), v, "must be finite"));
+            }
+        }
+        check_range(prefix, "volume_edge", self.volume_edge, 0.05, 5.0)?;
+        check_range(prefix, "points", self.points, 1, 65536)?;
+        check_range(prefix, "fps_max_candidates", self.fps_max_candidates, 0, 1 << 20)?;
+        check_range(prefix, "normal_radius", self.normal_radius, 0.001, 1.0)?;
+        check_range(prefix, "normal_max_neighbours", self.normal_max_neighbours, 3, 100)?;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::from_toml;
+
+    #[test]
+    fn defaults_are_valid_and_the_reference() {
+        let c = VisionConfig::default();
+        c.validate("vision").unwrap();
+        assert_eq!((c.width, c.height, c.fov_deg), (128, 128, 90.0));
+        assert_eq!(c.mounts.len(), 9);
+        assert!(c.mounts.contains(&[0.13, 0.05, 0.08]));
+        assert_eq!(c.mounts[c.fixed_mount], [0.13, 0.0, 0.07]);
+    }
+
+    #[test]
+    fn toml_overrides_and_rejects() {
+        let c: VisionConfig = from_toml("observation = \"point_cloud\"\nacquisition = \"surface\"\npoints = 512").unwrap();
+        assert_eq!(c.observation, ObservationKind::PointCloud);
+        assert_eq!(c.acquisition, Acquisition::Surface);
+        assert_eq!(c.points, 512);
+        let e = from_toml::<VisionConfig>("fov_deg = 200.0").unwrap_err();
+        assert_eq!(e.to_string(), "invalid config value `fov_deg` = 200: must be in [10, 170]");
+        let e = VisionConfig { fixed_mount: 9, ..Default::default() }.validate("env.vision").unwrap_err();
+        assert!(e.to_string().contains("`env.vision.fixed_mount` = 9"), "{e}");
+        let e = VisionConfig { mounts: vec![], ..Default::default() }.validate("v").unwrap_err();
+        assert!(e.to_string().contains("`v.mounts`"), "{e}");
+        assert!(from_toml::<VisionConfig>("colour = true").is_err());
     }
 }
