@@ -39,7 +39,7 @@ pub struct PhysicsConfig {
 
 impl Default for PhysicsConfig {
     fn default() -> Self {
-        Self { dt: 0.005, agent_step: 0.4, max_episode_steps: 100, solver_iterations: 4, settle_time: 1.5 }
+        Self { dt: 0.005, agent_step: 0.4, max_episode_steps: 100, solver_iterations: 4, settle_time: 3.0 }
     }
 }
 
