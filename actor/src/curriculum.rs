@@ -1,0 +1,232 @@
+//! The thesis curriculum (section 4.3.6) with the reference's stage definitions: stages
+//! Reach, Touch, Grasp, Lift paid r0 * rb^(s-1) once each, in order; a persistent per-step
+//! reward on a schedule of the (externally counted) training steps; a dynamic or a fixed,
+//! incrementally paid lift height; optional single-object focus; success and arm-stuck ends.
+
+use common::config::env::{CurriculumConfig, LiftMode, PersistentSchedule, StageName};
+use common::obs::Stages;
+
+/// What the curriculum needs to know about one object after a step.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct ObjectState {
+    /// Distance from the TCP to the object's origin (m).
+    pub tcp_distance: f32,
+    /// A finger touches it.
+    pub touched: bool,
+    /// Gripper commanded closed, >= 2 gripper links touch it with normals > pi/8 apart.
+    pub grasped: bool,
+    /// Height above its resting height (m).
+    pub lift: f32,
+}
+
+/// The outcome of one step.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct StepOutcome {
+    pub reward: f32,
+    pub stages: Stages,
+    /// The object of the latest stage reached.
+    pub object: Option<u8>,
+    pub success: bool,
+    pub arm_stuck: bool,
+}
+
+/// Success rate driving the dynamic lift height: a plain mean for the first episodes, then an
+/// exponential moving average.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct SuccessRate {
+    pub episodes: u64,
+    pub value: f32,
+}
+
+impl SuccessRate {
+    pub fn record(&mut self, success: bool, warmup: u32, alpha: f32) {
+        let x = if success { 1.0 } else { 0.0 };
+        self.episodes += 1;
+        if self.episodes <= warmup as u64 {
+            self.value += (x - self.value) / self.episodes as f32;
+        } else {
+            self.value += alpha * (x - self.value);
+        }
+    }
+}
+
+const STAGE_BITS: [u8; 4] = [Stages::REACH, Stages::TOUCH, Stages::GRASP, Stages::LIFT];
+
+fn stage_index(s: StageName) -> usize {
+    match s {
+        StageName::Reach => 0,
+        StageName::Touch => 1,
+        StageName::Grasp => 2,
+        StageName::Lift => 3,
+    }
+}
+
+#[derive(Clone, Debug)]
+pub struct Curriculum {
+    cfg: CurriculumConfig,
+    training_step: u64,
+    evaluation: bool,
+    pub success_rate: SuccessRate,
+    // Episode state.
+    stages: Stages,
+    object: Option<u8>,
+    /// Lift increments (tenths of the height) already paid, incremental mode.
+    lift_tenths_paid: u32,
+    /// Joint motion norms of the recent steps.
+    recent_motion: Vec<f32>,
+}
+
+impl Curriculum {
+    pub fn new(cfg: CurriculumConfig) -> Self {
+        Self {
+            cfg,
+            training_step: 0,
+            evaluation: false,
+            success_rate: SuccessRate::default(),
+            stages: Stages::default(),
+            object: None,
+            lift_tenths_paid: 0,
+            recent_motion: Vec::new(),
+        }
+    }
+
+    pub fn set_training_step(&mut self, step: u64) {
+        self.training_step = step;
+    }
+
+    /// Evaluation: the persistent reward keeps its initial value, episodes leave the success
+    /// rate alone.
+    pub fn set_evaluation(&mut self, on: bool) {
+        self.evaluation = on;
+    }
+
+    pub fn reset(&mut self) {
+        self.stages = Stages::default();
+        self.object = None;
+        self.lift_tenths_paid = 0;
+        self.recent_motion.clear();
+    }
+
+    pub fn stages(&self) -> Stages {
+        self.stages
+    }
+
+    /// Reward of stage `s` (0-based): r0 * rb^s.
+    pub fn stage_reward(&self, s: usize) -> f32 {
+        self.cfg.stage_reward_base * self.cfg.stage_reward_multiplier.powi(s as i32)
+    }
+
+    /// The persistent per-step reward at the current training step.
+    pub fn persistent_reward(&self) -> f32 {
+        let base = self.cfg.persistent_reward;
+        if self.evaluation {
+            return base;
+        }
+        let t = self.training_step as f64 / self.cfg.persistent_interval as f64;
+        match self.cfg.persistent_schedule {
+            PersistentSchedule::Constant => base,
+            PersistentSchedule::Linear => (base as f64 * (1.0 + t)) as f32,
+            PersistentSchedule::Exponential => (base as f64 * 2f64.powf(t)) as f32,
+        }
+    }
+
+    /// The lift height required for success now.
+    pub fn required_lift_height(&self) -> f32 {
+        let c = &self.cfg;
+        match c.lift_mode {
+            LiftMode::Incremental => c.lift_height_max,
+            LiftMode::Dynamic => {
+                let f = (self.success_rate.value / c.lift_success_rate_full).min(1.0);
+                c.lift_height_min + (c.lift_height_max - c.lift_height_min) * f
+            }
+        }
+    }
+
+    /// Call once when an episode ends (success or not).
+    pub fn end_episode(&mut self, success: bool) {
+        if !self.evaluation {
+            self.success_rate.record(success, self.cfg.success_rate_warmup, self.cfg.success_rate_ema);
+        }
+    }
+
+    fn focus_object(&self, next_stage: usize) -> Option<u8> {
+        let after = stage_index(self.cfg.single_object_after?);
+        if next_stage > after {
+            self.object
+        } else {
+            None
+        }
+    }
+
+    /// Judges one step: `objects` as they are now, `joint_motion` = norm of the joint change
+    /// during the step.
+    pub fn step(&mut self, objects: &[ObjectState], joint_motion: f32) -> StepOutcome {
+        let mut reward = 0.0;
+        let height = self.required_lift_height();
+        loop {
+            let next = self.stages.count();
+            if next >= 4 {
+                break;
+            }
+            let focus = self.focus_object(next);
+            let holds = |o: &ObjectState| match next {
+                0 => o.tcp_distance < self.cfg.reach_distance,
+                1 => o.touched,
+                2 => o.grasped,
+                _ => o.grasped && o.lift >= height,
+            };
+            let candidate = objects
+                .iter()
+                .enumerate()
+                .filter(|(i, _)| focus.is_none_or(|f| f as usize == *i))
+                .find(|(_, o)| holds(o))
+                .map(|(i, _)| i as u8);
+            // Incremental lift: pay the tenths from 40% on while the grasped object rises.
+            if next == 3 && self.cfg.lift_mode == LiftMode::Incremental {
+                let best = objects
+                    .iter()
+                    .enumerate()
+                    .filter(|(i, o)| o.grasped && focus.is_none_or(|f| f as usize == *i))
+                    .map(|(_, o)| o.lift)
+                    .fold(f32::NEG_INFINITY, f32::max);
+                let tenths = ((best / height * 10.0 + 1e-4).floor().clamp(0.0, 10.0)) as u32;
+                if tenths >= 4 && tenths > self.lift_tenths_paid {
+                    let from = self.lift_tenths_paid.max(3);
+                    // 40% at the first threshold, 10% per tenth after it (never above 100%).
+                    reward += self.stage_reward(3) * (tenths - from) as f32 / 10.0
+                        + if self.lift_tenths_paid < 4 { self.stage_reward(3) * 0.3 } else { 0.0 };
+                    self.lift_tenths_paid = tenths;
+                }
+                if let Some(i) = candidate {
+                    self.stages.0 |= STAGE_BITS[3];
+                    self.object = Some(i);
+                }
+                break;
+            }
+            let Some(i) = candidate else { break };
+            reward += self.stage_reward(next);
+            self.stages.0 |= STAGE_BITS[next];
+            self.object = Some(i);
+        }
+        let success = self.stages.contains(Stages::LIFT);
+        if !success {
+            reward += self.persistent_reward();
+        }
+        // Arm stuck: too little motion in each of the last N steps.
+        self.recent_motion.push(joint_motion);
+        let n = self.cfg.arm_stuck_steps as usize;
+        if self.recent_motion.len() > n {
+            self.recent_motion.remove(0);
+        }
+        let arm_stuck = !success
+            && self.recent_motion.len() == n
+            && self.recent_motion.iter().all(|&m| m < self.cfg.arm_stuck_threshold);
+        if arm_stuck {
+            reward += self.cfg.arm_stuck_reward;
+        }
+        StepOutcome { reward, stages: self.stages, object: self.object, success, arm_stuck }
+    }
+}
+
+#[cfg(test)]
+mod tests;
