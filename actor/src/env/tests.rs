@@ -1,0 +1,120 @@
+use super::*;
+use crate::scripted;
+
+fn env(seed: u64) -> GraspEnv {
+    GraspEnv::new(EnvConfig::default(), seed)
+}
+
+fn random_actions(n: usize, seed: u64) -> Vec<[f32; ACTION_DIM]> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    (0..n).map(|_| std::array::from_fn(|_| rng.random_range(-1.0..1.0))).collect()
+}
+
+#[test]
+fn seeded_episodes_are_identical() {
+    let actions = random_actions(15, 5);
+    let run = |e: &mut GraspEnv| {
+        let first = e.reset(Some(42));
+        let mut out = vec![first.newest().vector.clone()];
+        for a in &actions {
+            let r = e.step(*a);
+            out.push(r.obs.newest().vector.clone());
+            out.push(vec![r.reward]);
+            out.push((0..e.sim().rocks.len()).flat_map(|i| e.sim().rock_position(i).as_slice().to_vec()).collect());
+        }
+        out
+    };
+    let mut a = env(1);
+    let mut b = env(2);
+    let ra = run(&mut a);
+    assert_eq!(ra, run(&mut b), "different envs, same episode seed");
+    assert_eq!(ra, run(&mut a), "same env again");
+    let rocks = |e: &GraspEnv| e.sim().rock_position(0);
+    let mut c = env(3);
+    c.reset(Some(42));
+    let same = rocks(&c);
+    c.reset(Some(43));
+    assert_ne!(same, rocks(&c), "another seed gives another episode");
+}
+
+#[test]
+fn observation_layout_and_truncation() {
+    let mut cfg = EnvConfig::default();
+    cfg.physics.max_episode_steps = 5;
+    let mut e = GraspEnv::new(cfg, 9);
+    let obs = e.observation().clone();
+    assert_eq!(obs.frames.len(), 2);
+    assert_eq!(obs.frames[0], obs.frames[1], "first frame repeated after reset");
+    let p = &obs.newest().vector;
+    assert_eq!(p.len(), PROPRIO_DIM);
+    assert_eq!(p[0], 1.0, "gripper starts open");
+    assert!((p[1] - 0.51).abs() < 0.01 && (p[3] - 0.082).abs() < 0.01, "{p:?}");
+    // Pointing down: rotation x column (1, 0, 0), y column (0, -1, 0).
+    assert!((p[4] - 1.0).abs() < 1e-3 && (p[8] + 1.0).abs() < 1e-3, "{p:?}");
+    let mut last = None;
+    for k in 0..5 {
+        let r = e.step([-1.0, 0.3, 0.0, -0.5, 0.2]);
+        assert_eq!(r.obs.frames[1], if k == 0 { obs.frames[0].clone() } else { last.clone().unwrap() });
+        assert_eq!(r.obs.newest().vector[0], -1.0, "closed");
+        assert!(!r.terminated);
+        assert_eq!(r.truncated, k == 4);
+        last = Some(r.obs.frames[0].clone());
+    }
+}
+
+#[test]
+fn actions_move_the_tcp_and_clip_to_workspace() {
+    let mut e = env(4);
+    let before = e.sim().robot.tcp().translation.vector;
+    e.step([1.0, 0.5, 0.0, 0.0, 0.0]);
+    let after = e.sim().robot.tcp().translation.vector;
+    assert!((after - before - Vector3::new(0.05, 0.0, 0.0)).norm() < 0.01, "{before} -> {after}");
+    for _ in 0..8 {
+        e.step([1.0, 0.0, 0.0, 1.0, f32::NAN]);
+    }
+    let top = e.sim().robot.tcp().translation.vector;
+    assert!((top.z - 0.33).abs() < 0.01, "clipped at the workspace top: {top}");
+}
+
+#[test]
+fn scripted_policy_grasps_and_lifts() {
+    let mut e = env(0);
+    let report = scripted::evaluate(&mut e, 6, 1000);
+    println!("{report:?}");
+    assert!(report.success_rate >= 0.8, "{report:?}");
+}
+
+#[test]
+fn grasped_rock_is_held_by_the_fingers_while_moving() {
+    let mut cfg = EnvConfig::default();
+    // Unreachable success height: the episode goes on after the lift.
+    cfg.curriculum.lift_mode = common::config::env::LiftMode::Incremental;
+    cfg.curriculum.lift_height_max = 1.0;
+    let mut e = GraspEnv::new(cfg, 21);
+    let mut policy = scripted::ScriptedPolicy::default();
+    let mut lifted_at = None;
+    for t in 0..40 {
+        let r = e.step(policy.act(&e));
+        if r.info.lift > 0.15 && lifted_at.is_none() {
+            lifted_at = Some(t);
+        }
+        if lifted_at.is_some() {
+            break;
+        }
+    }
+    assert!(lifted_at.is_some(), "never lifted");
+    let target = (0..e.sim().rocks.len()).max_by(|&a, &b| e.sim().rock_lift(a).total_cmp(&e.sim().rock_lift(b))).unwrap();
+    // Carry it around: sideways, turn, and back.
+    for a in [[-1.0, 0.5, 0.5, 0.0, 0.0], [-1.0, -0.5, -1.0, 0.0, 0.5], [-1.0, 0.0, 0.5, 0.0, -0.5], [-1.0, 0.0, 0.0, 0.0, 0.0]] {
+        e.step(a);
+    }
+    let sim = e.sim();
+    let rock = sim.rock_position(target);
+    let tcp = sim.robot.tcp().translation.vector.cast::<f32>();
+    assert!(sim.rock_lift(target) > 0.1, "dropped: lift {}", sim.rock_lift(target));
+    assert!((rock - tcp).norm() < 0.06, "rock {rock} far from tcp {tcp}");
+    let c = sim.rock_contact(target);
+    assert!(c.links[..3].iter().filter(|&&b| b).count() >= 2, "held by fingers: {:?}", c.links);
+    let angles = sim.robot.finger_angles(&sim.world.bodies);
+    assert!(angles.iter().filter(|&&a| a < 1.25).count() >= 2, "fingers stopped at the rock, not closed: {angles:?}");
+}
