@@ -1,1 +1,151 @@
-fn main() {}
+//! `actor`: the lunar grasping simulator's command line (the streaming actor comes later as
+//! `actor run`).
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use actor::env::GraspEnv;
+use actor::scripted;
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+use common::config::env::EnvConfig;
+use common::obs::ACTION_DIM;
+use rand::{Rng, SeedableRng};
+
+#[derive(Parser)]
+#[command(version, about = "Headless lunar grasping simulator")]
+struct Cli {
+    /// Environment config (TOML, the `EnvConfig` sections); defaults to the thesis values.
+    #[arg(long, global = true)]
+    config: Option<PathBuf>,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// One environment on one thread, random actions, the full observation pipeline.
+    Bench {
+        #[arg(long, default_value_t = 1000)]
+        steps: u64,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Print one JSON object instead of text.
+        #[arg(long)]
+        json: bool,
+    },
+    /// The privileged scripted grasping policy over seeded episodes.
+    Scripted {
+        #[arg(long, default_value_t = 50)]
+        episodes: u32,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long)]
+        json: bool,
+    },
+    /// PNG pictures of what the agent sees after a reset.
+    Render {
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, default_value = "pictures")]
+        out: PathBuf,
+    },
+}
+
+fn load_config(path: Option<&Path>) -> anyhow::Result<EnvConfig> {
+    match path {
+        None => Ok(EnvConfig::default()),
+        Some(p) => {
+            let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            common::config::from_toml(&text).with_context(|| format!("config {}", p.display()))
+        }
+    }
+}
+
+/// Resident set size of this process (MB), from /proc.
+fn rss_mb() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmRSS:"))?;
+    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb / 1024.0)
+}
+
+fn bench(cfg: EnvConfig, steps: u64, seed: u64, json: bool) -> serde_json::Value {
+    let rss_before = rss_mb().unwrap_or(0.0);
+    let mut env = GraspEnv::new(cfg, seed);
+    let rss_env = rss_mb().unwrap_or(0.0);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
+    let (mut episodes, mut reset_ms) = (0u64, 0.0f64);
+    env.timings = Default::default();
+    let start = Instant::now();
+    for _ in 0..steps {
+        let action: [f32; ACTION_DIM] = std::array::from_fn(|_| rng.random_range(-1.0..1.0));
+        let r = env.step(action);
+        if r.terminated || r.truncated {
+            let t = Instant::now();
+            env.reset(None);
+            reset_ms += t.elapsed().as_secs_f64() * 1e3;
+            episodes += 1;
+        }
+    }
+    let wall = start.elapsed().as_secs_f64();
+    let t = env.timings;
+    let per = |ms: f64| ms / steps.max(1) as f64;
+    let value = serde_json::json!({
+        "steps": steps,
+        "episodes": episodes,
+        "wall_s": wall,
+        "steps_per_sec": steps as f64 / wall,
+        "breakdown_ms": {
+            "physics": per(t.physics_ms),
+            "render": per(t.render_ms),
+            "pointcloud": per(t.pointcloud_ms),
+            "octree": per(t.octree_ms),
+            "reset": per(reset_ms),
+        },
+        "physics_substeps_per_step": (env.config().physics.agent_step / env.config().physics.dt).round(),
+        "rss_mb": rss_mb().unwrap_or(0.0),
+        "env_mb": rss_env - rss_before,
+    });
+    if !json {
+        tracing::info!("{value}");
+    }
+    value
+}
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    let cfg = load_config(cli.config.as_deref())?;
+    match cli.command {
+        Command::Bench { steps, seed, json } => {
+            let v = bench(cfg, steps, seed, json);
+            println!("{}", if json { v.to_string() } else { serde_json::to_string_pretty(&v)? });
+        }
+        Command::Scripted { episodes, seed, json } => {
+            let mut env = GraspEnv::new(cfg, seed);
+            let start = Instant::now();
+            let report = scripted::evaluate(&mut env, episodes, seed);
+            let mut v = serde_json::to_value(&report)?;
+            v["wall_s"] = start.elapsed().as_secs_f64().into();
+            println!("{}", if json { v.to_string() } else { serde_json::to_string_pretty(&v)? });
+        }
+        Command::Render { seed, out } => {
+            std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+            let mut env = GraspEnv::new(cfg, seed);
+            env.reset(Some(seed));
+            let scene = env.scene();
+            let camera = env.camera().clone();
+            // A separate stream for the pictures' noise, so rendering does not disturb the episode.
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            let files = actor::vision::write_pictures(env.vision_mut(), &scene, &camera, &mut rng, &out)?;
+            for f in files {
+                println!("{}", f.display());
+            }
+        }
+    }
+    Ok(())
+}
