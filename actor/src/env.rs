@@ -7,6 +7,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use common::config::env::EnvConfig;
+use common::config::{ConfigError, Validate};
 use common::obs::{Frame, Observation, Stages, ACTION_DIM, PROPRIO_DIM, STACK};
 use nalgebra::{Isometry3, Vector3};
 use rand::{Rng, SeedableRng};
@@ -77,8 +78,9 @@ pub struct GraspEnv {
 }
 
 impl GraspEnv {
-    /// A validated config and a seed; the first episode is reset at once.
-    pub fn new(cfg: EnvConfig, seed: u64) -> Self {
+    /// Validates `cfg` and resets the first episode from `seed`.
+    pub fn new(cfg: EnvConfig, seed: u64) -> Result<Self, ConfigError> {
+        cfg.validate("env")?;
         let mut seeds = ChaCha8Rng::seed_from_u64(seed);
         let first = seeds.random();
         let mut rng = ChaCha8Rng::seed_from_u64(first);
@@ -103,7 +105,7 @@ impl GraspEnv {
             timings: EnvTimings::default(),
         };
         env.start_episode(first, false);
-        env
+        Ok(env)
     }
 
     pub fn config(&self) -> &EnvConfig {

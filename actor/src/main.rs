@@ -70,9 +70,9 @@ fn rss_mb() -> Option<f64> {
     Some(kb / 1024.0)
 }
 
-fn bench(cfg: EnvConfig, steps: u64, seed: u64, json: bool) -> serde_json::Value {
+fn bench(cfg: EnvConfig, steps: u64, seed: u64, json: bool) -> anyhow::Result<serde_json::Value> {
     let rss_before = rss_mb().unwrap_or(0.0);
-    let mut env = GraspEnv::new(cfg, seed);
+    let mut env = GraspEnv::new(cfg, seed)?;
     let rss_env = rss_mb().unwrap_or(0.0);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
     let (mut episodes, mut reset_ms) = (0u64, 0.0f64);
@@ -110,7 +110,7 @@ fn bench(cfg: EnvConfig, steps: u64, seed: u64, json: bool) -> serde_json::Value
     if !json {
         tracing::info!("{value}");
     }
-    value
+    Ok(value)
 }
 
 fn main() -> anyhow::Result<()> {
@@ -122,11 +122,11 @@ fn main() -> anyhow::Result<()> {
     let cfg = load_config(cli.config.as_deref())?;
     match cli.command {
         Command::Bench { steps, seed, json } => {
-            let v = bench(cfg, steps, seed, json);
+            let v = bench(cfg, steps, seed, json)?;
             println!("{}", if json { v.to_string() } else { serde_json::to_string_pretty(&v)? });
         }
         Command::Scripted { episodes, seed, json } => {
-            let mut env = GraspEnv::new(cfg, seed);
+            let mut env = GraspEnv::new(cfg, seed)?;
             let start = Instant::now();
             let report = scripted::evaluate(&mut env, episodes, seed);
             let mut v = serde_json::to_value(&report)?;
@@ -135,7 +135,7 @@ fn main() -> anyhow::Result<()> {
         }
         Command::Render { seed, out } => {
             std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
-            let mut env = GraspEnv::new(cfg, seed);
+            let mut env = GraspEnv::new(cfg, seed)?;
             env.reset(Some(seed));
             let scene = env.scene();
             let camera = env.camera().clone();

@@ -2,7 +2,7 @@ use super::*;
 use crate::scripted;
 
 fn env(seed: u64) -> GraspEnv {
-    GraspEnv::new(EnvConfig::default(), seed)
+    GraspEnv::new(EnvConfig::default(), seed).unwrap()
 }
 
 fn random_actions(n: usize, seed: u64) -> Vec<[f32; ACTION_DIM]> {
@@ -41,7 +41,7 @@ fn seeded_episodes_are_identical() {
 fn observation_layout_and_truncation() {
     let mut cfg = EnvConfig::default();
     cfg.physics.max_episode_steps = 5;
-    let mut e = GraspEnv::new(cfg, 9);
+    let mut e = GraspEnv::new(cfg, 9).unwrap();
     let obs = e.observation().clone();
     assert_eq!(obs.frames.len(), 2);
     assert_eq!(obs.frames[0], obs.frames[1], "first frame repeated after reset");
@@ -90,7 +90,7 @@ fn grasped_rock_is_held_by_the_fingers_while_moving() {
     // Unreachable success height: the episode goes on after the lift.
     cfg.curriculum.lift_mode = common::config::env::LiftMode::Incremental;
     cfg.curriculum.lift_height_max = 1.0;
-    let mut e = GraspEnv::new(cfg, 21);
+    let mut e = GraspEnv::new(cfg, 21).unwrap();
     let mut policy = scripted::ScriptedPolicy::default();
     let mut lifted_at = None;
     for t in 0..40 {
@@ -117,4 +117,50 @@ fn grasped_rock_is_held_by_the_fingers_while_moving() {
     assert!(c.links[..3].iter().filter(|&&b| b).count() >= 2, "held by fingers: {:?}", c.links);
     let angles = sim.robot.finger_angles(&sim.world.bodies);
     assert!(angles.iter().filter(|&&a| a < 1.25).count() >= 2, "fingers stopped at the rock, not closed: {angles:?}");
+}
+
+#[test]
+fn bad_config_is_rejected() {
+    let mut cfg = EnvConfig::default();
+    cfg.physics.dt = 0.0;
+    let e = GraspEnv::new(cfg, 0).err().expect("rejected");
+    assert!(e.to_string().contains("env.physics.dt"), "{e}");
+}
+
+#[test]
+fn randomisation_switches_off_piece_by_piece() {
+    let mut cfg = EnvConfig::default();
+    cfg.randomize = common::config::env::RandomizeConfig::none();
+    let mut e = GraspEnv::new(cfg.clone(), 0).unwrap();
+    let world = |e: &GraspEnv| (e.sim().gravity_z, e.sim().rock_position(0), e.sim().terrain.height_at(0.3, 0.2));
+    let a = world(&e);
+    e.reset(Some(77));
+    assert_eq!(a, world(&e), "nothing random left");
+    assert_eq!(a.0, -1.625);
+    // Gravity alone back on: only it changes between seeds.
+    cfg.randomize.gravity = true;
+    let mut e = GraspEnv::new(cfg, 0).unwrap();
+    let b = world(&e);
+    e.reset(Some(78));
+    let c = world(&e);
+    assert_ne!(b.0, c.0);
+    assert_eq!(b.2, c.2, "same terrain");
+    // Same spawn; the settled rest differs only by how it rolled under the other gravity.
+    assert!((b.1 - c.1).norm() < 0.02, "{} vs {}", b.1, c.1);
+}
+
+#[test]
+fn random_actions_keep_the_world_finite() {
+    let mut e = env(8);
+    for a in random_actions(250, 3) {
+        let r = e.step(a);
+        assert!(r.obs.newest().vector.iter().all(|v| v.is_finite()) && r.reward.is_finite());
+        if r.terminated || r.truncated {
+            e.reset(None);
+        }
+    }
+    for i in 0..e.sim().rocks.len() {
+        let p = e.sim().rock_position(i);
+        assert!(p.iter().all(|v| v.is_finite()) && p.z > -1.0, "rock {i} at {p}");
+    }
 }
