@@ -1,1 +1,11 @@
+//! Wire format v1 (`proto/v1/*.proto`) and the generated tonic clients and servers.
+//! The encoding is documented in the proto comments and `docs/wire.md`.
 
+#![allow(clippy::large_enum_variant, clippy::doc_lazy_continuation)]
+
+pub mod v1 {
+    tonic::include_proto!("lunar_grasp.v1");
+}
+
+/// The only wire version this build reads and writes.
+pub const WIRE_VERSION: u32 = 1;
