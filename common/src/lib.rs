@@ -6,3 +6,4 @@ pub mod nn;
 pub mod obs;
 pub mod octree;
 pub mod transport;
+pub mod wire;

@@ -47,3 +47,7 @@ pub trait WeightsSubscriber: Send {
     /// A late joiner gets the latest version on its first call.
     fn poll_latest(&mut self) -> anyhow::Result<Option<PolicyWeights>>;
 }
+
+pub mod grpc;
+pub mod shm;
+pub mod synthetic;

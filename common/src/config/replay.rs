@@ -1,0 +1,134 @@
+//! Replay-service and transport settings (`[replay]` in the run's TOML).
+
+use serde::{Deserialize, Serialize};
+
+use super::{check_range, join, ConfigError, Validate};
+
+/// Which transport a process uses.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TransportKind {
+    /// iceoryx2 shared memory (same host).
+    #[default]
+    Iceoryx2,
+    /// gRPC over HTTP/2 (across hosts).
+    Grpc,
+    /// The replay service serves both at once.
+    Both,
+}
+
+/// The replay service: table, rate limiter, prefetch, checkpoints, transports.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ReplayConfig {
+    /// Table capacity in transitions (FIFO eviction beyond it).
+    pub capacity: usize,
+    /// Seed of the uniform sampler.
+    pub seed: u64,
+    /// Rate limiter: sampling starts at this size (the learner's `learning_starts`).
+    pub min_size_to_sample: u64,
+    /// Rate limiter: sampled transitions per inserted transition (batch_size * gradient
+    /// steps / train_freq for SB3-style training). 0 disables the ratio (MinSize limiter).
+    pub samples_per_insert: f64,
+    /// Rate limiter: tolerated deviation, in samples, from the configured ratio.
+    pub error_buffer: f64,
+    /// Batch size assembled by the prefetcher (requests of other sizes are cut on demand).
+    pub prefetch_batch_size: usize,
+    /// Batches kept ready ahead of the learner.
+    pub prefetch_depth: usize,
+    /// gRPC listen address of `replay serve`.
+    pub listen: String,
+    /// Address clients connect to (`http://host:port`).
+    pub endpoint: String,
+    pub transport: TransportKind,
+    /// iceoryx2 service names are `lunar_grasp/<run_id>/...`.
+    pub run_id: String,
+    /// Most actors (iceoryx2 publishers) a service accepts.
+    pub max_actors: usize,
+    /// Largest accepted gRPC / iceoryx2 message in MiB.
+    pub max_message_mib: usize,
+    /// Where `Checkpoint` and SIGTERM write, and where start-up restores from ("" = off).
+    pub checkpoint_dir: String,
+    /// Learner: publish weights every this many gradient steps.
+    pub weights_every_gradient_steps: u64,
+}
+
+impl Default for ReplayConfig {
+    fn default() -> Self {
+        Self {
+            capacity: 50_000,
+            seed: 0,
+            min_size_to_sample: 1_000,
+            samples_per_insert: 64.0,
+            error_buffer: 6_400.0,
+            prefetch_batch_size: 64,
+            prefetch_depth: 8,
+            listen: "127.0.0.1:50051".into(),
+            endpoint: "http://127.0.0.1:50051".into(),
+            transport: TransportKind::Iceoryx2,
+            run_id: "default".into(),
+            max_actors: 64,
+            max_message_mib: 64,
+            checkpoint_dir: String::new(),
+            weights_every_gradient_steps: 100,
+        }
+    }
+}
+
+impl Validate for ReplayConfig {
+    fn validate(&self, prefix: &str) -> Result<(), ConfigError> {
+        check_range(prefix, "capacity", self.capacity, 1, 10_000_000)?;
+        check_range(prefix, "min_size_to_sample", self.min_size_to_sample, 1, self.capacity as u64)?;
+        check_range(prefix, "samples_per_insert", self.samples_per_insert, 0.0, 1e6)?;
+        check_range(prefix, "error_buffer", self.error_buffer, 0.0, 1e12)?;
+        if self.samples_per_insert > 0.0 && self.error_buffer < self.samples_per_insert.max(1.0) {
+            // Reverb: the buffer must at least admit one insert between samples.
+            return Err(ConfigError::invalid(
+                join(prefix, "error_buffer"),
+                self.error_buffer,
+                format!("must be >= max(1, samples_per_insert) = {}", self.samples_per_insert.max(1.0)),
+            ));
+        }
+        check_range(prefix, "prefetch_batch_size", self.prefetch_batch_size, 1, 65_536)?;
+        check_range(prefix, "prefetch_depth", self.prefetch_depth, 1, 1024)?;
+        check_range(prefix, "max_actors", self.max_actors, 1, 1024)?;
+        check_range(prefix, "max_message_mib", self.max_message_mib, 1, 2047)?;
+        check_range(prefix, "weights_every_gradient_steps", self.weights_every_gradient_steps, 1, u64::MAX)?;
+        if self.listen.parse::<std::net::SocketAddr>().is_err() {
+            return Err(ConfigError::invalid(join(prefix, "listen"), &self.listen, "must be host:port, e.g. 0.0.0.0:50051"));
+        }
+        if !(self.endpoint.starts_with("http://") || self.endpoint.starts_with("https://")) {
+            return Err(ConfigError::invalid(join(prefix, "endpoint"), &self.endpoint, "must start with http:// or https://"));
+        }
+        let ok = !self.run_id.is_empty()
+            && self.run_id.len() <= 64
+            && self.run_id.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
+        if !ok {
+            return Err(ConfigError::invalid(join(prefix, "run_id"), &self.run_id, "1-64 characters of [A-Za-z0-9_-]"));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::from_toml;
+
+    #[test]
+    fn defaults_validate_and_parse() {
+        ReplayConfig::default().validate("replay").unwrap();
+        let c: ReplayConfig = from_toml("capacity = 100\nmin_size_to_sample = 10\ntransport = \"grpc\"").unwrap();
+        assert_eq!((c.capacity, c.transport), (100, TransportKind::Grpc));
+    }
+
+    #[test]
+    fn bad_values_name_the_field() {
+        let c = ReplayConfig { min_size_to_sample: 60_000, ..Default::default() };
+        assert!(c.validate("replay").unwrap_err().to_string().contains("replay.min_size_to_sample"));
+        let c = ReplayConfig { run_id: "a/b".into(), ..Default::default() };
+        assert!(c.validate("replay").unwrap_err().to_string().contains("replay.run_id"));
+        let c = ReplayConfig { error_buffer: 1.0, ..Default::default() };
+        assert!(c.validate("replay").unwrap_err().to_string().contains("replay.error_buffer"));
+    }
+}
