@@ -1,1 +1,155 @@
-fn main() {}
+//! `replay serve | bench | memory`.
+
+use std::path::PathBuf;
+
+use anyhow::Result;
+use clap::{Parser, Subcommand, ValueEnum};
+use common::config::replay::TransportKind;
+
+#[derive(Parser)]
+#[command(name = "replay", about = "Replay-buffer service for distributed actor-learner training")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum Transport {
+    Iceoryx2,
+    Grpc,
+    Both,
+}
+
+impl From<Transport> for TransportKind {
+    fn from(t: Transport) -> Self {
+        match t {
+            Transport::Iceoryx2 => TransportKind::Iceoryx2,
+            Transport::Grpc => TransportKind::Grpc,
+            Transport::Both => TransportKind::Both,
+        }
+    }
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run the service until SIGTERM / Ctrl-C (then write a checkpoint if configured).
+    Serve {
+        /// TOML file with a [replay] table (or the table's fields at top level).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// gRPC listen address (overrides the config), e.g. 0.0.0.0:50051.
+        #[arg(long)]
+        listen: Option<String>,
+        /// Data path for actors and learner; gRPC always serves stats, checkpoints,
+        /// weights and training status.
+        #[arg(long, value_enum)]
+        transport: Option<Transport>,
+        /// Restore from and checkpoint into this directory.
+        #[arg(long)]
+        checkpoint_dir: Option<PathBuf>,
+        /// Namespace of the iceoryx2 services (overrides the config).
+        #[arg(long)]
+        run_id: Option<String>,
+        /// Table capacity (overrides the config).
+        #[arg(long)]
+        capacity: Option<usize>,
+        /// Rate limiter minimum size (overrides the config).
+        #[arg(long)]
+        min_size_to_sample: Option<u64>,
+        /// Rate limiter samples per insert, 0 = MinSize only (overrides the config).
+        #[arg(long)]
+        samples_per_insert: Option<f64>,
+        /// Rate limiter error buffer (overrides the config).
+        #[arg(long)]
+        error_buffer: Option<f64>,
+    },
+    /// End-to-end throughput with actor threads and one learner thread.
+    Bench {
+        #[arg(long, value_enum, default_value = "iceoryx2")]
+        transport: Transport,
+        #[arg(long, default_value_t = 4)]
+        actors: usize,
+        #[arg(long, default_value_t = 3.0)]
+        seconds: f64,
+        /// Occupied octree leaves per frame (~300 for the default observation).
+        #[arg(long, default_value_t = 300)]
+        leaves: usize,
+        #[arg(long, default_value_t = 100)]
+        episode_len: u32,
+        #[arg(long, default_value_t = 64)]
+        batch_size: usize,
+        #[arg(long, default_value_t = 50_199)]
+        port: u16,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Resident memory of a full table, and checkpoint write/restore times.
+    Memory {
+        #[arg(long, default_value_t = 50_000)]
+        items: usize,
+        #[arg(long, default_value_t = 300)]
+        leaves: usize,
+        #[arg(long, default_value_t = 100)]
+        episode_len: u32,
+        #[arg(long)]
+        checkpoint_dir: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+fn main() -> Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_writer(std::io::stderr)
+        .init();
+    match Cli::parse().command {
+        Command::Serve { config, listen, transport, checkpoint_dir, run_id, capacity, min_size_to_sample, samples_per_insert, error_buffer } => {
+            let mut c = replay::serve::load_config(config.as_deref())?;
+            if let Some(v) = listen {
+                c.listen = v;
+            }
+            if let Some(v) = transport {
+                c.transport = v.into();
+            }
+            if let Some(v) = run_id {
+                c.run_id = v;
+            }
+            if let Some(v) = capacity {
+                c.capacity = v;
+            }
+            if let Some(v) = min_size_to_sample {
+                c.min_size_to_sample = v;
+            }
+            if let Some(v) = samples_per_insert {
+                c.samples_per_insert = v;
+            }
+            if let Some(v) = error_buffer {
+                c.error_buffer = v;
+            }
+            let dir = checkpoint_dir.or_else(|| (!c.checkpoint_dir.is_empty()).then(|| PathBuf::from(&c.checkpoint_dir)));
+            let running = replay::serve::start(c, dir)?;
+            tracing::info!("replay service ready");
+            running.wait_for_signal()?;
+            running.shutdown()?;
+        }
+        Command::Bench { transport, actors, seconds, leaves, episode_len, batch_size, port, json } => {
+            let args = replay::bench::BenchArgs { transport: transport.into(), actors, seconds, leaves, episode_len, batch_size, port };
+            let r = replay::bench::run(&args)?;
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                println!("{r:#?}");
+            }
+        }
+        Command::Memory { items, leaves, episode_len, checkpoint_dir, json } => {
+            let r = replay::bench::memory(items, leaves, episode_len, checkpoint_dir.as_deref())?;
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                println!("{r:#?}");
+            }
+        }
+    }
+    Ok(())
+}

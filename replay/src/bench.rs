@@ -1,0 +1,222 @@
+//! `replay bench`: end-to-end throughput through the real clients and servers, with actor
+//! threads inserting synthetic octree transitions and one learner thread sampling batches.
+//! `replay memory`: resident memory of a full table, and checkpoint write/restore times.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::Result;
+use common::config::replay::{ReplayConfig, TransportKind};
+use common::obs::Transition;
+use common::transport::grpc::{GrpcBatchSource, GrpcTransitionSink};
+use common::transport::shm::{ShmBatchSource, ShmOptions, ShmTransitionSink};
+use common::transport::synthetic::SyntheticActor;
+use common::transport::{BatchSource, TransitionSink};
+use common::wire::{encode_transition, TransitionEncoder};
+use prost::Message;
+use serde::Serialize;
+
+#[derive(Clone, Debug)]
+pub struct BenchArgs {
+    pub transport: TransportKind,
+    pub actors: usize,
+    pub seconds: f64,
+    pub leaves: usize,
+    pub episode_len: u32,
+    pub batch_size: usize,
+    pub port: u16,
+}
+
+#[derive(Debug, Serialize)]
+pub struct BenchReport {
+    pub transport: String,
+    pub actors: usize,
+    pub seconds: f64,
+    pub leaves_per_frame: usize,
+    /// Encoded size of one transition with all its frames (obs stack + next frame).
+    pub transition_bytes_full: usize,
+    /// Mean encoded size on the wire with frame de-duplication.
+    pub transition_bytes_wire: usize,
+    pub inserts_per_sec: f64,
+    pub batches_per_sec: f64,
+    pub batch_size: usize,
+    pub sample_p50_ms: f64,
+    pub sample_p99_ms: f64,
+    pub replay_size: u64,
+    pub rss_mb: f64,
+}
+
+pub fn rss_mb() -> f64 {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())
+        .map_or(0.0, |kb| kb / 1024.0)
+}
+
+/// A pool of one actor's transitions, replayed with fresh episode ids (cheap `Arc` clones).
+fn pool(actor: u32, leaves: usize, episode_len: u32) -> Vec<Transition> {
+    let mut a = SyntheticActor::new(actor, 11, leaves, episode_len);
+    (0..2 * episode_len).map(|_| a.next_transition()).collect()
+}
+
+fn percentile(sorted: &[f64], p: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    sorted[((sorted.len() - 1) as f64 * p).round() as usize]
+}
+
+pub fn run(args: &BenchArgs) -> Result<BenchReport> {
+    let run_id = format!("bench-{}", std::process::id());
+    let config = ReplayConfig {
+        capacity: 50_000,
+        min_size_to_sample: 1_000,
+        samples_per_insert: 0.0,
+        prefetch_batch_size: args.batch_size,
+        listen: format!("127.0.0.1:{}", args.port),
+        endpoint: format!("http://127.0.0.1:{}", args.port),
+        transport: args.transport,
+        run_id: run_id.clone(),
+        max_actors: args.actors.max(1),
+        ..Default::default()
+    };
+    let server = crate::serve::start(config.clone(), None)?;
+    let shm_opts = ShmOptions::new(&run_id, config.max_actors);
+    let stop = Arc::new(AtomicBool::new(false));
+    let ep_len = args.episode_len;
+    let sample_full = pool(0, args.leaves, ep_len);
+    let transition_bytes_full = encode_transition(&sample_full[1], false).encoded_len();
+    let mut enc = TransitionEncoder::new();
+    let wire_total: usize = sample_full.iter().map(|t| enc.encode(t).encoded_len()).sum();
+    let transition_bytes_wire = wire_total / sample_full.len();
+
+    let mut actors = Vec::new();
+    for a in 0..args.actors {
+        let (stop, transport, endpoint, opts, leaves) =
+            (stop.clone(), args.transport, config.endpoint.clone(), shm_opts.clone(), args.leaves);
+        actors.push(std::thread::spawn(move || -> Result<u64> {
+            let transitions = pool(a as u32, leaves, ep_len);
+            let mut sink: Box<dyn TransitionSink> = match transport {
+                TransportKind::Grpc => Box::new(GrpcTransitionSink::connect(&endpoint)?),
+                _ => Box::new(ShmTransitionSink::connect(&opts, a as u32)?),
+            };
+            let mut sent = 0u64;
+            let mut cycle = 0u64;
+            while !stop.load(Ordering::Relaxed) {
+                for t in &transitions {
+                    let mut t = t.clone();
+                    t.episode_id += cycle * 2;
+                    sink.send(&t)?;
+                    sent += 1;
+                }
+                cycle += 1;
+            }
+            Ok(sent)
+        }));
+    }
+    let learner = {
+        let (stop, transport, endpoint, opts, n) = (stop.clone(), args.transport, config.endpoint.clone(), shm_opts.clone(), args.batch_size);
+        std::thread::spawn(move || -> Result<(u64, Vec<f64>, Duration)> {
+            let mut source: Box<dyn BatchSource> = match transport {
+                TransportKind::Grpc => Box::new(GrpcBatchSource::connect(&endpoint)?),
+                _ => Box::new(ShmBatchSource::connect(&opts, 4)?),
+            };
+            // The first batch waits for min_size_to_sample; time from then on.
+            source.sample(n)?;
+            let start = Instant::now();
+            let (mut batches, mut lat) = (0u64, Vec::new());
+            while !stop.load(Ordering::Relaxed) {
+                let t = Instant::now();
+                let b = source.sample(n)?;
+                lat.push(t.elapsed().as_secs_f64() * 1e3);
+                anyhow::ensure!(b.len() == n, "batch of {} instead of {n}", b.len());
+                batches += 1;
+            }
+            Ok((batches, lat, start.elapsed()))
+        })
+    };
+    let start = Instant::now();
+    let inserted0 = server.core.lock().total_inserted;
+    std::thread::sleep(Duration::from_secs_f64(args.seconds));
+    let inserted = server.core.lock().total_inserted - inserted0;
+    let elapsed = start.elapsed().as_secs_f64();
+    let rss = rss_mb();
+    stop.store(true, Ordering::Relaxed);
+    for a in actors {
+        a.join().map_err(|_| anyhow::anyhow!("actor panicked"))??;
+    }
+    let (batches, mut lat, learn_time) = learner.join().map_err(|_| anyhow::anyhow!("learner panicked"))??;
+    lat.sort_by(|a, b| a.total_cmp(b));
+    let replay_size = server.core.lock().table.len() as u64;
+    server.shutdown()?;
+    Ok(BenchReport {
+        transport: format!("{:?}", args.transport).to_lowercase(),
+        actors: args.actors,
+        seconds: elapsed,
+        leaves_per_frame: args.leaves,
+        transition_bytes_full,
+        transition_bytes_wire,
+        inserts_per_sec: inserted as f64 / elapsed,
+        batches_per_sec: batches as f64 / learn_time.as_secs_f64(),
+        batch_size: args.batch_size,
+        sample_p50_ms: percentile(&lat, 0.5),
+        sample_p99_ms: percentile(&lat, 0.99),
+        replay_size,
+        rss_mb: rss,
+    })
+}
+
+#[derive(Debug, Serialize)]
+pub struct MemoryReport {
+    pub items: u64,
+    pub leaves_per_frame: usize,
+    pub frames: u64,
+    pub frame_payload_mb: f64,
+    pub rss_before_mb: f64,
+    pub rss_full_mb: f64,
+    pub checkpoint_write_s: Option<f64>,
+    pub checkpoint_restore_s: Option<f64>,
+    pub checkpoint_mb: Option<f64>,
+}
+
+/// Fills a table through the insert path (encode, decode, validate, store) and measures
+/// resident memory; with `checkpoint_dir`, also writes and restores a checkpoint.
+pub fn memory(items: usize, leaves: usize, episode_len: u32, checkpoint_dir: Option<&std::path::Path>) -> Result<MemoryReport> {
+    let rss_before_mb = rss_mb();
+    let config = ReplayConfig { capacity: items, min_size_to_sample: 1, samples_per_insert: 0.0, ..Default::default() };
+    let core = crate::core::Core::new(config.clone());
+    let mut actor = SyntheticActor::new(0, 5, leaves, episode_len);
+    let mut enc = TransitionEncoder::new();
+    for seq in 0..items as u64 {
+        let req = proto::v1::InsertRequest { seq, transitions: vec![enc.encode(&actor.next_transition())] };
+        let resp = core.insert_request(&req, false);
+        anyhow::ensure!(resp.rejections.is_empty(), "rejected: {:?}", resp.rejections);
+    }
+    let stats = core.stats();
+    let rss_full_mb = rss_mb();
+    let (mut w_s, mut r_s, mut mb) = (None, None, None);
+    if let Some(dir) = checkpoint_dir {
+        let w = crate::checkpoint::write(&core, dir)?;
+        w_s = Some(w.seconds);
+        mb = Some(w.bytes as f64 / (1 << 20) as f64);
+        drop(core);
+        let fresh = crate::core::Core::new(config);
+        let (n, s) = crate::checkpoint::restore(&fresh, dir)?.ok_or_else(|| anyhow::anyhow!("no checkpoint written"))?;
+        anyhow::ensure!(n == items as u64, "restored {n} of {items}");
+        r_s = Some(s);
+    }
+    Ok(MemoryReport {
+        items: stats.size,
+        leaves_per_frame: leaves,
+        frames: stats.frames,
+        frame_payload_mb: stats.frame_bytes as f64 / (1 << 20) as f64,
+        rss_before_mb,
+        rss_full_mb,
+        checkpoint_write_s: w_s,
+        checkpoint_restore_s: r_s,
+        checkpoint_mb: mb,
+    })
+}

@@ -1,0 +1,243 @@
+//! The gRPC servers: replay (insert stream, sampling, stats, checkpoints), weights
+//! (publish / subscribe with the latest version for late joiners), training status.
+
+use std::path::PathBuf;
+use std::pin::Pin;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use proto::v1 as pb;
+use tokio::sync::{mpsc, watch};
+use tokio_stream::wrappers::ReceiverStream;
+use tokio_stream::{Stream, StreamExt};
+use tonic::{Request, Response, Status, Streaming};
+
+use crate::core::{Core, SampleError};
+
+type BoxStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send>>;
+
+pub struct ReplayService {
+    pub core: Arc<Core>,
+    pub checkpoint_dir: Option<PathBuf>,
+}
+
+fn sample_status(e: SampleError) -> Status {
+    match e {
+        SampleError::Timeout(..) => Status::deadline_exceeded(e.to_string()),
+        SampleError::BadSize(..) => Status::invalid_argument(e.to_string()),
+        SampleError::Shutdown => Status::unavailable(e.to_string()),
+    }
+}
+
+fn timeout_of(ms: u32) -> Option<Duration> {
+    (ms > 0).then(|| Duration::from_millis(ms as u64))
+}
+
+#[tonic::async_trait]
+impl pb::replay_server::Replay for ReplayService {
+    type InsertStream = BoxStream<pb::InsertResponse>;
+
+    async fn insert(&self, request: Request<Streaming<pb::InsertRequest>>) -> Result<Response<Self::InsertStream>, Status> {
+        let mut incoming = request.into_inner();
+        let core = self.core.clone();
+        let (tx, rx) = mpsc::channel(64);
+        tokio::spawn(async move {
+            loop {
+                let req = match incoming.next().await {
+                    None => break,
+                    Some(Ok(r)) => r,
+                    Some(Err(status)) => {
+                        // Undecodable or oversized messages end the stream with that status.
+                        tracing::warn!("insert stream: {status}");
+                        let _ = tx.send(Err(status)).await;
+                        break;
+                    }
+                };
+                let c = core.clone();
+                // Validation, storage and rate-limiter waits block: keep them off the reactor.
+                let resp = match tokio::task::spawn_blocking(move || c.insert_request(&req, true)).await {
+                    Ok(r) => r,
+                    Err(e) => {
+                        let _ = tx.send(Err(Status::internal(format!("insert task: {e}")))).await;
+                        break;
+                    }
+                };
+                if tx.send(Ok(resp)).await.is_err() {
+                    break;
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+    }
+
+    async fn sample(&self, request: Request<pb::SampleRequest>) -> Result<Response<pb::SampleResponse>, Status> {
+        let r = request.into_inner();
+        let core = self.core.clone();
+        let batch = tokio::task::spawn_blocking(move || core.take_batch(r.batch_size as usize, timeout_of(r.timeout_ms)))
+            .await
+            .map_err(|e| Status::internal(e.to_string()))?
+            .map_err(sample_status)?;
+        Ok(Response::new(pb::SampleResponse { request_id: r.request_id, batch: Some(batch), error: String::new() }))
+    }
+
+    type SampleStreamStream = BoxStream<pb::SampleResponse>;
+
+    async fn sample_stream(&self, request: Request<pb::SampleRequest>) -> Result<Response<Self::SampleStreamStream>, Status> {
+        let r = request.into_inner();
+        if r.batch_size == 0 || r.batch_size as usize > crate::core::MAX_BATCH {
+            return Err(Status::invalid_argument(format!("batch_size {} must be in [1, {}]", r.batch_size, crate::core::MAX_BATCH)));
+        }
+        let core = self.core.clone();
+        // A small channel: the client's HTTP/2 window and its own queue add the rest.
+        let (tx, rx) = mpsc::channel(2);
+        std::thread::Builder::new()
+            .name("sample-stream".into())
+            .spawn(move || loop {
+                match core.take_batch(r.batch_size as usize, Some(Duration::from_millis(200))) {
+                    Ok(b) => {
+                        let resp = pb::SampleResponse { request_id: r.request_id, batch: Some(b), error: String::new() };
+                        if tx.blocking_send(Ok(resp)).is_err() {
+                            return;
+                        }
+                    }
+                    Err(SampleError::Timeout(..)) if !tx.is_closed() => continue,
+                    Err(SampleError::Timeout(..)) => return,
+                    Err(e) => {
+                        let _ = tx.blocking_send(Err(sample_status(e)));
+                        return;
+                    }
+                }
+            })
+            .map_err(|e| Status::internal(e.to_string()))?;
+        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+    }
+
+    async fn info(&self, _: Request<pb::InfoRequest>) -> Result<Response<pb::ReplayStats>, Status> {
+        let core = self.core.clone();
+        let stats = tokio::task::spawn_blocking(move || core.stats()).await.map_err(|e| Status::internal(e.to_string()))?;
+        Ok(Response::new(stats))
+    }
+
+    async fn checkpoint(&self, request: Request<pb::CheckpointRequest>) -> Result<Response<pb::CheckpointResponse>, Status> {
+        let dir = request.into_inner().dir;
+        let dir = if dir.is_empty() {
+            self.checkpoint_dir.clone().ok_or_else(|| Status::failed_precondition("no --checkpoint-dir configured and no dir given"))?
+        } else {
+            PathBuf::from(dir)
+        };
+        let core = self.core.clone();
+        let w = tokio::task::spawn_blocking(move || crate::checkpoint::write(&core, &dir))
+            .await
+            .map_err(|e| Status::internal(e.to_string()))?
+            .map_err(|e| Status::internal(format!("checkpoint failed: {e:#}")))?;
+        tracing::info!("checkpoint: {} items, {} frames, {} MB in {:.2} s", w.items, w.frames, w.bytes >> 20, w.seconds);
+        Ok(Response::new(pb::CheckpointResponse {
+            path: w.path.display().to_string(),
+            items: w.items,
+            frames: w.frames,
+            bytes: w.bytes,
+            seconds: w.seconds,
+        }))
+    }
+}
+
+/// Latest weights; subscribers watch it.
+pub struct WeightsService {
+    latest: watch::Sender<Option<Arc<pb::PolicyWeights>>>,
+}
+
+impl Default for WeightsService {
+    fn default() -> Self {
+        Self { latest: watch::channel(None).0 }
+    }
+}
+
+#[tonic::async_trait]
+impl pb::weights_server::Weights for WeightsService {
+    async fn publish(&self, request: Request<pb::PolicyWeights>) -> Result<Response<pb::PublishResponse>, Status> {
+        let w = request.into_inner();
+        let current = self.latest.borrow().as_ref().map_or(0, |w| w.version);
+        if w.version <= current {
+            return Err(Status::failed_precondition(format!("version {} is not newer than {current}", w.version)));
+        }
+        let version = w.version;
+        self.latest.send_replace(Some(Arc::new(w)));
+        Ok(Response::new(pb::PublishResponse { version, subscribers: self.latest.receiver_count() as u32 }))
+    }
+
+    type SubscribeStream = BoxStream<pb::PolicyWeights>;
+
+    async fn subscribe(&self, request: Request<pb::SubscribeRequest>) -> Result<Response<Self::SubscribeStream>, Status> {
+        let mut after = request.into_inner().after_version;
+        let mut rx = self.latest.subscribe();
+        let (tx, out) = mpsc::channel(1);
+        tokio::spawn(async move {
+            loop {
+                let current = rx.borrow_and_update().clone();
+                if let Some(w) = current {
+                    if w.version > after {
+                        after = w.version;
+                        if tx.send(Ok((*w).clone())).await.is_err() {
+                            return;
+                        }
+                    }
+                }
+                if rx.changed().await.is_err() {
+                    return;
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(ReceiverStream::new(out))))
+    }
+}
+
+/// The in-memory training status: the learner writes it with `Update`, tools `Get` it.
+#[derive(Default)]
+pub struct StatusService {
+    status: Mutex<pb::TrainingStatus>,
+}
+
+#[tonic::async_trait]
+impl pb::training_status_service_server::TrainingStatusService for StatusService {
+    async fn get(&self, _: Request<pb::GetStatusRequest>) -> Result<Response<pb::TrainingStatus>, Status> {
+        Ok(Response::new(self.status.lock().unwrap_or_else(|p| p.into_inner()).clone()))
+    }
+    async fn update(&self, request: Request<pb::TrainingStatus>) -> Result<Response<pb::UpdateStatusResponse>, Status> {
+        let mut s = request.into_inner();
+        if s.updated_unix_ms == 0 {
+            s.updated_unix_ms = crate::core::unix_ms();
+        }
+        *self.status.lock().unwrap_or_else(|p| p.into_inner()) = s;
+        Ok(Response::new(pb::UpdateStatusResponse {}))
+    }
+}
+
+/// Serves the three services on `addr` until `shutdown` resolves.
+pub async fn serve(
+    core: Arc<Core>,
+    listener: tokio::net::TcpListener,
+    checkpoint_dir: Option<PathBuf>,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<()> {
+    use common::transport::grpc::{CONNECTION_WINDOW, STREAM_WINDOW};
+    let max = core.config.max_message_mib << 20;
+    let replay = pb::replay_server::ReplayServer::new(ReplayService { core, checkpoint_dir })
+        .max_decoding_message_size(max)
+        .max_encoding_message_size(max);
+    let weights = pb::weights_server::WeightsServer::new(WeightsService::default())
+        .max_decoding_message_size(max)
+        .max_encoding_message_size(max);
+    let status = pb::training_status_service_server::TrainingStatusServiceServer::new(StatusService::default());
+    tracing::info!("gRPC listening on {}", listener.local_addr()?);
+    let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
+    tonic::transport::Server::builder()
+        .initial_stream_window_size(STREAM_WINDOW)
+        .initial_connection_window_size(CONNECTION_WINDOW)
+        .tcp_nodelay(true)
+        .add_service(replay)
+        .add_service(weights)
+        .add_service(status)
+        .serve_with_incoming_shutdown(incoming, shutdown)
+        .await?;
+    Ok(())
+}

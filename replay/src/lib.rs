@@ -1,0 +1,11 @@
+//! The replay-buffer service: a FIFO table storing each frame once, a Reverb-style rate
+//! limiter, background batch prefetch, checkpoints, and gRPC + iceoryx2 servers.
+
+pub mod bench;
+pub mod checkpoint;
+pub mod core;
+pub mod grpc;
+pub mod limiter;
+pub mod serve;
+pub mod shm;
+pub mod table;

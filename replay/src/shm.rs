@@ -1,0 +1,114 @@
+//! The iceoryx2 side of the service: one polling thread drains the actors' transitions
+//! (pausing while the rate limiter blocks inserts, which back-pressures the publishers),
+//! answers sample requests from the prefetch queue, and publishes stats for the actors.
+
+use std::collections::VecDeque;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::Result;
+use common::transport::shm::{self, Topic};
+use common::wire::WireError;
+use prost::Message;
+use proto::v1 as pb;
+
+use crate::core::{self, Core};
+
+const STATS_EVERY: Duration = Duration::from_millis(20);
+/// Transitions drained per loop iteration before serving the learner again.
+const DRAIN_PER_ROUND: usize = 512;
+
+pub fn spawn(core: Arc<Core>) -> Result<std::thread::JoinHandle<()>> {
+    let (ready_tx, ready_rx) = std::sync::mpsc::channel();
+    let handle = std::thread::Builder::new().name("iceoryx2".into()).spawn(move || {
+        if let Err(e) = run(&core, &ready_tx) {
+            tracing::error!("iceoryx2 transport stopped: {e:#}");
+            let _ = ready_tx.send(Err(format!("{e:#}")));
+        }
+    })?;
+    match ready_rx.recv() {
+        Ok(Ok(())) => Ok(handle),
+        Ok(Err(e)) => anyhow::bail!(e),
+        Err(_) => anyhow::bail!("iceoryx2 thread ended before it was ready"),
+    }
+}
+
+fn run(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>>) -> Result<()> {
+    let c = &core.config;
+    let node = shm::node("replay")?;
+    let give_up = Duration::from_secs(5);
+    let tf = shm::open(&node, &c.run_id, Topic::Transitions, c.max_actors)?;
+    let sf = shm::open(&node, &c.run_id, Topic::Stats, c.max_actors)?;
+    let rf = shm::open(&node, &c.run_id, Topic::SampleRequests, c.max_actors)?;
+    let bf = shm::open(&node, &c.run_id, Topic::Batches, c.max_actors)?;
+    let transitions = shm::subscriber(&tf)?;
+    let stats_pub = shm::publisher(&sf, 4096, give_up)?;
+    let requests = shm::subscriber(&rf)?;
+    let batches = shm::publisher(&bf, 2 << 20, give_up)?;
+    let _ = ready.send(Ok(()));
+    tracing::info!("iceoryx2 services under lunar_grasp/{}/ (max {} actors)", c.run_id, c.max_actors);
+    let max_bytes = c.max_message_mib << 20;
+    let mut pending: VecDeque<pb::SampleRequest> = VecDeque::new();
+    let mut last_stats = Instant::now() - STATS_EVERY;
+    while !core.is_shutdown() {
+        let mut busy = false;
+        // Inserts: only while the limiter admits them; otherwise leave samples queued in
+        // shared memory so the actors' publishers wait.
+        for _ in 0..DRAIN_PER_ROUND {
+            if !core.lock().limiter.can_insert(1) {
+                break;
+            }
+            let Some(sample) = transitions.receive().map_err(|e| anyhow::anyhow!("receive: {e:?}"))? else { break };
+            busy = true;
+            let bytes = sample.payload();
+            if bytes.len() > max_bytes {
+                count_bad(core, 0, &WireError::new(common::wire::RejectReason::Oversized, format!("{} bytes > {max_bytes}", bytes.len())));
+                continue;
+            }
+            match pb::InsertRequest::decode(bytes) {
+                Ok(req) => {
+                    let resp = core.insert_request(&req, false);
+                    for r in &resp.rejections {
+                        tracing::warn!("iceoryx2: rejected transition from actor {}: {}", req.transitions[r.index as usize].actor_id, r.message);
+                    }
+                }
+                Err(e) => count_bad(core, 0, &core::undecodable(&e)),
+            }
+        }
+        while let Some(req) = shm::receive::<pb::SampleRequest>(&requests)? {
+            pending.push_back(req);
+        }
+        while let Some(req) = pending.front() {
+            match core.take_batch(req.batch_size as usize, Some(Duration::ZERO)) {
+                Ok(batch) => {
+                    let resp = pb::SampleResponse { request_id: req.request_id, batch: Some(batch), error: String::new() };
+                    shm::publish(&batches, &resp)?;
+                    pending.pop_front();
+                    busy = true;
+                }
+                Err(core::SampleError::Timeout(..)) => break,
+                Err(e) => {
+                    let resp = pb::SampleResponse { request_id: req.request_id, batch: None, error: e.to_string() };
+                    shm::publish(&batches, &resp)?;
+                    pending.pop_front();
+                }
+            }
+        }
+        if last_stats.elapsed() >= STATS_EVERY {
+            shm::publish(&stats_pub, &core.stats())?;
+            last_stats = Instant::now();
+        }
+        if !busy {
+            std::thread::sleep(Duration::from_micros(50));
+        }
+    }
+    Ok(())
+}
+
+fn count_bad(core: &Core, actor_id: u32, e: &WireError) {
+    tracing::warn!("iceoryx2: rejected message: {e}");
+    let mut inner = core.lock();
+    inner.total_rejected += 1;
+    *inner.rejected_by_reason.entry(e.reason.as_str_name().to_string()).or_default() += 1;
+    inner.actors.entry(actor_id).or_default().rejected += 1;
+}
