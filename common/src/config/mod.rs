@@ -64,4 +64,5 @@ mod tests {
     }
 }
 pub mod env;
+pub mod replay;
 pub mod vision;
