@@ -63,4 +63,5 @@ mod tests {
         assert_eq!(e.to_string(), "invalid config value `env.camera.width` = 0: must be in [16, 1024]");
     }
 }
+pub mod extractor;
 pub mod vision;

@@ -1,6 +1,20 @@
 //! Feature extractors: observation batch -> feature tensor.
+//!
+//! Every visual extractor sends all stacked frames through the same weights and returns
+//! `[visual(t), visual(t-1), aux(t), aux(t-1)]` (thesis Table 4.1: 2 x 248 + 2 x 8 = 512).
+//! Visual data of a batch is stored frame-major: entry `f * B + i` is frame `f` of sample `i`.
 
-use tch::Tensor;
+use thiserror::Error;
+use tch::{nn, Device, Tensor};
+
+use super::dp3::Dp3Encoder;
+use super::layers::Linear;
+use super::octree_cnn::{OctreeBatch, OctreeCnn};
+use super::octree_index::{OctreeIndex, OctreeIndexError};
+use super::pointnet::{PointNetApproach, PointNetExtractor};
+use crate::config::extractor::{ExtractorConfig, ExtractorKind};
+use crate::obs::{Observation, Visual, PROPRIO_DIM};
+use crate::octree::Octree;
 
 /// A batch of observations in the form the extractors consume.
 pub struct ObsBatch {
@@ -10,11 +24,112 @@ pub struct ObsBatch {
     pub visual: VisualBatch,
 }
 
-/// Visual part of an [`ObsBatch`], one entry per stacked frame (newest first).
+/// Visual part of an [`ObsBatch`], all stacked frames of all samples, frame-major.
 pub enum VisualBatch {
     None,
-    Octree(Vec<crate::octree::Octree>),
-    Points { xyz: Tensor, rgb: Option<Tensor> },
+    /// `frames * B` octrees with their network indices, uploaded once.
+    Octree(OctreeBatch),
+    /// `frames * B` clouds padded to the largest one by repeating its first point.
+    Points {
+        /// `[frames * B, N, 3]`.
+        xyz: Tensor,
+        /// `[frames * B, N, 3]` in [0, 1], when colour is on.
+        rgb: Option<Tensor>,
+        /// `[frames * B, N]`: 1 for real points, 0 for padding (for mean pooling).
+        weights: Tensor,
+    },
+}
+
+/// Observations that cannot form a batch.
+#[derive(Debug, Error, PartialEq)]
+pub enum ObsBatchError {
+    #[error("empty batch")]
+    Empty,
+    #[error("observation {0}: {1}")]
+    Inconsistent(usize, String),
+    #[error(transparent)]
+    Octree(#[from] OctreeIndexError),
+}
+
+impl ObsBatch {
+    /// Builds a batch from observations: vectors concatenated newest first, visual data
+    /// frame-major (octree indices built here, on the CPU, then uploaded to `device`).
+    pub fn from_observations(obs: &[&Observation], device: Device) -> Result<Self, ObsBatchError> {
+        let first = obs.first().ok_or(ObsBatchError::Empty)?;
+        let frames = first.frames.len();
+        let dim = first.frames.first().map(|f| f.vector.len()).ok_or(ObsBatchError::Empty)?;
+        let mut vector = Vec::with_capacity(obs.len() * frames * dim);
+        for (i, o) in obs.iter().enumerate() {
+            if o.frames.len() != frames {
+                return Err(ObsBatchError::Inconsistent(i, format!("{} frames, expected {frames}", o.frames.len())));
+            }
+            for f in &o.frames {
+                if f.vector.len() != dim {
+                    return Err(ObsBatchError::Inconsistent(i, format!("vector of {}, expected {dim}", f.vector.len())));
+                }
+                vector.extend_from_slice(&f.vector);
+            }
+        }
+        let vector = Tensor::from_slice(&vector).view([obs.len() as i64, (frames * dim) as i64]).to_device(device);
+        let visuals: Vec<(usize, &Visual)> =
+            (0..frames).flat_map(|f| obs.iter().enumerate().map(move |(i, o)| (i, &o.frames[f].visual))).collect();
+        let visual = match &first.frames[0].visual {
+            Visual::None => {
+                if let Some((i, _)) = visuals.iter().find(|(_, v)| !matches!(v, Visual::None)) {
+                    return Err(ObsBatchError::Inconsistent(*i, "visual data in a batch without".into()));
+                }
+                VisualBatch::None
+            }
+            Visual::Octree(_) => {
+                let mut trees: Vec<&Octree> = Vec::with_capacity(visuals.len());
+                for (i, v) in &visuals {
+                    match v {
+                        Visual::Octree(t) => trees.push(t),
+                        _ => return Err(ObsBatchError::Inconsistent(*i, "not an octree".into())),
+                    }
+                }
+                VisualBatch::Octree(OctreeBatch::new(&OctreeIndex::build(&trees)?, device))
+            }
+            Visual::Points(_) => points_batch(&visuals, device)?,
+        };
+        Ok(Self { vector, visual })
+    }
+}
+
+fn points_batch(visuals: &[(usize, &Visual)], device: Device) -> Result<VisualBatch, ObsBatchError> {
+    let mut clouds = Vec::with_capacity(visuals.len());
+    for (i, v) in visuals {
+        match v {
+            Visual::Points(c) => clouds.push((*i, c)),
+            _ => return Err(ObsBatchError::Inconsistent(*i, "not a point cloud".into())),
+        }
+    }
+    let colour = !clouds[0].1.rgb.is_empty();
+    let n = clouds.iter().map(|(_, c)| c.len()).max().unwrap_or(0).max(1);
+    let (mut xyz, mut rgb, mut weights) = (Vec::new(), Vec::new(), Vec::new());
+    for (i, c) in &clouds {
+        if c.xyz.len() % 3 != 0 || (colour && c.rgb.len() != c.xyz.len()) || (!colour && !c.rgb.is_empty()) {
+            return Err(ObsBatchError::Inconsistent(*i, "xyz / rgb lengths do not match the batch".into()));
+        }
+        for p in 0..n {
+            // Padding repeats the first point (an empty cloud is one point at the origin).
+            let src = if p < c.len() { p } else { 0 };
+            weights.push(if p < c.len() || (c.is_empty() && p == 0) { 1f32 } else { 0.0 });
+            for k in 0..3 {
+                xyz.push(c.xyz.get(3 * src + k).copied().unwrap_or(0.0));
+                if colour {
+                    rgb.push(c.rgb.get(3 * src + k).copied().unwrap_or(0.0));
+                }
+            }
+        }
+    }
+    let m = clouds.len() as i64;
+    let shape = [m, n as i64, 3];
+    Ok(VisualBatch::Points {
+        xyz: Tensor::from_slice(&xyz).view(shape).to_device(device),
+        rgb: colour.then(|| Tensor::from_slice(&rgb).view(shape).to_device(device)),
+        weights: Tensor::from_slice(&weights).view([m, n as i64]).to_device(device),
+    })
 }
 
 /// Maps an observation batch to features for the actor and critic heads.
@@ -22,3 +137,85 @@ pub trait FeatureExtractor: Send {
     fn features_dim(&self) -> i64;
     fn forward(&self, obs: &ObsBatch) -> Tensor;
 }
+
+/// A network from the visual part of a batch to `[frames * B, out_dim]` features.
+pub trait VisualEncoder: Send {
+    fn out_dim(&self) -> i64;
+    /// Panics when given a kind of visual data it was not built for (a programming error:
+    /// inputs are checked when the batch is built).
+    fn encode(&self, visual: &VisualBatch) -> Tensor;
+}
+
+/// The observation vector itself (tasks without vision).
+pub struct FlatExtractor {
+    pub dim: i64,
+}
+
+impl FeatureExtractor for FlatExtractor {
+    fn features_dim(&self) -> i64 {
+        self.dim
+    }
+    fn forward(&self, obs: &ObsBatch) -> Tensor {
+        obs.vector.shallow_clone()
+    }
+}
+
+/// A visual encoder plus the proprioception layer (10 -> 8, ReLU), both shared by all frames.
+pub struct StackedExtractor {
+    pub visual: Box<dyn VisualEncoder>,
+    pub aux: Linear,
+    pub frames: i64,
+}
+
+impl FeatureExtractor for StackedExtractor {
+    fn features_dim(&self) -> i64 {
+        self.frames * (self.visual.out_dim() + self.aux.ws.size()[0])
+    }
+
+    fn forward(&self, obs: &ObsBatch) -> Tensor {
+        let b = obs.vector.size()[0];
+        let aux = self.aux.forward(&obs.vector.view([b, self.frames, PROPRIO_DIM as i64])).relu().view([b, -1]);
+        let v = self.visual.encode(&obs.visual);
+        let v = v.view([self.frames, b, -1]).permute([1, 0, 2]).reshape([b, -1]);
+        Tensor::cat(&[v, aux], 1)
+    }
+}
+
+impl VisualEncoder for OctreeCnn {
+    fn out_dim(&self) -> i64 {
+        self.fc.ws.size()[0]
+    }
+    fn encode(&self, visual: &VisualBatch) -> Tensor {
+        match visual {
+            VisualBatch::Octree(batch) => self.forward(batch),
+            _ => panic!("the octree extractor needs octree observations"),
+        }
+    }
+}
+
+/// Builds the extractor that `cfg` describes under `path`. `vector_dim` is the length of an
+/// observation's vector (all frames): the flat feature size, or `frames * PROPRIO_DIM`.
+pub fn build_extractor(path: &nn::Path, cfg: &ExtractorConfig, vector_dim: i64) -> anyhow::Result<Box<dyn FeatureExtractor>> {
+    use crate::config::Validate;
+    cfg.validate("extractor")?;
+    if cfg.kind == ExtractorKind::Flat {
+        return Ok(Box::new(FlatExtractor { dim: vector_dim }));
+    }
+    let p = PROPRIO_DIM as i64;
+    anyhow::ensure!(vector_dim > 0 && vector_dim % p == 0, "a visual extractor needs frames x {p} proprioceptive values, got {vector_dim}");
+    let visual: Box<dyn VisualEncoder> = match cfg.kind {
+        ExtractorKind::Octree => Box::new(OctreeCnn::new(&(path / "octree"), cfg.visual_dim)),
+        ExtractorKind::Dp3 => Box::new(Dp3Encoder::new(&(path / "dp3"), cfg.colour, cfg.visual_dim)),
+        ExtractorKind::Pointnet1 | ExtractorKind::Pointnet2 => {
+            let approach = if cfg.kind == ExtractorKind::Pointnet1 { PointNetApproach::Global } else { PointNetApproach::GlobalAndPointwise };
+            Box::new(PointNetExtractor::new(&(path / "pointnet"), approach, cfg)?)
+        }
+        ExtractorKind::Flat => unreachable!(),
+    };
+    let aux = Linear::new(&(path / "aux"), p, cfg.aux_dim, true);
+    Ok(Box::new(StackedExtractor { visual, aux, frames: vector_dim / p }))
+}
+
+#[cfg(test)]
+#[path = "extractor_tests.rs"]
+mod tests;

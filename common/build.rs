@@ -1,0 +1,6 @@
+// Test binaries with the `nn` feature find libtorch (from the PyTorch wheel) without LD_LIBRARY_PATH.
+fn main() {
+    if let Ok(dir) = std::env::var("DEP_TCH_LIBTORCH_LIB") {
+        println!("cargo:rustc-link-arg=-Wl,-rpath,{dir}");
+    }
+}
