@@ -65,4 +65,5 @@ mod tests {
 }
 pub mod env;
 pub mod replay;
+pub mod extractor;
 pub mod vision;
