@@ -1,0 +1,283 @@
+//! The learner's state (networks, targets, optimisers, entropy coefficient, noise stream,
+//! counters) and the training round that feeds batches to the algorithm's update.
+
+use anyhow::{Context, Result};
+use common::config::learner::{Algo, LearnerConfig};
+use common::nn::extractor::ObsBatch;
+use common::nn::policy::{export_policy, Actor, ActorKind, ExtractorSpec, PolicyMeta, EXPORT_FORMAT};
+use common::transport::BatchSource;
+use serde::Serialize;
+use tch::{nn, Device, Kind, Tensor};
+
+use crate::adam::Adam;
+use crate::batch::{collate, scalar, Batch, NoiseRng};
+use crate::critics::{polyak_update, Critics};
+use crate::{sac, td3, tqc};
+
+pub struct Agent {
+    pub cfg: LearnerConfig,
+    pub device: Device,
+    pub meta: PolicyMeta,
+    /// The actor and the extractor it owns (`extractor.*`): exactly what a policy export holds.
+    pub actor_vs: nn::VarStore,
+    pub actor: Actor,
+    pub critic_vs: nn::VarStore,
+    pub critic: Critics,
+    /// Target critics, always with their own extractor copy.
+    pub critic_target_vs: nn::VarStore,
+    pub critic_target: Critics,
+    /// TD3 only.
+    pub actor_target: Option<(nn::VarStore, Actor)>,
+    /// log of the entropy coefficient, [1] (SAC, TQC).
+    pub log_ent_coef: Tensor,
+    pub actor_opt: Adam,
+    pub critic_opt: Adam,
+    pub ent_coef_opt: Option<Adam>,
+    /// Noise of the updates (policy samples, TD3's target smoothing).
+    pub noise: NoiseRng,
+    /// Gradient steps done.
+    pub n_updates: u64,
+    critic_params: Vec<Tensor>,
+    critic_polyak: Vec<(Tensor, Tensor)>,
+    actor_polyak: Vec<(Tensor, Tensor)>,
+}
+
+/// One gradient step's losses (scalar tensors, read only when a round is summarised).
+pub struct StepStats {
+    pub critic_loss: Tensor,
+    pub actor_loss: Option<Tensor>,
+    pub ent_coef: Option<Tensor>,
+    pub ent_coef_loss: Option<Tensor>,
+}
+
+/// Means over a training round, named like SB3's `train/*` metrics.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct TrainStats {
+    pub actor_loss: f64,
+    pub critic_loss: f64,
+    pub ent_coef: f64,
+    pub ent_coef_loss: f64,
+    pub learning_rate: f64,
+    pub n_updates: u64,
+}
+
+impl Agent {
+    /// Fresh networks for `action_dim` actions; torch's global seed is set from `cfg.seed`.
+    pub fn new(cfg: LearnerConfig, extractor: ExtractorSpec, action_dim: i64, device: Device) -> Result<Self> {
+        use common::config::Validate;
+        cfg.validate("learner")?;
+        tch::manual_seed(cfg.seed as i64);
+        let kind = match cfg.algo {
+            Algo::Td3 => ActorKind::Deterministic,
+            Algo::Tqc | Algo::Sac => ActorKind::SquashedGaussian,
+        };
+        let meta = PolicyMeta {
+            format: EXPORT_FORMAT,
+            algo: cfg.algo.name().into(),
+            kind,
+            action_dim,
+            net_arch: cfg.net_arch.clone(),
+            extractor: extractor.clone(),
+        };
+        let actor_vs = nn::VarStore::new(device);
+        let actor = Actor::new(&actor_vs.root(), &meta)?;
+        let features_dim = actor.extractor.features_dim();
+        let out_dim = if cfg.algo == Algo::Tqc { cfg.tqc.n_quantiles } else { 1 };
+        let own = (!cfg.share_features_extractor).then_some(&extractor);
+        let new_critics = |vs: &nn::VarStore, ext| {
+            Critics::new(&vs.root(), features_dim, action_dim, &cfg.net_arch, cfg.n_critics, out_dim, ext)
+        };
+        let critic_vs = nn::VarStore::new(device);
+        let critic = new_critics(&critic_vs, own)?;
+        let critic_target_vs = nn::VarStore::new(device);
+        let critic_target = new_critics(&critic_target_vs, Some(&extractor))?;
+
+        // Target critics track the critics and the extractor the critics read (SB3 Polyak-averages
+        // `critic.parameters()`, which include the shared extractor).
+        let actor_vars = actor_vs.variables();
+        let critic_vars = critic_vs.variables();
+        let critic_polyak = pair_by_name(&critic_target_vs, |name| {
+            let from_actor = cfg.share_features_extractor && name.starts_with("extractor.");
+            if from_actor { actor_vars.get(name) } else { critic_vars.get(name) }
+        })?;
+        let actor_target = match kind {
+            ActorKind::Deterministic => {
+                let vs = nn::VarStore::new(device);
+                let a = Actor::new(&vs.root(), &meta)?;
+                Some((vs, a))
+            }
+            ActorKind::SquashedGaussian => None,
+        };
+        let actor_polyak = match &actor_target {
+            Some((vs, _)) => pair_by_name(vs, |name| actor_vars.get(name))?,
+            None => Vec::new(),
+        };
+        for (source, target) in critic_polyak.iter().chain(&actor_polyak) {
+            tch::no_grad(|| target.shallow_clone().copy_(source));
+        }
+
+        let lr = cfg.learning_rate_at(0);
+        let named = |vs: &nn::VarStore| vs.variables().into_iter().collect::<Vec<_>>();
+        let actor_opt = Adam::new(named(&actor_vs), lr, cfg.adam_eps);
+        let critic_opt = Adam::new(named(&critic_vs), lr, cfg.adam_eps);
+        let log_ent_coef = Tensor::from_slice(&[cfg.ent_coef_init.ln() as f32]).to_device(device);
+        let learn_ent = cfg.ent_coef_auto && kind == ActorKind::SquashedGaussian;
+        let log_ent_coef = log_ent_coef.set_requires_grad(learn_ent);
+        let ent_coef_opt =
+            learn_ent.then(|| Adam::new(vec![("log_ent_coef".into(), log_ent_coef.shallow_clone())], lr, cfg.adam_eps));
+        let critic_params = critic_vs.trainable_variables();
+        Ok(Self {
+            noise: NoiseRng::new(cfg.seed.wrapping_add(0x5EED)),
+            cfg,
+            device,
+            meta,
+            actor_vs,
+            actor,
+            critic_vs,
+            critic,
+            critic_target_vs,
+            critic_target,
+            actor_target,
+            log_ent_coef,
+            actor_opt,
+            critic_opt,
+            ent_coef_opt,
+            n_updates: 0,
+            critic_params,
+            critic_polyak,
+            actor_polyak,
+        })
+    }
+
+    pub fn action_dim(&self) -> i64 {
+        self.meta.action_dim
+    }
+
+    /// Sets the learning rate of every optimiser (once per training round, as SB3 does).
+    pub fn set_learning_rate(&mut self, lr: f64) {
+        self.actor_opt.lr = lr;
+        self.critic_opt.lr = lr;
+        if let Some(o) = &mut self.ent_coef_opt {
+            o.lr = lr;
+        }
+    }
+
+    /// A training round: `gradient_steps` updates on batches from `source`, at the learning rate
+    /// of `num_timesteps` (the environment steps consumed so far).
+    pub fn train(&mut self, source: &mut dyn BatchSource, gradient_steps: usize, num_timesteps: u64) -> Result<TrainStats> {
+        let lr = self.cfg.learning_rate_at(num_timesteps);
+        self.set_learning_rate(lr);
+        let mut steps = Vec::with_capacity(gradient_steps);
+        for _ in 0..gradient_steps {
+            let transitions = source.sample(self.cfg.batch_size)?;
+            let batch = collate(&transitions, self.action_dim() as usize, self.device)?;
+            steps.push(self.update(&batch));
+        }
+        Ok(summarise(&steps, lr, self.n_updates))
+    }
+
+    /// One gradient step of the configured algorithm.
+    pub fn update(&mut self, batch: &Batch) -> StepStats {
+        match self.cfg.algo {
+            Algo::Tqc => tqc::update(self, batch),
+            Algo::Sac => sac::update(self, batch),
+            Algo::Td3 => td3::update(self, batch),
+        }
+    }
+
+    /// Policy sample at the batch's observations: `(features, actions, log_prob [B, 1])`.
+    pub(crate) fn sample_policy(&mut self, obs: &ObsBatch) -> (Tensor, Tensor, Tensor) {
+        let features = self.actor.features(obs);
+        let b = features.size()[0];
+        let noise = self.noise.normal([b, self.action_dim()], self.device);
+        let (actions, log_prob) = self.actor.sample(&features, &noise);
+        (features, actions, log_prob.view([-1, 1]))
+    }
+
+    /// The entropy coefficient for this step, read before its own update, and the update
+    /// (SB3 order: `ent_coef = exp(log_ent_coef)`, then one Adam step on
+    /// `-(log_ent_coef * (log_prob + target_entropy).detach()).mean()`).
+    pub(crate) fn entropy_step(&mut self, log_prob: &Tensor) -> (Tensor, Option<Tensor>) {
+        let ent_coef = self.log_ent_coef.detach().exp();
+        let Some(opt) = &mut self.ent_coef_opt else { return (ent_coef, None) };
+        let target = self.cfg.target_entropy_for(self.meta.action_dim);
+        let loss = -(&self.log_ent_coef * (log_prob + target).detach()).mean(Kind::Float);
+        opt.zero_grad();
+        loss.backward();
+        opt.step();
+        (ent_coef, Some(loss.detach()))
+    }
+
+    /// One Adam step of the critics on `loss`.
+    pub(crate) fn critic_step(&mut self, loss: &Tensor) {
+        self.critic_opt.zero_grad();
+        loss.backward();
+        self.critic_opt.step();
+    }
+
+    /// One Adam step of the actor on `loss`; `critic_forward` builds the loss with the critics
+    /// frozen, so no critic weight gradients are computed.
+    pub(crate) fn actor_step(&mut self, loss: impl FnOnce(&Self) -> Tensor) -> Tensor {
+        crate::critics::set_requires_grad(&self.critic_params, false);
+        let loss = loss(self);
+        crate::critics::set_requires_grad(&self.critic_params, true);
+        self.actor_opt.zero_grad();
+        loss.backward();
+        self.actor_opt.step();
+        loss.detach()
+    }
+
+    pub(crate) fn polyak_critics(&mut self) {
+        polyak_update(&mut self.critic_polyak, self.cfg.tau);
+    }
+
+    pub(crate) fn polyak_actor(&mut self) {
+        polyak_update(&mut self.actor_polyak, self.cfg.tau);
+    }
+
+    /// Actions in [-1, 1] from the current actor: sampled with `noise` ([B, A], standard
+    /// normal) for SAC and TQC, `tanh(mean)` without it (and always for TD3).
+    pub fn act(&self, obs: &ObsBatch, noise: Option<&Tensor>) -> Tensor {
+        tch::no_grad(|| {
+            let f = self.actor.features(obs);
+            match (noise, self.meta.kind) {
+                (Some(n), ActorKind::SquashedGaussian) => self.actor.sample(&f, n).0,
+                _ => self.actor.deterministic(&f),
+            }
+        })
+    }
+
+    /// The policy export (actor + extractor, with metadata) that actors load.
+    pub fn export_policy(&self) -> Result<Vec<u8>> {
+        export_policy(&self.actor_vs, &self.meta)
+    }
+}
+
+/// For each variable of `target`, the source that `source_of` names: `(source, target)` pairs.
+fn pair_by_name<'a>(
+    target: &nn::VarStore,
+    source_of: impl Fn(&str) -> Option<&'a Tensor>,
+) -> Result<Vec<(Tensor, Tensor)>> {
+    let mut vars: Vec<(String, Tensor)> = target.variables().into_iter().collect();
+    vars.sort_by(|a, b| a.0.cmp(&b.0));
+    vars.into_iter()
+        .map(|(name, t)| {
+            let s = source_of(&name).with_context(|| format!("no source for target variable `{name}`"))?;
+            Ok((s.shallow_clone(), t))
+        })
+        .collect()
+}
+
+fn summarise(steps: &[StepStats], lr: f64, n_updates: u64) -> TrainStats {
+    let mean = |xs: Vec<&Tensor>| {
+        if xs.is_empty() { 0.0 } else { xs.iter().map(|t| scalar(t)).sum::<f64>() / xs.len() as f64 }
+    };
+    TrainStats {
+        critic_loss: mean(steps.iter().map(|s| &s.critic_loss).collect()),
+        actor_loss: mean(steps.iter().filter_map(|s| s.actor_loss.as_ref()).collect()),
+        ent_coef: mean(steps.iter().filter_map(|s| s.ent_coef.as_ref()).collect()),
+        ent_coef_loss: mean(steps.iter().filter_map(|s| s.ent_coef_loss.as_ref()).collect()),
+        learning_rate: lr,
+        n_updates,
+    }
+}

@@ -1,0 +1,190 @@
+//! Sampled transitions as tensors, and the seeded noise generator of the updates.
+
+use anyhow::{bail, Result};
+use common::nn::extractor::{ObsBatch, VisualBatch};
+use common::obs::{Observation, Transition, Visual};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+use serde::{Deserialize, Serialize};
+use tch::{Device, Tensor};
+
+/// A training batch: `actions` [B, A], `rewards` and `terminated` [B, 1] (float 0/1).
+pub struct Batch {
+    pub obs: ObsBatch,
+    pub actions: Tensor,
+    pub rewards: Tensor,
+    pub terminated: Tensor,
+    pub next_obs: ObsBatch,
+}
+
+impl Batch {
+    pub fn len(&self) -> i64 {
+        self.actions.size()[0]
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// Collates transitions into tensors on `device`. Only truncation-free terminal states cut the
+/// bootstrap: `terminated` is kept, `truncated` is not a done flag. Tasks with fewer than
+/// `ACTION_DIM` action dimensions use the leading `action_dim` entries of `Transition::action`.
+pub fn collate(transitions: &[Transition], action_dim: usize, device: Device) -> Result<Batch> {
+    if transitions.is_empty() {
+        bail!("empty batch");
+    }
+    let b = transitions.len() as i64;
+    let mut actions = Vec::with_capacity(transitions.len() * action_dim);
+    let mut rewards = Vec::with_capacity(transitions.len());
+    let mut terminated = Vec::with_capacity(transitions.len());
+    for t in transitions {
+        actions.extend_from_slice(&t.action[..action_dim]);
+        rewards.push(t.reward);
+        terminated.push(if t.terminated { 1.0f32 } else { 0.0 });
+    }
+    let col = |v: Vec<f32>| Tensor::from_slice(&v).view([b, 1]).to_device(device);
+    Ok(Batch {
+        obs: obs_batch(transitions.iter().map(|t| &t.obs), device)?,
+        actions: Tensor::from_slice(&actions).view([b, action_dim as i64]).to_device(device),
+        rewards: col(rewards),
+        terminated: col(terminated),
+        next_obs: obs_batch(transitions.iter().map(|t| &t.next_obs), device)?,
+    })
+}
+
+/// Stacks observations: `vector` is each observation's frames' vectors concatenated (newest
+/// first); octrees go sample-major (sample 0 frame 0, sample 0 frame 1, sample 1 frame 0, ...).
+pub fn obs_batch<'a>(obs: impl ExactSizeIterator<Item = &'a Observation>, device: Device) -> Result<ObsBatch> {
+    let b = obs.len() as i64;
+    let mut vector = Vec::new();
+    let mut octrees = Vec::new();
+    let mut xyz = Vec::new();
+    let mut rgb = Vec::new();
+    let (mut n_points, mut kind) = (None, None);
+    for o in obs {
+        for f in &o.frames {
+            vector.extend_from_slice(&f.vector);
+            let this = std::mem::discriminant(&f.visual);
+            if *kind.get_or_insert(this) != this {
+                bail!("a batch mixes visual kinds");
+            }
+            match &f.visual {
+                Visual::None => {}
+                Visual::Octree(o) => octrees.push(o.clone()),
+                Visual::Points(p) => {
+                    if *n_points.get_or_insert(p.len()) != p.len() {
+                        bail!("point clouds in a batch must have equal sizes (down-sample first)");
+                    }
+                    xyz.extend_from_slice(&p.xyz);
+                    rgb.extend_from_slice(&p.rgb);
+                }
+            }
+        }
+    }
+    if vector.len() as i64 % b != 0 {
+        bail!("observations of different vector widths in one batch");
+    }
+    let width = vector.len() as i64 / b;
+    let visual = if !octrees.is_empty() {
+        VisualBatch::Octree(octrees)
+    } else if let Some(n) = n_points {
+        let frames = (xyz.len() / (3 * n.max(1))) as i64;
+        let to = |v: &[f32]| Tensor::from_slice(v).view([frames, n as i64, 3]).to_device(device);
+        let rgb = if rgb.len() == xyz.len() { Some(to(&rgb)) } else { None };
+        VisualBatch::Points { xyz: to(&xyz), rgb }
+    } else {
+        VisualBatch::None
+    };
+    Ok(ObsBatch { vector: Tensor::from_slice(&vector).view([b, width]).to_device(device), visual })
+}
+
+/// Standard-normal noise from a seeded ChaCha stream (not torch's global generator), so a
+/// checkpoint can hold its exact position and CPU and CUDA runs draw the same numbers.
+#[derive(Clone, Debug)]
+pub struct NoiseRng {
+    rng: ChaCha8Rng,
+}
+
+/// A [`NoiseRng`]'s position, for checkpoints (`word_pos` as a decimal string: it is a u128).
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct RngState {
+    pub seed: [u8; 32],
+    pub stream: u64,
+    pub word_pos: String,
+}
+
+impl NoiseRng {
+    pub fn new(seed: u64) -> Self {
+        Self { rng: ChaCha8Rng::seed_from_u64(seed) }
+    }
+
+    pub fn normal(&mut self, shape: [i64; 2], device: Device) -> Tensor {
+        let n = (shape[0] * shape[1]) as usize;
+        let v: Vec<f32> = (0..n).map(|_| StandardNormal.sample(&mut self.rng)).collect();
+        Tensor::from_slice(&v).view(shape).to_device(device)
+    }
+
+    pub fn state(&self) -> RngState {
+        RngState {
+            seed: self.rng.get_seed(),
+            stream: self.rng.get_stream(),
+            word_pos: self.rng.get_word_pos().to_string(),
+        }
+    }
+
+    pub fn from_state(s: &RngState) -> Result<Self> {
+        let mut rng = ChaCha8Rng::from_seed(s.seed);
+        rng.set_stream(s.stream);
+        rng.set_word_pos(s.word_pos.parse()?);
+        Ok(Self { rng })
+    }
+}
+
+/// A scalar float tensor's value (a float for logs).
+pub fn scalar(t: &Tensor) -> f64 {
+    t.double_value(&[])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use common::obs::Frame;
+    use std::sync::Arc;
+
+    fn transition(v: f32, terminated: bool) -> Transition {
+        let f = |x: f32| Arc::new(Frame { visual: Visual::None, vector: vec![x, x + 0.5] });
+        Transition {
+            actor_id: 0,
+            episode_id: 0,
+            step: 0,
+            policy_version: 0,
+            obs: Observation { frames: vec![f(v), f(v - 1.0)] },
+            action: [v, 2.0, 3.0, 4.0, 5.0],
+            reward: v * 10.0,
+            terminated,
+            truncated: !terminated,
+            next_obs: Observation { frames: vec![f(v + 1.0), f(v)] },
+            stages: Default::default(),
+        }
+    }
+
+    #[test]
+    fn collate_stacks_frames_and_keeps_only_terminations() {
+        let b = collate(&[transition(1.0, true), transition(2.0, false)], 2, Device::Cpu).unwrap();
+        assert_eq!(b.obs.vector.size(), vec![2, 4]);
+        assert_eq!(Vec::<f32>::try_from(&b.obs.vector.get(1)).unwrap(), vec![2.0, 2.5, 1.0, 1.5]);
+        assert_eq!(Vec::<f32>::try_from(&b.actions.flatten(0, 1)).unwrap(), vec![1.0, 2.0, 2.0, 2.0]);
+        assert_eq!(Vec::<f32>::try_from(&b.terminated.flatten(0, 1)).unwrap(), vec![1.0, 0.0]);
+        assert_eq!(Vec::<f32>::try_from(&b.rewards.flatten(0, 1)).unwrap(), vec![10.0, 20.0]);
+        assert!(collate(&[], 2, Device::Cpu).is_err());
+    }
+
+    #[test]
+    fn noise_state_round_trips() {
+        let mut a = NoiseRng::new(7);
+        let _ = a.normal([3, 5], Device::Cpu);
+        let mut b = NoiseRng::from_state(&a.state()).unwrap();
+        assert!(a.normal([4, 2], Device::Cpu).equal(&b.normal([4, 2], Device::Cpu)));
+    }
+}

@@ -1,0 +1,17 @@
+//! The learner: TQC, SAC and TD3 on libtorch (tch), exact checkpoints, the Pendulum parity
+//! check and the benchmarks.
+
+pub mod adam;
+pub mod agent;
+pub mod batch;
+pub mod bench;
+pub mod buffer;
+pub mod checkpoint;
+pub mod critics;
+pub mod pendulum;
+pub mod sac;
+pub mod td3;
+pub mod tqc;
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,121 @@
+//! Cross-module tests: seeded determinism and exact checkpoint resumption.
+
+use common::config::learner::{Algo, LearnerConfig};
+use common::nn::policy::ExtractorSpec;
+use tch::{nn, Device, Tensor};
+
+use crate::agent::Agent;
+use crate::bench::random_transitions;
+use crate::buffer::ReplayBuffer;
+use crate::checkpoint;
+
+const OBS: usize = 6;
+
+fn small(algo: Algo, seed: u64) -> Agent {
+    let cfg = LearnerConfig { algo, seed, net_arch: vec![32, 32], batch_size: 16, total_timesteps: 1000, ..Default::default() };
+    Agent::new(cfg, ExtractorSpec::flat(OBS as i64), 5, Device::Cpu).unwrap()
+}
+
+fn buffer() -> ReplayBuffer {
+    let mut b = ReplayBuffer::new(256, 9);
+    random_transitions(256, OBS, 4).into_iter().for_each(|t| b.push(t));
+    b
+}
+
+/// A deep copy of every variable and optimiser moment, by name.
+fn state(a: &Agent) -> Vec<(String, Tensor)> {
+    let mut out = Vec::new();
+    let mut add = |p: &str, vs: &nn::VarStore| {
+        let mut v: Vec<_> = vs.variables().into_iter().map(|(n, t)| (format!("{p}/{n}"), t)).collect();
+        v.sort_by(|x, y| x.0.cmp(&y.0));
+        out.extend(v);
+    };
+    add("actor", &a.actor_vs);
+    add("critic", &a.critic_vs);
+    add("target", &a.critic_target_vs);
+    if let Some((vs, _)) = &a.actor_target {
+        add("actor_target", vs);
+    }
+    out.push(("log_ent_coef".into(), a.log_ent_coef.detach()));
+    out.extend(a.actor_opt.state_tensors("actor_opt"));
+    out.extend(a.critic_opt.state_tensors("critic_opt"));
+    out.into_iter().map(|(n, t)| (n, t.detach().copy())).collect()
+}
+
+fn assert_same(a: &Agent, b: &Agent) {
+    let (sa, sb) = (state(a), state(b));
+    assert_eq!(sa.len(), sb.len());
+    for ((na, ta), (nb, tb)) in sa.iter().zip(&sb) {
+        assert_eq!(na, nb);
+        assert!(ta.equal(tb), "`{na}` differs");
+    }
+}
+
+#[test]
+fn seeded_update_is_deterministic() {
+    for algo in [Algo::Tqc, Algo::Sac, Algo::Td3] {
+        let (mut a, mut b) = (small(algo, 5), small(algo, 5));
+        let sa = a.train(&mut buffer(), 4, 100).unwrap();
+        let sb = b.train(&mut buffer(), 4, 100).unwrap();
+        assert_eq!(sa, sb);
+        assert_same(&a, &b);
+        let mut c = small(algo, 6);
+        let sc = c.train(&mut buffer(), 4, 100).unwrap();
+        assert_ne!(sa.critic_loss, sc.critic_loss, "{algo:?}: another seed gives other updates");
+    }
+}
+
+#[test]
+fn updates_change_networks_and_targets_slowly() {
+    let mut a = small(Algo::Tqc, 1);
+    let before = state(&a);
+    a.train(&mut buffer(), 2, 0).unwrap();
+    let after = state(&a);
+    let changed = |prefix: &str| {
+        before.iter().zip(&after).filter(|(x, _)| x.0.starts_with(prefix)).any(|(x, y)| !x.1.equal(&y.1))
+    };
+    assert!(changed("actor/") && changed("critic/") && changed("target/") && changed("log_ent_coef"));
+    // tau = 4e-5: targets move by at most tau * |critic - target| per step.
+    let (c, t) = (a.critic_vs.variables(), a.critic_target_vs.variables());
+    let max_gap = (&c["q0.0.weight"] - &t["q0.0.weight"]).abs().max().double_value(&[]);
+    assert!(max_gap > 0.0 && max_gap < 0.01, "{max_gap}");
+}
+
+#[test]
+fn checkpoint_resume_gives_identical_next_updates() {
+    for algo in [Algo::Tqc, Algo::Sac, Algo::Td3] {
+        let dir = std::env::temp_dir().join(format!("learner-ckpt-test-{}-{}", std::process::id(), algo.name()));
+        let mut a = small(algo, 3);
+        let mut buf_a = buffer();
+        a.train(&mut buf_a, 3, 10).unwrap();
+        let progress = checkpoint::Progress { num_timesteps: 10, episodes: 1 };
+        checkpoint::save(&a, &progress, &dir).unwrap();
+        let mut buf_b = buf_a.clone();
+        let next_a = a.train(&mut buf_a, 3, 20).unwrap();
+
+        let (mut b, manifest) = checkpoint::load(&dir, Device::Cpu).unwrap();
+        assert_eq!(manifest.progress, progress);
+        assert_eq!(b.n_updates, 3);
+        let next_b = b.train(&mut buf_b, 3, 20).unwrap();
+        assert_eq!(next_a, next_b, "{algo:?}");
+        assert_same(&a, &b);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
+
+#[test]
+fn separate_critic_extractor_is_wired() {
+    let cfg = LearnerConfig { share_features_extractor: false, net_arch: vec![16], batch_size: 8, ..Default::default() };
+    let mut a = Agent::new(cfg, ExtractorSpec::flat(OBS as i64), 5, Device::Cpu).unwrap();
+    assert!(a.critic.extractor.is_some() && a.critic_target.extractor.is_some());
+    assert!(a.train(&mut buffer(), 2, 0).unwrap().critic_loss.is_finite());
+}
+
+#[test]
+fn bad_hyperparameters_are_rejected() {
+    let cfg = LearnerConfig { batch_size: 0, ..Default::default() };
+    let e = Agent::new(cfg, ExtractorSpec::flat(3), 1, Device::Cpu).err().unwrap();
+    assert!(e.to_string().contains("learner.batch_size"), "{e}");
+    let bad_spec = ExtractorSpec { kind: "nope".into(), config: Default::default() };
+    assert!(Agent::new(LearnerConfig::default(), bad_spec, 1, Device::Cpu).is_err());
+}
