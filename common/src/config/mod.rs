@@ -67,3 +67,4 @@ pub mod env;
 pub mod replay;
 pub mod extractor;
 pub mod vision;
+pub mod learner;

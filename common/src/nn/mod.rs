@@ -8,3 +8,5 @@ pub mod octree_index;
 pub mod pointnet;
 pub mod pointnet_pretrain;
 pub mod synthetic;
+pub mod mlp;
+pub mod policy;
