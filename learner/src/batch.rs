@@ -1,8 +1,8 @@
 //! Sampled transitions as tensors, and the seeded noise generator of the updates.
 
 use anyhow::{bail, Result};
-use common::nn::extractor::{ObsBatch, VisualBatch};
-use common::obs::{Observation, Transition, Visual};
+use common::nn::extractor::ObsBatch;
+use common::obs::{Observation, Transition};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
@@ -53,50 +53,10 @@ pub fn collate(transitions: &[Transition], action_dim: usize, device: Device) ->
     })
 }
 
-/// Stacks observations: `vector` is each observation's frames' vectors concatenated (newest
-/// first); octrees go sample-major (sample 0 frame 0, sample 0 frame 1, sample 1 frame 0, ...).
+/// Stacks observations through the extractors' own collation (`ObsBatch::from_observations`).
 pub fn obs_batch<'a>(obs: impl ExactSizeIterator<Item = &'a Observation>, device: Device) -> Result<ObsBatch> {
-    let b = obs.len() as i64;
-    let mut vector = Vec::new();
-    let mut octrees = Vec::new();
-    let mut xyz = Vec::new();
-    let mut rgb = Vec::new();
-    let (mut n_points, mut kind) = (None, None);
-    for o in obs {
-        for f in &o.frames {
-            vector.extend_from_slice(&f.vector);
-            let this = std::mem::discriminant(&f.visual);
-            if *kind.get_or_insert(this) != this {
-                bail!("a batch mixes visual kinds");
-            }
-            match &f.visual {
-                Visual::None => {}
-                Visual::Octree(o) => octrees.push(o.clone()),
-                Visual::Points(p) => {
-                    if *n_points.get_or_insert(p.len()) != p.len() {
-                        bail!("point clouds in a batch must have equal sizes (down-sample first)");
-                    }
-                    xyz.extend_from_slice(&p.xyz);
-                    rgb.extend_from_slice(&p.rgb);
-                }
-            }
-        }
-    }
-    if vector.len() as i64 % b != 0 {
-        bail!("observations of different vector widths in one batch");
-    }
-    let width = vector.len() as i64 / b;
-    let visual = if !octrees.is_empty() {
-        VisualBatch::Octree(octrees)
-    } else if let Some(n) = n_points {
-        let frames = (xyz.len() / (3 * n.max(1))) as i64;
-        let to = |v: &[f32]| Tensor::from_slice(v).view([frames, n as i64, 3]).to_device(device);
-        let rgb = if rgb.len() == xyz.len() { Some(to(&rgb)) } else { None };
-        VisualBatch::Points { xyz: to(&xyz), rgb }
-    } else {
-        VisualBatch::None
-    };
-    Ok(ObsBatch { vector: Tensor::from_slice(&vector).view([b, width]).to_device(device), visual })
+    let obs: Vec<&Observation> = obs.collect();
+    Ok(ObsBatch::from_observations(&obs, device)?)
 }
 
 /// Standard-normal noise from a seeded ChaCha stream (not torch's global generator), so a
