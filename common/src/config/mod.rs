@@ -68,3 +68,4 @@ pub mod replay;
 pub mod extractor;
 pub mod vision;
 pub mod learner;
+pub mod train;

@@ -1,0 +1,173 @@
+//! One file configures a whole training run: every process reads the same TOML and takes its
+//! sections (`[run]`, `[env.*]`, `[learner]`, `[extractor]`, `[replay]`).
+//!
+//! The replay table's parameters follow from `[learner]` (one source of truth): capacity =
+//! `buffer_size`, sampling starts at `learning_starts`, and the samples-per-insert ratio is
+//! SB3's update-to-data ratio, `batch_size * gradient_steps / env steps per training round`.
+
+use serde::{Deserialize, Serialize};
+
+use super::env::EnvConfig;
+use super::extractor::{ExtractorConfig, ExtractorKind};
+use super::learner::{LearnerConfig, TrainFreqUnit};
+use super::replay::ReplayConfig;
+use super::vision::ObservationKind;
+use super::{check_range, join, ConfigError, Validate};
+
+/// Settings of the run as a whole.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RunConfig {
+    /// Namespaces iceoryx2 services, ports and the run directory: runs never interfere.
+    pub run_id: String,
+    /// Where runs keep checkpoints, logs and metrics (`<dir>/<run_id>/`).
+    pub dir: String,
+    /// Actor processes of a local run.
+    pub actors: usize,
+    /// Seed of the run; actor `i` seeds its environment with `seed * 1000 + i`.
+    pub seed: u64,
+    /// Evaluate the policy every this many environment steps (0: never).
+    pub eval_every: u64,
+    pub eval_episodes: u32,
+    /// Evaluation episodes use the seeds `eval_seed, eval_seed + 1, ...` every time.
+    pub eval_seed: u64,
+    /// Learner checkpoint every this many gradient steps (and on SIGTERM).
+    pub checkpoint_every: u64,
+    /// Log `rollout/*` and `train/*` metrics every this many environment steps.
+    pub log_every: u64,
+}
+
+impl Default for RunConfig {
+    fn default() -> Self {
+        Self {
+            run_id: "default".into(),
+            dir: "runs".into(),
+            actors: 2,
+            seed: 0,
+            eval_every: 25_000,
+            eval_episodes: 50,
+            eval_seed: 1_000_000,
+            checkpoint_every: 5_000,
+            log_every: 1_000,
+        }
+    }
+}
+
+impl Validate for RunConfig {
+    fn validate(&self, prefix: &str) -> Result<(), ConfigError> {
+        let id_ok = !self.run_id.is_empty()
+            && self.run_id.len() <= 48
+            && self.run_id.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
+        if !id_ok {
+            return Err(ConfigError::invalid(join(prefix, "run_id"), &self.run_id, "1-48 characters of [A-Za-z0-9_-]"));
+        }
+        check_range(prefix, "actors", self.actors, 1, 256)?;
+        check_range(prefix, "eval_episodes", self.eval_episodes, 1, 100_000)?;
+        check_range(prefix, "checkpoint_every", self.checkpoint_every, 1, u64::MAX)?;
+        check_range(prefix, "log_every", self.log_every, 1, u64::MAX)
+    }
+}
+
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    pub run: RunConfig,
+    pub env: EnvConfig,
+    pub learner: LearnerConfig,
+    pub extractor: ExtractorConfig,
+    pub replay: ReplayConfig,
+}
+
+impl TrainConfig {
+    /// Reads, derives the replay table from `[learner]`, and validates a run config file.
+    pub fn load(path: &std::path::Path) -> anyhow::Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("reading {}: {e}", path.display()))?;
+        Self::parse(&text).map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))
+    }
+
+    pub fn parse(text: &str) -> Result<Self, ConfigError> {
+        let mut cfg: Self = toml::from_str(text).map_err(|e| ConfigError::Parse(e.to_string()))?;
+        cfg.derive();
+        cfg.validate("")?;
+        Ok(cfg)
+    }
+
+    /// Environment steps per training round of the learner.
+    pub fn steps_per_round(&self) -> u64 {
+        let unit = match self.learner.train_freq_unit {
+            TrainFreqUnit::Step => 1,
+            TrainFreqUnit::Episode => self.env.physics.max_episode_steps as u64,
+        };
+        self.learner.train_freq as u64 * unit
+    }
+
+    /// Sets what follows from other sections: the replay table from `[learner]`, the run id.
+    pub fn derive(&mut self) {
+        let l = &self.learner;
+        self.replay.capacity = l.buffer_size;
+        self.replay.min_size_to_sample = l.learning_starts.max(l.batch_size as u64);
+        self.replay.samples_per_insert =
+            (l.batch_size as f64 * l.gradient_steps as f64) / self.steps_per_round() as f64;
+        self.replay.prefetch_batch_size = l.batch_size;
+        self.replay.run_id = self.run.run_id.clone();
+        self.replay.seed = self.run.seed;
+    }
+
+    /// The directory of this run.
+    pub fn run_dir(&self) -> std::path::PathBuf {
+        std::path::Path::new(&self.run.dir).join(&self.run.run_id)
+    }
+}
+
+impl Validate for TrainConfig {
+    fn validate(&self, prefix: &str) -> Result<(), ConfigError> {
+        self.run.validate(&join(prefix, "run"))?;
+        self.env.validate(&join(prefix, "env"))?;
+        self.learner.validate(&join(prefix, "learner"))?;
+        self.extractor.validate(&join(prefix, "extractor"))?;
+        self.replay.validate(&join(prefix, "replay"))?;
+        let wants = match self.env.vision.observation {
+            ObservationKind::Octree => "octree",
+            ObservationKind::PointCloud => "pointnet1, pointnet2 or dp3",
+            ObservationKind::None => "flat",
+        };
+        let fits = matches!(
+            (self.env.vision.observation, self.extractor.kind),
+            (ObservationKind::Octree, ExtractorKind::Octree)
+                | (ObservationKind::PointCloud, ExtractorKind::Pointnet1 | ExtractorKind::Pointnet2 | ExtractorKind::Dp3)
+                | (ObservationKind::None, ExtractorKind::Flat)
+        );
+        if !fits {
+            return Err(ConfigError::invalid(
+                join(prefix, "extractor.kind"),
+                format!("{:?}", self.extractor.kind).to_lowercase(),
+                format!("must be {wants} for env.vision.observation = {:?}", self.env.vision.observation),
+            ));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_the_thesis_run_and_derive_the_replay_table() {
+        let cfg = TrainConfig::parse("").unwrap();
+        assert_eq!(cfg.replay.capacity, 50_000);
+        assert_eq!(cfg.replay.min_size_to_sample, 20_000);
+        // 100 gradient steps of batch 64 per 100-step episode: 64 samples per insert.
+        assert_eq!(cfg.replay.samples_per_insert, 64.0);
+    }
+
+    #[test]
+    fn mismatched_extractor_and_observation_names_the_field() {
+        let e = TrainConfig::parse("[extractor]\nkind = \"dp3\"\n").unwrap_err();
+        assert!(e.to_string().contains("extractor.kind"), "{e}");
+        let e = TrainConfig::parse("[run]\nrun_id = \"a b\"\n").unwrap_err();
+        assert!(e.to_string().contains("run.run_id"), "{e}");
+        let e = TrainConfig::parse("[learner]\nbogus = 1\n").unwrap_err();
+        assert!(e.to_string().contains("bogus"), "{e}");
+    }
+}
