@@ -5,4 +5,6 @@ pub mod env;
 pub mod robot;
 pub mod scripted;
 pub mod sim;
+pub mod evaluate;
+pub mod run;
 pub mod vision;

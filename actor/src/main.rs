@@ -9,13 +9,15 @@ use actor::scripted;
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 use common::config::env::EnvConfig;
+use common::config::replay::TransportKind;
+use common::config::train::TrainConfig;
 use common::obs::ACTION_DIM;
 use rand::{Rng, SeedableRng};
 
 #[derive(Parser)]
 #[command(version, about = "Headless lunar grasping simulator")]
 struct Cli {
-    /// Environment config (TOML, the `EnvConfig` sections); defaults to the thesis values.
+    /// Run config (TOML; the simulator reads its `[env.*]` sections); defaults to the thesis values.
     #[arg(long, global = true)]
     config: Option<PathBuf>,
     #[command(subcommand)]
@@ -43,6 +45,32 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Stream transitions to the replay service, acting with the newest published policy.
+    Run {
+        #[arg(long, default_value_t = 0)]
+        actor_id: u32,
+        /// Overrides `replay.transport` (iceoryx2 or grpc).
+        #[arg(long)]
+        transport: Option<TransportKind>,
+        /// Overrides `replay.endpoint` (gRPC, `http://host:port`).
+        #[arg(long)]
+        endpoint: Option<String>,
+        /// Stop after this many environment steps (default: until SIGTERM).
+        #[arg(long)]
+        max_steps: Option<u64>,
+    },
+    /// Evaluate a policy export (or a learner checkpoint directory) over seeded episodes with
+    /// deterministic actions and the initial persistent penalty.
+    Eval {
+        #[arg(long)]
+        checkpoint: PathBuf,
+        #[arg(long, default_value_t = 200)]
+        episodes: u32,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long)]
+        json: bool,
+    },
     /// PNG pictures of what the agent sees after a reset.
     Render {
         #[arg(long, default_value_t = 0)]
@@ -52,14 +80,18 @@ enum Command {
     },
 }
 
-fn load_config(path: Option<&Path>) -> anyhow::Result<EnvConfig> {
+fn load_config(path: Option<&Path>) -> anyhow::Result<TrainConfig> {
     match path {
-        None => Ok(EnvConfig::default()),
-        Some(p) => {
-            let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
-            common::config::from_toml(&text).with_context(|| format!("config {}", p.display()))
-        }
+        None => Ok(TrainConfig::parse("")?),
+        Some(p) => TrainConfig::load(p),
     }
+}
+
+/// A policy export file, or the policy export inside a learner checkpoint directory.
+fn load_policy(path: &Path) -> anyhow::Result<common::nn::policy::Policy> {
+    let file = if path.is_dir() { path.join("policy.safetensors") } else { path.to_path_buf() };
+    let bytes = std::fs::read(&file).with_context(|| format!("reading {}", file.display()))?;
+    common::nn::policy::Policy::from_safetensors(&bytes, tch::Device::Cpu)
 }
 
 /// Resident set size of this process (MB), from /proc.
@@ -119,8 +151,35 @@ fn main() -> anyhow::Result<()> {
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
-    let cfg = load_config(cli.config.as_deref())?;
+    let train_cfg = load_config(cli.config.as_deref())?;
+    let cfg = train_cfg.env.clone();
     match cli.command {
+        Command::Run { actor_id, transport, endpoint, max_steps } => {
+            let conn = actor::run::Connection {
+                transport: transport.unwrap_or(train_cfg.replay.transport),
+                endpoint: endpoint.unwrap_or_else(|| train_cfg.replay.endpoint.clone()),
+                run_id: train_cfg.run.run_id.clone(),
+                max_actors: train_cfg.replay.max_actors,
+            };
+            let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+            for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
+                signal_hook::flag::register(sig, stop.clone())?;
+            }
+            actor::run::run(&train_cfg, &conn, actor_id, max_steps, &stop)?;
+        }
+        Command::Eval { checkpoint, episodes, seed, json } => {
+            tch::set_num_threads(1);
+            let policy = load_policy(&checkpoint)?;
+            let mut acting = actor::run::ActingPolicy::from_policy(policy, seed);
+            let mut env = GraspEnv::new(cfg, seed)?;
+            let start = Instant::now();
+            let report = actor::evaluate::evaluate(&mut env, episodes, seed, |env, _| {
+                acting.act(env.observation(), true).expect("policy inference")
+            });
+            let mut v = serde_json::to_value(&report)?;
+            v["wall_s"] = start.elapsed().as_secs_f64().into();
+            println!("{}", if json { v.to_string() } else { serde_json::to_string_pretty(&v)? });
+        }
         Command::Bench { steps, seed, json } => {
             let v = bench(cfg, steps, seed, json)?;
             println!("{}", if json { v.to_string() } else { serde_json::to_string_pretty(&v)? });

@@ -1,0 +1,210 @@
+//! `actor run`: the acting loop of distributed training. Runs the simulator with the newest
+//! policy weights (uniform random actions until the learner publishes its first weights, i.e.
+//! until learning starts), streams transitions to the replay service and switches weights at
+//! episode boundaries. A lost replay connection is re-established with backoff; the episode
+//! goes on and its next transition is sent with full frames.
+
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use common::config::replay::TransportKind;
+use common::config::train::TrainConfig;
+use common::nn::extractor::ObsBatch;
+use common::nn::policy::Policy;
+use common::obs::{Observation, Transition, ACTION_DIM};
+use common::transport::grpc::{GrpcTransitionSink, GrpcWeightsSubscriber};
+use common::transport::shm::{ShmOptions, ShmTransitionSink, ShmWeightsSubscriber};
+use common::transport::{PolicyWeights, TransitionSink, WeightsSubscriber};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal, StandardNormal};
+use tch::{Device, Tensor};
+
+use crate::env::GraspEnv;
+
+/// How an actor reaches the replay service.
+#[derive(Clone, Debug)]
+pub struct Connection {
+    pub transport: TransportKind,
+    /// gRPC endpoint (`http://host:port`).
+    pub endpoint: String,
+    pub run_id: String,
+    pub max_actors: usize,
+}
+
+impl Connection {
+    pub fn sink(&self, actor_id: u32) -> Result<Box<dyn TransitionSink>> {
+        Ok(match self.transport {
+            TransportKind::Grpc => Box::new(GrpcTransitionSink::connect(&self.endpoint)?),
+            _ => Box::new(ShmTransitionSink::connect(&ShmOptions::new(&self.run_id, self.max_actors), actor_id)?),
+        })
+    }
+
+    pub fn weights(&self, actor_id: u32) -> Result<Box<dyn WeightsSubscriber>> {
+        Ok(match self.transport {
+            TransportKind::Grpc => Box::new(GrpcWeightsSubscriber::connect(&self.endpoint)?),
+            _ => Box::new(ShmWeightsSubscriber::connect(&ShmOptions::new(&self.run_id, self.max_actors), actor_id)?),
+        })
+    }
+
+    /// Connects, retrying with exponential backoff (0.5 s doubling to 10 s) until `deadline`.
+    pub fn with_backoff<T>(&self, what: &str, deadline: Duration, mut f: impl FnMut() -> Result<T>) -> Result<T> {
+        let start = Instant::now();
+        let mut wait = Duration::from_millis(500);
+        loop {
+            match f() {
+                Ok(v) => return Ok(v),
+                Err(e) if start.elapsed() + wait < deadline => {
+                    tracing::warn!("connecting {what}: {e:#}; retrying in {wait:?}");
+                    std::thread::sleep(wait);
+                    wait = (wait * 2).min(Duration::from_secs(10));
+                }
+                Err(e) => return Err(e.context(format!("connecting {what}"))),
+            }
+        }
+    }
+}
+
+/// The policy currently acting, with its version (0 before the first weights).
+pub struct ActingPolicy {
+    policy: Option<Policy>,
+    pub version: u64,
+    noise_rng: ChaCha8Rng,
+    action_noise: Normal<f32>,
+}
+
+impl ActingPolicy {
+    pub fn new(seed: u64, action_noise_std: f64) -> Self {
+        Self {
+            policy: None,
+            version: 0,
+            noise_rng: ChaCha8Rng::seed_from_u64(seed),
+            action_noise: Normal::new(0.0, action_noise_std.max(0.0) as f32).expect("finite std"),
+        }
+    }
+
+    /// Switches to `weights` (a policy export).
+    pub fn load(&mut self, weights: &PolicyWeights) -> Result<()> {
+        self.policy = Some(Policy::from_safetensors(&weights.safetensors, Device::Cpu)?);
+        self.version = weights.version;
+        Ok(())
+    }
+
+    pub fn from_policy(policy: Policy, seed: u64) -> Self {
+        let mut p = Self::new(seed, 0.0);
+        p.policy = Some(policy);
+        p
+    }
+
+    /// Exploration: the stochastic policy plus Gaussian action noise, clipped to [-1, 1];
+    /// uniform random actions without weights. `deterministic`: the policy's mean action.
+    pub fn act(&mut self, obs: &Observation, deterministic: bool) -> Result<[f32; ACTION_DIM]> {
+        let Some(policy) = &self.policy else {
+            return Ok(std::array::from_fn(|_| self.noise_rng.random_range(-1.0..=1.0)));
+        };
+        let batch = ObsBatch::from_observations(&[obs], Device::Cpu)?;
+        let noise = (!deterministic).then(|| {
+            let n: Vec<f32> = (0..ACTION_DIM).map(|_| StandardNormal.sample(&mut self.noise_rng)).collect();
+            Tensor::from_slice(&n).view([1, ACTION_DIM as i64])
+        });
+        let action = policy.act(&batch, noise.as_ref());
+        let mut out = [0f32; ACTION_DIM];
+        action.view([-1]).copy_data(&mut out, ACTION_DIM);
+        if !deterministic {
+            for a in &mut out {
+                *a = (*a + self.action_noise.sample(&mut self.noise_rng)).clamp(-1.0, 1.0);
+            }
+        }
+        Ok(out)
+    }
+}
+
+/// Runs actor `actor_id` until `stop` is set (SIGTERM) or `max_steps` env steps are done.
+pub fn run(
+    cfg: &TrainConfig,
+    conn: &Connection,
+    actor_id: u32,
+    max_steps: Option<u64>,
+    stop: &std::sync::atomic::AtomicBool,
+) -> Result<()> {
+    tch::set_num_threads(1);
+    let seed = cfg.run.seed * 1000 + actor_id as u64;
+    let mut env = GraspEnv::new(cfg.env.clone(), seed).context("environment config")?;
+    let deadline = Duration::from_secs(120);
+    let mut sink = conn.with_backoff("the replay service", deadline, || conn.sink(actor_id))?;
+    let mut weights = conn.with_backoff("the weights stream", deadline, || conn.weights(actor_id))?;
+    let mut policy = ActingPolicy::new(seed ^ 0xac70, cfg.learner.action_noise_std);
+    let (mut steps, mut episode) = (0u64, 0u64);
+    let started = Instant::now();
+    let mut obs = env.reset(None);
+    'episodes: while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+        match weights.poll_latest() {
+            Ok(Some(w)) => {
+                policy.load(&w).context("loading published weights")?;
+                env.set_training_step(w.num_timesteps);
+                tracing::info!(version = w.version, num_timesteps = w.num_timesteps, "switched policy weights");
+            }
+            Ok(None) => {}
+            Err(e) => {
+                tracing::warn!("weights stream: {e:#}; reconnecting");
+                weights = conn.with_backoff("the weights stream", deadline, || conn.weights(actor_id))?;
+            }
+        }
+        let episode_id = ((actor_id as u64) << 40) | episode;
+        let mut ret = 0.0f64;
+        for step in 0.. {
+            let action = policy.act(&obs, false)?;
+            let r = env.step(action);
+            ret += r.reward as f64;
+            let t = Transition {
+                actor_id,
+                episode_id,
+                step,
+                policy_version: policy.version,
+                obs,
+                action,
+                reward: r.reward,
+                terminated: r.terminated,
+                truncated: r.truncated,
+                next_obs: r.obs.clone(),
+                stages: r.info.stages,
+            };
+            let mut ack = sink.send(&t);
+            while let Err(e) = ack {
+                if stop.load(std::sync::atomic::Ordering::Relaxed) {
+                    break 'episodes;
+                }
+                tracing::warn!("sending transition: {e:#}; reconnecting");
+                sink = conn.with_backoff("the replay service", deadline, || conn.sink(actor_id))?;
+                ack = sink.send(&t);
+            }
+            if ack.is_ok_and(|a| a.should_wait) {
+                std::thread::sleep(Duration::from_millis(5));
+            }
+            steps += 1;
+            obs = r.obs;
+            if r.terminated || r.truncated {
+                tracing::info!(
+                    episode,
+                    ep_rew = ret,
+                    ep_len = r.info.steps,
+                    success = r.info.success,
+                    stages = r.info.stages.count(),
+                    fps = steps as f64 / started.elapsed().as_secs_f64(),
+                    "episode"
+                );
+                break;
+            }
+            if stop.load(std::sync::atomic::Ordering::Relaxed) || max_steps.is_some_and(|m| steps >= m) {
+                break 'episodes;
+            }
+        }
+        episode += 1;
+        if max_steps.is_some_and(|m| steps >= m) {
+            break;
+        }
+        obs = env.reset(None);
+    }
+    tracing::info!(steps, episodes = episode, "actor stopping");
+    Ok(())
+}
