@@ -1,3 +1,98 @@
-#![allow(dead_code)]
+//! `lunar-grasp`: runs distributed grasping training on this machine and reports its status.
+
+mod launch;
+mod status;
 mod supervisor;
-fn main() {}
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::Result;
+use clap::{Parser, Subcommand};
+use common::config::train::TrainConfig;
+use common::transport::grpc::GrpcStatusClient;
+
+/// The quick preset: learning visible within minutes on a small machine.
+const QUICK: &str = include_str!("../configs/quick.toml");
+
+#[derive(Parser)]
+#[command(version, about = "Distributed actor-learner training for vision-based lunar rock grasping")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// A local training run: replay, learner and actor processes on this machine.
+    Train {
+        /// Run config (TOML); default: the embedded quick preset (configs/quick.toml).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Actor processes (overrides run.actors).
+        #[arg(long)]
+        actors: Option<usize>,
+        /// Run id (overrides run.run_id): namespaces services, ports and the run directory.
+        #[arg(long)]
+        run_id: Option<String>,
+        /// Continue from the run's checkpoints.
+        #[arg(long)]
+        resume: bool,
+        /// iceoryx2 (shared memory) or grpc.
+        #[arg(long, default_value = "iceoryx2")]
+        transport: String,
+        /// Learner device: cpu or cuda.
+        #[arg(long, default_value = "cpu")]
+        device: String,
+        /// No progress bar.
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// The training status of a run, as a table or JSON.
+    Status {
+        #[arg(long, default_value = "http://127.0.0.1:50051", env = "LUNAR_GRASP_ENDPOINT")]
+        endpoint: String,
+        #[arg(long)]
+        json: bool,
+        /// Refresh every second.
+        #[arg(long)]
+        watch: bool,
+    },
+}
+
+fn main() -> Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
+        .with_writer(std::io::stderr)
+        .init();
+    match Cli::parse().command {
+        Command::Train { config, actors, run_id, resume, transport, device, quiet } => {
+            let cfg = match config {
+                Some(p) => TrainConfig::load(&p)?,
+                None => TrainConfig::parse(QUICK)?,
+            };
+            let opts = launch::LaunchOptions { actors, run_id, resume, transport, device, quiet };
+            let dir = launch::train(cfg, &opts)?;
+            println!("run finished: {}", dir.display());
+        }
+        Command::Status { endpoint, json, watch } => {
+            let mut client = GrpcStatusClient::connect(&endpoint)?;
+            loop {
+                let s = client.get()?;
+                if json {
+                    println!("{}", status::to_json(&s));
+                } else {
+                    if watch {
+                        print!("\x1b[2J\x1b[H");
+                    }
+                    print!("{}", status::to_table(&s));
+                }
+                if !watch {
+                    break;
+                }
+                std::thread::sleep(Duration::from_secs(1));
+            }
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,255 @@
+//! `learner train`: the distributed learner. Samples batches from the replay service (which
+//! paces it with its rate limiter), runs gradient steps, publishes policy weights every K
+//! gradient steps, reports the training status, logs SB3-named metrics, and checkpoints
+//! periodically and on SIGTERM; `--resume` continues from the last checkpoint.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use anyhow::{Context, Result};
+use common::config::replay::TransportKind;
+use common::config::train::TrainConfig;
+use common::nn::policy::ExtractorSpec;
+use common::obs::ACTION_DIM;
+use common::transport::grpc::{GrpcBatchSource, GrpcReplayAdmin, GrpcStatusClient, GrpcWeightsPublisher};
+use common::transport::shm::{ShmBatchSource, ShmOptions, ShmWeightsPublisher};
+use common::transport::{BatchSource, PolicyWeights, WeightsPublisher};
+use proto::v1 as pb;
+use tch::Device;
+
+use crate::agent::{Agent, TrainStats};
+use crate::checkpoint::{self, Progress};
+use crate::metrics::MetricsLogger;
+
+/// Gradient steps between two checks of the stop flag and the replay statistics.
+const CHUNK: usize = 10;
+
+/// Where the learner keeps its state and logs.
+pub struct Paths {
+    pub checkpoint: PathBuf,
+    pub logs: PathBuf,
+}
+
+impl Paths {
+    pub fn for_run(cfg: &TrainConfig) -> Self {
+        let dir = cfg.run_dir();
+        Self { checkpoint: dir.join("checkpoints").join("learner"), logs: dir.join("tb") }
+    }
+}
+
+fn unix_ms() -> u64 {
+    SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_millis() as u64).unwrap_or(0)
+}
+
+/// The extractor the run's config names.
+pub fn extractor_spec(cfg: &TrainConfig) -> Result<ExtractorSpec> {
+    Ok(ExtractorSpec { kind: "configured".into(), config: serde_json::to_value(&cfg.extractor)? })
+}
+
+struct Endpoints {
+    source: Box<dyn BatchSource>,
+    publisher: Box<dyn WeightsPublisher>,
+    admin: GrpcReplayAdmin,
+    status: GrpcStatusClient,
+}
+
+fn connect(cfg: &TrainConfig, transport: TransportKind, endpoint: &str) -> Result<Endpoints> {
+    let mut admin = GrpcReplayAdmin::connect(endpoint)?;
+    admin.wait_ready(Duration::from_secs(120)).context("waiting for the replay service")?;
+    let opts = ShmOptions::new(&cfg.run.run_id, cfg.replay.max_actors);
+    let (source, publisher): (Box<dyn BatchSource>, Box<dyn WeightsPublisher>) = match transport {
+        TransportKind::Grpc => {
+            (Box::new(GrpcBatchSource::connect(endpoint)?), Box::new(GrpcWeightsPublisher::connect(endpoint)?))
+        }
+        _ => (
+            Box::new(ShmBatchSource::connect(&opts, cfg.replay.prefetch_depth)?),
+            Box::new(ShmWeightsPublisher::connect(&opts)?),
+        ),
+    };
+    Ok(Endpoints { source, publisher, admin, status: GrpcStatusClient::connect(endpoint)? })
+}
+
+/// Running means of the `train/*` values between two metric dumps.
+#[derive(Default)]
+struct Window {
+    sum: TrainStats,
+    rounds: u32,
+}
+
+impl Window {
+    fn add(&mut self, s: &TrainStats) {
+        self.sum.actor_loss += s.actor_loss;
+        self.sum.critic_loss += s.critic_loss;
+        self.sum.ent_coef += s.ent_coef;
+        self.sum.ent_coef_loss += s.ent_coef_loss;
+        self.sum.learning_rate = s.learning_rate;
+        self.sum.n_updates = s.n_updates;
+        self.rounds += 1;
+    }
+
+    fn mean(&self) -> TrainStats {
+        let n = self.rounds.max(1) as f64;
+        TrainStats {
+            actor_loss: self.sum.actor_loss / n,
+            critic_loss: self.sum.critic_loss / n,
+            ent_coef: self.sum.ent_coef / n,
+            ent_coef_loss: self.sum.ent_coef_loss / n,
+            learning_rate: self.sum.learning_rate,
+            n_updates: self.sum.n_updates,
+        }
+    }
+}
+
+fn status_message(
+    cfg: &TrainConfig,
+    stats: &pb::ReplayStats,
+    latest: &TrainStats,
+    version: u64,
+    rates: (f64, f64),
+) -> pb::TrainingStatus {
+    let ep = stats.episodes.clone().unwrap_or_default();
+    pb::TrainingStatus {
+        run_id: cfg.run.run_id.clone(),
+        global_env_steps: stats.total_inserted,
+        gradient_steps: latest.n_updates,
+        episodes: ep.episodes,
+        env_steps_per_sec: rates.0,
+        gradient_steps_per_sec: rates.1,
+        replay_size: stats.size,
+        replay_insert_rate: stats.insert_rate,
+        replay_sample_rate: stats.sample_rate,
+        rate_limiter: stats.rate_limiter.clone(),
+        success_rate: ep.success_rate,
+        mean_reward: ep.ep_rew_mean,
+        mean_ep_length: ep.ep_len_mean,
+        stage_rates: ep.stage_rates.clone(),
+        losses: Some(pb::Losses {
+            actor_loss: latest.actor_loss,
+            critic_loss: latest.critic_loss,
+            ent_coef: latest.ent_coef,
+            ent_coef_loss: latest.ent_coef_loss,
+            learning_rate: latest.learning_rate,
+        }),
+        policy_version: version,
+        actors: stats
+            .actors
+            .iter()
+            .map(|a| pb::ActorRow {
+                actor_id: a.actor_id,
+                host: a.host.clone(),
+                steps: a.inserted,
+                episodes: a.episodes,
+                last_seen_unix_ms: a.last_seen_unix_ms,
+                policy_version: a.policy_version,
+            })
+            .collect(),
+        evaluations: Vec::new(),
+        updated_unix_ms: unix_ms(),
+    }
+}
+
+fn log_metrics(log: &mut MetricsLogger, stats: &pb::ReplayStats, train: &TrainStats, fps: f64) -> Result<()> {
+    if let Some(ep) = &stats.episodes {
+        if ep.episodes > 0 {
+            log.record("rollout/ep_rew_mean", ep.ep_rew_mean);
+            log.record("rollout/ep_len_mean", ep.ep_len_mean);
+            log.record("rollout/success_rate", ep.success_rate);
+            if let Some(s) = &ep.stage_rates {
+                log.record("rollout/reach_rate", s.reach);
+                log.record("rollout/touch_rate", s.touch);
+                log.record("rollout/grasp_rate", s.grasp);
+                log.record("rollout/lift_rate", s.lift);
+            }
+        }
+        log.record("time/episodes", ep.episodes as f64);
+    }
+    log.record("time/fps", fps);
+    log.record("time/total_timesteps", stats.total_inserted as f64);
+    if train.n_updates > 0 {
+        log.record("train/actor_loss", train.actor_loss);
+        log.record("train/critic_loss", train.critic_loss);
+        log.record("train/ent_coef", train.ent_coef);
+        log.record("train/ent_coef_loss", train.ent_coef_loss);
+        log.record("train/learning_rate", train.learning_rate);
+        log.record("train/n_updates", train.n_updates as f64);
+    }
+    log.dump(stats.total_inserted)
+}
+
+fn save(agent: &Agent, num_timesteps: u64, dir: &Path) -> Result<()> {
+    let t = Instant::now();
+    checkpoint::save(agent, &Progress { num_timesteps, episodes: 0 }, dir)?;
+    std::fs::write(dir.join("policy.safetensors"), agent.export_policy()?)?;
+    tracing::info!(n_updates = agent.n_updates, num_timesteps, ms = t.elapsed().as_millis() as u64, "checkpoint written");
+    Ok(())
+}
+
+/// Trains until `learner.total_timesteps` environment steps or until `stop` is set.
+pub fn train(
+    cfg: &TrainConfig,
+    transport: TransportKind,
+    endpoint: &str,
+    device: Device,
+    resume: bool,
+    stop: &AtomicBool,
+) -> Result<()> {
+    let paths = Paths::for_run(cfg);
+    let mut agent = if resume && paths.checkpoint.join(checkpoint::MANIFEST_FILE).exists() {
+        let (agent, manifest) = checkpoint::load(&paths.checkpoint, device)?;
+        tracing::info!(n_updates = agent.n_updates, num_timesteps = manifest.progress.num_timesteps, "resumed");
+        agent
+    } else {
+        Agent::new(cfg.learner.clone(), extractor_spec(cfg)?, ACTION_DIM as i64, device)?
+    };
+    let mut ends = connect(cfg, transport, endpoint)?;
+    let mut log = MetricsLogger::create(&paths.logs)?;
+    let weights_every = cfg.replay.weights_every_gradient_steps.max(1);
+    let mut version = agent.n_updates / weights_every;
+    let mut stats = ends.admin.info()?;
+    let (mut window, mut latest) = (Window::default(), TrainStats::default());
+    let mut last_log_step = stats.total_inserted;
+    let mut last_ckpt = agent.n_updates;
+    let (mut rate_t, mut rate_env, mut rate_grad) = (Instant::now(), stats.total_inserted, agent.n_updates);
+    let mut rates = (0.0, 0.0);
+    let mut last_status = Instant::now() - Duration::from_secs(10);
+    tracing::info!(algo = ?cfg.learner.algo, ?device, "learner ready; waiting for learning_starts transitions");
+    while !stop.load(Ordering::Relaxed) && stats.total_inserted < cfg.learner.total_timesteps {
+        let round = agent.train(ends.source.as_mut(), CHUNK, stats.total_inserted)?;
+        window.add(&round);
+        latest = round;
+        if agent.n_updates / weights_every > version || version == 0 {
+            version = (agent.n_updates / weights_every).max(1);
+            let w = PolicyWeights { version, num_timesteps: stats.total_inserted, safetensors: agent.export_policy()? };
+            ends.publisher.publish(&w)?;
+            tracing::debug!(version, "published weights");
+        }
+        if last_status.elapsed() >= Duration::from_secs(1) {
+            stats = ends.admin.info()?;
+            let dt = rate_t.elapsed().as_secs_f64();
+            if dt >= 5.0 {
+                rates = (
+                    (stats.total_inserted - rate_env) as f64 / dt,
+                    (agent.n_updates - rate_grad) as f64 / dt,
+                );
+                (rate_t, rate_env, rate_grad) = (Instant::now(), stats.total_inserted, agent.n_updates);
+            }
+            if let Err(e) = ends.status.update(status_message(cfg, &stats, &latest, version, rates)) {
+                tracing::warn!("status update failed: {e:#}");
+            }
+            last_status = Instant::now();
+        }
+        if stats.total_inserted >= last_log_step + cfg.run.log_every {
+            log_metrics(&mut log, &stats, &window.mean(), rates.0)?;
+            window = Window::default();
+            last_log_step = stats.total_inserted;
+        }
+        if agent.n_updates >= last_ckpt + cfg.run.checkpoint_every {
+            save(&agent, stats.total_inserted, &paths.checkpoint)?;
+            last_ckpt = agent.n_updates;
+        }
+    }
+    save(&agent, stats.total_inserted, &paths.checkpoint)?;
+    tracing::info!(n_updates = agent.n_updates, num_timesteps = stats.total_inserted, "learner stopped");
+    Ok(())
+}

@@ -1,0 +1,168 @@
+//! `lunar-grasp train`: a whole training run on this machine — the replay service, the learner
+//! and N actor processes over iceoryx2 (control and status over gRPC on loopback), with a
+//! progress bar; Ctrl-C stops everything in order and leaves checkpoints to resume from.
+
+use std::net::TcpListener;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use common::config::train::TrainConfig;
+use common::transport::grpc::GrpcStatusClient;
+use indicatif::{ProgressBar, ProgressStyle};
+
+use crate::supervisor::{ProcessSpec, Supervisor};
+
+/// Options of a local run besides its config file.
+pub struct LaunchOptions {
+    pub actors: Option<usize>,
+    pub run_id: Option<String>,
+    pub resume: bool,
+    pub transport: String,
+    pub device: String,
+    pub quiet: bool,
+}
+
+/// The `actor`, `learner` and `replay` binaries next to this one.
+fn sibling(name: &str) -> Result<PathBuf> {
+    let exe = std::env::current_exe()?;
+    let path = exe.parent().context("binary has no directory")?.join(name);
+    if !path.exists() {
+        bail!("{} not found: build the workspace first (`cargo build --release`)", path.display());
+    }
+    Ok(path)
+}
+
+/// A free loopback port, so parallel runs never collide.
+fn free_port() -> Result<u16> {
+    Ok(TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
+}
+
+fn specs(cfg_file: &Path, cfg: &TrainConfig, opts: &LaunchOptions, port: u16) -> Result<Vec<ProcessSpec>> {
+    let endpoint = format!("http://127.0.0.1:{port}");
+    let config = cfg_file.display().to_string();
+    let run_dir = cfg.run_dir();
+    let mut replay_args = vec![
+        "serve".into(),
+        "--config".into(),
+        config.clone(),
+        "--transport".into(),
+        if opts.transport == "grpc" { "grpc".into() } else { "both".into() },
+        "--listen".into(),
+        format!("127.0.0.1:{port}"),
+        "--checkpoint-dir".into(),
+        run_dir.join("checkpoints").join("replay").display().to_string(),
+    ];
+    if !opts.resume {
+        replay_args.push("--fresh".into());
+    }
+    let mut learner_args = vec![
+        "train".into(),
+        "--config".into(),
+        config.clone(),
+        "--endpoint".into(),
+        endpoint.clone(),
+        "--transport".into(),
+        opts.transport.clone(),
+        "--device".into(),
+        opts.device.clone(),
+    ];
+    if opts.resume {
+        learner_args.push("--resume".into());
+    }
+    let mut out = vec![
+        ProcessSpec { name: "replay".into(), program: sibling("replay")?, args: replay_args, restart: false },
+        ProcessSpec { name: "learner".into(), program: sibling("learner")?, args: learner_args, restart: false },
+    ];
+    for i in 0..cfg.run.actors {
+        out.push(ProcessSpec {
+            name: format!("actor-{i}"),
+            program: sibling("actor")?,
+            args: vec![
+                "--config".into(),
+                config.clone(),
+                "run".into(),
+                "--actor-id".into(),
+                i.to_string(),
+                "--transport".into(),
+                opts.transport.clone(),
+                "--endpoint".into(),
+                endpoint.clone(),
+            ],
+            restart: true,
+        });
+    }
+    Ok(out)
+}
+
+/// Runs training to the end (or Ctrl-C) and returns the run directory.
+pub fn train(mut cfg: TrainConfig, opts: &LaunchOptions) -> Result<PathBuf> {
+    if let Some(n) = opts.actors {
+        cfg.run.actors = n;
+    }
+    if let Some(id) = &opts.run_id {
+        cfg.run.run_id = id.clone();
+    }
+    cfg.derive();
+    common::config::Validate::validate(&cfg, "").map_err(|e| anyhow::anyhow!("{e}"))?;
+    let run_dir = cfg.run_dir();
+    std::fs::create_dir_all(&run_dir)?;
+    let cfg_file = run_dir.join("config.toml");
+    std::fs::write(&cfg_file, toml::to_string(&cfg)?).context("writing the run's config")?;
+    let port = free_port()?;
+    let stop = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(sig, stop.clone())?;
+    }
+    let mut sup = Supervisor::new(&run_dir.join("logs"))?;
+    for spec in specs(&cfg_file, &cfg, opts, port)? {
+        sup.start(spec)?;
+    }
+    let total = cfg.learner.total_timesteps;
+    let bar = if opts.quiet { ProgressBar::hidden() } else { ProgressBar::new(total) };
+    bar.set_style(
+        ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} env steps {msg}")?.progress_chars("=> "),
+    );
+    bar.println(format!(
+        "run {} in {} ({} actors; logs in {}/logs; status: lunar-grasp status --endpoint http://127.0.0.1:{port})",
+        cfg.run.run_id,
+        run_dir.display(),
+        cfg.run.actors,
+        run_dir.display()
+    ));
+    let mut status = GrpcStatusClient::connect(&format!("http://127.0.0.1:{port}"))?;
+    let mut last_poll = Instant::now() - Duration::from_secs(5);
+    let outcome = loop {
+        if stop.load(Ordering::Relaxed) {
+            bar.println("stopping (Ctrl-C): learner, actors, replay; checkpoints are written");
+            break Ok(());
+        }
+        match sup.poll() {
+            Ok(()) => {}
+            Err(f) if f.name == "learner" && f.status.success() => break Ok(()),
+            Err(f) => break Err(anyhow::anyhow!("{} exited with {} (see its log)", f.name, f.status)),
+        }
+        if last_poll.elapsed() >= Duration::from_secs(1) {
+            last_poll = Instant::now();
+            if let Ok(s) = status.get() {
+                bar.set_position(s.global_env_steps.min(total));
+                bar.set_message(format!(
+                    "| {} grad steps | ep_rew {:.1} | success {:.2} | reach {:.2} | {} actors",
+                    s.gradient_steps,
+                    s.mean_reward,
+                    s.success_rate,
+                    s.stage_rates.map(|r| r.reach).unwrap_or(0.0),
+                    s.actors.len()
+                ));
+            }
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    sup.stop(&["learner"], Duration::from_secs(120));
+    sup.stop(&["actor"], Duration::from_secs(10));
+    sup.stop(&["replay"], Duration::from_secs(60));
+    bar.finish();
+    outcome.map(|_| run_dir)
+}
