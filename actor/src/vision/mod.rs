@@ -7,6 +7,7 @@
 
 pub mod camera;
 pub mod cloud;
+pub mod clusters;
 pub mod noise;
 pub mod normals;
 pub mod pictures;

@@ -91,7 +91,7 @@ fn render_points(pc: &PointCloud, volume: &Volume, view: &Camera) -> Vec<u8> {
         } else {
             [pc.rgb[3 * i], pc.rgb[3 * i + 1], pc.rgb[3 * i + 2]]
         };
-        append(&mut mesh, &cuboid(Vector3::repeat(0.002), col), p);
+        append(&mut mesh, &cuboid(Vector3::repeat(0.0035), col), p);
     }
     let obj = SceneObject { id: ObjectId::Terrain, mesh: Arc::new(mesh), pose: Isometry3::identity() };
     render_objects(vec![obj], volume, view)
