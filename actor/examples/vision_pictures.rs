@@ -11,7 +11,13 @@ fn main() -> anyhow::Result<()> {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let mut pipeline = VisionPipeline::default();
     let camera = pipeline.random_camera(&mut rng);
-    for path in write_pictures(&mut pipeline, &demo_scene(seed, 128), &camera, &mut rng, &out)? {
+    for path in write_pictures(
+        &mut pipeline,
+        &demo_scene(seed, 128),
+        &camera,
+        &mut rng,
+        &out,
+    )? {
         println!("{}", path.display());
     }
     Ok(())

@@ -55,16 +55,30 @@ pub enum OctreeError {
     Empty,
     #[error("leaf {index}: key {key} is not below {LEAF_COUNT}")]
     KeyOutOfRange { index: usize, key: u16 },
-    #[error("leaf {index}: key {key} does not follow {previous} (keys must be strictly increasing)")]
-    KeysNotIncreasing { index: usize, key: u16, previous: u16 },
+    #[error(
+        "leaf {index}: key {key} does not follow {previous} (keys must be strictly increasing)"
+    )]
+    KeysNotIncreasing {
+        index: usize,
+        key: u16,
+        previous: u16,
+    },
     #[error("leaf {index}: feature `{channel}` = {value} is not finite")]
-    NotFinite { index: usize, channel: &'static str, value: f32 },
+    NotFinite {
+        index: usize,
+        channel: &'static str,
+        value: f32,
+    },
     #[error("leaf {index}: normal norm {norm} exceeds 1")]
     NormalTooLong { index: usize, norm: f32 },
     #[error("leaf {index}: displacement d = {value} is outside [-1, 1]")]
     DisplacementOutOfRange { index: usize, value: f32 },
     #[error("leaf {index}: colour `{channel}` = {value} is outside [0, 1]")]
-    ColorOutOfRange { index: usize, channel: &'static str, value: f32 },
+    ColorOutOfRange {
+        index: usize,
+        channel: &'static str,
+        value: f32,
+    },
     #[error("encoded octree: {0}")]
     Format(String),
 }
@@ -80,10 +94,17 @@ pub struct Volume {
 
 impl Volume {
     /// The reference's observation cube: x in [0.3, 0.7], y in [-0.2, 0.2], z in [-0.28, 0.12].
-    pub const OBSERVATION: Volume = Volume { min: [0.3, -0.2, -0.28], edge: 0.4 };
+    pub const OBSERVATION: Volume = Volume {
+        min: [0.3, -0.2, -0.28],
+        edge: 0.4,
+    };
 
     pub fn max(&self) -> [f32; 3] {
-        [self.min[0] + self.edge, self.min[1] + self.edge, self.min[2] + self.edge]
+        [
+            self.min[0] + self.edge,
+            self.min[1] + self.edge,
+            self.min[2] + self.edge,
+        ]
     }
 
     pub fn center(&self) -> [f32; 3] {
@@ -104,7 +125,11 @@ impl Volume {
     /// `p` in leaf units (0..16 along each axis inside the cube).
     pub fn to_leaf_units(&self, p: [f32; 3]) -> [f32; 3] {
         let s = RESOLUTION as f32 / self.edge;
-        [(p[0] - self.min[0]) * s, (p[1] - self.min[1]) * s, (p[2] - self.min[2]) * s]
+        [
+            (p[0] - self.min[0]) * s,
+            (p[1] - self.min[1]) * s,
+            (p[2] - self.min[2]) * s,
+        ]
     }
 
     /// Integer leaf coordinates of `p`, or `None` outside the cube. Points on the upper
@@ -157,7 +182,10 @@ pub struct OctreeBuilder {
 
 impl Default for OctreeBuilder {
     fn default() -> Self {
-        Self { sums: vec![[0.0; 10]; LEAF_COUNT], touched: Vec::with_capacity(1024) }
+        Self {
+            sums: vec![[0.0; 10]; LEAF_COUNT],
+            touched: Vec::with_capacity(1024),
+        }
     }
 }
 
@@ -180,7 +208,9 @@ impl OctreeBuilder {
             assert_eq!(points.len(), c.len(), "one colour per point");
         }
         for (i, p) in points.iter().enumerate() {
-            let Some(leaf) = volume.leaf_of(*p) else { continue };
+            let Some(leaf) = volume.leaf_of(*p) else {
+                continue;
+            };
             let key = morton_encode(leaf);
             let s = &mut self.sums[key as usize];
             if s[9] == 0.0 {
@@ -197,7 +227,10 @@ impl OctreeBuilder {
         if self.touched.is_empty() {
             // The centre lies on the corner of leaf (8, 8, 8) (rounding could pick a neighbour).
             let centre = [(RESOLUTION / 2) as u8; 3];
-            return Octree { keys: vec![morton_encode(centre)], features: vec![[0.0; CHANNELS]] };
+            return Octree {
+                keys: vec![morton_encode(centre)],
+                features: vec![[0.0; CHANNELS]],
+            };
         }
         self.touched.sort_unstable();
         let mut tree = Octree {
@@ -271,7 +304,10 @@ impl Octree {
     /// |d| <= 1 + eps, colours in [0, 1] (eps = [`VALIDATION_EPS`]).
     pub fn validate(&self) -> Result<(), OctreeError> {
         if self.keys.len() != self.features.len() {
-            return Err(OctreeError::LengthMismatch { keys: self.keys.len(), features: self.features.len() });
+            return Err(OctreeError::LengthMismatch {
+                keys: self.keys.len(),
+                features: self.features.len(),
+            });
         }
         if self.keys.is_empty() {
             return Err(OctreeError::Empty);
@@ -282,10 +318,18 @@ impl Octree {
                 return Err(OctreeError::KeyOutOfRange { index, key });
             }
             if index > 0 && key <= self.keys[index - 1] {
-                return Err(OctreeError::KeysNotIncreasing { index, key, previous: self.keys[index - 1] });
+                return Err(OctreeError::KeysNotIncreasing {
+                    index,
+                    key,
+                    previous: self.keys[index - 1],
+                });
             }
             if let Some(c) = f.iter().position(|v| !v.is_finite()) {
-                return Err(OctreeError::NotFinite { index, channel: FEATURES[c], value: f[c] });
+                return Err(OctreeError::NotFinite {
+                    index,
+                    channel: FEATURES[c],
+                    value: f[c],
+                });
             }
             let norm = (f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt();
             if norm > 1.0 + eps {
@@ -295,7 +339,11 @@ impl Octree {
                 return Err(OctreeError::DisplacementOutOfRange { index, value: f[3] });
             }
             if let Some(c) = (4..7).find(|&c| !(0.0..=1.0).contains(&f[c])) {
-                return Err(OctreeError::ColorOutOfRange { index, channel: FEATURES[c], value: f[c] });
+                return Err(OctreeError::ColorOutOfRange {
+                    index,
+                    channel: FEATURES[c],
+                    value: f[c],
+                });
             }
         }
         Ok(())

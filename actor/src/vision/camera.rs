@@ -23,7 +23,12 @@ impl Intrinsics {
     /// follows from the aspect ratio; both are `fov` for a square image); c = (W/2, H/2).
     pub fn from_fov(width: usize, height: usize, fov_deg: f32) -> Self {
         let fx = width as f32 / (2.0 * (0.5 * fov_deg.to_radians()).tan());
-        Self { fx, fy: fx, cx: 0.5 * width as f32, cy: 0.5 * height as f32 }
+        Self {
+            fx,
+            fy: fx,
+            cx: 0.5 * width as f32,
+            cy: 0.5 * height as f32,
+        }
     }
 
     /// Camera-frame point -> (u, v) image coordinates; `None` behind the camera.
@@ -33,22 +38,40 @@ impl Intrinsics {
 
     /// (u, v, depth) -> camera-frame point: P = D * ((u - cx)/fx, (v - cy)/fy, 1).
     pub fn unproject(&self, u: f32, v: f32, depth: f32) -> Point3<f32> {
-        Point3::new(depth * (u - self.cx) / self.fx, depth * (v - self.cy) / self.fy, depth)
+        Point3::new(
+            depth * (u - self.cx) / self.fx,
+            depth * (v - self.cy) / self.fy,
+            depth,
+        )
     }
 }
 
 impl Camera {
     /// A camera at `eye` looking at `target`, image x to the right and y down, with the base
     /// frame's z axis up (image rows go downwards in the world).
-    pub fn look_at(eye: Point3<f32>, target: Point3<f32>, width: usize, height: usize, fov_deg: f32) -> Self {
+    pub fn look_at(
+        eye: Point3<f32>,
+        target: Point3<f32>,
+        width: usize,
+        height: usize,
+        fov_deg: f32,
+    ) -> Self {
         let z = (target - eye).normalize();
         let up = Vector3::z();
         // Looking straight up or down: any horizontal axis can be "right".
         let x = z.cross(&up).try_normalize(1e-6).unwrap_or_else(Vector3::y);
         let y = z.cross(&x);
         let rot = Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[x, y, z]));
-        let pose = Isometry3::from_parts(Translation3::from(eye.coords), UnitQuaternion::from_rotation_matrix(&rot));
-        Self { pose, width, height, fov_deg }
+        let pose = Isometry3::from_parts(
+            Translation3::from(eye.coords),
+            UnitQuaternion::from_rotation_matrix(&rot),
+        );
+        Self {
+            pose,
+            width,
+            height,
+            fov_deg,
+        }
     }
 
     pub fn intrinsics(&self) -> Intrinsics {
@@ -100,7 +123,10 @@ mod tests {
         // 0.5 m to the right (-y) and 0.25 m up at 1 m: x_c = 0.5, y_c = -0.25 ->
         // u = 64 + 64 * 0.5 = 96, v = 64 - 64 * 0.25 = 48.
         let (u, v, d) = cam.project(&Point3::new(1.0, -0.5, 0.25)).unwrap();
-        assert!((u - 96.0).abs() < 1e-4 && (v - 48.0).abs() < 1e-4 && (d - 1.0).abs() < 1e-6, "{u} {v} {d}");
+        assert!(
+            (u - 96.0).abs() < 1e-4 && (v - 48.0).abs() < 1e-4 && (d - 1.0).abs() < 1e-6,
+            "{u} {v} {d}"
+        );
         // 45 degrees to the left lands on the left image border.
         let (u, _, _) = cam.project(&Point3::new(1.0, 1.0, 0.0)).unwrap();
         assert!(u.abs() < 1e-4);
@@ -109,7 +135,13 @@ mod tests {
 
     #[test]
     fn unprojection_inverts_projection() {
-        let cam = Camera::look_at(Point3::new(0.13, 0.05, 0.08), Point3::new(0.5, 0.0, -0.12), 128, 128, 90.0);
+        let cam = Camera::look_at(
+            Point3::new(0.13, 0.05, 0.08),
+            Point3::new(0.5, 0.0, -0.12),
+            128,
+            128,
+            90.0,
+        );
         let p = Point3::new(0.55, -0.07, -0.15);
         let (u, v, d) = cam.project(&p).unwrap();
         let q = cam.unproject(u, v, d);

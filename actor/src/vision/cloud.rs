@@ -65,7 +65,13 @@ impl Cloud {
                 }
                 let rx = (u as f32 + 0.5 - k.cx) / k.fx;
                 let p = r * nalgebra::Vector3::new(d * rx, d * ry, d) + t;
-                if p.x < lo[0] || p.x > hi[0] || p.y < lo[1] || p.y > hi[1] || p.z < lo[2] || p.z > hi[2] {
+                if p.x < lo[0]
+                    || p.x > hi[0]
+                    || p.y < lo[1]
+                    || p.y > hi[1]
+                    || p.z < lo[2]
+                    || p.z > hi[2]
+                {
                     continue;
                 }
                 self.index[i] = self.points.len() as i32;
@@ -88,17 +94,25 @@ mod tests {
     #[test]
     fn crop_keeps_exactly_the_points_in_the_cube() {
         // A camera above the cube looking down; a depth ramp sweeps points through the cube.
-        let cam = Camera::look_at(Point3::new(0.5, 0.0, 0.5), Point3::new(0.5, 0.0, -0.1), 32, 32, 90.0);
-        let depth: Vec<f32> = (0..32 * 32).map(|i| 0.3 + 0.6 * i as f32 / 1024.0).collect();
+        let cam = Camera::look_at(
+            Point3::new(0.5, 0.0, 0.5),
+            Point3::new(0.5, 0.0, -0.1),
+            32,
+            32,
+            90.0,
+        );
+        let depth: Vec<f32> = (0..32 * 32)
+            .map(|i| 0.3 + 0.6 * i as f32 / 1024.0)
+            .collect();
         let color = vec![[0.5; 3]; 32 * 32];
         let vol = Volume::OBSERVATION;
         let mut c = Cloud::default();
         c.from_depth(&depth, &color, &cam, 0.05, 10.0, &vol);
         assert!(!c.is_empty() && c.len() < 1024);
         let k = cam.intrinsics();
-        for i in 0..1024 {
+        for (i, d) in depth.iter().enumerate() {
             let (u, v) = ((i % 32) as f32 + 0.5, (i / 32) as f32 + 0.5);
-            let p = cam.unproject(u, v, depth[i]);
+            let p = cam.unproject(u, v, *d);
             let inside = vol.contains([p.x, p.y, p.z]);
             assert_eq!(c.index[i] >= 0, inside, "pixel {i}");
             if inside {

@@ -55,13 +55,20 @@ impl MeshClusters {
     pub fn build(mesh: &Arc<Mesh>) -> Self {
         let m = &**mesh;
         let (lo, hi) = bounds(m.vertices.iter().map(|v| v.coords));
-        let cells = ((m.triangles.len() / CLUSTER_TRIANGLES) as f32).sqrt().ceil().max(1.0) as usize;
+        let cells = ((m.triangles.len() / CLUSTER_TRIANGLES) as f32)
+            .sqrt()
+            .ceil()
+            .max(1.0) as usize;
         let extent = hi - lo;
         let mut axes = [0usize, 1, 2];
         axes.sort_by(|a, b| extent[*b].total_cmp(&extent[*a]));
         let (u, v) = (axes[0], axes[1]);
         let cell_of = |t: &[u32; 3]| {
-            let c = t.iter().map(|&i| m.vertices[i as usize].coords).sum::<Vector3<f32>>() / 3.0;
+            let c = t
+                .iter()
+                .map(|&i| m.vertices[i as usize].coords)
+                .sum::<Vector3<f32>>()
+                / 3.0;
             let f = |a: usize| {
                 let span = extent[a].max(1e-9);
                 (((c[a] - lo[a]) / span * cells as f32) as usize).min(cells - 1)
@@ -78,7 +85,11 @@ impl MeshClusters {
         let mut start = 0;
         while start < order.len() {
             let key = keys[order[start] as usize];
-            let end = start + order[start..].iter().take_while(|&&t| keys[t as usize] == key).count();
+            let end = start
+                + order[start..]
+                    .iter()
+                    .take_while(|&&t| keys[t as usize] == key)
+                    .count();
             let (v0, t0) = (vertices.len() as u32, triangles.len() as u32);
             for &t in &order[start..end] {
                 triangles.push(m.triangles[t as usize].map(|g| {
@@ -100,14 +111,23 @@ impl MeshClusters {
             });
             start = end;
         }
-        Self { mesh: Arc::downgrade(mesh), clusters, vertices, triangles }
+        Self {
+            mesh: Arc::downgrade(mesh),
+            clusters,
+            vertices,
+            triangles,
+        }
     }
 }
 
 fn bounds(points: impl Iterator<Item = Vector3<f32>>) -> (Vector3<f32>, Vector3<f32>) {
-    points.fold((Vector3::repeat(f32::INFINITY), Vector3::repeat(f32::NEG_INFINITY)), |(lo, hi), p| {
-        (lo.inf(&p), hi.sup(&p))
-    })
+    points.fold(
+        (
+            Vector3::repeat(f32::INFINITY),
+            Vector3::repeat(f32::NEG_INFINITY),
+        ),
+        |(lo, hi), p| (lo.inf(&p), hi.sup(&p)),
+    )
 }
 
 /// Clusters of the meshes seen recently, by mesh identity.
@@ -120,7 +140,10 @@ impl ClusterCache {
     /// The clusters of `mesh`, built on first sight.
     pub fn get(&mut self, mesh: &Arc<Mesh>) -> &MeshClusters {
         let key = Arc::as_ptr(mesh) as usize;
-        let fresh = self.entries.get(&key).is_some_and(|e| e.mesh.ptr_eq(&Arc::downgrade(mesh)));
+        let fresh = self
+            .entries
+            .get(&key)
+            .is_some_and(|e| e.mesh.ptr_eq(&Arc::downgrade(mesh)));
         if !fresh {
             self.entries.insert(key, MeshClusters::build(mesh));
         }

@@ -70,7 +70,10 @@ impl VisionPipeline {
     /// A pipeline for `cfg` (assumed validated: see `VisionConfig::validate`).
     pub fn new(cfg: &common::config::vision::VisionConfig) -> Self {
         Self {
-            volume: Volume { min: cfg.volume_min, edge: cfg.volume_edge },
+            volume: Volume {
+                min: cfg.volume_min,
+                edge: cfg.volume_edge,
+            },
             cfg: cfg.clone(),
             raster: Rasterizer::default(),
             depth: Vec::new(),
@@ -93,18 +96,33 @@ impl VisionPipeline {
 
     /// Draws this episode's camera (mount position, aim at the spawn centre).
     pub fn random_camera<R: Rng>(&self, rng: &mut R) -> Camera {
-        let i = if self.cfg.randomize_camera { rng.random_range(0..self.cfg.mounts.len()) } else { self.cfg.fixed_mount };
+        let i = if self.cfg.randomize_camera {
+            rng.random_range(0..self.cfg.mounts.len())
+        } else {
+            self.cfg.fixed_mount
+        };
         self.camera_at(i)
     }
 
     /// The camera at mount `i`, aimed at the target.
     pub fn camera_at(&self, i: usize) -> Camera {
         let c = &self.cfg;
-        Camera::look_at(Point3::from(c.mounts[i]), Point3::from(c.target), c.width, c.height, c.fov_deg)
+        Camera::look_at(
+            Point3::from(c.mounts[i]),
+            Point3::from(c.target),
+            c.width,
+            c.height,
+            c.fov_deg,
+        )
     }
 
     /// Renders the scene and builds the configured visual observation.
-    pub fn observe<R: Rng>(&mut self, scene: &Scene, camera: &Camera, rng: &mut R) -> (Visual, Timings) {
+    pub fn observe<R: Rng>(
+        &mut self,
+        scene: &Scene,
+        camera: &Camera,
+        rng: &mut R,
+    ) -> (Visual, Timings) {
         let mut t = Timings::default();
         if self.cfg.observation == ObservationKind::None {
             return (Visual::None, t);
@@ -136,7 +154,8 @@ impl VisionPipeline {
 
     /// Rasterises the scene and adds depth noise; fills [`Self::rgb`] and [`Self::depth`].
     pub fn render<R: Rng>(&mut self, scene: &Scene, camera: &Camera, rng: &mut R) {
-        self.raster.render(scene, camera, self.cfg.near, self.cfg.far, 0.0);
+        self.raster
+            .render(scene, camera, self.cfg.near, self.cfg.far, 0.0);
         self.depth.clone_from(&self.raster.depth);
         let std = self.cfg.depth_noise_std;
         if self.cfg.noise && std > 0.0 {
@@ -171,7 +190,9 @@ impl VisionPipeline {
         self.cropped_cloud(camera, rng);
         let eye = camera.position();
         match self.cfg.normals {
-            NormalMethod::Image => normals::image_normals(&mut self.cloud, eye, self.cfg.normal_radius),
+            NormalMethod::Image => {
+                normals::image_normals(&mut self.cloud, eye, self.cfg.normal_radius)
+            }
             NormalMethod::Radius => normals::radius_normals(
                 &mut self.cloud,
                 eye,
@@ -184,12 +205,24 @@ impl VisionPipeline {
     /// The octree of the last oriented cloud (rgb zero with colour off).
     pub fn octree_of_cloud(&mut self) -> Octree {
         let colors = self.cfg.color.then_some(&self.cloud.colors[..]);
-        self.builder.build(&self.volume, &self.cloud.points, &self.cloud.normals, colors)
+        self.builder.build(
+            &self.volume,
+            &self.cloud.points,
+            &self.cloud.normals,
+            colors,
+        )
     }
 
     fn cropped_cloud<R: Rng>(&mut self, camera: &Camera, rng: &mut R) {
         let c = &self.cfg;
-        self.cloud.from_depth(&self.depth, &self.raster.color, camera, c.near, c.far, &self.volume);
+        self.cloud.from_depth(
+            &self.depth,
+            &self.raster.color,
+            camera,
+            c.near,
+            c.far,
+            &self.volume,
+        );
         if c.noise && c.color_noise_std > 0.0 {
             add_color_noise(&mut self.cloud.colors, c.color_noise_std, rng);
         }
@@ -197,7 +230,12 @@ impl VisionPipeline {
 
     /// A point-cloud observation of `cfg.points` points by the configured acquisition mode
     /// (needs the current render). No point in the cube: all points at the cube centre.
-    pub fn point_cloud<R: Rng>(&mut self, scene: &Scene, camera: &Camera, rng: &mut R) -> PointCloud {
+    pub fn point_cloud<R: Rng>(
+        &mut self,
+        scene: &Scene,
+        camera: &Camera,
+        rng: &mut R,
+    ) -> PointCloud {
         let n = self.cfg.points;
         let c = self.cfg.clone();
         let (points, colors): (&[[f32; 3]], &[[f32; 3]]) = match c.acquisition {
@@ -215,7 +253,9 @@ impl VisionPipeline {
                 );
                 if c.noise && c.depth_noise_std > 0.0 {
                     for p in self.scratch.iter_mut() {
-                        p.iter_mut().for_each(|v| *v += c.depth_noise_std * rng.sample::<f32, _>(StandardNormal));
+                        p.iter_mut().for_each(|v| {
+                            *v += c.depth_noise_std * rng.sample::<f32, _>(StandardNormal)
+                        });
                     }
                 }
                 if c.noise && c.color_noise_std > 0.0 {
@@ -244,12 +284,20 @@ impl VisionPipeline {
                     sampling::farthest_point_sampling(&self.scratch, n, rng, &mut self.indices);
                     (&self.scratch, &self.scratch_colors)
                 } else {
-                    sampling::farthest_point_sampling(&self.cloud.points, n, rng, &mut self.indices);
+                    sampling::farthest_point_sampling(
+                        &self.cloud.points,
+                        n,
+                        rng,
+                        &mut self.indices,
+                    );
                     (&self.cloud.points, &self.cloud.colors)
                 }
             }
         };
-        let mut pc = PointCloud { xyz: Vec::with_capacity(3 * n), rgb: Vec::new() };
+        let mut pc = PointCloud {
+            xyz: Vec::with_capacity(3 * n),
+            rgb: Vec::new(),
+        };
         if self.indices.is_empty() {
             let centre = self.volume.center();
             (0..n).for_each(|_| pc.xyz.extend_from_slice(&centre));

@@ -58,7 +58,10 @@ mod tests {
         let xs: Vec<f32> = (0..20000).map(|_| a.sample(StandardNormal)).collect();
         let mean = xs.iter().sum::<f32>() / xs.len() as f32;
         let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f32>() / xs.len() as f32;
-        assert!(mean.abs() < 0.03 && (var - 1.0).abs() < 0.05, "{mean} {var}");
+        assert!(
+            mean.abs() < 0.03 && (var - 1.0).abs() < 0.05,
+            "{mean} {var}"
+        );
         let mut b = NoiseRng::new(3);
         assert_eq!(b.sample::<f32, _>(StandardNormal), xs[0]);
     }

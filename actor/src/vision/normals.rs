@@ -15,7 +15,16 @@ use nalgebra::{Matrix3, Point3, SymmetricEigen, Vector3};
 use super::cloud::Cloud;
 
 /// Ring of the 8 neighbouring pixels in angular order (du, dv).
-const RING: [(i32, i32); 8] = [(1, 0), (1, 1), (0, 1), (-1, 1), (-1, 0), (-1, -1), (0, -1), (1, -1)];
+const RING: [(i32, i32); 8] = [
+    (1, 0),
+    (1, 1),
+    (0, 1),
+    (-1, 1),
+    (-1, 0),
+    (-1, -1),
+    (0, -1),
+    (1, -1),
+];
 
 /// Fills `cloud.normals` from the pixel neighbourhoods.
 pub fn image_normals(cloud: &mut Cloud, eye: Point3<f32>, radius: f32) {
@@ -46,7 +55,10 @@ pub fn image_normals(cloud: &mut Cloud, eye: Point3<f32>, radius: f32) {
         let mut n = Vector3::zeros();
         for k in 0..8 {
             let Some(a) = d[k] else { continue };
-            if let Some((_, b)) = (1..4).map(|s| (s, d[(k + s) % 8])).find_map(|(s, b)| b.map(|b| (s, b))) {
+            if let Some((_, b)) = (1..4)
+                .map(|s| (s, d[(k + s) % 8]))
+                .find_map(|(s, b)| b.map(|b| (s, b)))
+            {
                 n += a.cross(&b);
             }
         }
@@ -57,8 +69,14 @@ pub fn image_normals(cloud: &mut Cloud, eye: Point3<f32>, radius: f32) {
 
 /// Unit normal turned towards `eye`, or zero if degenerate.
 fn orient(n: Vector3<f32>, p: Vector3<f32>, eye: Point3<f32>) -> [f32; 3] {
-    let Some(n) = n.try_normalize(1e-20) else { return [0.0; 3] };
-    let n = if n.dot(&(eye.coords - p)) < 0.0 { -n } else { n };
+    let Some(n) = n.try_normalize(1e-20) else {
+        return [0.0; 3];
+    };
+    let n = if n.dot(&(eye.coords - p)) < 0.0 {
+        -n
+    } else {
+        n
+    };
     [n.x, n.y, n.z]
 }
 
@@ -73,11 +91,18 @@ pub fn radius_normals(cloud: &mut Cloud, eye: Point3<f32>, radius: f32, max_neig
         let n = if best.len() < 3 {
             Vector3::zeros()
         } else {
-            let pts = best.iter().map(|(_, j)| Vector3::from(cloud.points[*j as usize]).cast::<f64>());
+            let pts = best
+                .iter()
+                .map(|(_, j)| Vector3::from(cloud.points[*j as usize]).cast::<f64>());
             let mean = pts.clone().sum::<Vector3<f64>>() / best.len() as f64;
-            let cov = pts.map(|q| (q - mean) * (q - mean).transpose()).sum::<Matrix3<f64>>();
+            let cov = pts
+                .map(|q| (q - mean) * (q - mean).transpose())
+                .sum::<Matrix3<f64>>();
             let eig = SymmetricEigen::new(cov);
-            eig.eigenvectors.column(eig.eigenvalues.imin()).into_owned().cast::<f32>()
+            eig.eigenvectors
+                .column(eig.eigenvalues.imin())
+                .into_owned()
+                .cast::<f32>()
         };
         normals.push(orient(n, Vector3::from(*p), eye));
     }
@@ -108,7 +133,13 @@ impl Grid {
             max = [0.0; 3];
         }
         let dims = [0, 1, 2].map(|a| (((max[a] - min[a]) / cell) as i32 + 1).clamp(1, 512));
-        let mut g = Self { min, cell, dims, start: vec![0; (dims[0] * dims[1] * dims[2]) as usize + 1], items: vec![] };
+        let mut g = Self {
+            min,
+            cell,
+            dims,
+            start: vec![0; (dims[0] * dims[1] * dims[2]) as usize + 1],
+            items: vec![],
+        };
         let cells: Vec<u32> = points.iter().map(|p| g.flat(g.coords(*p))).collect();
         for &c in &cells {
             g.start[c as usize + 1] += 1;
@@ -134,7 +165,14 @@ impl Grid {
     }
 
     /// The up to `k` nearest points within `radius` of `p` (itself included), by distance.
-    fn nearest(&self, points: &[[f32; 3]], p: [f32; 3], radius: f32, k: usize, best: &mut Vec<(f32, u32)>) {
+    fn nearest(
+        &self,
+        points: &[[f32; 3]],
+        p: [f32; 3],
+        radius: f32,
+        k: usize,
+        best: &mut Vec<(f32, u32)>,
+    ) {
         best.clear();
         let c = self.coords(p);
         let r2 = radius * radius;
@@ -151,7 +189,9 @@ impl Grid {
                             continue;
                         }
                         let cell = self.flat(q) as usize;
-                        for &j in &self.items[self.start[cell] as usize..self.start[cell + 1] as usize] {
+                        for &j in
+                            &self.items[self.start[cell] as usize..self.start[cell + 1] as usize]
+                        {
                             let o = points[j as usize];
                             let d2 = (0..3).map(|a| (o[a] - p[a]).powi(2)).sum::<f32>();
                             if d2 > r2 || (best.len() == k && d2 >= best[k - 1].0) {

@@ -68,31 +68,49 @@ impl Rasterizer {
         if cache.len() > 2 * scene.objects.len() + 16 {
             cache.prune();
         }
-        let (mut vertices, mut screen) = (std::mem::take(&mut self.cam_vertices), std::mem::take(&mut self.screen));
+        let (mut vertices, mut screen) = (
+            std::mem::take(&mut self.cam_vertices),
+            std::mem::take(&mut self.screen),
+        );
         for obj in &scene.objects {
             let m = cam_from_base * obj.pose;
-            let (rot, shift) = (m.rotation.to_rotation_matrix().into_inner(), m.translation.vector);
+            let (rot, shift) = (
+                m.rotation.to_rotation_matrix().into_inner(),
+                m.translation.vector,
+            );
             let mesh = &*obj.mesh;
             let colors = &mesh.colors;
             let has_colors = colors.len() == mesh.vertices.len();
             let clusters = cache.get(&obj.mesh);
             for cluster in &clusters.clusters {
-                let code = cluster.corners().iter().fold(0xff, |c, p| c & outcode(&(rot * p + shift), near, far, &frustum));
+                let code = cluster.corners().iter().fold(0xff, |c, p| {
+                    c & outcode(&(rot * p + shift), near, far, &frustum)
+                });
                 if code != 0 {
                     continue;
                 }
-                let ids = &clusters.vertices[cluster.vertices.start as usize..cluster.vertices.end as usize];
+                let ids = &clusters.vertices
+                    [cluster.vertices.start as usize..cluster.vertices.end as usize];
                 // Per vertex once: camera position, frustum outcode and projection.
                 vertices.clear();
-                vertices.extend(ids.iter().map(|&g| rot * mesh.vertices[g as usize].coords + shift));
+                vertices.extend(
+                    ids.iter()
+                        .map(|&g| rot * mesh.vertices[g as usize].coords + shift),
+                );
                 screen.clear();
                 screen.extend(vertices.iter().map(|p| {
                     let code = outcode(p, near, far, &frustum);
                     let w = 1.0 / p.z;
-                    let (x, y) = if code & NEAR == 0 { (k.fx * p.x * w + k.cx, k.fy * p.y * w + k.cy) } else { (0.0, 0.0) };
+                    let (x, y) = if code & NEAR == 0 {
+                        (k.fx * p.x * w + k.cx, k.fy * p.y * w + k.cy)
+                    } else {
+                        (0.0, 0.0)
+                    };
                     (x, y, w, code)
                 }));
-                for t in &clusters.triangles[cluster.triangles.start as usize..cluster.triangles.end as usize] {
+                for t in &clusters.triangles
+                    [cluster.triangles.start as usize..cluster.triangles.end as usize]
+                {
                     let [ia, ib, ic] = t.map(|i| i as usize);
                     let (sa, sb, sc) = (screen[ia], screen[ib], screen[ic]);
                     if sa.3 & sb.3 & sc.3 != 0 {
@@ -107,17 +125,37 @@ impl Rasterizer {
                     if normal.dot(&a) > 0.0 {
                         normal = -normal;
                     }
-                    let Some(normal) = normal.try_normalize(1e-20) else { continue };
+                    let Some(normal) = normal.try_normalize(1e-20) else {
+                        continue;
+                    };
                     let light = ambient + (1.0 - ambient) * normal.dot(&to_sun).max(0.0);
                     let shade = |i: usize| {
-                        let albedo = if has_colors { colors[ids[i] as usize] } else { DEFAULT_ALBEDO };
-                        [0, 1, 2].map(|ch| (albedo[ch] * scene.sun.color[ch] * light).clamp(0.0, 1.0))
+                        let albedo = if has_colors {
+                            colors[ids[i] as usize]
+                        } else {
+                            DEFAULT_ALBEDO
+                        };
+                        [0, 1, 2]
+                            .map(|ch| (albedo[ch] * scene.sun.color[ch] * light).clamp(0.0, 1.0))
                     };
                     if clipped {
-                        self.clip_and_draw([(a, shade(ia)), (b, shade(ib)), (c, shade(ic))], &k, near, far);
+                        self.clip_and_draw(
+                            [(a, shade(ia)), (b, shade(ib)), (c, shade(ic))],
+                            &k,
+                            near,
+                            far,
+                        );
                     } else {
-                        let sv = |s: Projected, c: [f32; 3]| ScreenVertex { x: s.0, y: s.1, w: s.2, cw: c.map(|v| v * s.2) };
-                        self.draw([sv(sa, shade(ia)), sv(sb, shade(ib)), sv(sc, shade(ic))], far);
+                        let sv = |s: Projected, c: [f32; 3]| ScreenVertex {
+                            x: s.0,
+                            y: s.1,
+                            w: s.2,
+                            cw: c.map(|v| v * s.2),
+                        };
+                        self.draw(
+                            [sv(sa, shade(ia)), sv(sb, shade(ib)), sv(sc, shade(ic))],
+                            far,
+                        );
                     }
                 }
             }
@@ -128,7 +166,13 @@ impl Rasterizer {
     }
 
     /// Clips a camera-frame triangle against z = near and rasterises the pieces.
-    fn clip_and_draw(&mut self, tri: [(Vector3<f32>, [f32; 3]); 3], k: &Intrinsics, near: f32, far: f32) {
+    fn clip_and_draw(
+        &mut self,
+        tri: [(Vector3<f32>, [f32; 3]); 3],
+        k: &Intrinsics,
+        near: f32,
+        far: f32,
+    ) {
         let inside = tri.map(|(p, _)| p.z >= near);
         if inside.iter().all(|i| *i) {
             self.draw(tri.map(|(p, c)| to_screen(p, c, k)), far);
@@ -153,7 +197,10 @@ impl Rasterizer {
                 len += 1;
             }
         }
-        let s: Vec<ScreenVertex> = poly[..len].iter().map(|(p, c)| to_screen(*p, *c, k)).collect();
+        let s: Vec<ScreenVertex> = poly[..len]
+            .iter()
+            .map(|(p, c)| to_screen(*p, *c, k))
+            .collect();
         for i in 1..len.saturating_sub(1) {
             self.draw([s[0], s[i], s[i + 1]], far);
         }
@@ -181,7 +228,12 @@ impl Rasterizer {
         if px_hi < px_lo || py_hi < py_lo {
             return;
         }
-        let (px_lo, py_lo, px_hi, py_hi) = (px_lo as usize, py_lo as usize, px_hi as usize, py_hi as usize);
+        let (px_lo, py_lo, px_hi, py_hi) = (
+            px_lo as usize,
+            py_lo as usize,
+            px_hi as usize,
+            py_hi as usize,
+        );
         // Barycentrics from p - v0 = l1 (v1 - v0) + l2 (v2 - v0) (Cramer's rule), linear in
         // the pixel position; l0 = 1 - l1 - l2.
         let inv = 1.0 / area;
@@ -207,8 +259,9 @@ impl Rasterizer {
                     continue;
                 }
                 self.depth[idx] = z;
-                self.color[idx] = [0, 1, 2]
-                    .map(|ch| ((l0 * v[0].cw[ch] + l1 * v[1].cw[ch] + l2 * v[2].cw[ch]) * z).clamp(0.0, 1.0));
+                self.color[idx] = [0, 1, 2].map(|ch| {
+                    ((l0 * v[0].cw[ch] + l1 * v[1].cw[ch] + l2 * v[2].cw[ch]) * z).clamp(0.0, 1.0)
+                });
             }
         }
     }
@@ -216,7 +269,12 @@ impl Rasterizer {
 
 fn to_screen(p: Vector3<f32>, c: [f32; 3], k: &Intrinsics) -> ScreenVertex {
     let w = 1.0 / p.z;
-    ScreenVertex { x: k.fx * p.x * w + k.cx, y: k.fy * p.y * w + k.cy, w, cw: c.map(|v| v * w) }
+    ScreenVertex {
+        x: k.fx * p.x * w + k.cx,
+        y: k.fy * p.y * w + k.cy,
+        w,
+        cw: c.map(|v| v * w),
+    }
 }
 
 const NEAR: u8 = 1;
@@ -256,7 +314,13 @@ fn ceil(x: f32) -> i32 {
 
 /// Lambert factor of a base-frame surface with normal `n` at `p` seen from `eye`, with the
 /// normal turned towards the eye (the renderer's rule, for samplers that must match it).
-pub fn lambert(n: Vector3<f32>, p: Point3<f32>, eye: Point3<f32>, sun_direction: Vector3<f32>) -> f32 {
+pub fn lambert(
+    n: Vector3<f32>,
+    p: Point3<f32>,
+    eye: Point3<f32>,
+    sun_direction: Vector3<f32>,
+) -> f32 {
     let n = if n.dot(&(eye - p)) < 0.0 { -n } else { n };
-    n.try_normalize(1e-12).map_or(0.0, |n| n.dot(&-sun_direction.normalize()).max(0.0))
+    n.try_normalize(1e-12)
+        .map_or(0.0, |n| n.dot(&-sun_direction.normalize()).max(0.0))
 }

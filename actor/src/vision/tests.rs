@@ -12,18 +12,35 @@ use super::synthetic::demo_scene;
 use super::*;
 
 fn forward_camera(size: usize) -> Camera {
-    Camera::look_at(Point3::origin(), Point3::new(1.0, 0.0, 0.0), size, size, 90.0)
+    Camera::look_at(
+        Point3::origin(),
+        Point3::new(1.0, 0.0, 0.0),
+        size,
+        size,
+        90.0,
+    )
 }
 
 fn single(mesh: Mesh, sun: Vector3<f32>) -> Scene {
     Scene {
-        objects: vec![SceneObject { id: ObjectId::Terrain, mesh: Arc::new(mesh), pose: Isometry3::identity() }],
-        sun: Sun { direction: sun.normalize(), color: [1.0; 3] },
+        objects: vec![SceneObject {
+            id: ObjectId::Terrain,
+            mesh: Arc::new(mesh),
+            pose: Isometry3::identity(),
+        }],
+        sun: Sun {
+            direction: sun.normalize(),
+            color: [1.0; 3],
+        },
     }
 }
 
 fn mesh(vertices: Vec<[f32; 3]>, triangles: Vec<[u32; 3]>, colors: Vec<[f32; 3]>) -> Mesh {
-    Mesh { vertices: vertices.into_iter().map(Point3::from).collect(), triangles, colors }
+    Mesh {
+        vertices: vertices.into_iter().map(Point3::from).collect(),
+        triangles,
+        colors,
+    }
 }
 
 #[test]
@@ -34,14 +51,26 @@ fn small_triangle_lands_on_the_hand_computed_pixel() {
     // (96, 48). A triangle of +-0.5 px around it covers that pixel only.
     let (y, z, e) = (-0.5078125, 0.2421875, 0.004);
     let tri = mesh(
-        vec![[1.0, y + e, z + e], [1.0, y + e, z - 2.0 * e], [1.0, y - 2.0 * e, z + e]],
+        vec![
+            [1.0, y + e, z + e],
+            [1.0, y + e, z - 2.0 * e],
+            [1.0, y - 2.0 * e, z + e],
+        ],
         vec![[0, 1, 2]],
         vec![[1.0; 3]; 3],
     );
     let mut r = Rasterizer::default();
-    r.render(&single(tri, Vector3::x()), &forward_camera(128), 0.05, 10.0, 0.0);
-    let hit: Vec<(usize, usize)> =
-        (0..128 * 128).filter(|i| r.depth[*i].is_finite()).map(|i| (i % 128, i / 128)).collect();
+    r.render(
+        &single(tri, Vector3::x()),
+        &forward_camera(128),
+        0.05,
+        10.0,
+        0.0,
+    );
+    let hit: Vec<(usize, usize)> = (0..128 * 128)
+        .filter(|i| r.depth[*i].is_finite())
+        .map(|i| (i % 128, i / 128))
+        .collect();
     assert_eq!(hit, vec![(96, 48)]);
     assert!((r.depth[48 * 128 + 96] - 1.0).abs() < 1e-5);
     // Facing the camera with the sun behind the camera: full albedo.
@@ -68,8 +97,14 @@ fn depth_and_colour_are_perspective_correct() {
             continue;
         }
         let p = cam.unproject((i % 64) as f32 + 0.5, (i / 64) as f32 + 0.5, *d);
-        assert!((p.x - (1.0 + 0.5 * p.y)).abs() < 1e-3, "pixel {i}: {p} is off the plane");
-        assert!((r.color[i][0] - (p.z + 2.0) / 4.0).abs() < 2e-3, "pixel {i}");
+        assert!(
+            (p.x - (1.0 + 0.5 * p.y)).abs() < 1e-3,
+            "pixel {i}: {p} is off the plane"
+        );
+        assert!(
+            (r.color[i][0] - (p.z + 2.0) / 4.0).abs() < 2e-3,
+            "pixel {i}"
+        );
         checked += 1;
     }
     assert!(checked > 2000, "{checked}");
@@ -79,21 +114,46 @@ fn depth_and_colour_are_perspective_correct() {
 fn lambert_shading_without_ambient() {
     let wall = |x: f32| {
         mesh(
-            vec![[x, 2.0, 2.0], [x, -2.0, 2.0], [x, -2.0, -2.0], [x, 2.0, -2.0]],
+            vec![
+                [x, 2.0, 2.0],
+                [x, -2.0, 2.0],
+                [x, -2.0, -2.0],
+                [x, 2.0, -2.0],
+            ],
             vec![[0, 1, 2], [0, 2, 3]],
             vec![[0.8, 0.6, 0.4]; 4],
         )
     };
     let mut r = Rasterizer::default();
     let centre = 16 * 32 + 16;
-    r.render(&single(wall(1.0), Vector3::new(1.0, 0.0, -1.0)), &forward_camera(32), 0.05, 10.0, 0.0);
+    r.render(
+        &single(wall(1.0), Vector3::new(1.0, 0.0, -1.0)),
+        &forward_camera(32),
+        0.05,
+        10.0,
+        0.0,
+    );
     let k = std::f32::consts::FRAC_1_SQRT_2;
-    assert!((r.color[centre][0] - 0.8 * k).abs() < 1e-4 && (r.color[centre][2] - 0.4 * k).abs() < 1e-4);
+    assert!(
+        (r.color[centre][0] - 0.8 * k).abs() < 1e-4 && (r.color[centre][2] - 0.4 * k).abs() < 1e-4
+    );
     // Sun behind the wall: black, no ambient.
-    r.render(&single(wall(1.0), Vector3::new(-1.0, 0.0, 0.0)), &forward_camera(32), 0.05, 10.0, 0.0);
+    r.render(
+        &single(wall(1.0), Vector3::new(-1.0, 0.0, 0.0)),
+        &forward_camera(32),
+        0.05,
+        10.0,
+        0.0,
+    );
     assert_eq!(r.color[centre], [0.0; 3]);
     // Beyond the far clip: no return.
-    r.render(&single(wall(12.0), Vector3::x()), &forward_camera(32), 0.05, 10.0, 0.0);
+    r.render(
+        &single(wall(12.0), Vector3::x()),
+        &forward_camera(32),
+        0.05,
+        10.0,
+        0.0,
+    );
     assert!(r.depth.iter().all(|d| d.is_infinite()));
 }
 
@@ -101,13 +161,24 @@ fn lambert_shading_without_ambient() {
 fn near_plane_clipping_keeps_the_visible_part() {
     // A floor z = -0.5 from behind the camera to far in front.
     let floor = mesh(
-        vec![[-3.0, -3.0, -0.5], [5.0, -3.0, -0.5], [5.0, 3.0, -0.5], [-3.0, 3.0, -0.5]],
+        vec![
+            [-3.0, -3.0, -0.5],
+            [5.0, -3.0, -0.5],
+            [5.0, 3.0, -0.5],
+            [-3.0, 3.0, -0.5],
+        ],
         vec![[0, 1, 2], [0, 2, 3]],
         vec![[0.5; 3]; 4],
     );
     let cam = forward_camera(64);
     let mut r = Rasterizer::default();
-    r.render(&single(floor, Vector3::new(0.0, 0.0, -1.0)), &cam, 0.05, 10.0, 0.0);
+    r.render(
+        &single(floor, Vector3::new(0.0, 0.0, -1.0)),
+        &cam,
+        0.05,
+        10.0,
+        0.0,
+    );
     // The upper half sees nothing; the lower half sees the floor (within its extent).
     for v in 0..64 {
         for u in 0..64 {
@@ -125,16 +196,30 @@ fn near_plane_clipping_keeps_the_visible_part() {
 
 #[test]
 fn depth_noise_has_the_configured_std() {
-    let cfg = VisionConfig { width: 64, height: 64, ..Default::default() };
+    let cfg = VisionConfig {
+        width: 64,
+        height: 64,
+        ..Default::default()
+    };
     let mut pipe = VisionPipeline::new(&cfg);
     let wall = mesh(
-        vec![[1.0, 2.0, 2.0], [1.0, -2.0, 2.0], [1.0, -2.0, -2.0], [1.0, 2.0, -2.0]],
+        vec![
+            [1.0, 2.0, 2.0],
+            [1.0, -2.0, 2.0],
+            [1.0, -2.0, -2.0],
+            [1.0, 2.0, -2.0],
+        ],
         vec![[0, 1, 2], [0, 2, 3]],
         vec![[0.5; 3]; 4],
     );
     let mut rng = ChaCha8Rng::seed_from_u64(5);
     pipe.render(&single(wall, Vector3::x()), &forward_camera(64), &mut rng);
-    let err: Vec<f32> = pipe.depth().iter().zip(pipe.clean_depth()).map(|(a, b)| a - b).collect();
+    let err: Vec<f32> = pipe
+        .depth()
+        .iter()
+        .zip(pipe.clean_depth())
+        .map(|(a, b)| a - b)
+        .collect();
     let std = (err.iter().map(|e| e * e).sum::<f32>() / err.len() as f32).sqrt();
     assert!((std - 0.001).abs() < 0.0001, "{std}");
 }
@@ -146,7 +231,9 @@ fn octree_observation_of_the_demo_scene() {
     let mut rng = ChaCha8Rng::seed_from_u64(2);
     let cam = pipe.random_camera(&mut rng);
     let (visual, t) = pipe.observe(&scene, &cam, &mut rng);
-    let Visual::Octree(tree) = visual else { panic!("octree expected") };
+    let Visual::Octree(tree) = visual else {
+        panic!("octree expected")
+    };
     tree.validate().unwrap();
     assert!((100..1500).contains(&tree.len()), "{} leaves", tree.len());
     assert!(t.render_ms > 0.0 && t.octree_ms > 0.0);
@@ -159,7 +246,9 @@ fn octree_observation_of_the_demo_scene() {
     let mut facing = 0;
     for (p, n) in cloud.points.iter().zip(&cloud.normals) {
         assert!(vol.contains(*p));
-        assert!(tree.find(common::octree::morton_encode(vol.leaf_of(*p).unwrap())).is_some());
+        assert!(tree
+            .find(common::octree::morton_encode(vol.leaf_of(*p).unwrap()))
+            .is_some());
         let to_eye = eye - Point3::from(*p);
         if Vector3::from(*n).dot(&to_eye) > 0.0 {
             facing += 1;
@@ -176,7 +265,11 @@ fn octree_observation_of_the_demo_scene() {
 #[test]
 fn point_cloud_modes_give_fixed_size_clouds_in_the_cube() {
     let scene = demo_scene(3, 96);
-    for acquisition in [Acquisition::Surface, Acquisition::DepthRandom, Acquisition::DepthFps] {
+    for acquisition in [
+        Acquisition::Surface,
+        Acquisition::DepthRandom,
+        Acquisition::DepthFps,
+    ] {
         for color in [true, false] {
             let cfg = VisionConfig {
                 observation: ObservationKind::PointCloud,
@@ -189,19 +282,32 @@ fn point_cloud_modes_give_fixed_size_clouds_in_the_cube() {
             let mut rng = ChaCha8Rng::seed_from_u64(4);
             let cam = pipe.camera_at(4);
             let (visual, _) = pipe.observe(&scene, &cam, &mut rng);
-            let Visual::Points(pc) = visual else { panic!("points expected") };
+            let Visual::Points(pc) = visual else {
+                panic!("points expected")
+            };
             assert_eq!(pc.len(), 512, "{acquisition:?}");
             assert_eq!(pc.rgb.len(), if color { 3 * 512 } else { 0 });
             let vol = pipe.volume();
             let slack = 0.005; // surface samples carry 1 mm position noise
             for p in pc.xyz.chunks(3) {
-                assert!((0..3).all(|a| p[a] >= vol.min[a] - slack && p[a] <= vol.max()[a] + slack), "{p:?}");
+                assert!(
+                    (0..3).all(|a| p[a] >= vol.min[a] - slack && p[a] <= vol.max()[a] + slack),
+                    "{p:?}"
+                );
             }
             assert!(pc.rgb.iter().all(|c| (0.0..=1.0).contains(c)));
-            let mut distinct: Vec<[u32; 3]> = pc.xyz.chunks(3).map(|p| [0, 1, 2].map(|a| p[a].to_bits())).collect();
+            let mut distinct: Vec<[u32; 3]> = pc
+                .xyz
+                .chunks(3)
+                .map(|p| [0, 1, 2].map(|a| p[a].to_bits()))
+                .collect();
             distinct.sort();
             distinct.dedup();
-            assert!(distinct.len() > 500, "{acquisition:?}: {} distinct", distinct.len());
+            assert!(
+                distinct.len() > 500,
+                "{acquisition:?}: {} distinct",
+                distinct.len()
+            );
         }
     }
 }
@@ -209,14 +315,27 @@ fn point_cloud_modes_give_fixed_size_clouds_in_the_cube() {
 #[test]
 fn surface_samples_lie_on_visible_surfaces() {
     let scene = demo_scene(5, 96);
-    let cfg = VisionConfig { noise: false, ..Default::default() };
+    let cfg = VisionConfig {
+        noise: false,
+        ..Default::default()
+    };
     let mut pipe = VisionPipeline::new(&cfg);
     let cam = pipe.camera_at(0);
     let mut rng = ChaCha8Rng::seed_from_u64(6);
     pipe.render(&scene, &cam, &mut rng);
     let (mut pts, mut cols) = (vec![], vec![]);
     let depth = pipe.clean_depth().to_vec();
-    sampling::surface_samples(&scene, &cam, &depth, pipe.volume(), 1000, 0.01, &mut rng, &mut pts, &mut cols);
+    sampling::surface_samples(
+        &scene,
+        &cam,
+        &depth,
+        pipe.volume(),
+        1000,
+        0.01,
+        &mut rng,
+        &mut pts,
+        &mut cols,
+    );
     assert_eq!(pts.len(), 1000);
     let mut on_terrain = 0;
     for p in &pts {
@@ -233,7 +352,10 @@ fn surface_samples_lie_on_visible_surfaces() {
 
 #[test]
 fn no_visual_observation_renders_nothing() {
-    let cfg = VisionConfig { observation: ObservationKind::None, ..Default::default() };
+    let cfg = VisionConfig {
+        observation: ObservationKind::None,
+        ..Default::default()
+    };
     let mut pipe = VisionPipeline::new(&cfg);
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let cam = pipe.random_camera(&mut rng);
@@ -267,7 +389,11 @@ fn pictures_are_written() {
     let files = write_pictures(&mut pipe, &demo_scene(1, 64), &cam, &mut rng, &dir).unwrap();
     assert_eq!(files.len(), 5);
     for f in &files {
-        assert!(std::fs::metadata(f).unwrap().len() > 1000, "{}", f.display());
+        assert!(
+            std::fs::metadata(f).unwrap().len() > 1000,
+            "{}",
+            f.display()
+        );
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -129,14 +129,21 @@ impl Validate for VisionConfig {
         check_range(prefix, "depth_noise_std", self.depth_noise_std, 0.0, 0.1)?;
         check_range(prefix, "color_noise_std", self.color_noise_std, 0.0, 0.5)?;
         if self.mounts.is_empty() {
-            return Err(ConfigError::invalid(join(prefix, "mounts"), "[]", "must list at least one position"));
+            return Err(ConfigError::invalid(
+                join(prefix, "mounts"),
+                "[]",
+                "must list at least one position",
+            ));
         }
         for (i, m) in self.mounts.iter().enumerate() {
             let field = format!("mounts[{i}]");
             for v in m {
                 check_range(prefix, &field, *v, -5.0, 5.0)?;
             }
-            let d: f32 = (0..3).map(|a| (m[a] - self.target[a]).powi(2)).sum::<f32>().sqrt();
+            let d: f32 = (0..3)
+                .map(|a| (m[a] - self.target[a]).powi(2))
+                .sum::<f32>()
+                .sqrt();
             if d < 0.05 {
                 return Err(ConfigError::invalid(
                     join(prefix, &field),
@@ -145,17 +152,39 @@ impl Validate for VisionConfig {
                 ));
             }
         }
-        check_range(prefix, "fixed_mount", self.fixed_mount, 0, self.mounts.len() - 1)?;
+        check_range(
+            prefix,
+            "fixed_mount",
+            self.fixed_mount,
+            0,
+            self.mounts.len() - 1,
+        )?;
         for v in self.target.iter().chain(&self.volume_min) {
             if !v.is_finite() {
-                return Err(ConfigError::invalid(join(prefix, "target / volume_min"), v, "must be finite"));
+                return Err(ConfigError::invalid(
+                    join(prefix, "target / volume_min"),
+                    v,
+                    "must be finite",
+                ));
             }
         }
         check_range(prefix, "volume_edge", self.volume_edge, 0.05, 5.0)?;
         check_range(prefix, "points", self.points, 1, 65536)?;
-        check_range(prefix, "fps_max_candidates", self.fps_max_candidates, 0, 1 << 20)?;
+        check_range(
+            prefix,
+            "fps_max_candidates",
+            self.fps_max_candidates,
+            0,
+            1 << 20,
+        )?;
         check_range(prefix, "normal_radius", self.normal_radius, 0.001, 1.0)?;
-        check_range(prefix, "normal_max_neighbours", self.normal_max_neighbours, 3, 100)?;
+        check_range(
+            prefix,
+            "normal_max_neighbours",
+            self.normal_max_neighbours,
+            3,
+            100,
+        )?;
         Ok(())
     }
 }
@@ -177,15 +206,33 @@ mod tests {
 
     #[test]
     fn toml_overrides_and_rejects() {
-        let c: VisionConfig = from_toml("observation = \"point_cloud\"\nacquisition = \"surface\"\npoints = 512").unwrap();
+        let c: VisionConfig =
+            from_toml("observation = \"point_cloud\"\nacquisition = \"surface\"\npoints = 512")
+                .unwrap();
         assert_eq!(c.observation, ObservationKind::PointCloud);
         assert_eq!(c.acquisition, Acquisition::Surface);
         assert_eq!(c.points, 512);
         let e = from_toml::<VisionConfig>("fov_deg = 200.0").unwrap_err();
-        assert_eq!(e.to_string(), "invalid config value `fov_deg` = 200: must be in [10, 170]");
-        let e = VisionConfig { fixed_mount: 9, ..Default::default() }.validate("env.vision").unwrap_err();
-        assert!(e.to_string().contains("`env.vision.fixed_mount` = 9"), "{e}");
-        let e = VisionConfig { mounts: vec![], ..Default::default() }.validate("v").unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "invalid config value `fov_deg` = 200: must be in [10, 170]"
+        );
+        let e = VisionConfig {
+            fixed_mount: 9,
+            ..Default::default()
+        }
+        .validate("env.vision")
+        .unwrap_err();
+        assert!(
+            e.to_string().contains("`env.vision.fixed_mount` = 9"),
+            "{e}"
+        );
+        let e = VisionConfig {
+            mounts: vec![],
+            ..Default::default()
+        }
+        .validate("v")
+        .unwrap_err();
         assert!(e.to_string().contains("`v.mounts`"), "{e}");
         assert!(from_toml::<VisionConfig>("colour = true").is_err());
     }

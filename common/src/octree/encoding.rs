@@ -69,7 +69,11 @@ impl Octree {
     /// Appends the encoding to `out`. Panics if the octree has more than 4096 leaves or
     /// mismatched lengths (impossible for a tree that passes [`Octree::validate`]).
     pub fn encode_into(&self, precision: Precision, out: &mut Vec<u8>) {
-        assert_eq!(self.keys.len(), self.features.len(), "one feature row per key");
+        assert_eq!(
+            self.keys.len(),
+            self.features.len(),
+            "one feature row per key"
+        );
         assert!(self.len() <= LEAF_COUNT, "at most {LEAF_COUNT} leaves");
         out.reserve(encoded_len(self.len(), precision));
         out.push(precision.tag());
@@ -92,15 +96,25 @@ impl Octree {
     pub fn decode(bytes: &[u8]) -> Result<Octree, OctreeError> {
         let fmt = |m: String| OctreeError::Format(m);
         if bytes.len() < HEADER_BYTES {
-            return Err(fmt(format!("{} bytes is shorter than the {HEADER_BYTES}-byte header", bytes.len())));
+            return Err(fmt(format!(
+                "{} bytes is shorter than the {HEADER_BYTES}-byte header",
+                bytes.len()
+            )));
         }
         let precision = match bytes[0] {
             1 => Precision::F16,
             2 => Precision::F32,
-            t => return Err(fmt(format!("unknown format tag {t} (expected 1 = f16 or 2 = f32)"))),
+            t => {
+                return Err(fmt(format!(
+                    "unknown format tag {t} (expected 1 = f16 or 2 = f32)"
+                )))
+            }
         };
         if bytes[1] as usize != CHANNELS {
-            return Err(fmt(format!("{} channels per leaf (expected {CHANNELS})", bytes[1])));
+            return Err(fmt(format!(
+                "{} channels per leaf (expected {CHANNELS})",
+                bytes[1]
+            )));
         }
         let n = u16::from_le_bytes([bytes[2], bytes[3]]) as usize;
         if n == 0 || n > LEAF_COUNT {
@@ -108,10 +122,16 @@ impl Octree {
         }
         let expected = encoded_len(n, precision);
         if bytes.len() != expected {
-            return Err(fmt(format!("{} bytes for {n} leaves (expected {expected})", bytes.len())));
+            return Err(fmt(format!(
+                "{} bytes for {n} leaves (expected {expected})",
+                bytes.len()
+            )));
         }
         let key_bytes = &bytes[HEADER_BYTES..HEADER_BYTES + 2 * n];
-        let keys = key_bytes.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])).collect();
+        let keys = key_bytes
+            .chunks_exact(2)
+            .map(|c| u16::from_le_bytes([c[0], c[1]]))
+            .collect();
         let feature_bytes = &bytes[HEADER_BYTES + 2 * n..];
         let width = precision.feature_bytes();
         let features = feature_bytes

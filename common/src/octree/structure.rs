@@ -35,7 +35,10 @@ impl Structure {
         let occupied2 = dedup_parents(&occupied3);
         let depth3 = children(&occupied2);
         let depth4 = children(&occupied3);
-        let depth3_occupied = depth3.iter().map(|k| occupied3.binary_search(k).is_ok()).collect();
+        let depth3_occupied = depth3
+            .iter()
+            .map(|k| occupied3.binary_search(k).is_ok())
+            .collect();
         let mut leaf = tree.keys.iter().enumerate().peekable();
         let depth4_leaf = depth4
             .iter()
@@ -50,10 +53,21 @@ impl Structure {
             .collect();
         let depth4_parent = occupied3
             .iter()
-            .map(|p| depth3.binary_search(p).expect("occupied depth-3 node is listed") as u32)
+            .map(|p| {
+                depth3
+                    .binary_search(p)
+                    .expect("occupied depth-3 node is listed") as u32
+            })
             .collect();
         let depth3_parent = occupied2.iter().map(|&p| p as u32).collect();
-        Self { depth3, depth3_occupied, depth4, depth4_leaf, depth4_parent, depth3_parent }
+        Self {
+            depth3,
+            depth3_occupied,
+            depth4,
+            depth4_leaf,
+            depth4_parent,
+            depth3_parent,
+        }
     }
 }
 
@@ -66,7 +80,10 @@ fn dedup_parents(keys: &[u16]) -> Vec<u16> {
 
 /// All 8 children of each parent, in order.
 fn children(parents: &[u16]) -> Vec<u16> {
-    parents.iter().flat_map(|p| (0..8).map(move |c| (p << 3) | c)).collect()
+    parents
+        .iter()
+        .flat_map(|p| (0..8).map(move |c| (p << 3) | c))
+        .collect()
 }
 
 impl Octree {
@@ -78,7 +95,11 @@ impl Octree {
     /// Features of the depth-4 node list of [`Structure::depth4`]: the leaf's features for
     /// occupied nodes, zeros for empty siblings (8 rows per occupied depth-3 node).
     pub fn depth4_features(&self, structure: &Structure) -> Vec<[f32; CHANNELS]> {
-        structure.depth4_leaf.iter().map(|l| l.map_or([0.0; CHANNELS], |i| self.features[i as usize])).collect()
+        structure
+            .depth4_leaf
+            .iter()
+            .map(|l| l.map_or([0.0; CHANNELS], |i| self.features[i as usize]))
+            .collect()
     }
 
     /// The leaves as a dense channel-major grid `[CHANNELS][z][y][x]` of 16^3 cells each

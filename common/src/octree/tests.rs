@@ -7,8 +7,15 @@ const V: Volume = Volume::OBSERVATION;
 
 /// Reference features of the leaf `key`, computed directly from the definition.
 /// Also returns the length of the mean normal (normalising a near-zero mean is ill-conditioned).
-fn naive_features(key: u16, pts: &[[f32; 3]], nrm: &[[f32; 3]], col: &[[f32; 3]]) -> Option<([f32; CHANNELS], f64)> {
-    let idx: Vec<usize> = (0..pts.len()).filter(|&i| V.leaf_of(pts[i]).map(morton_encode) == Some(key)).collect();
+fn naive_features(
+    key: u16,
+    pts: &[[f32; 3]],
+    nrm: &[[f32; 3]],
+    col: &[[f32; 3]],
+) -> Option<([f32; CHANNELS], f64)> {
+    let idx: Vec<usize> = (0..pts.len())
+        .filter(|&i| V.leaf_of(pts[i]).map(morton_encode) == Some(key))
+        .collect();
     if idx.is_empty() {
         return None;
     }
@@ -16,7 +23,11 @@ fn naive_features(key: u16, pts: &[[f32; 3]], nrm: &[[f32; 3]], col: &[[f32; 3]]
     let mean = |a: &[[f32; 3]], c: usize| idx.iter().map(|&i| a[i][c] as f64).sum::<f64>() / n;
     let mut normal = [mean(nrm, 0), mean(nrm, 1), mean(nrm, 2)];
     let len = normal.iter().map(|v| v * v).sum::<f64>().sqrt();
-    normal = if len > 1e-6 { normal.map(|v| v / len) } else { [0.0; 3] };
+    normal = if len > 1e-6 {
+        normal.map(|v| v / len)
+    } else {
+        [0.0; 3]
+    };
     let leaf = morton_decode(key);
     let scale = RESOLUTION as f64 / V.edge as f64;
     let mut d = 0.0;
@@ -25,11 +36,22 @@ fn naive_features(key: u16, pts: &[[f32; 3]], nrm: &[[f32; 3]], col: &[[f32; 3]]
         d += (units - leaf[a] as f64 - 0.5) * normal[a];
     }
     d *= 2.0 / 3f64.sqrt();
-    let f = [normal[0], normal[1], normal[2], d, mean(col, 0), mean(col, 1), mean(col, 2)];
+    let f = [
+        normal[0],
+        normal[1],
+        normal[2],
+        d,
+        mean(col, 0),
+        mean(col, 1),
+        mean(col, 2),
+    ];
     Some((f.map(|v| v as f32), len))
 }
 
-fn cloud() -> impl Strategy<Value = (Vec<[f32; 3]>, Vec<[f32; 3]>, Vec<[f32; 3]>)> {
+/// Points, unit normals and colours.
+type Cloud = (Vec<[f32; 3]>, Vec<[f32; 3]>, Vec<[f32; 3]>);
+
+fn cloud() -> impl Strategy<Value = Cloud> {
     (1usize..300).prop_flat_map(|n| {
         let p = prop::collection::vec(prop::array::uniform3(0.0f32..1.0), n);
         let nrm = prop::collection::vec(prop::array::uniform3(-1.0f32..1.0), n);
@@ -134,8 +156,15 @@ fn displacement_of_a_plane_through_the_leaf() {
     // Points on the plane z = leaf bottom + 0.75 leaf edge, normal +z: d = (2/sqrt 3) * 0.25.
     let leaf = V.leaf_edge();
     let z = V.min[2] + 3.0 * leaf + 0.75 * leaf;
-    let pts: Vec<[f32; 3]> =
-        (0..4).map(|i| [V.min[0] + (2.2 + 0.2 * i as f32) * leaf, V.min[1] + 5.5 * leaf, z]).collect();
+    let pts: Vec<[f32; 3]> = (0..4)
+        .map(|i| {
+            [
+                V.min[0] + (2.2 + 0.2 * i as f32) * leaf,
+                V.min[1] + 5.5 * leaf,
+                z,
+            ]
+        })
+        .collect();
     let tree = Octree::from_points(&V, &pts, &[[0.0, 0.0, 1.0]; 4], Some(&[[0.2, 0.4, 0.6]; 4]));
     assert_eq!(tree.keys, vec![morton_encode([2, 5, 3])]);
     let f = tree.features[0];
@@ -146,33 +175,57 @@ fn displacement_of_a_plane_through_the_leaf() {
 
 #[test]
 fn validate_names_the_problem() {
-    let good = Octree { keys: vec![3, 9], features: vec![[0.0, 0.0, 1.0, 0.1, 0.5, 0.5, 0.5]; 2] };
+    let good = Octree {
+        keys: vec![3, 9],
+        features: vec![[0.0, 0.0, 1.0, 0.1, 0.5, 0.5, 0.5]; 2],
+    };
     assert!(good.validate().is_ok());
     let mut t = good.clone();
     t.keys = vec![9, 3];
-    assert!(matches!(t.validate(), Err(OctreeError::KeysNotIncreasing { index: 1, .. })));
+    assert!(matches!(
+        t.validate(),
+        Err(OctreeError::KeysNotIncreasing { index: 1, .. })
+    ));
     t.keys = vec![3, 5000];
-    assert!(matches!(t.validate(), Err(OctreeError::KeyOutOfRange { key: 5000, .. })));
+    assert!(matches!(
+        t.validate(),
+        Err(OctreeError::KeyOutOfRange { key: 5000, .. })
+    ));
     let mut t = good.clone();
     t.features[1][5] = f32::NAN;
-    assert_eq!(t.validate().unwrap_err().to_string().contains("`g`"), true);
+    assert!(t.validate().unwrap_err().to_string().contains("`g`"));
     t.features[1][5] = 1.5;
-    assert!(matches!(t.validate(), Err(OctreeError::ColorOutOfRange { channel: "g", .. })));
+    assert!(matches!(
+        t.validate(),
+        Err(OctreeError::ColorOutOfRange { channel: "g", .. })
+    ));
     let mut t = good.clone();
     t.features[0][0] = 1.0;
-    assert!(matches!(t.validate(), Err(OctreeError::NormalTooLong { index: 0, .. })));
+    assert!(matches!(
+        t.validate(),
+        Err(OctreeError::NormalTooLong { index: 0, .. })
+    ));
     let mut t = good.clone();
     t.features[0][3] = -1.2;
-    assert!(matches!(t.validate(), Err(OctreeError::DisplacementOutOfRange { .. })));
+    assert!(matches!(
+        t.validate(),
+        Err(OctreeError::DisplacementOutOfRange { .. })
+    ));
     let mut t = good.clone();
     t.features.pop();
-    assert!(matches!(t.validate(), Err(OctreeError::LengthMismatch { .. })));
+    assert!(matches!(
+        t.validate(),
+        Err(OctreeError::LengthMismatch { .. })
+    ));
     assert_eq!(Octree::default().validate(), Err(OctreeError::Empty));
 }
 
 #[test]
 fn decode_rejects_malformed_bytes() {
-    let tree = Octree { keys: vec![3, 9], features: vec![[0.0, 0.0, 1.0, 0.1, 0.5, 0.5, 0.5]; 2] };
+    let tree = Octree {
+        keys: vec![3, 9],
+        features: vec![[0.0, 0.0, 1.0, 0.1, 0.5, 0.5, 0.5]; 2],
+    };
     let bytes = tree.encode();
     assert!(Octree::decode(&bytes[..bytes.len() - 1]).is_err());
     let mut b = bytes.clone();
@@ -184,16 +237,24 @@ fn decode_rejects_malformed_bytes() {
     // Swap the two keys: decoding validates and rejects the order.
     let mut b = bytes.clone();
     b.swap(4, 6);
-    assert!(matches!(Octree::decode(&b), Err(OctreeError::KeysNotIncreasing { .. })));
+    assert!(matches!(
+        Octree::decode(&b),
+        Err(OctreeError::KeysNotIncreasing { .. })
+    ));
     assert!(Octree::decode(&[]).is_err());
 }
 
 #[test]
 fn structure_groups_children_and_marks_empty_siblings() {
     // Leaves (0,0,0), (1,0,0) share a depth-3 parent; (15,15,15) is alone in its branch.
-    let keys = vec![morton_encode([0, 0, 0]), morton_encode([1, 0, 0]), morton_encode([15, 15, 15])];
-    let features: Vec<[f32; CHANNELS]> =
-        (0..3).map(|i| [0.0, 0.0, 1.0, 0.0, 0.1 * (i + 1) as f32, 0.0, 0.0]).collect();
+    let keys = vec![
+        morton_encode([0, 0, 0]),
+        morton_encode([1, 0, 0]),
+        morton_encode([15, 15, 15]),
+    ];
+    let features: Vec<[f32; CHANNELS]> = (0..3)
+        .map(|i| [0.0, 0.0, 1.0, 0.0, 0.1 * (i + 1) as f32, 0.0, 0.0])
+        .collect();
     let tree = Octree { keys, features };
     let s = Structure::of(&tree);
     // Two occupied depth-2 nodes -> 16 depth-3 nodes; two occupied depth-3 nodes -> 16 leaves.
@@ -222,7 +283,11 @@ fn structure_groups_children_and_marks_empty_siblings() {
 #[test]
 fn neighbour_table_finds_adjacent_nodes() {
     let keys: Vec<u16> = {
-        let mut k = vec![morton_encode([1, 1, 1]), morton_encode([2, 1, 1]), morton_encode([1, 1, 0])];
+        let mut k = vec![
+            morton_encode([1, 1, 1]),
+            morton_encode([2, 1, 1]),
+            morton_encode([1, 1, 0]),
+        ];
         k.sort();
         k
     };
@@ -230,8 +295,14 @@ fn neighbour_table_finds_adjacent_nodes() {
     let centre = keys.binary_search(&morton_encode([1, 1, 1])).unwrap();
     let row = table[centre];
     assert_eq!(row[13], centre as i32); // itself
-    assert_eq!(row[14], keys.binary_search(&morton_encode([2, 1, 1])).unwrap() as i32); // dx = +1
-    assert_eq!(row[4], keys.binary_search(&morton_encode([1, 1, 0])).unwrap() as i32); // dz = -1
+    assert_eq!(
+        row[14],
+        keys.binary_search(&morton_encode([2, 1, 1])).unwrap() as i32
+    ); // dx = +1
+    assert_eq!(
+        row[4],
+        keys.binary_search(&morton_encode([1, 1, 0])).unwrap() as i32
+    ); // dz = -1
     assert_eq!(row.iter().filter(|v| **v >= 0).count(), 3);
     // Border: (1,1,0) has no dz = -1 neighbours.
     let low = keys.binary_search(&morton_encode([1, 1, 0])).unwrap();

@@ -3,8 +3,8 @@ use nalgebra::{Point3, Vector3};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use super::super::synthetic::{demo_scene, heightfield};
 use super::super::scene::{ObjectId, Scene, SceneObject, Sun};
+use super::super::synthetic::{demo_scene, heightfield};
 use super::super::VisionPipeline;
 use super::*;
 
@@ -20,7 +20,10 @@ fn percentile(mut v: Vec<f32>, q: f32) -> f32 {
 
 /// Renders `scene` and returns the cropped cloud with image normals and with radius normals.
 fn both_methods(scene: &Scene, noise: bool, seed: u64) -> (Cloud, Vec<[f32; 3]>) {
-    let cfg = VisionConfig { noise, ..Default::default() };
+    let cfg = VisionConfig {
+        noise,
+        ..Default::default()
+    };
     let mut pipe = VisionPipeline::new(&cfg);
     let cam = pipe.camera_at(seed as usize % 9);
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -41,7 +44,10 @@ fn tilted_plane() -> Scene {
             mesh: std::sync::Arc::new(mesh),
             pose: nalgebra::Isometry3::identity(),
         }],
-        sun: Sun { direction: Vector3::new(0.0, 0.0, -1.0), color: [1.0; 3] },
+        sun: Sun {
+            direction: Vector3::new(0.0, 0.0, -1.0),
+            color: [1.0; 3],
+        },
     }
 }
 
@@ -52,7 +58,10 @@ fn both_methods_recover_a_plane_exactly_without_noise() {
     assert!(cloud.len() > 3000, "{}", cloud.len());
     for (i, (r, m)) in cloud.normals.iter().zip(&image).enumerate() {
         assert!(angle_deg(*m, truth.into()) < 0.5, "image normal {i}: {m:?}");
-        assert!(angle_deg(*r, truth.into()) < 0.5, "radius normal {i}: {r:?}");
+        assert!(
+            angle_deg(*r, truth.into()) < 0.5,
+            "radius normal {i}: {r:?}"
+        );
     }
 }
 
@@ -62,9 +71,15 @@ fn methods_agree_on_a_noisy_plane_and_are_equally_accurate() {
     let (cloud, image) = both_methods(&tilted_plane(), true, 4);
     let err_image: Vec<f32> = image.iter().map(|n| angle_deg(*n, truth)).collect();
     let err_radius: Vec<f32> = cloud.normals.iter().map(|n| angle_deg(*n, truth)).collect();
-    let (mi, mr) = (percentile(err_image.clone(), 0.5), percentile(err_radius.clone(), 0.5));
+    let (mi, mr) = (
+        percentile(err_image.clone(), 0.5),
+        percentile(err_radius.clone(), 0.5),
+    );
     // 1 mm depth noise over ~6 mm pixel spacing: both are a few degrees off the truth.
-    assert!(mi < 8.0 && mr < 8.0, "median errors: image {mi}, radius {mr}");
+    assert!(
+        mi < 8.0 && mr < 8.0,
+        "median errors: image {mi}, radius {mr}"
+    );
     assert!(mi < 1.5 * mr, "image method much worse: {mi} vs {mr}");
 }
 
@@ -72,9 +87,17 @@ fn methods_agree_on_a_noisy_plane_and_are_equally_accurate() {
 fn methods_agree_on_the_demo_scene() {
     for seed in [1, 2] {
         let (cloud, image) = both_methods(&demo_scene(seed, 96), true, seed);
-        let diff: Vec<f32> = cloud.normals.iter().zip(&image).map(|(r, m)| angle_deg(*r, *m)).collect();
+        let diff: Vec<f32> = cloud
+            .normals
+            .iter()
+            .zip(&image)
+            .map(|(r, m)| angle_deg(*r, *m))
+            .collect();
         let (median, p90) = (percentile(diff.clone(), 0.5), percentile(diff, 0.9));
-        assert!(median < 8.0 && p90 < 25.0, "seed {seed}: median {median}, p90 {p90}");
+        assert!(
+            median < 8.0 && p90 < 25.0,
+            "seed {seed}: median {median}, p90 {p90}"
+        );
     }
 }
 
