@@ -95,7 +95,7 @@ fn methods_agree_on_the_demo_scene() {
             .collect();
         let (median, p90) = (percentile(diff.clone(), 0.5), percentile(diff, 0.9));
         assert!(
-            median < 8.0 && p90 < 25.0,
+            median < 5.0 && p90 < 15.0,
             "seed {seed}: median {median}, p90 {p90}"
         );
     }
