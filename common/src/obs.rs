@@ -62,14 +62,21 @@ pub struct Observation {
 impl Observation {
     /// The stack right after a reset: the first frame repeated.
     pub fn after_reset(first: Arc<Frame>, stack: usize) -> Self {
-        Self { frames: vec![first; stack] }
+        Self {
+            frames: vec![first; stack],
+        }
     }
 
     /// The next stack: `newest` in front, the oldest frame dropped.
     pub fn push(&self, newest: Arc<Frame>) -> Self {
         let mut frames = Vec::with_capacity(self.frames.len());
         frames.push(newest);
-        frames.extend(self.frames.iter().take(self.frames.len().saturating_sub(1)).cloned());
+        frames.extend(
+            self.frames
+                .iter()
+                .take(self.frames.len().saturating_sub(1))
+                .cloned(),
+        );
         Self { frames }
     }
 
@@ -124,7 +131,10 @@ mod tests {
     use super::*;
 
     fn frame(v: f32) -> Arc<Frame> {
-        Arc::new(Frame { visual: Visual::None, vector: vec![v] })
+        Arc::new(Frame {
+            visual: Visual::None,
+            vector: vec![v],
+        })
     }
 
     #[test]

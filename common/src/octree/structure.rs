@@ -29,7 +29,8 @@ pub struct Structure {
 }
 
 impl Structure {
-    /// The structure implied by the sorted leaf keys of an octree.
+    /// The structure implied by the leaf keys of a valid octree (keys strictly increasing,
+    /// as [`Octree::validate`] checks).
     pub fn of(tree: &Octree) -> Self {
         let occupied3 = dedup_parents(&tree.keys);
         let occupied2 = dedup_parents(&occupied3);
