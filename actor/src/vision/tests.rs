@@ -397,3 +397,29 @@ fn pictures_are_written() {
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn octree_without_colour_has_zero_rgb_and_same_leaves() {
+    let scene = demo_scene(2, 64);
+    let observe = |color: bool| {
+        let mut pipe = VisionPipeline::new(&VisionConfig {
+            color,
+            ..Default::default()
+        });
+        let cam = pipe.camera_at(1);
+        let mut rng = ChaCha8Rng::seed_from_u64(8);
+        match pipe.observe(&scene, &cam, &mut rng).0 {
+            Visual::Octree(t) => t,
+            v => panic!("octree expected, got {v:?}"),
+        }
+    };
+    let (with, without) = (observe(true), observe(false));
+    assert_eq!(with.keys, without.keys);
+    assert!(with.features.iter().any(|f| f[4] > 0.0));
+    assert!(without.features.iter().all(|f| f[4..] == [0.0; 3]));
+    assert!(with
+        .features
+        .iter()
+        .zip(&without.features)
+        .all(|(a, b)| a[..4] == b[..4]));
+}
