@@ -55,9 +55,6 @@ fn specs(cfg_file: &Path, cfg: &TrainConfig, opts: &LaunchOptions, port: u16) ->
         "--checkpoint-dir".into(),
         run_dir.join("checkpoints").join("replay").display().to_string(),
     ];
-    if !opts.resume {
-        replay_args.push("--fresh".into());
-    }
     let mut learner_args = vec![
         "train".into(),
         "--config".into(),
@@ -108,6 +105,14 @@ pub fn train(mut cfg: TrainConfig, opts: &LaunchOptions) -> Result<PathBuf> {
     cfg.derive();
     common::config::Validate::validate(&cfg, "").map_err(|e| anyhow::anyhow!("{e}"))?;
     let run_dir = cfg.run_dir();
+    let checkpoints = run_dir.join("checkpoints");
+    if !opts.resume && checkpoints.exists() {
+        bail!(
+            "run `{}` already has checkpoints in {}: pass --resume to continue it, or choose another --run-id",
+            cfg.run.run_id,
+            checkpoints.display()
+        );
+    }
     std::fs::create_dir_all(&run_dir)?;
     let cfg_file = run_dir.join("config.toml");
     std::fs::write(&cfg_file, toml::to_string(&cfg)?).context("writing the run's config")?;
