@@ -145,7 +145,11 @@ impl Curriculum {
     /// Call once when an episode ends (success or not).
     pub fn end_episode(&mut self, success: bool) {
         if !self.evaluation {
-            self.success_rate.record(success, self.cfg.success_rate_warmup, self.cfg.success_rate_ema);
+            self.success_rate.record(
+                success,
+                self.cfg.success_rate_warmup,
+                self.cfg.success_rate_ema,
+            );
         }
     }
 
@@ -194,7 +198,11 @@ impl Curriculum {
                     let from = self.lift_tenths_paid.max(3);
                     // 40% at the first threshold, 10% per tenth after it (never above 100%).
                     reward += self.stage_reward(3) * (tenths - from) as f32 / 10.0
-                        + if self.lift_tenths_paid < 4 { self.stage_reward(3) * 0.3 } else { 0.0 };
+                        + if self.lift_tenths_paid < 4 {
+                            self.stage_reward(3) * 0.3
+                        } else {
+                            0.0
+                        };
                     self.lift_tenths_paid = tenths;
                 }
                 if let Some(i) = candidate {
@@ -220,11 +228,20 @@ impl Curriculum {
         }
         let arm_stuck = !success
             && self.recent_motion.len() == n
-            && self.recent_motion.iter().all(|&m| m < self.cfg.arm_stuck_threshold);
+            && self
+                .recent_motion
+                .iter()
+                .all(|&m| m < self.cfg.arm_stuck_threshold);
         if arm_stuck {
             reward += self.cfg.arm_stuck_reward;
         }
-        StepOutcome { reward, stages: self.stages, object: self.object, success, arm_stuck }
+        StepOutcome {
+            reward,
+            stages: self.stages,
+            object: self.object,
+            success,
+            arm_stuck,
+        }
     }
 }
 

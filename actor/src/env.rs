@@ -90,7 +90,10 @@ impl GraspEnv {
         let camera = vision.random_camera(&mut rng);
         let mut env = Self {
             curriculum: Curriculum::new(cfg.curriculum.clone()),
-            sun: Sun { direction: -Vector3::z(), color: [1.0; 3] },
+            sun: Sun {
+                direction: -Vector3::z(),
+                color: [1.0; 3],
+            },
             obs: Observation { frames: Vec::new() },
             cfg,
             seeds,
@@ -150,7 +153,10 @@ impl GraspEnv {
     pub fn scene(&self) -> Scene {
         let mut objects = Vec::new();
         self.sim.scene_objects(&mut objects);
-        Scene { objects, sun: self.sun }
+        Scene {
+            objects,
+            sun: self.sun,
+        }
     }
 
     pub fn vision_mut(&mut self) -> &mut VisionPipeline {
@@ -195,14 +201,24 @@ impl GraspEnv {
     /// Sun: random azimuth, z component of the direction in [-0.5, -0.1], random intensity and tint.
     fn random_sun(&mut self) -> Sun {
         if !self.cfg.randomize.sun {
-            return Sun { direction: Vector3::new(0.6, 0.2, -0.3).normalize(), color: [1.0; 3] };
+            return Sun {
+                direction: Vector3::new(0.6, 0.2, -0.3).normalize(),
+                color: [1.0; 3],
+            };
         }
         let az = self.rng.random_range(0.0..std::f32::consts::TAU);
         let z = -self.rng.random_range(0.1f32..0.5);
         let h = (1.0 - z * z).sqrt();
         let intensity = self.rng.random_range(0.7..1.3);
-        let tint = [self.rng.random_range(0.95..1.05), 1.0, self.rng.random_range(0.9..1.1)];
-        Sun { direction: Vector3::new(h * az.cos(), h * az.sin(), z), color: tint.map(|t| t * intensity) }
+        let tint = [
+            self.rng.random_range(0.95..1.05),
+            1.0,
+            self.rng.random_range(0.9..1.1),
+        ];
+        Sun {
+            direction: Vector3::new(h * az.cos(), h * az.sin(), z),
+            color: tint.map(|t| t * intensity),
+        }
     }
 
     /// Proprioception: gripper (+1 open, -1 closed), TCP xyz, first two rotation columns.
@@ -229,13 +245,19 @@ impl GraspEnv {
     fn frame(&mut self) -> Arc<Frame> {
         let mut objects = std::mem::take(&mut self.scene);
         self.sim.scene_objects(&mut objects);
-        let scene = Scene { objects, sun: self.sun };
+        let scene = Scene {
+            objects,
+            sun: self.sun,
+        };
         let (visual, t) = self.vision.observe(&scene, &self.camera, &mut self.rng);
         self.scene = scene.objects;
         self.timings.render_ms += t.render_ms;
         self.timings.pointcloud_ms += t.pointcloud_ms;
         self.timings.octree_ms += t.octree_ms;
-        Arc::new(Frame { visual, vector: self.proprioception().to_vec() })
+        Arc::new(Frame {
+            visual,
+            vector: self.proprioception().to_vec(),
+        })
     }
 
     /// The TCP goal of an action: relative translation and yaw, pointing down, clipped.
@@ -254,7 +276,13 @@ impl GraspEnv {
 
     /// Applies an action in Box[-1, 1]^5 (values outside are clipped, NaN reads as 0).
     pub fn step(&mut self, action: [f32; ACTION_DIM]) -> StepResult {
-        let action = action.map(|v| if v.is_finite() { v.clamp(-1.0, 1.0) } else { 0.0 });
+        let action = action.map(|v| {
+            if v.is_finite() {
+                v.clamp(-1.0, 1.0)
+            } else {
+                0.0
+            }
+        });
         if self.done {
             tracing::warn!("step after the episode ended; call reset");
             return StepResult {
@@ -262,7 +290,11 @@ impl GraspEnv {
                 reward: 0.0,
                 terminated: true,
                 truncated: false,
-                info: StepInfo { stages: self.curriculum.stages(), steps: self.steps, ..Default::default() },
+                info: StepInfo {
+                    stages: self.curriculum.stages(),
+                    steps: self.steps,
+                    ..Default::default()
+                },
             };
         }
         let t0 = Instant::now();
@@ -275,9 +307,17 @@ impl GraspEnv {
         let goal = self.goal(&action);
         let q_start = self.sim.robot.joints;
         let rest = self.cfg.robot.initial_joints.map(|v| v as f64);
-        let q_goal = self.sim.robot.kinematics.solve_ik(&q_start, &goal, &rest).joints;
+        let q_goal = self
+            .sim
+            .robot
+            .kinematics
+            .solve_ik(&q_start, &goal, &rest)
+            .joints;
         self.track(q_start, q_goal);
-        let motion = (0..DOF).map(|i| (self.sim.robot.joints[i] - q_start[i]).powi(2)).sum::<f64>().sqrt() as f32;
+        let motion = (0..DOF)
+            .map(|i| (self.sim.robot.joints[i] - q_start[i]).powi(2))
+            .sum::<f64>()
+            .sqrt() as f32;
         let objects = self.object_states();
         let outcome = self.curriculum.step(&objects, motion);
         self.timings.physics_ms += t0.elapsed().as_secs_f64() * 1e3;
@@ -292,7 +332,11 @@ impl GraspEnv {
         }
         let frame = self.frame();
         self.obs = self.obs.push(frame);
-        let lift = objects.iter().filter(|o| o.grasped).map(|o| o.lift).fold(0.0, f32::max);
+        let lift = objects
+            .iter()
+            .filter(|o| o.grasped)
+            .map(|o| o.lift)
+            .fold(0.0, f32::max);
         StepResult {
             obs: self.obs.clone(),
             reward: outcome.reward,
@@ -316,8 +360,11 @@ impl GraspEnv {
         let p = &self.cfg.physics;
         let substeps = (p.agent_step / p.dt).round().max(1.0) as usize;
         let dt = p.dt as f64;
-        let max_delta = (0..DOF).map(|i| (q_goal[i] - q_start[i]).abs()).fold(0.0, f64::max);
-        let duration = (max_delta / self.cfg.robot.max_joint_speed as f64).max(0.75 * p.agent_step as f64);
+        let max_delta = (0..DOF)
+            .map(|i| (q_goal[i] - q_start[i]).abs())
+            .fold(0.0, f64::max);
+        let duration =
+            (max_delta / self.cfg.robot.max_joint_speed as f64).max(0.75 * p.agent_step as f64);
         for k in 1..=substeps {
             let s = ((k as f64 * dt) / duration).min(1.0);
             let q: Joints = std::array::from_fn(|i| q_start[i] + s * (q_goal[i] - q_start[i]));

@@ -56,7 +56,8 @@ fn load_config(path: Option<&Path>) -> anyhow::Result<EnvConfig> {
     match path {
         None => Ok(EnvConfig::default()),
         Some(p) => {
-            let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            let text =
+                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
             common::config::from_toml(&text).with_context(|| format!("config {}", p.display()))
         }
     }
@@ -115,7 +116,9 @@ fn bench(cfg: EnvConfig, steps: u64, seed: u64, json: bool) -> anyhow::Result<se
 
 fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
@@ -123,15 +126,33 @@ fn main() -> anyhow::Result<()> {
     match cli.command {
         Command::Bench { steps, seed, json } => {
             let v = bench(cfg, steps, seed, json)?;
-            println!("{}", if json { v.to_string() } else { serde_json::to_string_pretty(&v)? });
+            println!(
+                "{}",
+                if json {
+                    v.to_string()
+                } else {
+                    serde_json::to_string_pretty(&v)?
+                }
+            );
         }
-        Command::Scripted { episodes, seed, json } => {
+        Command::Scripted {
+            episodes,
+            seed,
+            json,
+        } => {
             let mut env = GraspEnv::new(cfg, seed)?;
             let start = Instant::now();
             let report = scripted::evaluate(&mut env, episodes, seed);
             let mut v = serde_json::to_value(&report)?;
             v["wall_s"] = start.elapsed().as_secs_f64().into();
-            println!("{}", if json { v.to_string() } else { serde_json::to_string_pretty(&v)? });
+            println!(
+                "{}",
+                if json {
+                    v.to_string()
+                } else {
+                    serde_json::to_string_pretty(&v)?
+                }
+            );
         }
         Command::Render { seed, out } => {
             std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
@@ -141,7 +162,8 @@ fn main() -> anyhow::Result<()> {
             let camera = env.camera().clone();
             // A separate stream for the pictures' noise, so rendering does not disturb the episode.
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-            let files = actor::vision::write_pictures(env.vision_mut(), &scene, &camera, &mut rng, &out)?;
+            let files =
+                actor::vision::write_pictures(env.vision_mut(), &scene, &camera, &mut rng, &out)?;
             for f in files {
                 println!("{}", f.display());
             }

@@ -30,7 +30,11 @@ pub struct ScriptedPolicy {
 
 impl Default for ScriptedPolicy {
     fn default() -> Self {
-        Self { phase: Phase::Approach, target: None, timer: 0 }
+        Self {
+            phase: Phase::Approach,
+            target: None,
+            timer: 0,
+        }
     }
 }
 
@@ -38,7 +42,11 @@ impl Default for ScriptedPolicy {
 fn towards(env: &GraspEnv, tcp: Vector3<f32>, goal: Vector3<f32>) -> [f32; 3] {
     let scale = env.config().action.translation_scale.max(1e-6);
     let d = (goal - tcp) / scale;
-    [d.x.clamp(-1.0, 1.0), d.y.clamp(-1.0, 1.0), d.z.clamp(-1.0, 1.0)]
+    [
+        d.x.clamp(-1.0, 1.0),
+        d.y.clamp(-1.0, 1.0),
+        d.z.clamp(-1.0, 1.0),
+    ]
 }
 
 impl ScriptedPolicy {
@@ -88,12 +96,17 @@ impl ScriptedPolicy {
             Phase::Lift => {
                 self.timer += 1;
                 let rest = sim.rocks[target].rest_z;
-                let slipped = self.timer > 3 && sim.rock_lift(target) < 0.02 && !sim.rock_contact(target).finger_touch();
+                let slipped = self.timer > 3
+                    && sim.rock_lift(target) < 0.02
+                    && !sim.rock_contact(target).finger_touch();
                 if slipped {
                     // Lost it: open and try again from above.
                     self.phase = Phase::Approach;
                 }
-                (if slipped { 1.0 } else { -1.0 }, Vector3::new(tcp.x, tcp.y, rest + 0.22))
+                (
+                    if slipped { 1.0 } else { -1.0 },
+                    Vector3::new(tcp.x, tcp.y, rest + 0.22),
+                )
             }
         };
         let m = towards(env, tcp, goal);
@@ -133,14 +146,22 @@ pub fn evaluate(env: &mut GraspEnv, episodes: u32, seed: u64) -> ScriptedReport 
             let r = env.step(action);
             ret += r.reward as f64;
             if r.terminated || r.truncated {
-                for (i, bit) in [Stages::REACH, Stages::TOUCH, Stages::GRASP, Stages::LIFT].iter().enumerate() {
+                for (i, bit) in [Stages::REACH, Stages::TOUCH, Stages::GRASP, Stages::LIFT]
+                    .iter()
+                    .enumerate()
+                {
                     if r.info.stages.contains(*bit) {
                         counts[i] += 1;
                     }
                 }
                 successes += r.info.success as u32;
                 steps += r.info.steps as u64;
-                tracing::debug!(episode = e, success = r.info.success, steps = r.info.steps, "scripted episode");
+                tracing::debug!(
+                    episode = e,
+                    success = r.info.success,
+                    steps = r.info.steps,
+                    "scripted episode"
+                );
                 break;
             }
         }

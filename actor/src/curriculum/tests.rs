@@ -1,16 +1,29 @@
 use super::*;
 
 fn far() -> ObjectState {
-    ObjectState { tcp_distance: 1.0, ..Default::default() }
+    ObjectState {
+        tcp_distance: 1.0,
+        ..Default::default()
+    }
 }
 fn near() -> ObjectState {
-    ObjectState { tcp_distance: 0.05, ..Default::default() }
+    ObjectState {
+        tcp_distance: 0.05,
+        ..Default::default()
+    }
 }
 fn touched() -> ObjectState {
-    ObjectState { touched: true, ..near() }
+    ObjectState {
+        touched: true,
+        ..near()
+    }
 }
 fn grasped(lift: f32) -> ObjectState {
-    ObjectState { grasped: true, lift, ..touched() }
+    ObjectState {
+        grasped: true,
+        lift,
+        ..touched()
+    }
 }
 const MOVING: f32 = 1.0;
 
@@ -26,19 +39,28 @@ fn stages_pay_once_in_order() {
     let o = c.step(&[touched()], MOVING);
     assert!(close(o.reward, 1.0 + 8.0 - 0.1), "{}", o.reward);
     assert_eq!(o.stages, Stages(0b0011));
-    assert!(close(c.step(&[touched()], MOVING).reward, -0.1), "paid twice");
+    assert!(
+        close(c.step(&[touched()], MOVING).reward, -0.1),
+        "paid twice"
+    );
     // Grasp (64), then Lift at the dynamic height 7.5 cm with a zero success rate (512).
     assert!(close(c.step(&[grasped(0.01)], MOVING).reward, 64.0 - 0.1));
     let o = c.step(&[grasped(0.074)], MOVING);
     assert!(!o.success && close(o.reward, -0.1));
     let o = c.step(&[grasped(0.076)], MOVING);
-    assert!(o.success && close(o.reward, 512.0), "no persistent reward on success: {}", o.reward);
+    assert!(
+        o.success && close(o.reward, 512.0),
+        "no persistent reward on success: {}",
+        o.reward
+    );
     assert_eq!(o.stages.count(), 4);
     // Thesis example: stage 3 in a 100-step episode totals -10 + 1 + 8 + 64 = 63.
     let mut c = Curriculum::new(CurriculumConfig::default());
     let mut total = 0.0;
     for t in 0..100 {
-        total += c.step(&[if t == 50 { grasped(0.0) } else { far() }], MOVING).reward;
+        total += c
+            .step(&[if t == 50 { grasped(0.0) } else { far() }], MOVING)
+            .reward;
     }
     assert!((total - 63.0).abs() < 1e-3, "{total}");
 }
@@ -47,28 +69,55 @@ fn stages_pay_once_in_order() {
 fn later_stage_needs_the_earlier_ones() {
     let mut c = Curriculum::new(CurriculumConfig::default());
     // Grasped far from the TCP (no Reach) earns nothing.
-    let o = c.step(&[ObjectState { tcp_distance: 0.5, touched: true, grasped: true, lift: 0.2 }], MOVING);
+    let o = c.step(
+        &[ObjectState {
+            tcp_distance: 0.5,
+            touched: true,
+            grasped: true,
+            lift: 0.2,
+        }],
+        MOVING,
+    );
     assert_eq!(o.stages, Stages(0));
     assert!(close(o.reward, -0.1));
 }
 
 #[test]
 fn persistent_schedules() {
-    let cfg = |s| CurriculumConfig { persistent_schedule: s, ..Default::default() };
+    let cfg = |s| CurriculumConfig {
+        persistent_schedule: s,
+        ..Default::default()
+    };
     let mut lin = Curriculum::new(cfg(PersistentSchedule::Linear));
     let mut exp = Curriculum::new(cfg(PersistentSchedule::Exponential));
     let con = Curriculum::new(cfg(PersistentSchedule::Constant));
-    for (t, l, e) in [(0u64, -0.1, -0.1), (125_000, -0.2, -0.2), (250_000, -0.3, -0.4), (62_500, -0.15, -0.141_421_36)] {
+    for (t, l, e) in [
+        (0u64, -0.1, -0.1),
+        (125_000, -0.2, -0.2),
+        (250_000, -0.3, -0.4),
+        (62_500, -0.15, -0.141_421_36),
+    ] {
         lin.set_training_step(t);
         exp.set_training_step(t);
-        assert!(close(lin.persistent_reward(), l), "linear at {t}: {}", lin.persistent_reward());
-        assert!(close(exp.persistent_reward(), e), "exponential at {t}: {}", exp.persistent_reward());
+        assert!(
+            close(lin.persistent_reward(), l),
+            "linear at {t}: {}",
+            lin.persistent_reward()
+        );
+        assert!(
+            close(exp.persistent_reward(), e),
+            "exponential at {t}: {}",
+            exp.persistent_reward()
+        );
         assert!(close(con.persistent_reward(), -0.1));
     }
     exp.set_training_step(500_000);
     assert!(close(exp.persistent_reward(), -1.6));
     exp.set_evaluation(true);
-    assert!(close(exp.persistent_reward(), -0.1), "evaluation uses the initial value");
+    assert!(
+        close(exp.persistent_reward(), -0.1),
+        "evaluation uses the initial value"
+    );
 }
 
 #[test]
@@ -98,7 +147,10 @@ fn dynamic_lift_height_follows_success_rate() {
 
 #[test]
 fn incremental_lift_pays_tenths_once() {
-    let cfg = CurriculumConfig { lift_mode: LiftMode::Incremental, ..Default::default() };
+    let cfg = CurriculumConfig {
+        lift_mode: LiftMode::Incremental,
+        ..Default::default()
+    };
     let mut c = Curriculum::new(cfg);
     c.step(&[grasped(0.0)], MOVING); // Reach + Touch + Grasp
     let r = |c: &mut Curriculum, lift: f32| c.step(&[grasped(lift)], MOVING).reward + 0.1;
@@ -113,7 +165,10 @@ fn incremental_lift_pays_tenths_once() {
 
 #[test]
 fn single_object_focus_after_touch() {
-    let cfg = CurriculumConfig { single_object_after: Some(StageName::Touch), ..Default::default() };
+    let cfg = CurriculumConfig {
+        single_object_after: Some(StageName::Touch),
+        ..Default::default()
+    };
     let mut c = Curriculum::new(cfg);
     let o = c.step(&[touched(), far()], MOVING);
     assert_eq!((o.stages.count(), o.object), (2, Some(0)));
@@ -143,5 +198,8 @@ fn arm_stuck_after_twenty_still_steps() {
     for _ in 0..19 {
         c.step(&[far()], still);
     }
-    assert!(!c.step(&[far()], 0.2).arm_stuck, "one real move resets the window");
+    assert!(
+        !c.step(&[far()], 0.2).arm_stuck,
+        "one real move resets the window"
+    );
 }

@@ -7,7 +7,9 @@ fn env(seed: u64) -> GraspEnv {
 
 fn random_actions(n: usize, seed: u64) -> Vec<[f32; ACTION_DIM]> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    (0..n).map(|_| std::array::from_fn(|_| rng.random_range(-1.0..1.0))).collect()
+    (0..n)
+        .map(|_| std::array::from_fn(|_| rng.random_range(-1.0..1.0)))
+        .collect()
 }
 
 #[test]
@@ -20,7 +22,11 @@ fn seeded_episodes_are_identical() {
             let r = e.step(*a);
             out.push(r.obs.newest().vector.clone());
             out.push(vec![r.reward]);
-            out.push((0..e.sim().rocks.len()).flat_map(|i| e.sim().rock_position(i).as_slice().to_vec()).collect());
+            out.push(
+                (0..e.sim().rocks.len())
+                    .flat_map(|i| e.sim().rock_position(i).as_slice().to_vec())
+                    .collect(),
+            );
         }
         out
     };
@@ -44,17 +50,33 @@ fn observation_layout_and_truncation() {
     let mut e = GraspEnv::new(cfg, 9).unwrap();
     let obs = e.observation().clone();
     assert_eq!(obs.frames.len(), 2);
-    assert_eq!(obs.frames[0], obs.frames[1], "first frame repeated after reset");
+    assert_eq!(
+        obs.frames[0], obs.frames[1],
+        "first frame repeated after reset"
+    );
     let p = &obs.newest().vector;
     assert_eq!(p.len(), PROPRIO_DIM);
     assert_eq!(p[0], 1.0, "gripper starts open");
-    assert!((p[1] - 0.51).abs() < 0.01 && (p[3] - 0.082).abs() < 0.01, "{p:?}");
+    assert!(
+        (p[1] - 0.51).abs() < 0.01 && (p[3] - 0.082).abs() < 0.01,
+        "{p:?}"
+    );
     // Pointing down: rotation x column (1, 0, 0), y column (0, -1, 0).
-    assert!((p[4] - 1.0).abs() < 1e-3 && (p[8] + 1.0).abs() < 1e-3, "{p:?}");
+    assert!(
+        (p[4] - 1.0).abs() < 1e-3 && (p[8] + 1.0).abs() < 1e-3,
+        "{p:?}"
+    );
     let mut last = None;
     for k in 0..5 {
         let r = e.step([-1.0, 0.3, 0.0, -0.5, 0.2]);
-        assert_eq!(r.obs.frames[1], if k == 0 { obs.frames[0].clone() } else { last.clone().unwrap() });
+        assert_eq!(
+            r.obs.frames[1],
+            if k == 0 {
+                obs.frames[0].clone()
+            } else {
+                last.clone().unwrap()
+            }
+        );
         assert_eq!(r.obs.newest().vector[0], -1.0, "closed");
         assert!(!r.terminated);
         assert_eq!(r.truncated, k == 4);
@@ -68,12 +90,18 @@ fn actions_move_the_tcp_and_clip_to_workspace() {
     let before = e.sim().robot.tcp().translation.vector;
     e.step([1.0, 0.5, 0.0, 0.0, 0.0]);
     let after = e.sim().robot.tcp().translation.vector;
-    assert!((after - before - Vector3::new(0.05, 0.0, 0.0)).norm() < 0.01, "{before} -> {after}");
+    assert!(
+        (after - before - Vector3::new(0.05, 0.0, 0.0)).norm() < 0.01,
+        "{before} -> {after}"
+    );
     for _ in 0..8 {
         e.step([1.0, 0.0, 0.0, 1.0, f32::NAN]);
     }
     let top = e.sim().robot.tcp().translation.vector;
-    assert!((top.z - 0.33).abs() < 0.01, "clipped at the workspace top: {top}");
+    assert!(
+        (top.z - 0.33).abs() < 0.01,
+        "clipped at the workspace top: {top}"
+    );
 }
 
 #[test]
@@ -103,20 +131,38 @@ fn grasped_rock_is_held_by_the_fingers_while_moving() {
         }
     }
     assert!(lifted_at.is_some(), "never lifted");
-    let target = (0..e.sim().rocks.len()).max_by(|&a, &b| e.sim().rock_lift(a).total_cmp(&e.sim().rock_lift(b))).unwrap();
+    let target = (0..e.sim().rocks.len())
+        .max_by(|&a, &b| e.sim().rock_lift(a).total_cmp(&e.sim().rock_lift(b)))
+        .unwrap();
     // Carry it around: sideways, turn, and back.
-    for a in [[-1.0, 0.5, 0.5, 0.0, 0.0], [-1.0, -0.5, -1.0, 0.0, 0.5], [-1.0, 0.0, 0.5, 0.0, -0.5], [-1.0, 0.0, 0.0, 0.0, 0.0]] {
+    for a in [
+        [-1.0, 0.5, 0.5, 0.0, 0.0],
+        [-1.0, -0.5, -1.0, 0.0, 0.5],
+        [-1.0, 0.0, 0.5, 0.0, -0.5],
+        [-1.0, 0.0, 0.0, 0.0, 0.0],
+    ] {
         e.step(a);
     }
     let sim = e.sim();
     let rock = sim.rock_position(target);
     let tcp = sim.robot.tcp().translation.vector.cast::<f32>();
-    assert!(sim.rock_lift(target) > 0.1, "dropped: lift {}", sim.rock_lift(target));
+    assert!(
+        sim.rock_lift(target) > 0.1,
+        "dropped: lift {}",
+        sim.rock_lift(target)
+    );
     assert!((rock - tcp).norm() < 0.06, "rock {rock} far from tcp {tcp}");
     let c = sim.rock_contact(target);
-    assert!(c.links[..3].iter().filter(|&&b| b).count() >= 2, "held by fingers: {:?}", c.links);
+    assert!(
+        c.links[..3].iter().filter(|&&b| b).count() >= 2,
+        "held by fingers: {:?}",
+        c.links
+    );
     let angles = sim.robot.finger_angles(&sim.world.bodies);
-    assert!(angles.iter().filter(|&&a| a < 1.25).count() >= 2, "fingers stopped at the rock, not closed: {angles:?}");
+    assert!(
+        angles.iter().filter(|&&a| a < 1.25).count() >= 2,
+        "fingers stopped at the rock, not closed: {angles:?}"
+    );
 }
 
 #[test]
@@ -129,10 +175,18 @@ fn bad_config_is_rejected() {
 
 #[test]
 fn randomisation_switches_off_piece_by_piece() {
-    let mut cfg = EnvConfig::default();
-    cfg.randomize = common::config::env::RandomizeConfig::none();
+    let mut cfg = EnvConfig {
+        randomize: common::config::env::RandomizeConfig::none(),
+        ..Default::default()
+    };
     let mut e = GraspEnv::new(cfg.clone(), 0).unwrap();
-    let world = |e: &GraspEnv| (e.sim().gravity_z, e.sim().rock_position(0), e.sim().terrain.height_at(0.3, 0.2));
+    let world = |e: &GraspEnv| {
+        (
+            e.sim().gravity_z,
+            e.sim().rock_position(0),
+            e.sim().terrain.height_at(0.3, 0.2),
+        )
+    };
     let a = world(&e);
     e.reset(Some(77));
     assert_eq!(a, world(&e), "nothing random left");
@@ -161,6 +215,9 @@ fn random_actions_keep_the_world_finite() {
     }
     for i in 0..e.sim().rocks.len() {
         let p = e.sim().rock_position(i);
-        assert!(p.iter().all(|v| v.is_finite()) && p.z > -1.0, "rock {i} at {p}");
+        assert!(
+            p.iter().all(|v| v.is_finite()) && p.z > -1.0,
+            "rock {i} at {p}"
+        );
     }
 }

@@ -7,7 +7,9 @@
 //! In this convention joints at pi are the straight "candle" pose, and the initial joints
 //! [0, 2.356, 0, 4.712, 0, 2.356, 0] put the TCP at (0.51, -0.0098, 0.082) pointing down.
 
-use nalgebra::{DVector, Isometry3, Matrix6, Matrix6xX, Translation3, UnitQuaternion, Vector3, Vector6};
+use nalgebra::{
+    DVector, Isometry3, Matrix6, Matrix6xX, Translation3, UnitQuaternion, Vector3, Vector6,
+};
 
 pub const DOF: usize = 7;
 pub type Joints = [f64; DOF];
@@ -28,7 +30,15 @@ const ORIGINS: [([f64; 3], [f64; 3]); DOF] = [
 /// Joint limits (rad): the Gen2 7-DOF's hard stops on joints 2, 4, 6; joints 1, 3, 5, 7 are
 /// continuous (the hardware turns them endlessly), so an accumulating yaw never blocks.
 const FREE: f64 = f64::INFINITY;
-pub const LOWER: Joints = [-FREE, 0.820305, -FREE, 0.523599, -FREE, 1.13446, -FREE];
+pub const LOWER: Joints = [
+    -FREE,
+    0.820305,
+    -FREE,
+    std::f64::consts::FRAC_PI_6,
+    -FREE,
+    1.13446,
+    -FREE,
+];
 pub const UPPER: Joints = [FREE, 5.46288, FREE, 5.75959, FREE, 5.14872, FREE];
 
 /// The URDF pose of an (xyz, rpy) origin.
@@ -71,7 +81,8 @@ impl ArmKinematics {
         let mut pose = Isometry3::identity();
         let mut out = [Isometry3::identity(); DOF];
         for i in 0..DOF {
-            pose = pose * self.origins[i] * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), q[i]);
+            pose =
+                pose * self.origins[i] * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), q[i]);
             out[i] = pose;
         }
         out
@@ -90,9 +101,9 @@ impl ArmKinematics {
         let links = self.link_poses(q);
         let p_tcp = self.tcp_from_link7(&links[DOF - 1]).translation.vector;
         let mut j = Matrix6xX::zeros(DOF);
-        for i in 0..DOF {
-            let z = links[i].rotation * Vector3::z();
-            let p = links[i].translation.vector;
+        for (i, link) in links.iter().enumerate() {
+            let z = link.rotation * Vector3::z();
+            let p = link.translation.vector;
             let v = z.cross(&(p_tcp - p));
             j.fixed_view_mut::<3, 1>(0, i).copy_from(&v);
             j.fixed_view_mut::<3, 1>(3, i).copy_from(&z);
@@ -107,19 +118,36 @@ impl ArmKinematics {
         const DAMPING: f64 = 0.05;
         const ROT_WEIGHT: f64 = 0.5;
         let mut q = *q0;
-        let mut best = IkSolution { joints: q, position_error: f64::INFINITY, rotation_error: 0.0, iterations: 0 };
+        let mut best = IkSolution {
+            joints: q,
+            position_error: f64::INFINITY,
+            rotation_error: 0.0,
+            iterations: 0,
+        };
         for it in 0..MAX_ITERS {
             let tcp = self.tcp(&q);
             let dp = target.translation.vector - tcp.translation.vector;
             let dr = (target.rotation * tcp.rotation.inverse()).scaled_axis();
             let (pe, re) = (dp.norm(), dr.norm());
             if pe + ROT_WEIGHT * re < best.position_error + ROT_WEIGHT * best.rotation_error {
-                best = IkSolution { joints: q, position_error: pe, rotation_error: re, iterations: it };
+                best = IkSolution {
+                    joints: q,
+                    position_error: pe,
+                    rotation_error: re,
+                    iterations: it,
+                };
             }
             if pe < 1e-4 && re < 1e-3 {
                 break;
             }
-            let e = Vector6::new(dp.x, dp.y, dp.z, ROT_WEIGHT * dr.x, ROT_WEIGHT * dr.y, ROT_WEIGHT * dr.z);
+            let e = Vector6::new(
+                dp.x,
+                dp.y,
+                dp.z,
+                ROT_WEIGHT * dr.x,
+                ROT_WEIGHT * dr.y,
+                ROT_WEIGHT * dr.z,
+            );
             let mut jac = self.jacobian(&q);
             for r in 3..6 {
                 for c in 0..DOF {
@@ -128,7 +156,8 @@ impl ArmKinematics {
             }
             // Damping shrinks near the goal so the last millimetres converge.
             let damping = (0.2 * e.norm()).clamp(0.005, DAMPING);
-            let jjt: Matrix6<f64> = &jac * jac.transpose() + Matrix6::identity() * damping * damping;
+            let jjt: Matrix6<f64> =
+                &jac * jac.transpose() + Matrix6::identity() * damping * damping;
             let Some(inv) = jjt.try_inverse() else { break };
             let pinv = jac.transpose() * inv; // 7x6
             let mut dq: DVector<f64> = &pinv * e;
@@ -148,7 +177,8 @@ impl ArmKinematics {
 
 /// The TCP orientation pointing down (roll = pi, pitch = 0) at `yaw`.
 pub fn pointing_down(yaw: f64) -> UnitQuaternion<f64> {
-    UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw) * UnitQuaternion::from_axis_angle(&Vector3::x_axis(), PI)
+    UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw)
+        * UnitQuaternion::from_axis_angle(&Vector3::x_axis(), PI)
 }
 
 /// Yaw of a TCP rotation (angle of its x axis in the base xy plane).
@@ -169,12 +199,18 @@ mod tests {
         let k = ArmKinematics::default();
         let tcp = k.tcp(&INITIAL);
         let p = tcp.translation.vector;
-        assert!((p - Vector3::new(0.51, -0.0098, 0.0817)).norm() < 2e-3, "{p}");
+        assert!(
+            (p - Vector3::new(0.51, -0.0098, 0.0817)).norm() < 2e-3,
+            "{p}"
+        );
         let z = tcp.rotation * Vector3::z();
         assert!((z + Vector3::z()).norm() < 1e-2, "{z}");
         // Candle pose: straight up, 1.2603 m total length.
         let up = k.tcp(&[PI; 7]).translation.vector;
-        assert!((up.z - 1.2603).abs() < 1e-4 && up.xy().norm() < 0.02, "{up}");
+        assert!(
+            (up.z - 1.2603).abs() < 1e-4 && up.xy().norm() < 0.02,
+            "{up}"
+        );
     }
 
     #[test]
@@ -207,8 +243,17 @@ mod tests {
             let target = Isometry3::from_parts(p.into(), pointing_down(yaw));
             let sol = k.solve_ik(&q, &target, &INITIAL);
             let reached = k.tcp(&sol.joints);
-            assert!((reached.translation.vector - p).norm() < 0.01, "target {p}: error {}", sol.position_error);
-            assert!(sol.rotation_error < 0.05, "rotation error {} at {p} yaw {yaw} from {q:?} to {:?}", sol.rotation_error, sol.joints);
+            assert!(
+                (reached.translation.vector - p).norm() < 0.01,
+                "target {p}: error {}",
+                sol.position_error
+            );
+            assert!(
+                sol.rotation_error < 0.05,
+                "rotation error {} at {p} yaw {yaw} from {q:?} to {:?}",
+                sol.rotation_error,
+                sol.joints
+            );
             for i in 0..DOF {
                 assert!(sol.joints[i] >= LOWER[i] && sol.joints[i] <= UPPER[i]);
             }

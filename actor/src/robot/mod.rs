@@ -25,9 +25,26 @@ pub const GROUP_FINGER: Group = Group::GROUP_4;
 
 /// Finger joint origins on link 7 (kinova-ros `kinova_finger_set.xacro`, 3-finger hand).
 const FINGER_ORIGINS: [([f64; 3], [f64; 3]); 3] = [
-    ([0.00279, 0.03126, -0.11467], [-1.7047873384941834, 0.6476144647144773, 1.67317415161155]),
-    ([0.02226, -0.02707, -0.11482], [-1.570796327, 0.649262481663582, -1.38614049188413]),
-    ([-0.02226, -0.02707, -0.11482], [-1.570796327, 0.649262481663582, -1.75545216211587]),
+    (
+        [0.00279, 0.03126, -0.11467],
+        [-1.7047873384941834, 0.6476144647144773, 1.67317415161155],
+    ),
+    (
+        [0.02226, -0.02707, -0.11482],
+        [
+            -std::f64::consts::FRAC_PI_2,
+            0.649262481663582,
+            -1.38614049188413,
+        ],
+    ),
+    (
+        [-0.02226, -0.02707, -0.11482],
+        [
+            -std::f64::consts::FRAC_PI_2,
+            0.649262481663582,
+            -1.75545216211587,
+        ],
+    ),
 ];
 /// Finger segments in the finger frame (extends along +x, closes towards +y):
 /// proximal 0..0.044 m, distal (tip joint held straight) 0.044..0.088 m.
@@ -89,20 +106,46 @@ struct RobotMeshes {
 impl RobotMeshes {
     fn new() -> Self {
         let grey = [0.25, 0.25, 0.27];
-        let base = Arc::new(mesh::prism(Vector3::zeros(), Vector3::new(0.0, 0.0, 0.15675), 0.045, 12, grey));
+        let base = Arc::new(mesh::prism(
+            Vector3::zeros(),
+            Vector3::new(0.0, 0.0, 0.15675),
+            0.045,
+            12,
+            grey,
+        ));
         let links = std::array::from_fn(|i| {
             let (a, b, r) = link_segment(i);
-            let mut m = mesh::prism(a, b, r, 12, if i % 2 == 0 { grey } else { [0.3, 0.3, 0.32] });
+            let mut m = mesh::prism(
+                a,
+                b,
+                r,
+                12,
+                if i % 2 == 0 { grey } else { [0.3, 0.3, 0.32] },
+            );
             if i == DOF - 1 {
                 // The hand's palm plate.
-                mesh::merge(&mut m, mesh::cuboid(Vector3::new(0.0, 0.0, -0.105), Vector3::new(0.035, 0.04, 0.008), grey));
+                mesh::merge(
+                    &mut m,
+                    mesh::cuboid(
+                        Vector3::new(0.0, 0.0, -0.105),
+                        Vector3::new(0.035, 0.04, 0.008),
+                        grey,
+                    ),
+                );
             }
             Arc::new(m)
         });
         let dark = [0.12, 0.12, 0.13];
         let mut finger = mesh::cuboid(PROXIMAL.0.into(), PROXIMAL.1.into(), dark);
-        mesh::merge(&mut finger, mesh::cuboid(DISTAL.0.into(), DISTAL.1.into(), [0.18, 0.18, 0.2]));
-        Self { base, links, finger: Arc::new(finger) }
+        mesh::merge(
+            &mut finger,
+            mesh::cuboid(DISTAL.0.into(), DISTAL.1.into(), [0.18, 0.18, 0.2]),
+        );
+        Self {
+            base,
+            links,
+            finger: Arc::new(finger),
+        }
     }
 }
 
@@ -120,10 +163,13 @@ impl Robot {
         let arm_groups = InteractionGroups::new(GROUP_ARM, GROUP_ROCK, InteractionTestMode::And);
         let mut hand_collider = None;
         let links = std::array::from_fn(|i| {
-            let body = bodies.insert(RigidBodyBuilder::kinematic_position_based().pose(to_pose(&poses[i])));
+            let body = bodies
+                .insert(RigidBodyBuilder::kinematic_position_based().pose(to_pose(&poses[i])));
             let (a, b, r) = link_segment(i);
             let c = colliders.insert_with_parent(
-                ColliderBuilder::capsule_from_endpoints(glam(a), glam(b), r).collision_groups(arm_groups).friction(0.8),
+                ColliderBuilder::capsule_from_endpoints(glam(a), glam(b), r)
+                    .collision_groups(arm_groups)
+                    .friction(0.8),
                 body,
                 bodies,
             );
@@ -133,24 +179,42 @@ impl Robot {
             body
         });
         let finger_origins = FINGER_ORIGINS.map(|(xyz, rpy)| origin(xyz, rpy));
-        let finger_groups = InteractionGroups::new(GROUP_FINGER, GROUP_ROCK | GROUP_TERRAIN, InteractionTestMode::And);
+        let finger_groups = InteractionGroups::new(
+            GROUP_FINGER,
+            GROUP_ROCK | GROUP_TERRAIN,
+            InteractionTestMode::And,
+        );
         let mut finger_colliders = Vec::with_capacity(3);
         let mut finger_joints = Vec::with_capacity(3);
         let hand = poses[DOF - 1];
         let fingers = std::array::from_fn(|k| {
             let pose = hand * finger_origins[k] * finger_rotation(cfg.finger_open);
             let body = bodies.insert(
-                RigidBodyBuilder::dynamic().pose(to_pose(&pose)).can_sleep(false).angular_damping(1.0),
+                RigidBodyBuilder::dynamic()
+                    .pose(to_pose(&pose))
+                    .can_sleep(false)
+                    .angular_damping(1.0),
             );
             let shape = SharedShape::compound(vec![
-                (Pose::from_translation(PROXIMAL.0.into()), SharedShape::cuboid(PROXIMAL.1[0], PROXIMAL.1[1], PROXIMAL.1[2])),
-                (Pose::from_translation(DISTAL.0.into()), SharedShape::cuboid(DISTAL.1[0], DISTAL.1[1], DISTAL.1[2])),
+                (
+                    Pose::from_translation(PROXIMAL.0.into()),
+                    SharedShape::cuboid(PROXIMAL.1[0], PROXIMAL.1[1], PROXIMAL.1[2]),
+                ),
+                (
+                    Pose::from_translation(DISTAL.0.into()),
+                    SharedShape::cuboid(DISTAL.1[0], DISTAL.1[1], DISTAL.1[2]),
+                ),
             ]);
-            finger_colliders.push(colliders.insert_with_parent(
-                ColliderBuilder::new(shape).density(FINGER_DENSITY).friction(1.0).collision_groups(finger_groups),
-                body,
-                bodies,
-            ));
+            finger_colliders.push(
+                colliders.insert_with_parent(
+                    ColliderBuilder::new(shape)
+                        .density(FINGER_DENSITY)
+                        .friction(1.0)
+                        .collision_groups(finger_groups),
+                    body,
+                    bodies,
+                ),
+            );
             // The joint frames' x axis is the finger axis (the URDF's local z).
             let to_x = Rotation::from_rotation_arc(Vector::X, Vector::Z);
             let mut joint = RevoluteJointBuilder::new(Vector::X)
@@ -160,7 +224,9 @@ impl Robot {
                 .motor_max_force(cfg.finger_max_force)
                 .contacts_enabled(false)
                 .build();
-            joint.data.set_local_frame1(to_pose(&finger_origins[k]) * Pose::from_rotation(to_x));
+            joint
+                .data
+                .set_local_frame1(to_pose(&finger_origins[k]) * Pose::from_rotation(to_x));
             joint.data.set_local_frame2(Pose::from_rotation(to_x));
             finger_joints.push(joints_set.insert(links[DOF - 1], body, joint, true));
             body
@@ -183,7 +249,11 @@ impl Robot {
 
     /// Commands the gripper closed or open; the motors ramp there during the next steps.
     pub fn command_gripper(&mut self, closed: bool) {
-        self.finger_goal = if closed { self.cfg.finger_closed } else { self.cfg.finger_open };
+        self.finger_goal = if closed {
+            self.cfg.finger_closed
+        } else {
+            self.cfg.finger_open
+        };
     }
 
     pub fn gripper_closed(&self) -> bool {
@@ -192,7 +262,13 @@ impl Robot {
 
     /// Before one physics step of `dt`: move the kinematic links to `q` (reached at the end of
     /// the step) and ramp the finger motors.
-    pub fn drive(&mut self, bodies: &mut RigidBodySet, joints_set: &mut ImpulseJointSet, q: Joints, dt: f32) {
+    pub fn drive(
+        &mut self,
+        bodies: &mut RigidBodySet,
+        joints_set: &mut ImpulseJointSet,
+        q: Joints,
+        dt: f32,
+    ) {
         self.joints = q;
         let poses = self.kinematics.link_poses(&q);
         for (i, h) in self.links.iter().enumerate() {
@@ -204,7 +280,12 @@ impl Robot {
             self.finger_target = next;
             for j in &self.finger_joints {
                 if let Some(joint) = joints_set.get_mut(*j, true) {
-                    joint.data.set_motor_position(JointAxis::AngX, next, self.cfg.finger_stiffness, self.cfg.finger_damping);
+                    joint.data.set_motor_position(
+                        JointAxis::AngX,
+                        next,
+                        self.cfg.finger_stiffness,
+                        self.cfg.finger_damping,
+                    );
                 }
             }
         }
@@ -228,12 +309,24 @@ impl Robot {
 
     /// Appends the base, links and fingers as they are now.
     pub fn scene_objects(&self, bodies: &RigidBodySet, out: &mut Vec<SceneObject>) {
-        out.push(SceneObject { id: ObjectId::Robot, mesh: self.meshes.base.clone(), pose: Isometry3::identity() });
+        out.push(SceneObject {
+            id: ObjectId::Robot,
+            mesh: self.meshes.base.clone(),
+            pose: Isometry3::identity(),
+        });
         for (i, h) in self.links.iter().enumerate() {
-            out.push(SceneObject { id: ObjectId::Robot, mesh: self.meshes.links[i].clone(), pose: (*bodies[*h].position()).into() });
+            out.push(SceneObject {
+                id: ObjectId::Robot,
+                mesh: self.meshes.links[i].clone(),
+                pose: (*bodies[*h].position()).into(),
+            });
         }
         for h in &self.fingers {
-            out.push(SceneObject { id: ObjectId::Robot, mesh: self.meshes.finger.clone(), pose: (*bodies[*h].position()).into() });
+            out.push(SceneObject {
+                id: ObjectId::Robot,
+                mesh: self.meshes.finger.clone(),
+                pose: (*bodies[*h].position()).into(),
+            });
         }
     }
 }

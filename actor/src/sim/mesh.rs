@@ -9,22 +9,39 @@ pub fn cuboid(c: Vector3<f32>, h: Vector3<f32>, color: [f32; 3]) -> Mesh {
     let mut vertices = Vec::with_capacity(8);
     for i in 0..8 {
         let s = |bit: usize| if i & bit != 0 { 1.0 } else { -1.0 };
-        vertices.push(Point3::from(c + Vector3::new(s(1) * h.x, s(2) * h.y, s(4) * h.z)));
+        vertices.push(Point3::from(
+            c + Vector3::new(s(1) * h.x, s(2) * h.y, s(4) * h.z),
+        ));
     }
     // Faces wound counter-clockwise seen from outside.
-    let quads = [[0, 2, 3, 1], [4, 5, 7, 6], [0, 1, 5, 4], [2, 6, 7, 3], [0, 4, 6, 2], [1, 3, 7, 5]];
+    let quads = [
+        [0, 2, 3, 1],
+        [4, 5, 7, 6],
+        [0, 1, 5, 4],
+        [2, 6, 7, 3],
+        [0, 4, 6, 2],
+        [1, 3, 7, 5],
+    ];
     let mut triangles = Vec::with_capacity(12);
     for q in quads {
         triangles.push([q[0], q[1], q[2]]);
         triangles.push([q[0], q[2], q[3]]);
     }
-    Mesh { colors: vec![color; vertices.len()], vertices, triangles }
+    Mesh {
+        colors: vec![color; vertices.len()],
+        vertices,
+        triangles,
+    }
 }
 
 /// A closed prism of `sides` sides and `radius` around the segment a -> b (a cylinder stand-in).
 pub fn prism(a: Vector3<f32>, b: Vector3<f32>, radius: f32, sides: usize, color: [f32; 3]) -> Mesh {
     let axis = (b - a).try_normalize(1e-9).unwrap_or_else(Vector3::z);
-    let helper = if axis.x.abs() < 0.9 { Vector3::x() } else { Vector3::y() };
+    let helper = if axis.x.abs() < 0.9 {
+        Vector3::x()
+    } else {
+        Vector3::y()
+    };
     let u = axis.cross(&helper).normalize();
     let v = axis.cross(&u);
     let mut vertices = Vec::with_capacity(2 * sides + 2);
@@ -46,7 +63,11 @@ pub fn prism(a: Vector3<f32>, b: Vector3<f32>, radius: f32, sides: usize, color:
         triangles.push([ca, k1, k]);
         triangles.push([cb, n + k, n + k1]);
     }
-    Mesh { colors: vec![color; vertices.len()], vertices, triangles }
+    Mesh {
+        colors: vec![color; vertices.len()],
+        vertices,
+        triangles,
+    }
 }
 
 /// Appends `other` to `mesh`.
@@ -54,7 +75,8 @@ pub fn merge(mesh: &mut Mesh, other: Mesh) {
     let offset = mesh.vertices.len() as u32;
     mesh.vertices.extend(other.vertices);
     mesh.colors.extend(other.colors);
-    mesh.triangles.extend(other.triangles.into_iter().map(|t| t.map(|i| i + offset)));
+    mesh.triangles
+        .extend(other.triangles.into_iter().map(|t| t.map(|i| i + offset)));
 }
 
 #[cfg(test)]
@@ -74,10 +96,24 @@ mod tests {
 
     #[test]
     fn solids_are_closed_and_outward() {
-        let b = cuboid(Vector3::new(1.0, 2.0, 3.0), Vector3::new(0.5, 1.0, 2.0), [1.0; 3]);
+        let b = cuboid(
+            Vector3::new(1.0, 2.0, 3.0),
+            Vector3::new(0.5, 1.0, 2.0),
+            [1.0; 3],
+        );
         assert!((volume(&b) - 8.0).abs() < 1e-4);
-        let p = prism(Vector3::zeros(), Vector3::new(0.0, 0.0, 2.0), 1.0, 64, [1.0; 3]);
-        assert!((volume(&p) - 2.0 * std::f32::consts::PI).abs() < 0.02, "{}", volume(&p));
+        let p = prism(
+            Vector3::zeros(),
+            Vector3::new(0.0, 0.0, 2.0),
+            1.0,
+            64,
+            [1.0; 3],
+        );
+        assert!(
+            (volume(&p) - 2.0 * std::f32::consts::PI).abs() < 0.02,
+            "{}",
+            volume(&p)
+        );
         let mut m = b.clone();
         merge(&mut m, p.clone());
         assert_eq!(m.vertices.len(), b.vertices.len() + p.vertices.len());

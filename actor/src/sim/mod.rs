@@ -46,7 +46,11 @@ impl RockContact {
     /// >= 2 links in contact and some pair of their normals more than `angle` apart.
     pub fn opposing(&self, angle: f32) -> bool {
         let idx: Vec<usize> = (0..4).filter(|&i| self.links[i]).collect();
-        idx.iter().enumerate().any(|(a, &i)| idx[a + 1..].iter().any(|&j| self.normals[i].angle(&self.normals[j]) > angle))
+        idx.iter().enumerate().any(|(a, &i)| {
+            idx[a + 1..]
+                .iter()
+                .any(|&j| self.normals[i].angle(&self.normals[j]) > angle)
+        })
     }
 }
 
@@ -65,18 +69,24 @@ impl SimWorld {
         let rnd = &cfg.randomize;
         let w = &cfg.world;
         let gravity_z = if rnd.gravity {
-            Normal::new(w.gravity_mean, w.gravity_std.max(0.0)).map(|n| n.sample(rng)).unwrap_or(w.gravity_mean)
+            Normal::new(w.gravity_mean, w.gravity_std.max(0.0))
+                .map(|n| n.sample(rng))
+                .unwrap_or(w.gravity_mean)
         } else {
             w.gravity_mean
         };
         let (base_xy, base_yaw) = if rnd.base_pose {
             let r = w.base_xy_range;
-            ([rng.random_range(-r..=r), rng.random_range(-r..=r)], rng.random_range(-std::f32::consts::PI..std::f32::consts::PI))
+            (
+                [rng.random_range(-r..=r), rng.random_range(-r..=r)],
+                rng.random_range(-std::f32::consts::PI..std::f32::consts::PI),
+            )
         } else {
             ([0.0, 0.0], 0.0)
         };
         let spawn = cfg.rocks.spawn_center;
-        let terrain = Terrain::generate(w, rng, rnd.terrain, base_xy, base_yaw, [spawn[0], spawn[1]]);
+        let terrain =
+            Terrain::generate(w, rng, rnd.terrain, base_xy, base_yaw, [spawn[0], spawn[1]]);
 
         let mut world = PhysicsWorld::new();
         world.gravity = Vector::new(0.0, 0.0, gravity_z);
@@ -86,26 +96,52 @@ impl SimWorld {
         // Centimetre-sized objects: tighter contact tolerances than the metre defaults.
         ip.length_unit = 0.1;
 
-        let hf_pose: Isometry3<f32> = terrain.pose * Isometry3::rotation(Vector3::x() * std::f32::consts::FRAC_PI_2);
+        let hf_pose: Isometry3<f32> =
+            terrain.pose * Isometry3::rotation(Vector3::x() * std::f32::consts::FRAC_PI_2);
         let ground = world.insert_body(RigidBodyBuilder::fixed().pose(hf_pose.into()));
         world.insert_collider(
-            ColliderBuilder::heightfield(terrain.parry_heights(), Vector::new(terrain.size, 1.0, terrain.size))
-                .friction(0.9)
-                .collision_groups(InteractionGroups::new(GROUP_TERRAIN, GROUP_ROCK | GROUP_FINGER, InteractionTestMode::And)),
+            ColliderBuilder::heightfield(
+                terrain.parry_heights(),
+                Vector::new(terrain.size, 1.0, terrain.size),
+            )
+            .friction(0.9)
+            .collision_groups(InteractionGroups::new(
+                GROUP_TERRAIN,
+                GROUP_ROCK | GROUP_FINGER,
+                InteractionTestMode::And,
+            )),
             Some(ground),
         );
 
         let mut specs: Vec<RockSpec> = (0..cfg.rocks.count)
-            .map(|_| rocks::random_rock(&cfg.rocks, rng, rnd.rock_shape, rnd.rock_physics, rnd.rock_color))
+            .map(|_| {
+                rocks::random_rock(
+                    &cfg.rocks,
+                    rng,
+                    rnd.rock_shape,
+                    rnd.rock_physics,
+                    rnd.rock_color,
+                )
+            })
             .collect();
-        rocks::place_rocks(&cfg.rocks, rng, &mut specs, rnd.rock_pose, |x, y| terrain.height_at(x, y));
-        let rock_groups =
-            InteractionGroups::new(GROUP_ROCK, GROUP_TERRAIN | GROUP_ROCK | GROUP_ARM | GROUP_FINGER, InteractionTestMode::And);
+        rocks::place_rocks(&cfg.rocks, rng, &mut specs, rnd.rock_pose, |x, y| {
+            terrain.height_at(x, y)
+        });
+        let rock_groups = InteractionGroups::new(
+            GROUP_ROCK,
+            GROUP_TERRAIN | GROUP_ROCK | GROUP_ARM | GROUP_FINGER,
+            InteractionTestMode::And,
+        );
         let rocks = specs
             .iter()
             .map(|s| {
                 let pose = Isometry3::from_parts(s.position.into(), s.rotation);
-                let body = world.insert_body(RigidBodyBuilder::dynamic().pose(pose.into()).angular_damping(0.5).linear_damping(0.1));
+                let body = world.insert_body(
+                    RigidBodyBuilder::dynamic()
+                        .pose(pose.into())
+                        .angular_damping(0.5)
+                        .linear_damping(0.1),
+                );
                 let pts: Vec<Vector> = s.hull.iter().map(|p| Vector::new(p.x, p.y, p.z)).collect();
                 let collider = ColliderBuilder::convex_hull(&pts)
                     .unwrap_or_else(|| ColliderBuilder::ball(s.extent))
@@ -113,13 +149,29 @@ impl SimWorld {
                     .friction(s.friction)
                     .collision_groups(rock_groups);
                 let collider = world.insert_collider(collider, Some(body));
-                Rock { body, collider, mesh: s.mesh.clone(), rest_z: s.position.z }
+                Rock {
+                    body,
+                    collider,
+                    mesh: s.mesh.clone(),
+                    rest_z: s.position.z,
+                }
             })
             .collect();
 
-        let PhysicsWorld { bodies, colliders, impulse_joints, .. } = &mut world;
+        let PhysicsWorld {
+            bodies,
+            colliders,
+            impulse_joints,
+            ..
+        } = &mut world;
         let robot = Robot::spawn(bodies, colliders, impulse_joints, q0, &cfg.robot);
-        let mut sim = Self { world, terrain, rocks, robot, gravity_z };
+        let mut sim = Self {
+            world,
+            terrain,
+            rocks,
+            robot,
+            gravity_z,
+        };
         sim.settle(cfg.physics.settle_time);
         sim
     }
@@ -131,7 +183,12 @@ impl SimWorld {
         let q = self.robot.joints;
         for i in 0..steps {
             self.step(q);
-            if i > 20 && self.rocks.iter().all(|r| self.world.bodies[r.body].is_sleeping()) {
+            if i > 20
+                && self
+                    .rocks
+                    .iter()
+                    .all(|r| self.world.bodies[r.body].is_sleeping())
+            {
                 break;
             }
         }
@@ -143,7 +200,11 @@ impl SimWorld {
     /// One physics step with the arm driven to `q` by its end.
     pub fn step(&mut self, q: Joints) {
         let dt = self.world.integration_parameters.dt;
-        let PhysicsWorld { bodies, impulse_joints, .. } = &mut self.world;
+        let PhysicsWorld {
+            bodies,
+            impulse_joints,
+            ..
+        } = &mut self.world;
         self.robot.drive(bodies, impulse_joints, q, dt);
         self.world.step();
     }
@@ -169,7 +230,9 @@ impl SimWorld {
             self.robot.hand_collider,
         ];
         for (k, link) in links.iter().enumerate() {
-            let Some(pair) = self.world.narrow_phase.contact_pair(*link, rock) else { continue };
+            let Some(pair) = self.world.narrow_phase.contact_pair(*link, rock) else {
+                continue;
+            };
             let sign = if pair.collider1 == *link { 1.0 } else { -1.0 };
             let mut sum = Vector3::zeros();
             let mut count = 0;
@@ -193,15 +256,28 @@ impl SimWorld {
     /// The scene the camera sees now.
     pub fn scene_objects(&self, out: &mut Vec<SceneObject>) {
         out.clear();
-        out.push(SceneObject { id: ObjectId::Terrain, mesh: self.terrain.mesh.clone(), pose: self.terrain.pose });
+        out.push(SceneObject {
+            id: ObjectId::Terrain,
+            mesh: self.terrain.mesh.clone(),
+            pose: self.terrain.pose,
+        });
         for (i, r) in self.rocks.iter().enumerate() {
-            out.push(SceneObject { id: ObjectId::Rock(i as u8), mesh: r.mesh.clone(), pose: (*self.world.bodies[r.body].position()).into() });
+            out.push(SceneObject {
+                id: ObjectId::Rock(i as u8),
+                mesh: r.mesh.clone(),
+                pose: (*self.world.bodies[r.body].position()).into(),
+            });
         }
         self.robot.scene_objects(&self.world.bodies, out);
     }
 
     /// Moves a rock (tests and tools).
-    pub fn set_rock_pose(&mut self, i: usize, position: Vector3<f32>, rotation: UnitQuaternion<f32>) {
+    pub fn set_rock_pose(
+        &mut self,
+        i: usize,
+        position: Vector3<f32>,
+        rotation: UnitQuaternion<f32>,
+    ) {
         let pose = Isometry3::from_parts(position.into(), rotation);
         self.world.bodies[self.rocks[i].body].set_position(to_pose(&pose.cast()), true);
     }

@@ -30,11 +30,25 @@ fn lerp(r: [f32; 2], t: f32) -> f32 {
 
 /// Draws the shape, material and colour of a rock (position and rotation are set by
 /// [`place_rocks`]).
-pub fn random_rock<R: Rng>(cfg: &RockConfig, rng: &mut R, shape: bool, physics: bool, color: bool) -> RockSpec {
-    let radius = if shape { rng.random_range(cfg.radius[0]..=cfg.radius[1]) } else { lerp(cfg.radius, 0.5) };
+pub fn random_rock<R: Rng>(
+    cfg: &RockConfig,
+    rng: &mut R,
+    shape: bool,
+    physics: bool,
+    color: bool,
+) -> RockSpec {
+    let radius = if shape {
+        rng.random_range(cfg.radius[0]..=cfg.radius[1])
+    } else {
+        lerp(cfg.radius, 0.5)
+    };
     // Anisotropic stretch, kept mild so every rock fits between the fingers.
     let stretch = if shape {
-        Vector3::new(rng.random_range(0.85..1.15), rng.random_range(0.8..1.1), rng.random_range(0.65..0.95))
+        Vector3::new(
+            rng.random_range(0.85..1.15),
+            rng.random_range(0.8..1.1),
+            rng.random_range(0.65..0.95),
+        )
     } else {
         Vector3::new(1.0, 0.95, 0.8)
     };
@@ -46,7 +60,11 @@ pub fn random_rock<R: Rng>(cfg: &RockConfig, rng: &mut R, shape: bool, physics: 
         let phi = k as f32 * 2.399_963;
         let r = (1.0 - z * z).sqrt();
         let dir = Vector3::new(r * phi.cos(), r * phi.sin(), z);
-        let jitter = if shape { rng.random_range(0.75..1.1) } else { 1.0 };
+        let jitter = if shape {
+            rng.random_range(0.75..1.1)
+        } else {
+            1.0
+        };
         points.push(dir.component_mul(&stretch) * radius * jitter);
     }
     let centroid = points.iter().sum::<Vector3<f32>>() / points.len() as f32;
@@ -59,7 +77,11 @@ pub fn random_rock<R: Rng>(cfg: &RockConfig, rng: &mut R, shape: bool, physics: 
     let extent = hull.iter().map(|v| v.norm()).fold(0.0, f32::max);
     let base = if color {
         let g = rng.random_range(0.3..0.7);
-        [g * rng.random_range(0.9..1.1), g, g * rng.random_range(0.85..1.05)]
+        [
+            g * rng.random_range(0.9..1.1),
+            g,
+            g * rng.random_range(0.85..1.05),
+        ]
     } else {
         [0.5, 0.48, 0.45]
     };
@@ -68,13 +90,24 @@ pub fn random_rock<R: Rng>(cfg: &RockConfig, rng: &mut R, shape: bool, physics: 
         .enumerate()
         .map(|(i, _)| {
             // Per-vertex mottling baked into the colour.
-            let m = if color { rng.random_range(0.85..1.15) } else { 1.0 + 0.1 * ((i % 3) as f32 - 1.0) };
+            let m = if color {
+                rng.random_range(0.85..1.15)
+            } else {
+                1.0 + 0.1 * ((i % 3) as f32 - 1.0)
+            };
             base.map(|c| (c * m).clamp(0.0, 1.0))
         })
         .collect();
-    let mesh = Mesh { vertices: hull.iter().map(|v| Point3::from(*v)).collect(), triangles: tris, colors };
+    let mesh = Mesh {
+        vertices: hull.iter().map(|v| Point3::from(*v)).collect(),
+        triangles: tris,
+        colors,
+    };
     let (density, friction) = if physics {
-        (rng.random_range(cfg.density[0]..=cfg.density[1]), rng.random_range(cfg.friction[0]..=cfg.friction[1]))
+        (
+            rng.random_range(cfg.density[0]..=cfg.density[1]),
+            rng.random_range(cfg.friction[0]..=cfg.friction[1]),
+        )
     } else {
         (lerp(cfg.density, 0.5), lerp(cfg.friction, 0.5))
     };
@@ -150,7 +183,9 @@ mod tests {
     fn rocks_are_graspable_and_separated() {
         let cfg = RockConfig::default();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
-        let mut rocks: Vec<_> = (0..4).map(|_| random_rock(&cfg, &mut rng, true, true, true)).collect();
+        let mut rocks: Vec<_> = (0..4)
+            .map(|_| random_rock(&cfg, &mut rng, true, true, true))
+            .collect();
         place_rocks(&cfg, &mut rng, &mut rocks, true, |_, _| -0.3);
         for r in &rocks {
             assert!(r.extent > 0.01 && r.extent < 0.035, "extent {}", r.extent);
@@ -170,7 +205,9 @@ mod tests {
     fn rocks_never_start_inside_the_ground() {
         let cfg = RockConfig::default();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
-        let mut rocks: Vec<_> = (0..2).map(|_| random_rock(&cfg, &mut rng, true, true, true)).collect();
+        let mut rocks: Vec<_> = (0..2)
+            .map(|_| random_rock(&cfg, &mut rng, true, true, true))
+            .collect();
         place_rocks(&cfg, &mut rng, &mut rocks, true, |_, _| -0.1);
         for r in &rocks {
             assert!(r.position.z - r.extent >= -0.1);

@@ -38,14 +38,19 @@ struct ValueNoise {
 
 impl ValueNoise {
     fn new<R: Rng>(rng: &mut R, cells: usize) -> Self {
-        let values = (0..(cells + 1) * (cells + 1)).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let values = (0..(cells + 1) * (cells + 1))
+            .map(|_| rng.random_range(-1.0..1.0))
+            .collect();
         Self { cells, values }
     }
 
     /// u, v in [0, 1].
     fn sample(&self, u: f32, v: f32) -> f32 {
         let (fx, fy) = (u * self.cells as f32, v * self.cells as f32);
-        let (ix, iy) = ((fx as usize).min(self.cells - 1), (fy as usize).min(self.cells - 1));
+        let (ix, iy) = (
+            (fx as usize).min(self.cells - 1),
+            (fy as usize).min(self.cells - 1),
+        );
         let smooth = |t: f32| t * t * (3.0 - 2.0 * t);
         let (tx, ty) = (smooth(fx - ix as f32), smooth(fy - iy as f32));
         let at = |x: usize, y: usize| self.values[y * (self.cells + 1) + x];
@@ -72,7 +77,10 @@ impl Terrain {
         let mut heights = vec![0.0f32; n * n];
         if random_shape {
             let octaves = [(4usize, 1.0f32), (12, 0.35), (40, 0.1)];
-            let noises: Vec<_> = octaves.iter().map(|&(c, a)| (ValueNoise::new(rng, c), a)).collect();
+            let noises: Vec<_> = octaves
+                .iter()
+                .map(|&(c, a)| (ValueNoise::new(rng, c), a))
+                .collect();
             let craters: Vec<Crater> = (0..rng.random_range(cfg.craters / 2..=cfg.craters))
                 .map(|_| {
                     let radius = rng.random_range(0.1..0.6);
@@ -87,10 +95,19 @@ impl Terrain {
             for iy in 0..n {
                 for ix in 0..n {
                     let (u, v) = (ix as f32 / (n - 1) as f32, iy as f32 / (n - 1) as f32);
-                    let (x, y) = (-size / 2.0 + ix as f32 * step, -size / 2.0 + iy as f32 * step);
-                    let mut h: f32 = noises.iter().map(|(nz, a)| a * nz.sample(u, v)).sum::<f32>() * cfg.terrain_roughness;
+                    let (x, y) = (
+                        -size / 2.0 + ix as f32 * step,
+                        -size / 2.0 + iy as f32 * step,
+                    );
+                    let mut h: f32 = noises
+                        .iter()
+                        .map(|(nz, a)| a * nz.sample(u, v))
+                        .sum::<f32>()
+                        * cfg.terrain_roughness;
                     for c in &craters {
-                        h += crater_profile(((x - c.x).powi(2) + (y - c.y).powi(2)).sqrt() / c.radius) * c.depth;
+                        h += crater_profile(
+                            ((x - c.x).powi(2) + (y - c.y).powi(2)).sqrt() / c.radius,
+                        ) * c.depth;
                     }
                     heights[iy * n + ix] = h;
                 }
@@ -112,7 +129,13 @@ impl Terrain {
             UnitQuaternion::from_axis_angle(&Vector3::z_axis(), base_yaw),
         );
         let mut pose = base.inverse();
-        let mut terrain = Self { n, size, heights, pose, mesh: Arc::new(Mesh::default()) };
+        let mut terrain = Self {
+            n,
+            size,
+            heights,
+            pose,
+            mesh: Arc::new(Mesh::default()),
+        };
         let h0 = terrain.height_at(spawn_xy[0], spawn_xy[1]);
         pose.translation.vector.z = cfg.ground_z - h0;
         terrain.pose = pose;
@@ -158,12 +181,19 @@ impl Terrain {
 
     fn build_mesh<R: Rng>(&self, rng: &mut R, random_color: bool) -> Mesh {
         let (n, s) = (self.n, self.step());
-        let tint = if random_color { rng.random_range(0.85..1.15) } else { 1.0 };
+        let tint = if random_color {
+            rng.random_range(0.85..1.15)
+        } else {
+            1.0
+        };
         let mut vertices = Vec::with_capacity(n * n);
         let mut colors = Vec::with_capacity(n * n);
         for iy in 0..n {
             for ix in 0..n {
-                let (x, y) = (-self.size / 2.0 + ix as f32 * s, -self.size / 2.0 + iy as f32 * s);
+                let (x, y) = (
+                    -self.size / 2.0 + ix as f32 * s,
+                    -self.size / 2.0 + iy as f32 * s,
+                );
                 let h = self.heights[iy * n + ix];
                 vertices.push(Point3::new(x, y, h));
                 // Regolith grey, darker in hollows, with a fine speckle.
@@ -181,7 +211,11 @@ impl Terrain {
                 triangles.push([i, ru, u]);
             }
         }
-        Mesh { vertices, triangles, colors }
+        Mesh {
+            vertices,
+            triangles,
+            colors,
+        }
     }
 }
 

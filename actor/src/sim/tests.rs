@@ -41,10 +41,12 @@ fn free_fall_follows_lunar_gravity() {
 fn rocks_rest_on_the_terrain_and_stay_put() {
     let mut s = world(3);
     let before: Vec<_> = (0..s.rocks.len()).map(|i| s.rock_position(i)).collect();
-    for i in 0..s.rocks.len() {
-        let p = before[i];
+    for (i, &p) in before.iter().enumerate() {
         let ground = s.terrain.height_at(p.x, p.y);
-        assert!(p.z > ground - 0.01 && p.z < ground + 0.05, "rock {i} at {p}, ground {ground}");
+        assert!(
+            p.z > ground - 0.01 && p.z < ground + 0.05,
+            "rock {i} at {p}, ground {ground}"
+        );
     }
     for _ in 0..400 {
         s.step(Q0);

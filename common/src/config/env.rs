@@ -39,7 +39,13 @@ pub struct PhysicsConfig {
 
 impl Default for PhysicsConfig {
     fn default() -> Self {
-        Self { dt: 0.005, agent_step: 0.4, max_episode_steps: 100, solver_iterations: 4, settle_time: 3.0 }
+        Self {
+            dt: 0.005,
+            agent_step: 0.4,
+            max_episode_steps: 100,
+            solver_iterations: 4,
+            settle_time: 3.0,
+        }
     }
 }
 
@@ -303,7 +309,13 @@ impl RandomizeConfig {
     }
 }
 
-fn check_interval(prefix: &str, name: &str, v: [f32; 2], lo: f32, hi: f32) -> Result<(), ConfigError> {
+fn check_interval(
+    prefix: &str,
+    name: &str,
+    v: [f32; 2],
+    lo: f32,
+    hi: f32,
+) -> Result<(), ConfigError> {
     check_range(prefix, &format!("{name}[0]"), v[0], lo, hi)?;
     check_range(prefix, &format!("{name}[1]"), v[1], v[0], hi)
 }
@@ -339,7 +351,13 @@ impl Validate for WorldConfig {
         check_range(p, "ground_z", self.ground_z, -1.0, 0.0)?;
         check_range(p, "terrain_roughness", self.terrain_roughness, 0.0, 0.2)?;
         check_range(p, "craters", self.craters, 0, 100)?;
-        check_range(p, "base_xy_range", self.base_xy_range, 0.0, 0.25 * self.terrain_size)
+        check_range(
+            p,
+            "base_xy_range",
+            self.base_xy_range,
+            0.0,
+            0.25 * self.terrain_size,
+        )
     }
 }
 
@@ -350,7 +368,13 @@ impl Validate for RockConfig {
         check_interval(p, "density", self.density, 100.0, 10_000.0)?;
         check_interval(p, "friction", self.friction, 0.1, 2.0)?;
         for i in 0..3 {
-            check_range(p, &format!("spawn_center[{i}]"), self.spawn_center[i], -1.0, 1.0)?;
+            check_range(
+                p,
+                &format!("spawn_center[{i}]"),
+                self.spawn_center[i],
+                -1.0,
+                1.0,
+            )?;
             check_range(p, &format!("spawn_size[{i}]"), self.spawn_size[i], 0.0, 1.0)?;
         }
         check_range(p, "min_separation", self.min_separation, 0.0, 1.0)
@@ -364,7 +388,13 @@ impl Validate for RobotConfig {
         }
         check_range(p, "joint_noise_std", self.joint_noise_std, 0.0, 0.5)?;
         check_range(p, "finger_open", self.finger_open, 0.0, 1.0)?;
-        check_range(p, "finger_closed", self.finger_closed, self.finger_open, 1.51)?;
+        check_range(
+            p,
+            "finger_closed",
+            self.finger_closed,
+            self.finger_open,
+            1.51,
+        )?;
         check_range(p, "finger_max_force", self.finger_max_force, 0.001, 100.0)?;
         check_range(p, "finger_stiffness", self.finger_stiffness, 0.0, 1.0e5)?;
         check_range(p, "finger_damping", self.finger_damping, 0.0, 1.0e4)?;
@@ -377,8 +407,20 @@ impl Validate for ActionConfig {
         check_range(p, "translation_scale", self.translation_scale, 0.0, 0.5)?;
         check_range(p, "yaw_scale", self.yaw_scale, 0.0, std::f32::consts::PI)?;
         for i in 0..3 {
-            check_range(p, &format!("workspace_center[{i}]"), self.workspace_center[i], -1.0, 1.0)?;
-            check_range(p, &format!("workspace_size[{i}]"), self.workspace_size[i], 0.0, 1.5)?;
+            check_range(
+                p,
+                &format!("workspace_center[{i}]"),
+                self.workspace_center[i],
+                -1.0,
+                1.0,
+            )?;
+            check_range(
+                p,
+                &format!("workspace_size[{i}]"),
+                self.workspace_size[i],
+                0.0,
+                1.5,
+            )?;
         }
         Ok(())
     }
@@ -387,17 +429,59 @@ impl Validate for ActionConfig {
 impl Validate for CurriculumConfig {
     fn validate(&self, p: &str) -> Result<(), ConfigError> {
         check_range(p, "stage_reward_base", self.stage_reward_base, 0.0, 1.0e4)?;
-        check_range(p, "stage_reward_multiplier", self.stage_reward_multiplier, 0.0, 1.0e3)?;
-        check_range(p, "persistent_reward", self.persistent_reward, -100.0, 100.0)?;
-        check_range(p, "persistent_interval", self.persistent_interval, 1, u64::MAX)?;
+        check_range(
+            p,
+            "stage_reward_multiplier",
+            self.stage_reward_multiplier,
+            0.0,
+            1.0e3,
+        )?;
+        check_range(
+            p,
+            "persistent_reward",
+            self.persistent_reward,
+            -100.0,
+            100.0,
+        )?;
+        check_range(
+            p,
+            "persistent_interval",
+            self.persistent_interval,
+            1,
+            u64::MAX,
+        )?;
         check_range(p, "reach_distance", self.reach_distance, 0.0, 1.0)?;
         check_range(p, "lift_height_min", self.lift_height_min, 0.0, 1.0)?;
-        check_range(p, "lift_height_max", self.lift_height_max, self.lift_height_min, 1.0)?;
-        check_range(p, "lift_success_rate_full", self.lift_success_rate_full, 0.001, 1.0)?;
-        check_range(p, "success_rate_warmup", self.success_rate_warmup, 0, 1_000_000)?;
+        check_range(
+            p,
+            "lift_height_max",
+            self.lift_height_max,
+            self.lift_height_min,
+            1.0,
+        )?;
+        check_range(
+            p,
+            "lift_success_rate_full",
+            self.lift_success_rate_full,
+            0.001,
+            1.0,
+        )?;
+        check_range(
+            p,
+            "success_rate_warmup",
+            self.success_rate_warmup,
+            0,
+            1_000_000,
+        )?;
         check_range(p, "success_rate_ema", self.success_rate_ema, 0.0, 1.0)?;
         check_range(p, "arm_stuck_steps", self.arm_stuck_steps, 1, 100_000)?;
-        check_range(p, "arm_stuck_threshold", self.arm_stuck_threshold, 0.0, 10.0)?;
+        check_range(
+            p,
+            "arm_stuck_threshold",
+            self.arm_stuck_threshold,
+            0.0,
+            10.0,
+        )?;
         check_range(p, "arm_stuck_reward", self.arm_stuck_reward, -1.0e4, 1.0e4)
     }
 }
@@ -413,13 +497,17 @@ mod tests {
         c.validate("env").unwrap();
         assert_eq!(c.physics.dt, 0.005);
         assert_eq!(c.physics.max_episode_steps, 100);
-        assert_eq!(c.robot.initial_joints, [0.0, 2.356, 0.0, 4.712, 0.0, 2.356, 0.0]);
+        assert_eq!(
+            c.robot.initial_joints,
+            [0.0, 2.356, 0.0, 4.712, 0.0, 2.356, 0.0]
+        );
         assert_eq!(c.curriculum.stage_reward_multiplier, 8.0);
     }
 
     #[test]
     fn partial_toml_takes_defaults() {
-        let c: EnvConfig = from_toml("[rocks]\ncount = 2\n[curriculum]\nlift_mode = \"incremental\"\n").unwrap();
+        let c: EnvConfig =
+            from_toml("[rocks]\ncount = 2\n[curriculum]\nlift_mode = \"incremental\"\n").unwrap();
         assert_eq!(c.rocks.count, 2);
         assert_eq!(c.curriculum.lift_mode, LiftMode::Incremental);
         assert_eq!(c.physics, PhysicsConfig::default());
@@ -428,7 +516,10 @@ mod tests {
     #[test]
     fn bad_values_name_field_and_range() {
         let e = from_toml::<EnvConfig>("[rocks]\ncount = 7\n").unwrap_err();
-        assert_eq!(e.to_string(), "invalid config value `rocks.count` = 7: must be in [1, 4]");
+        assert_eq!(
+            e.to_string(),
+            "invalid config value `rocks.count` = 7: must be in [1, 4]"
+        );
         let e = from_toml::<EnvConfig>("[physics]\ndt = 0.5\n").unwrap_err();
         assert!(e.to_string().contains("`physics.dt`"), "{e}");
         let e = from_toml::<EnvConfig>("[rocks]\nradius = [0.03, 0.02]\n").unwrap_err();
@@ -441,7 +532,10 @@ mod tests {
 
     #[test]
     fn unknown_fields_are_rejected() {
-        assert!(matches!(from_toml::<EnvConfig>("[rocks]\ncuont = 2\n"), Err(ConfigError::Parse(_))));
+        assert!(matches!(
+            from_toml::<EnvConfig>("[rocks]\ncuont = 2\n"),
+            Err(ConfigError::Parse(_))
+        ));
         assert!(matches!(
             from_toml::<EnvConfig>("[curriculum]\nlift_mode = \"sideways\"\n"),
             Err(ConfigError::Parse(_))
