@@ -52,7 +52,9 @@ pub struct StepResult {
 #[derive(Clone, Copy, Debug, Default)]
 pub struct EnvTimings {
     pub steps: u64,
+    /// Physics substeps, inverse kinematics (part of `physics_ms`) and contact analysis.
     pub physics_ms: f64,
+    pub ik_ms: f64,
     pub render_ms: f64,
     pub pointcloud_ms: f64,
     pub octree_ms: f64,
@@ -313,6 +315,7 @@ impl GraspEnv {
             .kinematics
             .solve_ik(&q_start, &goal, &rest)
             .joints;
+        self.timings.ik_ms += t0.elapsed().as_secs_f64() * 1e3;
         self.track(q_start, q_goal);
         let motion = (0..DOF)
             .map(|i| (self.sim.robot.joints[i] - q_start[i]).powi(2))

@@ -63,6 +63,14 @@ fn load_config(path: Option<&Path>) -> anyhow::Result<EnvConfig> {
     }
 }
 
+/// CPU time this process has run (s), from the scheduler's ns counter: robust to other
+/// processes sharing the cores, unlike wall time.
+fn cpu_seconds() -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/self/schedstat").ok()?;
+    let ns: f64 = s.split_whitespace().next()?.parse().ok()?;
+    Some(ns * 1e-9)
+}
+
 /// Resident set size of this process (MB), from /proc.
 fn rss_mb() -> Option<f64> {
     let status = std::fs::read_to_string("/proc/self/status").ok()?;
@@ -79,6 +87,7 @@ fn bench(cfg: EnvConfig, steps: u64, seed: u64, json: bool) -> anyhow::Result<se
     let (mut episodes, mut reset_ms) = (0u64, 0.0f64);
     env.timings = Default::default();
     let start = Instant::now();
+    let cpu_start = cpu_seconds().unwrap_or(0.0);
     for _ in 0..steps {
         let action: [f32; ACTION_DIM] = std::array::from_fn(|_| rng.random_range(-1.0..1.0));
         let r = env.step(action);
@@ -90,6 +99,7 @@ fn bench(cfg: EnvConfig, steps: u64, seed: u64, json: bool) -> anyhow::Result<se
         }
     }
     let wall = start.elapsed().as_secs_f64();
+    let cpu = cpu_seconds().unwrap_or(0.0) - cpu_start;
     let t = env.timings;
     let per = |ms: f64| ms / steps.max(1) as f64;
     let value = serde_json::json!({
@@ -97,8 +107,11 @@ fn bench(cfg: EnvConfig, steps: u64, seed: u64, json: bool) -> anyhow::Result<se
         "episodes": episodes,
         "wall_s": wall,
         "steps_per_sec": steps as f64 / wall,
+        "cpu_s": cpu,
+        "steps_per_cpu_sec": if cpu > 0.0 { steps as f64 / cpu } else { 0.0 },
         "breakdown_ms": {
             "physics": per(t.physics_ms),
+            "ik": per(t.ik_ms),
             "render": per(t.render_ms),
             "pointcloud": per(t.pointcloud_ms),
             "octree": per(t.octree_ms),
