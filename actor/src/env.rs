@@ -357,8 +357,9 @@ impl GraspEnv {
         }
     }
 
-    /// Moves the arm from `q_start` to `q_goal` along a straight joint-space line within the
-    /// speed limit (done by 75% of the step), over the physics substeps of one agent step.
+    /// Moves the arm from `q_start` to `q_goal` along a straight joint-space line with smooth
+    /// start and stop, within the speed limit (done by 75% of the step), over the physics
+    /// substeps of one agent step.
     fn track(&mut self, q_start: Joints, q_goal: Joints) {
         let p = &self.cfg.physics;
         let substeps = (p.agent_step / p.dt).round().max(1.0) as usize;
@@ -369,7 +370,9 @@ impl GraspEnv {
         let duration =
             (max_delta / self.cfg.robot.max_joint_speed as f64).max(0.75 * p.agent_step as f64);
         for k in 1..=substeps {
-            let s = ((k as f64 * dt) / duration).min(1.0);
+            // Smoothstep timing: no velocity jumps for the fingers to absorb.
+            let tau = ((k as f64 * dt) / duration).min(1.0);
+            let s = tau * tau * (3.0 - 2.0 * tau);
             let q: Joints = std::array::from_fn(|i| q_start[i] + s * (q_goal[i] - q_start[i]));
             self.sim.step(q);
         }

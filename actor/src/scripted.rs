@@ -109,6 +109,15 @@ impl ScriptedPolicy {
                 )
             }
         };
+        tracing::trace!(
+            phase = ?self.phase,
+            ?tcp,
+            ?rock,
+            ?goal,
+            fingers = ?sim.robot.finger_angles(&sim.world.bodies),
+            contact = ?sim.rock_contact(target).links,
+            "scripted step"
+        );
         let m = towards(env, tcp, goal);
         [gripper, m[0], m[1], m[2], 0.0]
     }

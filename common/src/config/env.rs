@@ -141,7 +141,7 @@ impl Default for RobotConfig {
             joint_noise_std: std::f32::consts::PI / 20.0,
             finger_open: 0.2,
             finger_closed: 1.3,
-            finger_max_force: 0.6,
+            finger_max_force: 0.3,
             finger_stiffness: 20.0,
             finger_damping: 0.5,
             max_joint_speed: 1.5,
