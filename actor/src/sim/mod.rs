@@ -181,6 +181,7 @@ impl SimWorld {
     fn settle(&mut self, max_time: f32) {
         let steps = (max_time / self.world.integration_parameters.dt).ceil() as usize;
         let q = self.robot.joints;
+        let mut taken = steps;
         for i in 0..steps {
             self.step(q);
             if i > 20
@@ -189,9 +190,11 @@ impl SimWorld {
                     .iter()
                     .all(|r| self.world.bodies[r.body].is_sleeping())
             {
+                taken = i + 1;
                 break;
             }
         }
+        tracing::debug!(steps = taken, "rocks settled");
         for r in &mut self.rocks {
             r.rest_z = self.world.bodies[r.body].translation().z;
         }
