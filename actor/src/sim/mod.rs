@@ -20,6 +20,10 @@ use crate::vision::scene::{Mesh, ObjectId, SceneObject};
 use rocks::RockSpec;
 use terrain::Terrain;
 
+const ROCK_ANGULAR_DAMPING: f32 = 0.5;
+const ROCK_LINEAR_DAMPING: f32 = 0.1;
+const SETTLE_DAMPING: f32 = 5.0;
+
 /// A rock in the world.
 pub struct Rock {
     pub body: RigidBodyHandle,
@@ -139,8 +143,8 @@ impl SimWorld {
                 let body = world.insert_body(
                     RigidBodyBuilder::dynamic()
                         .pose(pose.into())
-                        .angular_damping(0.5)
-                        .linear_damping(0.1),
+                        .angular_damping(ROCK_ANGULAR_DAMPING)
+                        .linear_damping(ROCK_LINEAR_DAMPING),
                 );
                 let pts: Vec<Vector> = s.hull.iter().map(|p| Vector::new(p.x, p.y, p.z)).collect();
                 let collider = ColliderBuilder::convex_hull(&pts)
@@ -181,6 +185,12 @@ impl SimWorld {
     fn settle(&mut self, max_time: f32) {
         let steps = (max_time / self.world.integration_parameters.dt).ceil() as usize;
         let q = self.robot.joints;
+        // Heavy damping while settling (slow lunar rocking would otherwise last seconds).
+        for r in &self.rocks {
+            let b = &mut self.world.bodies[r.body];
+            b.set_angular_damping(SETTLE_DAMPING);
+            b.set_linear_damping(ROCK_LINEAR_DAMPING);
+        }
         let mut taken = steps;
         for i in 0..steps {
             self.step(q);
@@ -195,6 +205,11 @@ impl SimWorld {
             }
         }
         tracing::debug!(steps = taken, "rocks settled");
+        for r in &self.rocks {
+            let b = &mut self.world.bodies[r.body];
+            b.set_angular_damping(ROCK_ANGULAR_DAMPING);
+            b.set_linear_damping(ROCK_LINEAR_DAMPING);
+        }
         for r in &mut self.rocks {
             r.rest_z = self.world.bodies[r.body].translation().z;
         }
