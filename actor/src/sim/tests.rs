@@ -73,3 +73,20 @@ fn open_fingers_stay_open_and_close_on_command() {
         assert!((a - 1.3).abs() < 0.05, "{closed:?}");
     }
 }
+
+#[test]
+fn grasp_needs_two_links_with_opposing_normals() {
+    let mut c = RockContact::default();
+    assert!(!c.opposing(std::f32::consts::PI / 8.0) && !c.finger_touch());
+    c.links[0] = true;
+    c.normals[0] = Vector3::x();
+    assert!(c.finger_touch() && !c.opposing(0.3), "one link is no grasp");
+    c.links[1] = true;
+    c.normals[1] = Vector3::new(1.0, 0.3, 0.0).normalize(); // 16.7 degrees apart
+    assert!(!c.opposing(0.3) && c.opposing(0.2));
+    c.normals[1] = -Vector3::x();
+    assert!(c.opposing(std::f32::consts::PI / 8.0));
+    // The hand alone does not count as a finger touch.
+    let hand = RockContact { links: [false, false, false, true], ..Default::default() };
+    assert!(!hand.finger_touch());
+}
