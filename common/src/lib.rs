@@ -1,8 +1,10 @@
 //! Types shared by two or more of the `actor`, `replay` and `learner` crates.
 
+pub mod auth;
 pub mod config;
 #[cfg(feature = "nn")]
 pub mod nn;
 pub mod obs;
 pub mod octree;
 pub mod transport;
+pub mod wire;

@@ -64,4 +64,8 @@ mod tests {
     }
 }
 pub mod env;
+pub mod replay;
+pub mod extractor;
 pub mod vision;
+pub mod learner;
+pub mod train;
