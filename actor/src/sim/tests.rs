@@ -41,10 +41,12 @@ fn free_fall_follows_lunar_gravity() {
 fn rocks_rest_on_the_terrain_and_stay_put() {
     let mut s = world(3);
     let before: Vec<_> = (0..s.rocks.len()).map(|i| s.rock_position(i)).collect();
-    for i in 0..s.rocks.len() {
-        let p = before[i];
+    for (i, &p) in before.iter().enumerate() {
         let ground = s.terrain.height_at(p.x, p.y);
-        assert!(p.z > ground - 0.01 && p.z < ground + 0.05, "rock {i} at {p}, ground {ground}");
+        assert!(
+            p.z > ground - 0.01 && p.z < ground + 0.05,
+            "rock {i} at {p}, ground {ground}"
+        );
     }
     for _ in 0..400 {
         s.step(Q0);
@@ -70,4 +72,21 @@ fn open_fingers_stay_open_and_close_on_command() {
     for a in closed {
         assert!((a - 1.3).abs() < 0.05, "{closed:?}");
     }
+}
+
+#[test]
+fn grasp_needs_two_links_with_opposing_normals() {
+    let mut c = RockContact::default();
+    assert!(!c.opposing(std::f32::consts::PI / 8.0) && !c.finger_touch());
+    c.links[0] = true;
+    c.normals[0] = Vector3::x();
+    assert!(c.finger_touch() && !c.opposing(0.3), "one link is no grasp");
+    c.links[1] = true;
+    c.normals[1] = Vector3::new(1.0, 0.3, 0.0).normalize(); // 16.7 degrees apart
+    assert!(!c.opposing(0.3) && c.opposing(0.2));
+    c.normals[1] = -Vector3::x();
+    assert!(c.opposing(std::f32::consts::PI / 8.0));
+    // The hand alone does not count as a finger touch.
+    let hand = RockContact { links: [false, false, false, true], ..Default::default() };
+    assert!(!hand.finger_touch());
 }
