@@ -1,1 +1,4 @@
+#[allow(dead_code)]
+mod octree_bench;
+
 fn main() {}

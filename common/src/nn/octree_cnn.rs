@@ -5,13 +5,14 @@
 //! depth 2 (full, 64 nodes): 1x1 conv 64 -> 16 (bias), ReLU, flattened (1024) -> linear 248, ReLU.
 //!
 //! The convolution of an octet (the 8 children of one parent) reads the 4x4x4 block of nodes
-//! around it (see [`super::octree_index`]): one `index_select` gathers all blocks of the batch,
-//! one dense `conv3d` without padding turns each 4x4x4 block into its 2x2x2 children, and the
-//! max over those 8 children is the pooled parent. Because the children of an octet are
-//! contiguous, pooling needs no index at all.
+//! around it (see [`super::octree_index`]): one gather (`embedding`, whose backward is a
+//! parallel row accumulation) collects all blocks of the batch, one dense `conv3d` without
+//! padding turns each 4x4x4 block into its 2x2x2 children, and the max over those 8 children
+//! is the pooled parent. Because the children of an octet are contiguous, pooling needs no
+//! index; ReLU is applied after the max (`max(relu(x)) = relu(max(x))`, 8x fewer elements).
 
 use tch::nn::{self, Init};
-use tch::{Device, Kind, Tensor};
+use tch::{Device, Tensor};
 
 use super::layers::Linear;
 use super::octree_index::{LevelIndex, OctreeIndex, FULL_NODES};
@@ -24,6 +25,7 @@ pub const CONV_CHANNELS: [i64; 3] = [32, 64, 16];
 #[derive(Debug)]
 pub struct LevelTensors {
     pub num_rows: i64,
+    /// Octets, the zero octet included.
     pub num_octets: i64,
     /// `[num_octets * 64]` (int64).
     pub block: Tensor,
@@ -33,7 +35,7 @@ impl LevelTensors {
     fn new(level: &LevelIndex, device: Device) -> Self {
         Self {
             num_rows: level.num_rows as i64,
-            num_octets: level.num_octets as i64,
+            num_octets: level.num_octets as i64 + 1,
             block: Tensor::from_slice(&level.block).to_device(device),
         }
     }
@@ -43,7 +45,7 @@ impl LevelTensors {
 #[derive(Debug)]
 pub struct OctreeBatch {
     pub num_octrees: i64,
-    /// `[leaves, CHANNELS]`.
+    /// `[leaves + 1, CHANNELS]`, the last row zero (the level-4 sentinel).
     pub leaf_features: Tensor,
     pub level4: LevelTensors,
     pub level3: LevelTensors,
@@ -53,10 +55,12 @@ pub struct OctreeBatch {
 
 impl OctreeBatch {
     pub fn new(index: &OctreeIndex, device: Device) -> Self {
-        let leaves = index.level4.num_rows as i64;
+        let mut features = Vec::with_capacity(index.leaf_features.len() + CHANNELS);
+        features.extend_from_slice(&index.leaf_features);
+        features.extend_from_slice(&[0.0; CHANNELS]);
         Self {
             num_octrees: index.num_octrees as i64,
-            leaf_features: Tensor::from_slice(&index.leaf_features).view([leaves, CHANNELS as i64]).to_device(device),
+            leaf_features: Tensor::from_slice(&features).view([-1, CHANNELS as i64]).to_device(device),
             level4: LevelTensors::new(&index.level4, device),
             level3: LevelTensors::new(&index.level3, device),
             full: Tensor::from_slice(&index.full).to_device(device),
@@ -65,19 +69,20 @@ impl OctreeBatch {
 }
 
 /// 3x3x3 octree convolution at the children of each octet, before the activation:
-/// `[rows, Cin]` -> `[octets, Cout, 2, 2, 2]` (children at `[z, y, x]`).
+/// `[rows + 1, Cin]` (last row zero) -> `[octets, Cout, 2, 2, 2]` (children at `[z, y, x]`).
 /// `weight` is `[Cout, Cin, 3, 3, 3]` with kernel axes `(dz, dy, dx)`.
 pub fn octree_conv(rows: &Tensor, level: &LevelTensors, weight: &Tensor) -> Tensor {
     let cin = rows.size()[1];
-    let padded = Tensor::cat(&[rows.shallow_clone(), Tensor::zeros([1, cin], (rows.kind(), rows.device()))], 0);
-    let blocks = padded.index_select(0, &level.block).view([level.num_octets, 4, 4, 4, cin]).permute([0, 4, 1, 2, 3]);
+    let blocks = Tensor::embedding(rows, &level.block, -1, false, false);
+    // [octets, z, y, x, C] viewed as NCDHW: the channels-last layout conv3d handles natively.
+    let blocks = blocks.view([level.num_octets, 4, 4, 4, cin]).permute([0, 4, 1, 2, 3]);
     blocks.conv3d(weight, None::<Tensor>, [1, 1, 1], [0, 0, 0], [1, 1, 1], 1)
 }
 
 /// Max over the 8 children of each octet: `[octets, C, 2, 2, 2]` -> `[octets, C]`.
 pub fn pool_children(children: &Tensor) -> Tensor {
     let s = children.size();
-    children.reshape([s[0], s[1], 8]).max_dim(2, false).0
+    children.permute([0, 2, 3, 4, 1]).reshape([s[0], 8, s[1]]).max_dim(1, false).0
 }
 
 /// The octree feature extractor's visual branch: a batch of octrees -> `[octrees, out_dim]`.
@@ -108,11 +113,9 @@ impl OctreeCnn {
 
     /// The full depth-2 level after the 1x1 convolution: `[octrees, 64 nodes, 16]`.
     pub fn depth2(&self, batch: &OctreeBatch) -> Tensor {
-        let d3 = pool_children(&octree_conv(&batch.leaf_features, &batch.level4, &self.conv4).relu());
-        let d2 = pool_children(&octree_conv(&d3, &batch.level3, &self.conv3).relu());
-        let c = d2.size()[1];
-        let padded = Tensor::cat(&[d2, Tensor::zeros([1, c], (Kind::Float, batch.full.device()))], 0);
-        let full = padded.index_select(0, &batch.full);
+        let d3 = pool_children(&octree_conv(&batch.leaf_features, &batch.level4, &self.conv4)).relu();
+        let d2 = pool_children(&octree_conv(&d3, &batch.level3, &self.conv3)).relu();
+        let full = Tensor::embedding(&d2, &batch.full, -1, false, false);
         self.conv1x1.forward(&full).relu().view([batch.num_octrees, FULL_NODES as i64, CONV_CHANNELS[2]])
     }
 

@@ -2,6 +2,7 @@
 //! that are non-zero only at present nodes, masked to the present nodes, dense max-pool.
 
 use super::*;
+use tch::Kind;
 use crate::nn::octree_index::morton_decode;
 use crate::nn::synthetic::surface_octree;
 use crate::octree::{Octree, RESOLUTION};
@@ -118,7 +119,9 @@ fn conv_pool_and_depth2_match_the_dense_reference() {
     assert!(max_abs_diff(&scatter_octets(&conv4, &o4, n, 4), &dense4) < 1e-5);
     // Pooling: dense max-pool of the masked activations.
     let dense3 = pool(&dense4.relu());
-    let pooled3 = pool_children(&conv4.relu());
+    let pooled3 = pool_children(&conv4).relu();
+    assert_eq!(pooled3.size()[0], o4.len() as i64 + 1);
+    assert_eq!(pooled3.get(o4.len() as i64).abs().sum(Kind::Float).double_value(&[]), 0.0, "zero octet");
     let octet_children = pooled3.view([-1, 1, 1, 1, CONV_CHANNELS[0]]).permute([0, 4, 1, 2, 3]).repeat([1, 1, 2, 2, 2]);
     let at_octets = scatter_octets(&octet_children, &o4, n, 4);
     let occupied3 = pool(&mask4);

@@ -10,9 +10,11 @@
 //! Present nodes without data (empty siblings) and absent nodes both read as zero, so only
 //! occupied nodes need rows; every other neighbour points at a sentinel zero row (index
 //! `num_rows`). For each octet, `block` lists the 4x4x4 neighbourhood of its 8 children
-//! (z-major: `z * 16 + y * 4 + x`, covering child coordinates `2p - 1 ..= 2p + 2`), and
-//! `neighbours` the 27 neighbours (`(dz + 1) * 9 + (dy + 1) * 3 + (dx + 1)`) of each child,
-//! children in Morton order (`x | y << 1 | z << 2`).
+//! (z-major: `z * 16 + y * 4 + x`, covering child coordinates `2p - 1 ..= 2p + 2`).
+//!
+//! Each level ends with one extra *zero octet* whose block is all sentinels: its convolution
+//! is exactly zero (no bias), so after pooling it is the zero row the next level needs as its
+//! sentinel, without any concatenation in the network.
 
 use thiserror::Error;
 
@@ -36,11 +38,10 @@ pub struct LevelIndex {
     /// Input rows; the sentinel zero row is `num_rows`.
     pub num_rows: usize,
     /// Octets (parents whose 8 children are convolved); the next level's rows, same order.
+    /// The zero octet comes on top: it is octet `num_octets`.
     pub num_octets: usize,
-    /// `[num_octets * 64]` rows of the 4x4x4 neighbourhood of each octet.
+    /// `[(num_octets + 1) * 64]` rows of the 4x4x4 neighbourhood of each octet.
     pub block: Vec<i64>,
-    /// `[num_octets * 8 * 27]` rows of the 3x3x3 neighbours of each child.
-    pub neighbours: Vec<i64>,
 }
 
 /// Everything the octree CNN needs about a batch, on the CPU.
@@ -52,7 +53,7 @@ pub struct OctreeIndex {
     pub level4: LevelIndex,
     pub level3: LevelIndex,
     /// `[num_octrees * 64]`: for each depth-2 node (Morton order), its level-3 octet or the
-    /// sentinel `level3.num_octets` when it has no children.
+    /// zero octet `level3.num_octets` when it has no children.
     pub full: Vec<i64>,
 }
 
@@ -92,7 +93,7 @@ impl Lookup {
     }
 }
 
-/// Appends the block and neighbour rows of one octet at `parent` (level `bits - 1` key), reading
+/// Appends the block rows of one octet at `parent` (level `bits - 1` key), reading
 /// rows of level `bits` from `lookup`; missing nodes get -1 (patched to the sentinel later).
 fn push_octet(level: &mut LevelIndex, lookup: &Lookup, parent: usize, bits: u32) {
     let res = 1i64 << bits;
@@ -105,13 +106,6 @@ fn push_octet(level: &mut LevelIndex, lookup: &Lookup, parent: usize, bits: u32)
         }
     }
     level.block.extend_from_slice(&block);
-    for child in 0..8 {
-        let (cx, cy, cz) = (child & 1, (child >> 1) & 1, child >> 2);
-        for k in 0..27 {
-            let (dx, dy, dz) = (k % 3, (k / 3) % 3, k / 9);
-            level.neighbours.push(block[(cz + dz) * 16 + (cy + dy) * 4 + (cx + dx)]);
-        }
-    }
 }
 
 fn patch_sentinel(v: &mut [i64], sentinel: usize) {
@@ -164,10 +158,11 @@ impl OctreeIndex {
             lut4.clear();
             lut3.clear();
         }
+        // The zero octets; level 3 reads the level-4 zero octet as its sentinel row.
+        idx.level4.block.extend_from_slice(&[-1; 64]);
+        idx.level3.block.extend_from_slice(&[-1; 64]);
         patch_sentinel(&mut idx.level4.block, idx.level4.num_rows);
-        patch_sentinel(&mut idx.level4.neighbours, idx.level4.num_rows);
         patch_sentinel(&mut idx.level3.block, idx.level3.num_rows);
-        patch_sentinel(&mut idx.level3.neighbours, idx.level3.num_rows);
         patch_sentinel(&mut idx.full, idx.level3.num_octets);
         Ok(idx)
     }
@@ -223,12 +218,14 @@ mod tests {
         assert_eq!(idx.level4.num_octets, 2);
         assert_eq!(idx.level3.num_rows, 2);
         assert_eq!(idx.level3.num_octets, 1);
-        // Child (1,0,0) of octet 0: its +x neighbour is leaf (2,0,0) (row 2), -x is (0,0,0) (row 0).
-        let n = &idx.level4.neighbours[27 * 1..27 * 2];
-        assert_eq!(n[13], 1); // itself
-        assert_eq!(n[9 + 3 + 2], 2);
-        assert_eq!(n[9 + 3], 0);
-        assert_eq!(n[0], 3); // (0,-1,-1) is outside: sentinel
+        // Block of octet 0 covers x, y, z in -1..=2: leaves at local (1,1,1), (2,1,1), (3,1,1).
+        let b = &idx.level4.block[..64];
+        assert_eq!((b[21], b[22], b[23]), (0, 1, 2));
+        assert_eq!(b[0], 3); // (-1,-1,-1) is outside: sentinel
+        assert_eq!(b.iter().filter(|&&r| r != 3).count(), 3);
+        // Octet 1 (parent (1,0,0)) sees leaf (1,0,0) at local (0,1,1) and (2,0,0) at (1,1,1).
+        assert_eq!((idx.level4.block[64 + 20], idx.level4.block[64 + 21]), (1, 2));
+        assert!(idx.level4.block[128..].iter().all(|&r| r == 3), "the zero octet");
         let full_row = idx.full.iter().filter(|&&r| r != 1).count();
         assert_eq!(full_row, 1);
     }
@@ -245,7 +242,9 @@ mod tests {
         assert_eq!(idx.full[0], 0);
         assert_eq!(idx.full[FULL_NODES + 63], 1);
         assert_eq!(idx.full[1], 2); // sentinel
-        assert!(idx.level4.neighbours.iter().all(|&r| (0..=3).contains(&r)));
+        assert_eq!(idx.level4.block.len(), 4 * 64);
+        assert!(idx.level4.block.iter().all(|&r| (0..=3).contains(&r)));
+        assert!(idx.level3.block.iter().all(|&r| (0..=3).contains(&r)));
     }
 
     #[test]
@@ -257,5 +256,23 @@ mod tests {
         let mut t = tree(&[1]);
         t.features.clear();
         assert!(matches!(OctreeIndex::build(&[&t]).unwrap_err(), OctreeIndexError::LengthMismatch { .. }));
+    }
+}
+
+#[cfg(test)]
+mod dump {
+    use super::*;
+    #[test]
+    #[ignore]
+    fn dump_index_for_prototyping() {
+        let trees: Vec<Octree> = (0..128).map(crate::nn::synthetic::surface_octree).collect();
+        let refs: Vec<&Octree> = trees.iter().collect();
+        let idx = OctreeIndex::build(&refs).unwrap();
+        let w = |name: &str, v: &[i64]| std::fs::write(format!("/tmp/nnproto/{name}.bin"), v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>()).unwrap();
+        w("block4", &idx.level4.block);
+        w("block3", &idx.level3.block);
+        w("full", &idx.full);
+        std::fs::write("/tmp/nnproto/feat.bin", idx.leaf_features.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>()).unwrap();
+        println!("rows4 {} oct4 {} rows3 {} oct3 {}", idx.level4.num_rows, idx.level4.num_octets, idx.level3.num_rows, idx.level3.num_octets);
     }
 }

@@ -1,0 +1,182 @@
+//! Speed of the octree feature extractor (for `learner bench`): 128 realistic depth-4 octrees
+//! (batch 64 x 2 stacked frames) of terrain-with-rocks surfaces, about 600 depth-4 nodes each.
+//! Reports medians after warm-up: batch building (index construction on the CPU, then upload),
+//! forward, and forward + backward of the whole extractor (octree CNN + proprioception layer).
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::Context;
+use common::config::extractor::ExtractorConfig;
+use common::nn::extractor::{build_extractor, ObsBatch, VisualBatch};
+use common::nn::octree_index::OctreeIndex;
+use common::nn::synthetic::surface_octree;
+use common::obs::{Frame, Observation, Visual, PROPRIO_DIM, STACK};
+use common::octree::Octree;
+use serde_json::json;
+use tch::{nn, Device, Kind};
+
+/// Observations in a training batch (thesis Table 5.1).
+pub const BATCH: usize = 64;
+
+/// Benchmark sizes.
+#[derive(Clone, Copy, Debug)]
+pub struct BenchSize {
+    pub batch: usize,
+    pub warmup: usize,
+    pub repeats: usize,
+}
+
+impl Default for BenchSize {
+    fn default() -> Self {
+        Self { batch: BATCH, warmup: 3, repeats: 10 }
+    }
+}
+
+pub fn run(device: Device) -> anyhow::Result<serde_json::Value> {
+    run_with(device, BenchSize::default())
+}
+
+fn sync(device: Device) {
+    if let Device::Cuda(i) = device {
+        tch::Cuda::synchronize(i as i64);
+    }
+}
+
+/// CPU time (user + system) of this process in milliseconds, where Linux tells it.
+fn process_cpu_ms() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // Fields after the command name (which is in parentheses): utime and stime are 12 and 13.
+    let rest = stat.rsplit_once(')')?.1;
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks: f64 = f.get(11)?.parse::<f64>().ok()? + f.get(12)?.parse::<f64>().ok()?;
+    Some(ticks * 10.0) // USER_HZ is 100 on Linux
+}
+
+/// A timed operation: median wall time and mean CPU time per call (both ms).
+struct Timing {
+    wall_ms: f64,
+    cpu_ms: Option<f64>,
+}
+
+/// Times `f` after `warmup` untimed calls.
+fn time_it(size: BenchSize, device: Device, mut f: impl FnMut() -> anyhow::Result<()>) -> anyhow::Result<Timing> {
+    for _ in 0..size.warmup {
+        f()?;
+    }
+    sync(device);
+    let repeats = size.repeats.max(1);
+    let mut times = Vec::with_capacity(repeats);
+    let cpu0 = process_cpu_ms();
+    for _ in 0..repeats {
+        let t = Instant::now();
+        f()?;
+        sync(device);
+        times.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    let cpu_ms = cpu0.zip(process_cpu_ms()).map(|(a, b)| (b - a) / repeats as f64);
+    times.sort_by(f64::total_cmp);
+    Ok(Timing { wall_ms: times[times.len() / 2], cpu_ms })
+}
+
+fn observations(batch: usize) -> Vec<Observation> {
+    (0..batch)
+        .map(|i| {
+            let frames = (0..STACK)
+                .map(|f| {
+                    let visual = Visual::Octree(surface_octree((i * STACK + f) as u64));
+                    Arc::new(Frame { visual, vector: (0..PROPRIO_DIM).map(|k| (k as f32 * 0.1).sin()).collect() })
+                })
+                .collect();
+            Observation { frames }
+        })
+        .collect()
+}
+
+pub fn run_with(device: Device, size: BenchSize) -> anyhow::Result<serde_json::Value> {
+    tch::manual_seed(0);
+    let obs = observations(size.batch);
+    let refs: Vec<&Observation> = obs.iter().collect();
+    let trees: Vec<&Octree> = (0..STACK)
+        .flat_map(|f| obs.iter().map(move |o| match &o.frames[f].visual {
+            Visual::Octree(t) => t,
+            _ => unreachable!("octree observations"),
+        }))
+        .collect();
+
+    let index_build = time_it(size, Device::Cpu, || Ok(drop(OctreeIndex::build(&trees)?)))?;
+    let batch_build = time_it(size, device, || Ok(drop(ObsBatch::from_observations(&refs, device)?)))?;
+    let batch = ObsBatch::from_observations(&refs, device)?;
+    let VisualBatch::Octree(octrees) = &batch.visual else { unreachable!("octree batch") };
+    // Octet counts include the zero octet of each level.
+    let depth4_nodes = 8 * (octrees.level4.num_octets - 1);
+    let depth3_nodes = 8 * (octrees.level3.num_octets - 1);
+
+    let vs = nn::VarStore::new(device);
+    let extractor = build_extractor(&vs.root(), &ExtractorConfig::default(), (STACK * PROPRIO_DIM) as i64)?;
+    let params = vs.trainable_variables();
+    let forward = time_it(size, device, || Ok(drop(extractor.forward(&batch))))?;
+    let forward_nograd = time_it(size, device, || Ok(drop(tch::no_grad(|| extractor.forward(&batch)))))?;
+    let forward_backward = time_it(size, device, || {
+        for p in &params {
+            let mut g = p.grad();
+            if g.defined() {
+                let _ = g.zero_();
+            }
+        }
+        extractor.forward(&batch).sum(Kind::Float).backward();
+        Ok(())
+    })
+    .context("forward + backward")?;
+    let n = trees.len() as f64;
+    Ok(json!({
+        "device": format!("{device:?}"),
+        "threads": tch::get_num_threads(),
+        "octrees": trees.len(),
+        "leaves_per_octree": trees.iter().map(|t| t.keys.len()).sum::<usize>() as f64 / n,
+        "depth4_nodes_per_octree": depth4_nodes as f64 / n,
+        "depth3_nodes_per_octree": depth3_nodes as f64 / n,
+        "features_dim": extractor.features_dim(),
+        "index_build_ms": index_build.wall_ms,
+        "batch_build_ms": batch_build.wall_ms,
+        "octree_forward_ms": forward.wall_ms,
+        "octree_forward_nograd_ms": forward_nograd.wall_ms,
+        "octree_forward_backward_ms": forward_backward.wall_ms,
+        // CPU time per call: on a machine shared with other work, cpu / threads is closer to
+        // what an idle machine's wall time would be than the wall time itself.
+        "cpu_ms_per_call": {
+            "index_build": index_build.cpu_ms,
+            "batch_build": batch_build.cpu_ms,
+            "octree_forward": forward.cpu_ms,
+            "octree_forward_backward": forward_backward.cpu_ms,
+        },
+    }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bench_reports_every_figure() {
+        let v = run_with(Device::Cpu, BenchSize { batch: 4, warmup: 0, repeats: 1 }).unwrap();
+        assert_eq!(v["octrees"], 8);
+        assert_eq!(v["features_dim"], 512);
+        for k in ["index_build_ms", "batch_build_ms", "octree_forward_ms", "octree_forward_backward_ms"] {
+            assert!(v[k].as_f64().unwrap() > 0.0, "{k}");
+        }
+        let nodes = v["depth4_nodes_per_octree"].as_f64().unwrap();
+        assert!((300.0..1200.0).contains(&nodes), "{nodes}");
+    }
+
+    /// The published figures: `cargo test --release -p learner octree_bench -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn octree_bench_full() {
+        tch::set_num_threads(2);
+        println!("{}", run(Device::Cpu).unwrap());
+        if tch::Cuda::is_available() {
+            println!("{}", run(Device::Cuda(0)).unwrap());
+        }
+    }
+}
