@@ -29,7 +29,11 @@ pub struct BenchSize {
 
 impl Default for BenchSize {
     fn default() -> Self {
-        Self { batch: BATCH, warmup: 3, repeats: 10 }
+        Self {
+            batch: BATCH,
+            warmup: 3,
+            repeats: 10,
+        }
     }
 }
 
@@ -60,7 +64,11 @@ struct Timing {
 }
 
 /// Times `f` after `warmup` untimed calls.
-fn time_it(size: BenchSize, device: Device, mut f: impl FnMut() -> anyhow::Result<()>) -> anyhow::Result<Timing> {
+fn time_it(
+    size: BenchSize,
+    device: Device,
+    mut f: impl FnMut() -> anyhow::Result<()>,
+) -> anyhow::Result<Timing> {
     for _ in 0..size.warmup {
         f()?;
     }
@@ -74,9 +82,14 @@ fn time_it(size: BenchSize, device: Device, mut f: impl FnMut() -> anyhow::Resul
         sync(device);
         times.push(t.elapsed().as_secs_f64() * 1e3);
     }
-    let cpu_ms = cpu0.zip(process_cpu_ms()).map(|(a, b)| (b - a) / repeats as f64);
+    let cpu_ms = cpu0
+        .zip(process_cpu_ms())
+        .map(|(a, b)| (b - a) / repeats as f64);
     times.sort_by(f64::total_cmp);
-    Ok(Timing { wall_ms: times[times.len() / 2], cpu_ms })
+    Ok(Timing {
+        wall_ms: times[times.len() / 2],
+        cpu_ms,
+    })
 }
 
 fn observations(batch: usize) -> Vec<Observation> {
@@ -85,7 +98,10 @@ fn observations(batch: usize) -> Vec<Observation> {
             let frames = (0..STACK)
                 .map(|f| {
                     let visual = Visual::Octree(surface_octree((i * STACK + f) as u64));
-                    Arc::new(Frame { visual, vector: (0..PROPRIO_DIM).map(|k| (k as f32 * 0.1).sin()).collect() })
+                    Arc::new(Frame {
+                        visual,
+                        vector: (0..PROPRIO_DIM).map(|k| (k as f32 * 0.1).sin()).collect(),
+                    })
                 })
                 .collect();
             Observation { frames }
@@ -98,25 +114,45 @@ pub fn run_with(device: Device, size: BenchSize) -> anyhow::Result<serde_json::V
     let obs = observations(size.batch);
     let refs: Vec<&Observation> = obs.iter().collect();
     let trees: Vec<&Octree> = (0..STACK)
-        .flat_map(|f| obs.iter().map(move |o| match &o.frames[f].visual {
-            Visual::Octree(t) => t,
-            _ => unreachable!("octree observations"),
-        }))
+        .flat_map(|f| {
+            obs.iter().map(move |o| match &o.frames[f].visual {
+                Visual::Octree(t) => t,
+                _ => unreachable!("octree observations"),
+            })
+        })
         .collect();
 
-    let index_build = time_it(size, Device::Cpu, || Ok(drop(OctreeIndex::build(&trees)?)))?;
-    let batch_build = time_it(size, device, || Ok(drop(ObsBatch::from_observations(&refs, device)?)))?;
+    let index_build = time_it(size, Device::Cpu, || {
+        OctreeIndex::build(&trees)?;
+        Ok(())
+    })?;
+    let batch_build = time_it(size, device, || {
+        ObsBatch::from_observations(&refs, device)?;
+        Ok(())
+    })?;
     let batch = ObsBatch::from_observations(&refs, device)?;
-    let VisualBatch::Octree(octrees) = &batch.visual else { unreachable!("octree batch") };
+    let VisualBatch::Octree(octrees) = &batch.visual else {
+        unreachable!("octree batch")
+    };
     // Octet counts include the zero octet of each level.
     let depth4_nodes = 8 * (octrees.level4.num_octets - 1);
     let depth3_nodes = 8 * (octrees.level3.num_octets - 1);
 
     let vs = nn::VarStore::new(device);
-    let extractor = build_extractor(&vs.root(), &ExtractorConfig::default(), (STACK * PROPRIO_DIM) as i64)?;
+    let extractor = build_extractor(
+        &vs.root(),
+        &ExtractorConfig::default(),
+        (STACK * PROPRIO_DIM) as i64,
+    )?;
     let params = vs.trainable_variables();
-    let forward = time_it(size, device, || Ok(drop(extractor.forward(&batch))))?;
-    let forward_nograd = time_it(size, device, || Ok(drop(tch::no_grad(|| extractor.forward(&batch)))))?;
+    let forward = time_it(size, device, || {
+        let _ = extractor.forward(&batch);
+        Ok(())
+    })?;
+    let forward_nograd = time_it(size, device, || {
+        let _ = tch::no_grad(|| extractor.forward(&batch));
+        Ok(())
+    })?;
     let forward_backward = time_it(size, device, || {
         for p in &params {
             let mut g = p.grad();
@@ -159,10 +195,23 @@ mod tests {
 
     #[test]
     fn bench_reports_every_figure() {
-        let v = run_with(Device::Cpu, BenchSize { batch: 4, warmup: 0, repeats: 1 }).unwrap();
+        let v = run_with(
+            Device::Cpu,
+            BenchSize {
+                batch: 4,
+                warmup: 0,
+                repeats: 1,
+            },
+        )
+        .unwrap();
         assert_eq!(v["octrees"], 8);
         assert_eq!(v["features_dim"], 512);
-        for k in ["index_build_ms", "batch_build_ms", "octree_forward_ms", "octree_forward_backward_ms"] {
+        for k in [
+            "index_build_ms",
+            "batch_build_ms",
+            "octree_forward_ms",
+            "octree_forward_backward_ms",
+        ] {
             assert!(v[k].as_f64().unwrap() > 0.0, "{k}");
         }
         let nodes = v["depth4_nodes_per_octree"].as_f64().unwrap();

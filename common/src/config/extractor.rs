@@ -103,24 +103,48 @@ mod tests {
     fn defaults_are_table_4_1_and_valid() {
         let c: ExtractorConfig = from_toml("").unwrap();
         assert_eq!(c, ExtractorConfig::default());
-        assert_eq!((c.kind, c.visual_dim, c.aux_dim), (ExtractorKind::Octree, 248, 8));
+        assert_eq!(
+            (c.kind, c.visual_dim, c.aux_dim),
+            (ExtractorKind::Octree, 248, 8)
+        );
     }
 
     #[test]
     fn parses_kinds_and_rejects_bad_values() {
-        let c: ExtractorConfig = from_toml("kind = \"pointnet2\"\npretrained = \"w.safetensors\"\nfreeze_encoder = true").unwrap();
+        let c: ExtractorConfig = from_toml(
+            "kind = \"pointnet2\"\npretrained = \"w.safetensors\"\nfreeze_encoder = true",
+        )
+        .unwrap();
         assert_eq!(c.kind, ExtractorKind::Pointnet2);
         let e = c.clone();
         assert!(e.validate("learner.extractor").is_ok());
-        let bad = ExtractorConfig { visual_dim: 0, ..Default::default() };
+        let bad = ExtractorConfig {
+            visual_dim: 0,
+            ..Default::default()
+        };
         assert_eq!(
             bad.validate("learner.extractor").unwrap_err().to_string(),
             "invalid config value `learner.extractor.visual_dim` = 0: must be in [1, 4096]"
         );
-        let bad = ExtractorConfig { freeze_encoder: true, kind: ExtractorKind::Dp3, ..Default::default() };
-        assert!(bad.validate("x").unwrap_err().to_string().contains("x.freeze_encoder"));
-        let bad = ExtractorConfig { pretrained: Some("a".into()), ..Default::default() };
-        assert!(bad.validate("").unwrap_err().to_string().contains("`pretrained`"));
+        let bad = ExtractorConfig {
+            freeze_encoder: true,
+            kind: ExtractorKind::Dp3,
+            ..Default::default()
+        };
+        assert!(bad
+            .validate("x")
+            .unwrap_err()
+            .to_string()
+            .contains("x.freeze_encoder"));
+        let bad = ExtractorConfig {
+            pretrained: Some("a".into()),
+            ..Default::default()
+        };
+        assert!(bad
+            .validate("")
+            .unwrap_err()
+            .to_string()
+            .contains("`pretrained`"));
         assert!(from_toml::<ExtractorConfig>("kind = \"voxnet\"").is_err());
     }
 }

@@ -9,14 +9,26 @@ use thiserror::Error;
 #[derive(Debug, Error, PartialEq)]
 pub enum ConfigError {
     #[error("invalid config value `{field}` = {value}: {expected}")]
-    Invalid { field: String, value: String, expected: String },
+    Invalid {
+        field: String,
+        value: String,
+        expected: String,
+    },
     #[error("cannot parse config: {0}")]
     Parse(String),
 }
 
 impl ConfigError {
-    pub fn invalid(field: impl Into<String>, value: impl std::fmt::Display, expected: impl Into<String>) -> Self {
-        Self::Invalid { field: field.into(), value: value.to_string(), expected: expected.into() }
+    pub fn invalid(
+        field: impl Into<String>,
+        value: impl std::fmt::Display,
+        expected: impl Into<String>,
+    ) -> Self {
+        Self::Invalid {
+            field: field.into(),
+            value: value.to_string(),
+            expected: expected.into(),
+        }
     }
 }
 
@@ -36,13 +48,21 @@ pub fn check_range<T: PartialOrd + std::fmt::Display>(
     if value >= lo && value <= hi {
         Ok(())
     } else {
-        Err(ConfigError::invalid(join(prefix, name), &value, format!("must be in [{lo}, {hi}]")))
+        Err(ConfigError::invalid(
+            join(prefix, name),
+            &value,
+            format!("must be in [{lo}, {hi}]"),
+        ))
     }
 }
 
 /// `prefix.name`, or `name` at the top level.
 pub fn join(prefix: &str, name: &str) -> String {
-    if prefix.is_empty() { name.to_string() } else { format!("{prefix}.{name}") }
+    if prefix.is_empty() {
+        name.to_string()
+    } else {
+        format!("{prefix}.{name}")
+    }
 }
 
 /// Parses a TOML document into `T` (missing fields take defaults) and validates it.
@@ -60,7 +80,10 @@ mod tests {
     #[test]
     fn range_error_names_the_field() {
         let e = check_range("env.camera", "width", 0, 16, 1024).unwrap_err();
-        assert_eq!(e.to_string(), "invalid config value `env.camera.width` = 0: must be in [16, 1024]");
+        assert_eq!(
+            e.to_string(),
+            "invalid config value `env.camera.width` = 0: must be in [16, 1024]"
+        );
     }
 }
 pub mod extractor;

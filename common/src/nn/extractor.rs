@@ -4,8 +4,8 @@
 //! `[visual(t), visual(t-1), aux(t), aux(t-1)]` (thesis Table 4.1: 2 x 248 + 2 x 8 = 512).
 //! Visual data of a batch is stored frame-major: entry `f * B + i` is frame `f` of sample `i`.
 
-use thiserror::Error;
 use tch::{nn, Device, Tensor};
+use thiserror::Error;
 
 use super::dp3::Dp3Encoder;
 use super::layers::Linear;
@@ -57,26 +57,46 @@ impl ObsBatch {
     pub fn from_observations(obs: &[&Observation], device: Device) -> Result<Self, ObsBatchError> {
         let first = obs.first().ok_or(ObsBatchError::Empty)?;
         let frames = first.frames.len();
-        let dim = first.frames.first().map(|f| f.vector.len()).ok_or(ObsBatchError::Empty)?;
+        let dim = first
+            .frames
+            .first()
+            .map(|f| f.vector.len())
+            .ok_or(ObsBatchError::Empty)?;
         let mut vector = Vec::with_capacity(obs.len() * frames * dim);
         for (i, o) in obs.iter().enumerate() {
             if o.frames.len() != frames {
-                return Err(ObsBatchError::Inconsistent(i, format!("{} frames, expected {frames}", o.frames.len())));
+                return Err(ObsBatchError::Inconsistent(
+                    i,
+                    format!("{} frames, expected {frames}", o.frames.len()),
+                ));
             }
             for f in &o.frames {
                 if f.vector.len() != dim {
-                    return Err(ObsBatchError::Inconsistent(i, format!("vector of {}, expected {dim}", f.vector.len())));
+                    return Err(ObsBatchError::Inconsistent(
+                        i,
+                        format!("vector of {}, expected {dim}", f.vector.len()),
+                    ));
                 }
                 vector.extend_from_slice(&f.vector);
             }
         }
-        let vector = Tensor::from_slice(&vector).view([obs.len() as i64, (frames * dim) as i64]).to_device(device);
-        let visuals: Vec<(usize, &Visual)> =
-            (0..frames).flat_map(|f| obs.iter().enumerate().map(move |(i, o)| (i, &o.frames[f].visual))).collect();
+        let vector = Tensor::from_slice(&vector)
+            .view([obs.len() as i64, (frames * dim) as i64])
+            .to_device(device);
+        let visuals: Vec<(usize, &Visual)> = (0..frames)
+            .flat_map(|f| {
+                obs.iter()
+                    .enumerate()
+                    .map(move |(i, o)| (i, &o.frames[f].visual))
+            })
+            .collect();
         let visual = match &first.frames[0].visual {
             Visual::None => {
                 if let Some((i, _)) = visuals.iter().find(|(_, v)| !matches!(v, Visual::None)) {
-                    return Err(ObsBatchError::Inconsistent(*i, "visual data in a batch without".into()));
+                    return Err(ObsBatchError::Inconsistent(
+                        *i,
+                        "visual data in a batch without".into(),
+                    ));
                 }
                 VisualBatch::None
             }
@@ -96,7 +116,10 @@ impl ObsBatch {
     }
 }
 
-fn points_batch(visuals: &[(usize, &Visual)], device: Device) -> Result<VisualBatch, ObsBatchError> {
+fn points_batch(
+    visuals: &[(usize, &Visual)],
+    device: Device,
+) -> Result<VisualBatch, ObsBatchError> {
     let mut clouds = Vec::with_capacity(visuals.len());
     for (i, v) in visuals {
         match v {
@@ -105,16 +128,31 @@ fn points_batch(visuals: &[(usize, &Visual)], device: Device) -> Result<VisualBa
         }
     }
     let colour = !clouds[0].1.rgb.is_empty();
-    let n = clouds.iter().map(|(_, c)| c.len()).max().unwrap_or(0).max(1);
+    let n = clouds
+        .iter()
+        .map(|(_, c)| c.len())
+        .max()
+        .unwrap_or(0)
+        .max(1);
     let (mut xyz, mut rgb, mut weights) = (Vec::new(), Vec::new(), Vec::new());
     for (i, c) in &clouds {
-        if c.xyz.len() % 3 != 0 || (colour && c.rgb.len() != c.xyz.len()) || (!colour && !c.rgb.is_empty()) {
-            return Err(ObsBatchError::Inconsistent(*i, "xyz / rgb lengths do not match the batch".into()));
+        if c.xyz.len() % 3 != 0
+            || (colour && c.rgb.len() != c.xyz.len())
+            || (!colour && !c.rgb.is_empty())
+        {
+            return Err(ObsBatchError::Inconsistent(
+                *i,
+                "xyz / rgb lengths do not match the batch".into(),
+            ));
         }
         for p in 0..n {
             // Padding repeats the first point (an empty cloud is one point at the origin).
             let src = if p < c.len() { p } else { 0 };
-            weights.push(if p < c.len() || (c.is_empty() && p == 0) { 1f32 } else { 0.0 });
+            weights.push(if p < c.len() || (c.is_empty() && p == 0) {
+                1f32
+            } else {
+                0.0
+            });
             for k in 0..3 {
                 xyz.push(c.xyz.get(3 * src + k).copied().unwrap_or(0.0));
                 if colour {
@@ -128,7 +166,9 @@ fn points_batch(visuals: &[(usize, &Visual)], device: Device) -> Result<VisualBa
     Ok(VisualBatch::Points {
         xyz: Tensor::from_slice(&xyz).view(shape).to_device(device),
         rgb: colour.then(|| Tensor::from_slice(&rgb).view(shape).to_device(device)),
-        weights: Tensor::from_slice(&weights).view([m, n as i64]).to_device(device),
+        weights: Tensor::from_slice(&weights)
+            .view([m, n as i64])
+            .to_device(device),
     })
 }
 
@@ -174,9 +214,16 @@ impl FeatureExtractor for StackedExtractor {
 
     fn forward(&self, obs: &ObsBatch) -> Tensor {
         let b = obs.vector.size()[0];
-        let aux = self.aux.forward(&obs.vector.view([b, self.frames, PROPRIO_DIM as i64])).relu().view([b, -1]);
+        let aux = self
+            .aux
+            .forward(&obs.vector.view([b, self.frames, PROPRIO_DIM as i64]))
+            .relu()
+            .view([b, -1]);
         let v = self.visual.encode(&obs.visual);
-        let v = v.view([self.frames, b, -1]).permute([1, 0, 2]).reshape([b, -1]);
+        let v = v
+            .view([self.frames, b, -1])
+            .permute([1, 0, 2])
+            .reshape([b, -1]);
         Tensor::cat(&[v, aux], 1)
     }
 }
@@ -195,25 +242,42 @@ impl VisualEncoder for OctreeCnn {
 
 /// Builds the extractor that `cfg` describes under `path`. `vector_dim` is the length of an
 /// observation's vector (all frames): the flat feature size, or `frames * PROPRIO_DIM`.
-pub fn build_extractor(path: &nn::Path, cfg: &ExtractorConfig, vector_dim: i64) -> anyhow::Result<Box<dyn FeatureExtractor>> {
+pub fn build_extractor(
+    path: &nn::Path,
+    cfg: &ExtractorConfig,
+    vector_dim: i64,
+) -> anyhow::Result<Box<dyn FeatureExtractor>> {
     use crate::config::Validate;
     cfg.validate("extractor")?;
     if cfg.kind == ExtractorKind::Flat {
         return Ok(Box::new(FlatExtractor { dim: vector_dim }));
     }
     let p = PROPRIO_DIM as i64;
-    anyhow::ensure!(vector_dim > 0 && vector_dim % p == 0, "a visual extractor needs frames x {p} proprioceptive values, got {vector_dim}");
+    anyhow::ensure!(
+        vector_dim > 0 && vector_dim % p == 0,
+        "a visual extractor needs frames x {p} proprioceptive values, got {vector_dim}"
+    );
     let visual: Box<dyn VisualEncoder> = match cfg.kind {
         ExtractorKind::Octree => Box::new(OctreeCnn::new(&(path / "octree"), cfg.visual_dim)),
-        ExtractorKind::Dp3 => Box::new(Dp3Encoder::new(&(path / "dp3"), cfg.colour, cfg.visual_dim)),
+        ExtractorKind::Dp3 => {
+            Box::new(Dp3Encoder::new(&(path / "dp3"), cfg.colour, cfg.visual_dim))
+        }
         ExtractorKind::Pointnet1 | ExtractorKind::Pointnet2 => {
-            let approach = if cfg.kind == ExtractorKind::Pointnet1 { PointNetApproach::Global } else { PointNetApproach::GlobalAndPointwise };
+            let approach = if cfg.kind == ExtractorKind::Pointnet1 {
+                PointNetApproach::Global
+            } else {
+                PointNetApproach::GlobalAndPointwise
+            };
             Box::new(PointNetExtractor::new(&(path / "pointnet"), approach, cfg)?)
         }
         ExtractorKind::Flat => unreachable!(),
     };
     let aux = Linear::new(&(path / "aux"), p, cfg.aux_dim, true);
-    Ok(Box::new(StackedExtractor { visual, aux, frames: vector_dim / p }))
+    Ok(Box::new(StackedExtractor {
+        visual,
+        aux,
+        frames: vector_dim / p,
+    }))
 }
 
 #[cfg(test)]

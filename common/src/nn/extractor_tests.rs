@@ -10,19 +10,37 @@ fn obs_of(visuals: Vec<Visual>, seed: f32) -> Observation {
     let frames = visuals
         .into_iter()
         .enumerate()
-        .map(|(f, visual)| Arc::new(Frame { visual, vector: (0..PROPRIO_DIM).map(|k| seed + f as f32 + 0.1 * k as f32).collect() }))
+        .map(|(f, visual)| {
+            Arc::new(Frame {
+                visual,
+                vector: (0..PROPRIO_DIM)
+                    .map(|k| seed + f as f32 + 0.1 * k as f32)
+                    .collect(),
+            })
+        })
         .collect();
     Observation { frames }
 }
 
 fn octree_obs(batch: usize) -> Vec<Observation> {
-    (0..batch).map(|i| obs_of((0..STACK).map(|f| Visual::Octree(surface_octree((i * STACK + f) as u64))).collect(), i as f32)).collect()
+    (0..batch)
+        .map(|i| {
+            obs_of(
+                (0..STACK)
+                    .map(|f| Visual::Octree(surface_octree((i * STACK + f) as u64)))
+                    .collect(),
+                i as f32,
+            )
+        })
+        .collect()
 }
 
 fn cloud_obs(batch: usize, colour: bool) -> Vec<Observation> {
     (0..batch)
         .map(|i| {
-            let clouds = (0..STACK).map(|f| Visual::Points(surface_cloud((i * 7 + f) as u64, 40 + 13 * i + f, colour))).collect();
+            let clouds = (0..STACK)
+                .map(|f| Visual::Points(surface_cloud((i * 7 + f) as u64, 40 + 13 * i + f, colour)))
+                .collect();
             obs_of(clouds, i as f32)
         })
         .collect()
@@ -36,8 +54,17 @@ fn batch(obs: &[Observation]) -> ObsBatch {
 fn build(kind: ExtractorKind, colour: bool) -> (nn::VarStore, Box<dyn FeatureExtractor>) {
     tch::manual_seed(0);
     let vs = nn::VarStore::new(Device::Cpu);
-    let cfg = ExtractorConfig { kind, colour, ..Default::default() };
-    let e = build_extractor(&(vs.root() / "extractor"), &cfg, (STACK * PROPRIO_DIM) as i64).unwrap();
+    let cfg = ExtractorConfig {
+        kind,
+        colour,
+        ..Default::default()
+    };
+    let e = build_extractor(
+        &(vs.root() / "extractor"),
+        &cfg,
+        (STACK * PROPRIO_DIM) as i64,
+    )
+    .unwrap();
     (vs, e)
 }
 
@@ -52,7 +79,11 @@ fn every_extractor_gives_512_features_for_stacked_frames() {
         (ExtractorKind::Dp3, true),
     ] {
         let (_vs, e) = build(kind, colour);
-        let obs = if kind == ExtractorKind::Octree { octree_obs(b) } else { cloud_obs(b, colour) };
+        let obs = if kind == ExtractorKind::Octree {
+            octree_obs(b)
+        } else {
+            cloud_obs(b, colour)
+        };
         let y = e.forward(&batch(&obs));
         assert_eq!(y.size(), [b as i64, 512], "{kind:?}");
         assert_eq!(e.features_dim(), 512);
@@ -69,7 +100,12 @@ fn features_are_ordered_visual_then_aux_newest_first() {
     let obs = octree_obs(2);
     let y = e.forward(&batch(&obs));
     // Swapping the two frames of every observation swaps the halves of both parts.
-    let swapped: Vec<Observation> = obs.iter().map(|o| Observation { frames: vec![o.frames[1].clone(), o.frames[0].clone()] }).collect();
+    let swapped: Vec<Observation> = obs
+        .iter()
+        .map(|o| Observation {
+            frames: vec![o.frames[1].clone(), o.frames[0].clone()],
+        })
+        .collect();
     let z = e.forward(&batch(&swapped));
     let part = |t: &Tensor, a: i64, n: i64| t.narrow(1, a, n);
     assert!(part(&y, 0, 248).allclose(&part(&z, 248, 248), 1e-5, 1e-6, false));
@@ -84,7 +120,10 @@ fn padding_point_clouds_does_not_change_features() {
     let all = e.forward(&batch(&obs));
     for (i, o) in obs.iter().enumerate() {
         let one = e.forward(&batch(std::slice::from_ref(o)));
-        assert!(one.get(0).allclose(&all.get(i as i64), 1e-4, 1e-5, false), "sample {i}");
+        assert!(
+            one.get(0).allclose(&all.get(i as i64), 1e-4, 1e-5, false),
+            "sample {i}"
+        );
     }
 }
 
@@ -107,7 +146,9 @@ fn grad_norm(vs: &nn::VarStore, part: &str) -> f64 {
 #[test]
 fn gradients_reach_every_octree_layer() {
     let (vs, e) = build(ExtractorKind::Octree, true);
-    e.forward(&batch(&octree_obs(2))).sum(Kind::Float).backward();
+    e.forward(&batch(&octree_obs(2)))
+        .sum(Kind::Float)
+        .backward();
     for part in ["conv_d4", "conv_d3", "conv1x1_d2", "octree.fc", "aux"] {
         assert!(grad_norm(&vs, part) > 0.0, "{part}");
     }
@@ -125,47 +166,93 @@ fn pretrained_weights_round_trip_and_a_frozen_encoder_gets_no_gradient() {
 
     tch::manual_seed(6);
     let vs = nn::VarStore::new(Device::Cpu);
-    let cfg = ExtractorConfig { kind: ExtractorKind::Pointnet2, pretrained: Some(file.clone()), freeze_encoder: true, ..Default::default() };
+    let cfg = ExtractorConfig {
+        kind: ExtractorKind::Pointnet2,
+        pretrained: Some(file.clone()),
+        freeze_encoder: true,
+        ..Default::default()
+    };
     let e = build_extractor(&vs.root(), &cfg, 20).unwrap();
-    let loaded: Vec<Tensor> = vs.variables().into_iter().filter(|(n, _)| n.contains("encoder")).map(|(_, t)| t).collect();
+    let loaded: Vec<Tensor> = vs
+        .variables()
+        .into_iter()
+        .filter(|(n, _)| n.contains("encoder"))
+        .map(|(_, t)| t)
+        .collect();
     assert_eq!(loaded.len(), src.named_tensors().len());
     for (name, t) in src.named_tensors() {
         let v = &vs.variables()[&format!("pointnet.encoder.{name}")];
         assert!(v.equal(t), "{name}");
         assert!(!v.requires_grad(), "{name} is frozen");
     }
-    e.forward(&batch(&cloud_obs(2, true))).sum(Kind::Float).backward();
+    e.forward(&batch(&cloud_obs(2, true)))
+        .sum(Kind::Float)
+        .backward();
     assert_eq!(grad_norm(&vs, "encoder"), 0.0);
-    for part in ["pointnet.global", "pointnet.pointwise", "pointnet.fc", "aux"] {
+    for part in [
+        "pointnet.global",
+        "pointnet.pointwise",
+        "pointnet.fc",
+        "aux",
+    ] {
         assert!(grad_norm(&vs, part) > 0.0, "{part}");
     }
     // An encoder trained from scratch gets gradients.
     let vs2 = nn::VarStore::new(Device::Cpu);
-    let cfg2 = ExtractorConfig { kind: ExtractorKind::Pointnet1, colour: false, ..Default::default() };
+    let cfg2 = ExtractorConfig {
+        kind: ExtractorKind::Pointnet1,
+        colour: false,
+        ..Default::default()
+    };
     let e2 = build_extractor(&vs2.root(), &cfg2, 20).unwrap();
-    e2.forward(&batch(&cloud_obs(2, false))).sum(Kind::Float).backward();
+    e2.forward(&batch(&cloud_obs(2, false)))
+        .sum(Kind::Float)
+        .backward();
     assert!(grad_norm(&vs2, "encoder") > 0.0);
     // Weights for the wrong number of input channels are rejected with a clear message.
-    let bad = ExtractorConfig { colour: false, ..cfg };
-    let err = build_extractor(&nn::VarStore::new(Device::Cpu).root(), &bad, 20).err().unwrap();
+    let bad = ExtractorConfig {
+        colour: false,
+        ..cfg
+    };
+    let err = build_extractor(&nn::VarStore::new(Device::Cpu).root(), &bad, 20)
+        .err()
+        .unwrap();
     assert!(err.to_string().contains("input channels"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
 fn bad_batches_are_errors() {
-    assert!(matches!(ObsBatch::from_observations(&[], Device::Cpu), Err(ObsBatchError::Empty)));
+    assert!(matches!(
+        ObsBatch::from_observations(&[], Device::Cpu),
+        Err(ObsBatchError::Empty)
+    ));
     let mut obs = octree_obs(2);
     obs[1] = cloud_obs(1, false).remove(0);
     let refs: Vec<&Observation> = obs.iter().collect();
-    assert!(matches!(ObsBatch::from_observations(&refs, Device::Cpu), Err(ObsBatchError::Inconsistent(1, _))));
+    assert!(matches!(
+        ObsBatch::from_observations(&refs, Device::Cpu),
+        Err(ObsBatchError::Inconsistent(1, _))
+    ));
     let mut bad = octree_obs(1);
     let mut f = (*bad[0].frames[0]).clone();
-    f.visual = Visual::Octree(crate::octree::Octree { keys: vec![3, 2], features: vec![[0.0; 7]; 2] });
+    f.visual = Visual::Octree(crate::octree::Octree {
+        keys: vec![3, 2],
+        features: vec![[0.0; 7]; 2],
+    });
     bad[0].frames[0] = Arc::new(f);
     let refs: Vec<&Observation> = bad.iter().collect();
-    assert!(matches!(ObsBatch::from_observations(&refs, Device::Cpu), Err(ObsBatchError::Octree(_))));
-    let empty = obs_of(vec![Visual::Points(PointCloud::default()), Visual::Points(PointCloud::default())], 0.0);
+    assert!(matches!(
+        ObsBatch::from_observations(&refs, Device::Cpu),
+        Err(ObsBatchError::Octree(_))
+    ));
+    let empty = obs_of(
+        vec![
+            Visual::Points(PointCloud::default()),
+            Visual::Points(PointCloud::default()),
+        ],
+        0.0,
+    );
     let b = ObsBatch::from_observations(&[&empty], Device::Cpu).unwrap();
     let (_vs, e) = build(ExtractorKind::Dp3, false);
     assert_eq!(e.forward(&b).size(), [1, 512]);

@@ -15,10 +15,16 @@ pub struct Linear {
 impl Linear {
     pub fn new(path: &nn::Path, in_dim: i64, out_dim: i64, trainable: bool) -> Self {
         let bound = 1.0 / (in_dim as f64).sqrt();
-        let init = Init::Uniform { lo: -bound, up: bound };
+        let init = Init::Uniform {
+            lo: -bound,
+            up: bound,
+        };
         let ws = nn::init(init, &[out_dim, in_dim], path.device());
         let bs = nn::init(init, &[out_dim], path.device());
-        Self { ws: path.add("weight", ws, trainable), bs: path.add("bias", bs, trainable) }
+        Self {
+            ws: path.add("weight", ws, trainable),
+            bs: path.add("bias", bs, trainable),
+        }
     }
 
     pub fn forward(&self, x: &Tensor) -> Tensor {
@@ -38,7 +44,11 @@ impl LayerNorm {
     pub fn new(path: &nn::Path, dim: i64, trainable: bool) -> Self {
         let ws = Tensor::ones([dim], (Kind::Float, path.device()));
         let bs = Tensor::zeros([dim], (Kind::Float, path.device()));
-        Self { ws: path.add("weight", ws, trainable), bs: path.add("bias", bs, trainable), dim }
+        Self {
+            ws: path.add("weight", ws, trainable),
+            bs: path.add("bias", bs, trainable),
+            dim,
+        }
     }
 
     pub fn forward(&self, x: &Tensor) -> Tensor {
@@ -73,7 +83,8 @@ impl MlpBlock {
 pub fn mixed_pool(x: &Tensor, weights: &Tensor) -> Tensor {
     let max = x.amax([1], false);
     let w = weights.unsqueeze(-1);
-    let mean = (x * &w).sum_dim_intlist(&[1i64][..], false, Kind::Float) / w.sum_dim_intlist(&[1i64][..], false, Kind::Float);
+    let mean = (x * &w).sum_dim_intlist(&[1i64][..], false, Kind::Float)
+        / w.sum_dim_intlist(&[1i64][..], false, Kind::Float);
     Tensor::cat(&[max, mean], -1)
 }
 

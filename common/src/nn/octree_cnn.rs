@@ -60,7 +60,9 @@ impl OctreeBatch {
         features.extend_from_slice(&[0.0; CHANNELS]);
         Self {
             num_octrees: index.num_octrees as i64,
-            leaf_features: Tensor::from_slice(&features).view([-1, CHANNELS as i64]).to_device(device),
+            leaf_features: Tensor::from_slice(&features)
+                .view([-1, CHANNELS as i64])
+                .to_device(device),
             level4: LevelTensors::new(&index.level4, device),
             level3: LevelTensors::new(&index.level3, device),
             full: Tensor::from_slice(&index.full).to_device(device),
@@ -75,14 +77,20 @@ pub fn octree_conv(rows: &Tensor, level: &LevelTensors, weight: &Tensor) -> Tens
     let cin = rows.size()[1];
     let blocks = Tensor::embedding(rows, &level.block, -1, false, false);
     // [octets, z, y, x, C] viewed as NCDHW: the channels-last layout conv3d handles natively.
-    let blocks = blocks.view([level.num_octets, 4, 4, 4, cin]).permute([0, 4, 1, 2, 3]);
+    let blocks = blocks
+        .view([level.num_octets, 4, 4, 4, cin])
+        .permute([0, 4, 1, 2, 3]);
     blocks.conv3d(weight, None::<Tensor>, [1, 1, 1], [0, 0, 0], [1, 1, 1], 1)
 }
 
 /// Max over the 8 children of each octet: `[octets, C, 2, 2, 2]` -> `[octets, C]`.
 pub fn pool_children(children: &Tensor) -> Tensor {
     let s = children.size();
-    children.permute([0, 2, 3, 4, 1]).reshape([s[0], 8, s[1]]).max_dim(1, false).0
+    children
+        .permute([0, 2, 3, 4, 1])
+        .reshape([s[0], 8, s[1]])
+        .max_dim(1, false)
+        .0
 }
 
 /// The octree feature extractor's visual branch: a batch of octrees -> `[octrees, out_dim]`.
@@ -97,7 +105,14 @@ pub struct OctreeCnn {
 /// Xavier-uniform initialisation of a `[Cout, Cin, 3, 3, 3]` kernel (as torch computes fans).
 fn xavier_conv(path: &nn::Path, name: &str, cin: i64, cout: i64) -> Tensor {
     let bound = (6.0 / (27 * (cin + cout)) as f64).sqrt();
-    path.var(name, &[cout, cin, 3, 3, 3], Init::Uniform { lo: -bound, up: bound })
+    path.var(
+        name,
+        &[cout, cin, 3, 3, 3],
+        Init::Uniform {
+            lo: -bound,
+            up: bound,
+        },
+    )
 }
 
 impl OctreeCnn {
@@ -113,14 +128,25 @@ impl OctreeCnn {
 
     /// The full depth-2 level after the 1x1 convolution: `[octrees, 64 nodes, 16]`.
     pub fn depth2(&self, batch: &OctreeBatch) -> Tensor {
-        let d3 = pool_children(&octree_conv(&batch.leaf_features, &batch.level4, &self.conv4)).relu();
+        let d3 = pool_children(&octree_conv(
+            &batch.leaf_features,
+            &batch.level4,
+            &self.conv4,
+        ))
+        .relu();
         let d2 = pool_children(&octree_conv(&d3, &batch.level3, &self.conv3)).relu();
         let full = Tensor::embedding(&d2, &batch.full, -1, false, false);
-        self.conv1x1.forward(&full).relu().view([batch.num_octrees, FULL_NODES as i64, CONV_CHANNELS[2]])
+        self.conv1x1.forward(&full).relu().view([
+            batch.num_octrees,
+            FULL_NODES as i64,
+            CONV_CHANNELS[2],
+        ])
     }
 
     pub fn forward(&self, batch: &OctreeBatch) -> Tensor {
-        self.fc.forward(&self.depth2(batch).view([batch.num_octrees, -1])).relu()
+        self.fc
+            .forward(&self.depth2(batch).view([batch.num_octrees, -1]))
+            .relu()
     }
 }
 

@@ -27,9 +27,20 @@ pub const FULL_NODES: usize = 1 << (3 * FULL_DEPTH);
 #[derive(Debug, Error, PartialEq)]
 pub enum OctreeIndexError {
     #[error("octree {octree}: {keys} keys but {features} feature rows")]
-    LengthMismatch { octree: usize, keys: usize, features: usize },
-    #[error("octree {octree}: keys must be strictly increasing and < {max}, found {key} at {position}")]
-    BadKey { octree: usize, position: usize, key: u16, max: usize },
+    LengthMismatch {
+        octree: usize,
+        keys: usize,
+        features: usize,
+    },
+    #[error(
+        "octree {octree}: keys must be strictly increasing and < {max}, found {key} at {position}"
+    )]
+    BadKey {
+        octree: usize,
+        position: usize,
+        key: u16,
+        max: usize,
+    },
 }
 
 /// Index of one convolved level (see the module docs).
@@ -60,14 +71,20 @@ pub struct OctreeIndex {
 /// Morton key of `(x, y, z)` with `bits` bits per axis (x in the lowest bit of each triple).
 pub fn morton_encode(x: usize, y: usize, z: usize, bits: u32) -> usize {
     (0..bits).fold(0, |k, i| {
-        k | ((x >> i) & 1) << (3 * i) | ((y >> i) & 1) << (3 * i + 1) | ((z >> i) & 1) << (3 * i + 2)
+        k | ((x >> i) & 1) << (3 * i)
+            | ((y >> i) & 1) << (3 * i + 1)
+            | ((z >> i) & 1) << (3 * i + 2)
     })
 }
 
 /// Inverse of [`morton_encode`].
 pub fn morton_decode(key: usize, bits: u32) -> (usize, usize, usize) {
     (0..bits).fold((0, 0, 0), |(x, y, z), i| {
-        (x | ((key >> (3 * i)) & 1) << i, y | ((key >> (3 * i + 1)) & 1) << i, z | ((key >> (3 * i + 2)) & 1) << i)
+        (
+            x | ((key >> (3 * i)) & 1) << i,
+            y | ((key >> (3 * i + 1)) & 1) << i,
+            z | ((key >> (3 * i + 2)) & 1) << i,
+        )
     })
 }
 
@@ -79,7 +96,10 @@ struct Lookup {
 
 impl Lookup {
     fn new(nodes: usize) -> Self {
-        Self { rows: vec![-1; nodes], touched: Vec::new() }
+        Self {
+            rows: vec![-1; nodes],
+            touched: Vec::new(),
+        }
     }
     fn set(&mut self, key: usize, row: i64) {
         self.rows[key] = row;
@@ -100,7 +120,11 @@ fn push_octet(level: &mut LevelIndex, lookup: &Lookup, parent: usize, bits: u32)
     let (px, py, pz) = morton_decode(parent, bits - 1);
     let mut block = [-1i64; 64];
     for (b, slot) in block.iter_mut().enumerate() {
-        let (x, y, z) = (2 * px as i64 - 1 + (b & 3) as i64, 2 * py as i64 - 1 + ((b >> 2) & 3) as i64, 2 * pz as i64 - 1 + (b >> 4) as i64);
+        let (x, y, z) = (
+            2 * px as i64 - 1 + (b & 3) as i64,
+            2 * py as i64 - 1 + ((b >> 2) & 3) as i64,
+            2 * pz as i64 - 1 + (b >> 4) as i64,
+        );
         if (0..res).contains(&x) && (0..res).contains(&y) && (0..res).contains(&z) {
             *slot = lookup.rows[morton_encode(x as usize, y as usize, z as usize, bits)];
         }
@@ -118,7 +142,10 @@ impl OctreeIndex {
     /// Builds the index of a batch; fails on octrees that break the layout.
     pub fn build(octrees: &[&Octree]) -> Result<Self, OctreeIndexError> {
         let leaves: usize = octrees.iter().map(|o| o.keys.len()).sum();
-        let mut idx = OctreeIndex { num_octrees: octrees.len(), ..Default::default() };
+        let mut idx = OctreeIndex {
+            num_octrees: octrees.len(),
+            ..Default::default()
+        };
         idx.leaf_features.reserve(leaves * CHANNELS);
         let mut lut4 = Lookup::new(RESOLUTION.pow(3));
         let mut lut3 = Lookup::new((RESOLUTION / 2).pow(3));
@@ -175,13 +202,22 @@ impl OctreeIndex {
 
 fn validate(o: usize, tree: &Octree) -> Result<(), OctreeIndexError> {
     if tree.keys.len() != tree.features.len() {
-        return Err(OctreeIndexError::LengthMismatch { octree: o, keys: tree.keys.len(), features: tree.features.len() });
+        return Err(OctreeIndexError::LengthMismatch {
+            octree: o,
+            keys: tree.keys.len(),
+            features: tree.features.len(),
+        });
     }
     let max = RESOLUTION.pow(3);
     let mut prev: Option<u16> = None;
     for (i, &k) in tree.keys.iter().enumerate() {
         if k as usize >= max || prev.is_some_and(|p| k <= p) {
-            return Err(OctreeIndexError::BadKey { octree: o, position: i, key: k, max });
+            return Err(OctreeIndexError::BadKey {
+                octree: o,
+                position: i,
+                key: k,
+                max,
+            });
         }
         prev = Some(k);
     }
@@ -193,7 +229,10 @@ mod tests {
     use super::*;
 
     fn tree(keys: &[u16]) -> Octree {
-        Octree { keys: keys.to_vec(), features: keys.iter().map(|&k| [k as f32; CHANNELS]).collect() }
+        Octree {
+            keys: keys.to_vec(),
+            features: keys.iter().map(|&k| [k as f32; CHANNELS]).collect(),
+        }
     }
 
     #[test]
@@ -224,8 +263,14 @@ mod tests {
         assert_eq!(b[0], 3); // (-1,-1,-1) is outside: sentinel
         assert_eq!(b.iter().filter(|&&r| r != 3).count(), 3);
         // Octet 1 (parent (1,0,0)) sees leaf (1,0,0) at local (0,1,1) and (2,0,0) at (1,1,1).
-        assert_eq!((idx.level4.block[64 + 20], idx.level4.block[64 + 21]), (1, 2));
-        assert!(idx.level4.block[128..].iter().all(|&r| r == 3), "the zero octet");
+        assert_eq!(
+            (idx.level4.block[64 + 20], idx.level4.block[64 + 21]),
+            (1, 2)
+        );
+        assert!(
+            idx.level4.block[128..].iter().all(|&r| r == 3),
+            "the zero octet"
+        );
         let full_row = idx.full.iter().filter(|&&r| r != 1).count();
         assert_eq!(full_row, 1);
     }
@@ -255,7 +300,10 @@ mod tests {
         assert!(matches!(e, OctreeIndexError::BadKey { position: 0, .. }));
         let mut t = tree(&[1]);
         t.features.clear();
-        assert!(matches!(OctreeIndex::build(&[&t]).unwrap_err(), OctreeIndexError::LengthMismatch { .. }));
+        assert!(matches!(
+            OctreeIndex::build(&[&t]).unwrap_err(),
+            OctreeIndexError::LengthMismatch { .. }
+        ));
     }
 }
 
@@ -268,11 +316,27 @@ mod dump {
         let trees: Vec<Octree> = (0..128).map(crate::nn::synthetic::surface_octree).collect();
         let refs: Vec<&Octree> = trees.iter().collect();
         let idx = OctreeIndex::build(&refs).unwrap();
-        let w = |name: &str, v: &[i64]| std::fs::write(format!("/tmp/nnproto/{name}.bin"), v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>()).unwrap();
+        let w = |name: &str, v: &[i64]| {
+            std::fs::write(
+                format!("/tmp/nnproto/{name}.bin"),
+                v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>(),
+            )
+            .unwrap()
+        };
         w("block4", &idx.level4.block);
         w("block3", &idx.level3.block);
         w("full", &idx.full);
-        std::fs::write("/tmp/nnproto/feat.bin", idx.leaf_features.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>()).unwrap();
-        println!("rows4 {} oct4 {} rows3 {} oct3 {}", idx.level4.num_rows, idx.level4.num_octets, idx.level3.num_rows, idx.level3.num_octets);
+        std::fs::write(
+            "/tmp/nnproto/feat.bin",
+            idx.leaf_features
+                .iter()
+                .flat_map(|x| x.to_le_bytes())
+                .collect::<Vec<u8>>(),
+        )
+        .unwrap();
+        println!(
+            "rows4 {} oct4 {} rows3 {} oct3 {}",
+            idx.level4.num_rows, idx.level4.num_octets, idx.level3.num_rows, idx.level3.num_octets
+        );
     }
 }

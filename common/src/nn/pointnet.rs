@@ -88,16 +88,23 @@ impl PointNetEncoder {
 
     pub fn save(&self, file: &Path) -> anyhow::Result<()> {
         let named = self.named_tensors();
-        let cpu: Vec<(String, Tensor)> = named.iter().map(|(n, t)| (n.clone(), t.to_device(tch::Device::Cpu))).collect();
+        let cpu: Vec<(String, Tensor)> = named
+            .iter()
+            .map(|(n, t)| (n.clone(), t.to_device(tch::Device::Cpu)))
+            .collect();
         Tensor::write_safetensors(&cpu, file).with_context(|| format!("writing {}", file.display()))
     }
 
     /// Copies weights from a safetensors file; every tensor must be present with its shape.
     pub fn load(&self, file: &Path) -> anyhow::Result<()> {
-        let stored: HashMap<String, Tensor> =
-            Tensor::read_safetensors(file).with_context(|| format!("reading PointNet weights {}", file.display()))?.into_iter().collect();
+        let stored: HashMap<String, Tensor> = Tensor::read_safetensors(file)
+            .with_context(|| format!("reading PointNet weights {}", file.display()))?
+            .into_iter()
+            .collect();
         for (name, var) in self.named_tensors() {
-            let Some(t) = stored.get(&name) else { bail!("{}: no tensor `{name}`", file.display()) };
+            let Some(t) = stored.get(&name) else {
+                bail!("{}: no tensor `{name}`", file.display())
+            };
             if t.size() != var.size() {
                 bail!(
                     "{}: `{name}` has shape {:?}, the encoder needs {:?} ({} input channels: check `colour`)",
@@ -121,8 +128,15 @@ pub enum PointNetApproach {
 
 /// Learnable layers after the encoder.
 enum Head {
-    Global { fc1: MlpBlock, fc2: MlpBlock },
-    Pointwise { global: MlpBlock, pointwise: MlpBlock, fc: MlpBlock },
+    Global {
+        fc1: MlpBlock,
+        fc2: MlpBlock,
+    },
+    Pointwise {
+        global: MlpBlock,
+        pointwise: MlpBlock,
+        fc: MlpBlock,
+    },
 }
 
 pub struct PointNetExtractor {
@@ -133,7 +147,11 @@ pub struct PointNetExtractor {
 }
 
 impl PointNetExtractor {
-    pub fn new(path: &nn::Path, approach: PointNetApproach, cfg: &ExtractorConfig) -> anyhow::Result<Self> {
+    pub fn new(
+        path: &nn::Path,
+        approach: PointNetApproach,
+        cfg: &ExtractorConfig,
+    ) -> anyhow::Result<Self> {
         let in_dim = if cfg.colour { 6 } else { 3 };
         let encoder = PointNetEncoder::new(&(path / "encoder"), in_dim, !cfg.freeze_encoder);
         if let Some(file) = &cfg.pretrained {
@@ -141,16 +159,22 @@ impl PointNetExtractor {
         }
         let (h, out) = (cfg.hidden_dim, cfg.visual_dim);
         let head = match approach {
-            PointNetApproach::Global => {
-                Head::Global { fc1: MlpBlock::new(&(path / "fc1"), GLOBAL_DIM, h, true), fc2: MlpBlock::new(&(path / "fc2"), h, out, true) }
-            }
+            PointNetApproach::Global => Head::Global {
+                fc1: MlpBlock::new(&(path / "fc1"), GLOBAL_DIM, h, true),
+                fc2: MlpBlock::new(&(path / "fc2"), h, out, true),
+            },
             PointNetApproach::GlobalAndPointwise => Head::Pointwise {
                 global: MlpBlock::new(&(path / "global"), GLOBAL_DIM, h, true),
                 pointwise: MlpBlock::new(&(path / "pointwise"), LOCAL_DIM + in_dim, h, true),
                 fc: MlpBlock::new(&(path / "fc"), 3 * h, out, true),
             },
         };
-        Ok(Self { encoder, head, colour: cfg.colour, out_dim: out })
+        Ok(Self {
+            encoder,
+            head,
+            colour: cfg.colour,
+            out_dim: out,
+        })
     }
 }
 
@@ -167,9 +191,16 @@ impl VisualEncoder for PointNetExtractor {
         let (local, global) = self.encoder.forward(&input);
         match &self.head {
             Head::Global { fc1, fc2 } => fc2.forward(&fc1.forward(&global)),
-            Head::Pointwise { global: g, pointwise, fc } => {
+            Head::Pointwise {
+                global: g,
+                pointwise,
+                fc,
+            } => {
                 let p = pointwise.forward(&Tensor::cat(&[local, input], -1));
-                fc.forward(&Tensor::cat(&[g.forward(&global), mixed_pool(&p, weights)], -1))
+                fc.forward(&Tensor::cat(
+                    &[g.forward(&global), mixed_pool(&p, weights)],
+                    -1,
+                ))
             }
         }
     }

@@ -1,16 +1,17 @@
 //! Pre-training of the PointNet encoder without external data: classification of synthetic
 //! shapes (sphere, box, cylinder, cone, torus, flat slab) of a few centimetres, randomly scaled,
-//! rotated and placed inside the observation volume (arm-base frame, as the extractor sees
+//! turned (any yaw, small tilt) and placed inside the observation volume (arm-base frame, as the extractor sees
 //! clouds), with sensor-like noise and uninformative random colours.
 
 use std::path::Path;
 
-use nalgebra::{UnitQuaternion, Vector3, Vector4};
+use nalgebra::{UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tch::nn::{self, OptimizerConfig};
 use tch::{Device, Kind, Tensor};
 
+use super::dp3::point_input;
 use super::layers::{Linear, MlpBlock};
 use super::pointnet::{PointNetEncoder, GLOBAL_DIM};
 
@@ -24,16 +25,28 @@ pub struct PretrainConfig {
     pub points: usize,
     pub lr: f64,
     pub seed: u64,
+    /// Train on one batch over and over (a quick check that the loop fits data).
+    pub fixed_batch: bool,
 }
 
 impl Default for PretrainConfig {
     fn default() -> Self {
-        Self { colour: false, steps: 400, batch: 32, points: 256, lr: 1e-3, seed: 0 }
+        Self {
+            colour: false,
+            steps: 400,
+            batch: 32,
+            points: 256,
+            lr: 1e-3,
+            seed: 0,
+            fixed_batch: false,
+        }
     }
 }
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct PretrainReport {
+    /// Mean loss over the first and the last tenth of the steps.
+    pub initial_loss: f64,
     pub final_loss: f64,
     /// Accuracy on freshly drawn shapes (chance is 1 / 6).
     pub test_accuracy: f64,
@@ -79,35 +92,64 @@ fn shape_point(c: usize, rng: &mut ChaCha8Rng) -> Vector3<f32> {
         4 => {
             let w: f32 = rng.random::<f32>() * std::f32::consts::TAU;
             let (big, small) = (0.7, 0.3);
-            Vector3::new((big + small * w.cos()) * v.cos(), (big + small * w.cos()) * v.sin(), small * w.sin())
+            Vector3::new(
+                (big + small * w.cos()) * v.cos(),
+                (big + small * w.cos()) * v.sin(),
+                small * w.sin(),
+            )
         }
-        _ => Vector3::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(-0.1..0.1)),
+        _ => Vector3::new(
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-0.1..0.1),
+        ),
     }
 }
 
 /// A batch of shapes: points `[batch, points, 3 or 6]` and labels `[batch]`.
-pub fn shape_batch(rng: &mut ChaCha8Rng, batch: usize, points: usize, colour: bool) -> (Tensor, Tensor) {
+pub fn shape_batch(
+    rng: &mut ChaCha8Rng,
+    batch: usize,
+    points: usize,
+    colour: bool,
+) -> (Tensor, Tensor) {
     let dim = if colour { 6 } else { 3 };
     let mut data = Vec::with_capacity(batch * points * dim);
     let mut labels = Vec::with_capacity(batch);
     for _ in 0..batch {
         let c = rng.random_range(0..SHAPE_CLASSES);
         labels.push(c as i64);
-        let q: Vector4<f32> = Vector4::from_fn(|_, _| gauss(rng));
-        let rot = UnitQuaternion::from_quaternion(nalgebra::Quaternion::from(q));
-        let size = rng.random_range(0.02..0.07f32);
-        let scale: Vector3<f32> = Vector3::from_fn(|_, _| size * rng.random_range(0.7..1.3f32));
-        let centre = Vector3::new(rng.random_range(0.38..0.62), rng.random_range(-0.12..0.12), rng.random_range(-0.2..0.04));
+        // Resting shapes: random yaw, a small tilt.
+        let tilt: Vector3<f32> = Vector3::new(0.2 * gauss(rng), 0.2 * gauss(rng), 0.0);
+        let rot = UnitQuaternion::from_axis_angle(
+            &Vector3::z_axis(),
+            rng.random::<f32>() * std::f32::consts::TAU,
+        ) * UnitQuaternion::from_scaled_axis(tilt);
+        let size = rng.random_range(0.03..0.07f32);
+        let scale: Vector3<f32> = Vector3::from_fn(|_, _| size * rng.random_range(0.85..1.15f32));
+        let centre = Vector3::new(
+            rng.random_range(0.38..0.62),
+            rng.random_range(-0.12..0.12),
+            rng.random_range(-0.2..0.04),
+        );
         let tint: [f32; 3] = std::array::from_fn(|_| rng.random());
         for _ in 0..points {
-            let p = centre + rot * shape_point(c, rng).component_mul(&scale) + Vector3::from_fn(|_, _| 0.001 * rng.random_range(-1.0..1.0f32));
+            let p = centre
+                + rot * shape_point(c, rng).component_mul(&scale)
+                + Vector3::from_fn(|_, _| 0.001 * rng.random_range(-1.0..1.0f32));
             data.extend_from_slice(p.as_slice());
             if colour {
-                data.extend(tint.iter().map(|t| (t + 0.05 * rng.random::<f32>()).min(1.0)));
+                data.extend(
+                    tint.iter()
+                        .map(|t| (t + 0.05 * rng.random::<f32>()).min(1.0)),
+                );
             }
         }
     }
-    (Tensor::from_slice(&data).view([batch as i64, points as i64, dim as i64]), Tensor::from_slice(&labels))
+    (
+        Tensor::from_slice(&data).view([batch as i64, points as i64, dim as i64]),
+        Tensor::from_slice(&labels),
+    )
 }
 
 /// Trains a fresh encoder plus a classification head on synthetic shapes and saves the
@@ -116,22 +158,130 @@ pub fn pretrain_pointnet(cfg: &PretrainConfig, out: &Path) -> anyhow::Result<Pre
     tch::manual_seed(cfg.seed as i64);
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
     let vs = nn::VarStore::new(Device::Cpu);
-    let encoder = PointNetEncoder::new(&(vs.root() / "encoder"), if cfg.colour { 6 } else { 3 }, true);
+    let encoder = PointNetEncoder::new(
+        &(vs.root() / "encoder"),
+        if cfg.colour { 6 } else { 3 },
+        true,
+    );
     let hidden = MlpBlock::new(&(vs.root() / "cls_hidden"), GLOBAL_DIM, 256, true);
     let logits_layer = Linear::new(&(vs.root() / "cls_out"), 256, SHAPE_CLASSES as i64, true);
-    let logits = |x: &Tensor| logits_layer.forward(&hidden.forward(&encoder.forward(x).1));
+    // The same input normalisation as the extractors apply.
+    let input = |x: &Tensor| {
+        let rgb = cfg.colour.then(|| x.narrow(-1, 3, 3));
+        point_input(&x.narrow(-1, 0, 3), rgb.as_ref(), cfg.colour)
+    };
+    let logits = |x: &Tensor| logits_layer.forward(&hidden.forward(&encoder.forward(&input(x)).1));
     let mut opt = nn::Adam::default().build(&vs, cfg.lr)?;
-    let mut final_loss = f64::NAN;
+    let mut losses = Vec::with_capacity(cfg.steps);
+    let fixed = shape_batch(&mut rng, cfg.batch, cfg.points, cfg.colour);
     for _ in 0..cfg.steps {
-        let (x, y) = shape_batch(&mut rng, cfg.batch, cfg.points, cfg.colour);
+        let (x, y) = if cfg.fixed_batch {
+            (fixed.0.shallow_clone(), fixed.1.shallow_clone())
+        } else {
+            shape_batch(&mut rng, cfg.batch, cfg.points, cfg.colour)
+        };
         let loss = logits(&x).cross_entropy_for_logits(&y);
         opt.backward_step(&loss);
-        final_loss = loss.double_value(&[]);
+        losses.push(loss.double_value(&[]));
     }
+    let tenth = (cfg.steps / 10).max(1).min(losses.len().max(1));
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+    let (initial_loss, final_loss) = (
+        mean(&losses[..tenth.min(losses.len())]),
+        mean(&losses[losses.len().saturating_sub(tenth)..]),
+    );
     let (x, y) = shape_batch(&mut rng, 256, cfg.points, cfg.colour);
     let predicted = tch::no_grad(|| logits(&x).argmax(-1, false));
-    let test_accuracy = predicted.eq_tensor(&y).to_kind(Kind::Float).mean(Kind::Float).double_value(&[]);
+    let test_accuracy = predicted
+        .eq_tensor(&y)
+        .to_kind(Kind::Float)
+        .mean(Kind::Float)
+        .double_value(&[]);
     encoder.save(out)?;
     tracing::info!(final_loss, test_accuracy, file = %out.display(), "PointNet encoder pre-trained");
-    Ok(PretrainReport { final_loss, test_accuracy })
+    Ok(PretrainReport {
+        initial_loss,
+        final_loss,
+        test_accuracy,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::extractor::{ExtractorConfig, ExtractorKind};
+    use crate::nn::extractor::build_extractor;
+
+    #[test]
+    fn shapes_are_inside_the_observation_volume() {
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let (x, y) = shape_batch(&mut rng, 12, 50, true);
+        assert_eq!(x.size(), [12, 50, 6]);
+        assert_eq!(y.size(), [12]);
+        let v = Vec::<f32>::try_from(x.view([-1])).unwrap();
+        for p in v.chunks(6) {
+            assert!(
+                (0.25..0.75).contains(&p[0])
+                    && (-0.25..0.25).contains(&p[1])
+                    && (-0.3..0.15).contains(&p[2]),
+                "{p:?}"
+            );
+            assert!(p[3..].iter().all(|c| (0.0..=1.0).contains(c)));
+        }
+    }
+
+    /// The real pre-training run (about a minute of CPU):
+    /// `cargo test --release -p common --features nn pretraining_generalises -- --ignored`.
+    #[test]
+    #[ignore]
+    fn pretraining_generalises() {
+        let file =
+            std::env::temp_dir().join(format!("pointnet_full_{}.safetensors", std::process::id()));
+        let r = pretrain_pointnet(
+            &PretrainConfig {
+                steps: 300,
+                batch: 16,
+                points: 64,
+                lr: 2e-3,
+                ..Default::default()
+            },
+            &file,
+        )
+        .unwrap();
+        assert!(r.test_accuracy > 2.0 / SHAPE_CLASSES as f64, "{r:?}");
+        std::fs::remove_file(&file).ok();
+    }
+
+    #[test]
+    fn pretraining_fits_and_its_weights_load_into_a_frozen_extractor() {
+        let file = std::env::temp_dir().join(format!(
+            "pointnet_pretrain_{}.safetensors",
+            std::process::id()
+        ));
+        let cfg = PretrainConfig {
+            steps: 40,
+            batch: 12,
+            points: 32,
+            lr: 2e-3,
+            fixed_batch: true,
+            ..Default::default()
+        };
+        let r = pretrain_pointnet(&cfg, &file).unwrap();
+        assert!(r.final_loss < 0.5 * r.initial_loss, "{r:?}");
+        let vs = nn::VarStore::new(Device::Cpu);
+        let ecfg = ExtractorConfig {
+            kind: ExtractorKind::Pointnet1,
+            colour: false,
+            pretrained: Some(file.clone()),
+            freeze_encoder: true,
+            ..Default::default()
+        };
+        build_extractor(&vs.root(), &ecfg, 20).unwrap();
+        assert_eq!(
+            vs.trainable_variables().len(),
+            2 * 4 + 2,
+            "only the two head blocks and the aux layer train"
+        );
+        std::fs::remove_file(&file).ok();
+    }
 }

@@ -28,24 +28,44 @@ pub struct SurfaceSample {
 pub fn surface(seed: u64, grid: usize) -> SurfaceSample {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let base = rng.random_range(0.25..0.55f32);
-    let (sx, sy) = (rng.random_range(-0.3..0.3f32), rng.random_range(-0.3..0.3f32));
-    let (fx, fy, phase) = (rng.random_range(3.0..9.0f32), rng.random_range(3.0..9.0f32), rng.random_range(0.0..6.28f32));
+    let (sx, sy) = (
+        rng.random_range(-0.3..0.3f32),
+        rng.random_range(-0.3..0.3f32),
+    );
+    let (fx, fy, phase) = (
+        rng.random_range(3.0..9.0f32),
+        rng.random_range(3.0..9.0f32),
+        rng.random_range(0.0..std::f32::consts::TAU),
+    );
     let rocks: Vec<Rock> = (0..4)
         .map(|_| {
             let r = rng.random_range(0.05..0.14f32);
             Rock {
-                centre: [rng.random_range(0.15..0.85), rng.random_range(0.15..0.85), 0.0],
-                radii: [r * rng.random_range(0.7..1.3), r * rng.random_range(0.7..1.3), r * rng.random_range(0.5..1.0)],
+                centre: [
+                    rng.random_range(0.15..0.85),
+                    rng.random_range(0.15..0.85),
+                    0.0,
+                ],
+                radii: [
+                    r * rng.random_range(0.7..1.3),
+                    r * rng.random_range(0.7..1.3),
+                    r * rng.random_range(0.5..1.0),
+                ],
             }
         })
         .collect();
-    let terrain = |x: f32, y: f32| base + sx * (x - 0.5) + sy * (y - 0.5) + 0.03 * (fx * x + phase).sin() * (fy * y).cos();
+    let terrain = |x: f32, y: f32| {
+        base + sx * (x - 0.5) + sy * (y - 0.5) + 0.03 * (fx * x + phase).sin() * (fy * y).cos()
+    };
     // Height of the surface and whether a rock is on top.
     let height = |x: f32, y: f32| -> (f32, bool) {
         let mut h = terrain(x, y);
         let mut on_rock = false;
         for r in &rocks {
-            let (u, v) = ((x - r.centre[0]) / r.radii[0], (y - r.centre[1]) / r.radii[1]);
+            let (u, v) = (
+                (x - r.centre[0]) / r.radii[0],
+                (y - r.centre[1]) / r.radii[1],
+            );
             let q = 1.0 - u * u - v * v;
             if q > 0.0 {
                 let top = terrain(r.centre[0], r.centre[1]) + r.radii[2] * (q.sqrt() - 0.3);
@@ -57,7 +77,11 @@ pub fn surface(seed: u64, grid: usize) -> SurfaceSample {
         }
         (h, on_rock)
     };
-    let mut s = SurfaceSample { points: Vec::new(), normals: Vec::new(), colours: Vec::new() };
+    let mut s = SurfaceSample {
+        points: Vec::new(),
+        normals: Vec::new(),
+        colours: Vec::new(),
+    };
     let eps = 1e-3;
     for i in 0..grid {
         for j in 0..grid {
@@ -88,14 +112,19 @@ fn normalize(v: [f32; 3]) -> [f32; 3] {
     }
 }
 
+/// Per-leaf sums of positions (leaf units), normals, colours, and the point count.
+type LeafSums = ([f32; 3], [f32; 3], [f32; 3], f32);
+
 /// Voxelises oriented coloured points in the unit cube into depth-4 leaves: per leaf the
 /// normalised mean normal, the displacement `(2/sqrt(3)) * dot(frac(mean) - 0.5, n)` and the mean colour.
 pub fn voxelise(s: &SurfaceSample) -> Octree {
     let res = RESOLUTION as f32;
-    let mut acc: std::collections::BTreeMap<u16, ([f32; 3], [f32; 3], [f32; 3], f32)> = Default::default();
+    let mut acc: std::collections::BTreeMap<u16, LeafSums> = Default::default();
     for ((p, n), c) in s.points.iter().zip(&s.normals).zip(&s.colours) {
         let v = p.map(|a| ((a * res) as usize).min(RESOLUTION - 1));
-        let e = acc.entry(morton_encode(v[0], v[1], v[2], 4) as u16).or_default();
+        let e = acc
+            .entry(morton_encode(v[0], v[1], v[2], 4) as u16)
+            .or_default();
         for k in 0..3 {
             e.0[k] += p[k] * res;
             e.1[k] += n[k];
@@ -106,8 +135,20 @@ pub fn voxelise(s: &SurfaceSample) -> Octree {
     let mut tree = Octree::default();
     for (key, (p, n, c, count)) in acc {
         let n = normalize(n);
-        let d: f32 = (0..3).map(|k| ((p[k] / count).fract() - 0.5) * n[k]).sum::<f32>() * 2.0 / 3f32.sqrt();
-        let f: [f32; CHANNELS] = [n[0], n[1], n[2], d, c[0] / count, c[1] / count, c[2] / count];
+        let d: f32 = (0..3)
+            .map(|k| ((p[k] / count).fract() - 0.5) * n[k])
+            .sum::<f32>()
+            * 2.0
+            / 3f32.sqrt();
+        let f: [f32; CHANNELS] = [
+            n[0],
+            n[1],
+            n[2],
+            d,
+            c[0] / count,
+            c[1] / count,
+            c[2] / count,
+        ];
         tree.keys.push(key);
         tree.features.push(f);
     }
@@ -119,14 +160,18 @@ pub fn surface_octree(seed: u64) -> Octree {
     voxelise(&surface(seed, 128))
 }
 
-/// A point cloud of `n` points from the same kind of surface, xyz in metres-like units and rgb.
+/// A point cloud of `n` points from the same kind of surface, in the arm-base frame (the
+/// observation volume x 0.3..0.7, y -0.2..0.2, z -0.28..0.12 m), with rgb when `colour`.
 pub fn surface_cloud(seed: u64, n: usize, colour: bool) -> PointCloud {
     let s = surface(seed, 64);
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
     let mut cloud = PointCloud::default();
     for _ in 0..n.min(s.points.len()) {
         let i = rng.random_range(0..s.points.len());
-        cloud.xyz.extend(s.points[i].map(|a| 0.4 * a - 0.2));
+        let [x, y, z] = s.points[i];
+        cloud
+            .xyz
+            .extend([0.3 + 0.4 * x, -0.2 + 0.4 * y, -0.28 + 0.4 * z]);
         if colour {
             cloud.rgb.extend(s.colours[i]);
         }
@@ -146,7 +191,10 @@ mod tests {
         let refs: Vec<&Octree> = trees.iter().collect();
         let idx = OctreeIndex::build(&refs).unwrap();
         let per_tree = idx.depth4_nodes() as f64 / 8.0;
-        assert!((300.0..1200.0).contains(&per_tree), "{per_tree} depth-4 nodes per octree");
+        assert!(
+            (300.0..1200.0).contains(&per_tree),
+            "{per_tree} depth-4 nodes per octree"
+        );
         for f in trees.iter().flat_map(|t| &t.features) {
             let n = (f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt();
             assert!((n - 1.0).abs() < 1e-4 && f[3].abs() <= 1.0);
