@@ -306,37 +306,3 @@ mod tests {
         ));
     }
 }
-
-#[cfg(test)]
-mod dump {
-    use super::*;
-    #[test]
-    #[ignore]
-    fn dump_index_for_prototyping() {
-        let trees: Vec<Octree> = (0..128).map(crate::nn::synthetic::surface_octree).collect();
-        let refs: Vec<&Octree> = trees.iter().collect();
-        let idx = OctreeIndex::build(&refs).unwrap();
-        let w = |name: &str, v: &[i64]| {
-            std::fs::write(
-                format!("/tmp/nnproto/{name}.bin"),
-                v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>(),
-            )
-            .unwrap()
-        };
-        w("block4", &idx.level4.block);
-        w("block3", &idx.level3.block);
-        w("full", &idx.full);
-        std::fs::write(
-            "/tmp/nnproto/feat.bin",
-            idx.leaf_features
-                .iter()
-                .flat_map(|x| x.to_le_bytes())
-                .collect::<Vec<u8>>(),
-        )
-        .unwrap();
-        println!(
-            "rows4 {} oct4 {} rows3 {} oct3 {}",
-            idx.level4.num_rows, idx.level4.num_octets, idx.level3.num_rows, idx.level3.num_octets
-        );
-    }
-}
