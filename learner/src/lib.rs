@@ -8,6 +8,7 @@ pub mod bench;
 pub mod buffer;
 pub mod checkpoint;
 pub mod metrics;
+pub mod octree_bench;
 pub mod critics;
 pub mod pendulum;
 pub mod plot;

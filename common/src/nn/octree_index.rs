@@ -10,9 +10,11 @@
 //! Present nodes without data (empty siblings) and absent nodes both read as zero, so only
 //! occupied nodes need rows; every other neighbour points at a sentinel zero row (index
 //! `num_rows`). For each octet, `block` lists the 4x4x4 neighbourhood of its 8 children
-//! (z-major: `z * 16 + y * 4 + x`, covering child coordinates `2p - 1 ..= 2p + 2`), and
-//! `neighbours` the 27 neighbours (`(dz + 1) * 9 + (dy + 1) * 3 + (dx + 1)`) of each child,
-//! children in Morton order (`x | y << 1 | z << 2`).
+//! (z-major: `z * 16 + y * 4 + x`, covering child coordinates `2p - 1 ..= 2p + 2`).
+//!
+//! Each level ends with one extra *zero octet* whose block is all sentinels: its convolution
+//! is exactly zero (no bias), so after pooling it is the zero row the next level needs as its
+//! sentinel, without any concatenation in the network.
 
 use thiserror::Error;
 
@@ -25,9 +27,20 @@ pub const FULL_NODES: usize = 1 << (3 * FULL_DEPTH);
 #[derive(Debug, Error, PartialEq)]
 pub enum OctreeIndexError {
     #[error("octree {octree}: {keys} keys but {features} feature rows")]
-    LengthMismatch { octree: usize, keys: usize, features: usize },
-    #[error("octree {octree}: keys must be strictly increasing and < {max}, found {key} at {position}")]
-    BadKey { octree: usize, position: usize, key: u16, max: usize },
+    LengthMismatch {
+        octree: usize,
+        keys: usize,
+        features: usize,
+    },
+    #[error(
+        "octree {octree}: keys must be strictly increasing and < {max}, found {key} at {position}"
+    )]
+    BadKey {
+        octree: usize,
+        position: usize,
+        key: u16,
+        max: usize,
+    },
 }
 
 /// Index of one convolved level (see the module docs).
@@ -36,11 +49,10 @@ pub struct LevelIndex {
     /// Input rows; the sentinel zero row is `num_rows`.
     pub num_rows: usize,
     /// Octets (parents whose 8 children are convolved); the next level's rows, same order.
+    /// The zero octet comes on top: it is octet `num_octets`.
     pub num_octets: usize,
-    /// `[num_octets * 64]` rows of the 4x4x4 neighbourhood of each octet.
+    /// `[(num_octets + 1) * 64]` rows of the 4x4x4 neighbourhood of each octet.
     pub block: Vec<i64>,
-    /// `[num_octets * 8 * 27]` rows of the 3x3x3 neighbours of each child.
-    pub neighbours: Vec<i64>,
 }
 
 /// Everything the octree CNN needs about a batch, on the CPU.
@@ -52,21 +64,27 @@ pub struct OctreeIndex {
     pub level4: LevelIndex,
     pub level3: LevelIndex,
     /// `[num_octrees * 64]`: for each depth-2 node (Morton order), its level-3 octet or the
-    /// sentinel `level3.num_octets` when it has no children.
+    /// zero octet `level3.num_octets` when it has no children.
     pub full: Vec<i64>,
 }
 
 /// Morton key of `(x, y, z)` with `bits` bits per axis (x in the lowest bit of each triple).
 pub fn morton_encode(x: usize, y: usize, z: usize, bits: u32) -> usize {
     (0..bits).fold(0, |k, i| {
-        k | ((x >> i) & 1) << (3 * i) | ((y >> i) & 1) << (3 * i + 1) | ((z >> i) & 1) << (3 * i + 2)
+        k | ((x >> i) & 1) << (3 * i)
+            | ((y >> i) & 1) << (3 * i + 1)
+            | ((z >> i) & 1) << (3 * i + 2)
     })
 }
 
 /// Inverse of [`morton_encode`].
 pub fn morton_decode(key: usize, bits: u32) -> (usize, usize, usize) {
     (0..bits).fold((0, 0, 0), |(x, y, z), i| {
-        (x | ((key >> (3 * i)) & 1) << i, y | ((key >> (3 * i + 1)) & 1) << i, z | ((key >> (3 * i + 2)) & 1) << i)
+        (
+            x | ((key >> (3 * i)) & 1) << i,
+            y | ((key >> (3 * i + 1)) & 1) << i,
+            z | ((key >> (3 * i + 2)) & 1) << i,
+        )
     })
 }
 
@@ -78,7 +96,10 @@ struct Lookup {
 
 impl Lookup {
     fn new(nodes: usize) -> Self {
-        Self { rows: vec![-1; nodes], touched: Vec::new() }
+        Self {
+            rows: vec![-1; nodes],
+            touched: Vec::new(),
+        }
     }
     fn set(&mut self, key: usize, row: i64) {
         self.rows[key] = row;
@@ -92,26 +113,23 @@ impl Lookup {
     }
 }
 
-/// Appends the block and neighbour rows of one octet at `parent` (level `bits - 1` key), reading
+/// Appends the block rows of one octet at `parent` (level `bits - 1` key), reading
 /// rows of level `bits` from `lookup`; missing nodes get -1 (patched to the sentinel later).
 fn push_octet(level: &mut LevelIndex, lookup: &Lookup, parent: usize, bits: u32) {
     let res = 1i64 << bits;
     let (px, py, pz) = morton_decode(parent, bits - 1);
     let mut block = [-1i64; 64];
     for (b, slot) in block.iter_mut().enumerate() {
-        let (x, y, z) = (2 * px as i64 - 1 + (b & 3) as i64, 2 * py as i64 - 1 + ((b >> 2) & 3) as i64, 2 * pz as i64 - 1 + (b >> 4) as i64);
+        let (x, y, z) = (
+            2 * px as i64 - 1 + (b & 3) as i64,
+            2 * py as i64 - 1 + ((b >> 2) & 3) as i64,
+            2 * pz as i64 - 1 + (b >> 4) as i64,
+        );
         if (0..res).contains(&x) && (0..res).contains(&y) && (0..res).contains(&z) {
             *slot = lookup.rows[morton_encode(x as usize, y as usize, z as usize, bits)];
         }
     }
     level.block.extend_from_slice(&block);
-    for child in 0..8 {
-        let (cx, cy, cz) = (child & 1, (child >> 1) & 1, child >> 2);
-        for k in 0..27 {
-            let (dx, dy, dz) = (k % 3, (k / 3) % 3, k / 9);
-            level.neighbours.push(block[(cz + dz) * 16 + (cy + dy) * 4 + (cx + dx)]);
-        }
-    }
 }
 
 fn patch_sentinel(v: &mut [i64], sentinel: usize) {
@@ -124,7 +142,10 @@ impl OctreeIndex {
     /// Builds the index of a batch; fails on octrees that break the layout.
     pub fn build(octrees: &[&Octree]) -> Result<Self, OctreeIndexError> {
         let leaves: usize = octrees.iter().map(|o| o.keys.len()).sum();
-        let mut idx = OctreeIndex { num_octrees: octrees.len(), ..Default::default() };
+        let mut idx = OctreeIndex {
+            num_octrees: octrees.len(),
+            ..Default::default()
+        };
         idx.leaf_features.reserve(leaves * CHANNELS);
         let mut lut4 = Lookup::new(RESOLUTION.pow(3));
         let mut lut3 = Lookup::new((RESOLUTION / 2).pow(3));
@@ -164,10 +185,11 @@ impl OctreeIndex {
             lut4.clear();
             lut3.clear();
         }
+        // The zero octets; level 3 reads the level-4 zero octet as its sentinel row.
+        idx.level4.block.extend_from_slice(&[-1; 64]);
+        idx.level3.block.extend_from_slice(&[-1; 64]);
         patch_sentinel(&mut idx.level4.block, idx.level4.num_rows);
-        patch_sentinel(&mut idx.level4.neighbours, idx.level4.num_rows);
         patch_sentinel(&mut idx.level3.block, idx.level3.num_rows);
-        patch_sentinel(&mut idx.level3.neighbours, idx.level3.num_rows);
         patch_sentinel(&mut idx.full, idx.level3.num_octets);
         Ok(idx)
     }
@@ -180,13 +202,22 @@ impl OctreeIndex {
 
 fn validate(o: usize, tree: &Octree) -> Result<(), OctreeIndexError> {
     if tree.keys.len() != tree.features.len() {
-        return Err(OctreeIndexError::LengthMismatch { octree: o, keys: tree.keys.len(), features: tree.features.len() });
+        return Err(OctreeIndexError::LengthMismatch {
+            octree: o,
+            keys: tree.keys.len(),
+            features: tree.features.len(),
+        });
     }
     let max = RESOLUTION.pow(3);
     let mut prev: Option<u16> = None;
     for (i, &k) in tree.keys.iter().enumerate() {
         if k as usize >= max || prev.is_some_and(|p| k <= p) {
-            return Err(OctreeIndexError::BadKey { octree: o, position: i, key: k, max });
+            return Err(OctreeIndexError::BadKey {
+                octree: o,
+                position: i,
+                key: k,
+                max,
+            });
         }
         prev = Some(k);
     }
@@ -198,7 +229,10 @@ mod tests {
     use super::*;
 
     fn tree(keys: &[u16]) -> Octree {
-        Octree { keys: keys.to_vec(), features: keys.iter().map(|&k| [k as f32; CHANNELS]).collect() }
+        Octree {
+            keys: keys.to_vec(),
+            features: keys.iter().map(|&k| [k as f32; CHANNELS]).collect(),
+        }
     }
 
     #[test]
@@ -223,12 +257,20 @@ mod tests {
         assert_eq!(idx.level4.num_octets, 2);
         assert_eq!(idx.level3.num_rows, 2);
         assert_eq!(idx.level3.num_octets, 1);
-        // Child (1,0,0) of octet 0: its +x neighbour is leaf (2,0,0) (row 2), -x is (0,0,0) (row 0).
-        let n = &idx.level4.neighbours[27 * 1..27 * 2];
-        assert_eq!(n[13], 1); // itself
-        assert_eq!(n[9 + 3 + 2], 2);
-        assert_eq!(n[9 + 3], 0);
-        assert_eq!(n[0], 3); // (0,-1,-1) is outside: sentinel
+        // Block of octet 0 covers x, y, z in -1..=2: leaves at local (1,1,1), (2,1,1), (3,1,1).
+        let b = &idx.level4.block[..64];
+        assert_eq!((b[21], b[22], b[23]), (0, 1, 2));
+        assert_eq!(b[0], 3); // (-1,-1,-1) is outside: sentinel
+        assert_eq!(b.iter().filter(|&&r| r != 3).count(), 3);
+        // Octet 1 (parent (1,0,0)) sees leaf (1,0,0) at local (0,1,1) and (2,0,0) at (1,1,1).
+        assert_eq!(
+            (idx.level4.block[64 + 20], idx.level4.block[64 + 21]),
+            (1, 2)
+        );
+        assert!(
+            idx.level4.block[128..].iter().all(|&r| r == 3),
+            "the zero octet"
+        );
         let full_row = idx.full.iter().filter(|&&r| r != 1).count();
         assert_eq!(full_row, 1);
     }
@@ -245,7 +287,9 @@ mod tests {
         assert_eq!(idx.full[0], 0);
         assert_eq!(idx.full[FULL_NODES + 63], 1);
         assert_eq!(idx.full[1], 2); // sentinel
-        assert!(idx.level4.neighbours.iter().all(|&r| (0..=3).contains(&r)));
+        assert_eq!(idx.level4.block.len(), 4 * 64);
+        assert!(idx.level4.block.iter().all(|&r| (0..=3).contains(&r)));
+        assert!(idx.level3.block.iter().all(|&r| (0..=3).contains(&r)));
     }
 
     #[test]
@@ -256,6 +300,9 @@ mod tests {
         assert!(matches!(e, OctreeIndexError::BadKey { position: 0, .. }));
         let mut t = tree(&[1]);
         t.features.clear();
-        assert!(matches!(OctreeIndex::build(&[&t]).unwrap_err(), OctreeIndexError::LengthMismatch { .. }));
+        assert!(matches!(
+            OctreeIndex::build(&[&t]).unwrap_err(),
+            OctreeIndexError::LengthMismatch { .. }
+        ));
     }
 }
