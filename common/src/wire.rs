@@ -65,30 +65,49 @@ pub fn reason_code(reason: RejectReason) -> tonic::Code {
     }
 }
 
+/// The little-endian bytes of `values` (a plain copy on little-endian targets).
 fn f32_bytes(values: &[f32]) -> Bytes {
-    let mut out = Vec::with_capacity(values.len() * 4);
-    for v in values {
-        out.extend_from_slice(&v.to_le_bytes());
+    #[cfg(target_endian = "little")]
+    {
+        // SAFETY: f32 has no padding and any bit pattern is a valid u8; u8 alignment is 1.
+        let raw = unsafe { std::slice::from_raw_parts(values.as_ptr().cast::<u8>(), std::mem::size_of_val(values)) };
+        Bytes::copy_from_slice(raw)
     }
-    Bytes::from(out)
+    #[cfg(not(target_endian = "little"))]
+    {
+        Bytes::from(values.iter().flat_map(|v| v.to_le_bytes()).collect::<Vec<u8>>())
+    }
+}
+
+/// Decodes little-endian f32s (length already checked to be a multiple of 4).
+fn le_f32s(bytes: &[u8]) -> Vec<f32> {
+    let n = bytes.len() / 4;
+    #[cfg(target_endian = "little")]
+    {
+        let mut out = vec![0f32; n];
+        // SAFETY: `out` has exactly n * 4 writable bytes; every bit pattern is a valid f32.
+        unsafe { std::ptr::copy_nonoverlapping(bytes.as_ptr(), out.as_mut_ptr().cast::<u8>(), n * 4) };
+        out
+    }
+    #[cfg(not(target_endian = "little"))]
+    {
+        bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+    }
 }
 
 fn read_f32s(field: &str, bytes: &[u8], out: &mut Vec<f32>) -> Result<(), WireError> {
     if bytes.len() % 4 != 0 {
         return Err(WireError::shape(format!("{field}: {} bytes is not a multiple of 4", bytes.len())));
     }
-    out.reserve(bytes.len() / 4);
-    for (i, c) in bytes.chunks_exact(4).enumerate() {
-        let v = f32::from_le_bytes([c[0], c[1], c[2], c[3]]);
-        if !v.is_finite() {
-            return Err(WireError::new(RejectReason::NonFinite, format!("{field}[{i}] = {v}")));
-        }
-        out.push(v);
-    }
-    Ok(())
+    *out = le_f32s(bytes);
+    check_finite(field, out)
 }
 
 fn check_finite(field: &str, values: &[f32]) -> Result<(), WireError> {
+    // Fast vectorisable pass first; locate the offender only on failure.
+    if values.chunks(16).all(|c| c.iter().fold(true, |ok, v| ok & v.is_finite())) {
+        return Ok(());
+    }
     match values.iter().position(|v| !v.is_finite()) {
         Some(i) => Err(WireError::new(RejectReason::NonFinite, format!("{field}[{i}] = {}", values[i]))),
         None => Ok(()),
@@ -99,10 +118,7 @@ fn check_finite(field: &str, values: &[f32]) -> Result<(), WireError> {
 pub fn frame_to_proto(frame: &Frame) -> pb::Frame {
     let visual = match &frame.visual {
         Visual::Octree(o) => {
-            let mut keys = Vec::with_capacity(o.keys.len() * 2);
-            for k in &o.keys {
-                keys.extend_from_slice(&k.to_le_bytes());
-            }
+            let keys: Vec<u8> = o.keys.iter().flat_map(|k| k.to_le_bytes()).collect();
             let flat: &[f32] = o.features.as_flattened();
             Some(pb::frame::Visual::Octree(pb::OctreeFrame { keys: Bytes::from(keys), features: f32_bytes(flat) }))
         }
@@ -146,25 +162,40 @@ fn octree_from_proto(o: &pb::OctreeFrame) -> Result<Octree, WireError> {
             n * CHANNELS * 4
         )));
     }
-    let mut keys = Vec::with_capacity(n);
-    for (i, c) in o.keys.chunks_exact(2).enumerate() {
-        let k = u16::from_le_bytes([c[0], c[1]]);
-        if k as usize >= MAX_LEAVES {
-            return Err(WireError::shape(format!(".octree.keys[{i}]: key {k} out of range (< {MAX_LEAVES})")));
-        }
-        if let Some(&prev) = keys.last() {
-            if k <= prev {
-                return Err(WireError::shape(format!(
-                    ".octree.keys[{i}]: key {k} not greater than previous key {prev} (must strictly increase)"
-                )));
-            }
-        }
-        keys.push(k);
+    let keys: Vec<u16> = o.keys.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])).collect();
+    // Keys strictly increase and the last is in range, so all are: one branch-free pass.
+    let ordered = keys.windows(2).fold(true, |ok, w| ok & (w[0] < w[1]));
+    if !ordered || keys.last().is_some_and(|&k| k as usize >= MAX_LEAVES) {
+        return Err(key_error(&keys));
     }
-    let mut flat = Vec::new();
-    read_f32s(".octree.features", &o.features, &mut flat)?;
-    let features = flat.chunks_exact(CHANNELS).map(|c| c.try_into().expect("chunk of CHANNELS")).collect();
+    let mut features = vec![[0f32; CHANNELS]; n];
+    #[cfg(target_endian = "little")]
+    // SAFETY: `features` has exactly n * CHANNELS * 4 bytes (checked above); any bits are valid f32s.
+    unsafe {
+        std::ptr::copy_nonoverlapping(o.features.as_ptr(), features.as_mut_ptr().cast::<u8>(), o.features.len())
+    };
+    #[cfg(not(target_endian = "little"))]
+    for (dst, c) in features.as_flattened_mut().iter_mut().zip(o.features.chunks_exact(4)) {
+        *dst = f32::from_le_bytes([c[0], c[1], c[2], c[3]]);
+    }
+    check_finite(".octree.features", features.as_flattened())?;
     Ok(Octree { keys, features })
+}
+
+/// Names the first bad key (slow path, only on rejection).
+fn key_error(keys: &[u16]) -> WireError {
+    for (i, &k) in keys.iter().enumerate() {
+        if k as usize >= MAX_LEAVES {
+            return WireError::shape(format!(".octree.keys[{i}]: key {k} out of range (< {MAX_LEAVES})"));
+        }
+        if i > 0 && k <= keys[i - 1] {
+            return WireError::shape(format!(
+                ".octree.keys[{i}]: key {k} not greater than previous key {} (must strictly increase)",
+                keys[i - 1]
+            ));
+        }
+    }
+    WireError::shape(".octree.keys: invalid")
 }
 
 fn points_from_proto(p: &pb::PointCloudFrame) -> Result<PointCloud, WireError> {

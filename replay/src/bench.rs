@@ -26,6 +26,8 @@ pub struct BenchArgs {
     pub episode_len: u32,
     pub batch_size: usize,
     pub port: u16,
+    /// Simulated gradient-step time of the learner while sample latency is measured.
+    pub learner_step_ms: f64,
 }
 
 #[derive(Debug, Serialize)]
@@ -41,6 +43,9 @@ pub struct BenchReport {
     pub inserts_per_sec: f64,
     pub batches_per_sec: f64,
     pub batch_size: usize,
+    /// Latency of `sample` while the learner spends `learner_step_ms` per gradient step
+    /// (batches come from the prefetch queues).
+    pub learner_step_ms: f64,
     pub sample_p50_ms: f64,
     pub sample_p99_ms: f64,
     pub replay_size: u64,
@@ -119,6 +124,7 @@ pub fn run(args: &BenchArgs) -> Result<BenchReport> {
     }
     let learner = {
         let (stop, transport, endpoint, opts, n) = (stop.clone(), args.transport, config.endpoint.clone(), shm_opts.clone(), args.batch_size);
+        let (half, step) = (Duration::from_secs_f64(args.seconds / 2.0), Duration::from_secs_f64(args.learner_step_ms / 1e3));
         std::thread::spawn(move || -> Result<(u64, Vec<f64>, Duration)> {
             let mut source: Box<dyn BatchSource> = match transport {
                 TransportKind::Grpc => Box::new(GrpcBatchSource::connect(&endpoint)?),
@@ -126,16 +132,28 @@ pub fn run(args: &BenchArgs) -> Result<BenchReport> {
             };
             // The first batch waits for min_size_to_sample; time from then on.
             source.sample(n)?;
+            // Phase 1: as fast as possible (throughput).
             let start = Instant::now();
-            let (mut batches, mut lat) = (0u64, Vec::new());
+            let mut batches = 0u64;
+            while start.elapsed() < half && !stop.load(Ordering::Relaxed) {
+                let b = source.sample(n)?;
+                anyhow::ensure!(b.len() == n, "batch of {} instead of {n}", b.len());
+                batches += 1;
+            }
+            let throughput_time = start.elapsed();
+            // Phase 2: paced like a learner doing gradient steps (latency).
+            let mut lat = Vec::new();
             while !stop.load(Ordering::Relaxed) {
                 let t = Instant::now();
                 let b = source.sample(n)?;
                 lat.push(t.elapsed().as_secs_f64() * 1e3);
                 anyhow::ensure!(b.len() == n, "batch of {} instead of {n}", b.len());
-                batches += 1;
+                let busy = Instant::now();
+                while busy.elapsed() < step {
+                    std::hint::spin_loop();
+                }
             }
-            Ok((batches, lat, start.elapsed()))
+            Ok((batches, lat, throughput_time))
         })
     };
     let start = Instant::now();
@@ -162,6 +180,7 @@ pub fn run(args: &BenchArgs) -> Result<BenchReport> {
         inserts_per_sec: inserted as f64 / elapsed,
         batches_per_sec: batches as f64 / learn_time.as_secs_f64(),
         batch_size: args.batch_size,
+        learner_step_ms: args.learner_step_ms,
         sample_p50_ms: percentile(&lat, 0.5),
         sample_p99_ms: percentile(&lat, 0.99),
         replay_size,

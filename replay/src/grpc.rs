@@ -47,8 +47,13 @@ impl pb::replay_server::Replay for ReplayService {
                     None => break,
                     Some(Ok(r)) => r,
                     Some(Err(status)) => {
-                        // Undecodable or oversized messages end the stream with that status.
-                        tracing::warn!("insert stream: {status}");
+                        // Undecodable or oversized messages end the stream with that status;
+                        // a client that went away shows up here as a transport error.
+                        if matches!(status.code(), tonic::Code::Unknown | tonic::Code::Cancelled) {
+                            tracing::debug!("insert stream closed: {status}");
+                        } else {
+                            tracing::warn!("insert stream: {status}");
+                        }
                         let _ = tx.send(Err(status)).await;
                         break;
                     }

@@ -80,6 +80,9 @@ enum Command {
         batch_size: usize,
         #[arg(long, default_value_t = 50_199)]
         port: u16,
+        /// Learner's simulated gradient-step time while sample latency is measured.
+        #[arg(long, default_value_t = 3.0)]
+        learner_step_ms: f64,
         #[arg(long)]
         json: bool,
     },
@@ -133,8 +136,8 @@ fn main() -> Result<()> {
             running.wait_for_signal()?;
             running.shutdown()?;
         }
-        Command::Bench { transport, actors, seconds, leaves, episode_len, batch_size, port, json } => {
-            let args = replay::bench::BenchArgs { transport: transport.into(), actors, seconds, leaves, episode_len, batch_size, port };
+        Command::Bench { transport, actors, seconds, leaves, episode_len, batch_size, port, learner_step_ms, json } => {
+            let args = replay::bench::BenchArgs { transport: transport.into(), actors, seconds, leaves, episode_len, batch_size, port, learner_step_ms };
             let r = replay::bench::run(&args)?;
             if json {
                 println!("{}", serde_json::to_string(&r)?);

@@ -84,6 +84,7 @@ pub struct GrpcTransitionSink {
     tx: Option<mpsc::Sender<(Transition, pb::Transition)>>,
     encoder: TransitionEncoder,
     shared: Arc<SinkShared>,
+    task: Option<tokio::task::JoinHandle<()>>,
 }
 
 impl GrpcTransitionSink {
@@ -95,8 +96,8 @@ impl GrpcTransitionSink {
         };
         let (tx, rx) = mpsc::channel(INSERT_WINDOW);
         let shared = Arc::new(SinkShared::default());
-        rt.spawn(drive_inserts(ch, rx, shared.clone()));
-        Ok(Self { rt, tx: Some(tx), encoder: TransitionEncoder::new(), shared })
+        let task = Some(rt.spawn(drive_inserts(ch, rx, shared.clone())));
+        Ok(Self { rt, tx: Some(tx), encoder: TransitionEncoder::new(), shared, task })
     }
 
     fn ack(&self) -> InsertAck {
@@ -139,8 +140,11 @@ impl TransitionSink for GrpcTransitionSink {
 impl Drop for GrpcTransitionSink {
     fn drop(&mut self) {
         let _ = self.flush(Duration::from_secs(5));
+        // Closing the queue ends the stream cleanly once everything is acknowledged.
         self.tx = None;
-        let _ = &self.rt;
+        if let Some(task) = self.task.take() {
+            let _ = self.rt.block_on(async { tokio::time::timeout(Duration::from_secs(2), task).await });
+        }
     }
 }
 
