@@ -356,6 +356,18 @@ fn same_stack(a: &Observation, b: &Observation) -> bool {
         && a.frames.iter().zip(&b.frames).all(|(x, y)| Arc::ptr_eq(x, y) || x == y)
 }
 
+/// Wraps decoded frames in `Arc`s, reusing an `Arc` from `pool` or from earlier in the
+/// stack for an equal frame (a reset repeats its first frame; an explicit next stack
+/// repeats obs frames), so each distinct frame is held once.
+pub fn share_frames(frames: Vec<Frame>, pool: &[Arc<Frame>]) -> Vec<Arc<Frame>> {
+    let mut out: Vec<Arc<Frame>> = Vec::with_capacity(frames.len());
+    for f in frames {
+        let found = out.iter().chain(pool).find(|a| ***a == f).cloned();
+        out.push(found.unwrap_or_else(|| Arc::new(f)));
+    }
+    out
+}
+
 /// The sender's end of frame de-duplication: remembers each actor's last `next_obs` and
 /// omits `obs` when it equals it.
 #[derive(Default)]
@@ -432,7 +444,7 @@ impl TransitionDecoder {
         let w = transition_from_proto(t)?;
         let h = w.header;
         let obs = match w.obs {
-            ObsFrames::Stack(frames) => Observation { frames: frames.into_iter().map(Arc::new).collect() },
+            ObsFrames::Stack(frames) => Observation { frames: share_frames(frames, &[]) },
             ObsFrames::FromPrevious => match self.last.get(&h.actor_id) {
                 Some((ep, step, next)) if *ep == h.episode_id && *step + 1 == h.step => next.clone(),
                 _ => return Err(missing_frames(&h)),
@@ -440,7 +452,7 @@ impl TransitionDecoder {
         };
         let next_obs = match w.next {
             NextFrames::Newest(f) => obs.push(Arc::new(f)),
-            NextFrames::Stack(frames) => Observation { frames: frames.into_iter().map(Arc::new).collect() },
+            NextFrames::Stack(frames) => Observation { frames: share_frames(frames, &obs.frames) },
         };
         self.last.insert(h.actor_id, (h.episode_id, h.step, next_obs.clone()));
         Ok(transition_from_parts(&h, obs, next_obs))

@@ -214,7 +214,7 @@ pub fn memory(items: usize, leaves: usize, episode_len: u32, checkpoint_dir: Opt
         let resp = core.insert_request(&req, false);
         anyhow::ensure!(resp.rejections.is_empty(), "rejected: {:?}", resp.rejections);
     }
-    let stats = core.stats();
+    let stats = core.stats(true);
     let rss_full_mb = rss_mb();
     let (mut w_s, mut r_s, mut mb) = (None, None, None);
     if let Some(dir) = checkpoint_dir {

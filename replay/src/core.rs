@@ -282,12 +282,13 @@ impl Core {
             .expect("spawn prefetch thread")
     }
 
-    /// Stats; the frame census is recomputed at most once a second.
-    pub fn stats(&self) -> pb::ReplayStats {
+    /// Stats. The frame census walks the table (a few ms at 50k items): `fresh_census`
+    /// forces it, otherwise it is recomputed at most once a second.
+    pub fn stats(&self, fresh_census: bool) -> pb::ReplayStats {
         let prefetched = self.prefetched_len() as u32;
         let mut inner = self.lock();
         let census = match inner.census {
-            Some((t, c)) if t.elapsed() < Duration::from_secs(1) => c,
+            Some((t, c)) if !fresh_census && t.elapsed() < Duration::from_secs(1) => c,
             _ => {
                 let c = inner.table.frame_census();
                 inner.census = Some((Instant::now(), c));

@@ -119,7 +119,7 @@ impl pb::replay_server::Replay for ReplayService {
 
     async fn info(&self, _: Request<pb::InfoRequest>) -> Result<Response<pb::ReplayStats>, Status> {
         let core = self.core.clone();
-        let stats = tokio::task::spawn_blocking(move || core.stats()).await.map_err(|e| Status::internal(e.to_string()))?;
+        let stats = tokio::task::spawn_blocking(move || core.stats(true)).await.map_err(|e| Status::internal(e.to_string()))?;
         Ok(Response::new(stats))
     }
 

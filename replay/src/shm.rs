@@ -95,7 +95,7 @@ fn run(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>>) -> Resu
             }
         }
         if last_stats.elapsed() >= STATS_EVERY {
-            shm::publish(&stats_pub, &core.stats())?;
+            shm::publish(&stats_pub, &core.stats(false))?;
             last_stats = Instant::now();
         }
         if !busy {

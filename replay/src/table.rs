@@ -55,7 +55,7 @@ impl Table {
     pub fn insert(&mut self, w: WireTransition) -> Result<usize, WireError> {
         let h = w.header;
         let obs = match w.obs {
-            ObsFrames::Stack(frames) => Observation { frames: frames.into_iter().map(Arc::new).collect() },
+            ObsFrames::Stack(frames) => Observation { frames: wire::share_frames(frames, &[]) },
             ObsFrames::FromPrevious => match self.tails.get(&h.actor_id) {
                 Some(t) if t.episode_id == h.episode_id && t.step + 1 == h.step => t.next_obs.clone(),
                 _ => return Err(wire::missing_frames(&h)),
@@ -63,7 +63,7 @@ impl Table {
         };
         let next_obs = match w.next {
             NextFrames::Newest(f) => obs.push(Arc::new(f)),
-            NextFrames::Stack(frames) => Observation { frames: frames.into_iter().map(Arc::new).collect() },
+            NextFrames::Stack(frames) => Observation { frames: wire::share_frames(frames, &obs.frames) },
         };
         // Keep the newest tail per actor (a resend of an older step must not replace it).
         let newer = self.tails.get(&h.actor_id).is_none_or(|t| (h.episode_id, h.step) >= (t.episode_id, t.step));

@@ -1,0 +1,122 @@
+//! `replay serve` over gRPC with several actor processes and one learner client.
+
+mod support;
+
+use std::time::Duration;
+
+use common::transport::grpc::{GrpcBatchSource, GrpcReplayAdmin, GrpcStatusClient, GrpcTransitionSink, GrpcWeightsPublisher, GrpcWeightsSubscriber};
+use common::transport::{BatchSource, PolicyWeights, TransitionSink, WeightsPublisher, WeightsSubscriber};
+use support::*;
+
+const ACTORS: u32 = 3;
+const PER_ACTOR: usize = 60;
+
+/// Child role: one actor process streaming its transitions.
+#[test]
+fn child_grpc_actor() {
+    let Ok(endpoint) = std::env::var("LG_ENDPOINT") else { return };
+    let id: u32 = std::env::var("LG_ACTOR").unwrap().parse().unwrap();
+    let mut sink = GrpcTransitionSink::connect(&endpoint).unwrap();
+    for t in actor_transitions(id, PER_ACTOR) {
+        sink.send(&t).unwrap();
+    }
+    let ack = sink.flush(Duration::from_secs(20)).unwrap();
+    assert_eq!((ack.accepted, ack.rejected), (PER_ACTOR as u64, 0), "{:?}", sink.last_error());
+}
+
+#[test]
+fn actors_learner_checkpoint_and_restart_over_grpc() {
+    let port = free_port();
+    let ckpt = temp_dir("grpc-ckpt");
+    let ckpt_s = ckpt.display().to_string();
+    let server = Server::start("grpc", &unique("g"), port, &["--checkpoint-dir", &ckpt_s]);
+    let children: Vec<_> = (0..ACTORS)
+        .map(|a| spawn_child("child_grpc_actor", &[("LG_ENDPOINT", server.endpoint.clone()), ("LG_ACTOR", a.to_string())]))
+        .collect();
+    for c in children {
+        wait_ok(c, "actor process");
+    }
+    let expected = expected(ACTORS, PER_ACTOR);
+    let mut admin = GrpcReplayAdmin::connect(&server.endpoint).unwrap();
+    let stats = admin.info().unwrap();
+    assert_eq!(stats.size, ACTORS as u64 * PER_ACTOR as u64);
+    assert_eq!(stats.actors.len(), ACTORS as usize);
+    assert!(stats.actors.iter().all(|a| a.inserted == PER_ACTOR as u64 && a.rejected == 0 && a.last_seen_unix_ms > 0));
+    // Each frame stored once: per actor one frame per step plus one per episode reset.
+    let episodes = PER_ACTOR.div_ceil(EPISODE_LEN as usize) as u64;
+    assert_eq!(stats.frames, ACTORS as u64 * (PER_ACTOR as u64 + episodes));
+
+    // The learner: every sampled obs and next_obs equals what the actor sent.
+    let mut learner = GrpcBatchSource::connect(&server.endpoint).unwrap();
+    for _ in 0..5 {
+        for t in learner.sample(64).unwrap() {
+            assert_eq!(&t, &expected[&(t.actor_id, t.episode_id, t.step)]);
+        }
+    }
+    for t in learner.sample_once(10, Duration::from_secs(5)).unwrap() {
+        assert_eq!(&t, &expected[&(t.actor_id, t.episode_id, t.step)]);
+    }
+    drop(learner);
+
+    // Checkpoint on request, then SIGTERM (final checkpoint) and restore on start.
+    let c = admin.checkpoint("").unwrap();
+    assert_eq!(c.items, ACTORS as u64 * PER_ACTOR as u64);
+    assert!(server.terminate().success());
+    let server = Server::start("grpc", &unique("g"), free_port(), &["--checkpoint-dir", &ckpt_s]);
+    let mut admin = GrpcReplayAdmin::connect(&server.endpoint).unwrap();
+    let restored = admin.info().unwrap();
+    assert_eq!((restored.size, restored.frames), (stats.size, stats.frames));
+    let mut learner = GrpcBatchSource::connect(&server.endpoint).unwrap();
+    for t in learner.sample(64).unwrap() {
+        assert_eq!(&t, &expected[&(t.actor_id, t.episode_id, t.step)]);
+    }
+    // The restored service accepts more transitions.
+    let mut sink = GrpcTransitionSink::connect(&server.endpoint).unwrap();
+    let more = actor_transitions(0, PER_ACTOR + 5);
+    for t in &more[PER_ACTOR..] {
+        sink.send(t).unwrap();
+    }
+    let ack = sink.flush(Duration::from_secs(10)).unwrap();
+    assert_eq!(ack.rejected, 0);
+    assert_eq!(admin.info().unwrap().size, stats.size + 5);
+    let _ = std::fs::remove_dir_all(ckpt);
+}
+
+#[test]
+fn weights_reach_late_joiners_and_status_round_trips() {
+    let server = Server::start("grpc", &unique("w"), free_port(), &[]);
+    let mut publisher = GrpcWeightsPublisher::connect(&server.endpoint).unwrap();
+    for v in 1..=2u64 {
+        publisher.publish(&PolicyWeights { version: v, num_timesteps: v * 100, safetensors: vec![v as u8; 3 << 20] }).unwrap();
+    }
+    let mut late = GrpcWeightsSubscriber::connect(&server.endpoint).unwrap();
+    let start = std::time::Instant::now();
+    let w = loop {
+        if let Some(w) = late.poll_latest().unwrap() {
+            break w;
+        }
+        assert!(start.elapsed() < Duration::from_secs(10), "late joiner got no weights");
+        std::thread::sleep(Duration::from_millis(10));
+    };
+    assert_eq!((w.version, w.num_timesteps, w.safetensors.len()), (2, 200, 3 << 20));
+    assert!(late.poll_latest().unwrap().is_none());
+    publisher.publish(&PolicyWeights { version: 3, num_timesteps: 300, safetensors: vec![1, 2, 3] }).unwrap();
+    let start = std::time::Instant::now();
+    loop {
+        if let Some(w) = late.poll_latest().unwrap() {
+            assert_eq!(w.version, 3);
+            break;
+        }
+        assert!(start.elapsed() < Duration::from_secs(10));
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    // Stale versions are refused.
+    assert!(publisher.publish(&PolicyWeights { version: 2, num_timesteps: 0, safetensors: vec![] }).is_err());
+
+    let mut status = GrpcStatusClient::connect(&server.endpoint).unwrap();
+    let s = proto::v1::TrainingStatus { global_env_steps: 1234, gradient_steps: 56, run_id: "r".into(), ..Default::default() };
+    status.update(s).unwrap();
+    let got = status.get().unwrap();
+    assert_eq!((got.global_env_steps, got.gradient_steps, got.run_id.as_str()), (1234, 56, "r"));
+    assert!(got.updated_unix_ms > 0);
+}

@@ -1,0 +1,108 @@
+//! Helpers for the multi-process tests: start `replay serve`, spawn actor processes (this
+//! test binary re-executed with a role in the environment), expected transitions.
+
+#![allow(dead_code)]
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use common::obs::Transition;
+use common::transport::synthetic::SyntheticActor;
+
+pub const LEAVES: usize = 40;
+pub const EPISODE_LEN: u32 = 9;
+pub const SEED: u64 = 77;
+
+/// A free loopback port (bound and released; tests use distinct run ids as well).
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+pub fn unique(name: &str) -> String {
+    format!("{name}-{}-{}", std::process::id(), Instant::now().elapsed().subsec_nanos() ^ rand_suffix())
+}
+
+fn rand_suffix() -> u32 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().subsec_nanos()
+}
+
+pub fn temp_dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(unique(name));
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+pub struct Server {
+    pub child: Child,
+    pub endpoint: String,
+    pub port: u16,
+}
+
+impl Server {
+    pub fn start(transport: &str, run_id: &str, port: u16, extra: &[&str]) -> Self {
+        let child = Command::new(env!("CARGO_BIN_EXE_replay"))
+            .args(["serve", "--transport", transport, "--listen", &format!("127.0.0.1:{port}"), "--run-id", run_id])
+            .args(if extra.contains(&"--min-size-to-sample") { &[][..] } else { &["--min-size-to-sample", "20"][..] })
+            .args(if extra.contains(&"--samples-per-insert") { &[][..] } else { &["--samples-per-insert", "0"][..] })
+            .args(extra)
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::null())
+            .spawn()
+            .expect("start replay serve");
+        let endpoint = format!("http://127.0.0.1:{port}");
+        let mut admin = common::transport::grpc::GrpcReplayAdmin::connect(&endpoint).unwrap();
+        admin.wait_ready(Duration::from_secs(20)).expect("replay serve did not come up");
+        Self { child, endpoint, port }
+    }
+
+    /// SIGTERM, then wait for the process (it writes its checkpoint first).
+    pub fn terminate(mut self) -> std::process::ExitStatus {
+        let pid = self.child.id().to_string();
+        Command::new("kill").args(["-TERM", &pid]).status().unwrap();
+        let start = Instant::now();
+        loop {
+            if let Some(s) = self.child.try_wait().unwrap() {
+                return s;
+            }
+            assert!(start.elapsed() < Duration::from_secs(20), "replay serve did not exit after SIGTERM");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// What actor `id` sends: `n` transitions of a seeded synthetic actor.
+pub fn actor_transitions(id: u32, n: usize) -> Vec<Transition> {
+    let mut a = SyntheticActor::new(id, SEED, LEAVES, EPISODE_LEN);
+    (0..n).map(|_| a.next_transition()).collect()
+}
+
+pub fn expected(actors: u32, n: usize) -> HashMap<(u32, u64, u32), Transition> {
+    (0..actors)
+        .flat_map(|a| actor_transitions(a, n))
+        .map(|t| ((t.actor_id, t.episode_id, t.step), t))
+        .collect()
+}
+
+/// Runs the test function `test_name` of this binary as a child process with `env`.
+pub fn spawn_child(test_name: &str, env: &[(&str, String)]) -> Child {
+    let mut cmd = Command::new(std::env::current_exe().unwrap());
+    cmd.args([test_name, "--exact", "--nocapture", "--test-threads", "1"]);
+    for (k, v) in env {
+        cmd.env(k, v);
+    }
+    cmd.stdout(Stdio::null()).spawn().expect("spawn child actor")
+}
+
+pub fn wait_ok(mut child: Child, what: &str) {
+    let status = child.wait().unwrap();
+    assert!(status.success(), "{what} failed: {status}");
+}
