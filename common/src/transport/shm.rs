@@ -66,6 +66,9 @@ pub fn service_name(run_id: &str, topic: Topic) -> String {
 /// A node without iceoryx2's own signal handling (the processes handle SIGTERM), after
 /// removing resources left by crashed processes.
 pub fn node(name: &str) -> Result<Node<Svc>> {
+    // iceoryx2 logs through its own logger; keep its start-up chatter out of ours.
+    static QUIET: std::sync::Once = std::sync::Once::new();
+    QUIET.call_once(|| set_log_level_from_env_or(LogLevel::Error));
     let node = NodeBuilder::new()
         .name(&NodeName::new(name).map_err(|e| anyhow!("node name {name}: {e:?}"))?)
         .signal_handling_mode(SignalHandlingMode::Disabled)
