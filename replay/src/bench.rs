@@ -49,6 +49,7 @@ pub struct BenchReport {
     pub sample_p50_ms: f64,
     pub sample_p99_ms: f64,
     pub replay_size: u64,
+    pub rejected_by_reason: std::collections::HashMap<String, u64>,
     pub rss_mb: f64,
 }
 
@@ -169,6 +170,7 @@ pub fn run(args: &BenchArgs) -> Result<BenchReport> {
     let (batches, mut lat, learn_time) = learner.join().map_err(|_| anyhow::anyhow!("learner panicked"))??;
     lat.sort_by(|a, b| a.total_cmp(b));
     let replay_size = server.core.lock().table.len() as u64;
+    let rejected_by_reason = server.core.lock().rejected_by_reason.clone();
     server.shutdown()?;
     Ok(BenchReport {
         transport: format!("{:?}", args.transport).to_lowercase(),
@@ -184,6 +186,7 @@ pub fn run(args: &BenchArgs) -> Result<BenchReport> {
         sample_p50_ms: percentile(&lat, 0.5),
         sample_p99_ms: percentile(&lat, 0.99),
         replay_size,
+        rejected_by_reason,
         rss_mb: rss,
     })
 }

@@ -17,6 +17,8 @@ use crate::core::{self, Core};
 const STATS_EVERY: Duration = Duration::from_millis(20);
 /// Transitions drained per loop iteration before serving the learner again.
 const DRAIN_PER_ROUND: usize = 512;
+/// How long a batch waits for its learner to attach before it is dropped.
+const BATCH_DELIVERY: Duration = Duration::from_millis(200);
 
 pub fn spawn(core: Arc<Core>) -> Result<std::thread::JoinHandle<()>> {
     let (ready_tx, ready_rx) = std::sync::mpsc::channel();
@@ -49,6 +51,8 @@ fn run(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>>) -> Resu
     tracing::info!("iceoryx2 services under lunar_grasp/{}/ (max {} actors)", c.run_id, c.max_actors);
     let max_bytes = c.max_message_mib << 20;
     let mut pending: VecDeque<pb::SampleRequest> = VecDeque::new();
+    // Each sink numbers its messages: a gap means iceoryx2 lost or reordered one.
+    let mut last_seq: std::collections::HashMap<u32, u64> = std::collections::HashMap::new();
     let mut last_stats = Instant::now() - STATS_EVERY;
     while !core.is_shutdown() {
         let mut busy = false;
@@ -67,6 +71,12 @@ fn run(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>>) -> Resu
             }
             match pb::InsertRequest::decode(bytes) {
                 Ok(req) => {
+                    if let Some(t) = req.transitions.first() {
+                        let prev = last_seq.insert(t.actor_id, req.seq).unwrap_or(0);
+                        if req.seq != prev + 1 {
+                            tracing::warn!("iceoryx2: actor {} message {} after {prev}", t.actor_id, req.seq);
+                        }
+                    }
                     let resp = core.insert_request(&req, false);
                     for r in &resp.rejections {
                         tracing::warn!("iceoryx2: rejected transition from actor {}: {}", req.transitions[r.index as usize].actor_id, r.message);
@@ -82,20 +92,20 @@ fn run(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>>) -> Resu
             match core.take_batch(req.batch_size as usize, Some(Duration::ZERO)) {
                 Ok(batch) => {
                     let resp = pb::SampleResponse { request_id: req.request_id, batch: Some(batch), error: String::new() };
-                    shm::publish(&batches, &resp)?;
+                    shm::publish_delivered(&batches, &resp, BATCH_DELIVERY).unwrap_or_else(|e| tracing::debug!("iceoryx2: batch for request {}: {e}", req.request_id));
                     pending.pop_front();
                     busy = true;
                 }
                 Err(core::SampleError::Timeout(..)) => break,
                 Err(e) => {
                     let resp = pb::SampleResponse { request_id: req.request_id, batch: None, error: e.to_string() };
-                    shm::publish(&batches, &resp)?;
+                    shm::publish_delivered(&batches, &resp, BATCH_DELIVERY).unwrap_or_else(|e| tracing::debug!("iceoryx2: batch for request {}: {e}", req.request_id));
                     pending.pop_front();
                 }
             }
         }
         if last_stats.elapsed() >= STATS_EVERY {
-            shm::publish(&stats_pub, &core.stats(false))?;
+            let _ = shm::publish(&stats_pub, &core.stats(false))?;
             last_stats = Instant::now();
         }
         if !busy {

@@ -122,14 +122,30 @@ pub fn subscriber(factory: &PubSubFactory<Svc, [u8], ()>) -> Result<BytesSubscri
     factory.subscriber_builder().create().map_err(|e| anyhow!("iceoryx2 subscriber: {e:?}"))
 }
 
-/// Encodes `msg` directly into a loaned sample and sends it.
-pub fn publish<M: Message>(publisher: &BytesPublisher, msg: &M) -> Result<()> {
+/// Encodes `msg` directly into a loaned sample and sends it; returns how many subscribers
+/// received it.
+pub fn publish<M: Message>(publisher: &BytesPublisher, msg: &M) -> Result<usize> {
     let len = msg.encoded_len();
     let mut sample = publisher.loan_slice(len).map_err(|e| anyhow!("iceoryx2 loan {len} bytes: {e:?}"))?;
     let mut buf: &mut [u8] = sample.payload_mut();
     msg.encode(&mut buf).context("encode into sample")?;
-    sample.send().map_err(|e| anyhow!("iceoryx2 send: {e:?}"))?;
-    Ok(())
+    sample.send().map_err(|e| anyhow!("iceoryx2 send: {e:?}"))
+}
+
+/// Publishes until at least one subscriber received the message. iceoryx2 silently skips
+/// a subscriber whose buffer is full while it has not attached the publisher's channel yet
+/// (a new actor under load), so lossless topics check the delivery count.
+pub fn publish_delivered<M: Message>(publisher: &BytesPublisher, msg: &M, timeout: Duration) -> Result<()> {
+    let start = Instant::now();
+    loop {
+        if publish(publisher, msg)? > 0 {
+            return Ok(());
+        }
+        if start.elapsed() > timeout {
+            anyhow::bail!("no subscriber received the message within {timeout:?}");
+        }
+        std::thread::sleep(Duration::from_micros(50));
+    }
 }
 
 /// The next message on `sub`, if any.
@@ -185,6 +201,7 @@ pub struct ShmTransitionSink {
     actor_id: u32,
     seq: u64,
     ack: InsertAck,
+    timeout: Duration,
 }
 
 impl ShmTransitionSink {
@@ -196,7 +213,7 @@ impl ShmTransitionSink {
         let publisher = publisher(&tf, 32 << 10, opts.timeout)?;
         let stats = subscriber(&sf)?;
         wait_until(opts.timeout, "the replay service on iceoryx2", || tf.dynamic_config().number_of_subscribers() > 0)?;
-        Ok(Self { _node: node, _factories: (tf, sf), publisher, stats, encoder: TransitionEncoder::new(), actor_id, seq: 0, ack: InsertAck::default() })
+        Ok(Self { _node: node, _factories: (tf, sf), publisher, stats, encoder: TransitionEncoder::new(), actor_id, seq: 0, ack: InsertAck::default(), timeout: opts.timeout })
     }
 
     fn refresh_ack(&mut self) -> Result<()> {
@@ -219,7 +236,7 @@ impl TransitionSink for ShmTransitionSink {
         self.refresh_ack()?;
         self.seq += 1;
         let req = pb::InsertRequest { seq: self.seq, transitions: vec![self.encoder.encode(transition)] };
-        publish(&self.publisher, &req).context("publish transition (replay service gone or blocked?)")?;
+        publish_delivered(&self.publisher, &req, self.timeout).context("publish transition (replay service gone or blocked?)")?;
         Ok(self.ack)
     }
 }
@@ -288,7 +305,7 @@ fn batch_loop(
         while current > 0 && outstanding.len() < depth {
             next_id += 1;
             let id = tag | (next_id & 0xFFFF_FFFF);
-            publish(&requests, &pb::SampleRequest { batch_size: current as u32, timeout_ms: 0, request_id: id })?;
+            publish_delivered(&requests, &pb::SampleRequest { batch_size: current as u32, timeout_ms: 0, request_id: id }, o.timeout)?;
             outstanding.push((id, current));
         }
         while let Some(resp) = receive::<pb::SampleResponse>(&batches)? {
