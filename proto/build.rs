@@ -1,7 +1,12 @@
 //! Compiles `v1/*.proto` with protox (pure Rust, no protoc) and tonic-prost-build.
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let files = ["v1/transition.proto", "v1/replay.proto", "v1/weights.proto", "v1/status.proto"];
+    let files = [
+        "v1/transition.proto",
+        "v1/replay.proto",
+        "v1/weights.proto",
+        "v1/status.proto",
+    ];
     for f in &files {
         println!("cargo:rerun-if-changed={f}");
     }

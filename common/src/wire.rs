@@ -6,6 +6,9 @@
 //! transition's `next_obs` (same actor and episode) omits it, and `next_obs` usually travels
 //! as its newest frame only.
 
+// `usize::is_multiple_of` needs Rust 1.87; the workspace supports 1.86.
+#![allow(clippy::manual_is_multiple_of)]
+
 use std::collections::HashMap;
 use std::sync::Arc;
 
@@ -34,7 +37,10 @@ pub struct WireError {
 
 impl WireError {
     pub fn new(reason: RejectReason, message: impl Into<String>) -> Self {
-        Self { reason, message: message.into() }
+        Self {
+            reason,
+            message: message.into(),
+        }
     }
     fn shape(message: impl Into<String>) -> Self {
         Self::new(RejectReason::BadShape, message)
@@ -44,7 +50,10 @@ impl WireError {
         reason_code(self.reason)
     }
     pub fn to_status(&self) -> tonic::Status {
-        tonic::Status::new(self.code(), format!("{}: {}", self.reason.as_str_name(), self.message))
+        tonic::Status::new(
+            self.code(),
+            format!("{}: {}", self.reason.as_str_name(), self.message),
+        )
     }
     /// Prefixes the field path, e.g. `obs[1]` + `.octree.keys: ...`.
     fn at(mut self, prefix: &str) -> Self {
@@ -70,12 +79,19 @@ fn f32_bytes(values: &[f32]) -> Bytes {
     #[cfg(target_endian = "little")]
     {
         // SAFETY: f32 has no padding and any bit pattern is a valid u8; u8 alignment is 1.
-        let raw = unsafe { std::slice::from_raw_parts(values.as_ptr().cast::<u8>(), std::mem::size_of_val(values)) };
+        let raw = unsafe {
+            std::slice::from_raw_parts(values.as_ptr().cast::<u8>(), std::mem::size_of_val(values))
+        };
         Bytes::copy_from_slice(raw)
     }
     #[cfg(not(target_endian = "little"))]
     {
-        Bytes::from(values.iter().flat_map(|v| v.to_le_bytes()).collect::<Vec<u8>>())
+        Bytes::from(
+            values
+                .iter()
+                .flat_map(|v| v.to_le_bytes())
+                .collect::<Vec<u8>>(),
+        )
     }
 }
 
@@ -86,18 +102,26 @@ fn le_f32s(bytes: &[u8]) -> Vec<f32> {
     {
         let mut out = vec![0f32; n];
         // SAFETY: `out` has exactly n * 4 writable bytes; every bit pattern is a valid f32.
-        unsafe { std::ptr::copy_nonoverlapping(bytes.as_ptr(), out.as_mut_ptr().cast::<u8>(), n * 4) };
+        unsafe {
+            std::ptr::copy_nonoverlapping(bytes.as_ptr(), out.as_mut_ptr().cast::<u8>(), n * 4)
+        };
         out
     }
     #[cfg(not(target_endian = "little"))]
     {
-        bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+        bytes
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect()
     }
 }
 
 fn read_f32s(field: &str, bytes: &[u8], out: &mut Vec<f32>) -> Result<(), WireError> {
     if bytes.len() % 4 != 0 {
-        return Err(WireError::shape(format!("{field}: {} bytes is not a multiple of 4", bytes.len())));
+        return Err(WireError::shape(format!(
+            "{field}: {} bytes is not a multiple of 4",
+            bytes.len()
+        )));
     }
     *out = le_f32s(bytes);
     check_finite(field, out)
@@ -105,11 +129,17 @@ fn read_f32s(field: &str, bytes: &[u8], out: &mut Vec<f32>) -> Result<(), WireEr
 
 fn check_finite(field: &str, values: &[f32]) -> Result<(), WireError> {
     // Fast vectorisable pass first; locate the offender only on failure.
-    if values.chunks(16).all(|c| c.iter().fold(true, |ok, v| ok & v.is_finite())) {
+    if values
+        .chunks(16)
+        .all(|c| c.iter().fold(true, |ok, v| ok & v.is_finite()))
+    {
         return Ok(());
     }
     match values.iter().position(|v| !v.is_finite()) {
-        Some(i) => Err(WireError::new(RejectReason::NonFinite, format!("{field}[{i}] = {}", values[i]))),
+        Some(i) => Err(WireError::new(
+            RejectReason::NonFinite,
+            format!("{field}[{i}] = {}", values[i]),
+        )),
         None => Ok(()),
     }
 }
@@ -120,14 +150,21 @@ pub fn frame_to_proto(frame: &Frame) -> pb::Frame {
         Visual::Octree(o) => {
             let keys: Vec<u8> = o.keys.iter().flat_map(|k| k.to_le_bytes()).collect();
             let flat: &[f32] = o.features.as_flattened();
-            Some(pb::frame::Visual::Octree(pb::OctreeFrame { keys: Bytes::from(keys), features: f32_bytes(flat) }))
+            Some(pb::frame::Visual::Octree(pb::OctreeFrame {
+                keys: Bytes::from(keys),
+                features: f32_bytes(flat),
+            }))
         }
-        Visual::Points(p) => {
-            Some(pb::frame::Visual::Points(pb::PointCloudFrame { xyz: f32_bytes(&p.xyz), rgb: f32_bytes(&p.rgb) }))
-        }
+        Visual::Points(p) => Some(pb::frame::Visual::Points(pb::PointCloudFrame {
+            xyz: f32_bytes(&p.xyz),
+            rgb: f32_bytes(&p.rgb),
+        })),
         Visual::None => None,
     };
-    pb::Frame { visual, vector: frame.vector.clone() }
+    pb::Frame {
+        visual,
+        vector: frame.vector.clone(),
+    }
 }
 
 /// Decodes and validates one frame: shapes, finiteness, octree key order and range, sizes.
@@ -135,7 +172,10 @@ pub fn frame_from_proto(frame: &pb::Frame) -> Result<Frame, WireError> {
     if frame.vector.len() > MAX_VECTOR {
         return Err(WireError::new(
             RejectReason::Oversized,
-            format!(".vector: {} values (at most {MAX_VECTOR})", frame.vector.len()),
+            format!(
+                ".vector: {} values (at most {MAX_VECTOR})",
+                frame.vector.len()
+            ),
         ));
     }
     check_finite(".vector", &frame.vector)?;
@@ -144,16 +184,25 @@ pub fn frame_from_proto(frame: &pb::Frame) -> Result<Frame, WireError> {
         Some(pb::frame::Visual::Octree(o)) => Visual::Octree(octree_from_proto(o)?),
         Some(pb::frame::Visual::Points(p)) => Visual::Points(points_from_proto(p)?),
     };
-    Ok(Frame { visual, vector: frame.vector.clone() })
+    Ok(Frame {
+        visual,
+        vector: frame.vector.clone(),
+    })
 }
 
 fn octree_from_proto(o: &pb::OctreeFrame) -> Result<Octree, WireError> {
     if o.keys.len() % 2 != 0 {
-        return Err(WireError::shape(format!(".octree.keys: {} bytes is not a multiple of 2", o.keys.len())));
+        return Err(WireError::shape(format!(
+            ".octree.keys: {} bytes is not a multiple of 2",
+            o.keys.len()
+        )));
     }
     let n = o.keys.len() / 2;
     if n > MAX_LEAVES {
-        return Err(WireError::new(RejectReason::Oversized, format!(".octree: {n} leaves (at most {MAX_LEAVES})")));
+        return Err(WireError::new(
+            RejectReason::Oversized,
+            format!(".octree: {n} leaves (at most {MAX_LEAVES})"),
+        ));
     }
     if o.features.len() != n * CHANNELS * 4 {
         return Err(WireError::shape(format!(
@@ -162,7 +211,11 @@ fn octree_from_proto(o: &pb::OctreeFrame) -> Result<Octree, WireError> {
             n * CHANNELS * 4
         )));
     }
-    let keys: Vec<u16> = o.keys.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])).collect();
+    let keys: Vec<u16> = o
+        .keys
+        .chunks_exact(2)
+        .map(|c| u16::from_le_bytes([c[0], c[1]]))
+        .collect();
     // Keys strictly increase and the last is in range, so all are: one branch-free pass.
     let ordered = keys.windows(2).fold(true, |ok, w| ok & (w[0] < w[1]));
     if !ordered || keys.last().is_some_and(|&k| k as usize >= MAX_LEAVES) {
@@ -172,10 +225,18 @@ fn octree_from_proto(o: &pb::OctreeFrame) -> Result<Octree, WireError> {
     #[cfg(target_endian = "little")]
     // SAFETY: `features` has exactly n * CHANNELS * 4 bytes (checked above); any bits are valid f32s.
     unsafe {
-        std::ptr::copy_nonoverlapping(o.features.as_ptr(), features.as_mut_ptr().cast::<u8>(), o.features.len())
+        std::ptr::copy_nonoverlapping(
+            o.features.as_ptr(),
+            features.as_mut_ptr().cast::<u8>(),
+            o.features.len(),
+        )
     };
     #[cfg(not(target_endian = "little"))]
-    for (dst, c) in features.as_flattened_mut().iter_mut().zip(o.features.chunks_exact(4)) {
+    for (dst, c) in features
+        .as_flattened_mut()
+        .iter_mut()
+        .zip(o.features.chunks_exact(4))
+    {
         *dst = f32::from_le_bytes([c[0], c[1], c[2], c[3]]);
     }
     check_finite(".octree.features", features.as_flattened())?;
@@ -186,7 +247,9 @@ fn octree_from_proto(o: &pb::OctreeFrame) -> Result<Octree, WireError> {
 fn key_error(keys: &[u16]) -> WireError {
     for (i, &k) in keys.iter().enumerate() {
         if k as usize >= MAX_LEAVES {
-            return WireError::shape(format!(".octree.keys[{i}]: key {k} out of range (< {MAX_LEAVES})"));
+            return WireError::shape(format!(
+                ".octree.keys[{i}]: key {k} out of range (< {MAX_LEAVES})"
+            ));
         }
         if i > 0 && k <= keys[i - 1] {
             return WireError::shape(format!(
@@ -200,11 +263,17 @@ fn key_error(keys: &[u16]) -> WireError {
 
 fn points_from_proto(p: &pb::PointCloudFrame) -> Result<PointCloud, WireError> {
     if p.xyz.len() % 12 != 0 {
-        return Err(WireError::shape(format!(".points.xyz: {} bytes is not a multiple of 12", p.xyz.len())));
+        return Err(WireError::shape(format!(
+            ".points.xyz: {} bytes is not a multiple of 12",
+            p.xyz.len()
+        )));
     }
     let n = p.xyz.len() / 12;
     if n > MAX_POINTS {
-        return Err(WireError::new(RejectReason::Oversized, format!(".points: {n} points (at most {MAX_POINTS})")));
+        return Err(WireError::new(
+            RejectReason::Oversized,
+            format!(".points: {n} points (at most {MAX_POINTS})"),
+        ));
     }
     if !p.rgb.is_empty() && p.rgb.len() != p.xyz.len() {
         return Err(WireError::shape(format!(
@@ -262,9 +331,16 @@ pub struct WireTransition {
 
 fn decode_stack(field: &str, frames: &[pb::Frame]) -> Result<Vec<Frame>, WireError> {
     if frames.len() != STACK {
-        return Err(WireError::shape(format!("{field}: {} frames, expected {STACK}", frames.len())));
+        return Err(WireError::shape(format!(
+            "{field}: {} frames, expected {STACK}",
+            frames.len()
+        )));
     }
-    frames.iter().enumerate().map(|(i, f)| frame_from_proto(f).map_err(|e| e.at(&format!("{field}[{i}]")))).collect()
+    frames
+        .iter()
+        .enumerate()
+        .map(|(i, f)| frame_from_proto(f).map_err(|e| e.at(&format!("{field}[{i}]"))))
+        .collect()
 }
 
 /// Decodes and validates a wire transition (shapes, finiteness, version, sizes).
@@ -272,31 +348,50 @@ pub fn transition_from_proto(t: &pb::Transition) -> Result<WireTransition, WireE
     if t.wire_version != proto::WIRE_VERSION {
         return Err(WireError::new(
             RejectReason::UnknownVersion,
-            format!("wire_version {} (this service reads {})", t.wire_version, proto::WIRE_VERSION),
+            format!(
+                "wire_version {} (this service reads {})",
+                t.wire_version,
+                proto::WIRE_VERSION
+            ),
         ));
     }
-    let action: [f32; ACTION_DIM] = t
-        .action
-        .as_slice()
-        .try_into()
-        .map_err(|_| WireError::shape(format!("action: {} values, expected {ACTION_DIM}", t.action.len())))?;
+    let action: [f32; ACTION_DIM] = t.action.as_slice().try_into().map_err(|_| {
+        WireError::shape(format!(
+            "action: {} values, expected {ACTION_DIM}",
+            t.action.len()
+        ))
+    })?;
     check_finite("action", &action)?;
     if !t.reward.is_finite() {
-        return Err(WireError::new(RejectReason::NonFinite, format!("reward = {}", t.reward)));
+        return Err(WireError::new(
+            RejectReason::NonFinite,
+            format!("reward = {}", t.reward),
+        ));
     }
     if t.stages > 0xF {
-        return Err(WireError::shape(format!("stages: {:#x} has bits above the 4 stages", t.stages)));
+        return Err(WireError::shape(format!(
+            "stages: {:#x} has bits above the 4 stages",
+            t.stages
+        )));
     }
     let obs = match (t.obs_from_previous, t.obs.is_empty()) {
         (true, true) if t.step > 0 => ObsFrames::FromPrevious,
-        (true, true) => return Err(WireError::shape("obs_from_previous at step 0 (there is no previous transition)")),
+        (true, true) => {
+            return Err(WireError::shape(
+                "obs_from_previous at step 0 (there is no previous transition)",
+            ))
+        }
         (true, false) => return Err(WireError::shape("obs_from_previous with a non-empty obs")),
         (false, _) => ObsFrames::Stack(decode_stack("obs", &t.obs)?),
     };
     let next = match (&t.next_frame, t.next_obs_stack.is_empty()) {
         (Some(f), true) => NextFrames::Newest(frame_from_proto(f).map_err(|e| e.at("next_frame"))?),
         (None, false) => NextFrames::Stack(decode_stack("next_obs_stack", &t.next_obs_stack)?),
-        _ => return Err(WireError::shape("set exactly one of next_frame and next_obs_stack")),
+        _ => {
+            return Err(WireError::shape(
+                "set exactly one of next_frame and next_obs_stack",
+            ))
+        }
     };
     let header = TransitionHeader {
         actor_id: t.actor_id,
@@ -328,7 +423,11 @@ pub fn header_of(t: &Transition) -> TransitionHeader {
 }
 
 /// Builds a [`Transition`] from a header and its two stacks.
-pub fn transition_from_parts(h: &TransitionHeader, obs: Observation, next_obs: Observation) -> Transition {
+pub fn transition_from_parts(
+    h: &TransitionHeader,
+    obs: Observation,
+    next_obs: Observation,
+) -> Transition {
     Transition {
         actor_id: h.actor_id,
         episode_id: h.episode_id,
@@ -348,12 +447,17 @@ pub fn transition_from_parts(h: &TransitionHeader, obs: Observation, next_obs: O
 fn is_shifted(obs: &Observation, next: &Observation) -> bool {
     let n = obs.frames.len();
     next.frames.len() == n
-        && (1..n).all(|i| Arc::ptr_eq(&next.frames[i], &obs.frames[i - 1]) || next.frames[i] == obs.frames[i - 1])
+        && (1..n).all(|i| {
+            Arc::ptr_eq(&next.frames[i], &obs.frames[i - 1]) || next.frames[i] == obs.frames[i - 1]
+        })
 }
 
 fn same_stack(a: &Observation, b: &Observation) -> bool {
     a.frames.len() == b.frames.len()
-        && a.frames.iter().zip(&b.frames).all(|(x, y)| Arc::ptr_eq(x, y) || x == y)
+        && a.frames
+            .iter()
+            .zip(&b.frames)
+            .all(|(x, y)| Arc::ptr_eq(x, y) || x == y)
 }
 
 /// Wraps decoded frames in `Arc`s, reusing an `Arc` from `pool` or from earlier in the
@@ -392,18 +496,30 @@ impl TransitionEncoder {
             && self.last.get(&t.actor_id).is_some_and(|(ep, step, next)| {
                 *ep == t.episode_id && *step + 1 == t.step && same_stack(next, &t.obs)
             });
-        self.last.insert(t.actor_id, (t.episode_id, t.step, t.next_obs.clone()));
+        self.last
+            .insert(t.actor_id, (t.episode_id, t.step, t.next_obs.clone()));
         encode_transition(t, from_previous)
     }
 }
 
 /// Encodes `t`; `obs_from_previous` omits its observation stack (see the module docs).
 pub fn encode_transition(t: &Transition, obs_from_previous: bool) -> pb::Transition {
-    let obs = if obs_from_previous { Vec::new() } else { t.obs.frames.iter().map(|f| frame_to_proto(f)).collect() };
+    let obs = if obs_from_previous {
+        Vec::new()
+    } else {
+        t.obs.frames.iter().map(|f| frame_to_proto(f)).collect()
+    };
     let (next_frame, next_obs_stack) = if is_shifted(&t.obs, &t.next_obs) {
         (Some(frame_to_proto(t.next_obs.newest())), Vec::new())
     } else {
-        (None, t.next_obs.frames.iter().map(|f| frame_to_proto(f)).collect())
+        (
+            None,
+            t.next_obs
+                .frames
+                .iter()
+                .map(|f| frame_to_proto(f))
+                .collect(),
+        )
     };
     pb::Transition {
         wire_version: proto::WIRE_VERSION,
@@ -444,17 +560,24 @@ impl TransitionDecoder {
         let w = transition_from_proto(t)?;
         let h = w.header;
         let obs = match w.obs {
-            ObsFrames::Stack(frames) => Observation { frames: share_frames(frames, &[]) },
+            ObsFrames::Stack(frames) => Observation {
+                frames: share_frames(frames, &[]),
+            },
             ObsFrames::FromPrevious => match self.last.get(&h.actor_id) {
-                Some((ep, step, next)) if *ep == h.episode_id && *step + 1 == h.step => next.clone(),
+                Some((ep, step, next)) if *ep == h.episode_id && *step + 1 == h.step => {
+                    next.clone()
+                }
                 _ => return Err(missing_frames(&h)),
             },
         };
         let next_obs = match w.next {
             NextFrames::Newest(f) => obs.push(Arc::new(f)),
-            NextFrames::Stack(frames) => Observation { frames: share_frames(frames, &obs.frames) },
+            NextFrames::Stack(frames) => Observation {
+                frames: share_frames(frames, &obs.frames),
+            },
         };
-        self.last.insert(h.actor_id, (h.episode_id, h.step, next_obs.clone()));
+        self.last
+            .insert(h.actor_id, (h.episode_id, h.step, next_obs.clone()));
         Ok(transition_from_parts(&h, obs, next_obs))
     }
 }
@@ -500,7 +623,11 @@ pub fn encode_batch(transitions: &[Transition]) -> pb::Batch {
             stages: t.stages.0 as u32,
         });
     }
-    pb::Batch { frames, transitions: out, rate_limiter: None }
+    pb::Batch {
+        frames,
+        transitions: out,
+        rate_limiter: None,
+    }
 }
 
 /// Decodes a batch; transitions sharing a frame share its `Arc`.
@@ -509,14 +636,21 @@ pub fn decode_batch(batch: &pb::Batch) -> Result<Vec<Transition>, WireError> {
         .frames
         .iter()
         .enumerate()
-        .map(|(i, f)| frame_from_proto(f).map(Arc::new).map_err(|e| e.at(&format!("frames[{i}]"))))
+        .map(|(i, f)| {
+            frame_from_proto(f)
+                .map(Arc::new)
+                .map_err(|e| e.at(&format!("frames[{i}]")))
+        })
         .collect::<Result<_, _>>()?;
     let stack = |field: &str, idx: &[u32]| -> Result<Observation, WireError> {
         let frames = idx
             .iter()
             .map(|&i| {
                 frames.get(i as usize).cloned().ok_or_else(|| {
-                    WireError::shape(format!("{field}: frame index {i} out of range ({} frames)", frames.len()))
+                    WireError::shape(format!(
+                        "{field}: frame index {i} out of range ({} frames)",
+                        frames.len()
+                    ))
                 })
             })
             .collect::<Result<_, _>>()?;
@@ -526,11 +660,12 @@ pub fn decode_batch(batch: &pb::Batch) -> Result<Vec<Transition>, WireError> {
         .transitions
         .iter()
         .map(|s| {
-            let action = s
-                .action
-                .as_slice()
-                .try_into()
-                .map_err(|_| WireError::shape(format!("action: {} values, expected {ACTION_DIM}", s.action.len())))?;
+            let action = s.action.as_slice().try_into().map_err(|_| {
+                WireError::shape(format!(
+                    "action: {} values, expected {ACTION_DIM}",
+                    s.action.len()
+                ))
+            })?;
             let h = TransitionHeader {
                 actor_id: s.actor_id,
                 episode_id: s.episode_id,
@@ -542,7 +677,11 @@ pub fn decode_batch(batch: &pb::Batch) -> Result<Vec<Transition>, WireError> {
                 truncated: s.truncated,
                 stages: Stages(s.stages as u8),
             };
-            Ok(transition_from_parts(&h, stack("obs", &s.obs)?, stack("next_obs", &s.next_obs)?))
+            Ok(transition_from_parts(
+                &h,
+                stack("obs", &s.obs)?,
+                stack("next_obs", &s.next_obs)?,
+            ))
         })
         .collect()
 }

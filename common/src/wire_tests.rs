@@ -13,13 +13,18 @@ fn roundtrip(actor: &mut SyntheticActor, n: usize) -> (Vec<Transition>, Vec<pb::
 fn dedup_sends_about_one_frame_per_step_and_decodes_exactly() {
     let mut actor = SyntheticActor::new(3, 7, 50, 10);
     let (sent, wire) = roundtrip(&mut actor, 30);
-    let frames: usize = wire.iter().map(|w| w.obs.len() + w.next_obs_stack.len() + w.next_frame.is_some() as usize).sum();
+    let frames: usize = wire
+        .iter()
+        .map(|w| w.obs.len() + w.next_obs_stack.len() + w.next_frame.is_some() as usize)
+        .sum();
     // 3 episodes: 3 frames at each step 0, 1 frame at the 27 other steps.
     assert_eq!(frames, 3 * 3 + 27);
     let mut dec = TransitionDecoder::new();
     for (s, w) in sent.iter().zip(&wire) {
         let bytes = w.encode_to_vec();
-        let back = dec.decode(&pb::Transition::decode(bytes.as_slice()).unwrap()).unwrap();
+        let back = dec
+            .decode(&pb::Transition::decode(bytes.as_slice()).unwrap())
+            .unwrap();
         assert_eq!(&back, s);
     }
 }
@@ -51,7 +56,10 @@ fn rejects_unknown_version() {
     let mut t = base();
     t.wire_version = 2;
     let e = transition_from_proto(&t).unwrap_err();
-    assert_eq!((e.reason, e.code()), (RejectReason::UnknownVersion, tonic::Code::Unimplemented));
+    assert_eq!(
+        (e.reason, e.code()),
+        (RejectReason::UnknownVersion, tonic::Code::Unimplemented)
+    );
 }
 
 #[test]
@@ -67,7 +75,10 @@ fn rejects_wrong_action_shape() {
 fn rejects_wrong_stack_and_feature_shape() {
     let mut t = base();
     t.obs.pop();
-    assert_eq!(transition_from_proto(&t).unwrap_err().reason, RejectReason::BadShape);
+    assert_eq!(
+        transition_from_proto(&t).unwrap_err().reason,
+        RejectReason::BadShape
+    );
     let mut t = base();
     let o = octree_mut(&mut t.obs[0]);
     o.features = o.features.slice(4..);
@@ -99,10 +110,16 @@ fn rejects_unsorted_and_out_of_range_keys() {
 fn rejects_non_finite_values() {
     let mut t = base();
     t.reward = f32::NAN;
-    assert_eq!(transition_from_proto(&t).unwrap_err().reason, RejectReason::NonFinite);
+    assert_eq!(
+        transition_from_proto(&t).unwrap_err().reason,
+        RejectReason::NonFinite
+    );
     let mut t = base();
     t.obs[0].vector[3] = f32::INFINITY;
-    assert_eq!(transition_from_proto(&t).unwrap_err().reason, RejectReason::NonFinite);
+    assert_eq!(
+        transition_from_proto(&t).unwrap_err().reason,
+        RejectReason::NonFinite
+    );
     let mut t = base();
     let o = octree_mut(&mut t.obs[0]);
     let mut f = o.features.to_vec();
@@ -117,11 +134,17 @@ fn rejects_non_finite_values() {
 fn rejects_oversized_frames() {
     let mut t = base();
     t.obs[0].vector = vec![0.0; MAX_VECTOR + 1];
-    assert_eq!(transition_from_proto(&t).unwrap_err().reason, RejectReason::Oversized);
+    assert_eq!(
+        transition_from_proto(&t).unwrap_err().reason,
+        RejectReason::Oversized
+    );
     let mut t = base();
     let o = octree_mut(&mut t.obs[0]);
     o.keys = vec![0u8; (MAX_LEAVES + 1) * 2].into();
-    assert_eq!(transition_from_proto(&t).unwrap_err().reason, RejectReason::Oversized);
+    assert_eq!(
+        transition_from_proto(&t).unwrap_err().reason,
+        RejectReason::Oversized
+    );
 }
 
 #[test]
@@ -133,5 +156,8 @@ fn batch_shares_frames_and_roundtrips() {
     assert_eq!(b.frames.len(), 9);
     let back = decode_batch(&pb::Batch::decode(b.encode_to_vec().as_slice()).unwrap()).unwrap();
     assert_eq!(back, ts);
-    assert!(Arc::ptr_eq(&back[0].next_obs.frames[0], &back[1].obs.frames[0]));
+    assert!(Arc::ptr_eq(
+        &back[0].next_obs.frames[0],
+        &back[1].obs.frames[0]
+    ));
 }

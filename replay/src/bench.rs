@@ -96,13 +96,21 @@ pub fn run(args: &BenchArgs) -> Result<BenchReport> {
     let sample_full = pool(0, args.leaves, ep_len);
     let transition_bytes_full = encode_transition(&sample_full[1], false).encoded_len();
     let mut enc = TransitionEncoder::new();
-    let wire_total: usize = sample_full.iter().map(|t| enc.encode(t).encoded_len()).sum();
+    let wire_total: usize = sample_full
+        .iter()
+        .map(|t| enc.encode(t).encoded_len())
+        .sum();
     let transition_bytes_wire = wire_total / sample_full.len();
 
     let mut actors = Vec::new();
     for a in 0..args.actors {
-        let (stop, transport, endpoint, opts, leaves) =
-            (stop.clone(), args.transport, config.endpoint.clone(), shm_opts.clone(), args.leaves);
+        let (stop, transport, endpoint, opts, leaves) = (
+            stop.clone(),
+            args.transport,
+            config.endpoint.clone(),
+            shm_opts.clone(),
+            args.leaves,
+        );
         actors.push(std::thread::spawn(move || -> Result<u64> {
             let transitions = pool(a as u32, leaves, ep_len);
             let mut sink: Box<dyn TransitionSink> = match transport {
@@ -124,8 +132,17 @@ pub fn run(args: &BenchArgs) -> Result<BenchReport> {
         }));
     }
     let learner = {
-        let (stop, transport, endpoint, opts, n) = (stop.clone(), args.transport, config.endpoint.clone(), shm_opts.clone(), args.batch_size);
-        let (half, step) = (Duration::from_secs_f64(args.seconds / 2.0), Duration::from_secs_f64(args.learner_step_ms / 1e3));
+        let (stop, transport, endpoint, opts, n) = (
+            stop.clone(),
+            args.transport,
+            config.endpoint.clone(),
+            shm_opts.clone(),
+            args.batch_size,
+        );
+        let (half, step) = (
+            Duration::from_secs_f64(args.seconds / 2.0),
+            Duration::from_secs_f64(args.learner_step_ms / 1e3),
+        );
         std::thread::spawn(move || -> Result<(u64, Vec<f64>, Duration)> {
             let mut source: Box<dyn BatchSource> = match transport {
                 TransportKind::Grpc => Box::new(GrpcBatchSource::connect(&endpoint)?),
@@ -167,7 +184,9 @@ pub fn run(args: &BenchArgs) -> Result<BenchReport> {
     for a in actors {
         a.join().map_err(|_| anyhow::anyhow!("actor panicked"))??;
     }
-    let (batches, mut lat, learn_time) = learner.join().map_err(|_| anyhow::anyhow!("learner panicked"))??;
+    let (batches, mut lat, learn_time) = learner
+        .join()
+        .map_err(|_| anyhow::anyhow!("learner panicked"))??;
     lat.sort_by(|a, b| a.total_cmp(b));
     let replay_size = server.core.lock().table.len() as u64;
     let rejected_by_reason = server.core.lock().rejected_by_reason.clone();
@@ -206,16 +225,33 @@ pub struct MemoryReport {
 
 /// Fills a table through the insert path (encode, decode, validate, store) and measures
 /// resident memory; with `checkpoint_dir`, also writes and restores a checkpoint.
-pub fn memory(items: usize, leaves: usize, episode_len: u32, checkpoint_dir: Option<&std::path::Path>) -> Result<MemoryReport> {
+pub fn memory(
+    items: usize,
+    leaves: usize,
+    episode_len: u32,
+    checkpoint_dir: Option<&std::path::Path>,
+) -> Result<MemoryReport> {
     let rss_before_mb = rss_mb();
-    let config = ReplayConfig { capacity: items, min_size_to_sample: 1, samples_per_insert: 0.0, ..Default::default() };
+    let config = ReplayConfig {
+        capacity: items,
+        min_size_to_sample: 1,
+        samples_per_insert: 0.0,
+        ..Default::default()
+    };
     let core = crate::core::Core::new(config.clone());
     let mut actor = SyntheticActor::new(0, 5, leaves, episode_len);
     let mut enc = TransitionEncoder::new();
     for seq in 0..items as u64 {
-        let req = proto::v1::InsertRequest { seq, transitions: vec![enc.encode(&actor.next_transition())] };
+        let req = proto::v1::InsertRequest {
+            seq,
+            transitions: vec![enc.encode(&actor.next_transition())],
+        };
         let resp = core.insert_request(&req, false);
-        anyhow::ensure!(resp.rejections.is_empty(), "rejected: {:?}", resp.rejections);
+        anyhow::ensure!(
+            resp.rejections.is_empty(),
+            "rejected: {:?}",
+            resp.rejections
+        );
     }
     let stats = core.stats(true);
     let rss_full_mb = rss_mb();
@@ -226,7 +262,8 @@ pub fn memory(items: usize, leaves: usize, episode_len: u32, checkpoint_dir: Opt
         mb = Some(w.bytes as f64 / (1 << 20) as f64);
         drop(core);
         let fresh = crate::core::Core::new(config);
-        let (n, s) = crate::checkpoint::restore(&fresh, dir)?.ok_or_else(|| anyhow::anyhow!("no checkpoint written"))?;
+        let (n, s) = crate::checkpoint::restore(&fresh, dir)?
+            .ok_or_else(|| anyhow::anyhow!("no checkpoint written"))?;
         anyhow::ensure!(n == items as u64, "restored {n} of {items}");
         r_s = Some(s);
     }

@@ -128,7 +128,10 @@ pub fn write(core: &Core, dir: &Path) -> Result<Written> {
             records.extend_from_slice(&i.to_le_bytes());
         }
     }
-    let meta = Meta { frames: index.len() as u64, ..meta };
+    let meta = Meta {
+        frames: index.len() as u64,
+        ..meta
+    };
     let final_dir = dir.join(NAME);
     let tmp = dir.join(format!("{NAME}.tmp"));
     let _ = std::fs::remove_dir_all(&tmp);
@@ -182,7 +185,11 @@ impl<'a> Reader<'a> {
         Ok(u64::from_le_bytes(self.take(8)?.try_into()?))
     }
     fn f32s(&mut self, n: usize) -> Result<Vec<f32>> {
-        Ok(self.take(n * 4)?.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+        Ok(self
+            .take(n * 4)?
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect())
     }
     fn done(&self) -> bool {
         self.pos == self.buf.len()
@@ -195,14 +202,30 @@ fn decode_frame(r: &mut Reader) -> Result<Frame> {
     let visual = match kind {
         0 => Visual::None,
         1 => {
-            let keys = r.take(n * 2)?.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])).collect();
+            let keys = r
+                .take(n * 2)?
+                .chunks_exact(2)
+                .map(|c| u16::from_le_bytes([c[0], c[1]]))
+                .collect();
             let flat = r.f32s(n * CHANNELS)?;
-            Visual::Octree(Octree { keys, features: flat.chunks_exact(CHANNELS).map(|c| c.try_into().expect("7")).collect() })
+            Visual::Octree(Octree {
+                keys,
+                features: flat
+                    .chunks_exact(CHANNELS)
+                    .map(|c| c.try_into().expect("7"))
+                    .collect(),
+            })
         }
-        2 => Visual::Points(PointCloud { xyz: r.f32s(n * 3)?, rgb: r.f32s(m * 3)? }),
+        2 => Visual::Points(PointCloud {
+            xyz: r.f32s(n * 3)?,
+            rgb: r.f32s(m * 3)?,
+        }),
         k => bail!("frames.bin: unknown frame kind {k} at byte {}", r.pos),
     };
-    Ok(Frame { visual, vector: r.f32s(vec_len)? })
+    Ok(Frame {
+        visual,
+        vector: r.f32s(vec_len)?,
+    })
 }
 
 /// Restores `dir/replay-checkpoint` into `core` (which must be empty). Returns the number
@@ -213,23 +236,40 @@ pub fn restore(core: &Core, dir: &Path) -> Result<Option<(u64, f64)>> {
     if !path.join("meta.json").exists() {
         return Ok(None);
     }
-    let ctx = |f: &str| format!("checkpoint {}: {f} (delete the directory to start empty)", path.display());
-    let meta: Meta = serde_json::from_slice(&std::fs::read(path.join("meta.json")).with_context(|| ctx("meta.json"))?)
-        .with_context(|| ctx("meta.json"))?;
+    let ctx = |f: &str| {
+        format!(
+            "checkpoint {}: {f} (delete the directory to start empty)",
+            path.display()
+        )
+    };
+    let meta: Meta = serde_json::from_slice(
+        &std::fs::read(path.join("meta.json")).with_context(|| ctx("meta.json"))?,
+    )
+    .with_context(|| ctx("meta.json"))?;
     if meta.format != 1 {
         bail!("{}: unknown format {}", ctx("meta.json"), meta.format);
     }
     let fbuf = std::fs::read(path.join("frames.bin")).with_context(|| ctx("frames.bin"))?;
     let ibuf = std::fs::read(path.join("items.bin")).with_context(|| ctx("items.bin"))?;
-    let mut fr = Reader { buf: &fbuf, pos: 0, file: "frames.bin" };
+    let mut fr = Reader {
+        buf: &fbuf,
+        pos: 0,
+        file: "frames.bin",
+    };
     if fr.take(8)? != FRAMES_MAGIC {
         bail!("{}: bad magic", ctx("frames.bin"));
     }
     let mut frames = Vec::with_capacity(meta.frames as usize);
     while !fr.done() {
-        frames.push(Arc::new(decode_frame(&mut fr).with_context(|| ctx("frames.bin"))?));
+        frames.push(Arc::new(
+            decode_frame(&mut fr).with_context(|| ctx("frames.bin"))?,
+        ));
     }
-    let mut ir = Reader { buf: &ibuf, pos: 0, file: "items.bin" };
+    let mut ir = Reader {
+        buf: &ibuf,
+        pos: 0,
+        file: "items.bin",
+    };
     if ir.take(8)? != ITEMS_MAGIC {
         bail!("{}: bad magic", ctx("items.bin"));
     }
@@ -249,7 +289,10 @@ pub fn restore(core: &Core, dir: &Path) -> Result<Option<(u64, f64)>> {
             let frames = (0..k)
                 .map(|_| {
                     let i = ir.u32()? as usize;
-                    frames.get(i).cloned().with_context(|| format!("items.bin: frame index {i} out of range"))
+                    frames
+                        .get(i)
+                        .cloned()
+                        .with_context(|| format!("items.bin: frame index {i} out of range"))
                 })
                 .collect::<Result<_>>()?;
             Ok(Observation { frames })
@@ -272,7 +315,9 @@ pub fn restore(core: &Core, dir: &Path) -> Result<Option<(u64, f64)>> {
         inner.table.push(t).map_err(|e| anyhow::anyhow!("{e}"))?;
         n += 1;
     }
-    inner.limiter.restore(meta.inserts, meta.deletes, meta.samples);
+    inner
+        .limiter
+        .restore(meta.inserts, meta.deletes, meta.samples);
     inner.total_inserted = meta.total_inserted;
     inner.total_rejected = meta.total_rejected;
     inner.last_checkpoint = path.display().to_string();

@@ -14,7 +14,9 @@ use crate::limiter::RateLimiter;
 use crate::table::Table;
 
 pub fn unix_ms() -> u64 {
-    SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_millis() as u64)
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as u64)
 }
 
 #[derive(Clone, Debug, Default)]
@@ -126,7 +128,10 @@ impl Core {
 
     fn count_rejection(inner: &mut Inner, actor_id: u32, e: &WireError) {
         inner.total_rejected += 1;
-        *inner.rejected_by_reason.entry(e.reason.as_str_name().to_string()).or_default() += 1;
+        *inner
+            .rejected_by_reason
+            .entry(e.reason.as_str_name().to_string())
+            .or_default() += 1;
         let a = inner.actors.entry(actor_id).or_default();
         a.rejected += 1;
         a.last_seen_unix_ms = unix_ms();
@@ -136,7 +141,11 @@ impl Core {
     /// blocks inserts (`wait`) or until shutdown. Returns the response for the sender.
     pub fn insert_request(&self, req: &pb::InsertRequest, wait: bool) -> pb::InsertResponse {
         // Decode and validate outside the lock.
-        let decoded: Vec<_> = req.transitions.iter().map(wire::transition_from_proto).collect();
+        let decoded: Vec<_> = req
+            .transitions
+            .iter()
+            .map(wire::transition_from_proto)
+            .collect();
         let mut rejections = Vec::new();
         let mut inner = self.lock();
         let mut actor_id = req.transitions.first().map_or(0, |t| t.actor_id);
@@ -158,7 +167,11 @@ impl Core {
                         inner.blocked_inserts += 1;
                         counted = true;
                     }
-                    inner = self.changed.wait_timeout(inner, Duration::from_millis(50)).unwrap_or_else(|p| p.into_inner()).0;
+                    inner = self
+                        .changed
+                        .wait_timeout(inner, Duration::from_millis(50))
+                        .unwrap_or_else(|p| p.into_inner())
+                        .0;
                 }
                 if counted {
                     inner.blocked_inserts -= 1;
@@ -185,11 +198,21 @@ impl Core {
         let should_wait = !inner.limiter.can_insert(1);
         drop(inner);
         self.changed.notify_all();
-        pb::InsertResponse { seq: req.seq, accepted: a.inserted, rejected: a.rejected, should_wait, rejections }
+        pb::InsertResponse {
+            seq: req.seq,
+            accepted: a.inserted,
+            rejected: a.rejected,
+            should_wait,
+            rejections,
+        }
     }
 
     /// Samples `n` transitions as soon as the rate limiter allows (or `timeout`).
-    pub fn sample_now(&self, n: usize, timeout: Option<Duration>) -> Result<pb::Batch, SampleError> {
+    pub fn sample_now(
+        &self,
+        n: usize,
+        timeout: Option<Duration>,
+    ) -> Result<pb::Batch, SampleError> {
         if n == 0 || n > MAX_BATCH {
             return Err(SampleError::BadSize(n, MAX_BATCH));
         }
@@ -204,13 +227,20 @@ impl Core {
                 if counted {
                     inner.blocked_samples -= 1;
                 }
-                return Err(SampleError::Timeout(timeout.unwrap_or_default(), inner.table.len() as u64));
+                return Err(SampleError::Timeout(
+                    timeout.unwrap_or_default(),
+                    inner.table.len() as u64,
+                ));
             }
             if !counted {
                 inner.blocked_samples += 1;
                 counted = true;
             }
-            inner = self.changed.wait_timeout(inner, Duration::from_millis(20)).unwrap_or_else(|p| p.into_inner()).0;
+            inner = self
+                .changed
+                .wait_timeout(inner, Duration::from_millis(20))
+                .unwrap_or_else(|p| p.into_inner())
+                .0;
         }
         if counted {
             inner.blocked_samples -= 1;
@@ -218,7 +248,9 @@ impl Core {
         let items = inner.table.sample(n);
         inner.limiter.record_sample(n as u64);
         inner.sampled_batches += 1;
-        let state = inner.limiter.state(n as u64, inner.blocked_inserts, inner.blocked_samples);
+        let state = inner
+            .limiter
+            .state(n as u64, inner.blocked_inserts, inner.blocked_samples);
         drop(inner);
         self.changed.notify_all();
         let mut batch = wire::encode_batch(&items);
@@ -227,7 +259,11 @@ impl Core {
     }
 
     /// A batch: from the prefetch queue when `n` is the prefetch size, else cut now.
-    pub fn take_batch(&self, n: usize, timeout: Option<Duration>) -> Result<pb::Batch, SampleError> {
+    pub fn take_batch(
+        &self,
+        n: usize,
+        timeout: Option<Duration>,
+    ) -> Result<pb::Batch, SampleError> {
         if n != self.config.prefetch_batch_size {
             return self.sample_now(n, timeout);
         }
@@ -247,7 +283,11 @@ impl Core {
                     return Err(SampleError::Timeout(t, self.lock().table.len() as u64));
                 }
             }
-            q = self.prefetch_changed.wait_timeout(q, Duration::from_millis(20)).unwrap_or_else(|p| p.into_inner()).0;
+            q = self
+                .prefetch_changed
+                .wait_timeout(q, Duration::from_millis(20))
+                .unwrap_or_else(|p| p.into_inner())
+                .0;
         }
     }
 
@@ -266,12 +306,19 @@ impl Core {
                     {
                         let mut q = core.prefetched.lock().unwrap_or_else(|p| p.into_inner());
                         while q.len() >= depth && !core.is_shutdown() {
-                            q = core.prefetch_changed.wait_timeout(q, Duration::from_millis(50)).unwrap_or_else(|p| p.into_inner()).0;
+                            q = core
+                                .prefetch_changed
+                                .wait_timeout(q, Duration::from_millis(50))
+                                .unwrap_or_else(|p| p.into_inner())
+                                .0;
                         }
                     }
                     match core.sample_now(n, Some(Duration::from_millis(100))) {
                         Ok(b) => {
-                            core.prefetched.lock().unwrap_or_else(|p| p.into_inner()).push_back(b);
+                            core.prefetched
+                                .lock()
+                                .unwrap_or_else(|p| p.into_inner())
+                                .push_back(b);
                             core.prefetch_changed.notify_all();
                         }
                         Err(SampleError::Timeout(..)) => {}
@@ -310,7 +357,11 @@ impl Core {
             total_rejected: inner.total_rejected,
             total_sampled_batches: inner.sampled_batches,
             rejected_by_reason: inner.rejected_by_reason.clone(),
-            rate_limiter: Some(inner.limiter.state(batch, inner.blocked_inserts, inner.blocked_samples)),
+            rate_limiter: Some(inner.limiter.state(
+                batch,
+                inner.blocked_inserts,
+                inner.blocked_samples,
+            )),
             actors: inner
                 .actors
                 .iter()
@@ -331,12 +382,20 @@ impl Core {
 }
 
 fn rejection(index: usize, e: &WireError) -> pb::Rejection {
-    pb::Rejection { index: index as u32, reason: e.reason as i32, code: e.code() as i32, message: e.message.clone() }
+    pb::Rejection {
+        index: index as u32,
+        reason: e.reason as i32,
+        code: e.code() as i32,
+        message: e.message.clone(),
+    }
 }
 
 /// The rejection for a message that did not even decode.
 pub fn undecodable(e: &prost::DecodeError) -> WireError {
-    WireError::new(RejectReason::BadShape, format!("message does not decode: {e}"))
+    WireError::new(
+        RejectReason::BadShape,
+        format!("message does not decode: {e}"),
+    )
 }
 
 #[cfg(test)]
@@ -346,11 +405,26 @@ mod tests {
     use common::wire::TransitionEncoder;
 
     fn config(min: u64, spi: f64, eb: f64) -> ReplayConfig {
-        ReplayConfig { capacity: 100, min_size_to_sample: min, samples_per_insert: spi, error_buffer: eb, prefetch_batch_size: 4, prefetch_depth: 2, ..Default::default() }
+        ReplayConfig {
+            capacity: 100,
+            min_size_to_sample: min,
+            samples_per_insert: spi,
+            error_buffer: eb,
+            prefetch_batch_size: 4,
+            prefetch_depth: 2,
+            ..Default::default()
+        }
     }
 
-    fn request(actor: &mut SyntheticActor, enc: &mut TransitionEncoder, seq: u64) -> pb::InsertRequest {
-        pb::InsertRequest { seq, transitions: vec![enc.encode(&actor.next_transition())] }
+    fn request(
+        actor: &mut SyntheticActor,
+        enc: &mut TransitionEncoder,
+        seq: u64,
+    ) -> pb::InsertRequest {
+        pb::InsertRequest {
+            seq,
+            transitions: vec![enc.encode(&actor.next_transition())],
+        }
     }
 
     #[test]
@@ -359,7 +433,10 @@ mod tests {
         let core = Core::new(config(4, 1.0, 2.0));
         let (mut actor, mut enc) = (SyntheticActor::new(0, 1, 4, 100), TransitionEncoder::new());
         for s in 0..6 {
-            assert!(core.insert_request(&request(&mut actor, &mut enc, s), true).rejections.is_empty());
+            assert!(core
+                .insert_request(&request(&mut actor, &mut enc, s), true)
+                .rejections
+                .is_empty());
         }
         let blocked = request(&mut actor, &mut enc, 6);
         let c = core.clone();
@@ -377,7 +454,10 @@ mod tests {
     #[test]
     fn sample_waits_for_min_size_then_prefetch_serves() {
         let core = Core::new(config(3, 0.0, 0.0));
-        assert!(matches!(core.sample_now(2, Some(Duration::from_millis(30))), Err(SampleError::Timeout(..))));
+        assert!(matches!(
+            core.sample_now(2, Some(Duration::from_millis(30))),
+            Err(SampleError::Timeout(..))
+        ));
         let prefetcher = core.spawn_prefetcher();
         let (mut actor, mut enc) = (SyntheticActor::new(0, 1, 4, 100), TransitionEncoder::new());
         for s in 0..3 {
@@ -406,7 +486,9 @@ mod tests {
         let w = crate::checkpoint::write(&core, &dir).unwrap();
         assert_eq!(w.items, 100);
         let restored = Core::new(config(1, 0.0, 0.0));
-        let (n, _) = crate::checkpoint::restore(&restored, &dir).unwrap().unwrap();
+        let (n, _) = crate::checkpoint::restore(&restored, &dir)
+            .unwrap()
+            .unwrap();
         assert_eq!(n, 100);
         {
             let (a, b) = (core.lock(), restored.lock());
@@ -417,7 +499,12 @@ mod tests {
         // A truncated file is an error naming the file, not a panic.
         let items = dir.join(crate::checkpoint::NAME).join("items.bin");
         let len = std::fs::metadata(&items).unwrap().len();
-        std::fs::OpenOptions::new().write(true).open(&items).unwrap().set_len(len - 3).unwrap();
+        std::fs::OpenOptions::new()
+            .write(true)
+            .open(&items)
+            .unwrap()
+            .set_len(len - 3)
+            .unwrap();
         let e = crate::checkpoint::restore(&Core::new(config(1, 0.0, 0.0)), &dir).unwrap_err();
         assert!(format!("{e:#}").contains("items.bin"), "{e:#}");
         let _ = std::fs::remove_dir_all(dir);

@@ -37,7 +37,10 @@ fn timeout_of(ms: u32) -> Option<Duration> {
 impl pb::replay_server::Replay for ReplayService {
     type InsertStream = BoxStream<pb::InsertResponse>;
 
-    async fn insert(&self, request: Request<Streaming<pb::InsertRequest>>) -> Result<Response<Self::InsertStream>, Status> {
+    async fn insert(
+        &self,
+        request: Request<Streaming<pb::InsertRequest>>,
+    ) -> Result<Response<Self::InsertStream>, Status> {
         let mut incoming = request.into_inner();
         let core = self.core.clone();
         let (tx, rx) = mpsc::channel(64);
@@ -60,13 +63,16 @@ impl pb::replay_server::Replay for ReplayService {
                 };
                 let c = core.clone();
                 // Validation, storage and rate-limiter waits block: keep them off the reactor.
-                let resp = match tokio::task::spawn_blocking(move || c.insert_request(&req, true)).await {
-                    Ok(r) => r,
-                    Err(e) => {
-                        let _ = tx.send(Err(Status::internal(format!("insert task: {e}")))).await;
-                        break;
-                    }
-                };
+                let resp =
+                    match tokio::task::spawn_blocking(move || c.insert_request(&req, true)).await {
+                        Ok(r) => r,
+                        Err(e) => {
+                            let _ = tx
+                                .send(Err(Status::internal(format!("insert task: {e}"))))
+                                .await;
+                            break;
+                        }
+                    };
                 if tx.send(Ok(resp)).await.is_err() {
                     break;
                 }
@@ -75,22 +81,38 @@ impl pb::replay_server::Replay for ReplayService {
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
     }
 
-    async fn sample(&self, request: Request<pb::SampleRequest>) -> Result<Response<pb::SampleResponse>, Status> {
+    async fn sample(
+        &self,
+        request: Request<pb::SampleRequest>,
+    ) -> Result<Response<pb::SampleResponse>, Status> {
         let r = request.into_inner();
         let core = self.core.clone();
-        let batch = tokio::task::spawn_blocking(move || core.take_batch(r.batch_size as usize, timeout_of(r.timeout_ms)))
-            .await
-            .map_err(|e| Status::internal(e.to_string()))?
-            .map_err(sample_status)?;
-        Ok(Response::new(pb::SampleResponse { request_id: r.request_id, batch: Some(batch), error: String::new() }))
+        let batch = tokio::task::spawn_blocking(move || {
+            core.take_batch(r.batch_size as usize, timeout_of(r.timeout_ms))
+        })
+        .await
+        .map_err(|e| Status::internal(e.to_string()))?
+        .map_err(sample_status)?;
+        Ok(Response::new(pb::SampleResponse {
+            request_id: r.request_id,
+            batch: Some(batch),
+            error: String::new(),
+        }))
     }
 
     type SampleStreamStream = BoxStream<pb::SampleResponse>;
 
-    async fn sample_stream(&self, request: Request<pb::SampleRequest>) -> Result<Response<Self::SampleStreamStream>, Status> {
+    async fn sample_stream(
+        &self,
+        request: Request<pb::SampleRequest>,
+    ) -> Result<Response<Self::SampleStreamStream>, Status> {
         let r = request.into_inner();
         if r.batch_size == 0 || r.batch_size as usize > crate::core::MAX_BATCH {
-            return Err(Status::invalid_argument(format!("batch_size {} must be in [1, {}]", r.batch_size, crate::core::MAX_BATCH)));
+            return Err(Status::invalid_argument(format!(
+                "batch_size {} must be in [1, {}]",
+                r.batch_size,
+                crate::core::MAX_BATCH
+            )));
         }
         let core = self.core.clone();
         // A small channel: the client's HTTP/2 window and its own queue add the rest.
@@ -100,7 +122,11 @@ impl pb::replay_server::Replay for ReplayService {
             .spawn(move || loop {
                 match core.take_batch(r.batch_size as usize, Some(Duration::from_millis(200))) {
                     Ok(b) => {
-                        let resp = pb::SampleResponse { request_id: r.request_id, batch: Some(b), error: String::new() };
+                        let resp = pb::SampleResponse {
+                            request_id: r.request_id,
+                            batch: Some(b),
+                            error: String::new(),
+                        };
                         if tx.blocking_send(Ok(resp)).is_err() {
                             return;
                         }
@@ -119,14 +145,21 @@ impl pb::replay_server::Replay for ReplayService {
 
     async fn info(&self, _: Request<pb::InfoRequest>) -> Result<Response<pb::ReplayStats>, Status> {
         let core = self.core.clone();
-        let stats = tokio::task::spawn_blocking(move || core.stats(true)).await.map_err(|e| Status::internal(e.to_string()))?;
+        let stats = tokio::task::spawn_blocking(move || core.stats(true))
+            .await
+            .map_err(|e| Status::internal(e.to_string()))?;
         Ok(Response::new(stats))
     }
 
-    async fn checkpoint(&self, request: Request<pb::CheckpointRequest>) -> Result<Response<pb::CheckpointResponse>, Status> {
+    async fn checkpoint(
+        &self,
+        request: Request<pb::CheckpointRequest>,
+    ) -> Result<Response<pb::CheckpointResponse>, Status> {
         let dir = request.into_inner().dir;
         let dir = if dir.is_empty() {
-            self.checkpoint_dir.clone().ok_or_else(|| Status::failed_precondition("no --checkpoint-dir configured and no dir given"))?
+            self.checkpoint_dir.clone().ok_or_else(|| {
+                Status::failed_precondition("no --checkpoint-dir configured and no dir given")
+            })?
         } else {
             PathBuf::from(dir)
         };
@@ -135,7 +168,13 @@ impl pb::replay_server::Replay for ReplayService {
             .await
             .map_err(|e| Status::internal(e.to_string()))?
             .map_err(|e| Status::internal(format!("checkpoint failed: {e:#}")))?;
-        tracing::info!("checkpoint: {} items, {} frames, {} MB in {:.2} s", w.items, w.frames, w.bytes >> 20, w.seconds);
+        tracing::info!(
+            "checkpoint: {} items, {} frames, {} MB in {:.2} s",
+            w.items,
+            w.frames,
+            w.bytes >> 20,
+            w.seconds
+        );
         Ok(Response::new(pb::CheckpointResponse {
             path: w.path.display().to_string(),
             items: w.items,
@@ -153,26 +192,40 @@ pub struct WeightsService {
 
 impl Default for WeightsService {
     fn default() -> Self {
-        Self { latest: watch::channel(None).0 }
+        Self {
+            latest: watch::channel(None).0,
+        }
     }
 }
 
 #[tonic::async_trait]
 impl pb::weights_server::Weights for WeightsService {
-    async fn publish(&self, request: Request<pb::PolicyWeights>) -> Result<Response<pb::PublishResponse>, Status> {
+    async fn publish(
+        &self,
+        request: Request<pb::PolicyWeights>,
+    ) -> Result<Response<pb::PublishResponse>, Status> {
         let w = request.into_inner();
         let current = self.latest.borrow().as_ref().map_or(0, |w| w.version);
         if w.version <= current {
-            return Err(Status::failed_precondition(format!("version {} is not newer than {current}", w.version)));
+            return Err(Status::failed_precondition(format!(
+                "version {} is not newer than {current}",
+                w.version
+            )));
         }
         let version = w.version;
         self.latest.send_replace(Some(Arc::new(w)));
-        Ok(Response::new(pb::PublishResponse { version, subscribers: self.latest.receiver_count() as u32 }))
+        Ok(Response::new(pb::PublishResponse {
+            version,
+            subscribers: self.latest.receiver_count() as u32,
+        }))
     }
 
     type SubscribeStream = BoxStream<pb::PolicyWeights>;
 
-    async fn subscribe(&self, request: Request<pb::SubscribeRequest>) -> Result<Response<Self::SubscribeStream>, Status> {
+    async fn subscribe(
+        &self,
+        request: Request<pb::SubscribeRequest>,
+    ) -> Result<Response<Self::SubscribeStream>, Status> {
         let mut after = request.into_inner().after_version;
         let mut rx = self.latest.subscribe();
         let (tx, out) = mpsc::channel(1);
@@ -204,10 +257,21 @@ pub struct StatusService {
 
 #[tonic::async_trait]
 impl pb::training_status_service_server::TrainingStatusService for StatusService {
-    async fn get(&self, _: Request<pb::GetStatusRequest>) -> Result<Response<pb::TrainingStatus>, Status> {
-        Ok(Response::new(self.status.lock().unwrap_or_else(|p| p.into_inner()).clone()))
+    async fn get(
+        &self,
+        _: Request<pb::GetStatusRequest>,
+    ) -> Result<Response<pb::TrainingStatus>, Status> {
+        Ok(Response::new(
+            self.status
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .clone(),
+        ))
     }
-    async fn update(&self, request: Request<pb::TrainingStatus>) -> Result<Response<pb::UpdateStatusResponse>, Status> {
+    async fn update(
+        &self,
+        request: Request<pb::TrainingStatus>,
+    ) -> Result<Response<pb::UpdateStatusResponse>, Status> {
         let mut s = request.into_inner();
         if s.updated_unix_ms == 0 {
             s.updated_unix_ms = crate::core::unix_ms();
@@ -226,13 +290,18 @@ pub async fn serve(
 ) -> anyhow::Result<()> {
     use common::transport::grpc::{CONNECTION_WINDOW, STREAM_WINDOW};
     let max = core.config.max_message_mib << 20;
-    let replay = pb::replay_server::ReplayServer::new(ReplayService { core, checkpoint_dir })
-        .max_decoding_message_size(max)
-        .max_encoding_message_size(max);
+    let replay = pb::replay_server::ReplayServer::new(ReplayService {
+        core,
+        checkpoint_dir,
+    })
+    .max_decoding_message_size(max)
+    .max_encoding_message_size(max);
     let weights = pb::weights_server::WeightsServer::new(WeightsService::default())
         .max_decoding_message_size(max)
         .max_encoding_message_size(max);
-    let status = pb::training_status_service_server::TrainingStatusServiceServer::new(StatusService::default());
+    let status = pb::training_status_service_server::TrainingStatusServiceServer::new(
+        StatusService::default(),
+    );
     tracing::info!("gRPC listening on {}", listener.local_addr()?);
     let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
     tonic::transport::Server::builder()

@@ -22,7 +22,11 @@ pub struct RateLimiter {
 
 impl RateLimiter {
     /// Reverb's `SampleToInsertRatio(samples_per_insert, min_size_to_sample, error_buffer)`.
-    pub fn sample_to_insert_ratio(samples_per_insert: f64, min_size_to_sample: u64, error_buffer: f64) -> Self {
+    pub fn sample_to_insert_ratio(
+        samples_per_insert: f64,
+        min_size_to_sample: u64,
+        error_buffer: f64,
+    ) -> Self {
         let offset = samples_per_insert * min_size_to_sample as f64;
         Self {
             samples_per_insert,
@@ -93,7 +97,12 @@ impl RateLimiter {
     }
 
     /// The state for stats; `batch` is the sample size used for `can_sample`.
-    pub fn state(&self, batch: u64, blocked_inserts: u32, blocked_samples: u32) -> pb::RateLimiterState {
+    pub fn state(
+        &self,
+        batch: u64,
+        blocked_inserts: u32,
+        blocked_samples: u32,
+    ) -> pb::RateLimiterState {
         pb::RateLimiterState {
             inserts: self.inserts,
             deletes: self.deletes,
@@ -117,6 +126,7 @@ mod tests {
     /// (spi, min_size, error_buffer, inserts, deletes, samples, n, can_insert(n), can_sample(n)),
     /// following Reverb's rate_limiter_test cases.
     #[test]
+    #[allow(clippy::type_complexity)]
     fn decisions_follow_reverb() {
         #[rustfmt::skip]
         let cases: &[(f64, u64, f64, u64, u64, u64, u64, bool, bool)] = &[
@@ -146,7 +156,11 @@ mod tests {
         for (i, &(spi, min, eb, ins, del, smp, n, ci, cs)) in cases.iter().enumerate() {
             let mut l = RateLimiter::sample_to_insert_ratio(spi, min, eb);
             l.restore(ins, del, smp);
-            assert_eq!((l.can_insert(n), l.can_sample(n)), (ci, cs), "case {i}: {l:?} n={n}");
+            assert_eq!(
+                (l.can_insert(n), l.can_sample(n)),
+                (ci, cs),
+                "case {i}: {l:?} n={n}"
+            );
         }
     }
 

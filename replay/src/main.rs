@@ -7,7 +7,10 @@ use clap::{Parser, Subcommand, ValueEnum};
 use common::config::replay::TransportKind;
 
 #[derive(Parser)]
-#[command(name = "replay", about = "Replay-buffer service for distributed actor-learner training")]
+#[command(
+    name = "replay",
+    about = "Replay-buffer service for distributed actor-learner training"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -103,11 +106,23 @@ enum Command {
 
 fn main() -> Result<()> {
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
         .with_writer(std::io::stderr)
         .init();
     match Cli::parse().command {
-        Command::Serve { config, listen, transport, checkpoint_dir, run_id, capacity, min_size_to_sample, samples_per_insert, error_buffer } => {
+        Command::Serve {
+            config,
+            listen,
+            transport,
+            checkpoint_dir,
+            run_id,
+            capacity,
+            min_size_to_sample,
+            samples_per_insert,
+            error_buffer,
+        } => {
             let mut c = replay::serve::load_config(config.as_deref())?;
             if let Some(v) = listen {
                 c.listen = v;
@@ -130,14 +145,35 @@ fn main() -> Result<()> {
             if let Some(v) = error_buffer {
                 c.error_buffer = v;
             }
-            let dir = checkpoint_dir.or_else(|| (!c.checkpoint_dir.is_empty()).then(|| PathBuf::from(&c.checkpoint_dir)));
+            let dir = checkpoint_dir.or_else(|| {
+                (!c.checkpoint_dir.is_empty()).then(|| PathBuf::from(&c.checkpoint_dir))
+            });
             let running = replay::serve::start(c, dir)?;
             tracing::info!("replay service ready");
             running.wait_for_signal()?;
             running.shutdown()?;
         }
-        Command::Bench { transport, actors, seconds, leaves, episode_len, batch_size, port, learner_step_ms, json } => {
-            let args = replay::bench::BenchArgs { transport: transport.into(), actors, seconds, leaves, episode_len, batch_size, port, learner_step_ms };
+        Command::Bench {
+            transport,
+            actors,
+            seconds,
+            leaves,
+            episode_len,
+            batch_size,
+            port,
+            learner_step_ms,
+            json,
+        } => {
+            let args = replay::bench::BenchArgs {
+                transport: transport.into(),
+                actors,
+                seconds,
+                leaves,
+                episode_len,
+                batch_size,
+                port,
+                learner_step_ms,
+            };
             let r = replay::bench::run(&args)?;
             if json {
                 println!("{}", serde_json::to_string(&r)?);
@@ -145,7 +181,13 @@ fn main() -> Result<()> {
                 println!("{r:#?}");
             }
         }
-        Command::Memory { items, leaves, episode_len, checkpoint_dir, json } => {
+        Command::Memory {
+            items,
+            leaves,
+            episode_len,
+            checkpoint_dir,
+            json,
+        } => {
             let r = replay::bench::memory(items, leaves, episode_len, checkpoint_dir.as_deref())?;
             if json {
                 println!("{}", serde_json::to_string(&r)?);

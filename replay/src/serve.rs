@@ -13,14 +13,19 @@ use crate::core::Core;
 
 /// Reads `[replay]` from a run's TOML file (or the whole file when it has no such table).
 pub fn load_config(path: Option<&std::path::Path>) -> Result<ReplayConfig> {
-    let Some(path) = path else { return Ok(ReplayConfig::default()) };
+    let Some(path) = path else {
+        return Ok(ReplayConfig::default());
+    };
     let text = std::fs::read_to_string(path).with_context(|| format!("read {}", path.display()))?;
-    let table: toml::Table = toml::from_str(&text).map_err(|e| ConfigError::Parse(e.to_string()))?;
+    let table: toml::Table =
+        toml::from_str(&text).map_err(|e| ConfigError::Parse(e.to_string()))?;
     let section = match table.get("replay") {
         Some(toml::Value::Table(t)) => t.clone(),
         _ => table,
     };
-    let c: ReplayConfig = section.try_into().map_err(|e: toml::de::Error| ConfigError::Parse(e.to_string()))?;
+    let c: ReplayConfig = section
+        .try_into()
+        .map_err(|e: toml::de::Error| ConfigError::Parse(e.to_string()))?;
     Ok(c)
 }
 
@@ -39,30 +44,55 @@ pub fn start(config: ReplayConfig, checkpoint_dir: Option<PathBuf>) -> Result<Ru
     let core = Core::new(config.clone());
     if let Some(dir) = &checkpoint_dir {
         match crate::checkpoint::restore(&core, dir)? {
-            Some((n, s)) => tracing::info!("restored {n} transitions from {} in {s:.2} s", dir.display()),
+            Some((n, s)) => tracing::info!(
+                "restored {n} transitions from {} in {s:.2} s",
+                dir.display()
+            ),
             None => tracing::info!("no checkpoint in {}: starting empty", dir.display()),
         }
     }
     let mut threads = vec![core.spawn_prefetcher()];
-    if matches!(config.transport, TransportKind::Iceoryx2 | TransportKind::Both) {
+    if matches!(
+        config.transport,
+        TransportKind::Iceoryx2 | TransportKind::Both
+    ) {
         threads.push(crate::shm::spawn(core.clone())?);
     }
-    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().thread_name("grpc").build()?;
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .thread_name("grpc")
+        .build()?;
     let addr: std::net::SocketAddr = config.listen.parse().context("listen address")?;
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
     // Bind first so a port clash fails start-up instead of a background task.
-    let listener = rt.block_on(tokio::net::TcpListener::bind(addr)).with_context(|| format!("bind {addr}"))?;
-    let grpc = rt.spawn(crate::grpc::serve(core.clone(), listener, checkpoint_dir.clone(), async {
-        let _ = stop_rx.await;
-    }));
-    Ok(Running { core, checkpoint_dir, rt, grpc: Some(grpc), stop_grpc: Some(stop_tx), threads })
+    let listener = rt
+        .block_on(tokio::net::TcpListener::bind(addr))
+        .with_context(|| format!("bind {addr}"))?;
+    let grpc = rt.spawn(crate::grpc::serve(
+        core.clone(),
+        listener,
+        checkpoint_dir.clone(),
+        async {
+            let _ = stop_rx.await;
+        },
+    ));
+    Ok(Running {
+        core,
+        checkpoint_dir,
+        rt,
+        grpc: Some(grpc),
+        stop_grpc: Some(stop_tx),
+        threads,
+    })
 }
 
 impl Running {
     /// Blocks until SIGTERM or Ctrl-C.
     pub fn wait_for_signal(&self) -> Result<()> {
         self.rt.block_on(async {
-            let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
+            let mut term =
+                tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
             tokio::select! {
                 _ = term.recv() => tracing::info!("SIGTERM: shutting down"),
                 _ = tokio::signal::ctrl_c() => tracing::info!("interrupt: shutting down"),
@@ -79,14 +109,22 @@ impl Running {
         }
         if let Some(h) = self.grpc.take() {
             // Open client streams may hold a graceful shutdown: give them a moment only.
-            let _ = self.rt.block_on(async { tokio::time::timeout(Duration::from_secs(2), h).await });
+            let _ = self
+                .rt
+                .block_on(async { tokio::time::timeout(Duration::from_secs(2), h).await });
         }
         for t in self.threads.drain(..) {
             let _ = t.join();
         }
         if let Some(dir) = &self.checkpoint_dir {
             let w = crate::checkpoint::write(&self.core, dir)?;
-            tracing::info!("final checkpoint: {} items, {} frames in {:.2} s at {}", w.items, w.frames, w.seconds, w.path.display());
+            tracing::info!(
+                "final checkpoint: {} items, {} frames in {:.2} s at {}",
+                w.items,
+                w.frames,
+                w.seconds,
+                w.path.display()
+            );
         }
         self.rt.shutdown_timeout(Duration::from_secs(1));
         Ok(())

@@ -22,12 +22,14 @@ const BATCH_DELIVERY: Duration = Duration::from_millis(200);
 
 pub fn spawn(core: Arc<Core>) -> Result<std::thread::JoinHandle<()>> {
     let (ready_tx, ready_rx) = std::sync::mpsc::channel();
-    let handle = std::thread::Builder::new().name("iceoryx2".into()).spawn(move || {
-        if let Err(e) = run(&core, &ready_tx) {
-            tracing::error!("iceoryx2 transport stopped: {e:#}");
-            let _ = ready_tx.send(Err(format!("{e:#}")));
-        }
-    })?;
+    let handle = std::thread::Builder::new()
+        .name("iceoryx2".into())
+        .spawn(move || {
+            if let Err(e) = run(&core, &ready_tx) {
+                tracing::error!("iceoryx2 transport stopped: {e:#}");
+                let _ = ready_tx.send(Err(format!("{e:#}")));
+            }
+        })?;
     match ready_rx.recv() {
         Ok(Ok(())) => Ok(handle),
         Ok(Err(e)) => anyhow::bail!(e),
@@ -48,7 +50,11 @@ fn run(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>>) -> Resu
     let requests = shm::subscriber(&rf)?;
     let batches = shm::publisher(&bf, 2 << 20, give_up)?;
     let _ = ready.send(Ok(()));
-    tracing::info!("iceoryx2 services under lunar_grasp/{}/ (max {} actors)", c.run_id, c.max_actors);
+    tracing::info!(
+        "iceoryx2 services under lunar_grasp/{}/ (max {} actors)",
+        c.run_id,
+        c.max_actors
+    );
     let max_bytes = c.max_message_mib << 20;
     let mut pending: VecDeque<pb::SampleRequest> = VecDeque::new();
     // Each sink numbers its messages: a gap means iceoryx2 lost or reordered one.
@@ -62,11 +68,23 @@ fn run(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>>) -> Resu
             if !core.lock().limiter.can_insert(1) {
                 break;
             }
-            let Some(sample) = transitions.receive().map_err(|e| anyhow::anyhow!("receive: {e:?}"))? else { break };
+            let Some(sample) = transitions
+                .receive()
+                .map_err(|e| anyhow::anyhow!("receive: {e:?}"))?
+            else {
+                break;
+            };
             busy = true;
             let bytes = sample.payload();
             if bytes.len() > max_bytes {
-                count_bad(core, 0, &WireError::new(common::wire::RejectReason::Oversized, format!("{} bytes > {max_bytes}", bytes.len())));
+                count_bad(
+                    core,
+                    0,
+                    &WireError::new(
+                        common::wire::RejectReason::Oversized,
+                        format!("{} bytes > {max_bytes}", bytes.len()),
+                    ),
+                );
                 continue;
             }
             match pb::InsertRequest::decode(bytes) {
@@ -74,12 +92,20 @@ fn run(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>>) -> Resu
                     if let Some(t) = req.transitions.first() {
                         let prev = last_seq.insert(t.actor_id, req.seq).unwrap_or(0);
                         if req.seq != prev + 1 {
-                            tracing::warn!("iceoryx2: actor {} message {} after {prev}", t.actor_id, req.seq);
+                            tracing::warn!(
+                                "iceoryx2: actor {} message {} after {prev}",
+                                t.actor_id,
+                                req.seq
+                            );
                         }
                     }
                     let resp = core.insert_request(&req, false);
                     for r in &resp.rejections {
-                        tracing::warn!("iceoryx2: rejected transition from actor {}: {}", req.transitions[r.index as usize].actor_id, r.message);
+                        tracing::warn!(
+                            "iceoryx2: rejected transition from actor {}: {}",
+                            req.transitions[r.index as usize].actor_id,
+                            r.message
+                        );
                     }
                 }
                 Err(e) => count_bad(core, 0, &core::undecodable(&e)),
@@ -91,15 +117,27 @@ fn run(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>>) -> Resu
         while let Some(req) = pending.front() {
             match core.take_batch(req.batch_size as usize, Some(Duration::ZERO)) {
                 Ok(batch) => {
-                    let resp = pb::SampleResponse { request_id: req.request_id, batch: Some(batch), error: String::new() };
-                    shm::publish_delivered(&batches, &resp, BATCH_DELIVERY).unwrap_or_else(|e| tracing::debug!("iceoryx2: batch for request {}: {e}", req.request_id));
+                    let resp = pb::SampleResponse {
+                        request_id: req.request_id,
+                        batch: Some(batch),
+                        error: String::new(),
+                    };
+                    shm::publish_delivered(&batches, &resp, BATCH_DELIVERY).unwrap_or_else(|e| {
+                        tracing::debug!("iceoryx2: batch for request {}: {e}", req.request_id)
+                    });
                     pending.pop_front();
                     busy = true;
                 }
                 Err(core::SampleError::Timeout(..)) => break,
                 Err(e) => {
-                    let resp = pb::SampleResponse { request_id: req.request_id, batch: None, error: e.to_string() };
-                    shm::publish_delivered(&batches, &resp, BATCH_DELIVERY).unwrap_or_else(|e| tracing::debug!("iceoryx2: batch for request {}: {e}", req.request_id));
+                    let resp = pb::SampleResponse {
+                        request_id: req.request_id,
+                        batch: None,
+                        error: e.to_string(),
+                    };
+                    shm::publish_delivered(&batches, &resp, BATCH_DELIVERY).unwrap_or_else(|e| {
+                        tracing::debug!("iceoryx2: batch for request {}: {e}", req.request_id)
+                    });
                     pending.pop_front();
                 }
             }
@@ -119,6 +157,9 @@ fn count_bad(core: &Core, actor_id: u32, e: &WireError) {
     tracing::warn!("iceoryx2: rejected message: {e}");
     let mut inner = core.lock();
     inner.total_rejected += 1;
-    *inner.rejected_by_reason.entry(e.reason.as_str_name().to_string()).or_default() += 1;
+    *inner
+        .rejected_by_reason
+        .entry(e.reason.as_str_name().to_string())
+        .or_default() += 1;
     inner.actors.entry(actor_id).or_default().rejected += 1;
 }

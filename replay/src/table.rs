@@ -37,7 +37,12 @@ pub struct Table {
 
 impl Table {
     pub fn new(capacity: usize, seed: u64) -> Self {
-        Self { capacity, items: VecDeque::with_capacity(capacity.min(1 << 20)), tails: HashMap::new(), rng: ChaCha8Rng::seed_from_u64(seed) }
+        Self {
+            capacity,
+            items: VecDeque::with_capacity(capacity.min(1 << 20)),
+            tails: HashMap::new(),
+            rng: ChaCha8Rng::seed_from_u64(seed),
+        }
     }
 
     pub fn len(&self) -> usize {
@@ -55,20 +60,36 @@ impl Table {
     pub fn insert(&mut self, w: WireTransition) -> Result<usize, WireError> {
         let h = w.header;
         let obs = match w.obs {
-            ObsFrames::Stack(frames) => Observation { frames: wire::share_frames(frames, &[]) },
+            ObsFrames::Stack(frames) => Observation {
+                frames: wire::share_frames(frames, &[]),
+            },
             ObsFrames::FromPrevious => match self.tails.get(&h.actor_id) {
-                Some(t) if t.episode_id == h.episode_id && t.step + 1 == h.step => t.next_obs.clone(),
+                Some(t) if t.episode_id == h.episode_id && t.step + 1 == h.step => {
+                    t.next_obs.clone()
+                }
                 _ => return Err(wire::missing_frames(&h)),
             },
         };
         let next_obs = match w.next {
             NextFrames::Newest(f) => obs.push(Arc::new(f)),
-            NextFrames::Stack(frames) => Observation { frames: wire::share_frames(frames, &obs.frames) },
+            NextFrames::Stack(frames) => Observation {
+                frames: wire::share_frames(frames, &obs.frames),
+            },
         };
         // Keep the newest tail per actor (a resend of an older step must not replace it).
-        let newer = self.tails.get(&h.actor_id).is_none_or(|t| (h.episode_id, h.step) >= (t.episode_id, t.step));
+        let newer = self
+            .tails
+            .get(&h.actor_id)
+            .is_none_or(|t| (h.episode_id, h.step) >= (t.episode_id, t.step));
         if newer {
-            self.tails.insert(h.actor_id, ActorTail { episode_id: h.episode_id, step: h.step, next_obs: next_obs.clone() });
+            self.tails.insert(
+                h.actor_id,
+                ActorTail {
+                    episode_id: h.episode_id,
+                    step: h.step,
+                    next_obs: next_obs.clone(),
+                },
+            );
         }
         self.push(wire::transition_from_parts(&h, obs, next_obs))
     }
@@ -89,7 +110,9 @@ impl Table {
         if self.items.is_empty() {
             return Vec::new();
         }
-        (0..n).map(|_| self.items[self.rng.random_range(0..self.items.len())].clone()).collect()
+        (0..n)
+            .map(|_| self.items[self.rng.random_range(0..self.items.len())].clone())
+            .collect()
     }
 
     pub fn iter(&self) -> impl Iterator<Item = &Transition> {
@@ -122,11 +145,18 @@ mod tests {
     use common::transport::synthetic::SyntheticActor;
     use common::wire::{transition_from_proto, TransitionEncoder};
 
-    fn feed(table: &mut Table, actor: &mut SyntheticActor, enc: &mut TransitionEncoder, n: usize) -> Vec<Transition> {
+    fn feed(
+        table: &mut Table,
+        actor: &mut SyntheticActor,
+        enc: &mut TransitionEncoder,
+        n: usize,
+    ) -> Vec<Transition> {
         (0..n)
             .map(|_| {
                 let t = actor.next_transition();
-                table.insert(transition_from_proto(&enc.encode(&t)).unwrap()).unwrap();
+                table
+                    .insert(transition_from_proto(&enc.encode(&t)).unwrap())
+                    .unwrap();
                 t
             })
             .collect()
@@ -183,7 +213,11 @@ mod tests {
             let mut table = Table::new(100, 42);
             let mut actor = SyntheticActor::new(0, 1, 4, 10);
             feed(&mut table, &mut actor, &mut TransitionEncoder::new(), 50);
-            table.sample(20).into_iter().map(|t| (t.episode_id, t.step)).collect::<Vec<_>>()
+            table
+                .sample(20)
+                .into_iter()
+                .map(|t| (t.episode_id, t.step))
+                .collect::<Vec<_>>()
         };
         assert_eq!(mk(), mk());
     }

@@ -19,14 +19,24 @@ fn server_with_small_messages() -> Server {
 fn server_with(extra: &[&str]) -> Server {
     let dir = temp_dir("cfg");
     let cfg = dir.join("run.toml");
-    std::fs::write(&cfg, "[replay]\nmax_message_mib = 1\nmin_size_to_sample = 20\nsamples_per_insert = 0.0\n").unwrap();
+    std::fs::write(
+        &cfg,
+        "[replay]\nmax_message_mib = 1\nmin_size_to_sample = 20\nsamples_per_insert = 0.0\n",
+    )
+    .unwrap();
     let mut args = vec!["--config", cfg.to_str().unwrap()];
     args.extend_from_slice(extra);
     Server::start("grpc", &unique("bad"), free_port(), &args)
 }
 
-fn insert_raw(endpoint: &str, requests: Vec<pb::InsertRequest>) -> Vec<Result<pb::InsertResponse, tonic::Status>> {
-    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+fn insert_raw(
+    endpoint: &str,
+    requests: Vec<pb::InsertRequest>,
+) -> Vec<Result<pb::InsertResponse, tonic::Status>> {
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
     rt.block_on(async {
         let mut client = pb::replay_client::ReplayClient::connect(endpoint.to_string())
             .await
@@ -69,19 +79,46 @@ fn each_bad_transition_is_rejected_with_its_reason_and_code() {
     oversized.obs[0].vector = vec![0.0; common::wire::MAX_VECTOR + 1];
     // Step 2 refers to step 1, which the service never received.
     let missing = encode_transition(&ts[2], true);
-    let req = pb::InsertRequest { seq: 7, transitions: vec![good, version, shape, nan, oversized, missing] };
+    let req = pb::InsertRequest {
+        seq: 7,
+        transitions: vec![good, version, shape, nan, oversized, missing],
+    };
     let resp = insert_raw(&server.endpoint, vec![req]).remove(0).unwrap();
     assert_eq!(resp.seq, 7);
-    let got: Vec<(u32, i32, i32)> = resp.rejections.iter().map(|r| (r.index, r.reason, r.code)).collect();
+    let got: Vec<(u32, i32, i32)> = resp
+        .rejections
+        .iter()
+        .map(|r| (r.index, r.reason, r.code))
+        .collect();
     use tonic::Code;
     assert_eq!(
         got,
         vec![
-            (1, RejectReason::UnknownVersion as i32, Code::Unimplemented as i32),
-            (2, RejectReason::BadShape as i32, Code::InvalidArgument as i32),
-            (3, RejectReason::NonFinite as i32, Code::InvalidArgument as i32),
-            (4, RejectReason::Oversized as i32, Code::ResourceExhausted as i32),
-            (5, RejectReason::MissingFrames as i32, Code::FailedPrecondition as i32),
+            (
+                1,
+                RejectReason::UnknownVersion as i32,
+                Code::Unimplemented as i32
+            ),
+            (
+                2,
+                RejectReason::BadShape as i32,
+                Code::InvalidArgument as i32
+            ),
+            (
+                3,
+                RejectReason::NonFinite as i32,
+                Code::InvalidArgument as i32
+            ),
+            (
+                4,
+                RejectReason::Oversized as i32,
+                Code::ResourceExhausted as i32
+            ),
+            (
+                5,
+                RejectReason::MissingFrames as i32,
+                Code::FailedPrecondition as i32
+            ),
         ]
     );
     assert!(resp.rejections[0].message.contains("wire_version 9"));
@@ -99,15 +136,39 @@ fn each_bad_transition_is_rejected_with_its_reason_and_code() {
 fn oversized_message_ends_the_stream_and_keeps_the_buffer() {
     let server = server_with_small_messages();
     let ts = actor_transitions(1, 2);
-    let first = pb::InsertRequest { seq: 1, transitions: vec![encode_transition(&ts[0], false)] };
+    let first = pb::InsertRequest {
+        seq: 1,
+        transitions: vec![encode_transition(&ts[0], false)],
+    };
     assert!(insert_raw(&server.endpoint, vec![first]).remove(0).is_ok());
     // 2 MiB of points in one message: above the configured 1 MiB limit.
     let mut big = encode_transition(&ts[1], false);
-    big.obs[0].visual = Some(pb::frame::Visual::Points(pb::PointCloudFrame { xyz: vec![0u8; 2 << 20].into(), rgb: Default::default() }));
-    let r = insert_raw(&server.endpoint, vec![pb::InsertRequest { seq: 2, transitions: vec![big] }]);
-    let status = r.into_iter().find_map(|r| r.err()).expect("oversized message must fail the stream");
-    assert!(matches!(status.code(), tonic::Code::OutOfRange | tonic::Code::ResourceExhausted | tonic::Code::Internal), "{status}");
-    assert!(status.message().contains("too large") || status.message().contains("limit"), "{status}");
+    big.obs[0].visual = Some(pb::frame::Visual::Points(pb::PointCloudFrame {
+        xyz: vec![0u8; 2 << 20].into(),
+        rgb: Default::default(),
+    }));
+    let r = insert_raw(
+        &server.endpoint,
+        vec![pb::InsertRequest {
+            seq: 2,
+            transitions: vec![big],
+        }],
+    );
+    let status = r
+        .into_iter()
+        .find_map(|r| r.err())
+        .expect("oversized message must fail the stream");
+    assert!(
+        matches!(
+            status.code(),
+            tonic::Code::OutOfRange | tonic::Code::ResourceExhausted | tonic::Code::Internal
+        ),
+        "{status}"
+    );
+    assert!(
+        status.message().contains("too large") || status.message().contains("limit"),
+        "{status}"
+    );
     let mut admin = GrpcReplayAdmin::connect(&server.endpoint).unwrap();
     assert_eq!(admin.info().unwrap().size, 1);
 }

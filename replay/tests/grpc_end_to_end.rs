@@ -4,8 +4,13 @@ mod support;
 
 use std::time::Duration;
 
-use common::transport::grpc::{GrpcBatchSource, GrpcReplayAdmin, GrpcStatusClient, GrpcTransitionSink, GrpcWeightsPublisher, GrpcWeightsSubscriber};
-use common::transport::{BatchSource, PolicyWeights, TransitionSink, WeightsPublisher, WeightsSubscriber};
+use common::transport::grpc::{
+    GrpcBatchSource, GrpcReplayAdmin, GrpcStatusClient, GrpcTransitionSink, GrpcWeightsPublisher,
+    GrpcWeightsSubscriber,
+};
+use common::transport::{
+    BatchSource, PolicyWeights, TransitionSink, WeightsPublisher, WeightsSubscriber,
+};
 use support::*;
 
 const ACTORS: u32 = 3;
@@ -14,14 +19,21 @@ const PER_ACTOR: usize = 60;
 /// Child role: one actor process streaming its transitions.
 #[test]
 fn child_grpc_actor() {
-    let Ok(endpoint) = std::env::var("LG_ENDPOINT") else { return };
+    let Ok(endpoint) = std::env::var("LG_ENDPOINT") else {
+        return;
+    };
     let id: u32 = std::env::var("LG_ACTOR").unwrap().parse().unwrap();
     let mut sink = GrpcTransitionSink::connect(&endpoint).unwrap();
     for t in actor_transitions(id, PER_ACTOR) {
         sink.send(&t).unwrap();
     }
     let ack = sink.flush(Duration::from_secs(20)).unwrap();
-    assert_eq!((ack.accepted, ack.rejected), (PER_ACTOR as u64, 0), "{:?}", sink.last_error());
+    assert_eq!(
+        (ack.accepted, ack.rejected),
+        (PER_ACTOR as u64, 0),
+        "{:?}",
+        sink.last_error()
+    );
 }
 
 #[test]
@@ -31,7 +43,15 @@ fn actors_learner_checkpoint_and_restart_over_grpc() {
     let ckpt_s = ckpt.display().to_string();
     let server = Server::start("grpc", &unique("g"), port, &["--checkpoint-dir", &ckpt_s]);
     let children: Vec<_> = (0..ACTORS)
-        .map(|a| spawn_child("child_grpc_actor", &[("LG_ENDPOINT", server.endpoint.clone()), ("LG_ACTOR", a.to_string())]))
+        .map(|a| {
+            spawn_child(
+                "child_grpc_actor",
+                &[
+                    ("LG_ENDPOINT", server.endpoint.clone()),
+                    ("LG_ACTOR", a.to_string()),
+                ],
+            )
+        })
         .collect();
     for c in children {
         wait_ok(c, "actor process");
@@ -41,7 +61,10 @@ fn actors_learner_checkpoint_and_restart_over_grpc() {
     let stats = admin.info().unwrap();
     assert_eq!(stats.size, ACTORS as u64 * PER_ACTOR as u64);
     assert_eq!(stats.actors.len(), ACTORS as usize);
-    assert!(stats.actors.iter().all(|a| a.inserted == PER_ACTOR as u64 && a.rejected == 0 && a.last_seen_unix_ms > 0));
+    assert!(stats
+        .actors
+        .iter()
+        .all(|a| a.inserted == PER_ACTOR as u64 && a.rejected == 0 && a.last_seen_unix_ms > 0));
     // Each frame stored once: per actor one frame per step plus one per episode reset.
     let episodes = PER_ACTOR.div_ceil(EPISODE_LEN as usize) as u64;
     assert_eq!(stats.frames, ACTORS as u64 * (PER_ACTOR as u64 + episodes));
@@ -62,7 +85,12 @@ fn actors_learner_checkpoint_and_restart_over_grpc() {
     let c = admin.checkpoint("").unwrap();
     assert_eq!(c.items, ACTORS as u64 * PER_ACTOR as u64);
     assert!(server.terminate().success());
-    let server = Server::start("grpc", &unique("g"), free_port(), &["--checkpoint-dir", &ckpt_s]);
+    let server = Server::start(
+        "grpc",
+        &unique("g"),
+        free_port(),
+        &["--checkpoint-dir", &ckpt_s],
+    );
     let mut admin = GrpcReplayAdmin::connect(&server.endpoint).unwrap();
     let restored = admin.info().unwrap();
     assert_eq!((restored.size, restored.frames), (stats.size, stats.frames));
@@ -87,7 +115,13 @@ fn weights_reach_late_joiners_and_status_round_trips() {
     let server = Server::start("grpc", &unique("w"), free_port(), &[]);
     let mut publisher = GrpcWeightsPublisher::connect(&server.endpoint).unwrap();
     for v in 1..=2u64 {
-        publisher.publish(&PolicyWeights { version: v, num_timesteps: v * 100, safetensors: vec![v as u8; 3 << 20] }).unwrap();
+        publisher
+            .publish(&PolicyWeights {
+                version: v,
+                num_timesteps: v * 100,
+                safetensors: vec![v as u8; 3 << 20],
+            })
+            .unwrap();
     }
     let mut late = GrpcWeightsSubscriber::connect(&server.endpoint).unwrap();
     let start = std::time::Instant::now();
@@ -95,12 +129,24 @@ fn weights_reach_late_joiners_and_status_round_trips() {
         if let Some(w) = late.poll_latest().unwrap() {
             break w;
         }
-        assert!(start.elapsed() < Duration::from_secs(10), "late joiner got no weights");
+        assert!(
+            start.elapsed() < Duration::from_secs(10),
+            "late joiner got no weights"
+        );
         std::thread::sleep(Duration::from_millis(10));
     };
-    assert_eq!((w.version, w.num_timesteps, w.safetensors.len()), (2, 200, 3 << 20));
+    assert_eq!(
+        (w.version, w.num_timesteps, w.safetensors.len()),
+        (2, 200, 3 << 20)
+    );
     assert!(late.poll_latest().unwrap().is_none());
-    publisher.publish(&PolicyWeights { version: 3, num_timesteps: 300, safetensors: vec![1, 2, 3] }).unwrap();
+    publisher
+        .publish(&PolicyWeights {
+            version: 3,
+            num_timesteps: 300,
+            safetensors: vec![1, 2, 3],
+        })
+        .unwrap();
     let start = std::time::Instant::now();
     loop {
         if let Some(w) = late.poll_latest().unwrap() {
@@ -111,12 +157,30 @@ fn weights_reach_late_joiners_and_status_round_trips() {
         std::thread::sleep(Duration::from_millis(10));
     }
     // Stale versions are refused.
-    assert!(publisher.publish(&PolicyWeights { version: 2, num_timesteps: 0, safetensors: vec![] }).is_err());
+    assert!(publisher
+        .publish(&PolicyWeights {
+            version: 2,
+            num_timesteps: 0,
+            safetensors: vec![]
+        })
+        .is_err());
 
     let mut status = GrpcStatusClient::connect(&server.endpoint).unwrap();
-    let s = proto::v1::TrainingStatus { global_env_steps: 1234, gradient_steps: 56, run_id: "r".into(), ..Default::default() };
+    let s = proto::v1::TrainingStatus {
+        global_env_steps: 1234,
+        gradient_steps: 56,
+        run_id: "r".into(),
+        ..Default::default()
+    };
     status.update(s).unwrap();
     let got = status.get().unwrap();
-    assert_eq!((got.global_env_steps, got.gradient_steps, got.run_id.as_str()), (1234, 56, "r"));
+    assert_eq!(
+        (
+            got.global_env_steps,
+            got.gradient_steps,
+            got.run_id.as_str()
+        ),
+        (1234, 56, "r")
+    );
     assert!(got.updated_unix_ms > 0);
 }

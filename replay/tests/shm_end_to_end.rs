@@ -5,8 +5,13 @@ mod support;
 use std::time::{Duration, Instant};
 
 use common::transport::grpc::GrpcReplayAdmin;
-use common::transport::shm::{self, ShmBatchSource, ShmOptions, ShmTransitionSink, ShmWeightsPublisher, ShmWeightsSubscriber, Topic};
-use common::transport::{BatchSource, PolicyWeights, TransitionSink, WeightsPublisher, WeightsSubscriber};
+use common::transport::shm::{
+    self, ShmBatchSource, ShmOptions, ShmTransitionSink, ShmWeightsPublisher, ShmWeightsSubscriber,
+    Topic,
+};
+use common::transport::{
+    BatchSource, PolicyWeights, TransitionSink, WeightsPublisher, WeightsSubscriber,
+};
 use common::wire::encode_transition;
 use proto::v1 as pb;
 use support::*;
@@ -18,7 +23,9 @@ const MAX_ACTORS: usize = 64;
 /// Child role: one actor process publishing over shared memory.
 #[test]
 fn child_shm_actor() {
-    let Ok(run_id) = std::env::var("LG_RUN_ID") else { return };
+    let Ok(run_id) = std::env::var("LG_RUN_ID") else {
+        return;
+    };
     let id: u32 = std::env::var("LG_ACTOR").unwrap().parse().unwrap();
     let mut sink = ShmTransitionSink::connect(&ShmOptions::new(&run_id, MAX_ACTORS), id).unwrap();
     for t in actor_transitions(id, PER_ACTOR) {
@@ -33,7 +40,11 @@ fn wait_size(admin: &mut GrpcReplayAdmin, size: u64) -> pb::ReplayStats {
         if s.size >= size {
             return s;
         }
-        assert!(start.elapsed() < Duration::from_secs(20), "size {} of {size}", s.size);
+        assert!(
+            start.elapsed() < Duration::from_secs(20),
+            "size {} of {size}",
+            s.size
+        );
         std::thread::sleep(Duration::from_millis(20));
     }
 }
@@ -43,7 +54,12 @@ fn actors_and_learner_over_iceoryx2() {
     let run_id = unique("s");
     let server = Server::start("iceoryx2", &run_id, free_port(), &[]);
     let children: Vec<_> = (0..ACTORS)
-        .map(|a| spawn_child("child_shm_actor", &[("LG_RUN_ID", run_id.clone()), ("LG_ACTOR", a.to_string())]))
+        .map(|a| {
+            spawn_child(
+                "child_shm_actor",
+                &[("LG_RUN_ID", run_id.clone()), ("LG_ACTOR", a.to_string())],
+            )
+        })
         .collect();
     for c in children {
         wait_ok(c, "actor process");
@@ -51,7 +67,10 @@ fn actors_and_learner_over_iceoryx2() {
     let mut admin = GrpcReplayAdmin::connect(&server.endpoint).unwrap();
     let stats = wait_size(&mut admin, ACTORS as u64 * PER_ACTOR as u64);
     assert_eq!(stats.size, ACTORS as u64 * PER_ACTOR as u64);
-    assert!(stats.actors.iter().all(|a| a.inserted == PER_ACTOR as u64 && a.rejected == 0));
+    assert!(stats
+        .actors
+        .iter()
+        .all(|a| a.inserted == PER_ACTOR as u64 && a.rejected == 0));
     let expected = expected(ACTORS, PER_ACTOR);
     let mut learner = ShmBatchSource::connect(&ShmOptions::new(&run_id, MAX_ACTORS), 2).unwrap();
     for n in [64, 64, 7] {
@@ -79,7 +98,14 @@ fn bad_payloads_are_counted_and_nothing_is_lost() {
     garbage.send().unwrap();
     let mut nan = encode_transition(&ts[1], false);
     nan.action[0] = f32::INFINITY;
-    shm::publish(&raw, &pb::InsertRequest { seq: 1, transitions: vec![nan] }).unwrap();
+    shm::publish(
+        &raw,
+        &pb::InsertRequest {
+            seq: 1,
+            transitions: vec![nan],
+        },
+    )
+    .unwrap();
     sink.send(&ts[2]).unwrap();
     let mut admin = GrpcReplayAdmin::connect(&server.endpoint).unwrap();
     let start = Instant::now();
@@ -100,8 +126,20 @@ fn bad_payloads_are_counted_and_nothing_is_lost() {
 fn weights_over_iceoryx2_reach_late_joiners() {
     let opts = ShmOptions::new(&unique("sw"), MAX_ACTORS);
     let mut publisher = ShmWeightsPublisher::connect(&opts).unwrap();
-    publisher.publish(&PolicyWeights { version: 1, num_timesteps: 10, safetensors: vec![1; 1000] }).unwrap();
-    publisher.publish(&PolicyWeights { version: 2, num_timesteps: 20, safetensors: vec![2; 200_000] }).unwrap();
+    publisher
+        .publish(&PolicyWeights {
+            version: 1,
+            num_timesteps: 10,
+            safetensors: vec![1; 1000],
+        })
+        .unwrap();
+    publisher
+        .publish(&PolicyWeights {
+            version: 2,
+            num_timesteps: 20,
+            safetensors: vec![2; 200_000],
+        })
+        .unwrap();
     std::thread::sleep(Duration::from_millis(50));
     let mut late = ShmWeightsSubscriber::connect(&opts, 0).unwrap();
     let start = Instant::now();
@@ -109,8 +147,14 @@ fn weights_over_iceoryx2_reach_late_joiners() {
         if let Some(w) = late.poll_latest().unwrap() {
             break w;
         }
-        assert!(start.elapsed() < Duration::from_secs(10), "late joiner got no weights");
+        assert!(
+            start.elapsed() < Duration::from_secs(10),
+            "late joiner got no weights"
+        );
         std::thread::sleep(Duration::from_millis(10));
     };
-    assert_eq!((w.version, w.num_timesteps, w.safetensors.len()), (2, 20, 200_000));
+    assert_eq!(
+        (w.version, w.num_timesteps, w.safetensors.len()),
+        (2, 20, 200_000)
+    );
 }

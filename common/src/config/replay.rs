@@ -78,33 +78,75 @@ impl Default for ReplayConfig {
 impl Validate for ReplayConfig {
     fn validate(&self, prefix: &str) -> Result<(), ConfigError> {
         check_range(prefix, "capacity", self.capacity, 1, 10_000_000)?;
-        check_range(prefix, "min_size_to_sample", self.min_size_to_sample, 1, self.capacity as u64)?;
-        check_range(prefix, "samples_per_insert", self.samples_per_insert, 0.0, 1e6)?;
+        check_range(
+            prefix,
+            "min_size_to_sample",
+            self.min_size_to_sample,
+            1,
+            self.capacity as u64,
+        )?;
+        check_range(
+            prefix,
+            "samples_per_insert",
+            self.samples_per_insert,
+            0.0,
+            1e6,
+        )?;
         check_range(prefix, "error_buffer", self.error_buffer, 0.0, 1e12)?;
         if self.samples_per_insert > 0.0 && self.error_buffer < self.samples_per_insert.max(1.0) {
             // Reverb: the buffer must at least admit one insert between samples.
             return Err(ConfigError::invalid(
                 join(prefix, "error_buffer"),
                 self.error_buffer,
-                format!("must be >= max(1, samples_per_insert) = {}", self.samples_per_insert.max(1.0)),
+                format!(
+                    "must be >= max(1, samples_per_insert) = {}",
+                    self.samples_per_insert.max(1.0)
+                ),
             ));
         }
-        check_range(prefix, "prefetch_batch_size", self.prefetch_batch_size, 1, 65_536)?;
+        check_range(
+            prefix,
+            "prefetch_batch_size",
+            self.prefetch_batch_size,
+            1,
+            65_536,
+        )?;
         check_range(prefix, "prefetch_depth", self.prefetch_depth, 1, 1024)?;
         check_range(prefix, "max_actors", self.max_actors, 1, 1024)?;
         check_range(prefix, "max_message_mib", self.max_message_mib, 1, 2047)?;
-        check_range(prefix, "weights_every_gradient_steps", self.weights_every_gradient_steps, 1, u64::MAX)?;
+        check_range(
+            prefix,
+            "weights_every_gradient_steps",
+            self.weights_every_gradient_steps,
+            1,
+            u64::MAX,
+        )?;
         if self.listen.parse::<std::net::SocketAddr>().is_err() {
-            return Err(ConfigError::invalid(join(prefix, "listen"), &self.listen, "must be host:port, e.g. 0.0.0.0:50051"));
+            return Err(ConfigError::invalid(
+                join(prefix, "listen"),
+                &self.listen,
+                "must be host:port, e.g. 0.0.0.0:50051",
+            ));
         }
         if !(self.endpoint.starts_with("http://") || self.endpoint.starts_with("https://")) {
-            return Err(ConfigError::invalid(join(prefix, "endpoint"), &self.endpoint, "must start with http:// or https://"));
+            return Err(ConfigError::invalid(
+                join(prefix, "endpoint"),
+                &self.endpoint,
+                "must start with http:// or https://",
+            ));
         }
         let ok = !self.run_id.is_empty()
             && self.run_id.len() <= 64
-            && self.run_id.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
+            && self
+                .run_id
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
         if !ok {
-            return Err(ConfigError::invalid(join(prefix, "run_id"), &self.run_id, "1-64 characters of [A-Za-z0-9_-]"));
+            return Err(ConfigError::invalid(
+                join(prefix, "run_id"),
+                &self.run_id,
+                "1-64 characters of [A-Za-z0-9_-]",
+            ));
         }
         Ok(())
     }
@@ -118,17 +160,39 @@ mod tests {
     #[test]
     fn defaults_validate_and_parse() {
         ReplayConfig::default().validate("replay").unwrap();
-        let c: ReplayConfig = from_toml("capacity = 100\nmin_size_to_sample = 10\ntransport = \"grpc\"").unwrap();
+        let c: ReplayConfig =
+            from_toml("capacity = 100\nmin_size_to_sample = 10\ntransport = \"grpc\"").unwrap();
         assert_eq!((c.capacity, c.transport), (100, TransportKind::Grpc));
     }
 
     #[test]
     fn bad_values_name_the_field() {
-        let c = ReplayConfig { min_size_to_sample: 60_000, ..Default::default() };
-        assert!(c.validate("replay").unwrap_err().to_string().contains("replay.min_size_to_sample"));
-        let c = ReplayConfig { run_id: "a/b".into(), ..Default::default() };
-        assert!(c.validate("replay").unwrap_err().to_string().contains("replay.run_id"));
-        let c = ReplayConfig { error_buffer: 1.0, ..Default::default() };
-        assert!(c.validate("replay").unwrap_err().to_string().contains("replay.error_buffer"));
+        let c = ReplayConfig {
+            min_size_to_sample: 60_000,
+            ..Default::default()
+        };
+        assert!(c
+            .validate("replay")
+            .unwrap_err()
+            .to_string()
+            .contains("replay.min_size_to_sample"));
+        let c = ReplayConfig {
+            run_id: "a/b".into(),
+            ..Default::default()
+        };
+        assert!(c
+            .validate("replay")
+            .unwrap_err()
+            .to_string()
+            .contains("replay.run_id"));
+        let c = ReplayConfig {
+            error_buffer: 1.0,
+            ..Default::default()
+        };
+        assert!(c
+            .validate("replay")
+            .unwrap_err()
+            .to_string()
+            .contains("replay.error_buffer"));
     }
 }

@@ -13,7 +13,9 @@ use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::transport::{Channel, Endpoint};
 
-use super::{BatchSource, InsertAck, PolicyWeights, TransitionSink, WeightsPublisher, WeightsSubscriber};
+use super::{
+    BatchSource, InsertAck, PolicyWeights, TransitionSink, WeightsPublisher, WeightsSubscriber,
+};
 use crate::obs::Transition;
 use crate::wire::{self, RejectReason, TransitionEncoder};
 
@@ -97,7 +99,13 @@ impl GrpcTransitionSink {
         let (tx, rx) = mpsc::channel(INSERT_WINDOW);
         let shared = Arc::new(SinkShared::default());
         let task = Some(rt.spawn(drive_inserts(ch, rx, shared.clone())));
-        Ok(Self { rt, tx: Some(tx), encoder: TransitionEncoder::new(), shared, task })
+        Ok(Self {
+            rt,
+            tx: Some(tx),
+            encoder: TransitionEncoder::new(),
+            shared,
+            task,
+        })
     }
 
     fn ack(&self) -> InsertAck {
@@ -113,8 +121,17 @@ impl GrpcTransitionSink {
         let start = Instant::now();
         while self.shared.pending.load(Ordering::Acquire) > 0 {
             if start.elapsed() > timeout {
-                let err = self.shared.last_error.lock().unwrap().clone().unwrap_or_default();
-                anyhow::bail!("flush: {} transitions unacknowledged after {timeout:?} {err}", self.shared.pending.load(Ordering::Acquire));
+                let err = self
+                    .shared
+                    .last_error
+                    .lock()
+                    .unwrap()
+                    .clone()
+                    .unwrap_or_default();
+                anyhow::bail!(
+                    "flush: {} transitions unacknowledged after {timeout:?} {err}",
+                    self.shared.pending.load(Ordering::Acquire)
+                );
             }
             std::thread::sleep(Duration::from_millis(1));
         }
@@ -132,7 +149,8 @@ impl TransitionSink for GrpcTransitionSink {
         let msg = self.encoder.encode(transition);
         self.shared.pending.fetch_add(1, Ordering::AcqRel);
         let tx = self.tx.as_ref().context("sink closed")?;
-        tx.blocking_send((transition.clone(), msg)).map_err(|_| anyhow::anyhow!("insert stream task ended"))?;
+        tx.blocking_send((transition.clone(), msg))
+            .map_err(|_| anyhow::anyhow!("insert stream task ended"))?;
         Ok(self.ack())
     }
 }
@@ -143,7 +161,9 @@ impl Drop for GrpcTransitionSink {
         // Closing the queue ends the stream cleanly once everything is acknowledged.
         self.tx = None;
         if let Some(task) = self.task.take() {
-            let _ = self.rt.block_on(async { tokio::time::timeout(Duration::from_secs(2), task).await });
+            let _ = self
+                .rt
+                .block_on(async { tokio::time::timeout(Duration::from_secs(2), task).await });
         }
     }
 }
@@ -183,10 +203,14 @@ async fn drive_inserts(ch: Channel, mut rx: mpsc::Receiver<Queued>, shared: Arc<
         loop {
             let want_more = !closed && window_items < INSERT_WINDOW;
             if !resend.is_empty() && window_items < INSERT_WINDOW {
-                let items: Vec<Queued> = resend.drain(..resend.len().min(MAX_PER_REQUEST)).collect();
+                let items: Vec<Queued> =
+                    resend.drain(..resend.len().min(MAX_PER_REQUEST)).collect();
                 seq += 1;
                 window_items += items.len();
-                let req = pb::InsertRequest { seq, transitions: items.iter().map(|(_, m)| m.clone()).collect() };
+                let req = pb::InsertRequest {
+                    seq,
+                    transitions: items.iter().map(|(_, m)| m.clone()).collect(),
+                };
                 in_flight.insert(seq, items);
                 if req_tx.send(req).await.is_err() {
                     break;
@@ -243,12 +267,14 @@ async fn drive_inserts(ch: Channel, mut rx: mpsc::Receiver<Queued>, shared: Arc<
     }
 }
 
+type BatchResult = Result<Vec<Transition>, String>;
+
 /// The learner's end: a server stream of batches decoded in the background, so `sample`
 /// pops a ready batch.
 pub struct GrpcBatchSource {
     rt: Runtime,
     ch: Channel,
-    stream: Option<(usize, mpsc::Receiver<Result<Vec<Transition>, String>>)>,
+    stream: Option<(usize, mpsc::Receiver<BatchResult>)>,
     /// Batches decoded ahead on this side.
     pub depth: usize,
 }
@@ -260,13 +286,22 @@ impl GrpcBatchSource {
             let _g = rt.enter();
             channel(endpoint)?
         };
-        Ok(Self { rt, ch, stream: None, depth: 4 })
+        Ok(Self {
+            rt,
+            ch,
+            stream: None,
+            depth: 4,
+        })
     }
 
     /// One batch through the unary `Sample` call (no client-side prefetch).
     pub fn sample_once(&mut self, batch_size: usize, timeout: Duration) -> Result<Vec<Transition>> {
         let mut client = replay_client(self.ch.clone());
-        let req = pb::SampleRequest { batch_size: batch_size as u32, timeout_ms: timeout.as_millis() as u32, request_id: 0 };
+        let req = pb::SampleRequest {
+            batch_size: batch_size as u32,
+            timeout_ms: timeout.as_millis() as u32,
+            request_id: 0,
+        };
         let resp = self.rt.block_on(client.sample(req))?.into_inner();
         Ok(wire::decode_batch(&resp.batch.unwrap_or_default())?)
     }
@@ -276,7 +311,11 @@ impl BatchSource for GrpcBatchSource {
     fn sample(&mut self, batch_size: usize) -> Result<Vec<Transition>> {
         if self.stream.as_ref().map(|s| s.0) != Some(batch_size) {
             let (tx, rx) = mpsc::channel(self.depth);
-            self.rt.spawn(drive_batches(replay_client(self.ch.clone()), batch_size, tx));
+            self.rt.spawn(drive_batches(
+                replay_client(self.ch.clone()),
+                batch_size,
+                tx,
+            ));
             self.stream = Some((batch_size, rx));
         }
         let rx = &mut self.stream.as_mut().expect("stream set").1;
@@ -291,11 +330,15 @@ impl BatchSource for GrpcBatchSource {
 async fn drive_batches(
     mut client: pb::replay_client::ReplayClient<Channel>,
     batch_size: usize,
-    tx: mpsc::Sender<Result<Vec<Transition>, String>>,
+    tx: mpsc::Sender<BatchResult>,
 ) {
     let mut backoff = Backoff::new();
     loop {
-        let req = pb::SampleRequest { batch_size: batch_size as u32, timeout_ms: 0, request_id: 0 };
+        let req = pb::SampleRequest {
+            batch_size: batch_size as u32,
+            timeout_ms: 0,
+            request_id: 0,
+        };
         match client.sample_stream(req).await {
             Ok(resp) => {
                 let mut stream = resp.into_inner();
@@ -303,7 +346,8 @@ async fn drive_batches(
                     match stream.message().await {
                         Ok(Some(r)) => {
                             backoff = Backoff::new();
-                            let batch = wire::decode_batch(&r.batch.unwrap_or_default()).map_err(|e| e.to_string());
+                            let batch = wire::decode_batch(&r.batch.unwrap_or_default())
+                                .map_err(|e| e.to_string());
                             if tx.send(batch).await.is_err() {
                                 return;
                             }
@@ -349,11 +393,20 @@ impl GrpcReplayAdmin {
         Ok(Self { rt, client })
     }
     pub fn info(&mut self) -> Result<pb::ReplayStats> {
-        Ok(self.rt.block_on(self.client.info(pb::InfoRequest {}))?.into_inner())
+        Ok(self
+            .rt
+            .block_on(self.client.info(pb::InfoRequest {}))?
+            .into_inner())
     }
     /// Writes a checkpoint (into `dir`, or the service's checkpoint directory when empty).
     pub fn checkpoint(&mut self, dir: &str) -> Result<pb::CheckpointResponse> {
-        Ok(self.rt.block_on(self.client.checkpoint(pb::CheckpointRequest { dir: dir.into() }))?.into_inner())
+        Ok(self
+            .rt
+            .block_on(
+                self.client
+                    .checkpoint(pb::CheckpointRequest { dir: dir.into() }),
+            )?
+            .into_inner())
     }
     /// Waits until the service answers (e.g. right after starting it).
     pub fn wait_ready(&mut self, timeout: Duration) -> Result<pb::ReplayStats> {
@@ -361,7 +414,9 @@ impl GrpcReplayAdmin {
         loop {
             match self.info() {
                 Ok(s) => return Ok(s),
-                Err(e) if start.elapsed() > timeout => return Err(e.context("replay service not ready")),
+                Err(e) if start.elapsed() > timeout => {
+                    return Err(e.context("replay service not ready"))
+                }
                 Err(_) => std::thread::sleep(Duration::from_millis(50)),
             }
         }
@@ -393,7 +448,8 @@ impl GrpcWeightsPublisher {
 
 impl WeightsPublisher for GrpcWeightsPublisher {
     fn publish(&mut self, weights: &PolicyWeights) -> Result<()> {
-        self.rt.block_on(self.client.publish(wire::weights_to_proto(weights)))?;
+        self.rt
+            .block_on(self.client.publish(wire::weights_to_proto(weights)))?;
         Ok(())
     }
 }
@@ -414,15 +470,27 @@ impl GrpcWeightsSubscriber {
         };
         let latest = Arc::new(Mutex::new(None));
         rt.spawn(drive_weights(client, latest.clone()));
-        Ok(Self { _rt: rt, latest, returned: 0 })
+        Ok(Self {
+            _rt: rt,
+            latest,
+            returned: 0,
+        })
     }
 }
 
-async fn drive_weights(mut client: pb::weights_client::WeightsClient<Channel>, latest: Arc<Mutex<Option<PolicyWeights>>>) {
+async fn drive_weights(
+    mut client: pb::weights_client::WeightsClient<Channel>,
+    latest: Arc<Mutex<Option<PolicyWeights>>>,
+) {
     let mut backoff = Backoff::new();
     loop {
         let after = latest.lock().unwrap().as_ref().map_or(0, |w| w.version);
-        if let Ok(resp) = client.subscribe(pb::SubscribeRequest { after_version: after }).await {
+        if let Ok(resp) = client
+            .subscribe(pb::SubscribeRequest {
+                after_version: after,
+            })
+            .await
+        {
             let mut stream = resp.into_inner();
             while let Ok(Some(w)) = stream.message().await {
                 backoff = Backoff::new();
@@ -462,7 +530,10 @@ impl GrpcStatusClient {
         Ok(Self { rt, client })
     }
     pub fn get(&mut self) -> Result<pb::TrainingStatus> {
-        Ok(self.rt.block_on(self.client.get(pb::GetStatusRequest {}))?.into_inner())
+        Ok(self
+            .rt
+            .block_on(self.client.get(pb::GetStatusRequest {}))?
+            .into_inner())
     }
     pub fn update(&mut self, status: pb::TrainingStatus) -> Result<()> {
         self.rt.block_on(self.client.update(status))?;

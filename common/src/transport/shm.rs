@@ -27,7 +27,9 @@ use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFac
 use prost::Message;
 use proto::v1 as pb;
 
-use super::{BatchSource, InsertAck, PolicyWeights, TransitionSink, WeightsPublisher, WeightsSubscriber};
+use super::{
+    BatchSource, InsertAck, PolicyWeights, TransitionSink, WeightsPublisher, WeightsSubscriber,
+};
 use crate::obs::Transition;
 use crate::wire::{self, TransitionEncoder};
 
@@ -35,6 +37,7 @@ use crate::wire::{self, TransitionEncoder};
 pub type Svc = ipc_threadsafe::Service;
 pub type BytesPublisher = Publisher<Svc, [u8], ()>;
 pub type BytesSubscriber = Subscriber<Svc, [u8], ()>;
+pub type BytesService = PubSubFactory<Svc, [u8], ()>;
 
 /// The topics of one run.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -76,31 +79,66 @@ pub fn node(name: &str) -> Result<Node<Svc>> {
         .map_err(|e| anyhow!("iceoryx2 node: {e:?}"))?;
     let state = node.try_cleanup_dead_nodes();
     if state.cleanups > 0 || state.failed_cleanups > 0 {
-        tracing::info!("iceoryx2: removed {} dead nodes ({} failed)", state.cleanups, state.failed_cleanups);
+        tracing::info!(
+            "iceoryx2: removed {} dead nodes ({} failed)",
+            state.cleanups,
+            state.failed_cleanups
+        );
     }
     Ok(node)
 }
 
 /// Opens (or creates) a topic with the same settings on every side. `max_actors` sizes
 /// the publisher/subscriber/node limits (iceoryx2 defaults allow 2 publishers).
-pub fn open(node: &Node<Svc>, run_id: &str, topic: Topic, max_actors: usize) -> Result<PubSubFactory<Svc, [u8], ()>> {
+pub fn open(
+    node: &Node<Svc>,
+    run_id: &str,
+    topic: Topic,
+    max_actors: usize,
+) -> Result<PubSubFactory<Svc, [u8], ()>> {
     let name = service_name(run_id, topic);
     let many = max_actors + 8;
     let b = node
-        .service_builder(&ServiceName::new(&name).map_err(|e| anyhow!("service name {name}: {e:?}"))?)
+        .service_builder(
+            &ServiceName::new(&name).map_err(|e| anyhow!("service name {name}: {e:?}"))?,
+        )
         .publish_subscribe::<[u8]>()
         .max_nodes(many + 8);
     let b = match topic {
-        Topic::Transitions => b.max_publishers(many).max_subscribers(4).subscriber_max_buffer_size(32).history_size(0).enable_safe_overflow(false),
-        Topic::Stats | Topic::Weights => b.max_publishers(4).max_subscribers(many).subscriber_max_buffer_size(2).history_size(1).enable_safe_overflow(true),
-        Topic::SampleRequests => b.max_publishers(8).max_subscribers(4).subscriber_max_buffer_size(64).history_size(0).enable_safe_overflow(false),
-        Topic::Batches => b.max_publishers(4).max_subscribers(8).subscriber_max_buffer_size(16).history_size(0).enable_safe_overflow(false),
+        Topic::Transitions => b
+            .max_publishers(many)
+            .max_subscribers(4)
+            .subscriber_max_buffer_size(32)
+            .history_size(0)
+            .enable_safe_overflow(false),
+        Topic::Stats | Topic::Weights => b
+            .max_publishers(4)
+            .max_subscribers(many)
+            .subscriber_max_buffer_size(2)
+            .history_size(1)
+            .enable_safe_overflow(true),
+        Topic::SampleRequests => b
+            .max_publishers(8)
+            .max_subscribers(4)
+            .subscriber_max_buffer_size(64)
+            .history_size(0)
+            .enable_safe_overflow(false),
+        Topic::Batches => b
+            .max_publishers(4)
+            .max_subscribers(8)
+            .subscriber_max_buffer_size(16)
+            .history_size(0)
+            .enable_safe_overflow(false),
     };
     b.open_or_create().map_err(|e| anyhow!("iceoryx2 service {name}: {e:?} (stale resources? remove /tmp/iceoryx2 and /dev/shm/iox2_* of dead runs)"))
 }
 
 /// A `[u8]` publisher whose slices grow on demand; lossless topics retry up to `give_up`.
-pub fn publisher(factory: &PubSubFactory<Svc, [u8], ()>, initial_len: usize, give_up: Duration) -> Result<BytesPublisher> {
+pub fn publisher(
+    factory: &PubSubFactory<Svc, [u8], ()>,
+    initial_len: usize,
+    give_up: Duration,
+) -> Result<BytesPublisher> {
     factory
         .publisher_builder()
         .initial_max_slice_len(initial_len.max(64))
@@ -119,14 +157,19 @@ pub fn publisher(factory: &PubSubFactory<Svc, [u8], ()>, initial_len: usize, giv
 }
 
 pub fn subscriber(factory: &PubSubFactory<Svc, [u8], ()>) -> Result<BytesSubscriber> {
-    factory.subscriber_builder().create().map_err(|e| anyhow!("iceoryx2 subscriber: {e:?}"))
+    factory
+        .subscriber_builder()
+        .create()
+        .map_err(|e| anyhow!("iceoryx2 subscriber: {e:?}"))
 }
 
 /// Encodes `msg` directly into a loaned sample and sends it; returns how many subscribers
 /// received it.
 pub fn publish<M: Message>(publisher: &BytesPublisher, msg: &M) -> Result<usize> {
     let len = msg.encoded_len();
-    let mut sample = publisher.loan_slice(len).map_err(|e| anyhow!("iceoryx2 loan {len} bytes: {e:?}"))?;
+    let mut sample = publisher
+        .loan_slice(len)
+        .map_err(|e| anyhow!("iceoryx2 loan {len} bytes: {e:?}"))?;
     let mut buf: &mut [u8] = sample.payload_mut();
     msg.encode(&mut buf).context("encode into sample")?;
     sample.send().map_err(|e| anyhow!("iceoryx2 send: {e:?}"))
@@ -135,7 +178,11 @@ pub fn publish<M: Message>(publisher: &BytesPublisher, msg: &M) -> Result<usize>
 /// Publishes until at least one subscriber received the message. iceoryx2 silently skips
 /// a subscriber whose buffer is full while it has not attached the publisher's channel yet
 /// (a new actor under load), so lossless topics check the delivery count.
-pub fn publish_delivered<M: Message>(publisher: &BytesPublisher, msg: &M, timeout: Duration) -> Result<()> {
+pub fn publish_delivered<M: Message>(
+    publisher: &BytesPublisher,
+    msg: &M,
+    timeout: Duration,
+) -> Result<()> {
     let start = Instant::now();
     loop {
         if publish(publisher, msg)? > 0 {
@@ -150,7 +197,10 @@ pub fn publish_delivered<M: Message>(publisher: &BytesPublisher, msg: &M, timeou
 
 /// The next message on `sub`, if any.
 pub fn receive<M: Message + Default>(sub: &BytesSubscriber) -> Result<Option<M>> {
-    match sub.receive().map_err(|e| anyhow!("iceoryx2 receive: {e:?}"))? {
+    match sub
+        .receive()
+        .map_err(|e| anyhow!("iceoryx2 receive: {e:?}"))?
+    {
         None => Ok(None),
         Some(sample) => Ok(Some(M::decode(sample.payload()).context("decode message")?)),
     }
@@ -187,14 +237,18 @@ pub struct ShmOptions {
 
 impl ShmOptions {
     pub fn new(run_id: &str, max_actors: usize) -> Self {
-        Self { run_id: run_id.into(), max_actors, timeout: Duration::from_secs(30) }
+        Self {
+            run_id: run_id.into(),
+            max_actors,
+            timeout: Duration::from_secs(30),
+        }
     }
 }
 
 /// An actor's transition publisher.
 pub struct ShmTransitionSink {
     _node: Node<Svc>,
-    _factories: (PubSubFactory<Svc, [u8], ()>, PubSubFactory<Svc, [u8], ()>),
+    _factories: (BytesService, BytesService),
     publisher: BytesPublisher,
     stats: BytesSubscriber,
     encoder: TransitionEncoder,
@@ -212,20 +266,38 @@ impl ShmTransitionSink {
         let sf = open(&node, &opts.run_id, Topic::Stats, opts.max_actors)?;
         let publisher = publisher(&tf, 32 << 10, opts.timeout)?;
         let stats = subscriber(&sf)?;
-        wait_until(opts.timeout, "the replay service on iceoryx2", || tf.dynamic_config().number_of_subscribers() > 0)?;
-        Ok(Self { _node: node, _factories: (tf, sf), publisher, stats, encoder: TransitionEncoder::new(), actor_id, seq: 0, ack: InsertAck::default(), timeout: opts.timeout })
+        wait_until(opts.timeout, "the replay service on iceoryx2", || {
+            tf.dynamic_config().number_of_subscribers() > 0
+        })?;
+        Ok(Self {
+            _node: node,
+            _factories: (tf, sf),
+            publisher,
+            stats,
+            encoder: TransitionEncoder::new(),
+            actor_id,
+            seq: 0,
+            ack: InsertAck::default(),
+            timeout: opts.timeout,
+        })
     }
 
     fn refresh_ack(&mut self) -> Result<()> {
         if let Some(s) = receive_latest::<pb::ReplayStats>(&self.stats)? {
             let should_wait = s.rate_limiter.as_ref().is_some_and(|r| !r.can_insert);
             let row = s.actors.iter().find(|a| a.actor_id == self.actor_id);
-            let (accepted, rejected) = row.map_or((self.ack.accepted, self.ack.rejected), |r| (r.inserted, r.rejected));
+            let (accepted, rejected) = row.map_or((self.ack.accepted, self.ack.rejected), |r| {
+                (r.inserted, r.rejected)
+            });
             if rejected > self.ack.rejected {
                 // A rejected transition breaks the chain of frame references: send in full.
                 self.encoder.reset();
             }
-            self.ack = InsertAck { accepted, rejected, should_wait };
+            self.ack = InsertAck {
+                accepted,
+                rejected,
+                should_wait,
+            };
         }
         Ok(())
     }
@@ -235,8 +307,12 @@ impl TransitionSink for ShmTransitionSink {
     fn send(&mut self, transition: &Transition) -> Result<InsertAck> {
         self.refresh_ack()?;
         self.seq += 1;
-        let req = pb::InsertRequest { seq: self.seq, transitions: vec![self.encoder.encode(transition)] };
-        publish_delivered(&self.publisher, &req, self.timeout).context("publish transition (replay service gone or blocked?)")?;
+        let req = pb::InsertRequest {
+            seq: self.seq,
+            transitions: vec![self.encoder.encode(transition)],
+        };
+        publish_delivered(&self.publisher, &req, self.timeout)
+            .context("publish transition (replay service gone or blocked?)")?;
         Ok(self.ack)
     }
 }
@@ -272,7 +348,12 @@ impl ShmBatchSource {
             Ok(Err(e)) => anyhow::bail!(e),
             Err(_) => anyhow::bail!("iceoryx2 batch source did not connect"),
         }
-        Ok(Self { rx, batch_size, stop, thread: Some(thread) })
+        Ok(Self {
+            rx,
+            batch_size,
+            stop,
+            thread: Some(thread),
+        })
     }
 }
 
@@ -289,10 +370,13 @@ fn batch_loop(
     let bf = open(&node, &o.run_id, Topic::Batches, o.max_actors)?;
     let requests = publisher(&rf, 64, o.timeout)?;
     let batches = subscriber(&bf)?;
-    wait_until(o.timeout, "the replay service's sample subscriber", || rf.dynamic_config().number_of_subscribers() > 0)?;
+    wait_until(o.timeout, "the replay service's sample subscriber", || {
+        rf.dynamic_config().number_of_subscribers() > 0
+    })?;
     let _ = ready.send(Ok(()));
     // Request ids: this client's tag in the upper half, a counter in the lower.
-    let tag = (std::process::id() as u64) << 32 ^ (Instant::now().elapsed().subsec_nanos() as u64) << 48;
+    let tag =
+        (std::process::id() as u64) << 32 ^ (Instant::now().elapsed().subsec_nanos() as u64) << 48;
     let mut next_id = 0u64;
     let mut outstanding: Vec<(u64, usize)> = Vec::new();
     let mut current = 0usize;
@@ -305,11 +389,24 @@ fn batch_loop(
         while current > 0 && outstanding.len() < depth {
             next_id += 1;
             let id = tag | (next_id & 0xFFFF_FFFF);
-            publish_delivered(&requests, &pb::SampleRequest { batch_size: current as u32, timeout_ms: 0, request_id: id }, o.timeout)?;
+            publish_delivered(
+                &requests,
+                &pb::SampleRequest {
+                    batch_size: current as u32,
+                    timeout_ms: 0,
+                    request_id: id,
+                },
+                o.timeout,
+            )?;
             outstanding.push((id, current));
         }
         while let Some(resp) = receive::<pb::SampleResponse>(&batches)? {
-            let Some(pos) = outstanding.iter().position(|(id, _)| *id == resp.request_id) else { continue };
+            let Some(pos) = outstanding
+                .iter()
+                .position(|(id, _)| *id == resp.request_id)
+            else {
+                continue;
+            };
             let (_, size) = outstanding.swap_remove(pos);
             idle = false;
             if size != current {
@@ -335,7 +432,11 @@ impl BatchSource for ShmBatchSource {
     fn sample(&mut self, batch_size: usize) -> Result<Vec<Transition>> {
         self.batch_size.store(batch_size, Ordering::Release);
         loop {
-            let batch = self.rx.recv().map_err(|_| anyhow!("iceoryx2 batch thread ended"))?.map_err(|e| anyhow!(e))?;
+            let batch = self
+                .rx
+                .recv()
+                .map_err(|_| anyhow!("iceoryx2 batch thread ended"))?
+                .map_err(|e| anyhow!(e))?;
             if batch.len() == batch_size {
                 return Ok(batch);
             }
@@ -365,30 +466,35 @@ impl ShmWeightsPublisher {
     pub fn connect(opts: &ShmOptions) -> Result<Self> {
         let (tx, rx) = std_mpsc::channel::<pb::PolicyWeights>();
         let o = opts.clone();
-        let thread = std::thread::Builder::new().name("shm-weights".into()).spawn(move || -> Result<()> {
-            let node = node("learner-weights")?;
-            let wf = open(&node, &o.run_id, Topic::Weights, o.max_actors)?;
-            let mut publisher_port: Option<BytesPublisher> = None;
-            loop {
-                match rx.recv_timeout(Duration::from_millis(10)) {
-                    Ok(w) => {
-                        let p = match publisher_port.take() {
-                            Some(p) => p,
-                            None => publisher(&wf, w.encoded_len(), o.timeout)?,
-                        };
-                        publish(&p, &w)?;
-                        publisher_port = Some(p);
+        let thread = std::thread::Builder::new()
+            .name("shm-weights".into())
+            .spawn(move || -> Result<()> {
+                let node = node("learner-weights")?;
+                let wf = open(&node, &o.run_id, Topic::Weights, o.max_actors)?;
+                let mut publisher_port: Option<BytesPublisher> = None;
+                loop {
+                    match rx.recv_timeout(Duration::from_millis(10)) {
+                        Ok(w) => {
+                            let p = match publisher_port.take() {
+                                Some(p) => p,
+                                None => publisher(&wf, w.encoded_len(), o.timeout)?,
+                            };
+                            publish(&p, &w)?;
+                            publisher_port = Some(p);
+                        }
+                        Err(std_mpsc::RecvTimeoutError::Timeout) => {}
+                        Err(std_mpsc::RecvTimeoutError::Disconnected) => return Ok(()),
                     }
-                    Err(std_mpsc::RecvTimeoutError::Timeout) => {}
-                    Err(std_mpsc::RecvTimeoutError::Disconnected) => return Ok(()),
+                    if let Some(p) = &publisher_port {
+                        use iceoryx2::port::update_connections::UpdateConnections;
+                        let _ = p.update_connections();
+                    }
                 }
-                if let Some(p) = &publisher_port {
-                    use iceoryx2::port::update_connections::UpdateConnections;
-                    let _ = p.update_connections();
-                }
-            }
-        })?;
-        Ok(Self { tx: Some(tx), thread: Some(thread) })
+            })?;
+        Ok(Self {
+            tx: Some(tx),
+            thread: Some(thread),
+        })
     }
 }
 
@@ -425,7 +531,12 @@ impl ShmWeightsSubscriber {
         let node = node(&format!("actor-{actor_id}-weights"))?;
         let factory = open(&node, &opts.run_id, Topic::Weights, opts.max_actors)?;
         let sub = subscriber(&factory)?;
-        Ok(Self { _node: node, _factory: factory, sub, returned: 0 })
+        Ok(Self {
+            _node: node,
+            _factory: factory,
+            sub,
+            returned: 0,
+        })
     }
 }
 

@@ -23,9 +23,16 @@ pub fn octree_frame(rng: &mut impl Rng, leaves: usize) -> Frame {
         keys.push(k as u16);
     }
     keys.sort_unstable();
-    let features = (0..leaves).map(|_| std::array::from_fn::<f32, CHANNELS, _>(|_| rng.random_range(-1.0..1.0))).collect();
-    let vector = (0..PROPRIO_DIM).map(|_| rng.random_range(-1.0..1.0)).collect();
-    Frame { visual: Visual::Octree(Octree { keys, features }), vector }
+    let features = (0..leaves)
+        .map(|_| std::array::from_fn::<f32, CHANNELS, _>(|_| rng.random_range(-1.0..1.0)))
+        .collect();
+    let vector = (0..PROPRIO_DIM)
+        .map(|_| rng.random_range(-1.0..1.0))
+        .collect();
+    Frame {
+        visual: Visual::Octree(Octree { keys, features }),
+        vector,
+    }
 }
 
 /// Generates the transitions of successive episodes of one actor, sharing frames the way
@@ -44,7 +51,15 @@ impl SyntheticActor {
     pub fn new(actor_id: u32, seed: u64, leaves: usize, episode_len: u32) -> Self {
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ ((actor_id as u64) << 32));
         let first = Arc::new(octree_frame(&mut rng, leaves));
-        Self { rng, actor_id, leaves, episode_len: episode_len.max(1), episode: 0, step: 0, obs: Observation::after_reset(first, STACK) }
+        Self {
+            rng,
+            actor_id,
+            leaves,
+            episode_len: episode_len.max(1),
+            episode: 0,
+            step: 0,
+            obs: Observation::after_reset(first, STACK),
+        }
     }
 
     /// The next transition; starts a new episode after `episode_len` steps.
@@ -52,7 +67,8 @@ impl SyntheticActor {
         let newest = Arc::new(octree_frame(&mut self.rng, self.leaves));
         let next_obs = self.obs.push(newest);
         let truncated = self.step + 1 == self.episode_len;
-        let action = std::array::from_fn::<f32, ACTION_DIM, _>(|_| self.rng.random_range(-1.0..1.0));
+        let action =
+            std::array::from_fn::<f32, ACTION_DIM, _>(|_| self.rng.random_range(-1.0..1.0));
         let t = Transition {
             actor_id: self.actor_id,
             episode_id: self.episode,

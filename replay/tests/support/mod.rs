@@ -17,15 +17,26 @@ pub const SEED: u64 = 77;
 
 /// A free loopback port (bound and released; tests use distinct run ids as well).
 pub fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
 }
 
 pub fn unique(name: &str) -> String {
-    format!("{name}-{}-{}", std::process::id(), Instant::now().elapsed().subsec_nanos() ^ rand_suffix())
+    format!(
+        "{name}-{}-{}",
+        std::process::id(),
+        Instant::now().elapsed().subsec_nanos() ^ rand_suffix()
+    )
 }
 
 fn rand_suffix() -> u32 {
-    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().subsec_nanos()
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .subsec_nanos()
 }
 
 pub fn temp_dir(name: &str) -> PathBuf {
@@ -43,9 +54,25 @@ pub struct Server {
 impl Server {
     pub fn start(transport: &str, run_id: &str, port: u16, extra: &[&str]) -> Self {
         let child = Command::new(env!("CARGO_BIN_EXE_replay"))
-            .args(["serve", "--transport", transport, "--listen", &format!("127.0.0.1:{port}"), "--run-id", run_id])
-            .args(if extra.contains(&"--min-size-to-sample") { &[][..] } else { &["--min-size-to-sample", "20"][..] })
-            .args(if extra.contains(&"--samples-per-insert") { &[][..] } else { &["--samples-per-insert", "0"][..] })
+            .args([
+                "serve",
+                "--transport",
+                transport,
+                "--listen",
+                &format!("127.0.0.1:{port}"),
+                "--run-id",
+                run_id,
+            ])
+            .args(if extra.contains(&"--min-size-to-sample") {
+                &[][..]
+            } else {
+                &["--min-size-to-sample", "20"][..]
+            })
+            .args(if extra.contains(&"--samples-per-insert") {
+                &[][..]
+            } else {
+                &["--samples-per-insert", "0"][..]
+            })
             .args(extra)
             .env("RUST_LOG", "warn")
             .stdout(Stdio::null())
@@ -53,8 +80,14 @@ impl Server {
             .expect("start replay serve");
         let endpoint = format!("http://127.0.0.1:{port}");
         let mut admin = common::transport::grpc::GrpcReplayAdmin::connect(&endpoint).unwrap();
-        admin.wait_ready(Duration::from_secs(20)).expect("replay serve did not come up");
-        Self { child, endpoint, port }
+        admin
+            .wait_ready(Duration::from_secs(20))
+            .expect("replay serve did not come up");
+        Self {
+            child,
+            endpoint,
+            port,
+        }
     }
 
     /// SIGTERM, then wait for the process (it writes its checkpoint first).
@@ -66,7 +99,10 @@ impl Server {
             if let Some(s) = self.child.try_wait().unwrap() {
                 return s;
             }
-            assert!(start.elapsed() < Duration::from_secs(20), "replay serve did not exit after SIGTERM");
+            assert!(
+                start.elapsed() < Duration::from_secs(20),
+                "replay serve did not exit after SIGTERM"
+            );
             std::thread::sleep(Duration::from_millis(20));
         }
     }
@@ -99,7 +135,9 @@ pub fn spawn_child(test_name: &str, env: &[(&str, String)]) -> Child {
     for (k, v) in env {
         cmd.env(k, v);
     }
-    cmd.stdout(Stdio::null()).spawn().expect("spawn child actor")
+    cmd.stdout(Stdio::null())
+        .spawn()
+        .expect("spawn child actor")
 }
 
 pub fn wait_ok(mut child: Child, what: &str) {
