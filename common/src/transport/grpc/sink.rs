@@ -1,0 +1,201 @@
+//! The actor's insert stream: batching, acknowledgements, resend on MISSING_FRAMES or reconnect.
+
+use super::*;
+
+#[derive(Default)]
+struct SinkShared {
+    accepted: AtomicU64,
+    rejected: AtomicU64,
+    should_wait: AtomicBool,
+    /// Transitions handed to the stream and not acknowledged yet.
+    pending: AtomicU64,
+    last_error: Mutex<Option<String>>,
+}
+
+/// The actor's end of the insert stream. `send` encodes (with frame de-duplication) and
+/// queues; a background task batches, streams, resends on MISSING_FRAMES or reconnect.
+pub struct GrpcTransitionSink {
+    rt: Runtime,
+    tx: Option<mpsc::Sender<(Transition, pb::Transition)>>,
+    encoder: TransitionEncoder,
+    shared: Arc<SinkShared>,
+    task: Option<tokio::task::JoinHandle<()>>,
+}
+
+impl GrpcTransitionSink {
+    pub fn connect(endpoint: &str) -> Result<Self> {
+        let rt = runtime("grpc-sink")?;
+        let ch = {
+            let _g = rt.enter();
+            channel(endpoint)?
+        };
+        let (tx, rx) = mpsc::channel(INSERT_WINDOW);
+        let shared = Arc::new(SinkShared::default());
+        let task = Some(rt.spawn(drive_inserts(ch, rx, shared.clone())));
+        Ok(Self {
+            rt,
+            tx: Some(tx),
+            encoder: TransitionEncoder::new(),
+            shared,
+            task,
+        })
+    }
+
+    fn ack(&self) -> InsertAck {
+        InsertAck {
+            accepted: self.shared.accepted.load(Ordering::Relaxed),
+            rejected: self.shared.rejected.load(Ordering::Relaxed),
+            should_wait: self.shared.should_wait.load(Ordering::Relaxed),
+        }
+    }
+
+    /// Waits until every queued transition is acknowledged (or `timeout` passes).
+    pub fn flush(&mut self, timeout: Duration) -> Result<InsertAck> {
+        let start = Instant::now();
+        while self.shared.pending.load(Ordering::Acquire) > 0 {
+            if start.elapsed() > timeout {
+                let err = self
+                    .shared
+                    .last_error
+                    .lock()
+                    .unwrap()
+                    .clone()
+                    .unwrap_or_default();
+                anyhow::bail!(
+                    "flush: {} transitions unacknowledged after {timeout:?} {err}",
+                    self.shared.pending.load(Ordering::Acquire)
+                );
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        Ok(self.ack())
+    }
+
+    /// The last rejection or stream error reported by the service.
+    pub fn last_error(&self) -> Option<String> {
+        self.shared.last_error.lock().unwrap().clone()
+    }
+}
+
+impl TransitionSink for GrpcTransitionSink {
+    fn send(&mut self, transition: &Transition) -> Result<InsertAck> {
+        let msg = self.encoder.encode(transition);
+        self.shared.pending.fetch_add(1, Ordering::AcqRel);
+        let tx = self.tx.as_ref().context("sink closed")?;
+        tx.blocking_send((transition.clone(), msg))
+            .map_err(|_| anyhow::anyhow!("insert stream task ended"))?;
+        Ok(self.ack())
+    }
+}
+
+impl Drop for GrpcTransitionSink {
+    fn drop(&mut self) {
+        let _ = self.flush(Duration::from_secs(5));
+        // Closing the queue ends the stream cleanly once everything is acknowledged.
+        self.tx = None;
+        if let Some(task) = self.task.take() {
+            let _ = self
+                .rt
+                .block_on(async { tokio::time::timeout(Duration::from_secs(2), task).await });
+        }
+    }
+}
+
+type Queued = (Transition, pb::Transition);
+
+/// The insert stream: reconnects with backoff and resends unacknowledged transitions in full.
+async fn drive_inserts(ch: Channel, mut rx: mpsc::Receiver<Queued>, shared: Arc<SinkShared>) {
+    let mut client = replay_client(ch);
+    let mut in_flight: BTreeMap<u64, Vec<Queued>> = BTreeMap::new();
+    let mut resend: Vec<Queued> = Vec::new();
+    let mut seq = 0u64;
+    let mut backoff = Backoff::new();
+    let mut closed = false;
+    loop {
+        // Everything unacknowledged travels again, in full, on the new stream.
+        for (_, items) in std::mem::take(&mut in_flight) {
+            resend.extend(items.into_iter().map(|(t, _)| {
+                let full = wire::encode_transition(&t, false);
+                (t, full)
+            }));
+        }
+        if closed && resend.is_empty() {
+            return;
+        }
+        let (req_tx, req_rx) = mpsc::channel::<pb::InsertRequest>(16);
+        let mut responses = match client.insert(ReceiverStream::new(req_rx)).await {
+            Ok(r) => r.into_inner(),
+            Err(e) => {
+                *shared.last_error.lock().unwrap() = Some(e.to_string());
+                tracing::debug!("insert stream: {e}; retrying");
+                backoff.wait().await;
+                continue;
+            }
+        };
+        let mut window_items = 0usize;
+        loop {
+            let want_more = !closed && window_items < INSERT_WINDOW;
+            if !resend.is_empty() && window_items < INSERT_WINDOW {
+                let items: Vec<Queued> =
+                    resend.drain(..resend.len().min(MAX_PER_REQUEST)).collect();
+                seq += 1;
+                window_items += items.len();
+                let req = pb::InsertRequest {
+                    seq,
+                    transitions: items.iter().map(|(_, m)| m.clone()).collect(),
+                };
+                in_flight.insert(seq, items);
+                if req_tx.send(req).await.is_err() {
+                    break;
+                }
+                continue;
+            }
+            tokio::select! {
+                item = rx.recv(), if want_more => match item {
+                    None => { closed = true; if in_flight.is_empty() { return; } }
+                    Some(first) => {
+                        let mut items = vec![first];
+                        while items.len() < MAX_PER_REQUEST {
+                            match rx.try_recv() { Ok(i) => items.push(i), Err(_) => break }
+                        }
+                        seq += 1;
+                        window_items += items.len();
+                        let req = pb::InsertRequest { seq, transitions: items.iter().map(|(_, m)| m.clone()).collect() };
+                        in_flight.insert(seq, items);
+                        if req_tx.send(req).await.is_err() { break; }
+                    }
+                },
+                resp = responses.message() => match resp {
+                    Ok(Some(r)) => {
+                        backoff = Backoff::new();
+                        shared.accepted.store(r.accepted, Ordering::Relaxed);
+                        shared.rejected.store(r.rejected, Ordering::Relaxed);
+                        shared.should_wait.store(r.should_wait, Ordering::Relaxed);
+                        let Some(items) = in_flight.remove(&r.seq) else { continue };
+                        window_items -= items.len();
+                        let mut done = items.len() as u64;
+                        for rej in &r.rejections {
+                            let Some((t, _)) = items.get(rej.index as usize) else { continue };
+                            if rej.reason == RejectReason::MissingFrames as i32 {
+                                resend.push((t.clone(), wire::encode_transition(t, false)));
+                                done -= 1;
+                            } else {
+                                tracing::warn!("replay rejected transition (actor {} episode {} step {}): {}", t.actor_id, t.episode_id, t.step, rej.message);
+                                *shared.last_error.lock().unwrap() = Some(rej.message.clone());
+                            }
+                        }
+                        shared.pending.fetch_sub(done, Ordering::AcqRel);
+                        if closed && in_flight.is_empty() && resend.is_empty() { return; }
+                    }
+                    Ok(None) => break,
+                    Err(status) => {
+                        tracing::warn!("insert stream ended: {status}");
+                        *shared.last_error.lock().unwrap() = Some(status.to_string());
+                        break;
+                    }
+                },
+            }
+        }
+        backoff.wait().await;
+    }
+}

@@ -1,0 +1,204 @@
+//! The learner's ends: the batch source (polling thread) and the weights publisher.
+
+use super::*;
+
+type BatchResult = Result<Vec<Transition>, String>;
+
+/// The learner's batch source: a polling thread keeps `depth` requests outstanding and
+/// decodes the answers, so `sample` pops a ready batch.
+pub struct ShmBatchSource {
+    rx: std_mpsc::Receiver<BatchResult>,
+    batch_size: Arc<AtomicUsize>,
+    stop: Arc<AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl ShmBatchSource {
+    pub fn connect(opts: &ShmOptions, depth: usize) -> Result<Self> {
+        let (tx, rx) = std_mpsc::sync_channel(depth.max(1));
+        let (ready_tx, ready_rx) = std_mpsc::channel();
+        let batch_size = Arc::new(AtomicUsize::new(0));
+        let stop = Arc::new(AtomicBool::new(false));
+        let (o, bs, st) = (opts.clone(), batch_size.clone(), stop.clone());
+        let thread = std::thread::Builder::new()
+            .name("shm-batches".into())
+            .spawn(move || {
+                if let Err(e) = batch_loop(&o, depth.max(1), &bs, &st, &tx, &ready_tx) {
+                    let _ = ready_tx.send(Err(e.to_string()));
+                    let _ = tx.send(Err(e.to_string()));
+                }
+            })?;
+        match ready_rx.recv_timeout(opts.timeout + Duration::from_secs(1)) {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => anyhow::bail!(e),
+            Err(_) => anyhow::bail!("iceoryx2 batch source did not connect"),
+        }
+        Ok(Self {
+            rx,
+            batch_size,
+            stop,
+            thread: Some(thread),
+        })
+    }
+}
+
+fn batch_loop(
+    o: &ShmOptions,
+    depth: usize,
+    batch_size: &AtomicUsize,
+    stop: &AtomicBool,
+    tx: &std_mpsc::SyncSender<BatchResult>,
+    ready: &std_mpsc::Sender<Result<(), String>>,
+) -> Result<()> {
+    let node = node("learner-batches")?;
+    let rf = open(&node, &o.run_id, Topic::SampleRequests, o.max_actors)?;
+    let bf = open(&node, &o.run_id, Topic::Batches, o.max_actors)?;
+    let requests = publisher(&rf, 64, o.timeout)?;
+    let batches = subscriber(&bf)?;
+    wait_until(o.timeout, "the replay service's sample subscriber", || {
+        rf.dynamic_config().number_of_subscribers() > 0
+    })?;
+    let _ = ready.send(Ok(()));
+    // Request ids: this client's tag in the upper half, a counter in the lower.
+    let tag =
+        (std::process::id() as u64) << 32 ^ (Instant::now().elapsed().subsec_nanos() as u64) << 48;
+    let mut next_id = 0u64;
+    let mut outstanding: Vec<(u64, usize)> = Vec::new();
+    let mut current = 0usize;
+    while !stop.load(Ordering::Relaxed) {
+        let want = batch_size.load(Ordering::Acquire);
+        if want != current {
+            current = want;
+        }
+        let mut idle = true;
+        while current > 0 && outstanding.len() < depth {
+            next_id += 1;
+            let id = tag | (next_id & 0xFFFF_FFFF);
+            publish_delivered(
+                &requests,
+                &pb::SampleRequest {
+                    batch_size: current as u32,
+                    timeout_ms: 0,
+                    request_id: id,
+                },
+                o.timeout,
+            )?;
+            outstanding.push((id, current));
+        }
+        while let Some(resp) = receive::<pb::SampleResponse>(&batches)? {
+            let Some(pos) = outstanding
+                .iter()
+                .position(|(id, _)| *id == resp.request_id)
+            else {
+                continue;
+            };
+            let (_, size) = outstanding.swap_remove(pos);
+            idle = false;
+            if size != current {
+                continue;
+            }
+            let result = if resp.error.is_empty() {
+                wire::decode_batch(&resp.batch.unwrap_or_default()).map_err(|e| e.to_string())
+            } else {
+                Err(resp.error)
+            };
+            if tx.send(result).is_err() {
+                return Ok(());
+            }
+        }
+        if idle {
+            std::thread::sleep(Duration::from_micros(50));
+        }
+    }
+    Ok(())
+}
+
+impl BatchSource for ShmBatchSource {
+    fn sample(&mut self, batch_size: usize) -> Result<Vec<Transition>> {
+        self.batch_size.store(batch_size, Ordering::Release);
+        loop {
+            let batch = self
+                .rx
+                .recv()
+                .map_err(|_| anyhow!("iceoryx2 batch thread ended"))?
+                .map_err(|e| anyhow!(e))?;
+            if batch.len() == batch_size {
+                return Ok(batch);
+            }
+        }
+    }
+}
+
+impl Drop for ShmBatchSource {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        // Unblock a thread waiting on a full channel.
+        while self.rx.try_recv().is_ok() {}
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+/// The learner's weights publisher: a thread owns the port and keeps its connections
+/// fresh, so subscribers that join late receive the latest weights (history 1).
+pub struct ShmWeightsPublisher {
+    tx: Option<std_mpsc::Sender<pb::PolicyWeights>>,
+    thread: Option<std::thread::JoinHandle<Result<()>>>,
+}
+
+impl ShmWeightsPublisher {
+    pub fn connect(opts: &ShmOptions) -> Result<Self> {
+        let (tx, rx) = std_mpsc::channel::<pb::PolicyWeights>();
+        let o = opts.clone();
+        let thread = std::thread::Builder::new()
+            .name("shm-weights".into())
+            .spawn(move || -> Result<()> {
+                let node = node("learner-weights")?;
+                let wf = open(&node, &o.run_id, Topic::Weights, o.max_actors)?;
+                let mut publisher_port: Option<BytesPublisher> = None;
+                loop {
+                    match rx.recv_timeout(Duration::from_millis(10)) {
+                        Ok(w) => {
+                            let p = match publisher_port.take() {
+                                Some(p) => p,
+                                None => publisher(&wf, w.encoded_len(), o.timeout)?,
+                            };
+                            publish(&p, &w)?;
+                            publisher_port = Some(p);
+                        }
+                        Err(std_mpsc::RecvTimeoutError::Timeout) => {}
+                        Err(std_mpsc::RecvTimeoutError::Disconnected) => return Ok(()),
+                    }
+                    if let Some(p) = &publisher_port {
+                        use iceoryx2::port::update_connections::UpdateConnections;
+                        let _ = p.update_connections();
+                    }
+                }
+            })?;
+        Ok(Self {
+            tx: Some(tx),
+            thread: Some(thread),
+        })
+    }
+}
+
+impl WeightsPublisher for ShmWeightsPublisher {
+    fn publish(&mut self, weights: &PolicyWeights) -> Result<()> {
+        let tx = self.tx.as_ref().context("publisher closed")?;
+        if tx.send(wire::weights_to_proto(weights)).is_err() {
+            let err = self.thread.take().map(|t| t.join());
+            anyhow::bail!("weights thread ended: {err:?}");
+        }
+        Ok(())
+    }
+}
+
+impl Drop for ShmWeightsPublisher {
+    fn drop(&mut self) {
+        self.tx = None;
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}

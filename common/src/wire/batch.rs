@@ -1,0 +1,111 @@
+//! Sampled batches (a frame table plus indices) and policy weights.
+
+use super::*;
+
+/// Encodes sampled transitions as a batch: each distinct frame (by identity) travels once.
+pub fn encode_batch(transitions: &[Transition]) -> pb::Batch {
+    let mut index: HashMap<*const Frame, u32> = HashMap::new();
+    let mut frames = Vec::new();
+    let mut refer = |f: &Arc<Frame>| -> u32 {
+        *index.entry(Arc::as_ptr(f)).or_insert_with(|| {
+            frames.push(frame_to_proto(f));
+            (frames.len() - 1) as u32
+        })
+    };
+    let mut out = Vec::with_capacity(transitions.len());
+    for t in transitions {
+        let obs = t.obs.frames.iter().map(&mut refer).collect();
+        let next_obs = t.next_obs.frames.iter().map(&mut refer).collect();
+        out.push(pb::SampledTransition {
+            actor_id: t.actor_id,
+            episode_id: t.episode_id,
+            step: t.step,
+            policy_version: t.policy_version,
+            obs,
+            next_obs,
+            action: t.action.to_vec(),
+            reward: t.reward,
+            terminated: t.terminated,
+            truncated: t.truncated,
+            stages: t.stages.0 as u32,
+        });
+    }
+    pb::Batch {
+        frames,
+        transitions: out,
+        rate_limiter: None,
+    }
+}
+
+/// Decodes a batch; transitions sharing a frame share its `Arc`.
+pub fn decode_batch(batch: &pb::Batch) -> Result<Vec<Transition>, WireError> {
+    let frames: Vec<Arc<Frame>> = batch
+        .frames
+        .iter()
+        .enumerate()
+        .map(|(i, f)| {
+            frame_from_proto(f)
+                .map(Arc::new)
+                .map_err(|e| e.at(&format!("frames[{i}]")))
+        })
+        .collect::<Result<_, _>>()?;
+    let stack = |field: &str, idx: &[u32]| -> Result<Observation, WireError> {
+        let frames = idx
+            .iter()
+            .map(|&i| {
+                frames.get(i as usize).cloned().ok_or_else(|| {
+                    WireError::shape(format!(
+                        "{field}: frame index {i} out of range ({} frames)",
+                        frames.len()
+                    ))
+                })
+            })
+            .collect::<Result<_, _>>()?;
+        Ok(Observation { frames })
+    };
+    batch
+        .transitions
+        .iter()
+        .map(|s| {
+            let action = s.action.as_slice().try_into().map_err(|_| {
+                WireError::shape(format!(
+                    "action: {} values, expected {ACTION_DIM}",
+                    s.action.len()
+                ))
+            })?;
+            let h = TransitionHeader {
+                actor_id: s.actor_id,
+                episode_id: s.episode_id,
+                step: s.step,
+                policy_version: s.policy_version,
+                action,
+                reward: s.reward,
+                terminated: s.terminated,
+                truncated: s.truncated,
+                stages: Stages(s.stages as u8),
+            };
+            Ok(transition_from_parts(
+                &h,
+                stack("obs", &s.obs)?,
+                stack("next_obs", &s.next_obs)?,
+            ))
+        })
+        .collect()
+}
+
+/// Converts policy weights to the wire message.
+pub fn weights_to_proto(w: &crate::transport::PolicyWeights) -> pb::PolicyWeights {
+    pb::PolicyWeights {
+        version: w.version,
+        num_timesteps: w.num_timesteps,
+        safetensors: Bytes::copy_from_slice(&w.safetensors),
+    }
+}
+
+pub fn weights_from_proto(w: &pb::PolicyWeights) -> crate::transport::PolicyWeights {
+    crate::transport::PolicyWeights {
+        version: w.version,
+        num_timesteps: w.num_timesteps,
+        safetensors: w.safetensors.to_vec(),
+    }
+}

@@ -1,0 +1,105 @@
+use super::*;
+use common::transport::synthetic::SyntheticActor;
+use common::wire::TransitionEncoder;
+
+fn config(min: u64, spi: f64, eb: f64) -> ReplayConfig {
+    ReplayConfig {
+        capacity: 100,
+        min_size_to_sample: min,
+        samples_per_insert: spi,
+        error_buffer: eb,
+        prefetch_batch_size: 4,
+        prefetch_depth: 2,
+        ..Default::default()
+    }
+}
+
+fn request(actor: &mut SyntheticActor, enc: &mut TransitionEncoder, seq: u64) -> pb::InsertRequest {
+    pb::InsertRequest {
+        seq,
+        transitions: vec![enc.encode(&actor.next_transition())],
+    }
+}
+
+#[test]
+fn insert_blocks_until_the_learner_samples() {
+    // spi 1, min 4, buffer 2: after 6 inserts without samples the 7th must wait.
+    let core = Core::new(config(4, 1.0, 2.0));
+    let (mut actor, mut enc) = (SyntheticActor::new(0, 1, 4, 100), TransitionEncoder::new());
+    for s in 0..6 {
+        assert!(core
+            .insert_request(&request(&mut actor, &mut enc, s), true)
+            .rejections
+            .is_empty());
+    }
+    let blocked = request(&mut actor, &mut enc, 6);
+    let c = core.clone();
+    let waiter = std::thread::spawn(move || c.insert_request(&blocked, true));
+    std::thread::sleep(Duration::from_millis(100));
+    assert_eq!(core.lock().table.len(), 6);
+    assert_eq!(core.stats(true).rate_limiter.unwrap().blocked_inserts, 1);
+    assert!(core.stats(true).rate_limiter.is_some_and(|r| !r.can_insert));
+    core.sample_now(2, Some(Duration::from_secs(1))).unwrap();
+    let resp = waiter.join().unwrap();
+    assert_eq!(resp.accepted, 7);
+    assert_eq!(core.lock().table.len(), 7);
+}
+
+#[test]
+fn sample_waits_for_min_size_then_prefetch_serves() {
+    let core = Core::new(config(3, 0.0, 0.0));
+    assert!(matches!(
+        core.sample_now(2, Some(Duration::from_millis(30))),
+        Err(SampleError::Timeout(..))
+    ));
+    let prefetcher = core.spawn_prefetcher();
+    let (mut actor, mut enc) = (SyntheticActor::new(0, 1, 4, 100), TransitionEncoder::new());
+    for s in 0..3 {
+        core.insert_request(&request(&mut actor, &mut enc, s), true);
+    }
+    let b = core.take_batch(4, Some(Duration::from_secs(5))).unwrap();
+    assert_eq!(b.transitions.len(), 4);
+    let start = Instant::now();
+    while core.prefetched_len() < 2 {
+        assert!(start.elapsed() < Duration::from_secs(5));
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    core.shutdown();
+    prefetcher.join().unwrap();
+}
+
+#[test]
+fn checkpoint_round_trip_restores_items_frames_and_counters() {
+    let core = Core::new(config(1, 0.0, 0.0));
+    let (mut actor, mut enc) = (SyntheticActor::new(4, 2, 12, 6), TransitionEncoder::new());
+    for s in 0..130 {
+        core.insert_request(&request(&mut actor, &mut enc, s), true);
+    }
+    core.sample_now(5, None).unwrap();
+    let dir = std::env::temp_dir().join(format!("replay-ckpt-unit-{}", std::process::id()));
+    let w = crate::checkpoint::write(&core, &dir).unwrap();
+    assert_eq!(w.items, 100);
+    let restored = Core::new(config(1, 0.0, 0.0));
+    let (n, _) = crate::checkpoint::restore(&restored, &dir)
+        .unwrap()
+        .unwrap();
+    assert_eq!(n, 100);
+    {
+        let (a, b) = (core.lock(), restored.lock());
+        assert!(a.table.iter().eq(b.table.iter()));
+        assert_eq!(a.table.frame_census(), b.table.frame_census());
+        assert_eq!(a.limiter, b.limiter);
+    }
+    // A truncated file is an error naming the file, not a panic.
+    let items = dir.join(crate::checkpoint::NAME).join("items.bin");
+    let len = std::fs::metadata(&items).unwrap().len();
+    std::fs::OpenOptions::new()
+        .write(true)
+        .open(&items)
+        .unwrap()
+        .set_len(len - 3)
+        .unwrap();
+    let e = crate::checkpoint::restore(&Core::new(config(1, 0.0, 0.0)), &dir).unwrap_err();
+    assert!(format!("{e:#}").contains("items.bin"), "{e:#}");
+    let _ = std::fs::remove_dir_all(dir);
+}
