@@ -26,7 +26,7 @@ mod frame;
 
 pub use batch::{decode_batch, encode_batch, weights_from_proto, weights_to_proto};
 pub use dedup::{
-    encode_transition, missing_frames, share_frames, shift, TransitionDecoder, TransitionEncoder,
+    encode_transition, missing_frames, share_frames, TransitionDecoder, TransitionEncoder,
 };
 use frame::check_finite;
 pub use frame::{frame_from_proto, frame_to_proto};

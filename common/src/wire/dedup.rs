@@ -98,11 +98,6 @@ pub fn encode_transition(t: &Transition, obs_from_previous: bool) -> pb::Transit
     }
 }
 
-/// `next_obs` from `obs` and the newest frame.
-pub fn shift(obs: &Observation, newest: Arc<Frame>) -> Observation {
-    obs.push(newest)
-}
-
 /// The receiver's end of frame de-duplication for clients and tests: resolves references
 /// against each actor's last `next_obs`. (The replay service does the same on its frame store.)
 #[derive(Default)]
