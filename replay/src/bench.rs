@@ -26,6 +26,8 @@ pub struct BenchArgs {
     pub episode_len: u32,
     pub batch_size: usize,
     pub port: u16,
+    /// Simulated gradient-step time of the learner while sample latency is measured.
+    pub learner_step_ms: f64,
 }
 
 #[derive(Debug, Serialize)]
@@ -41,9 +43,13 @@ pub struct BenchReport {
     pub inserts_per_sec: f64,
     pub batches_per_sec: f64,
     pub batch_size: usize,
+    /// Latency of `sample` while the learner spends `learner_step_ms` per gradient step
+    /// (batches come from the prefetch queues).
+    pub learner_step_ms: f64,
     pub sample_p50_ms: f64,
     pub sample_p99_ms: f64,
     pub replay_size: u64,
+    pub rejected_by_reason: std::collections::HashMap<String, u64>,
     pub rss_mb: f64,
 }
 
@@ -90,13 +96,21 @@ pub fn run(args: &BenchArgs) -> Result<BenchReport> {
     let sample_full = pool(0, args.leaves, ep_len);
     let transition_bytes_full = encode_transition(&sample_full[1], false).encoded_len();
     let mut enc = TransitionEncoder::new();
-    let wire_total: usize = sample_full.iter().map(|t| enc.encode(t).encoded_len()).sum();
+    let wire_total: usize = sample_full
+        .iter()
+        .map(|t| enc.encode(t).encoded_len())
+        .sum();
     let transition_bytes_wire = wire_total / sample_full.len();
 
     let mut actors = Vec::new();
     for a in 0..args.actors {
-        let (stop, transport, endpoint, opts, leaves) =
-            (stop.clone(), args.transport, config.endpoint.clone(), shm_opts.clone(), args.leaves);
+        let (stop, transport, endpoint, opts, leaves) = (
+            stop.clone(),
+            args.transport,
+            config.endpoint.clone(),
+            shm_opts.clone(),
+            args.leaves,
+        );
         actors.push(std::thread::spawn(move || -> Result<u64> {
             let transitions = pool(a as u32, leaves, ep_len);
             let mut sink: Box<dyn TransitionSink> = match transport {
@@ -118,7 +132,17 @@ pub fn run(args: &BenchArgs) -> Result<BenchReport> {
         }));
     }
     let learner = {
-        let (stop, transport, endpoint, opts, n) = (stop.clone(), args.transport, config.endpoint.clone(), shm_opts.clone(), args.batch_size);
+        let (stop, transport, endpoint, opts, n) = (
+            stop.clone(),
+            args.transport,
+            config.endpoint.clone(),
+            shm_opts.clone(),
+            args.batch_size,
+        );
+        let (half, step) = (
+            Duration::from_secs_f64(args.seconds / 2.0),
+            Duration::from_secs_f64(args.learner_step_ms / 1e3),
+        );
         std::thread::spawn(move || -> Result<(u64, Vec<f64>, Duration)> {
             let mut source: Box<dyn BatchSource> = match transport {
                 TransportKind::Grpc => Box::new(GrpcBatchSource::connect(&endpoint)?),
@@ -126,16 +150,28 @@ pub fn run(args: &BenchArgs) -> Result<BenchReport> {
             };
             // The first batch waits for min_size_to_sample; time from then on.
             source.sample(n)?;
+            // Phase 1: as fast as possible (throughput).
             let start = Instant::now();
-            let (mut batches, mut lat) = (0u64, Vec::new());
+            let mut batches = 0u64;
+            while start.elapsed() < half && !stop.load(Ordering::Relaxed) {
+                let b = source.sample(n)?;
+                anyhow::ensure!(b.len() == n, "batch of {} instead of {n}", b.len());
+                batches += 1;
+            }
+            let throughput_time = start.elapsed();
+            // Phase 2: paced like a learner doing gradient steps (latency).
+            let mut lat = Vec::new();
             while !stop.load(Ordering::Relaxed) {
                 let t = Instant::now();
                 let b = source.sample(n)?;
                 lat.push(t.elapsed().as_secs_f64() * 1e3);
                 anyhow::ensure!(b.len() == n, "batch of {} instead of {n}", b.len());
-                batches += 1;
+                let busy = Instant::now();
+                while busy.elapsed() < step {
+                    std::hint::spin_loop();
+                }
             }
-            Ok((batches, lat, start.elapsed()))
+            Ok((batches, lat, throughput_time))
         })
     };
     let start = Instant::now();
@@ -148,9 +184,12 @@ pub fn run(args: &BenchArgs) -> Result<BenchReport> {
     for a in actors {
         a.join().map_err(|_| anyhow::anyhow!("actor panicked"))??;
     }
-    let (batches, mut lat, learn_time) = learner.join().map_err(|_| anyhow::anyhow!("learner panicked"))??;
+    let (batches, mut lat, learn_time) = learner
+        .join()
+        .map_err(|_| anyhow::anyhow!("learner panicked"))??;
     lat.sort_by(|a, b| a.total_cmp(b));
     let replay_size = server.core.lock().table.len() as u64;
+    let rejected_by_reason = server.core.lock().rejected_by_reason.clone();
     server.shutdown()?;
     Ok(BenchReport {
         transport: format!("{:?}", args.transport).to_lowercase(),
@@ -162,9 +201,11 @@ pub fn run(args: &BenchArgs) -> Result<BenchReport> {
         inserts_per_sec: inserted as f64 / elapsed,
         batches_per_sec: batches as f64 / learn_time.as_secs_f64(),
         batch_size: args.batch_size,
+        learner_step_ms: args.learner_step_ms,
         sample_p50_ms: percentile(&lat, 0.5),
         sample_p99_ms: percentile(&lat, 0.99),
         replay_size,
+        rejected_by_reason,
         rss_mb: rss,
     })
 }
@@ -184,18 +225,35 @@ pub struct MemoryReport {
 
 /// Fills a table through the insert path (encode, decode, validate, store) and measures
 /// resident memory; with `checkpoint_dir`, also writes and restores a checkpoint.
-pub fn memory(items: usize, leaves: usize, episode_len: u32, checkpoint_dir: Option<&std::path::Path>) -> Result<MemoryReport> {
+pub fn memory(
+    items: usize,
+    leaves: usize,
+    episode_len: u32,
+    checkpoint_dir: Option<&std::path::Path>,
+) -> Result<MemoryReport> {
     let rss_before_mb = rss_mb();
-    let config = ReplayConfig { capacity: items, min_size_to_sample: 1, samples_per_insert: 0.0, ..Default::default() };
+    let config = ReplayConfig {
+        capacity: items,
+        min_size_to_sample: 1,
+        samples_per_insert: 0.0,
+        ..Default::default()
+    };
     let core = crate::core::Core::new(config.clone());
     let mut actor = SyntheticActor::new(0, 5, leaves, episode_len);
     let mut enc = TransitionEncoder::new();
     for seq in 0..items as u64 {
-        let req = proto::v1::InsertRequest { seq, transitions: vec![enc.encode(&actor.next_transition())] };
+        let req = proto::v1::InsertRequest {
+            seq,
+            transitions: vec![enc.encode(&actor.next_transition())],
+        };
         let resp = core.insert_request(&req, false);
-        anyhow::ensure!(resp.rejections.is_empty(), "rejected: {:?}", resp.rejections);
+        anyhow::ensure!(
+            resp.rejections.is_empty(),
+            "rejected: {:?}",
+            resp.rejections
+        );
     }
-    let stats = core.stats();
+    let stats = core.stats(true);
     let rss_full_mb = rss_mb();
     let (mut w_s, mut r_s, mut mb) = (None, None, None);
     if let Some(dir) = checkpoint_dir {
@@ -204,7 +262,8 @@ pub fn memory(items: usize, leaves: usize, episode_len: u32, checkpoint_dir: Opt
         mb = Some(w.bytes as f64 / (1 << 20) as f64);
         drop(core);
         let fresh = crate::core::Core::new(config);
-        let (n, s) = crate::checkpoint::restore(&fresh, dir)?.ok_or_else(|| anyhow::anyhow!("no checkpoint written"))?;
+        let (n, s) = crate::checkpoint::restore(&fresh, dir)?
+            .ok_or_else(|| anyhow::anyhow!("no checkpoint written"))?;
         anyhow::ensure!(n == items as u64, "restored {n} of {items}");
         r_s = Some(s);
     }

@@ -14,7 +14,9 @@ use crate::limiter::RateLimiter;
 use crate::table::Table;
 
 pub fn unix_ms() -> u64 {
-    SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_millis() as u64)
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as u64)
 }
 
 #[derive(Clone, Debug, Default)]
@@ -126,7 +128,10 @@ impl Core {
 
     fn count_rejection(inner: &mut Inner, actor_id: u32, e: &WireError) {
         inner.total_rejected += 1;
-        *inner.rejected_by_reason.entry(e.reason.as_str_name().to_string()).or_default() += 1;
+        *inner
+            .rejected_by_reason
+            .entry(e.reason.as_str_name().to_string())
+            .or_default() += 1;
         let a = inner.actors.entry(actor_id).or_default();
         a.rejected += 1;
         a.last_seen_unix_ms = unix_ms();
@@ -136,7 +141,11 @@ impl Core {
     /// blocks inserts (`wait`) or until shutdown. Returns the response for the sender.
     pub fn insert_request(&self, req: &pb::InsertRequest, wait: bool) -> pb::InsertResponse {
         // Decode and validate outside the lock.
-        let decoded: Vec<_> = req.transitions.iter().map(wire::transition_from_proto).collect();
+        let decoded: Vec<_> = req
+            .transitions
+            .iter()
+            .map(wire::transition_from_proto)
+            .collect();
         let mut rejections = Vec::new();
         let mut inner = self.lock();
         let mut actor_id = req.transitions.first().map_or(0, |t| t.actor_id);
@@ -158,7 +167,11 @@ impl Core {
                         inner.blocked_inserts += 1;
                         counted = true;
                     }
-                    inner = self.changed.wait_timeout(inner, Duration::from_millis(50)).unwrap_or_else(|p| p.into_inner()).0;
+                    inner = self
+                        .changed
+                        .wait_timeout(inner, Duration::from_millis(50))
+                        .unwrap_or_else(|p| p.into_inner())
+                        .0;
                 }
                 if counted {
                     inner.blocked_inserts -= 1;
@@ -185,11 +198,21 @@ impl Core {
         let should_wait = !inner.limiter.can_insert(1);
         drop(inner);
         self.changed.notify_all();
-        pb::InsertResponse { seq: req.seq, accepted: a.inserted, rejected: a.rejected, should_wait, rejections }
+        pb::InsertResponse {
+            seq: req.seq,
+            accepted: a.inserted,
+            rejected: a.rejected,
+            should_wait,
+            rejections,
+        }
     }
 
     /// Samples `n` transitions as soon as the rate limiter allows (or `timeout`).
-    pub fn sample_now(&self, n: usize, timeout: Option<Duration>) -> Result<pb::Batch, SampleError> {
+    pub fn sample_now(
+        &self,
+        n: usize,
+        timeout: Option<Duration>,
+    ) -> Result<pb::Batch, SampleError> {
         if n == 0 || n > MAX_BATCH {
             return Err(SampleError::BadSize(n, MAX_BATCH));
         }
@@ -204,13 +227,20 @@ impl Core {
                 if counted {
                     inner.blocked_samples -= 1;
                 }
-                return Err(SampleError::Timeout(timeout.unwrap_or_default(), inner.table.len() as u64));
+                return Err(SampleError::Timeout(
+                    timeout.unwrap_or_default(),
+                    inner.table.len() as u64,
+                ));
             }
             if !counted {
                 inner.blocked_samples += 1;
                 counted = true;
             }
-            inner = self.changed.wait_timeout(inner, Duration::from_millis(20)).unwrap_or_else(|p| p.into_inner()).0;
+            inner = self
+                .changed
+                .wait_timeout(inner, Duration::from_millis(20))
+                .unwrap_or_else(|p| p.into_inner())
+                .0;
         }
         if counted {
             inner.blocked_samples -= 1;
@@ -218,7 +248,9 @@ impl Core {
         let items = inner.table.sample(n);
         inner.limiter.record_sample(n as u64);
         inner.sampled_batches += 1;
-        let state = inner.limiter.state(n as u64, inner.blocked_inserts, inner.blocked_samples);
+        let state = inner
+            .limiter
+            .state(n as u64, inner.blocked_inserts, inner.blocked_samples);
         drop(inner);
         self.changed.notify_all();
         let mut batch = wire::encode_batch(&items);
@@ -227,7 +259,11 @@ impl Core {
     }
 
     /// A batch: from the prefetch queue when `n` is the prefetch size, else cut now.
-    pub fn take_batch(&self, n: usize, timeout: Option<Duration>) -> Result<pb::Batch, SampleError> {
+    pub fn take_batch(
+        &self,
+        n: usize,
+        timeout: Option<Duration>,
+    ) -> Result<pb::Batch, SampleError> {
         if n != self.config.prefetch_batch_size {
             return self.sample_now(n, timeout);
         }
@@ -247,7 +283,11 @@ impl Core {
                     return Err(SampleError::Timeout(t, self.lock().table.len() as u64));
                 }
             }
-            q = self.prefetch_changed.wait_timeout(q, Duration::from_millis(20)).unwrap_or_else(|p| p.into_inner()).0;
+            q = self
+                .prefetch_changed
+                .wait_timeout(q, Duration::from_millis(20))
+                .unwrap_or_else(|p| p.into_inner())
+                .0;
         }
     }
 
@@ -266,12 +306,19 @@ impl Core {
                     {
                         let mut q = core.prefetched.lock().unwrap_or_else(|p| p.into_inner());
                         while q.len() >= depth && !core.is_shutdown() {
-                            q = core.prefetch_changed.wait_timeout(q, Duration::from_millis(50)).unwrap_or_else(|p| p.into_inner()).0;
+                            q = core
+                                .prefetch_changed
+                                .wait_timeout(q, Duration::from_millis(50))
+                                .unwrap_or_else(|p| p.into_inner())
+                                .0;
                         }
                     }
                     match core.sample_now(n, Some(Duration::from_millis(100))) {
                         Ok(b) => {
-                            core.prefetched.lock().unwrap_or_else(|p| p.into_inner()).push_back(b);
+                            core.prefetched
+                                .lock()
+                                .unwrap_or_else(|p| p.into_inner())
+                                .push_back(b);
                             core.prefetch_changed.notify_all();
                         }
                         Err(SampleError::Timeout(..)) => {}
@@ -282,12 +329,13 @@ impl Core {
             .expect("spawn prefetch thread")
     }
 
-    /// Stats; the frame census is recomputed at most once a second.
-    pub fn stats(&self) -> pb::ReplayStats {
+    /// Stats. The frame census walks the table (a few ms at 50k items): `fresh_census`
+    /// forces it, otherwise it is recomputed at most once a second.
+    pub fn stats(&self, fresh_census: bool) -> pb::ReplayStats {
         let prefetched = self.prefetched_len() as u32;
         let mut inner = self.lock();
         let census = match inner.census {
-            Some((t, c)) if t.elapsed() < Duration::from_secs(1) => c,
+            Some((t, c)) if !fresh_census && t.elapsed() < Duration::from_secs(1) => c,
             _ => {
                 let c = inner.table.frame_census();
                 inner.census = Some((Instant::now(), c));
@@ -309,7 +357,11 @@ impl Core {
             total_rejected: inner.total_rejected,
             total_sampled_batches: inner.sampled_batches,
             rejected_by_reason: inner.rejected_by_reason.clone(),
-            rate_limiter: Some(inner.limiter.state(batch, inner.blocked_inserts, inner.blocked_samples)),
+            rate_limiter: Some(inner.limiter.state(
+                batch,
+                inner.blocked_inserts,
+                inner.blocked_samples,
+            )),
             actors: inner
                 .actors
                 .iter()
@@ -330,10 +382,22 @@ impl Core {
 }
 
 fn rejection(index: usize, e: &WireError) -> pb::Rejection {
-    pb::Rejection { index: index as u32, reason: e.reason as i32, code: e.code() as i32, message: e.message.clone() }
+    pb::Rejection {
+        index: index as u32,
+        reason: e.reason as i32,
+        code: e.code() as i32,
+        message: e.message.clone(),
+    }
 }
 
 /// The rejection for a message that did not even decode.
 pub fn undecodable(e: &prost::DecodeError) -> WireError {
-    WireError::new(RejectReason::BadShape, format!("message does not decode: {e}"))
+    WireError::new(
+        RejectReason::BadShape,
+        format!("message does not decode: {e}"),
+    )
 }
+
+#[cfg(test)]
+#[path = "core_tests.rs"]
+mod tests;
