@@ -44,7 +44,7 @@ fn specs(cfg_file: &Path, cfg: &TrainConfig, opts: &LaunchOptions, port: u16) ->
     let endpoint = format!("http://127.0.0.1:{port}");
     let config = cfg_file.display().to_string();
     let run_dir = cfg.run_dir();
-    let mut replay_args = vec![
+    let replay_args = vec![
         "serve".into(),
         "--config".into(),
         config.clone(),

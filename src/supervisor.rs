@@ -100,6 +100,7 @@ impl Supervisor {
     }
 
     /// Number of processes currently running.
+    #[cfg(test)]
     pub fn running(&self) -> usize {
         self.procs.iter().filter(|p| p.child.is_some()).count()
     }

@@ -14,6 +14,7 @@ pub mod pendulum;
 pub mod plot;
 pub mod sac;
 pub mod td3;
+pub mod train;
 pub mod tqc;
 
 #[cfg(test)]

@@ -1,8 +1,12 @@
-//! `learner pendulum | bench` (the distributed `train` loop comes with the replay service).
+//! `learner train | pendulum | bench | plot`.
 
 use anyhow::{bail, Result};
 use clap::{Parser, Subcommand};
+use std::path::PathBuf;
+
 use common::config::learner::Algo;
+use common::config::replay::TransportKind;
+use common::config::train::TrainConfig;
 use learner::{bench, pendulum};
 use tch::Device;
 
@@ -33,12 +37,39 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
-    /// Gradient steps per second with a flat 520-dimensional observation.
+    /// The distributed learner: batches from the replay service, weights to the actors.
+    Train {
+        /// Run config (TOML); default: the thesis configuration.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Overrides `replay.endpoint` (the replay service's gRPC address).
+        #[arg(long)]
+        endpoint: Option<String>,
+        /// Overrides `replay.transport` for batches and weights (iceoryx2 or grpc).
+        #[arg(long)]
+        transport: Option<TransportKind>,
+        /// Continue from the run's last checkpoint.
+        #[arg(long)]
+        resume: bool,
+    },
+    /// Gradient steps per second (flat 520-dimensional observation and octree observations)
+    /// and the octree extractor's forward / backward times.
     Bench {
         #[arg(long, default_value_t = 300)]
         steps: usize,
+        /// Full octree TQC gradient steps to time (0: skip).
+        #[arg(long, default_value_t = 20)]
+        octree_steps: usize,
         #[arg(long)]
         json: bool,
+    },
+    /// Learning curves (success rate, mean reward, stage rates) of one or more runs to PNG.
+    Plot {
+        /// Run directories (each holding progress.csv, e.g. runs/<id>/tb); several = seeds.
+        #[arg(required = true)]
+        runs: Vec<PathBuf>,
+        #[arg(long, default_value = "plots")]
+        out: PathBuf,
     },
 }
 
@@ -75,13 +106,37 @@ fn main() -> Result<()> {
                 );
             }
         }
-        Command::Bench { steps, json } => {
+        Command::Train { config, endpoint, transport, resume } => {
+            let cfg = match config {
+                Some(p) => TrainConfig::load(&p)?,
+                None => TrainConfig::parse("")?,
+            };
+            let endpoint = endpoint.unwrap_or_else(|| cfg.replay.endpoint.clone());
+            let transport = transport.unwrap_or(cfg.replay.transport);
+            let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+            for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
+                signal_hook::flag::register(sig, stop.clone())?;
+            }
+            learner::train::train(&cfg, transport, &endpoint, device, resume, &stop)?;
+        }
+        Command::Plot { runs, out } => {
+            for f in learner::plot::plot_runs(&runs, &out)? {
+                println!("{}", f.display());
+            }
+        }
+        Command::Bench { steps, octree_steps, json } => {
             let flat = bench::flat(steps, device)?;
             let mut out = serde_json::to_value(&flat)?;
             out["device"] = format!("{device:?}").into();
             out["threads"] = cli.threads.into();
-            // Call site of the octree benchmark (learner/src/octree_bench.rs, written separately):
-            // merge the JSON fields of `octree_bench::run(device)` into `out` here once it exists.
+            if let serde_json::Value::Object(extra) = learner::octree_bench::run(device)? {
+                for (k, v) in extra {
+                    out[k.as_str()] = v;
+                }
+            }
+            if octree_steps > 0 {
+                out["octree_steps_per_sec"] = learner::octree_bench::octree_steps_per_sec(device, octree_steps)?.into();
+            }
             if json {
                 println!("{out}");
             } else {

@@ -11,7 +11,7 @@ use anyhow::{Context, Result};
 use common::config::replay::TransportKind;
 use common::config::train::TrainConfig;
 use common::nn::policy::ExtractorSpec;
-use common::obs::ACTION_DIM;
+use common::obs::{ACTION_DIM, PROPRIO_DIM, STACK};
 use common::transport::grpc::{GrpcBatchSource, GrpcReplayAdmin, GrpcStatusClient, GrpcWeightsPublisher};
 use common::transport::shm::{ShmBatchSource, ShmOptions, ShmWeightsPublisher};
 use common::transport::{BatchSource, PolicyWeights, WeightsPublisher};
@@ -44,7 +44,11 @@ fn unix_ms() -> u64 {
 
 /// The extractor the run's config names.
 pub fn extractor_spec(cfg: &TrainConfig) -> Result<ExtractorSpec> {
-    Ok(ExtractorSpec { kind: "configured".into(), config: serde_json::to_value(&cfg.extractor)? })
+    use common::config::extractor::ExtractorKind;
+    Ok(match cfg.extractor.kind {
+        ExtractorKind::Flat => ExtractorSpec::flat((STACK * PROPRIO_DIM) as i64),
+        _ => ExtractorSpec::configured(&cfg.extractor, (STACK * PROPRIO_DIM) as i64),
+    })
 }
 
 struct Endpoints {
@@ -141,7 +145,7 @@ fn status_message(
                 steps: a.inserted,
                 episodes: a.episodes,
                 last_seen_unix_ms: a.last_seen_unix_ms,
-                policy_version: a.policy_version,
+                policy_version: a.last_policy_version,
             })
             .collect(),
         evaluations: Vec::new(),
@@ -214,6 +218,23 @@ pub fn train(
     let mut rates = (0.0, 0.0);
     let mut last_status = Instant::now() - Duration::from_secs(10);
     tracing::info!(algo = ?cfg.learner.algo, ?device, "learner ready; waiting for learning_starts transitions");
+    // Warm-up: actors act randomly until the first weights; report progress meanwhile.
+    while !stop.load(Ordering::Relaxed) && stats.size < cfg.replay.min_size_to_sample && agent.n_updates == 0 {
+        std::thread::sleep(Duration::from_millis(500));
+        stats = ends.admin.info()?;
+        let dt = rate_t.elapsed().as_secs_f64();
+        if dt >= 5.0 {
+            rates = ((stats.total_inserted - rate_env) as f64 / dt, 0.0);
+            (rate_t, rate_env) = (Instant::now(), stats.total_inserted);
+        }
+        if let Err(e) = ends.status.update(status_message(cfg, &stats, &latest, version, rates)) {
+            tracing::warn!("status update failed: {e:#}");
+        }
+        if stats.total_inserted >= last_log_step + cfg.run.log_every {
+            log_metrics(&mut log, &stats, &latest, rates.0)?;
+            last_log_step = stats.total_inserted;
+        }
+    }
     while !stop.load(Ordering::Relaxed) && stats.total_inserted < cfg.learner.total_timesteps {
         let round = agent.train(ends.source.as_mut(), CHUNK, stats.total_inserted)?;
         window.add(&round);

@@ -1,6 +1,7 @@
 //! The replay service's state shared by both transports: table, rate limiter, per-actor
 //! counters, and the background prefetcher that cuts batches ahead of the learner.
 
+use crate::episodes::Episodes;
 use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
@@ -25,6 +26,8 @@ pub struct ActorStats {
     pub rejected: u64,
     pub last_seen_unix_ms: u64,
     pub last_policy_version: u64,
+    pub episodes: u64,
+    pub host: String,
 }
 
 /// Inserts and samples per second over a sliding window of about 5 s.
@@ -60,6 +63,7 @@ pub struct Inner {
     pub blocked_inserts: u32,
     pub blocked_samples: u32,
     pub last_checkpoint: String,
+    pub episodes: Episodes,
     census: Option<(Instant, (usize, usize))>,
     rates: Rates,
 }
@@ -100,6 +104,7 @@ impl Core {
             blocked_inserts: 0,
             blocked_samples: 0,
             last_checkpoint: String::new(),
+            episodes: Episodes::default(),
             census: None,
             rates: Rates::default(),
         };
@@ -140,6 +145,11 @@ impl Core {
     /// Validates and stores the transitions of one request, waiting while the rate limiter
     /// blocks inserts (`wait`) or until shutdown. Returns the response for the sender.
     pub fn insert_request(&self, req: &pb::InsertRequest, wait: bool) -> pb::InsertResponse {
+        self.insert_from(req, wait, "")
+    }
+
+    /// [`insert_request`](Self::insert_request) from a known peer (shown in the per-actor stats).
+    pub fn insert_from(&self, req: &pb::InsertRequest, wait: bool, host: &str) -> pb::InsertResponse {
         // Decode and validate outside the lock.
         let decoded: Vec<_> = req
             .transitions
@@ -177,7 +187,7 @@ impl Core {
                     inner.blocked_inserts -= 1;
                 }
             }
-            let policy_version = w.header.policy_version;
+            let header = w.header;
             match inner.table.insert(w) {
                 Ok(evicted) => {
                     inner.limiter.record_insert(1);
@@ -186,7 +196,16 @@ impl Core {
                     let a = inner.actors.entry(actor_id).or_default();
                     a.inserted += 1;
                     a.last_seen_unix_ms = unix_ms();
-                    a.last_policy_version = policy_version;
+                    a.last_policy_version = header.policy_version;
+                    if a.host.is_empty() && !host.is_empty() {
+                        a.host = host.to_string();
+                    }
+                    if header.step == 0 {
+                        inner.episodes.drop_open(actor_id, header.episode_id);
+                    }
+                    if inner.episodes.record(&header) {
+                        inner.actors.entry(actor_id).or_default().episodes += 1;
+                    }
                 }
                 Err(e) => {
                     Self::count_rejection(&mut inner, actor_id, &e);
@@ -371,12 +390,15 @@ impl Core {
                     rejected: a.rejected,
                     last_seen_unix_ms: a.last_seen_unix_ms,
                     last_policy_version: a.last_policy_version,
+                    episodes: a.episodes,
+                    host: a.host.clone(),
                 })
                 .collect(),
             insert_rate,
             sample_rate,
             prefetched_batches: prefetched,
             last_checkpoint: inner.last_checkpoint.clone(),
+            episodes: Some(inner.episodes.summary()),
         }
     }
 }

@@ -41,6 +41,7 @@ impl pb::replay_server::Replay for ReplayService {
         &self,
         request: Request<Streaming<pb::InsertRequest>>,
     ) -> Result<Response<Self::InsertStream>, Status> {
+        let host = request.remote_addr().map(|a| a.ip().to_string()).unwrap_or_default();
         let mut incoming = request.into_inner();
         let core = self.core.clone();
         let (tx, rx) = mpsc::channel(64);
@@ -61,10 +62,10 @@ impl pb::replay_server::Replay for ReplayService {
                         break;
                     }
                 };
-                let c = core.clone();
+                let (c, host) = (core.clone(), host.clone());
                 // Validation, storage and rate-limiter waits block: keep them off the reactor.
                 let resp =
-                    match tokio::task::spawn_blocking(move || c.insert_request(&req, true)).await {
+                    match tokio::task::spawn_blocking(move || c.insert_from(&req, true, &host)).await {
                         Ok(r) => r,
                         Err(e) => {
                             let _ = tx

@@ -4,6 +4,7 @@
 pub mod bench;
 pub mod checkpoint;
 pub mod core;
+pub mod episodes;
 pub mod grpc;
 pub mod limiter;
 pub mod serve;

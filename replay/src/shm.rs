@@ -99,7 +99,7 @@ fn run(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>>) -> Resu
                             );
                         }
                     }
-                    let resp = core.insert_request(&req, false);
+                    let resp = core.insert_from(&req, false, "shm");
                     for r in &resp.rejections {
                         tracing::warn!(
                             "iceoryx2: rejected transition from actor {}: {}",
