@@ -264,7 +264,7 @@ impl Core {
         n: usize,
         timeout: Option<Duration>,
     ) -> Result<pb::Batch, SampleError> {
-        if n != self.config.prefetch_batch_size {
+        if n != self.config.prefetch_batch_size || self.config.prefetch_depth == 0 {
             return self.sample_now(n, timeout);
         }
         let start = Instant::now();

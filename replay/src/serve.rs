@@ -51,7 +51,10 @@ pub fn start(config: ReplayConfig, checkpoint_dir: Option<PathBuf>) -> Result<Ru
             None => tracing::info!("no checkpoint in {}: starting empty", dir.display()),
         }
     }
-    let mut threads = vec![core.spawn_prefetcher()];
+    let mut threads = Vec::new();
+    if config.prefetch_depth > 0 {
+        threads.push(core.spawn_prefetcher());
+    }
     if matches!(
         config.transport,
         TransportKind::Iceoryx2 | TransportKind::Both

@@ -184,3 +184,69 @@ fn weights_reach_late_joiners_and_status_round_trips() {
     );
     assert!(got.updated_unix_ms > 0);
 }
+
+#[test]
+fn rate_limiter_holds_actors_back_until_the_learner_samples() {
+    // spi 2, min 20, buffer 40: min_diff 0, max_diff 80, so with no samples inserts stop at
+    // 40. No prefetch, so only the learner's samples count (Reverb's semantics exactly).
+    let dir = temp_dir("rl");
+    let cfg = dir.join("run.toml");
+    std::fs::write(&cfg, "[replay]\nprefetch_depth = 0\nerror_buffer = 40.0\n").unwrap();
+    let extra = [
+        "--config",
+        cfg.to_str().unwrap(),
+        "--samples-per-insert",
+        "2",
+        "--min-size-to-sample",
+        "20",
+    ];
+    let server = Server::start("grpc", &unique("rl"), free_port(), &extra);
+    let endpoint = server.endpoint.clone();
+    let actor = std::thread::spawn(move || {
+        let mut sink = GrpcTransitionSink::connect(&endpoint).unwrap();
+        for t in actor_transitions(0, 200) {
+            sink.send(&t).unwrap();
+        }
+        sink.flush(Duration::from_secs(30)).unwrap()
+    });
+    let mut admin = GrpcReplayAdmin::connect(&server.endpoint).unwrap();
+    let start = std::time::Instant::now();
+    loop {
+        let s = admin.info().unwrap();
+        if s.size >= 40
+            && s.rate_limiter
+                .as_ref()
+                .is_some_and(|r| r.blocked_inserts == 1)
+        {
+            break;
+        }
+        assert!(start.elapsed() < Duration::from_secs(10), "{s:?}");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    std::thread::sleep(Duration::from_millis(200));
+    let s = admin.info().unwrap();
+    assert_eq!(s.size, 40, "inserts went past the limiter");
+    assert!(!s.rate_limiter.unwrap().can_insert);
+    // All 200 need 2 * 200 - 80 = 320 samples; take 6 batches of 64 (384).
+    let mut learner = GrpcBatchSource::connect(&server.endpoint).unwrap();
+    for _ in 0..6 {
+        assert_eq!(
+            learner
+                .sample_once(64, Duration::from_secs(10))
+                .unwrap()
+                .len(),
+            64
+        );
+    }
+    let ack = actor.join().unwrap();
+    assert_eq!((ack.accepted, ack.rejected), (200, 0));
+    let r = admin.info().unwrap().rate_limiter.unwrap();
+    assert_eq!((r.inserts, r.samples), (200, 384));
+    // 2 * 200 - 384 - 64 < min_diff 0: the learner is ahead and must wait now.
+    assert!(!r.can_sample);
+    let e = learner
+        .sample_once(64, Duration::from_millis(100))
+        .unwrap_err();
+    assert!(format!("{e:#}").contains("rate limiter"), "{e:#}");
+    let _ = std::fs::remove_dir_all(dir);
+}

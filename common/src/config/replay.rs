@@ -34,7 +34,8 @@ pub struct ReplayConfig {
     pub error_buffer: f64,
     /// Batch size assembled by the prefetcher (requests of other sizes are cut on demand).
     pub prefetch_batch_size: usize,
-    /// Batches kept ready ahead of the learner.
+    /// Batches kept ready ahead of the learner (0: no prefetch, every sample is cut on
+    /// request). Prefetched batches count as sampled for the rate limiter.
     pub prefetch_depth: usize,
     /// gRPC listen address of `replay serve`.
     pub listen: String,
@@ -111,7 +112,7 @@ impl Validate for ReplayConfig {
             1,
             65_536,
         )?;
-        check_range(prefix, "prefetch_depth", self.prefetch_depth, 1, 1024)?;
+        check_range(prefix, "prefetch_depth", self.prefetch_depth, 0, 1024)?;
         check_range(prefix, "max_actors", self.max_actors, 1, 1024)?;
         check_range(prefix, "max_message_mib", self.max_message_mib, 1, 2047)?;
         check_range(
