@@ -158,3 +158,50 @@ fn weights_over_iceoryx2_reach_late_joiners() {
         (2, 20, 200_000)
     );
 }
+
+#[test]
+fn rate_limiter_back_pressures_shm_actors() {
+    // As the gRPC case: spi 2, min 20, buffer 40, no prefetch: inserts stop at 40.
+    let dir = temp_dir("srl");
+    let cfg = dir.join("run.toml");
+    std::fs::write(&cfg, "[replay]\nprefetch_depth = 0\nerror_buffer = 40.0\n").unwrap();
+    let run_id = unique("srl");
+    let extra = [
+        "--config",
+        cfg.to_str().unwrap(),
+        "--samples-per-insert",
+        "2",
+        "--min-size-to-sample",
+        "20",
+    ];
+    let server = Server::start("iceoryx2", &run_id, free_port(), &extra);
+    let opts = ShmOptions::new(&run_id, MAX_ACTORS);
+    let o = opts.clone();
+    let actor = std::thread::spawn(move || {
+        let mut sink = ShmTransitionSink::connect(&o, 3).unwrap();
+        // The longest send: it blocks while the service holds the actor back.
+        let mut longest = Duration::ZERO;
+        for t in actor_transitions(3, 200) {
+            let start = Instant::now();
+            sink.send(&t).unwrap();
+            longest = longest.max(start.elapsed());
+        }
+        longest
+    });
+    let mut admin = GrpcReplayAdmin::connect(&server.endpoint).unwrap();
+    wait_size(&mut admin, 40);
+    std::thread::sleep(Duration::from_millis(300));
+    let s = admin.info().unwrap();
+    assert_eq!(s.size, 40, "inserts went past the limiter");
+    assert!(!s.rate_limiter.unwrap().can_insert);
+    let mut learner = ShmBatchSource::connect(&opts, 1).unwrap();
+    for _ in 0..6 {
+        assert_eq!(learner.sample(64).unwrap().len(), 64);
+    }
+    let longest = actor.join().unwrap();
+    assert!(longest >= Duration::from_millis(300), "no send was held back: {longest:?}");
+    let s = wait_size(&mut admin, 200);
+    let r = s.rate_limiter.unwrap();
+    assert_eq!((s.size, r.inserts, r.samples), (200, 200, 384));
+    let _ = std::fs::remove_dir_all(dir);
+}

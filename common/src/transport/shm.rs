@@ -259,7 +259,13 @@ pub struct ShmTransitionSink {
     seq: u64,
     ack: InsertAck,
     timeout: Duration,
+    last_stats: Instant,
 }
+
+/// How long one publish attempt waits on a full buffer before the sink checks that the
+/// replay service is still alive (it publishes stats every 20 ms even while it holds
+/// actors back).
+const PUBLISH_ATTEMPT: Duration = Duration::from_secs(1);
 
 impl ShmTransitionSink {
     /// Connects and waits until the replay service subscribes.
@@ -267,7 +273,7 @@ impl ShmTransitionSink {
         let node = node(&format!("actor-{actor_id}"))?;
         let tf = open(&node, &opts.run_id, Topic::Transitions, opts.max_actors)?;
         let sf = open(&node, &opts.run_id, Topic::Stats, opts.max_actors)?;
-        let publisher = publisher(&tf, 32 << 10, opts.timeout)?;
+        let publisher = publisher(&tf, 32 << 10, PUBLISH_ATTEMPT)?;
         let stats = subscriber(&sf)?;
         wait_until(opts.timeout, "the replay service on iceoryx2", || {
             tf.dynamic_config().number_of_subscribers() > 0
@@ -282,11 +288,13 @@ impl ShmTransitionSink {
             seq: 0,
             ack: InsertAck::default(),
             timeout: opts.timeout,
+            last_stats: Instant::now(),
         })
     }
 
     fn refresh_ack(&mut self) -> Result<()> {
         if let Some(s) = receive_latest::<pb::ReplayStats>(&self.stats)? {
+            self.last_stats = Instant::now();
             let should_wait = s.rate_limiter.as_ref().is_some_and(|r| !r.can_insert);
             let row = s.actors.iter().find(|a| a.actor_id == self.actor_id);
             let (accepted, rejected) = row.map_or((self.ack.accepted, self.ack.rejected), |r| {
@@ -314,8 +322,23 @@ impl TransitionSink for ShmTransitionSink {
             seq: self.seq,
             transitions: vec![self.encoder.encode(transition)],
         };
-        publish_delivered(&self.publisher, &req, self.timeout)
-            .context("publish transition (replay service gone or blocked?)")?;
+        // Blocks while the rate limiter holds actors back (the service stops reading);
+        // fails only when the service stopped publishing stats for `timeout`.
+        loop {
+            match publish_delivered(&self.publisher, &req, PUBLISH_ATTEMPT) {
+                Ok(()) => break,
+                Err(e) => {
+                    self.refresh_ack()?;
+                    if self.last_stats.elapsed() > self.timeout {
+                        return Err(e.context(format!(
+                            "publish transition: no stats from the replay service for {:?}",
+                            self.timeout
+                        )));
+                    }
+                }
+            }
+        }
+        self.refresh_ack()?;
         Ok(self.ack)
     }
 }
