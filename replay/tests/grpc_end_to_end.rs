@@ -250,3 +250,39 @@ fn rate_limiter_holds_actors_back_until_the_learner_samples() {
     assert!(format!("{e:#}").contains("rate limiter"), "{e:#}");
     let _ = std::fs::remove_dir_all(dir);
 }
+
+#[test]
+fn sink_reconnects_to_a_restarted_service_and_resends() {
+    let port = free_port();
+    let ckpt = temp_dir("grpc-reconnect");
+    let ckpt_s = ckpt.display().to_string();
+    let extra = [
+        "--checkpoint-dir",
+        ckpt_s.as_str(),
+        "--min-size-to-sample",
+        "1",
+    ];
+    let server = Server::start("grpc", &unique("rc"), port, &extra);
+    let sent = actor_transitions(4, 40);
+    let mut sink = GrpcTransitionSink::connect(&server.endpoint).unwrap();
+    for t in &sent[..30] {
+        sink.send(t).unwrap();
+    }
+    sink.flush(Duration::from_secs(10)).unwrap();
+    assert!(server.terminate().success());
+    // Sent while the service is down: they wait in the sink and travel after reconnecting;
+    // the restored service holds no per-actor tail, so references are resent in full.
+    for t in &sent[30..] {
+        sink.send(t).unwrap();
+    }
+    let server = Server::start("grpc", &unique("rc"), port, &extra);
+    let ack = sink.flush(Duration::from_secs(20)).unwrap();
+    assert_eq!(ack.accepted, 10, "{ack:?} {:?}", sink.last_error());
+    let mut admin = GrpcReplayAdmin::connect(&server.endpoint).unwrap();
+    assert_eq!(admin.info().unwrap().size, 40);
+    let mut learner = GrpcBatchSource::connect(&server.endpoint).unwrap();
+    for t in learner.sample_once(200, Duration::from_secs(5)).unwrap() {
+        assert_eq!(&t, &sent[t.step as usize + 9 * t.episode_id as usize]);
+    }
+    let _ = std::fs::remove_dir_all(ckpt);
+}
