@@ -91,6 +91,23 @@ fn specs(cfg_file: &Path, cfg: &TrainConfig, opts: &LaunchOptions, port: u16) ->
             restart: true,
         });
     }
+    if cfg.run.eval_every > 0 {
+        out.push(ProcessSpec {
+            name: "actor-evaluator".into(),
+            program: sibling("actor")?,
+            args: vec![
+                "--config".into(),
+                config,
+                "run".into(),
+                "--evaluator".into(),
+                "--transport".into(),
+                opts.transport.clone(),
+                "--endpoint".into(),
+                endpoint,
+            ],
+            restart: true,
+        });
+    }
     Ok(out)
 }
 
@@ -117,6 +134,8 @@ pub fn train(mut cfg: TrainConfig, opts: &LaunchOptions) -> Result<PathBuf> {
     let cfg_file = run_dir.join("config.toml");
     std::fs::write(&cfg_file, toml::to_string(&cfg)?).context("writing the run's config")?;
     let port = free_port()?;
+    // Tools find the run's status endpoint here (`lunar-grasp status --run DIR`).
+    std::fs::write(run_dir.join("endpoint"), format!("http://127.0.0.1:{port}\n"))?;
     let stop = Arc::new(AtomicBool::new(false));
     for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
         signal_hook::flag::register(sig, stop.clone())?;
@@ -130,13 +149,18 @@ pub fn train(mut cfg: TrainConfig, opts: &LaunchOptions) -> Result<PathBuf> {
     bar.set_style(
         ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} env steps {msg}")?.progress_chars("=> "),
     );
-    bar.println(format!(
+    let header = format!(
         "run {} in {} ({} actors; logs in {}/logs; status: lunar-grasp status --endpoint http://127.0.0.1:{port})",
         cfg.run.run_id,
         run_dir.display(),
         cfg.run.actors,
         run_dir.display()
-    ));
+    );
+    if opts.quiet {
+        eprintln!("{header}");
+    } else {
+        bar.println(header);
+    }
     let mut status = GrpcStatusClient::connect(&format!("http://127.0.0.1:{port}"))?;
     let mut last_poll = Instant::now() - Duration::from_secs(5);
     let outcome = loop {

@@ -52,6 +52,9 @@ enum Command {
     Status {
         #[arg(long, default_value = "http://127.0.0.1:50051", env = "LUNAR_GRASP_ENDPOINT")]
         endpoint: String,
+        /// A local run's directory (runs/<id>): its endpoint instead of --endpoint.
+        #[arg(long)]
+        run: Option<PathBuf>,
         #[arg(long)]
         json: bool,
         /// Refresh every second.
@@ -64,6 +67,7 @@ fn main() -> Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
         .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     match Cli::parse().command {
         Command::Train { config, actors, run_id, resume, transport, device, quiet } => {
@@ -75,7 +79,11 @@ fn main() -> Result<()> {
             let dir = launch::train(cfg, &opts)?;
             println!("run finished: {}", dir.display());
         }
-        Command::Status { endpoint, json, watch } => {
+        Command::Status { endpoint, run, json, watch } => {
+            let endpoint = match run {
+                Some(dir) => std::fs::read_to_string(dir.join("endpoint"))?.trim().to_string(),
+                None => endpoint,
+            };
             let mut client = GrpcStatusClient::connect(&endpoint)?;
             loop {
                 let s = client.get()?;

@@ -58,6 +58,10 @@ enum Command {
         /// Stop after this many environment steps (default: until SIGTERM).
         #[arg(long)]
         max_steps: Option<u64>,
+        /// Be the periodic evaluator instead (deterministic policy, fixed seeds, every
+        /// `run.eval_every` steps; results to the training status), streaming nothing.
+        #[arg(long)]
+        evaluator: bool,
     },
     /// Evaluate a policy export (or a learner checkpoint directory) over seeded episodes with
     /// deterministic actions and the initial persistent penalty.
@@ -162,12 +166,13 @@ fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
         .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     let cli = Cli::parse();
     let train_cfg = load_config(cli.config.as_deref())?;
     let cfg = train_cfg.env.clone();
     match cli.command {
-        Command::Run { actor_id, transport, endpoint, max_steps } => {
+        Command::Run { actor_id, transport, endpoint, max_steps, evaluator } => {
             let conn = actor::run::Connection {
                 transport: transport.unwrap_or(train_cfg.replay.transport),
                 endpoint: endpoint.unwrap_or_else(|| train_cfg.replay.endpoint.clone()),
@@ -178,7 +183,11 @@ fn main() -> anyhow::Result<()> {
             for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
                 signal_hook::flag::register(sig, stop.clone())?;
             }
-            actor::run::run(&train_cfg, &conn, actor_id, max_steps, &stop)?;
+            if evaluator {
+                actor::run::evaluate_loop(&train_cfg, &conn, &stop)?;
+            } else {
+                actor::run::run(&train_cfg, &conn, actor_id, max_steps, &stop)?;
+            }
         }
         Command::Eval { checkpoint, episodes, seed, json } => {
             tch::set_num_threads(1);

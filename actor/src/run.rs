@@ -208,3 +208,62 @@ pub fn run(
     tracing::info!(steps, episodes = episode, "actor stopping");
     Ok(())
 }
+
+/// The periodic evaluator: whenever the published weights have seen another `run.eval_every`
+/// environment steps, runs `run.eval_episodes` deterministic episodes on the fixed seeds
+/// `run.eval_seed, +1, ...` (initial persistent penalty) and reports them to the status service.
+pub fn evaluate_loop(cfg: &TrainConfig, conn: &Connection, stop: &std::sync::atomic::AtomicBool) -> Result<()> {
+    use common::transport::grpc::GrpcStatusClient;
+    use proto::v1 as pb;
+    tch::set_num_threads(1);
+    let id = u32::MAX;
+    let mut env = GraspEnv::new(cfg.env.clone(), cfg.run.eval_seed).context("environment config")?;
+    let mut weights = conn.with_backoff("the weights stream", Duration::from_secs(120), || conn.weights(id))?;
+    let mut status = GrpcStatusClient::connect(&conn.endpoint)?;
+    let mut next = cfg.run.eval_every.max(1);
+    let mut latest: Option<PolicyWeights> = None;
+    while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+        if let Some(w) = weights.poll_latest()? {
+            latest = Some(w);
+        }
+        let due = latest.as_ref().filter(|w| w.num_timesteps >= next);
+        let Some(w) = due else {
+            std::thread::sleep(Duration::from_millis(500));
+            continue;
+        };
+        let at = w.num_timesteps;
+        let mut policy = ActingPolicy::new(0, 0.0);
+        policy.load(w)?;
+        let started = Instant::now();
+        let report = crate::evaluate::evaluate(&mut env, cfg.run.eval_episodes, cfg.run.eval_seed, |env, _| {
+            policy.act(env.observation(), true).unwrap_or([0.0; ACTION_DIM])
+        });
+        tracing::info!(at, version = w.version, secs = started.elapsed().as_secs_f64(), ?report, "evaluation");
+        let s = &report.stage_rates;
+        let e = pb::Evaluation {
+            at_timesteps: at,
+            episodes: report.episodes,
+            mean_reward: report.mean_reward.value,
+            mean_ep_length: report.mean_ep_length,
+            success_rate: report.success_rate.value,
+            unix_ms: std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_millis() as u64),
+            stage_rates: Some(pb::StageRates {
+                reach: s.reach.value,
+                touch: s.touch.value,
+                grasp: s.grasp.value,
+                lift: s.lift.value,
+            }),
+            success_rate_ci_low: report.success_rate.ci95[0],
+            success_rate_ci_high: report.success_rate.ci95[1],
+            mean_reward_ci_low: report.mean_reward.ci95[0],
+            mean_reward_ci_high: report.mean_reward.ci95[1],
+        };
+        if let Err(e) = status.report_evaluation(e) {
+            tracing::warn!("reporting the evaluation: {e:#}");
+        }
+        while next <= at {
+            next += cfg.run.eval_every.max(1);
+        }
+    }
+    Ok(())
+}

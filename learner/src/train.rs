@@ -22,8 +22,8 @@ use crate::agent::{Agent, TrainStats};
 use crate::checkpoint::{self, Progress};
 use crate::metrics::MetricsLogger;
 
-/// Gradient steps between two checks of the stop flag and the replay statistics.
-const CHUNK: usize = 10;
+/// Longest time between two checks of the stop flag, statistics and status.
+const ROUND: Duration = Duration::from_millis(1000);
 
 /// Where the learner keeps its state and logs.
 pub struct Paths {
@@ -181,6 +181,33 @@ fn log_metrics(log: &mut MetricsLogger, stats: &pb::ReplayStats, train: &TrainSt
     log.dump(stats.total_inserted)
 }
 
+/// Logs the evaluator's results (`eval/*`) that are new since the last call.
+fn log_evaluations(
+    log: &mut MetricsLogger,
+    status: &mut GrpcStatusClient,
+    logged: &mut std::collections::BTreeSet<u64>,
+) -> Result<()> {
+    let Ok(s) = status.get() else { return Ok(()) };
+    for e in &s.evaluations {
+        if logged.contains(&e.at_timesteps) {
+            continue;
+        }
+        log.record("eval/mean_reward", e.mean_reward);
+        log.record("eval/mean_ep_length", e.mean_ep_length);
+        log.record("eval/success_rate", e.success_rate);
+        if let Some(r) = &e.stage_rates {
+            log.record("eval/reach_rate", r.reach);
+            log.record("eval/touch_rate", r.touch);
+            log.record("eval/grasp_rate", r.grasp);
+            log.record("eval/lift_rate", r.lift);
+        }
+        log.dump(e.at_timesteps)?;
+        logged.insert(e.at_timesteps);
+        tracing::info!(at = e.at_timesteps, success_rate = e.success_rate, mean_reward = e.mean_reward, "evaluation logged");
+    }
+    Ok(())
+}
+
 fn save(agent: &Agent, num_timesteps: u64, dir: &Path) -> Result<()> {
     let t = Instant::now();
     checkpoint::save(agent, &Progress { num_timesteps, episodes: 0 }, dir)?;
@@ -217,6 +244,7 @@ pub fn train(
     let (mut rate_t, mut rate_env, mut rate_grad) = (Instant::now(), stats.total_inserted, agent.n_updates);
     let mut rates = (0.0, 0.0);
     let mut last_status = Instant::now() - Duration::from_secs(10);
+    let mut logged_evals = std::collections::BTreeSet::new();
     tracing::info!(algo = ?cfg.learner.algo, ?device, "learner ready; waiting for learning_starts transitions");
     // Warm-up: actors act randomly until the first weights; report progress meanwhile.
     while !stop.load(Ordering::Relaxed) && stats.size < cfg.replay.min_size_to_sample && agent.n_updates == 0 {
@@ -236,9 +264,15 @@ pub fn train(
         }
     }
     while !stop.load(Ordering::Relaxed) && stats.total_inserted < cfg.learner.total_timesteps {
-        let round = agent.train(ends.source.as_mut(), CHUNK, stats.total_inserted)?;
-        window.add(&round);
-        latest = round;
+        let started = Instant::now();
+        while started.elapsed() < ROUND {
+            let step = agent.train(ends.source.as_mut(), 1, stats.total_inserted)?;
+            window.add(&step);
+            latest = step;
+            if agent.n_updates % weights_every == 0 {
+                break;
+            }
+        }
         if agent.n_updates / weights_every > version || version == 0 {
             version = (agent.n_updates / weights_every).max(1);
             let w = PolicyWeights { version, num_timesteps: stats.total_inserted, safetensors: agent.export_policy()? };
@@ -258,6 +292,7 @@ pub fn train(
             if let Err(e) = ends.status.update(status_message(cfg, &stats, &latest, version, rates)) {
                 tracing::warn!("status update failed: {e:#}");
             }
+            log_evaluations(&mut log, &mut ends.status, &mut logged_evals)?;
             last_status = Instant::now();
         }
         if stats.total_inserted >= last_log_step + cfg.run.log_every {

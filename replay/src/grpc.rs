@@ -277,7 +277,23 @@ impl pb::training_status_service_server::TrainingStatusService for StatusService
         if s.updated_unix_ms == 0 {
             s.updated_unix_ms = crate::core::unix_ms();
         }
-        *self.status.lock().unwrap_or_else(|p| p.into_inner()) = s;
+        let mut stored = self.status.lock().unwrap_or_else(|p| p.into_inner());
+        // Evaluations arrive separately (ReportEvaluation) and survive the learner's updates.
+        s.evaluations = std::mem::take(&mut stored.evaluations);
+        *stored = s;
+        Ok(Response::new(pb::UpdateStatusResponse {}))
+    }
+    async fn report_evaluation(
+        &self,
+        request: Request<pb::Evaluation>,
+    ) -> Result<Response<pb::UpdateStatusResponse>, Status> {
+        let e = request.into_inner();
+        if !(e.success_rate.is_finite() && e.mean_reward.is_finite()) || e.episodes == 0 {
+            return Err(Status::invalid_argument("evaluation needs episodes > 0 and finite results"));
+        }
+        let mut stored = self.status.lock().unwrap_or_else(|p| p.into_inner());
+        stored.evaluations.retain(|old| old.at_timesteps != e.at_timesteps);
+        stored.evaluations.push(e);
         Ok(Response::new(pb::UpdateStatusResponse {}))
     }
 }

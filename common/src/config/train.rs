@@ -108,6 +108,8 @@ impl TrainConfig {
         self.replay.min_size_to_sample = l.learning_starts.max(l.batch_size as u64);
         self.replay.samples_per_insert =
             (l.batch_size as f64 * l.gradient_steps as f64) / self.steps_per_round() as f64;
+        // The learner may lag by at most one training round of samples (as in SB3's loop).
+        self.replay.error_buffer = (l.batch_size as f64 * l.gradient_steps as f64).max(l.batch_size as f64 * 2.0);
         self.replay.prefetch_batch_size = l.batch_size;
         self.replay.run_id = self.run.run_id.clone();
         self.replay.seed = self.run.seed;

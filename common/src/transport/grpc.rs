@@ -344,4 +344,8 @@ impl GrpcStatusClient {
         self.rt.block_on(self.client.update(status))?;
         Ok(())
     }
+    pub fn report_evaluation(&mut self, evaluation: pb::Evaluation) -> Result<()> {
+        self.rt.block_on(self.client.report_evaluation(evaluation))?;
+        Ok(())
+    }
 }

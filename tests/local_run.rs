@@ -1,0 +1,128 @@
+//! The whole system on one host: `lunar-grasp train` starts replay, learner, two actors and
+//! the evaluator over iceoryx2; training status over gRPC must show env and gradient steps
+//! advancing and both actors; the run ends with checkpoints, metrics and an evaluation; a
+//! SIGTERM'd run resumes with the learner's counters intact.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command};
+use std::time::{Duration, Instant};
+
+use common::transport::grpc::GrpcStatusClient;
+
+const CONFIG: &str = r#"
+[run]
+actors = 2
+eval_every = 300
+eval_episodes = 2
+checkpoint_every = 20
+log_every = 100
+
+[learner]
+total_timesteps = 700
+learning_starts = 120
+buffer_size = 1000
+batch_size = 8
+gradient_steps = 4
+learning_rate = 3e-4
+lr_schedule = "constant"
+tau = 0.005
+net_arch = [32, 32]
+
+[env.physics]
+max_episode_steps = 20
+
+[env.rocks]
+count = 1
+"#;
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("lg-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn launch(dir: &Path, run_id: &str, resume: bool) -> Child {
+    std::fs::write(dir.join("run.toml"), CONFIG).unwrap();
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_lunar-grasp"));
+    cmd.current_dir(dir).args(["train", "--quiet", "--config", "run.toml", "--run-id", run_id]);
+    if resume {
+        cmd.arg("--resume");
+    }
+    cmd.spawn().expect("lunar-grasp runs")
+}
+
+/// The status endpoint the launcher wrote into the run directory.
+fn endpoint(dir: &Path, run_id: &str) -> Option<String> {
+    let text = std::fs::read_to_string(dir.join("runs").join(run_id).join("endpoint")).ok()?;
+    Some(text.trim().to_string())
+}
+
+fn wait_for<T>(what: &str, timeout: Duration, mut f: impl FnMut() -> Option<T>) -> T {
+    let start = Instant::now();
+    loop {
+        if let Some(v) = f() {
+            return v;
+        }
+        assert!(start.elapsed() < timeout, "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(250));
+    }
+}
+
+fn sigterm(child: &Child) {
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+}
+
+#[test]
+fn local_run_trains_evaluates_checkpoints_and_resumes() {
+    let bin_dir = PathBuf::from(env!("CARGO_BIN_EXE_lunar-grasp")).parent().unwrap().to_path_buf();
+    for b in ["actor", "learner", "replay"] {
+        assert!(bin_dir.join(b).exists(), "{b} binary missing: run `cargo build --release --workspace` first");
+    }
+    let dir = scratch("local-run");
+    let mut child = launch(&dir, "e2e", false);
+    let ep = wait_for("the replay service", Duration::from_secs(60), || endpoint(&dir, "e2e"));
+    let mut status = GrpcStatusClient::connect(&ep).unwrap();
+    let first = wait_for("env steps", Duration::from_secs(60), || status.get().ok().filter(|s| s.global_env_steps > 0));
+    let trained = wait_for("gradient steps and two actors", Duration::from_secs(180), || {
+        status.get().ok().filter(|s| s.gradient_steps > 0 && s.actors.len() == 2 && s.policy_version > 0)
+    });
+    assert!(trained.global_env_steps > first.global_env_steps, "env steps did not advance");
+    assert!(trained.episodes > 0);
+
+    // Stop mid-run: checkpoints are written on SIGTERM.
+    sigterm(&child);
+    let exit = child.wait().unwrap();
+    assert!(exit.success(), "launcher exit {exit}");
+    let ckpt = dir.join("runs/e2e/checkpoints/learner/manifest.json");
+    let manifest: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&ckpt).unwrap()).unwrap();
+    let updates_at_stop = manifest["n_updates"].as_u64().unwrap();
+    assert!(updates_at_stop > 0);
+
+    // Resume: the learner continues from its counters and the run finishes.
+    let mut child = launch(&dir, "e2e", true);
+    let ep = wait_for("the restarted run", Duration::from_secs(60), || endpoint(&dir, "e2e").filter(|e| *e != ep));
+    let mut status = GrpcStatusClient::connect(&ep).unwrap();
+    let resumed = wait_for("the resumed learner", Duration::from_secs(120), || {
+        status.get().ok().filter(|s| s.gradient_steps > 0)
+    });
+    assert!(resumed.gradient_steps >= updates_at_stop, "{} < {updates_at_stop}", resumed.gradient_steps);
+    let exit = wait_for("the run to finish", Duration::from_secs(300), || child.try_wait().unwrap());
+    assert!(exit.success(), "launcher exit {exit}");
+
+    let run = dir.join("runs/e2e");
+    assert!(run.join("checkpoints/learner/policy.safetensors").exists());
+    let csv = std::fs::read_to_string(run.join("tb/progress.csv")).unwrap();
+    assert!(csv.lines().count() > 2, "{csv}");
+    let has_events = std::fs::read_dir(run.join("tb")).unwrap().any(|e| {
+        e.unwrap().file_name().to_string_lossy().starts_with("events.out.tfevents")
+    });
+    assert!(has_events);
+    let evals = csv.lines().skip(1).filter(|l| {
+        let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
+        let col = header.iter().position(|h| *h == "eval/success_rate").unwrap();
+        l.split(',').nth(col).is_some_and(|v| !v.is_empty())
+    });
+    assert!(evals.count() >= 1, "no evaluation logged: {csv}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
