@@ -4,7 +4,7 @@
 use std::collections::HashMap;
 
 use anyhow::{bail, Context, Result};
-use tch::Tensor;
+use tch::{Device, Kind, Tensor};
 
 pub const BETA1: f64 = 0.9;
 pub const BETA2: f64 = 0.999;
@@ -47,17 +47,20 @@ impl Adam {
         let bias_correction1 = 1.0 - BETA1.powf(t);
         let bias_correction2_sqrt = (1.0 - BETA2.powf(t)).sqrt();
         let step_size = self.lr / bias_correction1;
+        let (lr1, lr2, eps) = (step_size as f32, bias_correction2_sqrt as f32, self.eps as f32);
         tch::no_grad(|| {
             for ((p, m), v) in self.params.iter_mut().zip(&mut self.exp_avg).zip(&mut self.exp_avg_sq) {
                 let g = p.grad();
                 if !g.defined() {
                     continue;
                 }
-                let _ = m.lerp_(&g, 1.0 - BETA1);
-                let _ = v.g_mul_scalar_(BETA2);
-                let _ = v.addcmul_(&(&g * (1.0 - BETA2)), &g);
-                let denom = (v.sqrt() / bias_correction2_sqrt) + self.eps;
-                let _ = p.addcdiv_(&(&*m * -step_size), &denom);
+                if !fused_cpu_step(p, &g, m, v, lr1, lr2, eps) {
+                    let _ = m.lerp_(&g, 1.0 - BETA1);
+                    let _ = v.g_mul_scalar_(BETA2);
+                    let _ = v.addcmul_(&(&g * (1.0 - BETA2)), &g);
+                    let denom = (v.sqrt() / bias_correction2_sqrt) + self.eps;
+                    let _ = p.addcdiv_(&(&*m * -step_size), &denom);
+                }
             }
         });
     }
@@ -92,10 +95,39 @@ impl Adam {
     }
 }
 
+/// The same element-wise update in one pass over contiguous f32 CPU tensors (no temporaries);
+/// `false` (nothing done) for other tensors, which take the tensor-op path.
+fn fused_cpu_step(p: &Tensor, g: &Tensor, m: &Tensor, v: &Tensor, step_size: f32, bc2_sqrt: f32, eps: f32) -> bool {
+    let all = [p, g, m, v];
+    let n = p.numel();
+    if all.iter().any(|t| t.device() != Device::Cpu || t.kind() != Kind::Float || !t.is_contiguous() || t.numel() != n) {
+        return false;
+    }
+    // SAFETY: four distinct live contiguous f32 CPU tensors of `n` elements (a parameter, its
+    // gradient and two moment buffers), not accessed elsewhere during this call.
+    let (p, g, m, v) = unsafe {
+        (
+            std::slice::from_raw_parts_mut(p.data_ptr() as *mut f32, n),
+            std::slice::from_raw_parts(g.data_ptr() as *const f32, n),
+            std::slice::from_raw_parts_mut(m.data_ptr() as *mut f32, n),
+            std::slice::from_raw_parts_mut(v.data_ptr() as *mut f32, n),
+        )
+    };
+    let (w1, b2, w2) = ((1.0 - BETA1) as f32, BETA2 as f32, (1.0 - BETA2) as f32);
+    for i in 0..n {
+        let gi = g[i];
+        let mi = m[i] + w1 * (gi - m[i]);
+        let vi = v[i] * b2 + w2 * gi * gi;
+        m[i] = mi;
+        v[i] = vi;
+        p[i] -= step_size * (mi / (vi.sqrt() / bc2_sqrt + eps));
+    }
+    true
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
-    use tch::Kind;
 
     /// Adam's first step moves each parameter by lr * sign(grad) (bias-corrected moments).
     #[test]
@@ -117,5 +149,23 @@ mod tests {
         let got = Vec::<f32>::try_from(&p.detach()).unwrap();
         assert!((got[0] - 0.8).abs() < 1e-5, "{got:?}");
         assert_eq!(opt.step, 2);
+    }
+
+    #[test]
+    fn fused_path_matches_tensor_ops() {
+        let p = Tensor::from_slice(&[0.5f32, -1.5, 2.0, 0.0]);
+        let g = Tensor::from_slice(&[0.3f32, -0.2, 1e-4, 5.0]);
+        let (m, v) = (Tensor::from_slice(&[0.1f32, 0.0, -0.2, 1.0]), Tensor::from_slice(&[0.01f32, 0.2, 0.0, 3.0]));
+        let (pf, mf, vf) = (p.copy(), m.copy(), v.copy());
+        assert!(fused_cpu_step(&pf, &g, &mf, &vf, 0.01, 0.3, 1e-8));
+        let mut mt = m.copy();
+        let _ = mt.lerp_(&g, 1.0 - BETA1);
+        let vt = &v * BETA2 + &g * &g * (1.0 - BETA2);
+        let pt = &p - &mt * 0.01 / (vt.sqrt() / 0.3 + 1e-8);
+        for (a, b) in [(&pf, &pt), (&mf, &mt), (&vf, &vt)] {
+            assert!((a - b).abs().max().double_value(&[]) < 1e-6);
+        }
+        let strided = Tensor::zeros([4, 2], (Kind::Float, Device::Cpu)).select(1, 0);
+        assert!(!fused_cpu_step(&strided, &g, &m, &v, 0.01, 0.3, 1e-8));
     }
 }

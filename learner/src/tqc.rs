@@ -2,7 +2,7 @@
 //! `TQC.train()`: entropy coefficient, truncated targets, critic step, actor step on the
 //! freshly updated critics, Polyak update.
 
-use tch::{Kind, Tensor};
+use tch::{Device, Kind, Tensor};
 
 use crate::agent::{Agent, StepStats};
 use crate::batch::Batch;
@@ -62,17 +62,66 @@ pub fn truncated_target_atoms(atoms: &Tensor, n_target: i64) -> Tensor {
 }
 
 /// Quantile Huber loss (kappa = 1), mean over all axes: `current` [B, C, Q] against `target`
-/// [B, 1, T], with weights `|tau_i - 1{target - current_i < 0}|`, `tau_i = (i + 0.5) / Q`.
+/// [B, 1, T], with weights `|tau_i - 1{target - current_i < 0}|`, `tau_i = (i + 0.5) / Q`
+/// (sb3-contrib's `quantile_huber_loss(..., sum_over_quantiles=False)`). The target is a
+/// constant. Value and gradient are computed in closed form (one fused pass on CPU) and
+/// attached to `current` as `value + sum((current - current.detach()) * grad)`, which has that
+/// value and that gradient.
 pub fn quantile_huber_loss(current: &Tensor, target: &Tensor) -> Tensor {
+    let (value, grad) = tch::no_grad(|| {
+        quantile_huber_cpu(current, target).unwrap_or_else(|| quantile_huber_tensors(current, target))
+    });
+    value + ((current - current.detach()) * grad).sum(Kind::Float)
+}
+
+/// Loss and d loss / d current with tensor ops (any device).
+fn quantile_huber_tensors(current: &Tensor, target: &Tensor) -> (Tensor, Tensor) {
     let n_quantiles = current.size()[2];
-    let opts = (Kind::Float, current.device());
-    let tau = (Tensor::arange(n_quantiles, opts) + 0.5) / n_quantiles as f64;
-    let tau = tau.view([1, 1, -1, 1]);
+    let tau = (Tensor::arange(n_quantiles, (Kind::Float, current.device())) + 0.5) / n_quantiles as f64;
     let delta = target.unsqueeze(-2) - current.unsqueeze(-1);
     let abs_delta = delta.abs();
     let huber = (&abs_delta - 0.5).where_self(&abs_delta.gt(1.0), &(delta.square() * 0.5));
-    let weight = (tau - delta.detach().lt(0.0).to_kind(Kind::Float)).abs();
-    (weight * huber).mean(Kind::Float)
+    let weight = (tau.view([1, 1, -1, 1]) - delta.lt(0.0).to_kind(Kind::Float)).abs();
+    let n = delta.numel() as f64;
+    let value = (&weight * huber).mean(Kind::Float);
+    let grad = -(weight * delta.clamp(-1.0, 1.0)).sum_dim_intlist(-1, false, Kind::Float) / n;
+    (value, grad)
+}
+
+/// The same in one pass over contiguous f32 CPU tensors; `None` for other tensors.
+fn quantile_huber_cpu(current: &Tensor, target: &Tensor) -> Option<(Tensor, Tensor)> {
+    let ok = |t: &Tensor| t.device() == Device::Cpu && t.kind() == Kind::Float;
+    if !ok(current) || !ok(target) {
+        return None;
+    }
+    let cur = Vec::<f32>::try_from(&current.detach().contiguous().view([-1])).ok()?;
+    let tgt = Vec::<f32>::try_from(&target.contiguous().view([-1])).ok()?;
+    let [b, c, q] = current.size()[..] else { return None };
+    let (b, c, q) = (b as usize, c as usize, q as usize);
+    let t = tgt.len() / b;
+    let inv_n = 1.0 / (b * c * q * t) as f64;
+    let mut grad = vec![0f32; cur.len()];
+    let mut total = 0f64;
+    for bi in 0..b {
+        let targets = &tgt[bi * t..(bi + 1) * t];
+        for k in 0..c * q {
+            let idx = bi * c * q + k;
+            let tau = ((k % q) as f32 + 0.5) / q as f32;
+            let x = cur[idx];
+            let (mut loss, mut g) = (0f32, 0f32);
+            for &y in targets {
+                let delta = y - x;
+                let w = if delta < 0.0 { 1.0 - tau } else { tau };
+                let a = delta.abs();
+                loss += w * if a > 1.0 { a - 0.5 } else { 0.5 * delta * delta };
+                g += w * delta.clamp(-1.0, 1.0);
+            }
+            total += loss as f64;
+            grad[idx] = (-(g as f64) * inv_n) as f32;
+        }
+    }
+    let value = Tensor::from_slice(&[(total * inv_n) as f32]).squeeze();
+    Some((value, Tensor::from_slice(&grad).view([b as i64, c as i64, q as i64])))
 }
 
 #[cfg(test)]
@@ -106,5 +155,29 @@ mod tests {
         quantile_huber_loss(&current, &target).backward();
         // d/dc of 0.5 * 0.5 * (0.25 - c)^2 at 0 = -0.125.
         assert!((current.grad().double_value(&[0, 0, 0]) + 0.125).abs() < 1e-7);
+    }
+
+    #[test]
+    fn fused_cpu_loss_matches_tensor_ops_and_autograd() {
+        tch::manual_seed(0);
+        let mut current = (Tensor::randn([3, 2, 5], (Kind::Float, Device::Cpu)) * 2.0).set_requires_grad(true);
+        let target = Tensor::randn([3, 1, 7], (Kind::Float, Device::Cpu)) * 2.0;
+        let (v_cpu, g_cpu) = quantile_huber_cpu(&current, &target).unwrap();
+        let (v_t, g_t) = tch::no_grad(|| quantile_huber_tensors(&current, &target));
+        assert!((v_cpu.double_value(&[]) - v_t.double_value(&[])).abs() < 1e-6);
+        assert!((&g_cpu - &g_t).abs().max().double_value(&[]) < 1e-7);
+        // Plain autograd through sb3-contrib's formula gives the same gradient.
+        let tau = ((Tensor::arange(5, (Kind::Float, Device::Cpu)) + 0.5) / 5.0).view([1, 1, -1, 1]);
+        let delta = target.unsqueeze(-2) - current.unsqueeze(-1);
+        let a = delta.abs();
+        let huber = (&a - 0.5).where_self(&a.gt(1.0), &(delta.square() * 0.5));
+        let loss = ((tau - delta.detach().lt(0.0).to_kind(Kind::Float)).abs() * huber).mean(Kind::Float);
+        loss.backward();
+        let reference = current.grad().copy();
+        current.zero_grad();
+        let ours = quantile_huber_loss(&current, &target);
+        assert!((ours.double_value(&[]) - loss.double_value(&[])).abs() < 1e-6);
+        ours.backward();
+        assert!((current.grad() - reference).abs().max().double_value(&[]) < 1e-7);
     }
 }
