@@ -27,7 +27,15 @@ impl Adam {
         let (names, params): (Vec<_>, Vec<_>) = named.into_iter().unzip();
         let exp_avg = params.iter().map(|p| p.zeros_like()).collect();
         let exp_avg_sq = params.iter().map(|p| p.zeros_like()).collect();
-        Self { names, params, exp_avg, exp_avg_sq, step: 0, lr, eps }
+        Self {
+            names,
+            params,
+            exp_avg,
+            exp_avg_sq,
+            step: 0,
+            lr,
+            eps,
+        }
     }
 
     pub fn params(&self) -> &[Tensor] {
@@ -47,9 +55,18 @@ impl Adam {
         let bias_correction1 = 1.0 - BETA1.powf(t);
         let bias_correction2_sqrt = (1.0 - BETA2.powf(t)).sqrt();
         let step_size = self.lr / bias_correction1;
-        let (lr1, lr2, eps) = (step_size as f32, bias_correction2_sqrt as f32, self.eps as f32);
+        let (lr1, lr2, eps) = (
+            step_size as f32,
+            bias_correction2_sqrt as f32,
+            self.eps as f32,
+        );
         tch::no_grad(|| {
-            for ((p, m), v) in self.params.iter_mut().zip(&mut self.exp_avg).zip(&mut self.exp_avg_sq) {
+            for ((p, m), v) in self
+                .params
+                .iter_mut()
+                .zip(&mut self.exp_avg)
+                .zip(&mut self.exp_avg_sq)
+            {
                 let g = p.grad();
                 if !g.defined() {
                     continue;
@@ -69,21 +86,41 @@ impl Adam {
     pub fn state_tensors(&self, prefix: &str) -> Vec<(String, Tensor)> {
         let mut out = Vec::with_capacity(2 * self.names.len());
         for (i, name) in self.names.iter().enumerate() {
-            out.push((format!("{prefix}.exp_avg.{name}"), self.exp_avg[i].shallow_clone()));
-            out.push((format!("{prefix}.exp_avg_sq.{name}"), self.exp_avg_sq[i].shallow_clone()));
+            out.push((
+                format!("{prefix}.exp_avg.{name}"),
+                self.exp_avg[i].shallow_clone(),
+            ));
+            out.push((
+                format!("{prefix}.exp_avg_sq.{name}"),
+                self.exp_avg_sq[i].shallow_clone(),
+            ));
         }
         out
     }
 
     /// Restores moments written by [`Adam::state_tensors`] and the step counter.
-    pub fn load_state(&mut self, tensors: &HashMap<String, Tensor>, prefix: &str, step: u64) -> Result<()> {
+    pub fn load_state(
+        &mut self,
+        tensors: &HashMap<String, Tensor>,
+        prefix: &str,
+        step: u64,
+    ) -> Result<()> {
         tch::no_grad(|| -> Result<()> {
             for (i, name) in self.names.iter().enumerate() {
-                for (kind, dst) in [("exp_avg", &mut self.exp_avg[i]), ("exp_avg_sq", &mut self.exp_avg_sq[i])] {
+                for (kind, dst) in [
+                    ("exp_avg", &mut self.exp_avg[i]),
+                    ("exp_avg_sq", &mut self.exp_avg_sq[i]),
+                ] {
                     let key = format!("{prefix}.{kind}.{name}");
-                    let src = tensors.get(&key).with_context(|| format!("checkpoint lacks `{key}`"))?;
+                    let src = tensors
+                        .get(&key)
+                        .with_context(|| format!("checkpoint lacks `{key}`"))?;
                     if src.size() != dst.size() {
-                        bail!("`{key}`: shape {:?} in the checkpoint, {:?} here", src.size(), dst.size());
+                        bail!(
+                            "`{key}`: shape {:?} in the checkpoint, {:?} here",
+                            src.size(),
+                            dst.size()
+                        );
                     }
                     dst.copy_(src);
                 }
@@ -97,10 +134,20 @@ impl Adam {
 
 /// The same element-wise update in one pass over contiguous f32 CPU tensors (no temporaries);
 /// `false` (nothing done) for other tensors, which take the tensor-op path.
-fn fused_cpu_step(p: &Tensor, g: &Tensor, m: &Tensor, v: &Tensor, step_size: f32, bc2_sqrt: f32, eps: f32) -> bool {
+fn fused_cpu_step(
+    p: &Tensor,
+    g: &Tensor,
+    m: &Tensor,
+    v: &Tensor,
+    step_size: f32,
+    bc2_sqrt: f32,
+    eps: f32,
+) -> bool {
     let all = [p, g, m, v];
     let n = p.numel();
-    if all.iter().any(|t| t.device() != Device::Cpu || t.kind() != Kind::Float || !t.is_contiguous() || t.numel() != n) {
+    if all.iter().any(|t| {
+        t.device() != Device::Cpu || t.kind() != Kind::Float || !t.is_contiguous() || t.numel() != n
+    }) {
         return false;
     }
     // SAFETY: four distinct live contiguous f32 CPU tensors of `n` elements (a parameter, its
@@ -144,7 +191,9 @@ mod tests {
         }
         // Second step with the same gradient: still lr per step (m/sqrt(v) = 1 for constant g).
         opt.zero_grad();
-        (&p * Tensor::from_slice(&[2.0f32, -3.0, 0.5])).sum(Kind::Float).backward();
+        (&p * Tensor::from_slice(&[2.0f32, -3.0, 0.5]))
+            .sum(Kind::Float)
+            .backward();
         opt.step();
         let got = Vec::<f32>::try_from(&p.detach()).unwrap();
         assert!((got[0] - 0.8).abs() < 1e-5, "{got:?}");
@@ -155,7 +204,10 @@ mod tests {
     fn fused_path_matches_tensor_ops() {
         let p = Tensor::from_slice(&[0.5f32, -1.5, 2.0, 0.0]);
         let g = Tensor::from_slice(&[0.3f32, -0.2, 1e-4, 5.0]);
-        let (m, v) = (Tensor::from_slice(&[0.1f32, 0.0, -0.2, 1.0]), Tensor::from_slice(&[0.01f32, 0.2, 0.0, 3.0]));
+        let (m, v) = (
+            Tensor::from_slice(&[0.1f32, 0.0, -0.2, 1.0]),
+            Tensor::from_slice(&[0.01f32, 0.2, 0.0, 3.0]),
+        );
         let (pf, mf, vf) = (p.copy(), m.copy(), v.copy());
         assert!(fused_cpu_step(&pf, &g, &mf, &vf, 0.01, 0.3, 1e-8));
         let mut mt = m.copy();

@@ -4,7 +4,9 @@
 use anyhow::{Context, Result};
 use common::config::learner::{Algo, LearnerConfig};
 use common::nn::extractor::ObsBatch;
-use common::nn::policy::{export_policy, Actor, ActorKind, ExtractorSpec, PolicyMeta, EXPORT_FORMAT};
+use common::nn::policy::{
+    export_policy, Actor, ActorKind, ExtractorSpec, PolicyMeta, EXPORT_FORMAT,
+};
 use common::transport::BatchSource;
 use serde::Serialize;
 use tch::{nn, Device, Kind, Tensor};
@@ -63,7 +65,12 @@ pub struct TrainStats {
 
 impl Agent {
     /// Fresh networks for `action_dim` actions; torch's global seed is set from `cfg.seed`.
-    pub fn new(cfg: LearnerConfig, extractor: ExtractorSpec, action_dim: i64, device: Device) -> Result<Self> {
+    pub fn new(
+        cfg: LearnerConfig,
+        extractor: ExtractorSpec,
+        action_dim: i64,
+        device: Device,
+    ) -> Result<Self> {
         use common::config::Validate;
         cfg.validate("learner")?;
         tch::manual_seed(cfg.seed as i64);
@@ -82,10 +89,22 @@ impl Agent {
         let actor_vs = nn::VarStore::new(device);
         let actor = Actor::new(&actor_vs.root(), &meta)?;
         let features_dim = actor.extractor.features_dim();
-        let out_dim = if cfg.algo == Algo::Tqc { cfg.tqc.n_quantiles } else { 1 };
+        let out_dim = if cfg.algo == Algo::Tqc {
+            cfg.tqc.n_quantiles
+        } else {
+            1
+        };
         let own = (!cfg.share_features_extractor).then_some(&extractor);
         let new_critics = |vs: &nn::VarStore, ext| {
-            Critics::new(&vs.root(), features_dim, action_dim, &cfg.net_arch, cfg.n_critics, out_dim, ext)
+            Critics::new(
+                &vs.root(),
+                features_dim,
+                action_dim,
+                &cfg.net_arch,
+                cfg.n_critics,
+                out_dim,
+                ext,
+            )
         };
         let critic_vs = nn::VarStore::new(device);
         let critic = new_critics(&critic_vs, own)?;
@@ -98,7 +117,11 @@ impl Agent {
         let critic_vars = critic_vs.variables();
         let critic_polyak = pair_by_name(&critic_target_vs, |name| {
             let from_actor = cfg.share_features_extractor && name.starts_with("extractor.");
-            if from_actor { actor_vars.get(name) } else { critic_vars.get(name) }
+            if from_actor {
+                actor_vars.get(name)
+            } else {
+                critic_vars.get(name)
+            }
         })?;
         let actor_target = match kind {
             ActorKind::Deterministic => {
@@ -123,8 +146,13 @@ impl Agent {
         let log_ent_coef = Tensor::from_slice(&[cfg.ent_coef_init.ln() as f32]).to_device(device);
         let learn_ent = cfg.ent_coef_auto && kind == ActorKind::SquashedGaussian;
         let log_ent_coef = log_ent_coef.set_requires_grad(learn_ent);
-        let ent_coef_opt =
-            learn_ent.then(|| Adam::new(vec![("log_ent_coef".into(), log_ent_coef.shallow_clone())], lr, cfg.adam_eps));
+        let ent_coef_opt = learn_ent.then(|| {
+            Adam::new(
+                vec![("log_ent_coef".into(), log_ent_coef.shallow_clone())],
+                lr,
+                cfg.adam_eps,
+            )
+        });
         let critic_params = critic_vs.trainable_variables();
         Ok(Self {
             noise: NoiseRng::new(cfg.seed.wrapping_add(0x5EED)),
@@ -164,7 +192,12 @@ impl Agent {
 
     /// A training round: `gradient_steps` updates on batches from `source`, at the learning rate
     /// of `num_timesteps` (the environment steps consumed so far).
-    pub fn train(&mut self, source: &mut dyn BatchSource, gradient_steps: usize, num_timesteps: u64) -> Result<TrainStats> {
+    pub fn train(
+        &mut self,
+        source: &mut dyn BatchSource,
+        gradient_steps: usize,
+        num_timesteps: u64,
+    ) -> Result<TrainStats> {
         let lr = self.cfg.learning_rate_at(num_timesteps);
         self.set_learning_rate(lr);
         let mut steps = Vec::with_capacity(gradient_steps);
@@ -199,7 +232,9 @@ impl Agent {
     /// `-(log_ent_coef * (log_prob + target_entropy).detach()).mean()`).
     pub(crate) fn entropy_step(&mut self, log_prob: &Tensor) -> (Tensor, Option<Tensor>) {
         let ent_coef = self.log_ent_coef.detach().exp();
-        let Some(opt) = &mut self.ent_coef_opt else { return (ent_coef, None) };
+        let Some(opt) = &mut self.ent_coef_opt else {
+            return (ent_coef, None);
+        };
         let target = self.cfg.target_entropy_for(self.meta.action_dim);
         let loss = -(&self.log_ent_coef * (log_prob + target).detach()).mean(Kind::Float);
         opt.zero_grad();
@@ -262,7 +297,8 @@ fn pair_by_name<'a>(
     vars.sort_by(|a, b| a.0.cmp(&b.0));
     vars.into_iter()
         .map(|(name, t)| {
-            let s = source_of(&name).with_context(|| format!("no source for target variable `{name}`"))?;
+            let s = source_of(&name)
+                .with_context(|| format!("no source for target variable `{name}`"))?;
             Ok((s.shallow_clone(), t))
         })
         .collect()
@@ -270,13 +306,22 @@ fn pair_by_name<'a>(
 
 fn summarise(steps: &[StepStats], lr: f64, n_updates: u64) -> TrainStats {
     let mean = |xs: Vec<&Tensor>| {
-        if xs.is_empty() { 0.0 } else { xs.iter().map(|t| scalar(t)).sum::<f64>() / xs.len() as f64 }
+        if xs.is_empty() {
+            0.0
+        } else {
+            xs.iter().map(|t| scalar(t)).sum::<f64>() / xs.len() as f64
+        }
     };
     TrainStats {
         critic_loss: mean(steps.iter().map(|s| &s.critic_loss).collect()),
         actor_loss: mean(steps.iter().filter_map(|s| s.actor_loss.as_ref()).collect()),
         ent_coef: mean(steps.iter().filter_map(|s| s.ent_coef.as_ref()).collect()),
-        ent_coef_loss: mean(steps.iter().filter_map(|s| s.ent_coef_loss.as_ref()).collect()),
+        ent_coef_loss: mean(
+            steps
+                .iter()
+                .filter_map(|s| s.ent_coef_loss.as_ref())
+                .collect(),
+        ),
         learning_rate: lr,
         n_updates,
     }

@@ -46,7 +46,9 @@ pub fn collate(transitions: &[Transition], action_dim: usize, device: Device) ->
     let col = |v: Vec<f32>| Tensor::from_slice(&v).view([b, 1]).to_device(device);
     Ok(Batch {
         obs: obs_batch(transitions.iter().map(|t| &t.obs), device)?,
-        actions: Tensor::from_slice(&actions).view([b, action_dim as i64]).to_device(device),
+        actions: Tensor::from_slice(&actions)
+            .view([b, action_dim as i64])
+            .to_device(device),
         rewards: col(rewards),
         terminated: col(terminated),
         next_obs: obs_batch(transitions.iter().map(|t| &t.next_obs), device)?,
@@ -55,7 +57,10 @@ pub fn collate(transitions: &[Transition], action_dim: usize, device: Device) ->
 
 /// Stacks observations: `vector` is each observation's frames' vectors concatenated (newest
 /// first); octrees go sample-major (sample 0 frame 0, sample 0 frame 1, sample 1 frame 0, ...).
-pub fn obs_batch<'a>(obs: impl ExactSizeIterator<Item = &'a Observation>, device: Device) -> Result<ObsBatch> {
+pub fn obs_batch<'a>(
+    obs: impl ExactSizeIterator<Item = &'a Observation>,
+    device: Device,
+) -> Result<ObsBatch> {
     let b = obs.len() as i64;
     let mut vector = Vec::new();
     let mut octrees = Vec::new();
@@ -90,13 +95,26 @@ pub fn obs_batch<'a>(obs: impl ExactSizeIterator<Item = &'a Observation>, device
         VisualBatch::Octree(octrees)
     } else if let Some(n) = n_points {
         let frames = (xyz.len() / (3 * n.max(1))) as i64;
-        let to = |v: &[f32]| Tensor::from_slice(v).view([frames, n as i64, 3]).to_device(device);
-        let rgb = if rgb.len() == xyz.len() { Some(to(&rgb)) } else { None };
+        let to = |v: &[f32]| {
+            Tensor::from_slice(v)
+                .view([frames, n as i64, 3])
+                .to_device(device)
+        };
+        let rgb = if rgb.len() == xyz.len() {
+            Some(to(&rgb))
+        } else {
+            None
+        };
         VisualBatch::Points { xyz: to(&xyz), rgb }
     } else {
         VisualBatch::None
     };
-    Ok(ObsBatch { vector: Tensor::from_slice(&vector).view([b, width]).to_device(device), visual })
+    Ok(ObsBatch {
+        vector: Tensor::from_slice(&vector)
+            .view([b, width])
+            .to_device(device),
+        visual,
+    })
 }
 
 /// Standard-normal noise from a seeded ChaCha stream (not torch's global generator), so a
@@ -116,12 +134,16 @@ pub struct RngState {
 
 impl NoiseRng {
     pub fn new(seed: u64) -> Self {
-        Self { rng: ChaCha8Rng::seed_from_u64(seed) }
+        Self {
+            rng: ChaCha8Rng::seed_from_u64(seed),
+        }
     }
 
     pub fn normal(&mut self, shape: [i64; 2], device: Device) -> Tensor {
         let n = (shape[0] * shape[1]) as usize;
-        let v: Vec<f32> = (0..n).map(|_| StandardNormal.sample(&mut self.rng)).collect();
+        let v: Vec<f32> = (0..n)
+            .map(|_| StandardNormal.sample(&mut self.rng))
+            .collect();
         Tensor::from_slice(&v).view(shape).to_device(device)
     }
 
@@ -153,30 +175,56 @@ mod tests {
     use std::sync::Arc;
 
     fn transition(v: f32, terminated: bool) -> Transition {
-        let f = |x: f32| Arc::new(Frame { visual: Visual::None, vector: vec![x, x + 0.5] });
+        let f = |x: f32| {
+            Arc::new(Frame {
+                visual: Visual::None,
+                vector: vec![x, x + 0.5],
+            })
+        };
         Transition {
             actor_id: 0,
             episode_id: 0,
             step: 0,
             policy_version: 0,
-            obs: Observation { frames: vec![f(v), f(v - 1.0)] },
+            obs: Observation {
+                frames: vec![f(v), f(v - 1.0)],
+            },
             action: [v, 2.0, 3.0, 4.0, 5.0],
             reward: v * 10.0,
             terminated,
             truncated: !terminated,
-            next_obs: Observation { frames: vec![f(v + 1.0), f(v)] },
+            next_obs: Observation {
+                frames: vec![f(v + 1.0), f(v)],
+            },
             stages: Default::default(),
         }
     }
 
     #[test]
     fn collate_stacks_frames_and_keeps_only_terminations() {
-        let b = collate(&[transition(1.0, true), transition(2.0, false)], 2, Device::Cpu).unwrap();
+        let b = collate(
+            &[transition(1.0, true), transition(2.0, false)],
+            2,
+            Device::Cpu,
+        )
+        .unwrap();
         assert_eq!(b.obs.vector.size(), vec![2, 4]);
-        assert_eq!(Vec::<f32>::try_from(&b.obs.vector.get(1)).unwrap(), vec![2.0, 2.5, 1.0, 1.5]);
-        assert_eq!(Vec::<f32>::try_from(&b.actions.flatten(0, 1)).unwrap(), vec![1.0, 2.0, 2.0, 2.0]);
-        assert_eq!(Vec::<f32>::try_from(&b.terminated.flatten(0, 1)).unwrap(), vec![1.0, 0.0]);
-        assert_eq!(Vec::<f32>::try_from(&b.rewards.flatten(0, 1)).unwrap(), vec![10.0, 20.0]);
+        assert_eq!(
+            Vec::<f32>::try_from(&b.obs.vector.get(1)).unwrap(),
+            vec![2.0, 2.5, 1.0, 1.5]
+        );
+        assert_eq!(
+            Vec::<f32>::try_from(&b.actions.flatten(0, 1)).unwrap(),
+            vec![1.0, 2.0, 2.0, 2.0]
+        );
+        assert_eq!(
+            Vec::<f32>::try_from(&b.terminated.flatten(0, 1)).unwrap(),
+            vec![1.0, 0.0]
+        );
+        assert_eq!(
+            Vec::<f32>::try_from(&b.rewards.flatten(0, 1)).unwrap(),
+            vec![10.0, 20.0]
+        );
         assert!(collate(&[], 2, Device::Cpu).is_err());
     }
 
@@ -185,6 +233,8 @@ mod tests {
         let mut a = NoiseRng::new(7);
         let _ = a.normal([3, 5], Device::Cpu);
         let mut b = NoiseRng::from_state(&a.state()).unwrap();
-        assert!(a.normal([4, 2], Device::Cpu).equal(&b.normal([4, 2], Device::Cpu)));
+        assert!(a
+            .normal([4, 2], Device::Cpu)
+            .equal(&b.normal([4, 2], Device::Cpu)));
     }
 }

@@ -19,7 +19,12 @@ pub struct ReplayBuffer {
 impl ReplayBuffer {
     pub fn new(capacity: usize, seed: u64) -> Self {
         assert!(capacity > 0, "replay buffer capacity must be positive");
-        Self { capacity, items: Vec::with_capacity(capacity.min(1 << 16)), next: 0, rng: ChaCha8Rng::seed_from_u64(seed) }
+        Self {
+            capacity,
+            items: Vec::with_capacity(capacity.min(1 << 16)),
+            next: 0,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+        }
     }
 
     /// Inserts a transition, overwriting the oldest one when full.
@@ -47,7 +52,9 @@ impl BatchSource for ReplayBuffer {
             bail!("cannot sample from an empty replay buffer");
         }
         let n = self.items.len();
-        Ok((0..batch_size).map(|_| self.items[self.rng.random_range(0..n)].clone()).collect())
+        Ok((0..batch_size)
+            .map(|_| self.items[self.rng.random_range(0..n)].clone())
+            .collect())
     }
 }
 
@@ -58,7 +65,13 @@ mod tests {
     use std::sync::Arc;
 
     fn t(reward: f32) -> Transition {
-        let obs = Observation::after_reset(Arc::new(Frame { visual: Visual::None, vector: vec![reward] }), 1);
+        let obs = Observation::after_reset(
+            Arc::new(Frame {
+                visual: Visual::None,
+                vector: vec![reward],
+            }),
+            1,
+        );
         Transition {
             actor_id: 0,
             episode_id: 0,
@@ -87,6 +100,9 @@ mod tests {
             counts[x.reward as usize] += 1;
         }
         assert_eq!(&counts[..2], &[0, 0], "oldest two were overwritten");
-        assert!(counts[2..].iter().all(|&c| (800..1200).contains(&c)), "{counts:?}");
+        assert!(
+            counts[2..].iter().all(|&c| (800..1200).contains(&c)),
+            "{counts:?}"
+        );
     }
 }

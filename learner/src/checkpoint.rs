@@ -78,7 +78,10 @@ pub fn save(agent: &Agent, progress: &Progress, dir: &Path) -> Result<()> {
         noise: agent.noise.state(),
     };
     write_atomic(&dir.join(TENSORS_FILE), &write_tensors(&named, None)?)?;
-    write_atomic(&dir.join(MANIFEST_FILE), serde_json::to_string_pretty(&manifest)?.as_bytes())
+    write_atomic(
+        &dir.join(MANIFEST_FILE),
+        serde_json::to_string_pretty(&manifest)?.as_bytes(),
+    )
 }
 
 /// Rebuilds the agent of a checkpoint on `device`.
@@ -91,7 +94,12 @@ pub fn load(dir: &Path, device: Device) -> Result<(Agent, Manifest)> {
     }
     let bytes = std::fs::read(dir.join(TENSORS_FILE))?;
     let tensors: HashMap<String, Tensor> = read_tensors(&bytes)?.0.into_iter().collect();
-    let mut agent = Agent::new(m.config.clone(), m.policy.extractor.clone(), m.policy.action_dim, device)?;
+    let mut agent = Agent::new(
+        m.config.clone(),
+        m.policy.extractor.clone(),
+        m.policy.action_dim,
+        device,
+    )?;
     if agent.meta != m.policy {
         bail!("checkpoint policy metadata does not match its config");
     }
@@ -101,9 +109,17 @@ pub fn load(dir: &Path, device: Device) -> Result<(Agent, Manifest)> {
     if let Some((vs, _)) = &agent.actor_target {
         fill(vs, "actor_target", &tensors)?;
     }
-    copy_into(&mut agent.log_ent_coef.shallow_clone(), "log_ent_coef", &tensors)?;
-    agent.actor_opt.load_state(&tensors, "opt.actor", m.actor_opt_step)?;
-    agent.critic_opt.load_state(&tensors, "opt.critic", m.critic_opt_step)?;
+    copy_into(
+        &mut agent.log_ent_coef.shallow_clone(),
+        "log_ent_coef",
+        &tensors,
+    )?;
+    agent
+        .actor_opt
+        .load_state(&tensors, "opt.actor", m.actor_opt_step)?;
+    agent
+        .critic_opt
+        .load_state(&tensors, "opt.critic", m.critic_opt_step)?;
     match (&mut agent.ent_coef_opt, m.ent_coef_opt_step) {
         (Some(o), Some(step)) => o.load_state(&tensors, "opt.ent_coef", step)?,
         (None, None) => {}
@@ -123,9 +139,15 @@ fn fill(vs: &nn::VarStore, prefix: &str, tensors: &HashMap<String, Tensor>) -> R
 }
 
 fn copy_into(dst: &mut Tensor, key: &str, tensors: &HashMap<String, Tensor>) -> Result<()> {
-    let src = tensors.get(key).with_context(|| format!("checkpoint lacks `{key}`"))?;
+    let src = tensors
+        .get(key)
+        .with_context(|| format!("checkpoint lacks `{key}`"))?;
     if src.size() != dst.size() {
-        bail!("`{key}`: shape {:?} in the checkpoint, {:?} here", src.size(), dst.size());
+        bail!(
+            "`{key}`: shape {:?} in the checkpoint, {:?} here",
+            src.size(),
+            dst.size()
+        );
     }
     tch::no_grad(|| dst.copy_(src));
     Ok(())

@@ -25,9 +25,18 @@ impl Critics {
         out_dim: i64,
         extractor: Option<&ExtractorSpec>,
     ) -> Result<Self> {
-        let extractor = extractor.map(|spec| build_extractor(&(p / "extractor"), spec)).transpose()?;
+        let extractor = extractor
+            .map(|spec| build_extractor(&(p / "extractor"), spec))
+            .transpose()?;
         let nets = (0..n_critics)
-            .map(|i| Mlp::head(&(p / format!("q{i}")), features_dim + action_dim, net_arch, out_dim))
+            .map(|i| {
+                Mlp::head(
+                    &(p / format!("q{i}")),
+                    features_dim + action_dim,
+                    net_arch,
+                    out_dim,
+                )
+            })
             .collect();
         Ok(Self { extractor, nets })
     }
@@ -43,7 +52,14 @@ impl Critics {
     /// All critics at `(features, actions)`: [B, n_critics, out_dim].
     pub fn forward(&self, features: &Tensor, actions: &Tensor) -> Tensor {
         let input = Tensor::cat(&[features, actions], 1);
-        Tensor::stack(&self.nets.iter().map(|q| q.forward(&input)).collect::<Vec<_>>(), 1)
+        Tensor::stack(
+            &self
+                .nets
+                .iter()
+                .map(|q| q.forward(&input))
+                .collect::<Vec<_>>(),
+            1,
+        )
     }
 
     /// The first critic only: [B, out_dim] (TD3's actor loss).
@@ -103,7 +119,10 @@ mod tests {
         let f = Tensor::ones([4, 3], (Kind::Float, Device::Cpu));
         let a = Tensor::zeros([4, 2], (Kind::Float, Device::Cpu));
         assert_eq!(c.forward(&f, &a).size(), vec![4, 2, 5]);
-        assert!(c.forward(&f, &a).select(1, 0).equal(&c.forward_first(&f, &a)));
+        assert!(c
+            .forward(&f, &a)
+            .select(1, 0)
+            .equal(&c.forward_first(&f, &a)));
         assert!(vs.variables().contains_key("q1.2.weight"));
     }
 }

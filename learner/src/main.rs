@@ -46,7 +46,11 @@ fn parse_device(s: &str) -> Result<Device> {
     match s {
         "cpu" => Ok(Device::Cpu),
         "cuda" => Ok(Device::cuda_if_available()).and_then(|d| {
-            if d == Device::Cpu { bail!("--device cuda: no CUDA device available") } else { Ok(d) }
+            if d == Device::Cpu {
+                bail!("--device cuda: no CUDA device available")
+            } else {
+                Ok(d)
+            }
         }),
         other => match other.strip_prefix("cuda:").and_then(|n| n.parse().ok()) {
             Some(n) => Ok(Device::Cuda(n)),
@@ -57,21 +61,34 @@ fn parse_device(s: &str) -> Result<Device> {
 
 fn main() -> Result<()> {
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
     let device = parse_device(&cli.device)?;
     tch::set_num_threads(cli.threads);
     match cli.command {
-        Command::Pendulum { steps, seed, algo, json } => {
-            let report = pendulum::train_and_evaluate(pendulum::zoo_config(algo, seed, steps), device)?;
+        Command::Pendulum {
+            steps,
+            seed,
+            algo,
+            json,
+        } => {
+            let report =
+                pendulum::train_and_evaluate(pendulum::zoo_config(algo, seed, steps), device)?;
             if json {
                 println!("{}", serde_json::to_string(&report)?);
             } else {
                 println!(
                     "{} seed {}: mean_return {:.1} ± {:.1} after {} steps, {:.0} s",
-                    report.algo, report.seed, report.mean_return, report.std_return, report.steps, report.wall_seconds
+                    report.algo,
+                    report.seed,
+                    report.mean_return,
+                    report.std_return,
+                    report.steps,
+                    report.wall_seconds
                 );
             }
         }

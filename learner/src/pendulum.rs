@@ -45,7 +45,12 @@ pub struct StepResult {
 
 impl Pendulum {
     pub fn new(seed: u64) -> Self {
-        Self { theta: 0.0, theta_dot: 0.0, steps: 0, rng: ChaCha8Rng::seed_from_u64(seed) }
+        Self {
+            theta: 0.0,
+            theta_dot: 0.0,
+            steps: 0,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+        }
     }
 
     /// Uniform initial state in [-pi, pi] x [-1, 1].
@@ -57,7 +62,11 @@ impl Pendulum {
     }
 
     pub fn obs(&self) -> [f32; 3] {
-        [self.theta.cos() as f32, self.theta.sin() as f32, self.theta_dot as f32]
+        [
+            self.theta.cos() as f32,
+            self.theta.sin() as f32,
+            self.theta_dot as f32,
+        ]
     }
 
     /// Applies `torque` (clipped to ±2 N m).
@@ -65,12 +74,17 @@ impl Pendulum {
         let u = torque.clamp(-MAX_TORQUE, MAX_TORQUE);
         let (th, thdot) = (self.theta, self.theta_dot);
         let cost = angle_normalize(th).powi(2) + 0.1 * thdot * thdot + 0.001 * u * u;
-        let new_thdot = thdot + (3.0 * G / (2.0 * LENGTH) * th.sin() + 3.0 / (MASS * LENGTH * LENGTH) * u) * DT;
+        let new_thdot =
+            thdot + (3.0 * G / (2.0 * LENGTH) * th.sin() + 3.0 / (MASS * LENGTH * LENGTH) * u) * DT;
         let new_thdot = new_thdot.clamp(-MAX_SPEED, MAX_SPEED);
         self.theta = th + new_thdot * DT;
         self.theta_dot = new_thdot;
         self.steps += 1;
-        StepResult { obs: self.obs(), reward: -cost, truncated: self.steps >= MAX_EPISODE_STEPS }
+        StepResult {
+            obs: self.obs(),
+            reward: -cost,
+            truncated: self.steps >= MAX_EPISODE_STEPS,
+        }
     }
 }
 
@@ -108,7 +122,13 @@ pub fn zoo_config(algo: Algo, seed: u64, total_timesteps: u64) -> LearnerConfig 
         td3: Default::default(),
     };
     match algo {
-        Algo::Tqc => LearnerConfig { tqc: common::config::learner::TqcConfig { n_quantiles: 25, top_quantiles_to_drop_per_net: 2 }, ..base },
+        Algo::Tqc => LearnerConfig {
+            tqc: common::config::learner::TqcConfig {
+                n_quantiles: 25,
+                top_quantiles_to_drop_per_net: 2,
+            },
+            ..base
+        },
         Algo::Sac => base,
         // td3.yml: gamma 0.98, buffer 200k, learning_starts 10k, normal noise 0.1, [400, 300].
         Algo::Td3 => LearnerConfig {
@@ -136,11 +156,20 @@ pub struct PendulumReport {
 }
 
 fn obs_of(o: [f32; 3]) -> Observation {
-    Observation::after_reset(Arc::new(Frame { visual: Visual::None, vector: o.to_vec() }), 1)
+    Observation::after_reset(
+        Arc::new(Frame {
+            visual: Visual::None,
+            vector: o.to_vec(),
+        }),
+        1,
+    )
 }
 
 fn single(o: &[f32; 3], device: Device) -> ObsBatch {
-    ObsBatch { vector: Tensor::from_slice(o).view([1, 3]).to_device(device), visual: VisualBatch::None }
+    ObsBatch {
+        vector: Tensor::from_slice(o).view([1, 3]).to_device(device),
+        visual: VisualBatch::None,
+    }
 }
 
 /// Trains like SB3's `learn()` (uniform random actions before `learning_starts`, then policy
@@ -161,9 +190,12 @@ pub fn train_and_evaluate(cfg: LearnerConfig, device: Device) -> Result<Pendulum
             rng.random_range(-1.0f32..=1.0)
         } else {
             let noise = explore.normal([1, 1], device);
-            let mut a = agent.act(&single(&obs, device), Some(&noise)).double_value(&[0, 0]) as f32;
+            let mut a = agent
+                .act(&single(&obs, device), Some(&noise))
+                .double_value(&[0, 0]) as f32;
             if cfg.action_noise_std > 0.0 {
-                let n: f32 = rand_distr::Distribution::sample(&rand_distr::StandardNormal, &mut rng);
+                let n: f32 =
+                    rand_distr::Distribution::sample(&rand_distr::StandardNormal, &mut rng);
                 a = (a + n * cfg.action_noise_std as f32).clamp(-1.0, 1.0);
             }
             a
@@ -189,7 +221,13 @@ pub fn train_and_evaluate(cfg: LearnerConfig, device: Device) -> Result<Pendulum
         if r.truncated {
             episodes += 1;
             if episodes % 10 == 0 {
-                info!(t, episodes, episode_return, ent_coef = last_train.ent_coef, "pendulum");
+                info!(
+                    t,
+                    episodes,
+                    episode_return,
+                    ent_coef = last_train.ent_coef,
+                    "pendulum"
+                );
             }
             episode_return = 0.0;
             obs = env.reset();
@@ -206,7 +244,8 @@ pub fn train_and_evaluate(cfg: LearnerConfig, device: Device) -> Result<Pendulum
     }
     let eval_returns = evaluate(&agent, cfg.seed.wrapping_add(1000), 10, device);
     let mean = eval_returns.iter().sum::<f64>() / eval_returns.len() as f64;
-    let var = eval_returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / eval_returns.len() as f64;
+    let var =
+        eval_returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / eval_returns.len() as f64;
     Ok(PendulumReport {
         algo: cfg.algo.name().into(),
         seed: cfg.seed,
@@ -267,7 +306,9 @@ mod tests {
     fn truncates_at_200_steps_from_a_bounded_start() {
         let mut env = Pendulum::new(3);
         let o = env.reset();
-        assert!(o[2].abs() <= 1.0 && ((o[0] as f64).powi(2) + (o[1] as f64).powi(2) - 1.0).abs() < 1e-6);
+        assert!(
+            o[2].abs() <= 1.0 && ((o[0] as f64).powi(2) + (o[1] as f64).powi(2) - 1.0).abs() < 1e-6
+        );
         for i in 1..=MAX_EPISODE_STEPS {
             assert_eq!(env.step(0.0).truncated, i == MAX_EPISODE_STEPS);
         }
@@ -284,7 +325,10 @@ mod tests {
             let report = train_and_evaluate(cfg, Device::Cpu).unwrap();
             assert_eq!(report.eval_returns.len(), 10);
             assert!(report.mean_return.is_finite() && report.mean_return < 0.0);
-            assert!(report.last_train.critic_loss.is_finite() && report.last_train.n_updates == 200, "{algo:?}");
+            assert!(
+                report.last_train.critic_loss.is_finite() && report.last_train.n_updates == 200,
+                "{algo:?}"
+            );
         }
     }
 }

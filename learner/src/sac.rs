@@ -12,21 +12,32 @@ pub fn update(agent: &mut Agent, batch: &Batch) -> StepStats {
 
     let target = tch::no_grad(|| {
         let (_, next_actions, next_log_prob) = agent.sample_policy(&batch.next_obs);
-        let next_features = agent.critic_target.features(&batch.next_obs, &Tensor::new());
-        let next_q = agent.critic_target.forward(&next_features, &next_actions).squeeze_dim(2);
+        let next_features = agent
+            .critic_target
+            .features(&batch.next_obs, &Tensor::new());
+        let next_q = agent
+            .critic_target
+            .forward(&next_features, &next_actions)
+            .squeeze_dim(2);
         let (min_q, _) = next_q.min_dim(1, true);
         let soft = min_q - &ent_coef * next_log_prob;
         &batch.rewards + (1.0f64 - &batch.terminated) * agent.cfg.gamma * soft
     });
 
     let critic_features = agent.critic.features(&batch.obs, &features);
-    let current = agent.critic.forward(&critic_features, &batch.actions).squeeze_dim(2);
+    let current = agent
+        .critic
+        .forward(&critic_features, &batch.actions)
+        .squeeze_dim(2);
     let critic_loss = mse_per_critic(&current, &target) * 0.5;
     agent.critic_step(&critic_loss);
 
     let critic_features = tch::no_grad(|| agent.critic.features(&batch.obs, &features));
     let actor_loss = agent.actor_step(|a| {
-        let q_pi = a.critic.forward(&critic_features, &actions_pi).squeeze_dim(2);
+        let q_pi = a
+            .critic
+            .forward(&critic_features, &actions_pi)
+            .squeeze_dim(2);
         let (min_q_pi, _) = q_pi.min_dim(1, true);
         (&ent_coef * &log_prob - min_q_pi).mean(Kind::Float)
     });
@@ -35,12 +46,20 @@ pub fn update(agent: &mut Agent, batch: &Batch) -> StepStats {
         agent.polyak_critics();
     }
     agent.n_updates += 1;
-    StepStats { critic_loss: critic_loss.detach(), actor_loss: Some(actor_loss), ent_coef: Some(ent_coef), ent_coef_loss }
+    StepStats {
+        critic_loss: critic_loss.detach(),
+        actor_loss: Some(actor_loss),
+        ent_coef: Some(ent_coef),
+        ent_coef_loss,
+    }
 }
 
 /// `sum_i mse(current[:, i], target)` for `current` [B, n_critics] and `target` [B, 1].
 pub fn mse_per_critic(current: &Tensor, target: &Tensor) -> Tensor {
-    (current - target).square().mean_dim(0, false, Kind::Float).sum(Kind::Float)
+    (current - target)
+        .square()
+        .mean_dim(0, false, Kind::Float)
+        .sum(Kind::Float)
 }
 
 #[cfg(test)]

@@ -12,20 +12,34 @@ pub fn update(agent: &mut Agent, batch: &Batch) -> StepStats {
     agent.n_updates += 1;
     let cfg = agent.cfg.td3.clone();
     let target = tch::no_grad(|| {
-        let (_, actor_target) = agent.actor_target.as_ref().expect("TD3 agent has an actor target");
+        let (_, actor_target) = agent
+            .actor_target
+            .as_ref()
+            .expect("TD3 agent has an actor target");
         let b = batch.len();
-        let noise = agent.noise.normal([b, agent.action_dim()], agent.device) * cfg.target_policy_noise;
+        let noise =
+            agent.noise.normal([b, agent.action_dim()], agent.device) * cfg.target_policy_noise;
         let noise = noise.clamp(-cfg.target_noise_clip, cfg.target_noise_clip);
-        let next_actions = (actor_target.deterministic(&actor_target.features(&batch.next_obs)) + noise).clamp(-1.0, 1.0);
-        let next_features = agent.critic_target.features(&batch.next_obs, &tch::Tensor::new());
-        let next_q = agent.critic_target.forward(&next_features, &next_actions).squeeze_dim(2);
+        let next_actions = (actor_target.deterministic(&actor_target.features(&batch.next_obs))
+            + noise)
+            .clamp(-1.0, 1.0);
+        let next_features = agent
+            .critic_target
+            .features(&batch.next_obs, &tch::Tensor::new());
+        let next_q = agent
+            .critic_target
+            .forward(&next_features, &next_actions)
+            .squeeze_dim(2);
         let (min_q, _) = next_q.min_dim(1, true);
         &batch.rewards + (1.0f64 - &batch.terminated) * agent.cfg.gamma * min_q
     });
 
     let features = tch::no_grad(|| agent.actor.features(&batch.obs));
     let critic_features = agent.critic.features(&batch.obs, &features);
-    let current = agent.critic.forward(&critic_features, &batch.actions).squeeze_dim(2);
+    let current = agent
+        .critic
+        .forward(&critic_features, &batch.actions)
+        .squeeze_dim(2);
     let critic_loss = mse_per_critic(&current, &target);
     agent.critic_step(&critic_loss);
 
@@ -35,11 +49,18 @@ pub fn update(agent: &mut Agent, batch: &Batch) -> StepStats {
             let features = a.actor.features(&batch.obs);
             let critic_features = tch::no_grad(|| a.critic.features(&batch.obs, &features));
             let actions = a.actor.deterministic(&features);
-            -a.critic.forward_first(&critic_features, &actions).mean(Kind::Float)
+            -a.critic
+                .forward_first(&critic_features, &actions)
+                .mean(Kind::Float)
         });
         actor_loss = Some(loss);
         agent.polyak_critics();
         agent.polyak_actor();
     }
-    StepStats { critic_loss: critic_loss.detach(), actor_loss, ent_coef: None, ent_coef_loss: None }
+    StepStats {
+        critic_loss: critic_loss.detach(),
+        actor_loss,
+        ent_coef: None,
+        ent_coef_loss: None,
+    }
 }

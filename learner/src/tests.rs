@@ -12,13 +12,22 @@ use crate::checkpoint;
 const OBS: usize = 6;
 
 fn small(algo: Algo, seed: u64) -> Agent {
-    let cfg = LearnerConfig { algo, seed, net_arch: vec![32, 32], batch_size: 16, total_timesteps: 1000, ..Default::default() };
+    let cfg = LearnerConfig {
+        algo,
+        seed,
+        net_arch: vec![32, 32],
+        batch_size: 16,
+        total_timesteps: 1000,
+        ..Default::default()
+    };
     Agent::new(cfg, ExtractorSpec::flat(OBS as i64), 5, Device::Cpu).unwrap()
 }
 
 fn buffer() -> ReplayBuffer {
     let mut b = ReplayBuffer::new(256, 9);
-    random_transitions(256, OBS, 4).into_iter().for_each(|t| b.push(t));
+    random_transitions(256, OBS, 4)
+        .into_iter()
+        .for_each(|t| b.push(t));
     b
 }
 
@@ -26,7 +35,11 @@ fn buffer() -> ReplayBuffer {
 fn state(a: &Agent) -> Vec<(String, Tensor)> {
     let mut out = Vec::new();
     let mut add = |p: &str, vs: &nn::VarStore| {
-        let mut v: Vec<_> = vs.variables().into_iter().map(|(n, t)| (format!("{p}/{n}"), t)).collect();
+        let mut v: Vec<_> = vs
+            .variables()
+            .into_iter()
+            .map(|(n, t)| (format!("{p}/{n}"), t))
+            .collect();
         v.sort_by(|x, y| x.0.cmp(&y.0));
         out.extend(v);
     };
@@ -39,7 +52,9 @@ fn state(a: &Agent) -> Vec<(String, Tensor)> {
     out.push(("log_ent_coef".into(), a.log_ent_coef.detach()));
     out.extend(a.actor_opt.state_tensors("actor_opt"));
     out.extend(a.critic_opt.state_tensors("critic_opt"));
-    out.into_iter().map(|(n, t)| (n, t.detach().copy())).collect()
+    out.into_iter()
+        .map(|(n, t)| (n, t.detach().copy()))
+        .collect()
 }
 
 fn assert_same(a: &Agent, b: &Agent) {
@@ -61,7 +76,10 @@ fn seeded_update_is_deterministic() {
         assert_same(&a, &b);
         let mut c = small(algo, 6);
         let sc = c.train(&mut buffer(), 4, 100).unwrap();
-        assert_ne!(sa.critic_loss, sc.critic_loss, "{algo:?}: another seed gives other updates");
+        assert_ne!(
+            sa.critic_loss, sc.critic_loss,
+            "{algo:?}: another seed gives other updates"
+        );
     }
 }
 
@@ -72,23 +90,39 @@ fn updates_change_networks_and_targets_slowly() {
     a.train(&mut buffer(), 2, 0).unwrap();
     let after = state(&a);
     let changed = |prefix: &str| {
-        before.iter().zip(&after).filter(|(x, _)| x.0.starts_with(prefix)).any(|(x, y)| !x.1.equal(&y.1))
+        before
+            .iter()
+            .zip(&after)
+            .filter(|(x, _)| x.0.starts_with(prefix))
+            .any(|(x, y)| !x.1.equal(&y.1))
     };
-    assert!(changed("actor/") && changed("critic/") && changed("target/") && changed("log_ent_coef"));
+    assert!(
+        changed("actor/") && changed("critic/") && changed("target/") && changed("log_ent_coef")
+    );
     // tau = 4e-5: targets move by at most tau * |critic - target| per step.
     let (c, t) = (a.critic_vs.variables(), a.critic_target_vs.variables());
-    let max_gap = (&c["q0.0.weight"] - &t["q0.0.weight"]).abs().max().double_value(&[]);
+    let max_gap = (&c["q0.0.weight"] - &t["q0.0.weight"])
+        .abs()
+        .max()
+        .double_value(&[]);
     assert!(max_gap > 0.0 && max_gap < 0.01, "{max_gap}");
 }
 
 #[test]
 fn checkpoint_resume_gives_identical_next_updates() {
     for algo in [Algo::Tqc, Algo::Sac, Algo::Td3] {
-        let dir = std::env::temp_dir().join(format!("learner-ckpt-test-{}-{}", std::process::id(), algo.name()));
+        let dir = std::env::temp_dir().join(format!(
+            "learner-ckpt-test-{}-{}",
+            std::process::id(),
+            algo.name()
+        ));
         let mut a = small(algo, 3);
         let mut buf_a = buffer();
         a.train(&mut buf_a, 3, 10).unwrap();
-        let progress = checkpoint::Progress { num_timesteps: 10, episodes: 1 };
+        let progress = checkpoint::Progress {
+            num_timesteps: 10,
+            episodes: 1,
+        };
         checkpoint::save(&a, &progress, &dir).unwrap();
         let mut buf_b = buf_a.clone();
         let next_a = a.train(&mut buf_a, 3, 20).unwrap();
@@ -105,17 +139,52 @@ fn checkpoint_resume_gives_identical_next_updates() {
 
 #[test]
 fn separate_critic_extractor_is_wired() {
-    let cfg = LearnerConfig { share_features_extractor: false, net_arch: vec![16], batch_size: 8, ..Default::default() };
+    let cfg = LearnerConfig {
+        share_features_extractor: false,
+        net_arch: vec![16],
+        batch_size: 8,
+        ..Default::default()
+    };
     let mut a = Agent::new(cfg, ExtractorSpec::flat(OBS as i64), 5, Device::Cpu).unwrap();
     assert!(a.critic.extractor.is_some() && a.critic_target.extractor.is_some());
-    assert!(a.train(&mut buffer(), 2, 0).unwrap().critic_loss.is_finite());
+    assert!(a
+        .train(&mut buffer(), 2, 0)
+        .unwrap()
+        .critic_loss
+        .is_finite());
 }
 
 #[test]
 fn bad_hyperparameters_are_rejected() {
-    let cfg = LearnerConfig { batch_size: 0, ..Default::default() };
-    let e = Agent::new(cfg, ExtractorSpec::flat(3), 1, Device::Cpu).err().unwrap();
+    let cfg = LearnerConfig {
+        batch_size: 0,
+        ..Default::default()
+    };
+    let e = Agent::new(cfg, ExtractorSpec::flat(3), 1, Device::Cpu)
+        .err()
+        .unwrap();
     assert!(e.to_string().contains("learner.batch_size"), "{e}");
-    let bad_spec = ExtractorSpec { kind: "nope".into(), config: Default::default() };
+    let bad_spec = ExtractorSpec {
+        kind: "nope".into(),
+        config: Default::default(),
+    };
     assert!(Agent::new(LearnerConfig::default(), bad_spec, 1, Device::Cpu).is_err());
+}
+
+#[test]
+fn td3_updates_the_actor_every_second_step() {
+    let mut a = small(Algo::Td3, 2);
+    let actor = |a: &Agent| a.actor_vs.variables()["mu.weight"].detach().copy();
+    let target = |a: &Agent| {
+        a.critic_target_vs.variables()["q0.0.weight"]
+            .detach()
+            .copy()
+    };
+    let (actor0, target0) = (actor(&a), target(&a));
+    let s = a.train(&mut buffer(), 1, 0).unwrap();
+    assert_eq!(s.actor_loss, 0.0, "no actor step after the first update");
+    assert!(actor(&a).equal(&actor0) && target(&a).equal(&target0));
+    a.train(&mut buffer(), 1, 0).unwrap();
+    assert!(!actor(&a).equal(&actor0) && !target(&a).equal(&target0));
+    assert!(a.ent_coef_opt.is_none());
 }

@@ -21,7 +21,9 @@ pub fn update(agent: &mut Agent, batch: &Batch) -> StepStats {
     // 3. Targets from the target critics at (s', a' ~ pi(s')).
     let target = tch::no_grad(|| {
         let (_, next_actions, next_log_prob) = agent.sample_policy(&batch.next_obs);
-        let next_features = agent.critic_target.features(&batch.next_obs, &Tensor::new());
+        let next_features = agent
+            .critic_target
+            .features(&batch.next_obs, &Tensor::new());
         let next_atoms = agent.critic_target.forward(&next_features, &next_actions);
         let kept = truncated_target_atoms(&next_atoms, n_target);
         let soft = kept - &ent_coef * next_log_prob;
@@ -37,11 +39,11 @@ pub fn update(agent: &mut Agent, batch: &Batch) -> StepStats {
     // 5. Actor step on the mean of all atoms of the updated critics (no truncation).
     let critic_features = tch::no_grad(|| agent.critic.features(&batch.obs, &features));
     let actor_loss = agent.actor_step(|a| {
-        let qf_pi = a.critic.forward(&critic_features, &actions_pi).mean_dim(2, false, Kind::Float).mean_dim(
-            1,
-            true,
-            Kind::Float,
-        );
+        let qf_pi = a
+            .critic
+            .forward(&critic_features, &actions_pi)
+            .mean_dim(2, false, Kind::Float)
+            .mean_dim(1, true, Kind::Float);
         (&ent_coef * &log_prob - qf_pi).mean(Kind::Float)
     });
 
@@ -50,7 +52,12 @@ pub fn update(agent: &mut Agent, batch: &Batch) -> StepStats {
         agent.polyak_critics();
     }
     agent.n_updates += 1;
-    StepStats { critic_loss: critic_loss.detach(), actor_loss: Some(actor_loss), ent_coef: Some(ent_coef), ent_coef_loss }
+    StepStats {
+        critic_loss: critic_loss.detach(),
+        actor_loss: Some(actor_loss),
+        ent_coef: Some(ent_coef),
+        ent_coef_loss,
+    }
 }
 
 /// Pools the target atoms [B, n_critics, n_quantiles] into [B, n_critics * n_quantiles], sorts
@@ -69,7 +76,8 @@ pub fn truncated_target_atoms(atoms: &Tensor, n_target: i64) -> Tensor {
 /// value and that gradient.
 pub fn quantile_huber_loss(current: &Tensor, target: &Tensor) -> Tensor {
     let (value, grad) = tch::no_grad(|| {
-        quantile_huber_cpu(current, target).unwrap_or_else(|| quantile_huber_tensors(current, target))
+        quantile_huber_cpu(current, target)
+            .unwrap_or_else(|| quantile_huber_tensors(current, target))
     });
     value + ((current - current.detach()) * grad).sum(Kind::Float)
 }
@@ -77,7 +85,8 @@ pub fn quantile_huber_loss(current: &Tensor, target: &Tensor) -> Tensor {
 /// Loss and d loss / d current with tensor ops (any device).
 fn quantile_huber_tensors(current: &Tensor, target: &Tensor) -> (Tensor, Tensor) {
     let n_quantiles = current.size()[2];
-    let tau = (Tensor::arange(n_quantiles, (Kind::Float, current.device())) + 0.5) / n_quantiles as f64;
+    let tau =
+        (Tensor::arange(n_quantiles, (Kind::Float, current.device())) + 0.5) / n_quantiles as f64;
     let delta = target.unsqueeze(-2) - current.unsqueeze(-1);
     let abs_delta = delta.abs();
     let huber = (&abs_delta - 0.5).where_self(&abs_delta.gt(1.0), &(delta.square() * 0.5));
@@ -96,7 +105,9 @@ fn quantile_huber_cpu(current: &Tensor, target: &Tensor) -> Option<(Tensor, Tens
     }
     let cur = Vec::<f32>::try_from(&current.detach().contiguous().view([-1])).ok()?;
     let tgt = Vec::<f32>::try_from(&target.contiguous().view([-1])).ok()?;
-    let [b, c, q] = current.size()[..] else { return None };
+    let [b, c, q] = current.size()[..] else {
+        return None;
+    };
     let (b, c, q) = (b as usize, c as usize, q as usize);
     let t = tgt.len() / b;
     let inv_n = 1.0 / (b * c * q * t) as f64;
@@ -113,7 +124,11 @@ fn quantile_huber_cpu(current: &Tensor, target: &Tensor) -> Option<(Tensor, Tens
                 let delta = y - x;
                 let w = if delta < 0.0 { 1.0 - tau } else { tau };
                 let a = delta.abs();
-                loss += w * if a > 1.0 { a - 0.5 } else { 0.5 * delta * delta };
+                loss += w * if a > 1.0 {
+                    a - 0.5
+                } else {
+                    0.5 * delta * delta
+                };
                 g += w * delta.clamp(-1.0, 1.0);
             }
             total += loss as f64;
@@ -121,7 +136,10 @@ fn quantile_huber_cpu(current: &Tensor, target: &Tensor) -> Option<(Tensor, Tens
         }
     }
     let value = Tensor::from_slice(&[(total * inv_n) as f32]).squeeze();
-    Some((value, Tensor::from_slice(&grad).view([b as i64, c as i64, q as i64])))
+    Some((
+        value,
+        Tensor::from_slice(&grad).view([b as i64, c as i64, q as i64]),
+    ))
 }
 
 #[cfg(test)]
@@ -133,7 +151,10 @@ mod tests {
         // Two critics x 3 quantiles; pooled sorted: [-1, 0, 2, 3, 5, 9]; keep 4.
         let atoms = Tensor::from_slice(&[3.0f32, 9.0, 0.0, 5.0, -1.0, 2.0]).view([1, 2, 3]);
         let kept = truncated_target_atoms(&atoms, 4);
-        assert_eq!(Vec::<f32>::try_from(&kept.flatten(0, 1)).unwrap(), vec![-1.0, 0.0, 2.0, 3.0]);
+        assert_eq!(
+            Vec::<f32>::try_from(&kept.flatten(0, 1)).unwrap(),
+            vec![-1.0, 0.0, 2.0, 3.0]
+        );
     }
 
     #[test]
@@ -150,7 +171,8 @@ mod tests {
 
     #[test]
     fn quantile_huber_gradient_points_towards_targets() {
-        let current = Tensor::zeros([1, 1, 1], (Kind::Float, tch::Device::Cpu)).set_requires_grad(true);
+        let current =
+            Tensor::zeros([1, 1, 1], (Kind::Float, tch::Device::Cpu)).set_requires_grad(true);
         let target = Tensor::from_slice(&[0.25f32]).view([1, 1, 1]);
         quantile_huber_loss(&current, &target).backward();
         // d/dc of 0.5 * 0.5 * (0.25 - c)^2 at 0 = -0.125.
@@ -160,7 +182,8 @@ mod tests {
     #[test]
     fn fused_cpu_loss_matches_tensor_ops_and_autograd() {
         tch::manual_seed(0);
-        let mut current = (Tensor::randn([3, 2, 5], (Kind::Float, Device::Cpu)) * 2.0).set_requires_grad(true);
+        let mut current =
+            (Tensor::randn([3, 2, 5], (Kind::Float, Device::Cpu)) * 2.0).set_requires_grad(true);
         let target = Tensor::randn([3, 1, 7], (Kind::Float, Device::Cpu)) * 2.0;
         let (v_cpu, g_cpu) = quantile_huber_cpu(&current, &target).unwrap();
         let (v_t, g_t) = tch::no_grad(|| quantile_huber_tensors(&current, &target));
@@ -171,7 +194,8 @@ mod tests {
         let delta = target.unsqueeze(-2) - current.unsqueeze(-1);
         let a = delta.abs();
         let huber = (&a - 0.5).where_self(&a.gt(1.0), &(delta.square() * 0.5));
-        let loss = ((tau - delta.detach().lt(0.0).to_kind(Kind::Float)).abs() * huber).mean(Kind::Float);
+        let loss =
+            ((tau - delta.detach().lt(0.0).to_kind(Kind::Float)).abs() * huber).mean(Kind::Float);
         loss.backward();
         let reference = current.grad().copy();
         current.zero_grad();
