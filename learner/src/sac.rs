@@ -42,6 +42,7 @@ pub fn update(agent: &mut Agent, batch: &Batch) -> StepStats {
         (&ent_coef * &log_prob - min_q_pi).mean(Kind::Float)
     });
 
+    #[allow(clippy::manual_is_multiple_of)] // is_multiple_of needs Rust 1.87 (MSRV 1.86)
     if agent.n_updates % agent.cfg.target_update_interval as u64 == 0 {
         agent.polyak_critics();
     }

@@ -44,6 +44,7 @@ pub fn update(agent: &mut Agent, batch: &Batch) -> StepStats {
     agent.critic_step(&critic_loss);
 
     let mut actor_loss = None;
+    #[allow(clippy::manual_is_multiple_of)] // is_multiple_of needs Rust 1.87 (MSRV 1.86)
     if agent.n_updates % cfg.policy_delay as u64 == 0 {
         let loss = agent.actor_step(|a| {
             let features = a.actor.features(&batch.obs);

@@ -48,6 +48,7 @@ pub fn update(agent: &mut Agent, batch: &Batch) -> StepStats {
     });
 
     // 6. Target update.
+    #[allow(clippy::manual_is_multiple_of)] // is_multiple_of needs Rust 1.87 (MSRV 1.86)
     if agent.n_updates % agent.cfg.target_update_interval as u64 == 0 {
         agent.polyak_critics();
     }

@@ -269,8 +269,11 @@ pub fn write_tensors(
     Ok(safetensors::serialize(views, metadata)?)
 }
 
+/// Tensors with their names, sorted by name.
+pub type NamedTensors = Vec<(String, Tensor)>;
+
 /// Parses safetensors bytes into CPU tensors and the string metadata.
-pub fn read_tensors(bytes: &[u8]) -> Result<(Vec<(String, Tensor)>, HashMap<String, String>)> {
+pub fn read_tensors(bytes: &[u8]) -> Result<(NamedTensors, HashMap<String, String>)> {
     let st = SafeTensors::deserialize(bytes).context("not a safetensors file")?;
     let (_, header) = SafeTensors::read_metadata(bytes)?;
     let mut out = Vec::new();
