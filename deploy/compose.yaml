@@ -1,0 +1,116 @@
+# Distributed training on one Docker host: replay + learner + N actors.
+#   bash deploy/build-images.sh                       # images (no registry: built here)
+#   docker-compose -f deploy/compose.yaml up -d --scale actor=4
+#   LG_TRANSPORT=iceoryx2 docker-compose -f deploy/compose.yaml up -d --scale actor=4
+# Transport: gRPC over the private bridge network by default; iceoryx2 shared memory when
+# LG_TRANSPORT=iceoryx2 (every service joins replay's IPC namespace, so /dev/shm is one tmpfs,
+# and mounts the same iceoryx2 volume at /tmp/iceoryx2). See deploy/README.md.
+
+x-service: &service
+  restart: ${LG_RESTART:-unless-stopped}
+  networks: [training]
+  logging:
+    driver: json-file
+    options: {max-size: 10m, max-file: "3"}
+
+x-env: &env
+  RUST_LOG: ${RUST_LOG:-info}
+  LG_RUN_ID: ${LG_RUN_ID:-compose}
+  LG_TRANSPORT: ${LG_TRANSPORT:-grpc}
+  LG_TOKEN: ${LG_TOKEN:-}
+
+services:
+  replay:
+    <<: *service
+    image: ${IMAGE_PREFIX:-lunar-grasp}/replay:${LG_TAG:-latest}
+    command:
+      - serve
+      - --listen=0.0.0.0:50051
+      - --transport=${LG_TRANSPORT:-grpc}
+      - --checkpoint-dir=/var/lib/lunar-grasp/checkpoints/replay
+    environment:
+      <<: *env
+      LG_HEALTH_ADDR: 127.0.0.1:50051
+    # Owner of the shared IPC namespace and /dev/shm (Docker's default 64 MB is too small).
+    ipc: shareable
+    shm_size: ${LG_SHM_SIZE:-2gb}
+    ports:
+      # Loopback only; LG_REPLAY_PORT= (empty) picks a free port.
+      - 127.0.0.1:${LG_REPLAY_PORT-50051}:50051
+    volumes:
+      - checkpoints:/var/lib/lunar-grasp/checkpoints
+      - iceoryx2:/tmp/iceoryx2
+    healthcheck:
+      test: [CMD, lg-healthcheck]
+      interval: 5s
+      timeout: 4s
+      retries: 3
+      start_period: 30s
+    stop_grace_period: 60s # SIGTERM -> checkpoint
+
+  learner:
+    <<: *service
+    image: ${IMAGE_PREFIX:-lunar-grasp}/learner:${LG_TAG:-latest}
+    command:
+      - train
+      - --replay=http://replay:50051
+      - --listen=0.0.0.0:50052
+      - --transport=${LG_TRANSPORT:-grpc}
+      - --checkpoint-dir=/var/lib/lunar-grasp/checkpoints/learner
+      - --log-dir=/var/lib/lunar-grasp/logs
+      - --resume
+    environment:
+      <<: *env
+      LG_HEALTH_ADDR: 127.0.0.1:50052
+    ipc: service:replay
+    depends_on:
+      replay: {condition: service_healthy}
+    ports:
+      - 127.0.0.1:${LG_LEARNER_PORT-50052}:50052
+    volumes:
+      - checkpoints:/var/lib/lunar-grasp/checkpoints
+      - logs:/var/lib/lunar-grasp/logs
+      - iceoryx2:/tmp/iceoryx2
+    healthcheck:
+      test: [CMD, lg-healthcheck]
+      interval: 5s
+      timeout: 4s
+      retries: 3
+      start_period: 60s
+    stop_grace_period: 120s # SIGTERM -> checkpoint
+
+  actor:
+    # Scaled with --scale actor=N: no container_name, no host ports. Each replica's hostname
+    # (its container id) is its actor id.
+    <<: *service
+    image: ${IMAGE_PREFIX:-lunar-grasp}/actor:${LG_TAG:-latest}
+    command:
+      - run
+      - --replay=http://replay:50051
+      - --transport=${LG_TRANSPORT:-grpc}
+    environment:
+      <<: *env
+      # Healthy while the replay service is reachable.
+      LG_HEALTH_ADDR: replay:50051
+    ipc: service:replay
+    depends_on:
+      replay: {condition: service_healthy}
+    cpus: ${LG_ACTOR_CPUS:-1.0}
+    volumes:
+      - iceoryx2:/tmp/iceoryx2
+    healthcheck:
+      test: [CMD, lg-healthcheck]
+      interval: 10s
+      timeout: 4s
+      retries: 3
+      start_period: 30s
+    stop_grace_period: 20s
+
+networks:
+  training:
+    driver: bridge
+
+volumes:
+  checkpoints:
+  logs:
+  iceoryx2:

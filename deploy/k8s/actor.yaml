@@ -1,0 +1,47 @@
+# Actors: stateless, any number, spread over the nodes; each connects to replay over gRPC and is
+# identified by its pod name. Scale: kubectl -n lunar-grasp scale deployment/actor --replicas=N
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: actor
+spec:
+  replicas: 3
+  selector:
+    matchLabels: {app.kubernetes.io/name: actor}
+  template:
+    metadata:
+      labels: {app.kubernetes.io/name: actor, app.kubernetes.io/component: actor}
+    spec:
+      terminationGracePeriodSeconds: 20
+      securityContext: {runAsUser: 10001, runAsGroup: 10001, runAsNonRoot: true}
+      topologySpreadConstraints:
+        - maxSkew: 1
+          topologyKey: kubernetes.io/hostname
+          whenUnsatisfiable: ScheduleAnyway
+          labelSelector:
+            matchLabels: {app.kubernetes.io/name: actor}
+      containers:
+        - name: actor
+          image: lunar-grasp/actor
+          imagePullPolicy: IfNotPresent
+          args:
+            - run
+            - --replay=http://replay:50051
+            - --transport=grpc
+          env:
+            - {name: RUST_LOG, value: info}
+            - {name: LG_RUN_ID, value: k8s}
+            - {name: LG_TRANSPORT, value: grpc}
+            - {name: LG_HEALTH_ADDR, value: "replay:50051"}
+            - name: LG_ACTOR_ID
+              valueFrom: {fieldRef: {fieldPath: metadata.name}}
+            - name: LG_TOKEN
+              valueFrom: {secretKeyRef: {name: lunar-grasp-token, key: token, optional: true}}
+          readinessProbe:
+            exec: {command: [lg-healthcheck]}
+            periodSeconds: 10
+            timeoutSeconds: 4
+          resources:
+            # One inference thread per actor: one CPU each, so actors never oversubscribe a node.
+            requests: {cpu: "1", memory: 1Gi}
+            limits: {cpu: "1", memory: 4Gi}

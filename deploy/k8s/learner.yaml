@@ -1,0 +1,76 @@
+# The learner: one replica with checkpoint and log volumes; its status/control endpoint is
+# learner:50052. For a GPU node, add a `nvidia.com/gpu: 1` limit and a CUDA-enabled image.
+apiVersion: v1
+kind: Service
+metadata:
+  name: learner
+spec:
+  selector: {app.kubernetes.io/name: learner}
+  ports:
+    - {name: grpc, port: 50052, targetPort: grpc, appProtocol: grpc}
+---
+apiVersion: apps/v1
+kind: StatefulSet
+metadata:
+  name: learner
+spec:
+  serviceName: learner
+  replicas: 1
+  selector:
+    matchLabels: {app.kubernetes.io/name: learner}
+  template:
+    metadata:
+      labels: {app.kubernetes.io/name: learner, app.kubernetes.io/component: learner}
+    spec:
+      terminationGracePeriodSeconds: 120 # SIGTERM -> checkpoint
+      securityContext: {runAsUser: 10001, runAsGroup: 10001, fsGroup: 10001, runAsNonRoot: true}
+      containers:
+        - name: learner
+          image: lunar-grasp/learner
+          imagePullPolicy: IfNotPresent
+          args:
+            - train
+            - --replay=http://replay:50051
+            - --listen=0.0.0.0:50052
+            - --transport=grpc
+            - --checkpoint-dir=/var/lib/lunar-grasp/checkpoints/learner
+            - --log-dir=/var/lib/lunar-grasp/logs
+            - --resume
+          env:
+            - {name: RUST_LOG, value: info}
+            - {name: LG_RUN_ID, value: k8s}
+            - {name: LG_TRANSPORT, value: grpc}
+            - {name: LG_HEALTH_ADDR, value: "127.0.0.1:50052"}
+            - name: LG_TOKEN
+              valueFrom: {secretKeyRef: {name: lunar-grasp-token, key: token, optional: true}}
+          ports:
+            - {name: grpc, containerPort: 50052}
+          readinessProbe:
+            exec: {command: [lg-healthcheck]}
+            periodSeconds: 5
+            timeoutSeconds: 4
+          livenessProbe:
+            exec: {command: [lg-healthcheck]}
+            initialDelaySeconds: 60
+            periodSeconds: 10
+            timeoutSeconds: 4
+            failureThreshold: 6
+          resources:
+            requests: {cpu: "2", memory: 4Gi}
+            limits: {memory: 16Gi}
+          volumeMounts:
+            - {name: checkpoints, mountPath: /var/lib/lunar-grasp/checkpoints}
+            - {name: logs, mountPath: /var/lib/lunar-grasp/logs}
+  volumeClaimTemplates:
+    - metadata:
+        name: checkpoints
+      spec:
+        accessModes: [ReadWriteOnce]
+        resources:
+          requests: {storage: 10Gi}
+    - metadata:
+        name: logs
+      spec:
+        accessModes: [ReadWriteOnce]
+        resources:
+          requests: {storage: 5Gi}

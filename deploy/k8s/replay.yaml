@@ -1,0 +1,66 @@
+# The replay service: one replica with its checkpoint volume; actors and the learner reach it at
+# replay:50051. gRPC only across hosts (iceoryx2 shared memory works only within one host).
+apiVersion: v1
+kind: Service
+metadata:
+  name: replay
+spec:
+  selector: {app.kubernetes.io/name: replay}
+  ports:
+    - {name: grpc, port: 50051, targetPort: grpc, appProtocol: grpc}
+---
+apiVersion: apps/v1
+kind: StatefulSet
+metadata:
+  name: replay
+spec:
+  serviceName: replay
+  replicas: 1
+  selector:
+    matchLabels: {app.kubernetes.io/name: replay}
+  template:
+    metadata:
+      labels: {app.kubernetes.io/name: replay, app.kubernetes.io/component: replay}
+    spec:
+      terminationGracePeriodSeconds: 60 # SIGTERM -> checkpoint
+      securityContext: {runAsUser: 10001, runAsGroup: 10001, fsGroup: 10001, runAsNonRoot: true}
+      containers:
+        - name: replay
+          image: lunar-grasp/replay
+          imagePullPolicy: IfNotPresent
+          args:
+            - serve
+            - --listen=0.0.0.0:50051
+            - --transport=grpc
+            - --checkpoint-dir=/var/lib/lunar-grasp/checkpoints/replay
+          env:
+            - {name: RUST_LOG, value: info}
+            - {name: LG_RUN_ID, value: k8s}
+            - {name: LG_TRANSPORT, value: grpc}
+            - {name: LG_HEALTH_ADDR, value: "127.0.0.1:50051"}
+            - name: LG_TOKEN
+              valueFrom: {secretKeyRef: {name: lunar-grasp-token, key: token, optional: true}}
+          ports:
+            - {name: grpc, containerPort: 50051}
+          readinessProbe:
+            exec: {command: [lg-healthcheck]}
+            periodSeconds: 5
+            timeoutSeconds: 4
+          livenessProbe:
+            exec: {command: [lg-healthcheck]}
+            initialDelaySeconds: 30
+            periodSeconds: 10
+            timeoutSeconds: 4
+            failureThreshold: 6
+          resources:
+            requests: {cpu: "1", memory: 4Gi}
+            limits: {memory: 16Gi}
+          volumeMounts:
+            - {name: checkpoints, mountPath: /var/lib/lunar-grasp/checkpoints}
+  volumeClaimTemplates:
+    - metadata:
+        name: checkpoints
+      spec:
+        accessModes: [ReadWriteOnce]
+        resources:
+          requests: {storage: 20Gi}

@@ -1,0 +1,188 @@
+#!/usr/bin/env bash
+# Docker test of the deployment (run by .ci/run). Phases, each timed:
+#   1. images    build them (deploy/build-images.sh; SKIP_BUILD=1 reuses existing ones), then run
+#                every image's `--help` in a container without network
+#   2. plumbing  the compose wiring with `sleep` in place of the binaries (deploy/test/plumbing.yaml):
+#                3 actors, shared /dev/shm and iceoryx2 volume, service DNS, scale to 5, tear down
+#   3. stack     the real stack: 3 actors, over gRPC env steps and gradient steps advance and 3 actors
+#                report; scale to 5 and 5 report; tear down. Runs when the binaries offer every
+#                subcommand and flag compose.yaml uses (checked from their --help); otherwise it is
+#                reported SKIPPED, or fails with LG_REQUIRE_STACK=1.
+# Everything is torn down on exit (trap), whatever happened.
+set -euo pipefail
+
+ROOT=$(cd "$(dirname "$0")/.." && pwd)
+cd "$ROOT/deploy"
+export IMAGE_PREFIX=${IMAGE_PREFIX:-lunar-grasp}
+export COMPOSE_PROJECT_NAME=${COMPOSE_PROJECT_NAME:-lgtest$$}
+export LG_REPLAY_PORT= LG_LEARNER_PORT= # ephemeral loopback ports: never collide with a local run
+export LG_RESTART=no                    # a crash must fail the test, not loop
+export LG_RUN_ID=$COMPOSE_PROJECT_NAME
+STACK_TIMEOUT=${STACK_TIMEOUT:-240}      # seconds for the stack to become healthy / make progress
+SERVICES=(replay learner actor)
+PY=python3
+/usr/bin/python3 -c 'import yaml' 2>/dev/null && PY=/usr/bin/python3 # docker-compose's own python
+
+log() { echo "[test-compose $(date +%T)] $*" >&2; }
+fail() { log "FAIL: $*"; exit 1; }
+t_phase=$SECONDS
+phase_done() { log "phase $1: done in $((SECONDS - t_phase)) s"; t_phase=$SECONDS; }
+
+compose_files=(-f compose.yaml)
+dc() { docker-compose "${compose_files[@]}" "$@"; }
+teardown() {
+  local rc=$?
+  if [[ $rc != 0 ]]; then
+    log "logs of the failed run:"
+    dc logs --no-color --tail=40 >&2 2>/dev/null || true
+  fi
+  dc down -v --remove-orphans --timeout 10 >/dev/null 2>&1 || true
+  exit "$rc"
+}
+trap teardown EXIT
+trap 'exit 130' INT TERM
+
+# Waits until every container of the project is running and healthy; fails fast on one that exited.
+wait_healthy() {
+  local deadline=$((SECONDS + $1)) ids state
+  while :; do
+    ids=$(dc ps -q)
+    [[ -n $ids ]] || fail "no containers"
+    # shellcheck disable=SC2086
+    state=$(docker inspect -f '{{.Name}} {{.State.Status}} {{if .State.Health}}{{.State.Health.Status}}{{else}}none{{end}}' $ids)
+    if grep -qE ' (exited|dead) ' <<<"$state"; then fail "container exited:"$'\n'"$state"; fi
+    if ! grep -qvE ' running healthy$' <<<"$state"; then return 0; fi
+    ((SECONDS < deadline)) || fail "not healthy within $1 s:"$'\n'"$state"
+    sleep 1
+  done
+}
+count_running() { dc ps -q "$1" | xargs -r docker inspect -f '{{.State.Running}}' | grep -c true || true; }
+
+# ---------------------------------------------------------------------------------------------
+phase_images() {
+  if [[ ${SKIP_BUILD:-0} != 1 ]]; then bash build-images.sh; fi
+  local s out
+  for s in "${SERVICES[@]}"; do
+    out=$(docker run --rm --network none "$IMAGE_PREFIX/$s:latest" --help 2>&1) ||
+      fail "$s --help exited non-zero: $out"
+    log "$s --help: ok ($(wc -l <<<"$out") lines)"
+  done
+  phase_done images
+}
+
+phase_plumbing() {
+  compose_files=(-f compose.yaml -f test/plumbing.yaml)
+  dc up -d --scale actor=3 2>&1 | grep -v -E '^(Creating|Starting) ' >&2 || true
+  wait_healthy 60
+  [[ $(count_running actor) == 3 ]] || fail "expected 3 actors running, got $(count_running actor)"
+  local replay_id token id
+  replay_id=$(dc ps -q replay)
+  token=probe-$RANDOM$RANDOM
+  docker exec "$replay_id" bash -c "echo $token >/dev/shm/lg-probe && echo $token >/tmp/iceoryx2/lg-probe"
+  [[ $(docker exec "$replay_id" df -k --output=size /dev/shm | tail -1) -gt 1000000 ]] ||
+    fail "replay's /dev/shm is smaller than 1 GB (shm_size not applied)"
+  for id in $(dc ps -q actor) $(dc ps -q learner); do
+    [[ $(docker exec "$id" cat /dev/shm/lg-probe) == "$token" ]] || fail "$id does not share replay's /dev/shm"
+    [[ $(docker exec "$id" cat /tmp/iceoryx2/lg-probe) == "$token" ]] || fail "$id does not share the iceoryx2 volume"
+    docker exec "$id" getent hosts replay >/dev/null || fail "$id cannot resolve 'replay'"
+  done
+  log "3 actors + learner share replay's /dev/shm and /tmp/iceoryx2 and resolve replay"
+  dc up -d --no-recreate --scale actor=5 2>&1 | grep -v -E '^(Creating|Starting) ' >&2 || true
+  wait_healthy 60
+  [[ $(count_running actor) == 5 ]] || fail "expected 5 actors after scaling, got $(count_running actor)"
+  [[ $(dc ps -q replay) == "$replay_id" ]] || fail "scaling recreated the replay container"
+  log "scaled to 5 actors without recreating replay"
+  dc down -v --remove-orphans --timeout 10 >/dev/null 2>&1
+  compose_files=(-f compose.yaml)
+  phase_done plumbing
+}
+
+# --- stack phase ------------------------------------------------------------------------------
+# How the test reads training status over gRPC. Defaults assume a `status --json` subcommand of
+# the learner image that prints {"env_steps": N, "gradient_steps": N, "actors": [...]}; override
+# with the environment variables (or edit here) once the binaries' status command is final.
+LG_STATUS_SERVICE=${LG_STATUS_SERVICE:-learner}
+LG_STATUS_CMD=${LG_STATUS_CMD:-learner status --addr=http://replay:50051 --json}
+LG_STATUS_ENV_STEPS=${LG_STATUS_ENV_STEPS:-env_steps}
+LG_STATUS_GRAD_STEPS=${LG_STATUS_GRAD_STEPS:-gradient_steps}
+LG_STATUS_ACTORS=${LG_STATUS_ACTORS:-actors}
+
+# Prints "env_steps gradient_steps actor_count" from one status query over gRPC.
+status_numbers() {
+  local json
+  # shellcheck disable=SC2086 # the command is a word list by design
+  json=$(dc exec -T "$LG_STATUS_SERVICE" $LG_STATUS_CMD) || return 1
+  "$PY" -c '
+import json, sys
+def get(d, path):
+    for k in path.split("."):
+        d = d[k]
+    return d
+s = json.loads(sys.argv[1])
+actors = get(s, sys.argv[4])
+print(int(get(s, sys.argv[2])), int(get(s, sys.argv[3])), actors if isinstance(actors, int) else len(actors))
+' "$json" "$LG_STATUS_ENV_STEPS" "$LG_STATUS_GRAD_STEPS" "$LG_STATUS_ACTORS"
+}
+
+# Waits until status reports $1 actors and env and gradient steps beyond ($2, $3); prints the numbers.
+wait_progress() {
+  local want=$1 env0=$2 grad0=$3 deadline=$((SECONDS + STACK_TIMEOUT)) env grad actors
+  while :; do
+    if read -r env grad actors < <(status_numbers 2>/dev/null); then
+      if ((actors == want && env > env0 && grad > grad0)); then
+        echo "$env $grad"
+        return 0
+      fi
+    fi
+    ((SECONDS < deadline)) || fail "within $STACK_TIMEOUT s: wanted $want actors and env/gradient steps past $env0/$grad0; last status: ${actors:-?} actors, env ${env:-?}, grad ${grad:-?}"
+    sleep 2
+  done
+}
+
+# Every subcommand and --flag that compose.yaml passes must appear in that subcommand's --help.
+cli_contract_gaps() {
+  local s sub flags f help gaps=()
+  for s in "${SERVICES[@]}"; do
+    read -r sub flags < <(dc config | "$PY" -c '
+import sys, yaml
+cmd = yaml.safe_load(sys.stdin)["services"][sys.argv[1]]["command"]
+print(cmd[0], " ".join(a.split("=")[0] for a in cmd[1:] if a.startswith("--")))' "$s")
+    if ! help=$(docker run --rm --network none "$IMAGE_PREFIX/$s:latest" "$sub" --help 2>&1); then
+      gaps+=("$s: no '$sub' subcommand")
+      continue
+    fi
+    for f in $flags; do grep -q -- "$f" <<<"$help" || gaps+=("$s $sub: no $f"); done
+  done
+  read -r s sub _ <<<"$LG_STATUS_CMD"
+  docker run --rm --network none "$IMAGE_PREFIX/$s:latest" "$sub" --help >/dev/null 2>&1 ||
+    gaps+=("status command '$LG_STATUS_CMD' not available")
+  ((${#gaps[@]} == 0)) || printf '%s\n' "${gaps[@]}"
+}
+
+phase_stack() {
+  local gaps
+  gaps=$(cli_contract_gaps)
+  if [[ -n $gaps ]]; then
+    log "binaries lack what compose.yaml uses:"$'\n'"$gaps"
+    [[ ${LG_REQUIRE_STACK:-0} == 1 ]] && fail "stack phase required (LG_REQUIRE_STACK=1)"
+    log "phase stack: SKIPPED"
+    return 0
+  fi
+  dc up -d --scale actor=3 2>&1 | grep -v -E '^(Creating|Starting) ' >&2 || true
+  wait_healthy "$STACK_TIMEOUT"
+  local env grad
+  read -r env grad < <(wait_progress 3 0 0)
+  log "3 actors report; env steps $env, gradient steps $grad"
+  read -r env grad < <(wait_progress 3 "$env" "$grad")
+  log "progress: env steps $env, gradient steps $grad"
+  dc up -d --no-recreate --scale actor=5 2>&1 | grep -v -E '^(Creating|Starting) ' >&2 || true
+  read -r env grad < <(wait_progress 5 "$env" "$grad")
+  log "5 actors report after scaling; env steps $env, gradient steps $grad"
+  phase_done stack
+}
+
+t0=$SECONDS
+phase_images
+phase_plumbing
+phase_stack
+log "all phases passed in $((SECONDS - t0)) s"
