@@ -65,7 +65,12 @@ phase_images() {
   for s in "${SERVICES[@]}"; do
     out=$(docker run --rm --network none "$IMAGE_PREFIX/$s:latest" --help 2>&1) ||
       fail "$s --help exited non-zero: $out"
-    log "$s --help: ok ($(wc -l <<<"$out") lines)"
+    if grep -q Usage <<<"$out"; then
+      log "$s --help: ok ($(wc -l <<<"$out") lines)"
+    else
+      [[ ${LG_REQUIRE_STACK:-0} == 1 ]] && fail "$s --help prints no usage"
+      log "$s --help: exit 0 but no usage text (placeholder binary?)"
+    fi
   done
   phase_done images
 }
