@@ -34,3 +34,10 @@ if command -v kubectl >/dev/null; then
   kubectl kustomize deploy/k8s >/dev/null
   log "kubectl kustomize: ok"
 fi
+
+if command -v shellcheck >/dev/null; then
+  shellcheck deploy/*.sh .ci/run
+  log "shellcheck: ok"
+else
+  log "shellcheck not installed: scripts not linted"
+fi

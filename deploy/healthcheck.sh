@@ -13,4 +13,5 @@ fi
 addr=${1:-${LG_HEALTH_ADDR:?usage: lg-healthcheck HOST:PORT (or set LG_HEALTH_ADDR / LG_HEALTH_CMD)}}
 host=${addr%:*}
 port=${addr##*:}
+# shellcheck disable=SC2016 # expanded by the inner bash
 exec timeout "$timeout_s" bash -c 'exec 3<>"/dev/tcp/$0/$1"' "$host" "$port"

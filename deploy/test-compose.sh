@@ -15,7 +15,7 @@ ROOT=$(cd "$(dirname "$0")/.." && pwd)
 cd "$ROOT/deploy"
 export IMAGE_PREFIX=${IMAGE_PREFIX:-lunar-grasp}
 export COMPOSE_PROJECT_NAME=${COMPOSE_PROJECT_NAME:-lgtest$$}
-export LG_REPLAY_PORT= LG_LEARNER_PORT= # ephemeral loopback ports: never collide with a local run
+export LG_REPLAY_PORT='' LG_LEARNER_PORT='' # ephemeral loopback ports: never collide with a local run
 export LG_RESTART=no                    # a crash must fail the test, not loop
 export LG_RUN_ID=$COMPOSE_PROJECT_NAME
 STACK_TIMEOUT=${STACK_TIMEOUT:-240}      # seconds for the stack to become healthy / make progress
@@ -171,6 +171,7 @@ phase_stack() {
     log "binaries lack what compose.yaml uses:"$'\n'"$gaps"
     [[ ${LG_REQUIRE_STACK:-0} == 1 ]] && fail "stack phase required (LG_REQUIRE_STACK=1)"
     log "phase stack: SKIPPED"
+    stack_ran=0
     return 0
   fi
   dc up -d --scale actor=3 2>&1 | grep -v -E '^(Creating|Starting) ' >&2 || true
@@ -183,11 +184,15 @@ phase_stack() {
   dc up -d --no-recreate --scale actor=5 2>&1 | grep -v -E '^(Creating|Starting) ' >&2 || true
   read -r env grad < <(wait_progress 5 "$env" "$grad")
   log "5 actors report after scaling; env steps $env, gradient steps $grad"
+  stack_ran=1
   phase_done stack
 }
 
 t0=$SECONDS
-phase_images
-phase_plumbing
+passed=0 skipped=0
+phase_images && passed=$((passed + 1))
+phase_plumbing && passed=$((passed + 1))
 phase_stack
+if [[ $stack_ran == 1 ]]; then passed=$((passed + 1)); else skipped=1; fi
 log "all phases passed in $((SECONDS - t0)) s"
+echo "compose: $passed passed, 0 failed, $skipped skipped"
