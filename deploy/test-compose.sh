@@ -3,11 +3,13 @@
 #   1. images    build them (deploy/build-images.sh; SKIP_BUILD=1 reuses existing ones), then run
 #                every image's `--help` in a container without network
 #   2. plumbing  the compose wiring with `sleep` in place of the binaries (deploy/test/plumbing.yaml):
-#                3 actors, shared /dev/shm and iceoryx2 volume, service DNS, scale to 5, tear down
+#                3 actors, shared /dev/shm and iceoryx2 volume, service DNS, scale to 5, kill -9 and
+#                restart an actor, network cut-off and reconnect, tear down
 #   3. stack     the real stack: 3 actors, over gRPC env steps and gradient steps advance and 3 actors
 #                report; scale to 5 and 5 report; tear down. Runs when the binaries offer every
 #                subcommand and flag compose.yaml uses (checked from their --help); otherwise it is
 #                reported SKIPPED, or fails with LG_REQUIRE_STACK=1.
+#   4. faults    (LG_FAULT_TESTS=1) issue 6's container faults on the running stack
 # Everything is torn down on exit (trap), whatever happened.
 set -euo pipefail
 
@@ -18,6 +20,7 @@ export COMPOSE_PROJECT_NAME=${COMPOSE_PROJECT_NAME:-lgtest$$}
 export LG_REPLAY_PORT='' LG_LEARNER_PORT='' # ephemeral loopback ports: never collide with a local run
 export LG_RESTART=no                    # a crash must fail the test, not loop
 export LG_RUN_ID=$COMPOSE_PROJECT_NAME
+export LG_TRANSPORT=${LG_TEST_TRANSPORT:-grpc} # the stack phase in either mode
 STACK_TIMEOUT=${STACK_TIMEOUT:-240}      # seconds for the stack to become healthy / make progress
 SERVICES=(replay learner actor)
 PY=python3
@@ -55,6 +58,14 @@ wait_healthy() {
     ((SECONDS < deadline)) || fail "not healthy within $1 s:"$'\n'"$state"
     sleep 1
   done
+}
+NETWORK=${COMPOSE_PROJECT_NAME}_training
+kill_actor() { # kill -9 one actor; prints its container id
+  local id
+  id=$(dc ps -q actor | head -1)
+  docker kill -s KILL "$id" >/dev/null
+  docker wait "$id" >/dev/null || true
+  echo "$id"
 }
 count_running() { dc ps -q "$1" | xargs -r docker inspect -f '{{.State.Running}}' | grep -c true || true; }
 
@@ -97,6 +108,17 @@ phase_plumbing() {
   [[ $(count_running actor) == 5 ]] || fail "expected 5 actors after scaling, got $(count_running actor)"
   [[ $(dc ps -q replay) == "$replay_id" ]] || fail "scaling recreated the replay container"
   log "scaled to 5 actors without recreating replay"
+  # The fault tools the fault phase uses: kill -9 and restart an actor, cut one off the network.
+  id=$(kill_actor)
+  [[ $(count_running actor) == 4 ]] || fail "kill -9 of $id left $(count_running actor) actors running"
+  dc up -d --no-recreate --scale actor=5 2>&1 | grep -v -E '^(Creating|Starting) ' >&2 || true
+  [[ $(count_running actor) == 5 ]] || fail "the killed actor did not restart"
+  id=$(dc ps -q actor | head -1)
+  docker network disconnect "$NETWORK" "$id"
+  ! docker exec "$id" timeout 3 getent hosts replay >/dev/null || fail "$id still resolves replay when cut off"
+  docker network connect "$NETWORK" "$id"
+  docker exec "$id" getent hosts replay >/dev/null || fail "$id does not resolve replay after reconnecting"
+  log "kill -9 + restart of an actor, network cut-off + reconnect: ok"
   dc down -v --remove-orphans --timeout 10 >/dev/null 2>&1
   compose_files=(-f compose.yaml)
   phase_done plumbing
@@ -188,11 +210,44 @@ phase_stack() {
   phase_done stack
 }
 
+# Faults of issue 6 on the running stack (5 actors). Enabled with LG_FAULT_TESTS=1 once status
+# marks dead actors gone and services reconnect; LG_GONE_S bounds how fast status must notice.
+phase_faults() {
+  local env grad id
+  read -r env grad < <(wait_progress 5 0 0)
+  id=$(kill_actor)
+  read -r env grad < <(STACK_TIMEOUT=${LG_GONE_S:-30} wait_progress 4 "$env" "$grad")
+  log "kill -9 of actor $id: status shows 4 actors, training goes on (env $env, grad $grad)"
+  dc up -d --no-recreate --scale actor=5 2>&1 | grep -v -E '^(Creating|Starting) ' >&2 || true
+  read -r env grad < <(wait_progress 5 "$env" "$grad")
+  log "restarted actor rejoined: 5 actors (env $env, grad $grad)"
+  id=$(dc ps -q actor | head -1)
+  docker network disconnect "$NETWORK" "$id"
+  read -r env grad < <(STACK_TIMEOUT=${LG_GONE_S:-30} wait_progress 4 "$env" "$grad")
+  docker network connect "$NETWORK" "$id"
+  read -r env grad < <(wait_progress 5 "$env" "$grad")
+  log "actor cut off the network and reconnected: the others went on, it rejoined (env $env, grad $grad)"
+  docker kill -s KILL "$(dc ps -q learner)" >/dev/null
+  dc start learner >/dev/null 2>&1
+  read -r env grad < <(wait_progress 5 "$env" "$grad")
+  log "learner killed and resumed: gradient steps went on from $grad"
+  dc restart -t 30 replay >/dev/null 2>&1
+  read -r env grad < <(wait_progress 5 "$env" "$grad")
+  log "replay restarted: actors and learner reconnected (env $env, grad $grad)"
+  phase_done faults
+}
+
 t0=$SECONDS
 passed=0 skipped=0
 phase_images && passed=$((passed + 1))
 phase_plumbing && passed=$((passed + 1))
 phase_stack
-if [[ $stack_ran == 1 ]]; then passed=$((passed + 1)); else skipped=1; fi
+if [[ $stack_ran == 1 ]]; then passed=$((passed + 1)); else skipped=$((skipped + 1)); fi
+if [[ $stack_ran == 1 && ${LG_FAULT_TESTS:-0} == 1 ]]; then
+  phase_faults && passed=$((passed + 1))
+else
+  log "phase faults: SKIPPED (needs the stack phase and LG_FAULT_TESTS=1)"
+  skipped=$((skipped + 1))
+fi
 log "all phases passed in $((SECONDS - t0)) s"
 echo "compose: $passed passed, 0 failed, $skipped skipped"
