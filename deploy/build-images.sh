@@ -82,6 +82,8 @@ if [[ ${#closure[@]} == 0 ]]; then
   log "warning: learner/actor link no libtorch (placeholder binaries?): the torch layer is empty"
 else
   log "libtorch closure: ${!closure[*]} ($(du -sh "$CTX/torch-lib" | cut -f1))"
+  [[ -z ${closure[libtorch_cuda.so]:-} ]] ||
+    log "warning: a binary links libtorch_cuda.so: the images carry CUDA libraries (GBs) for CPU work"
 fi
 phase "stage context"
 
