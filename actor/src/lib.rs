@@ -1,3 +1,10 @@
 //! The headless lunar grasping simulator and the acting loop.
 
+pub mod curriculum;
+pub mod env;
+pub mod robot;
+pub mod scripted;
+pub mod sim;
+pub mod evaluate;
+pub mod run;
 pub mod vision;

@@ -1,1 +1,210 @@
-fn main() {}
+//! `actor`: the lunar grasping simulator's command line (the streaming actor comes later as
+//! `actor run`).
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use actor::env::GraspEnv;
+use actor::scripted;
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+use common::config::env::EnvConfig;
+use common::config::replay::TransportKind;
+use common::config::train::TrainConfig;
+use common::obs::ACTION_DIM;
+use rand::{Rng, SeedableRng};
+
+#[derive(Parser)]
+#[command(version, about = "Headless lunar grasping simulator")]
+struct Cli {
+    /// Run config (TOML; the simulator reads its `[env.*]` sections); defaults to the thesis values.
+    #[arg(long, global = true)]
+    config: Option<PathBuf>,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// One environment on one thread, random actions, the full observation pipeline.
+    Bench {
+        #[arg(long, default_value_t = 1000)]
+        steps: u64,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Print one JSON object instead of text.
+        #[arg(long)]
+        json: bool,
+    },
+    /// The privileged scripted grasping policy over seeded episodes.
+    Scripted {
+        #[arg(long, default_value_t = 50)]
+        episodes: u32,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Stream transitions to the replay service, acting with the newest published policy.
+    Run {
+        #[arg(long, default_value_t = 0)]
+        actor_id: u32,
+        /// Overrides `replay.transport` (iceoryx2 or grpc).
+        #[arg(long)]
+        transport: Option<TransportKind>,
+        /// Overrides `replay.endpoint` (gRPC, `http://host:port`).
+        #[arg(long)]
+        endpoint: Option<String>,
+        /// Stop after this many environment steps (default: until SIGTERM).
+        #[arg(long)]
+        max_steps: Option<u64>,
+    },
+    /// Evaluate a policy export (or a learner checkpoint directory) over seeded episodes with
+    /// deterministic actions and the initial persistent penalty.
+    Eval {
+        #[arg(long)]
+        checkpoint: PathBuf,
+        #[arg(long, default_value_t = 200)]
+        episodes: u32,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long)]
+        json: bool,
+    },
+    /// PNG pictures of what the agent sees after a reset.
+    Render {
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, default_value = "pictures")]
+        out: PathBuf,
+    },
+}
+
+fn load_config(path: Option<&Path>) -> anyhow::Result<TrainConfig> {
+    match path {
+        None => Ok(TrainConfig::parse("")?),
+        Some(p) => TrainConfig::load(p),
+    }
+}
+
+/// A policy export file, or the policy export inside a learner checkpoint directory.
+fn load_policy(path: &Path) -> anyhow::Result<common::nn::policy::Policy> {
+    let file = if path.is_dir() { path.join("policy.safetensors") } else { path.to_path_buf() };
+    let bytes = std::fs::read(&file).with_context(|| format!("reading {}", file.display()))?;
+    common::nn::policy::Policy::from_safetensors(&bytes, tch::Device::Cpu)
+}
+
+/// Resident set size of this process (MB), from /proc.
+fn rss_mb() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmRSS:"))?;
+    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb / 1024.0)
+}
+
+fn bench(cfg: EnvConfig, steps: u64, seed: u64, json: bool) -> anyhow::Result<serde_json::Value> {
+    let rss_before = rss_mb().unwrap_or(0.0);
+    let mut env = GraspEnv::new(cfg, seed)?;
+    let rss_env = rss_mb().unwrap_or(0.0);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
+    let (mut episodes, mut reset_ms) = (0u64, 0.0f64);
+    env.timings = Default::default();
+    let start = Instant::now();
+    for _ in 0..steps {
+        let action: [f32; ACTION_DIM] = std::array::from_fn(|_| rng.random_range(-1.0..1.0));
+        let r = env.step(action);
+        if r.terminated || r.truncated {
+            let t = Instant::now();
+            env.reset(None);
+            reset_ms += t.elapsed().as_secs_f64() * 1e3;
+            episodes += 1;
+        }
+    }
+    let wall = start.elapsed().as_secs_f64();
+    let t = env.timings;
+    let per = |ms: f64| ms / steps.max(1) as f64;
+    let value = serde_json::json!({
+        "steps": steps,
+        "episodes": episodes,
+        "wall_s": wall,
+        "steps_per_sec": steps as f64 / wall,
+        "breakdown_ms": {
+            "physics": per(t.physics_ms),
+            "render": per(t.render_ms),
+            "pointcloud": per(t.pointcloud_ms),
+            "octree": per(t.octree_ms),
+            "reset": per(reset_ms),
+        },
+        "physics_substeps_per_step": (env.config().physics.agent_step / env.config().physics.dt).round(),
+        "rss_mb": rss_mb().unwrap_or(0.0),
+        "env_mb": rss_env - rss_before,
+    });
+    if !json {
+        tracing::info!("{value}");
+    }
+    Ok(value)
+}
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    let train_cfg = load_config(cli.config.as_deref())?;
+    let cfg = train_cfg.env.clone();
+    match cli.command {
+        Command::Run { actor_id, transport, endpoint, max_steps } => {
+            let conn = actor::run::Connection {
+                transport: transport.unwrap_or(train_cfg.replay.transport),
+                endpoint: endpoint.unwrap_or_else(|| train_cfg.replay.endpoint.clone()),
+                run_id: train_cfg.run.run_id.clone(),
+                max_actors: train_cfg.replay.max_actors,
+            };
+            let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+            for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
+                signal_hook::flag::register(sig, stop.clone())?;
+            }
+            actor::run::run(&train_cfg, &conn, actor_id, max_steps, &stop)?;
+        }
+        Command::Eval { checkpoint, episodes, seed, json } => {
+            tch::set_num_threads(1);
+            let policy = load_policy(&checkpoint)?;
+            let mut acting = actor::run::ActingPolicy::from_policy(policy, seed);
+            let mut env = GraspEnv::new(cfg, seed)?;
+            let start = Instant::now();
+            let report = actor::evaluate::evaluate(&mut env, episodes, seed, |env, _| {
+                acting.act(env.observation(), true).expect("policy inference")
+            });
+            let mut v = serde_json::to_value(&report)?;
+            v["wall_s"] = start.elapsed().as_secs_f64().into();
+            println!("{}", if json { v.to_string() } else { serde_json::to_string_pretty(&v)? });
+        }
+        Command::Bench { steps, seed, json } => {
+            let v = bench(cfg, steps, seed, json)?;
+            println!("{}", if json { v.to_string() } else { serde_json::to_string_pretty(&v)? });
+        }
+        Command::Scripted { episodes, seed, json } => {
+            let mut env = GraspEnv::new(cfg, seed)?;
+            let start = Instant::now();
+            let report = scripted::evaluate(&mut env, episodes, seed);
+            let mut v = serde_json::to_value(&report)?;
+            v["wall_s"] = start.elapsed().as_secs_f64().into();
+            println!("{}", if json { v.to_string() } else { serde_json::to_string_pretty(&v)? });
+        }
+        Command::Render { seed, out } => {
+            std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+            let mut env = GraspEnv::new(cfg, seed)?;
+            env.reset(Some(seed));
+            let scene = env.scene();
+            let camera = env.camera().clone();
+            // A separate stream for the pictures' noise, so rendering does not disturb the episode.
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            let files = actor::vision::write_pictures(env.vision_mut(), &scene, &camera, &mut rng, &out)?;
+            for f in files {
+                println!("{}", f.display());
+            }
+        }
+    }
+    Ok(())
+}
