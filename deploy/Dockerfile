@@ -20,7 +20,8 @@ ENV RUST_LOG=info
 LABEL org.opencontainers.image.source="lunar-grasp" org.opencontainers.image.licenses="Apache-2.0"
 
 FROM runtime AS replay
-COPY bin/replay /usr/local/bin/replay
+# bin/ holds replay and, when built, the lunar-grasp launcher (status client; no libtorch either).
+COPY bin/replay bin/lunar-grasp* /usr/local/bin/
 # tini as PID 1 forwards SIGTERM (checkpoint on stop) and reaps zombies.
 ENTRYPOINT ["/usr/bin/tini", "--", "/usr/local/bin/replay"]
 CMD ["--help"]
@@ -37,5 +38,7 @@ CMD ["--help"]
 
 FROM torch AS actor
 COPY bin/actor /usr/local/bin/actor
-ENTRYPOINT ["/usr/bin/tini", "--", "/usr/local/bin/actor"]
+# lg-actor gives `actor run` a unique small --actor-id when none is passed (see the script).
+COPY actor-entrypoint.sh /usr/local/bin/lg-actor
+ENTRYPOINT ["/usr/bin/tini", "--", "/usr/local/bin/lg-actor"]
 CMD ["--help"]

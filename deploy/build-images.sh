@@ -31,14 +31,18 @@ phase "base image"
 
 if [[ ${SKIP_CARGO:-0} != 1 ]]; then
   bash scripts/setup.sh
-  cargo build --release --locked -p replay -p learner -p actor --bins
+  cargo build --release --locked --workspace --bins
   phase "cargo build --release"
 fi
 
 # --- stage the build context ------------------------------------------------------------------
 mkdir -p "$CTX/bin" "$CTX/torch-lib"
 cp deploy/healthcheck.sh "$CTX/healthcheck.sh"
-for s in "${SERVICES[@]}"; do
+cp deploy/actor-entrypoint.sh "$CTX/actor-entrypoint.sh"
+rm -f "$CTX/bin/lunar-grasp"
+bins=("${SERVICES[@]}")
+[[ -x target/release/lunar-grasp ]] && bins+=(lunar-grasp) # the launcher: status client in replay's image
+for s in "${bins[@]}"; do
   [[ -x target/release/$s ]] || { log "missing target/release/$s"; exit 1; }
   if [[ $STRIP == 1 ]]; then
     strip --strip-debug -o "$CTX/bin/$s.tmp" "target/release/$s"
@@ -102,8 +106,8 @@ for s in "${SERVICES[@]}"; do
     grep 'not found' || true)
   [[ -z $missing ]] || { log "$img: unresolved libraries:"$'\n'"$missing"; exit 1; }
 done
-if docker run --rm --network none --entrypoint ldd "$IMAGE_PREFIX/replay:latest" /usr/local/bin/replay |
-  grep -qE 'libtorch|libc10'; then
+if docker run --rm --network none --entrypoint bash "$IMAGE_PREFIX/replay:latest" -c \
+  'for f in /usr/local/bin/*; do ldd "$f" 2>/dev/null || true; done' | grep -qE 'libtorch|libc10'; then
   log "replay links libtorch; it must not"
   exit 1
 fi

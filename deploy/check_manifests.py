@@ -43,9 +43,10 @@ def check_k8s(kustomization, docs, compose, problems):
             for m in c.get("volumeMounts", []):
                 if m["name"] not in volumes:
                     problems.append(f"{name}: mounts undeclared volume {m['name']}")
-            # The same command line as the compose service, but for the transport (gRPC only here).
-            want = [a for a in compose["services"][name]["command"] if not a.startswith("--transport")]
-            have = [a for a in c["args"] if not a.startswith("--transport")]
+            # The same command line as the compose service but for transport (gRPC only) and run id.
+            def same(args):
+                return [a for a in args if not a.startswith(("--transport", "--run-id"))]
+            want, have = same(compose["services"][name]["command"]), same(c["args"])
             if want != have:
                 problems.append(f"{name}: args {have} differ from compose.yaml's {want}")
             if "--transport=grpc" not in c["args"]:
@@ -58,7 +59,7 @@ def check_k8s(kustomization, docs, compose, problems):
             problems.append(f"Service {name}: selector matches no workload")
         port_names = {p.get("name") for w in pods for c in w["spec"]["template"]["spec"]["containers"]
                       for p in c.get("ports", [])}
-        for p in svc["spec"]["ports"]:
+        for p in svc["spec"].get("ports", []):
             if isinstance(p["targetPort"], str) and p["targetPort"] not in port_names:
                 problems.append(f"Service {name}: targetPort {p['targetPort']} is no container port")
 

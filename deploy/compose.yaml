@@ -28,6 +28,7 @@ services:
       - --listen=0.0.0.0:50051
       - --transport=${LG_TRANSPORT:-grpc}
       - --checkpoint-dir=/var/lib/lunar-grasp/checkpoints/replay
+      - --run-id=${LG_RUN_ID:-compose}
     environment:
       <<: *env
       LG_HEALTH_ADDR: 127.0.0.1:50051
@@ -53,20 +54,19 @@ services:
     image: ${IMAGE_PREFIX:-lunar-grasp}/learner:${LG_TAG:-latest}
     command:
       - train
-      - --replay=http://replay:50051
-      - --listen=0.0.0.0:50052
+      - --endpoint=http://replay:50051
       - --transport=${LG_TRANSPORT:-grpc}
       - --checkpoint-dir=/var/lib/lunar-grasp/checkpoints/learner
       - --log-dir=/var/lib/lunar-grasp/logs
       - --resume
     environment:
       <<: *env
-      LG_HEALTH_ADDR: 127.0.0.1:50052
+      # Healthy while the replay service is reachable (the learner serves no port of its own:
+      # it publishes weights and training status through replay).
+      LG_HEALTH_ADDR: replay:50051
     ipc: service:replay
     depends_on:
       replay: {condition: service_healthy}
-    ports:
-      - 127.0.0.1:${LG_LEARNER_PORT-50052}:50052
     volumes:
       - checkpoints:/var/lib/lunar-grasp/checkpoints
       - logs:/var/lib/lunar-grasp/logs
@@ -80,13 +80,13 @@ services:
     stop_grace_period: 120s # SIGTERM -> checkpoint
 
   actor:
-    # Scaled with --scale actor=N: no container_name, no host ports. Each replica's hostname
-    # (its container id) is its actor id.
+    # Scaled with --scale actor=N: no container_name, no host ports. The image's entrypoint gives
+    # each replica a unique --actor-id (a lease in the shared iceoryx2 volume).
     <<: *service
     image: ${IMAGE_PREFIX:-lunar-grasp}/actor:${LG_TAG:-latest}
     command:
       - run
-      - --replay=http://replay:50051
+      - --endpoint=http://replay:50051
       - --transport=${LG_TRANSPORT:-grpc}
     environment:
       <<: *env

@@ -17,7 +17,7 @@ ROOT=$(cd "$(dirname "$0")/.." && pwd)
 cd "$ROOT/deploy"
 export IMAGE_PREFIX=${IMAGE_PREFIX:-lunar-grasp}
 export COMPOSE_PROJECT_NAME=${COMPOSE_PROJECT_NAME:-lgtest$$}
-export LG_REPLAY_PORT='' LG_LEARNER_PORT='' # ephemeral loopback ports: never collide with a local run
+export LG_REPLAY_PORT='' # an ephemeral loopback port: never collides with a local run
 export LG_RESTART=no                    # a crash must fail the test, not loop
 export LG_RUN_ID=$COMPOSE_PROJECT_NAME
 export LG_TRANSPORT=${LG_TEST_TRANSPORT:-grpc} # the stack phase in either mode
@@ -108,6 +108,14 @@ phase_plumbing() {
   [[ $(count_running actor) == 5 ]] || fail "expected 5 actors after scaling, got $(count_running actor)"
   [[ $(dc ps -q replay) == "$replay_id" ]] || fail "scaling recreated the replay container"
   log "scaled to 5 actors without recreating replay"
+  local ids again
+  ids=$(for id in $(dc ps -q actor); do docker exec -e LG_ACTOR_BIN=echo "$id" lg-actor run; done |
+    sed -n 's/^run --actor-id=\([0-9]*\)$/\1/p' | sort -n | tr '\n' ' ')
+  [[ $ids == "0 1 2 3 4 " ]] || fail "actor ids from lg-actor are not 0..4: '$ids'"
+  id=$(dc ps -q actor | head -1)
+  again=$(docker exec -e LG_ACTOR_BIN=echo "$id" lg-actor run)
+  [[ $ids == *"${again#run --actor-id=} "* ]] || fail "lg-actor gave a restarted container a new id"
+  log "lg-actor gives the 5 actors the ids 0..4, stable per container"
   # The fault tools the fault phase uses: kill -9 and restart an actor, cut one off the network.
   id=$(kill_actor)
   [[ $(count_running actor) == 4 ]] || fail "kill -9 of $id left $(count_running actor) actors running"
@@ -125,12 +133,13 @@ phase_plumbing() {
 }
 
 # --- stack phase ------------------------------------------------------------------------------
-# How the test reads training status over gRPC. Defaults assume a `status --json` subcommand of
-# the learner image that prints {"env_steps": N, "gradient_steps": N, "actors": [...]}; override
-# with the environment variables (or edit here) once the binaries' status command is final.
-LG_STATUS_SERVICE=${LG_STATUS_SERVICE:-learner}
-LG_STATUS_CMD=${LG_STATUS_CMD:-learner status --addr=http://replay:50051 --json}
-LG_STATUS_ENV_STEPS=${LG_STATUS_ENV_STEPS:-env_steps}
+# How the test reads training status over gRPC (replay's TrainingStatusService). Defaults assume
+# the launcher's `lunar-grasp status --json`, shipped in the replay image, printing the
+# TrainingStatus message as JSON ({"global_env_steps": N, "gradient_steps": N, "actors": [...]});
+# override with these variables (or edit here) once the status command is final.
+LG_STATUS_SERVICE=${LG_STATUS_SERVICE:-replay}
+LG_STATUS_CMD=${LG_STATUS_CMD:-lunar-grasp status --endpoint=http://127.0.0.1:50051 --json}
+LG_STATUS_ENV_STEPS=${LG_STATUS_ENV_STEPS:-global_env_steps}
 LG_STATUS_GRAD_STEPS=${LG_STATUS_GRAD_STEPS:-gradient_steps}
 LG_STATUS_ACTORS=${LG_STATUS_ACTORS:-actors}
 
@@ -181,8 +190,8 @@ print(cmd[0], " ".join(a.split("=")[0] for a in cmd[1:] if a.startswith("--")))'
     for f in $flags; do grep -q -- "$f" <<<"$help" || gaps+=("$s $sub: no $f"); done
   done
   read -r s sub _ <<<"$LG_STATUS_CMD"
-  docker run --rm --network none "$IMAGE_PREFIX/$s:latest" "$sub" --help >/dev/null 2>&1 ||
-    gaps+=("status command '$LG_STATUS_CMD' not available")
+  docker run --rm --network none --entrypoint "$s" "$IMAGE_PREFIX/$LG_STATUS_SERVICE:latest" "$sub" --help \
+    >/dev/null 2>&1 || gaps+=("status command '$LG_STATUS_CMD' not available in the $LG_STATUS_SERVICE image")
   ((${#gaps[@]} == 0)) || printf '%s\n' "${gaps[@]}"
 }
 

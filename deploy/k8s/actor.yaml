@@ -1,10 +1,22 @@
-# Actors: stateless, any number, spread over the nodes; each connects to replay over gRPC and is
-# identified by its pod name. Scale: kubectl -n lunar-grasp scale deployment/actor --replicas=N
-apiVersion: apps/v1
-kind: Deployment
+# Actors: any number, spread over the nodes, each connecting to replay over gRPC. A StatefulSet
+# (started in parallel, no volumes) only for its stable pod names actor-0, actor-1, ...: the
+# image's entrypoint turns the ordinal into --actor-id. Scale:
+#   kubectl -n lunar-grasp scale statefulset/actor --replicas=N
+apiVersion: v1
+kind: Service
 metadata:
   name: actor
 spec:
+  clusterIP: None # governing Service of the StatefulSet; actors serve no port
+  selector: {app.kubernetes.io/name: actor}
+---
+apiVersion: apps/v1
+kind: StatefulSet
+metadata:
+  name: actor
+spec:
+  serviceName: actor
+  podManagementPolicy: Parallel
   replicas: 3
   selector:
     matchLabels: {app.kubernetes.io/name: actor}
@@ -26,7 +38,7 @@ spec:
           imagePullPolicy: IfNotPresent
           args:
             - run
-            - --replay=http://replay:50051
+            - --endpoint=http://replay:50051
             - --transport=grpc
           env:
             - {name: RUST_LOG, value: info}

@@ -1,6 +1,6 @@
 # Multi-host deployment: kubectl apply -k deploy/k8s   (see deploy/README.md, "Beyond one machine")
 # Actors reach replay over gRPC through the `replay` Service; scale them with
-#   kubectl -n lunar-grasp scale deployment/actor --replicas=32
+#   kubectl -n lunar-grasp scale statefulset/actor --replicas=32
 apiVersion: kustomize.config.k8s.io/v1beta1
 kind: Kustomization
 namespace: lunar-grasp

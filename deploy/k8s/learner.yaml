@@ -1,13 +1,13 @@
-# The learner: one replica with checkpoint and log volumes; its status/control endpoint is
-# learner:50052. For a GPU node, add a `nvidia.com/gpu: 1` limit and a CUDA-enabled image.
+# The learner: one replica with checkpoint and log volumes. It serves no port: it samples from,
+# and publishes weights and training status through, replay:50051. For a GPU node add a
+# `nvidia.com/gpu: 1` limit and a CUDA-enabled image (not provided).
 apiVersion: v1
 kind: Service
 metadata:
   name: learner
 spec:
+  clusterIP: None # governing Service of the StatefulSet (stable pod DNS); no ports
   selector: {app.kubernetes.io/name: learner}
-  ports:
-    - {name: grpc, port: 50052, targetPort: grpc, appProtocol: grpc}
 ---
 apiVersion: apps/v1
 kind: StatefulSet
@@ -30,8 +30,7 @@ spec:
           imagePullPolicy: IfNotPresent
           args:
             - train
-            - --replay=http://replay:50051
-            - --listen=0.0.0.0:50052
+            - --endpoint=http://replay:50051
             - --transport=grpc
             - --checkpoint-dir=/var/lib/lunar-grasp/checkpoints/learner
             - --log-dir=/var/lib/lunar-grasp/logs
@@ -40,11 +39,9 @@ spec:
             - {name: RUST_LOG, value: info}
             - {name: LG_RUN_ID, value: k8s}
             - {name: LG_TRANSPORT, value: grpc}
-            - {name: LG_HEALTH_ADDR, value: "127.0.0.1:50052"}
+            - {name: LG_HEALTH_ADDR, value: "replay:50051"}
             - name: LG_TOKEN
               valueFrom: {secretKeyRef: {name: lunar-grasp-token, key: token, optional: true}}
-          ports:
-            - {name: grpc, containerPort: 50052}
           readinessProbe:
             exec: {command: [lg-healthcheck]}
             periodSeconds: 5

@@ -1,5 +1,5 @@
-# Only the training's own pods talk to each other: replay accepts actors and the learner, the
-# learner's endpoint accepts in-namespace clients; no pod reaches outside the namespace but DNS.
+# Only the training's own pods talk to each other: replay accepts actors and the learner (and
+# in-namespace tools such as a status client); no pod reaches outside the namespace but DNS.
 apiVersion: networking.k8s.io/v1
 kind: NetworkPolicy
 metadata:
@@ -12,21 +12,7 @@ spec:
     - from:
         - podSelector:
             matchExpressions:
-              - {key: app.kubernetes.io/name, operator: In, values: [actor, learner]}
-      ports:
-        - {port: grpc}
----
-apiVersion: networking.k8s.io/v1
-kind: NetworkPolicy
-metadata:
-  name: learner-ingress
-spec:
-  podSelector:
-    matchLabels: {app.kubernetes.io/name: learner}
-  policyTypes: [Ingress]
-  ingress:
-    - from:
-        - podSelector: {}
+              - {key: app.kubernetes.io/name, operator: In, values: [actor, learner, tools]}
       ports:
         - {port: grpc}
 ---

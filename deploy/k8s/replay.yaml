@@ -33,6 +33,7 @@ spec:
             - --listen=0.0.0.0:50051
             - --transport=grpc
             - --checkpoint-dir=/var/lib/lunar-grasp/checkpoints/replay
+            - --run-id=k8s
           env:
             - {name: RUST_LOG, value: info}
             - {name: LG_RUN_ID, value: k8s}
