@@ -113,5 +113,5 @@ if docker run --rm --network none --entrypoint bash "$IMAGE_PREFIX/replay:latest
 fi
 phase "check images"
 
-docker image ls --format '{{.Repository}}:{{.Tag}}\t{{.Size}}' | grep "^$IMAGE_PREFIX/" | grep -v ":$tag" >&2 || true
+docker image ls --format '{{.Repository}}:{{.Tag}}\t{{.Size}}' | grep "^$IMAGE_PREFIX/.*:latest" >&2 || true
 log "total: $((SECONDS - t0)) s"

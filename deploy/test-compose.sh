@@ -108,13 +108,15 @@ phase_plumbing() {
   [[ $(count_running actor) == 5 ]] || fail "expected 5 actors after scaling, got $(count_running actor)"
   [[ $(dc ps -q replay) == "$replay_id" ]] || fail "scaling recreated the replay container"
   log "scaled to 5 actors without recreating replay"
-  local ids again
-  ids=$(for id in $(dc ps -q actor); do docker exec -e LG_ACTOR_BIN=echo "$id" lg-actor run; done |
-    sed -n 's/^run --actor-id=\([0-9]*\)$/\1/p' | sort -n | tr '\n' ' ')
-  [[ $ids == "0 1 2 3 4 " ]] || fail "actor ids from lg-actor are not 0..4: '$ids'"
-  id=$(dc ps -q actor | head -1)
-  again=$(docker exec -e LG_ACTOR_BIN=echo "$id" lg-actor run)
-  [[ $ids == *"${again#run --actor-id=} "* ]] || fail "lg-actor gave a restarted container a new id"
+  local first_id first again sorted
+  lg_actor_id() { docker exec -e LG_ACTOR_BIN=echo "$1" lg-actor run | sed -n 's/^run --actor-id=//p'; }
+  first_id=$(dc ps -q actor | head -1)
+  first=$(lg_actor_id "$first_id")
+  sorted=$(for id in $(dc ps -q actor | tail -n +2); do lg_actor_id "$id"; done | { cat; echo "$first"; } |
+    sort -n | tr '\n' ' ')
+  [[ $sorted == "0 1 2 3 4 " ]] || fail "actor ids from lg-actor are not 0..4: '$sorted'"
+  again=$(lg_actor_id "$first_id")
+  [[ $again == "$first" ]] || fail "lg-actor gave container $first_id id $again after $first"
   log "lg-actor gives the 5 actors the ids 0..4, stable per container"
   # The fault tools the fault phase uses: kill -9 and restart an actor, cut one off the network.
   id=$(kill_actor)
