@@ -5,7 +5,8 @@
 # target/deploy/context (binaries, libtorch closure from ldd) -> docker build --target X -> check
 # inside each image that every shared library resolves and that replay carries no libtorch.
 #
-# Env: SKIP_CARGO=1 (use the binaries already in target/release), IMAGE_PREFIX (lunar-grasp),
+# Env: SKIP_CARGO=1 (use the binaries already in target/release; replay's must be built without
+#      actor/learner in the same cargo invocation, see below), IMAGE_PREFIX (lunar-grasp),
 #      STRIP=0 (keep debug info and libtorch's symbol tables),
 #      TORCH_CLOSURE_EXTRA="ELF ..." (more roots for the libtorch closure, e.g. for testing).
 set -euo pipefail
@@ -31,7 +32,12 @@ phase "base image"
 
 if [[ ${SKIP_CARGO:-0} != 1 ]]; then
   bash scripts/setup.sh
-  cargo build --release --locked --workspace --bins
+  # Two builds: cargo unifies features across the packages of one build, and actor/learner turn on
+  # common's `nn` (libtorch); built on their own, replay and the launcher link no libtorch.
+  cargo build --release --locked -p learner -p actor --bins
+  no_torch=(-p replay)
+  grep -q '^name = "lunar-grasp"' Cargo.toml && no_torch+=(-p lunar-grasp)
+  cargo build --release --locked "${no_torch[@]}" --bins
   phase "cargo build --release"
 fi
 

@@ -83,6 +83,17 @@ phase_images() {
       log "$s --help: exit 0 but no usage text (placeholder binary?)"
     fi
   done
+  # libtorch really loads and computes inside the images (a few gradient steps / env steps).
+  if docker run --rm --network none "$IMAGE_PREFIX/learner:latest" --help | grep -q '^  bench'; then
+    out=$(docker run --rm --network none "$IMAGE_PREFIX/learner:latest" --threads 1 bench --steps 5 --json) ||
+      fail "learner bench failed in its image: $out"
+    log "learner bench in its image: $out"
+  fi
+  if docker run --rm --network none "$IMAGE_PREFIX/actor:latest" --help | grep -q '^  bench'; then
+    out=$(docker run --rm --network none "$IMAGE_PREFIX/actor:latest" bench --steps 10 --json) ||
+      fail "actor bench failed in its image: $out"
+    log "actor bench in its image: ok"
+  fi
   phase_done images
 }
 
