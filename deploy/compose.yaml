@@ -15,7 +15,8 @@ x-service: &service
 
 x-env: &env
   RUST_LOG: ${RUST_LOG:-info}
-  LG_RUN_ID: ${LG_RUN_ID:-compose}
+  LG_RUN_ID: ${LG_RUN_ID:-default}
+  NO_COLOR: "1" # plain log lines in docker logs
   LG_TRANSPORT: ${LG_TRANSPORT:-grpc}
   LG_TOKEN: ${LG_TOKEN:-}
 
@@ -28,7 +29,7 @@ services:
       - --listen=0.0.0.0:50051
       - --transport=${LG_TRANSPORT:-grpc}
       - --checkpoint-dir=/var/lib/lunar-grasp/checkpoints/replay
-      - --run-id=${LG_RUN_ID:-compose}
+      - --run-id=${LG_RUN_ID:-default}
     environment:
       <<: *env
       LG_HEALTH_ADDR: 127.0.0.1:50051

@@ -19,7 +19,6 @@ export IMAGE_PREFIX=${IMAGE_PREFIX:-lunar-grasp}
 export COMPOSE_PROJECT_NAME=${COMPOSE_PROJECT_NAME:-lgtest$$}
 export LG_REPLAY_PORT='' # an ephemeral loopback port: never collides with a local run
 export LG_RESTART=no                    # a crash must fail the test, not loop
-export LG_RUN_ID=$COMPOSE_PROJECT_NAME
 export LG_TRANSPORT=${LG_TEST_TRANSPORT:-grpc} # the stack phase in either mode
 STACK_TIMEOUT=${STACK_TIMEOUT:-240}      # seconds for the stack to become healthy / make progress
 SERVICES=(replay learner actor)
@@ -84,12 +83,15 @@ phase_images() {
     fi
   done
   # libtorch really loads and computes inside the images (a few gradient steps / env steps).
-  if docker run --rm --network none "$IMAGE_PREFIX/learner:latest" --help | grep -q '^  bench'; then
+  local help
+  help=$(docker run --rm --network none "$IMAGE_PREFIX/learner:latest" --help)
+  if grep -q '^  bench' <<<"$help"; then
     out=$(docker run --rm --network none "$IMAGE_PREFIX/learner:latest" --threads 1 bench --steps 5 --json) ||
       fail "learner bench failed in its image: $out"
     log "learner bench in its image: $out"
   fi
-  if docker run --rm --network none "$IMAGE_PREFIX/actor:latest" --help | grep -q '^  bench'; then
+  help=$(docker run --rm --network none "$IMAGE_PREFIX/actor:latest" --help)
+  if grep -q '^  bench' <<<"$help"; then
     out=$(docker run --rm --network none "$IMAGE_PREFIX/actor:latest" bench --steps 10 --json) ||
       fail "actor bench failed in its image: $out"
     log "actor bench in its image: ok"
@@ -203,8 +205,10 @@ print(cmd[0], " ".join(a.split("=")[0] for a in cmd[1:] if a.startswith("--")))'
     for f in $flags; do grep -q -- "$f" <<<"$help" || gaps+=("$s $sub: no $f"); done
   done
   read -r s sub _ <<<"$LG_STATUS_CMD"
-  docker run --rm --network none --entrypoint "$s" "$IMAGE_PREFIX/$LG_STATUS_SERVICE:latest" "$sub" --help \
-    >/dev/null 2>&1 || gaps+=("status command '$LG_STATUS_CMD' not available in the $LG_STATUS_SERVICE image")
+  help=$(docker run --rm --network none --entrypoint "$s" "$IMAGE_PREFIX/$LG_STATUS_SERVICE:latest" "$sub" --help \
+    2>&1) || help=
+  grep -q -- --json <<<"$help" ||
+    gaps+=("status command '$LG_STATUS_CMD' not available in the $LG_STATUS_SERVICE image")
   ((${#gaps[@]} == 0)) || printf '%s\n' "${gaps[@]}"
 }
 
