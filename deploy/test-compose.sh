@@ -5,11 +5,12 @@
 #   2. plumbing  the compose wiring with `sleep` in place of the binaries (deploy/test/plumbing.yaml):
 #                3 actors, shared /dev/shm and iceoryx2 volume, service DNS, scale to 5, kill -9 and
 #                restart an actor, network cut-off and reconnect, tear down
-#   3. stack     the real stack: 3 actors, over gRPC env steps and gradient steps advance and 3 actors
+#   3. actors    replay + 3 real actors (no learner), gRPC then iceoryx2: every actor finishes episodes
+#   4. stack     the real stack: 3 actors, over gRPC env steps and gradient steps advance and 3 actors
 #                report; scale to 5 and 5 report; tear down. Runs when the binaries offer every
 #                subcommand and flag compose.yaml uses (checked from their --help); otherwise it is
 #                reported SKIPPED, or fails with LG_REQUIRE_STACK=1.
-#   4. faults    (LG_FAULT_TESTS=1) issue 6's container faults on the running stack
+#   5. faults    (LG_FAULT_TESTS=1) issue 6's container faults on the running stack
 # Everything is torn down on exit (trap), whatever happened.
 set -euo pipefail
 
@@ -236,6 +237,40 @@ phase_stack() {
   phase_done stack
 }
 
+# Replay and 3 real actors without the learner, in both transports: each actor stays up and logs
+# finished episodes (LG_ACTOR_PROGRESS, a pattern of the actor's episode log line) within the
+# time, i.e. it steps its environment while connected to replay. Runs when replay `serve` and
+# actor `run` accept compose.yaml's flags (the learner may still lack `train`).
+LG_ACTOR_PROGRESS=${LG_ACTOR_PROGRESS:-episode=[0-9]+ ep_rew=}
+phase_actors() {
+  local gaps transport id deadline missing
+  gaps=$(cli_contract_gaps | grep -E '^(replay|actor)' || true)
+  if [[ -n $gaps ]]; then
+    log "phase actors: SKIPPED (replay/actor lack: $gaps)"
+    actors_ran=0
+    return 0
+  fi
+  for transport in grpc iceoryx2; do
+    LG_TRANSPORT=$transport dc up -d --scale actor=3 replay actor 2>&1 | grep -v -E '^(Creating|Starting) ' >&2 || true
+    wait_healthy 90
+    deadline=$((SECONDS + STACK_TIMEOUT))
+    while :; do
+      missing=0
+      for id in $(dc ps -q actor); do
+        docker logs "$id" 2>&1 | grep -qE "$LG_ACTOR_PROGRESS" || missing=$((missing + 1))
+      done
+      ((missing == 0)) && break
+      ((SECONDS < deadline)) || fail "$transport: $missing of 3 actors logged no finished episode in $STACK_TIMEOUT s"
+      sleep 2
+    done
+    [[ $(count_running actor) == 3 ]] || fail "$transport: an actor died"
+    log "$transport: replay + 3 actors up, every actor finishing episodes"
+    dc down -v --remove-orphans --timeout 10 >/dev/null 2>&1
+  done
+  actors_ran=1
+  phase_done actors
+}
+
 # Faults of issue 6 on the running stack (5 actors). Enabled with LG_FAULT_TESTS=1 once status
 # marks dead actors gone and services reconnect; LG_GONE_S bounds how fast status must notice.
 phase_faults() {
@@ -267,6 +302,8 @@ t0=$SECONDS
 passed=0 skipped=0
 phase_images && passed=$((passed + 1))
 phase_plumbing && passed=$((passed + 1))
+phase_actors
+if [[ $actors_ran == 1 ]]; then passed=$((passed + 1)); else skipped=$((skipped + 1)); fi
 phase_stack
 if [[ $stack_ran == 1 ]]; then passed=$((passed + 1)); else skipped=$((skipped + 1)); fi
 if [[ $stack_ran == 1 && ${LG_FAULT_TESTS:-0} == 1 ]]; then
