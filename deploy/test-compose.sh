@@ -1,0 +1,316 @@
+#!/usr/bin/env bash
+# Docker test of the deployment (run by .ci/run). Phases, each timed:
+#   1. images    build them (deploy/build-images.sh; SKIP_BUILD=1 reuses existing ones), then run
+#                every image's `--help` in a container without network
+#   2. plumbing  the compose wiring with `sleep` in place of the binaries (deploy/test/plumbing.yaml):
+#                3 actors, shared /dev/shm and iceoryx2 volume, service DNS, scale to 5, kill -9 and
+#                restart an actor, network cut-off and reconnect, tear down
+#   3. actors    replay + 3 real actors (no learner), gRPC then iceoryx2: every actor finishes episodes
+#   4. stack     the real stack: 3 actors, over gRPC env steps and gradient steps advance and 3 actors
+#                report; scale to 5 and 5 report; tear down. Runs when the binaries offer every
+#                subcommand and flag compose.yaml uses (checked from their --help); otherwise it is
+#                reported SKIPPED, or fails with LG_REQUIRE_STACK=1.
+#   5. faults    (LG_FAULT_TESTS=1) issue 6's container faults on the running stack
+# Everything is torn down on exit (trap), whatever happened.
+set -euo pipefail
+
+ROOT=$(cd "$(dirname "$0")/.." && pwd)
+cd "$ROOT/deploy"
+export IMAGE_PREFIX=${IMAGE_PREFIX:-lunar-grasp}
+export COMPOSE_PROJECT_NAME=${COMPOSE_PROJECT_NAME:-lgtest$$}
+export LG_REPLAY_PORT='' # an ephemeral loopback port: never collides with a local run
+export LG_RESTART=no                    # a crash must fail the test, not loop
+export LG_TRANSPORT=${LG_TEST_TRANSPORT:-grpc} # the stack phase in either mode
+STACK_TIMEOUT=${STACK_TIMEOUT:-240}      # seconds for the stack to become healthy / make progress
+SERVICES=(replay learner actor)
+PY=python3
+/usr/bin/python3 -c 'import yaml' 2>/dev/null && PY=/usr/bin/python3 # docker-compose's own python
+
+log() { echo "[test-compose $(date +%T)] $*" >&2; }
+fail() { log "FAIL: $*"; exit 1; }
+t_phase=$SECONDS
+phase_done() { log "phase $1: done in $((SECONDS - t_phase)) s"; t_phase=$SECONDS; }
+
+compose_files=(-f compose.yaml)
+dc() { docker-compose "${compose_files[@]}" "$@"; }
+teardown() {
+  local rc=$?
+  if [[ $rc != 0 ]]; then
+    log "logs of the failed run:"
+    dc logs --no-color --tail=40 >&2 2>/dev/null || true
+  fi
+  dc down -v --remove-orphans --timeout 10 >/dev/null 2>&1 || true
+  exit "$rc"
+}
+trap teardown EXIT
+trap 'exit 130' INT TERM
+
+# Waits until every container of the project is running and healthy; fails fast on one that exited.
+wait_healthy() {
+  local deadline=$((SECONDS + $1)) ids state
+  while :; do
+    ids=$(dc ps -q)
+    [[ -n $ids ]] || fail "no containers"
+    # shellcheck disable=SC2086
+    state=$(docker inspect -f '{{.Name}} {{.State.Status}} {{if .State.Health}}{{.State.Health.Status}}{{else}}none{{end}}' $ids)
+    if grep -qE ' (exited|dead) ' <<<"$state"; then fail "container exited:"$'\n'"$state"; fi
+    if ! grep -qvE ' running healthy$' <<<"$state"; then return 0; fi
+    ((SECONDS < deadline)) || fail "not healthy within $1 s:"$'\n'"$state"
+    sleep 1
+  done
+}
+NETWORK=${COMPOSE_PROJECT_NAME}_training
+kill_actor() { # kill -9 one actor; prints its container id
+  local id
+  id=$(dc ps -q actor | head -1)
+  docker kill -s KILL "$id" >/dev/null
+  docker wait "$id" >/dev/null || true
+  echo "$id"
+}
+count_running() { dc ps -q "$1" | xargs -r docker inspect -f '{{.State.Running}}' | grep -c true || true; }
+
+# ---------------------------------------------------------------------------------------------
+phase_images() {
+  if [[ ${SKIP_BUILD:-0} != 1 ]]; then bash build-images.sh; fi
+  local s out
+  for s in "${SERVICES[@]}"; do
+    out=$(docker run --rm --network none "$IMAGE_PREFIX/$s:latest" --help 2>&1) ||
+      fail "$s --help exited non-zero: $out"
+    if grep -q Usage <<<"$out"; then
+      log "$s --help: ok ($(wc -l <<<"$out") lines)"
+    else
+      [[ ${LG_REQUIRE_STACK:-0} == 1 ]] && fail "$s --help prints no usage"
+      log "$s --help: exit 0 but no usage text (placeholder binary?)"
+    fi
+  done
+  # libtorch really loads and computes inside the images (a few gradient steps / env steps).
+  local help
+  help=$(docker run --rm --network none "$IMAGE_PREFIX/learner:latest" --help)
+  if grep -q '^  bench' <<<"$help"; then
+    out=$(docker run --rm --network none "$IMAGE_PREFIX/learner:latest" --threads 1 bench --steps 5 --json) ||
+      fail "learner bench failed in its image: $out"
+    log "learner bench in its image: $out"
+  fi
+  help=$(docker run --rm --network none "$IMAGE_PREFIX/actor:latest" --help)
+  if grep -q '^  bench' <<<"$help"; then
+    out=$(docker run --rm --network none "$IMAGE_PREFIX/actor:latest" bench --steps 10 --json) ||
+      fail "actor bench failed in its image: $out"
+    log "actor bench in its image: ok"
+  fi
+  phase_done images
+}
+
+phase_plumbing() {
+  compose_files=(-f compose.yaml -f test/plumbing.yaml)
+  dc up -d --scale actor=3 2>&1 | grep -v -E '^(Creating|Starting) ' >&2 || true
+  wait_healthy 60
+  [[ $(count_running actor) == 3 ]] || fail "expected 3 actors running, got $(count_running actor)"
+  local replay_id token id
+  replay_id=$(dc ps -q replay)
+  token=probe-$RANDOM$RANDOM
+  docker exec "$replay_id" bash -c "echo $token >/dev/shm/lg-probe && echo $token >/tmp/iceoryx2/lg-probe"
+  [[ $(docker exec "$replay_id" df -k --output=size /dev/shm | tail -1) -gt 1000000 ]] ||
+    fail "replay's /dev/shm is smaller than 1 GB (shm_size not applied)"
+  for id in $(dc ps -q actor) $(dc ps -q learner); do
+    [[ $(docker exec "$id" cat /dev/shm/lg-probe) == "$token" ]] || fail "$id does not share replay's /dev/shm"
+    [[ $(docker exec "$id" cat /tmp/iceoryx2/lg-probe) == "$token" ]] || fail "$id does not share the iceoryx2 volume"
+    docker exec "$id" getent hosts replay >/dev/null || fail "$id cannot resolve 'replay'"
+  done
+  log "3 actors + learner share replay's /dev/shm and /tmp/iceoryx2 and resolve replay"
+  dc up -d --no-recreate --scale actor=5 2>&1 | grep -v -E '^(Creating|Starting) ' >&2 || true
+  wait_healthy 60
+  [[ $(count_running actor) == 5 ]] || fail "expected 5 actors after scaling, got $(count_running actor)"
+  [[ $(dc ps -q replay) == "$replay_id" ]] || fail "scaling recreated the replay container"
+  log "scaled to 5 actors without recreating replay"
+  local first_id first again sorted
+  lg_actor_id() { docker exec -e LG_ACTOR_BIN=echo "$1" lg-actor run | sed -n 's/^run --actor-id=//p'; }
+  first_id=$(dc ps -q actor | head -1)
+  first=$(lg_actor_id "$first_id")
+  sorted=$(for id in $(dc ps -q actor | tail -n +2); do lg_actor_id "$id"; done | { cat; echo "$first"; } |
+    sort -n | tr '\n' ' ')
+  [[ $sorted == "0 1 2 3 4 " ]] || fail "actor ids from lg-actor are not 0..4: '$sorted'"
+  again=$(lg_actor_id "$first_id")
+  [[ $again == "$first" ]] || fail "lg-actor gave container $first_id id $again after $first"
+  log "lg-actor gives the 5 actors the ids 0..4, stable per container"
+  # The fault tools the fault phase uses: kill -9 and restart an actor, cut one off the network.
+  id=$(kill_actor)
+  [[ $(count_running actor) == 4 ]] || fail "kill -9 of $id left $(count_running actor) actors running"
+  dc up -d --no-recreate --scale actor=5 2>&1 | grep -v -E '^(Creating|Starting) ' >&2 || true
+  [[ $(count_running actor) == 5 ]] || fail "the killed actor did not restart"
+  id=$(dc ps -q actor | head -1)
+  docker network disconnect "$NETWORK" "$id"
+  ! docker exec "$id" timeout 3 getent hosts replay >/dev/null || fail "$id still resolves replay when cut off"
+  docker network connect "$NETWORK" "$id"
+  docker exec "$id" getent hosts replay >/dev/null || fail "$id does not resolve replay after reconnecting"
+  log "kill -9 + restart of an actor, network cut-off + reconnect: ok"
+  dc down -v --remove-orphans --timeout 10 >/dev/null 2>&1
+  compose_files=(-f compose.yaml)
+  phase_done plumbing
+}
+
+# --- stack phase ------------------------------------------------------------------------------
+# How the test reads training status over gRPC (replay's TrainingStatusService). Defaults assume
+# the launcher's `lunar-grasp status --json`, shipped in the replay image, printing the
+# TrainingStatus message as JSON ({"global_env_steps": N, "gradient_steps": N, "actors": [...]});
+# override with these variables (or edit here) once the status command is final.
+LG_STATUS_SERVICE=${LG_STATUS_SERVICE:-replay}
+LG_STATUS_CMD=${LG_STATUS_CMD:-lunar-grasp status --endpoint=http://127.0.0.1:50051 --json}
+LG_STATUS_ENV_STEPS=${LG_STATUS_ENV_STEPS:-global_env_steps}
+LG_STATUS_GRAD_STEPS=${LG_STATUS_GRAD_STEPS:-gradient_steps}
+LG_STATUS_ACTORS=${LG_STATUS_ACTORS:-actors}
+
+# Prints "env_steps gradient_steps actor_count" from one status query over gRPC.
+status_numbers() {
+  local json
+  # shellcheck disable=SC2086 # the command is a word list by design
+  json=$(dc exec -T "$LG_STATUS_SERVICE" $LG_STATUS_CMD) || return 1
+  "$PY" -c '
+import json, sys
+def get(d, path):
+    for k in path.split("."):
+        d = d[k]
+    return d
+s = json.loads(sys.argv[1])
+actors = get(s, sys.argv[4])
+print(int(get(s, sys.argv[2])), int(get(s, sys.argv[3])), actors if isinstance(actors, int) else len(actors))
+' "$json" "$LG_STATUS_ENV_STEPS" "$LG_STATUS_GRAD_STEPS" "$LG_STATUS_ACTORS"
+}
+
+# Waits until status reports $1 actors and env and gradient steps beyond ($2, $3); prints the numbers.
+wait_progress() {
+  local want=$1 env0=$2 grad0=$3 deadline=$((SECONDS + STACK_TIMEOUT)) env grad actors
+  while :; do
+    if read -r env grad actors < <(status_numbers 2>/dev/null); then
+      if ((actors == want && env > env0 && grad > grad0)); then
+        echo "$env $grad"
+        return 0
+      fi
+    fi
+    ((SECONDS < deadline)) || fail "within $STACK_TIMEOUT s: wanted $want actors and env/gradient steps past $env0/$grad0; last status: ${actors:-?} actors, env ${env:-?}, grad ${grad:-?}"
+    sleep 2
+  done
+}
+
+# Every subcommand and --flag that compose.yaml passes must appear in that subcommand's --help.
+cli_contract_gaps() {
+  local s sub flags f help gaps=()
+  for s in "${SERVICES[@]}"; do
+    read -r sub flags < <(dc config | "$PY" -c '
+import sys, yaml
+cmd = yaml.safe_load(sys.stdin)["services"][sys.argv[1]]["command"]
+print(cmd[0], " ".join(a.split("=")[0] for a in cmd[1:] if a.startswith("--")))' "$s")
+    if ! help=$(docker run --rm --network none "$IMAGE_PREFIX/$s:latest" "$sub" --help 2>&1); then
+      gaps+=("$s: no '$sub' subcommand")
+      continue
+    fi
+    for f in $flags; do grep -q -- "$f" <<<"$help" || gaps+=("$s $sub: no $f"); done
+  done
+  read -r s sub _ <<<"$LG_STATUS_CMD"
+  help=$(docker run --rm --network none --entrypoint "$s" "$IMAGE_PREFIX/$LG_STATUS_SERVICE:latest" "$sub" --help \
+    2>&1) || help=
+  grep -q -- --json <<<"$help" ||
+    gaps+=("status command '$LG_STATUS_CMD' not available in the $LG_STATUS_SERVICE image")
+  ((${#gaps[@]} == 0)) || printf '%s\n' "${gaps[@]}"
+}
+
+phase_stack() {
+  local gaps
+  gaps=$(cli_contract_gaps)
+  if [[ -n $gaps ]]; then
+    log "binaries lack what compose.yaml uses:"$'\n'"$gaps"
+    [[ ${LG_REQUIRE_STACK:-0} == 1 ]] && fail "stack phase required (LG_REQUIRE_STACK=1)"
+    log "phase stack: SKIPPED"
+    stack_ran=0
+    return 0
+  fi
+  dc up -d --scale actor=3 2>&1 | grep -v -E '^(Creating|Starting) ' >&2 || true
+  wait_healthy "$STACK_TIMEOUT"
+  local env grad
+  read -r env grad < <(wait_progress 3 0 0)
+  log "3 actors report; env steps $env, gradient steps $grad"
+  read -r env grad < <(wait_progress 3 "$env" "$grad")
+  log "progress: env steps $env, gradient steps $grad"
+  dc up -d --no-recreate --scale actor=5 2>&1 | grep -v -E '^(Creating|Starting) ' >&2 || true
+  read -r env grad < <(wait_progress 5 "$env" "$grad")
+  log "5 actors report after scaling; env steps $env, gradient steps $grad"
+  stack_ran=1
+  phase_done stack
+}
+
+# Replay and 3 real actors without the learner, in both transports: each actor stays up and logs
+# finished episodes (LG_ACTOR_PROGRESS, a pattern of the actor's episode log line) within the
+# time, i.e. it steps its environment while connected to replay. Runs when replay `serve` and
+# actor `run` accept compose.yaml's flags (the learner may still lack `train`).
+LG_ACTOR_PROGRESS=${LG_ACTOR_PROGRESS:-episode=[0-9]+ ep_rew=}
+phase_actors() {
+  local gaps transport id deadline missing
+  gaps=$(cli_contract_gaps | grep -E '^(replay|actor)' || true)
+  if [[ -n $gaps ]]; then
+    log "phase actors: SKIPPED (replay/actor lack: $gaps)"
+    actors_ran=0
+    return 0
+  fi
+  for transport in grpc iceoryx2; do
+    LG_TRANSPORT=$transport dc up -d --scale actor=3 replay actor 2>&1 | grep -v -E '^(Creating|Starting) ' >&2 || true
+    wait_healthy 90
+    deadline=$((SECONDS + STACK_TIMEOUT))
+    while :; do
+      missing=0
+      for id in $(dc ps -q actor); do
+        docker logs "$id" 2>&1 | grep -qE "$LG_ACTOR_PROGRESS" || missing=$((missing + 1))
+      done
+      ((missing == 0)) && break
+      ((SECONDS < deadline)) || fail "$transport: $missing of 3 actors logged no finished episode in $STACK_TIMEOUT s"
+      sleep 2
+    done
+    [[ $(count_running actor) == 3 ]] || fail "$transport: an actor died"
+    log "$transport: replay + 3 actors up, every actor finishing episodes"
+    dc down -v --remove-orphans --timeout 10 >/dev/null 2>&1
+  done
+  actors_ran=1
+  phase_done actors
+}
+
+# Faults of issue 6 on the running stack (5 actors). Enabled with LG_FAULT_TESTS=1 once status
+# marks dead actors gone and services reconnect; LG_GONE_S bounds how fast status must notice.
+phase_faults() {
+  local env grad id
+  read -r env grad < <(wait_progress 5 0 0)
+  id=$(kill_actor)
+  read -r env grad < <(STACK_TIMEOUT=${LG_GONE_S:-30} wait_progress 4 "$env" "$grad")
+  log "kill -9 of actor $id: status shows 4 actors, training goes on (env $env, grad $grad)"
+  dc up -d --no-recreate --scale actor=5 2>&1 | grep -v -E '^(Creating|Starting) ' >&2 || true
+  read -r env grad < <(wait_progress 5 "$env" "$grad")
+  log "restarted actor rejoined: 5 actors (env $env, grad $grad)"
+  id=$(dc ps -q actor | head -1)
+  docker network disconnect "$NETWORK" "$id"
+  read -r env grad < <(STACK_TIMEOUT=${LG_GONE_S:-30} wait_progress 4 "$env" "$grad")
+  docker network connect "$NETWORK" "$id"
+  read -r env grad < <(wait_progress 5 "$env" "$grad")
+  log "actor cut off the network and reconnected: the others went on, it rejoined (env $env, grad $grad)"
+  docker kill -s KILL "$(dc ps -q learner)" >/dev/null
+  dc start learner >/dev/null 2>&1
+  read -r env grad < <(wait_progress 5 "$env" "$grad")
+  log "learner killed and resumed: gradient steps went on from $grad"
+  dc restart -t 30 replay >/dev/null 2>&1
+  read -r env grad < <(wait_progress 5 "$env" "$grad")
+  log "replay restarted: actors and learner reconnected (env $env, grad $grad)"
+  phase_done faults
+}
+
+t0=$SECONDS
+passed=0 skipped=0
+phase_images && passed=$((passed + 1))
+phase_plumbing && passed=$((passed + 1))
+phase_actors
+if [[ $actors_ran == 1 ]]; then passed=$((passed + 1)); else skipped=$((skipped + 1)); fi
+phase_stack
+if [[ $stack_ran == 1 ]]; then passed=$((passed + 1)); else skipped=$((skipped + 1)); fi
+if [[ $stack_ran == 1 && ${LG_FAULT_TESTS:-0} == 1 ]]; then
+  phase_faults && passed=$((passed + 1))
+else
+  log "phase faults: SKIPPED (needs the stack phase and LG_FAULT_TESTS=1)"
+  skipped=$((skipped + 1))
+fi
+log "all phases passed in $((SECONDS - t0)) s"
+echo "compose: $passed passed, 0 failed, $skipped skipped"
