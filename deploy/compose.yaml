@@ -29,7 +29,7 @@ services:
       - --listen=0.0.0.0:50051
       - --transport=${LG_TRANSPORT:-grpc}
       - --checkpoint-dir=/var/lib/lunar-grasp/checkpoints/replay
-      - --run-id=${LG_RUN_ID:-default}
+      - --config=/etc/lunar-grasp/run.toml
     environment:
       <<: *env
       LG_HEALTH_ADDR: 127.0.0.1:50051
@@ -42,6 +42,7 @@ services:
     volumes:
       - checkpoints:/var/lib/lunar-grasp/checkpoints
       - iceoryx2:/tmp/iceoryx2
+      - ${LG_CONFIG:-../configs/quick.toml}:/etc/lunar-grasp/run.toml:ro
     healthcheck:
       test: [CMD, lg-healthcheck]
       interval: 5s
@@ -55,6 +56,7 @@ services:
     image: ${IMAGE_PREFIX:-lunar-grasp}/learner:${LG_TAG:-latest}
     command:
       - train
+      - --config=/etc/lunar-grasp/run.toml
       - --endpoint=http://replay:50051
       - --transport=${LG_TRANSPORT:-grpc}
       - --checkpoint-dir=/var/lib/lunar-grasp/checkpoints/learner
@@ -72,6 +74,7 @@ services:
       - checkpoints:/var/lib/lunar-grasp/checkpoints
       - logs:/var/lib/lunar-grasp/logs
       - iceoryx2:/tmp/iceoryx2
+      - ${LG_CONFIG:-../configs/quick.toml}:/etc/lunar-grasp/run.toml:ro
     healthcheck:
       test: [CMD, lg-healthcheck]
       interval: 5s
@@ -87,6 +90,7 @@ services:
     image: ${IMAGE_PREFIX:-lunar-grasp}/actor:${LG_TAG:-latest}
     command:
       - run
+      - --config=/etc/lunar-grasp/run.toml
       - --endpoint=http://replay:50051
       - --transport=${LG_TRANSPORT:-grpc}
     environment:
@@ -99,6 +103,7 @@ services:
     cpus: ${LG_ACTOR_CPUS:-1.0}
     volumes:
       - iceoryx2:/tmp/iceoryx2
+      - ${LG_CONFIG:-../configs/quick.toml}:/etc/lunar-grasp/run.toml:ro
     healthcheck:
       test: [CMD, lg-healthcheck]
       interval: 10s

@@ -51,6 +51,12 @@ enum Command {
         /// Continue from the run's last checkpoint.
         #[arg(long)]
         resume: bool,
+        /// Checkpoint directory (default: runs/<run_id>/checkpoints/learner).
+        #[arg(long)]
+        checkpoint_dir: Option<PathBuf>,
+        /// TensorBoard / CSV directory (default: runs/<run_id>/tb).
+        #[arg(long)]
+        log_dir: Option<PathBuf>,
     },
     /// Gradient steps per second (flat 520-dimensional observation and octree observations)
     /// and the octree extractor's forward / backward times.
@@ -124,7 +130,7 @@ fn main() -> Result<()> {
                 );
             }
         }
-        Command::Train { config, endpoint, transport, resume } => {
+        Command::Train { config, endpoint, transport, resume, checkpoint_dir, log_dir } => {
             let cfg = match config {
                 Some(p) => TrainConfig::load(&p)?,
                 None => TrainConfig::parse("")?,
@@ -135,7 +141,12 @@ fn main() -> Result<()> {
             for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
                 signal_hook::flag::register(sig, stop.clone())?;
             }
-            learner::train::train(&cfg, transport, &endpoint, device, resume, &stop)?;
+            let defaults = learner::train::Paths::for_run(&cfg);
+            let paths = learner::train::Paths {
+                checkpoint: checkpoint_dir.unwrap_or(defaults.checkpoint),
+                logs: log_dir.unwrap_or(defaults.logs),
+            };
+            learner::train::train(&cfg, &paths, transport, &endpoint, device, resume, &stop)?;
         }
         Command::Plot { runs, out } => {
             for f in learner::plot::plot_runs(&runs, &out)? {

@@ -219,13 +219,13 @@ fn save(agent: &Agent, num_timesteps: u64, dir: &Path) -> Result<()> {
 /// Trains until `learner.total_timesteps` environment steps or until `stop` is set.
 pub fn train(
     cfg: &TrainConfig,
+    paths: &Paths,
     transport: TransportKind,
     endpoint: &str,
     device: Device,
     resume: bool,
     stop: &AtomicBool,
 ) -> Result<()> {
-    let paths = Paths::for_run(cfg);
     let mut agent = if resume && paths.checkpoint.join(checkpoint::MANIFEST_FILE).exists() {
         let (agent, manifest) = checkpoint::load(&paths.checkpoint, device)?;
         tracing::info!(n_updates = agent.n_updates, num_timesteps = manifest.progress.num_timesteps, "resumed");

@@ -19,6 +19,11 @@ pub fn load_config(path: Option<&std::path::Path>) -> Result<ReplayConfig> {
     let text = std::fs::read_to_string(path).with_context(|| format!("read {}", path.display()))?;
     let table: toml::Table =
         toml::from_str(&text).map_err(|e| ConfigError::Parse(e.to_string()))?;
+    // A run config (with [learner] etc.): its [replay] table with the values derived from
+    // the learner's (capacity, rate limiter), as every process of the run sees them.
+    if table.contains_key("learner") || table.contains_key("run") || table.contains_key("env") {
+        return Ok(common::config::train::TrainConfig::parse(&text)?.replay);
+    }
     let section = match table.get("replay") {
         Some(toml::Value::Table(t)) => t.clone(),
         _ => table,
