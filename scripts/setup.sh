@@ -30,3 +30,9 @@ else
   echo "installing torch==$TORCH_VERSION from PyPI (about 5 GB, ~70 s)" >&2
   "$PYTHON" -m pip install --quiet --disable-pip-version-check "torch==$TORCH_VERSION"
 fi
+
+# `learner plot` draws its labels with DejaVu Sans.
+if [ ! -f /usr/share/fonts/truetype/dejavu/DejaVuSans.ttf ] && command -v apt-get >/dev/null; then
+  echo "installing fonts-dejavu-core (Debian) for learner plot" >&2
+  apt-get update -qq && apt-get install -y -qq fonts-dejavu-core >/dev/null || echo "warning: no DejaVu font; learner plot will fail" >&2
+fi

@@ -30,7 +30,7 @@ fn sibling(name: &str) -> Result<PathBuf> {
     let exe = std::env::current_exe()?;
     let path = exe.parent().context("binary has no directory")?.join(name);
     if !path.exists() {
-        bail!("{} not found: build the workspace first (`cargo build --release`)", path.display());
+        bail!("{} not found: build the workspace first (`cargo build --release --workspace`)", path.display());
     }
     Ok(path)
 }
