@@ -1,0 +1,360 @@
+//! Multi-process: the `replay` binary under bad input. Garbage and truncated gRPC messages
+//! get an error status and the service stays up; a thousand bad requests in a row leave it
+//! serving good ones at full speed; each kind of invalid transition is rejected with the
+//! gRPC status code of its reason and a message naming the field, and nothing stored is lost.
+//! Loopback only, seeded, bounded in time.
+
+mod support;
+
+use std::time::{Duration, Instant};
+
+use common::obs::Transition;
+use common::transport::synthetic::SyntheticActor;
+use common::wire::{self, RejectReason};
+use prost::Message;
+use proto::v1 as pb;
+use support::{grpc_frame, replay_client, run_bounded, RawConnection, ReplayProcess, Rng};
+use tonic::transport::Channel;
+
+const INSERT: &str = "/lunar_grasp.v1.Replay/Insert";
+const SAMPLE: &str = "/lunar_grasp.v1.Replay/Sample";
+const SAMPLE_STREAM: &str = "/lunar_grasp.v1.Replay/SampleStream";
+const INFO: &str = "/lunar_grasp.v1.Replay/Info";
+const CHECKPOINT: &str = "/lunar_grasp.v1.Replay/Checkpoint";
+const PUBLISH: &str = "/lunar_grasp.v1.Weights/Publish";
+const STATUS_UPDATE: &str = "/lunar_grasp.v1.TrainingStatusService/Update";
+
+type Client = pb::replay_client::ReplayClient<Channel>;
+
+/// Whether `bytes` fails to decode as the request message of `path` (only such bodies are
+/// garbage to that endpoint: random bytes occasionally form a valid message).
+fn undecodable(path: &str, bytes: &[u8]) -> bool {
+    match path {
+        INSERT => pb::InsertRequest::decode(bytes).is_err(),
+        SAMPLE | SAMPLE_STREAM => pb::SampleRequest::decode(bytes).is_err(),
+        INFO => pb::InfoRequest::decode(bytes).is_err(),
+        CHECKPOINT => pb::CheckpointRequest::decode(bytes).is_err(),
+        PUBLISH => pb::PolicyWeights::decode(bytes).is_err(),
+        STATUS_UPDATE => pb::TrainingStatus::decode(bytes).is_err(),
+        _ => unreachable!("{path}"),
+    }
+}
+
+fn good_transitions(actor_id: u32, n: usize) -> Vec<Transition> {
+    let mut actor = SyntheticActor::new(actor_id, 11, 40, 25);
+    (0..n).map(|_| actor.next_transition()).collect()
+}
+
+fn request(seq: u64, ts: &[Transition]) -> pb::InsertRequest {
+    pb::InsertRequest { seq, transitions: ts.iter().map(|t| wire::encode_transition(t, false)).collect() }
+}
+
+/// Sends `requests` on one insert stream and returns the responses (or the stream's status).
+async fn insert(client: &mut Client, requests: Vec<pb::InsertRequest>) -> Result<Vec<pb::InsertResponse>, tonic::Status> {
+    let mut stream = client.insert(tokio_stream::iter(requests)).await?.into_inner();
+    let mut out = Vec::new();
+    while let Some(r) = stream.message().await? {
+        out.push(r);
+    }
+    Ok(out)
+}
+
+async fn size(client: &mut Client) -> u64 {
+    client.info(pb::InfoRequest {}).await.expect("info").into_inner().size
+}
+
+/// Good traffic: `data` in insert requests of 10 transitions on one stream, then as many
+/// samples of 32 as requests.
+async fn good_round(client: &mut Client, data: &[Transition]) -> Duration {
+    let start = Instant::now();
+    let requests = data.chunks(10).enumerate().map(|(i, c)| request(i as u64, c)).collect();
+    let acks = insert(client, requests).await.expect("good inserts");
+    assert!(acks.iter().all(|a| a.rejections.is_empty()), "good transitions rejected");
+    for i in 0..acks.len() as u64 {
+        let r = pb::SampleRequest { batch_size: 32, timeout_ms: 5_000, request_id: i };
+        let batch = client.sample(r).await.expect("sample").into_inner().batch.expect("batch");
+        assert_eq!(wire::decode_batch(&batch).expect("valid batch").len(), 32);
+    }
+    start.elapsed()
+}
+
+/// Raw bodies that must all fail, for every endpoint: garbage payloads in correct frames,
+/// truncated frames, bad framing.
+fn bad_bodies(path: &str, rng: &mut Rng, valid: &[u8], garbage: usize) -> Vec<(String, Vec<u8>)> {
+    let mut out = Vec::new();
+    while out.len() < garbage {
+        let len = 1 + rng.below(300);
+        let bytes = rng.bytes(len);
+        if undecodable(path, &bytes) {
+            out.push((format!("garbage of {len} bytes"), grpc_frame(&bytes)));
+        }
+    }
+    let framed = grpc_frame(valid);
+    // The frame announces the whole message, the stream ends early.
+    out.push(("frame cut in half".into(), framed[..framed.len() / 2 + 3].to_vec()));
+    out.push(("frame without its last byte".into(), framed[..framed.len() - 1].to_vec()));
+    out.push(("3 of 5 header bytes".into(), vec![0, 0, 0]));
+    if path != INSERT {
+        // No message at all (an empty client stream is a valid, empty insert stream).
+        out.push(("empty body".into(), Vec::new()));
+    }
+    // A correct frame around a truncated message.
+    for cut in [1, valid.len() / 3, valid.len() / 2, valid.len() - 1] {
+        if cut > 0 && undecodable(path, &valid[..cut]) {
+            out.push((format!("message cut at {cut}/{}", valid.len()), grpc_frame(&valid[..cut])));
+        }
+    }
+    let mut compressed = framed.clone();
+    compressed[0] = 1;
+    out.push(("compressed flag without grpc-encoding".into(), compressed));
+    let mut flag = framed.clone();
+    flag[0] = 7;
+    out.push(("invalid compression flag".into(), flag));
+    out.push(("length 4 GiB".into(), [&[0u8, 0xFF, 0xFF, 0xFF, 0xFF][..], &valid[..valid.len().min(16)]].concat()));
+    out
+}
+
+#[test]
+fn garbage_and_truncated_grpc_messages_get_error_status() {
+    let mut service = ReplayProcess::start("garbage", 64);
+    let endpoint = service.endpoint();
+    let addr = service.addr;
+    run_bounded(Duration::from_secs(40), async move {
+        let mut client = replay_client(endpoint).await;
+        insert(&mut client, vec![request(0, &good_transitions(1, 20))]).await.unwrap();
+        let stored = size(&mut client).await;
+        assert_eq!(stored, 20);
+
+        let valid_insert = request(1, &good_transitions(2, 3)).encode_to_vec();
+        let valid_sample = pb::SampleRequest { batch_size: 4, timeout_ms: 1000, request_id: 1 }.encode_to_vec();
+        let valid_status = pb::TrainingStatus { global_env_steps: 5, run_id: "r".into(), ..Default::default() }.encode_to_vec();
+        let valid_weights = pb::PolicyWeights { version: 1, num_timesteps: 2, safetensors: vec![1u8; 64].into() }.encode_to_vec();
+        let valid_checkpoint = pb::CheckpointRequest { dir: "/nonexistent/x".into() }.encode_to_vec();
+        let cases = [
+            (INSERT, valid_insert),
+            (SAMPLE, valid_sample.clone()),
+            (SAMPLE_STREAM, valid_sample),
+            (CHECKPOINT, valid_checkpoint),
+            (PUBLISH, valid_weights),
+            (STATUS_UPDATE, valid_status),
+        ];
+        let mut rng = Rng(2024);
+        let mut conn = RawConnection::connect(addr).await;
+        let mut calls = 0;
+        for (path, valid) in &cases {
+            for (what, body) in bad_bodies(path, &mut rng, valid, 25) {
+                let reply = tokio::time::timeout(Duration::from_secs(5), conn.call(path, body))
+                    .await
+                    .unwrap_or_else(|_| panic!("{path}, {what}: no answer within 5 s"))
+                    .unwrap_or_else(|e| panic!("{path}, {what}: HTTP/2 error {e}"));
+                assert!(reply.is_error(), "{path}, {what}: accepted ({reply:?})");
+                calls += 1;
+            }
+        }
+        // Garbage that is not HTTP/2 at all, on fresh connections.
+        for len in [1, 24, 1000] {
+            use tokio::io::{AsyncReadExt, AsyncWriteExt};
+            let mut tcp = tokio::net::TcpStream::connect(addr).await.unwrap();
+            let _ = tcp.write_all(&rng.bytes(len)).await;
+            let mut sink = Vec::new();
+            let _ = tokio::time::timeout(Duration::from_secs(2), tcp.read_to_end(&mut sink)).await;
+        }
+        // The service is up, on the old and on new connections, and lost nothing.
+        let info = conn.call(INFO, grpc_frame(&[])).await.expect("raw info");
+        assert!(!info.is_error(), "{info:?}");
+        assert_eq!(size(&mut replay_client(format!("http://{addr}")).await).await, stored);
+        eprintln!("{calls} bad raw calls answered with an error status");
+    });
+    service.assert_alive();
+}
+
+#[test]
+fn a_thousand_bad_requests_leave_good_requests_at_full_speed() {
+    let mut service = ReplayProcess::start("flood", 64);
+    let endpoint = service.endpoint();
+    let addr = service.addr;
+    run_bounded(Duration::from_secs(50), async move {
+        let mut client = replay_client(endpoint).await;
+        let data = good_transitions(1, 1000);
+        // Warm-up, then the best of 3 rounds before and after (the machine is shared).
+        good_round(&mut client, &data).await;
+        let mut before = Duration::MAX;
+        for _ in 0..3 {
+            before = before.min(good_round(&mut client, &data).await);
+        }
+
+        let start = Instant::now();
+        let mut rng = Rng(99);
+        let mut conn = RawConnection::connect(addr).await;
+        let valid = request(0, &data[..2]).encode_to_vec();
+        let mut raw = 0;
+        while raw < 600 {
+            let path = [INSERT, SAMPLE][raw % 2];
+            let body = if raw % 3 == 0 {
+                grpc_frame(&valid[..valid.len() / 2])
+            } else {
+                let len = 1 + rng.below(200);
+                let b = rng.bytes(len);
+                if !undecodable(path, &b) {
+                    continue;
+                }
+                grpc_frame(&b)
+            };
+            let reply = conn.call(path, body).await.expect("raw call");
+            assert!(reply.is_error(), "bad request {raw} accepted: {reply:?}");
+            raw += 1;
+        }
+        // 400 requests of invalid transitions in a row on one insert stream.
+        let mut bad = wire::encode_transition(&data[0], false);
+        bad.reward = f32::NAN;
+        let requests = (0..400).map(|seq| pb::InsertRequest { seq, transitions: vec![bad.clone()] }).collect();
+        let acks = insert(&mut client, requests).await.expect("stream of rejected transitions");
+        assert_eq!(acks.len(), 400);
+        assert!(acks.iter().all(|a| a.rejections.len() == 1));
+        let flood = start.elapsed();
+
+        let mut after = Duration::MAX;
+        for _ in 0..3 {
+            after = after.min(good_round(&mut client, &data).await);
+        }
+        let info = client.info(pb::InfoRequest {}).await.unwrap().into_inner();
+        assert_eq!(info.total_rejected, 400);
+        eprintln!("good round before {before:?}, after {after:?}; 1000 bad requests took {flood:?}");
+        assert!(after <= before * 2 + Duration::from_millis(10), "good requests slowed down: {before:?} -> {after:?}");
+    });
+    service.assert_alive();
+}
+
+/// Mutates a valid wire transition into one bad case.
+type Mutation = fn(&mut pb::Transition);
+
+fn octree(f: &mut pb::Frame) -> &mut pb::OctreeFrame {
+    match f.visual.as_mut() {
+        Some(pb::frame::Visual::Octree(o)) => o,
+        _ => panic!("synthetic frames are octrees"),
+    }
+}
+
+fn bad_cases() -> Vec<(&'static str, Mutation, RejectReason, &'static str)> {
+    use RejectReason::*;
+    vec![
+        ("4 action values", |t| t.action.truncate(4), BadShape, "action: 4 values"),
+        ("1 frame in obs", |t| t.obs.truncate(1), BadShape, "obs: 1 frames"),
+        ("short features", |t| {
+            let o = octree(&mut t.obs[0]);
+            o.features = o.features.slice(4..);
+        }, BadShape, "obs[0].octree.features"),
+        ("odd key bytes", |t| {
+            let o = octree(t.next_frame.as_mut().unwrap());
+            o.keys = o.keys.slice(1..);
+        }, BadShape, "next_frame.octree.keys"),
+        ("unsorted keys", |t| {
+            let o = octree(&mut t.obs[1]);
+            let mut k = o.keys.to_vec();
+            k.swap(0, 2);
+            k.swap(1, 3);
+            o.keys = k.into();
+        }, BadShape, "obs[1].octree.keys[1]"),
+        ("key out of range", |t| {
+            let o = octree(&mut t.obs[0]);
+            let mut k = o.keys.to_vec();
+            let n = k.len();
+            k[n - 2..].copy_from_slice(&5000u16.to_le_bytes());
+            o.keys = k.into();
+        }, BadShape, "out of range"),
+        ("no next observation", |t| t.next_frame = None, BadShape, "exactly one of next_frame and next_obs_stack"),
+        ("stage bits", |t| t.stages = 0x30, BadShape, "stages"),
+        ("NaN reward", |t| t.reward = f32::NAN, NonFinite, "reward = NaN"),
+        ("infinite action", |t| t.action[2] = f32::INFINITY, NonFinite, "action[2] = inf"),
+        ("NaN proprioception", |t| t.next_frame.as_mut().unwrap().vector[3] = f32::NAN, NonFinite, "next_frame.vector[3]"),
+        ("infinite feature", |t| {
+            let o = octree(&mut t.obs[1]);
+            let mut f = o.features.to_vec();
+            f[8..12].copy_from_slice(&f32::NEG_INFINITY.to_le_bytes());
+            o.features = f.into();
+        }, NonFinite, "obs[1].octree.features[2] = -inf"),
+        ("wire version 2", |t| t.wire_version = 2, UnknownVersion, "wire_version 2"),
+        ("wire version 0", |t| t.wire_version = 0, UnknownVersion, "wire_version 0"),
+        ("4097 leaves", |t| {
+            let o = octree(&mut t.obs[0]);
+            o.keys = vec![0u8; 2 * 4097].into();
+            o.features = vec![0u8; 28 * 4097].into();
+        }, Oversized, "4097 leaves"),
+        ("long vector", |t| t.obs[0].vector = vec![0.0; 5000], Oversized, "obs[0].vector: 5000 values"),
+        ("reference without predecessor", |t| {
+            t.actor_id = 77;
+            t.step = 9;
+            t.obs.clear();
+            t.obs_from_previous = true;
+        }, MissingFrames, "resend the transition in full"),
+    ]
+}
+
+#[test]
+fn bad_transitions_are_rejected_by_name_and_nothing_stored_is_lost() {
+    let mut service = ReplayProcess::start("transitions", 1);
+    let endpoint = service.endpoint();
+    run_bounded(Duration::from_secs(40), async move {
+        let mut client = replay_client(endpoint).await;
+        let good = good_transitions(1, 60);
+        insert(&mut client, vec![request(0, &good[..50])]).await.unwrap();
+        assert_eq!(size(&mut client).await, 50);
+
+        let cases = bad_cases();
+        let base = wire::encode_transition(&good[50], false);
+        let requests = cases
+            .iter()
+            .enumerate()
+            .map(|(i, (_, mutate, _, _))| {
+                let mut t = base.clone();
+                mutate(&mut t);
+                pb::InsertRequest { seq: i as u64, transitions: vec![t] }
+            })
+            .collect();
+        let acks = insert(&mut client, requests).await.expect("insert stream");
+        assert_eq!(acks.len(), cases.len());
+        for ((name, _, reason, fragment), ack) in cases.iter().zip(&acks) {
+            let [r] = ack.rejections.as_slice() else { panic!("{name}: expected one rejection, got {ack:?}") };
+            assert_eq!(r.index, 0, "{name}");
+            assert_eq!(r.reason, *reason as i32, "{name}: {}", r.message);
+            assert_eq!(r.code, wire::reason_code(*reason) as i32, "{name}");
+            assert!(r.message.contains(fragment), "{name}: message {:?} does not name {fragment:?}", r.message);
+        }
+        assert_eq!(size(&mut client).await, 50, "a rejected transition changed the table");
+
+        // Good neighbours of a bad transition in one request are stored.
+        let mut mixed = request(100, &good[50..53]);
+        mixed.transitions[1].action.clear();
+        let ack = insert(&mut client, vec![mixed]).await.unwrap().remove(0);
+        assert_eq!(ack.rejections.iter().map(|r| r.index).collect::<Vec<_>>(), vec![1]);
+        assert_eq!(size(&mut client).await, 52);
+
+        // A message over the service's 1 MiB limit ends the stream with a status naming it.
+        let mut big = base.clone();
+        let cloud = pb::PointCloudFrame { xyz: vec![0u8; 12 * 100_000].into(), rgb: Default::default() };
+        big.next_frame.as_mut().unwrap().visual = Some(pb::frame::Visual::Points(cloud));
+        let huge = pb::InsertRequest { seq: 200, transitions: vec![big] };
+        assert!(huge.encoded_len() > 1 << 20);
+        let status = insert(&mut client, vec![huge]).await.expect_err("oversized message accepted");
+        assert_eq!(status.code(), tonic::Code::OutOfRange, "{status}");
+        assert!(status.message().contains("too large"), "{status}");
+
+        let info = client.info(pb::InfoRequest {}).await.unwrap().into_inner();
+        assert_eq!(info.size, 52);
+        assert_eq!(info.total_rejected, cases.len() as u64 + 1);
+        for reason in [RejectReason::BadShape, RejectReason::NonFinite, RejectReason::UnknownVersion, RejectReason::Oversized, RejectReason::MissingFrames] {
+            let expected = cases.iter().filter(|c| c.2 == reason).count() as u64 + (reason == RejectReason::BadShape) as u64;
+            assert_eq!(info.rejected_by_reason.get(reason.as_str_name()).copied(), Some(expected), "{reason:?}");
+        }
+        // What is stored is exactly what was accepted: every sampled transition is one of the good ones.
+        let stored: Vec<&Transition> = good[..50].iter().chain([&good[50], &good[52]]).collect();
+        for i in 0..5 {
+            let r = pb::SampleRequest { batch_size: 64, timeout_ms: 5_000, request_id: i };
+            let batch = client.sample(r).await.unwrap().into_inner().batch.unwrap();
+            for t in wire::decode_batch(&batch).unwrap() {
+                assert!(stored.contains(&&t), "sampled a transition that was never accepted: actor {} step {}", t.actor_id, t.step);
+            }
+        }
+    });
+    service.assert_alive();
+}
