@@ -278,7 +278,7 @@ fn write_fuzz_seeds() {
         let path = entry.unwrap().path();
         if path.extension().is_some_and(|e| e == "toml") {
             let name = path.file_name().unwrap().to_string_lossy().into_owned();
-            write("config_parse", name, &std::fs::read(&path).unwrap());
+            write("config_parse", format!("configs_{name}"), &std::fs::read(&path).unwrap());
         }
     }
     // Every table and key name of the config, for libFuzzer's -dict.
@@ -289,6 +289,8 @@ fn write_fuzz_seeds() {
     words.extend(["true", "false", "nan", "inf", "=", "[", "]", "\"", "\n"].map(String::from));
     words.sort();
     words.dedup();
-    let dict: String = words.iter().map(|w| format!("{w:?}\n")).collect();
+    // libFuzzer's dictionary syntax: quoted, with \\, \" and \xNN escapes only.
+    let quote = |w: &str| w.replace('\\', "\\\\").replace('"', "\\\"").replace('\n', "\\x0A");
+    let dict: String = words.iter().map(|w| format!("\"{}\"\n", quote(w))).collect();
     std::fs::write(root.join("../config.dict"), dict).unwrap();
 }
