@@ -46,12 +46,24 @@ fn good_transitions(actor_id: u32, n: usize) -> Vec<Transition> {
 }
 
 fn request(seq: u64, ts: &[Transition]) -> pb::InsertRequest {
-    pb::InsertRequest { seq, transitions: ts.iter().map(|t| wire::encode_transition(t, false)).collect() }
+    pb::InsertRequest {
+        seq,
+        transitions: ts
+            .iter()
+            .map(|t| wire::encode_transition(t, false))
+            .collect(),
+    }
 }
 
 /// Sends `requests` on one insert stream and returns the responses (or the stream's status).
-async fn insert(client: &mut Client, requests: Vec<pb::InsertRequest>) -> Result<Vec<pb::InsertResponse>, tonic::Status> {
-    let mut stream = client.insert(tokio_stream::iter(requests)).await?.into_inner();
+async fn insert(
+    client: &mut Client,
+    requests: Vec<pb::InsertRequest>,
+) -> Result<Vec<pb::InsertResponse>, tonic::Status> {
+    let mut stream = client
+        .insert(tokio_stream::iter(requests))
+        .await?
+        .into_inner();
     let mut out = Vec::new();
     while let Some(r) = stream.message().await? {
         out.push(r);
@@ -60,19 +72,41 @@ async fn insert(client: &mut Client, requests: Vec<pb::InsertRequest>) -> Result
 }
 
 async fn size(client: &mut Client) -> u64 {
-    client.info(pb::InfoRequest {}).await.expect("info").into_inner().size
+    client
+        .info(pb::InfoRequest {})
+        .await
+        .expect("info")
+        .into_inner()
+        .size
 }
 
 /// Good traffic: `data` in insert requests of 10 transitions on one stream, then as many
 /// samples of 32 as requests.
 async fn good_round(client: &mut Client, data: &[Transition]) -> Duration {
     let start = Instant::now();
-    let requests = data.chunks(10).enumerate().map(|(i, c)| request(i as u64, c)).collect();
+    let requests = data
+        .chunks(10)
+        .enumerate()
+        .map(|(i, c)| request(i as u64, c))
+        .collect();
     let acks = insert(client, requests).await.expect("good inserts");
-    assert!(acks.iter().all(|a| a.rejections.is_empty()), "good transitions rejected");
+    assert!(
+        acks.iter().all(|a| a.rejections.is_empty()),
+        "good transitions rejected"
+    );
     for i in 0..acks.len() as u64 {
-        let r = pb::SampleRequest { batch_size: 32, timeout_ms: 5_000, request_id: i };
-        let batch = client.sample(r).await.expect("sample").into_inner().batch.expect("batch");
+        let r = pb::SampleRequest {
+            batch_size: 32,
+            timeout_ms: 5_000,
+            request_id: i,
+        };
+        let batch = client
+            .sample(r)
+            .await
+            .expect("sample")
+            .into_inner()
+            .batch
+            .expect("batch");
         assert_eq!(wire::decode_batch(&batch).expect("valid batch").len(), 32);
     }
     start.elapsed()
@@ -91,8 +125,14 @@ fn bad_bodies(path: &str, rng: &mut Rng, valid: &[u8], garbage: usize) -> Vec<(S
     }
     let framed = grpc_frame(valid);
     // The frame announces the whole message, the stream ends early.
-    out.push(("frame cut in half".into(), framed[..framed.len() / 2 + 3].to_vec()));
-    out.push(("frame without its last byte".into(), framed[..framed.len() - 1].to_vec()));
+    out.push((
+        "frame cut in half".into(),
+        framed[..framed.len() / 2 + 3].to_vec(),
+    ));
+    out.push((
+        "frame without its last byte".into(),
+        framed[..framed.len() - 1].to_vec(),
+    ));
     out.push(("3 of 5 header bytes".into(), vec![0, 0, 0]));
     if path != INSERT {
         // No message at all (an empty client stream is a valid, empty insert stream).
@@ -101,7 +141,10 @@ fn bad_bodies(path: &str, rng: &mut Rng, valid: &[u8], garbage: usize) -> Vec<(S
     // A correct frame around a truncated message.
     for cut in [1, valid.len() / 3, valid.len() / 2, valid.len() - 1] {
         if cut > 0 && undecodable(path, &valid[..cut]) {
-            out.push((format!("message cut at {cut}/{}", valid.len()), grpc_frame(&valid[..cut])));
+            out.push((
+                format!("message cut at {cut}/{}", valid.len()),
+                grpc_frame(&valid[..cut]),
+            ));
         }
     }
     let mut compressed = framed.clone();
@@ -110,7 +153,14 @@ fn bad_bodies(path: &str, rng: &mut Rng, valid: &[u8], garbage: usize) -> Vec<(S
     let mut flag = framed.clone();
     flag[0] = 7;
     out.push(("invalid compression flag".into(), flag));
-    out.push(("length 4 GiB".into(), [&[0u8, 0xFF, 0xFF, 0xFF, 0xFF][..], &valid[..valid.len().min(16)]].concat()));
+    out.push((
+        "length 4 GiB".into(),
+        [
+            &[0u8, 0xFF, 0xFF, 0xFF, 0xFF][..],
+            &valid[..valid.len().min(16)],
+        ]
+        .concat(),
+    ));
     out
 }
 
@@ -121,15 +171,35 @@ fn garbage_and_truncated_grpc_messages_get_error_status() {
     let addr = service.addr;
     run_bounded(Duration::from_secs(40), async move {
         let mut client = replay_client(endpoint).await;
-        insert(&mut client, vec![request(0, &good_transitions(1, 20))]).await.unwrap();
+        insert(&mut client, vec![request(0, &good_transitions(1, 20))])
+            .await
+            .unwrap();
         let stored = size(&mut client).await;
         assert_eq!(stored, 20);
 
         let valid_insert = request(1, &good_transitions(2, 3)).encode_to_vec();
-        let valid_sample = pb::SampleRequest { batch_size: 4, timeout_ms: 1000, request_id: 1 }.encode_to_vec();
-        let valid_status = pb::TrainingStatus { global_env_steps: 5, run_id: "r".into(), ..Default::default() }.encode_to_vec();
-        let valid_weights = pb::PolicyWeights { version: 1, num_timesteps: 2, safetensors: vec![1u8; 64].into() }.encode_to_vec();
-        let valid_checkpoint = pb::CheckpointRequest { dir: "/nonexistent/x".into() }.encode_to_vec();
+        let valid_sample = pb::SampleRequest {
+            batch_size: 4,
+            timeout_ms: 1000,
+            request_id: 1,
+        }
+        .encode_to_vec();
+        let valid_status = pb::TrainingStatus {
+            global_env_steps: 5,
+            run_id: "r".into(),
+            ..Default::default()
+        }
+        .encode_to_vec();
+        let valid_weights = pb::PolicyWeights {
+            version: 1,
+            num_timesteps: 2,
+            safetensors: vec![1u8; 64].into(),
+        }
+        .encode_to_vec();
+        let valid_checkpoint = pb::CheckpointRequest {
+            dir: "/nonexistent/x".into(),
+        }
+        .encode_to_vec();
         let cases = [
             (INSERT, valid_insert),
             (SAMPLE, valid_sample.clone()),
@@ -162,7 +232,10 @@ fn garbage_and_truncated_grpc_messages_get_error_status() {
         // The service is up, on the old and on new connections, and lost nothing.
         let info = conn.call(INFO, grpc_frame(&[])).await.expect("raw info");
         assert!(!info.is_error(), "{info:?}");
-        assert_eq!(size(&mut replay_client(format!("http://{addr}")).await).await, stored);
+        assert_eq!(
+            size(&mut replay_client(format!("http://{addr}")).await).await,
+            stored
+        );
         eprintln!("{calls} bad raw calls answered with an error status");
     });
     service.assert_alive();
@@ -207,8 +280,15 @@ fn a_thousand_bad_requests_leave_good_requests_at_full_speed() {
         // 400 requests of invalid transitions in a row on one insert stream.
         let mut bad = wire::encode_transition(&data[0], false);
         bad.reward = f32::NAN;
-        let requests = (0..400).map(|seq| pb::InsertRequest { seq, transitions: vec![bad.clone()] }).collect();
-        let acks = insert(&mut client, requests).await.expect("stream of rejected transitions");
+        let requests = (0..400)
+            .map(|seq| pb::InsertRequest {
+                seq,
+                transitions: vec![bad.clone()],
+            })
+            .collect();
+        let acks = insert(&mut client, requests)
+            .await
+            .expect("stream of rejected transitions");
         assert_eq!(acks.len(), 400);
         assert!(acks.iter().all(|a| a.rejections.len() == 1));
         let flood = start.elapsed();
@@ -219,8 +299,13 @@ fn a_thousand_bad_requests_leave_good_requests_at_full_speed() {
         }
         let info = client.info(pb::InfoRequest {}).await.unwrap().into_inner();
         assert_eq!(info.total_rejected, 400);
-        eprintln!("good round before {before:?}, after {after:?}; 1000 bad requests took {flood:?}");
-        assert!(after <= before * 2 + Duration::from_millis(10), "good requests slowed down: {before:?} -> {after:?}");
+        eprintln!(
+            "good round before {before:?}, after {after:?}; 1000 bad requests took {flood:?}"
+        );
+        assert!(
+            after <= before * 2 + Duration::from_millis(10),
+            "good requests slowed down: {before:?} -> {after:?}"
+        );
     });
     service.assert_alive();
 }
@@ -238,55 +323,135 @@ fn octree(f: &mut pb::Frame) -> &mut pb::OctreeFrame {
 fn bad_cases() -> Vec<(&'static str, Mutation, RejectReason, &'static str)> {
     use RejectReason::*;
     vec![
-        ("4 action values", |t| t.action.truncate(4), BadShape, "action: 4 values"),
-        ("1 frame in obs", |t| t.obs.truncate(1), BadShape, "obs: 1 frames"),
-        ("short features", |t| {
-            let o = octree(&mut t.obs[0]);
-            o.features = o.features.slice(4..);
-        }, BadShape, "obs[0].octree.features"),
-        ("odd key bytes", |t| {
-            let o = octree(t.next_frame.as_mut().unwrap());
-            o.keys = o.keys.slice(1..);
-        }, BadShape, "next_frame.octree.keys"),
-        ("unsorted keys", |t| {
-            let o = octree(&mut t.obs[1]);
-            let mut k = o.keys.to_vec();
-            k.swap(0, 2);
-            k.swap(1, 3);
-            o.keys = k.into();
-        }, BadShape, "obs[1].octree.keys[1]"),
-        ("key out of range", |t| {
-            let o = octree(&mut t.obs[0]);
-            let mut k = o.keys.to_vec();
-            let n = k.len();
-            k[n - 2..].copy_from_slice(&5000u16.to_le_bytes());
-            o.keys = k.into();
-        }, BadShape, "out of range"),
-        ("no next observation", |t| t.next_frame = None, BadShape, "exactly one of next_frame and next_obs_stack"),
+        (
+            "4 action values",
+            |t| t.action.truncate(4),
+            BadShape,
+            "action: 4 values",
+        ),
+        (
+            "1 frame in obs",
+            |t| t.obs.truncate(1),
+            BadShape,
+            "obs: 1 frames",
+        ),
+        (
+            "short features",
+            |t| {
+                let o = octree(&mut t.obs[0]);
+                o.features = o.features.slice(4..);
+            },
+            BadShape,
+            "obs[0].octree.features",
+        ),
+        (
+            "odd key bytes",
+            |t| {
+                let o = octree(t.next_frame.as_mut().unwrap());
+                o.keys = o.keys.slice(1..);
+            },
+            BadShape,
+            "next_frame.octree.keys",
+        ),
+        (
+            "unsorted keys",
+            |t| {
+                let o = octree(&mut t.obs[1]);
+                let mut k = o.keys.to_vec();
+                k.swap(0, 2);
+                k.swap(1, 3);
+                o.keys = k.into();
+            },
+            BadShape,
+            "obs[1].octree.keys[1]",
+        ),
+        (
+            "key out of range",
+            |t| {
+                let o = octree(&mut t.obs[0]);
+                let mut k = o.keys.to_vec();
+                let n = k.len();
+                k[n - 2..].copy_from_slice(&5000u16.to_le_bytes());
+                o.keys = k.into();
+            },
+            BadShape,
+            "out of range",
+        ),
+        (
+            "no next observation",
+            |t| t.next_frame = None,
+            BadShape,
+            "exactly one of next_frame and next_obs_stack",
+        ),
         ("stage bits", |t| t.stages = 0x30, BadShape, "stages"),
-        ("NaN reward", |t| t.reward = f32::NAN, NonFinite, "reward = NaN"),
-        ("infinite action", |t| t.action[2] = f32::INFINITY, NonFinite, "action[2] = inf"),
-        ("NaN proprioception", |t| t.next_frame.as_mut().unwrap().vector[3] = f32::NAN, NonFinite, "next_frame.vector[3]"),
-        ("infinite feature", |t| {
-            let o = octree(&mut t.obs[1]);
-            let mut f = o.features.to_vec();
-            f[8..12].copy_from_slice(&f32::NEG_INFINITY.to_le_bytes());
-            o.features = f.into();
-        }, NonFinite, "obs[1].octree.features[2] = -inf"),
-        ("wire version 2", |t| t.wire_version = 2, UnknownVersion, "wire_version 2"),
-        ("wire version 0", |t| t.wire_version = 0, UnknownVersion, "wire_version 0"),
-        ("4097 leaves", |t| {
-            let o = octree(&mut t.obs[0]);
-            o.keys = vec![0u8; 2 * 4097].into();
-            o.features = vec![0u8; 28 * 4097].into();
-        }, Oversized, "4097 leaves"),
-        ("long vector", |t| t.obs[0].vector = vec![0.0; 5000], Oversized, "obs[0].vector: 5000 values"),
-        ("reference without predecessor", |t| {
-            t.actor_id = 77;
-            t.step = 9;
-            t.obs.clear();
-            t.obs_from_previous = true;
-        }, MissingFrames, "resend the transition in full"),
+        (
+            "NaN reward",
+            |t| t.reward = f32::NAN,
+            NonFinite,
+            "reward = NaN",
+        ),
+        (
+            "infinite action",
+            |t| t.action[2] = f32::INFINITY,
+            NonFinite,
+            "action[2] = inf",
+        ),
+        (
+            "NaN proprioception",
+            |t| t.next_frame.as_mut().unwrap().vector[3] = f32::NAN,
+            NonFinite,
+            "next_frame.vector[3]",
+        ),
+        (
+            "infinite feature",
+            |t| {
+                let o = octree(&mut t.obs[1]);
+                let mut f = o.features.to_vec();
+                f[8..12].copy_from_slice(&f32::NEG_INFINITY.to_le_bytes());
+                o.features = f.into();
+            },
+            NonFinite,
+            "obs[1].octree.features[2] = -inf",
+        ),
+        (
+            "wire version 2",
+            |t| t.wire_version = 2,
+            UnknownVersion,
+            "wire_version 2",
+        ),
+        (
+            "wire version 0",
+            |t| t.wire_version = 0,
+            UnknownVersion,
+            "wire_version 0",
+        ),
+        (
+            "4097 leaves",
+            |t| {
+                let o = octree(&mut t.obs[0]);
+                o.keys = vec![0u8; 2 * 4097].into();
+                o.features = vec![0u8; 28 * 4097].into();
+            },
+            Oversized,
+            "4097 leaves",
+        ),
+        (
+            "long vector",
+            |t| t.obs[0].vector = vec![0.0; 5000],
+            Oversized,
+            "obs[0].vector: 5000 values",
+        ),
+        (
+            "reference without predecessor",
+            |t| {
+                t.actor_id = 77;
+                t.step = 9;
+                t.obs.clear();
+                t.obs_from_previous = true;
+            },
+            MissingFrames,
+            "resend the transition in full",
+        ),
     ]
 }
 
@@ -297,7 +462,9 @@ fn bad_transitions_are_rejected_by_name_and_nothing_stored_is_lost() {
     run_bounded(Duration::from_secs(40), async move {
         let mut client = replay_client(endpoint).await;
         let good = good_transitions(1, 60);
-        insert(&mut client, vec![request(0, &good[..50])]).await.unwrap();
+        insert(&mut client, vec![request(0, &good[..50])])
+            .await
+            .unwrap();
         assert_eq!(size(&mut client).await, 50);
 
         let cases = bad_cases();
@@ -308,51 +475,95 @@ fn bad_transitions_are_rejected_by_name_and_nothing_stored_is_lost() {
             .map(|(i, (_, mutate, _, _))| {
                 let mut t = base.clone();
                 mutate(&mut t);
-                pb::InsertRequest { seq: i as u64, transitions: vec![t] }
+                pb::InsertRequest {
+                    seq: i as u64,
+                    transitions: vec![t],
+                }
             })
             .collect();
         let acks = insert(&mut client, requests).await.expect("insert stream");
         assert_eq!(acks.len(), cases.len());
         for ((name, _, reason, fragment), ack) in cases.iter().zip(&acks) {
-            let [r] = ack.rejections.as_slice() else { panic!("{name}: expected one rejection, got {ack:?}") };
+            let [r] = ack.rejections.as_slice() else {
+                panic!("{name}: expected one rejection, got {ack:?}")
+            };
             assert_eq!(r.index, 0, "{name}");
             assert_eq!(r.reason, *reason as i32, "{name}: {}", r.message);
             assert_eq!(r.code, wire::reason_code(*reason) as i32, "{name}");
-            assert!(r.message.contains(fragment), "{name}: message {:?} does not name {fragment:?}", r.message);
+            assert!(
+                r.message.contains(fragment),
+                "{name}: message {:?} does not name {fragment:?}",
+                r.message
+            );
         }
-        assert_eq!(size(&mut client).await, 50, "a rejected transition changed the table");
+        assert_eq!(
+            size(&mut client).await,
+            50,
+            "a rejected transition changed the table"
+        );
 
         // Good neighbours of a bad transition in one request are stored.
         let mut mixed = request(100, &good[50..53]);
         mixed.transitions[1].action.clear();
         let ack = insert(&mut client, vec![mixed]).await.unwrap().remove(0);
-        assert_eq!(ack.rejections.iter().map(|r| r.index).collect::<Vec<_>>(), vec![1]);
+        assert_eq!(
+            ack.rejections.iter().map(|r| r.index).collect::<Vec<_>>(),
+            vec![1]
+        );
         assert_eq!(size(&mut client).await, 52);
 
         // A message over the service's 1 MiB limit ends the stream with a status naming it.
         let mut big = base.clone();
-        let cloud = pb::PointCloudFrame { xyz: vec![0u8; 12 * 100_000].into(), rgb: Default::default() };
+        let cloud = pb::PointCloudFrame {
+            xyz: vec![0u8; 12 * 100_000].into(),
+            rgb: Default::default(),
+        };
         big.next_frame.as_mut().unwrap().visual = Some(pb::frame::Visual::Points(cloud));
-        let huge = pb::InsertRequest { seq: 200, transitions: vec![big] };
+        let huge = pb::InsertRequest {
+            seq: 200,
+            transitions: vec![big],
+        };
         assert!(huge.encoded_len() > 1 << 20);
-        let status = insert(&mut client, vec![huge]).await.expect_err("oversized message accepted");
+        let status = insert(&mut client, vec![huge])
+            .await
+            .expect_err("oversized message accepted");
         assert_eq!(status.code(), tonic::Code::OutOfRange, "{status}");
         assert!(status.message().contains("too large"), "{status}");
 
         let info = client.info(pb::InfoRequest {}).await.unwrap().into_inner();
         assert_eq!(info.size, 52);
         assert_eq!(info.total_rejected, cases.len() as u64 + 1);
-        for reason in [RejectReason::BadShape, RejectReason::NonFinite, RejectReason::UnknownVersion, RejectReason::Oversized, RejectReason::MissingFrames] {
-            let expected = cases.iter().filter(|c| c.2 == reason).count() as u64 + (reason == RejectReason::BadShape) as u64;
-            assert_eq!(info.rejected_by_reason.get(reason.as_str_name()).copied(), Some(expected), "{reason:?}");
+        for reason in [
+            RejectReason::BadShape,
+            RejectReason::NonFinite,
+            RejectReason::UnknownVersion,
+            RejectReason::Oversized,
+            RejectReason::MissingFrames,
+        ] {
+            let expected = cases.iter().filter(|c| c.2 == reason).count() as u64
+                + (reason == RejectReason::BadShape) as u64;
+            assert_eq!(
+                info.rejected_by_reason.get(reason.as_str_name()).copied(),
+                Some(expected),
+                "{reason:?}"
+            );
         }
         // What is stored is exactly what was accepted: every sampled transition is one of the good ones.
         let stored: Vec<&Transition> = good[..50].iter().chain([&good[50], &good[52]]).collect();
         for i in 0..5 {
-            let r = pb::SampleRequest { batch_size: 64, timeout_ms: 5_000, request_id: i };
+            let r = pb::SampleRequest {
+                batch_size: 64,
+                timeout_ms: 5_000,
+                request_id: i,
+            };
             let batch = client.sample(r).await.unwrap().into_inner().batch.unwrap();
             for t in wire::decode_batch(&batch).unwrap() {
-                assert!(stored.contains(&&t), "sampled a transition that was never accepted: actor {} step {}", t.actor_id, t.step);
+                assert!(
+                    stored.contains(&&t),
+                    "sampled a transition that was never accepted: actor {} step {}",
+                    t.actor_id,
+                    t.step
+                );
             }
         }
     });

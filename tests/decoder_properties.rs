@@ -6,7 +6,9 @@
 use std::sync::Arc;
 
 use common::config::train::TrainConfig;
-use common::obs::{Frame, Observation, PointCloud, Stages, Transition, Visual, ACTION_DIM, PROPRIO_DIM, STACK};
+use common::obs::{
+    Frame, Observation, PointCloud, Stages, Transition, Visual, ACTION_DIM, PROPRIO_DIM, STACK,
+};
 use common::octree::{Octree, Precision, CHANNELS, LEAF_COUNT};
 use common::wire::{self, TransitionDecoder, TransitionEncoder};
 use proptest::prelude::*;
@@ -14,7 +16,11 @@ use prost::Message;
 use proto::v1 as pb;
 
 fn config() -> ProptestConfig {
-    ProptestConfig { cases: 256, failure_persistence: None, ..ProptestConfig::default() }
+    ProptestConfig {
+        cases: 256,
+        failure_persistence: None,
+        ..ProptestConfig::default()
+    }
 }
 
 /// A valid octree: 1..=64 distinct sorted keys, normals of norm < 1, d in [-1, 1], colours in [0, 1].
@@ -22,7 +28,11 @@ fn octree() -> impl Strategy<Value = Octree> {
     (1usize..=64)
         .prop_flat_map(|n| {
             let keys = proptest::sample::subsequence((0..LEAF_COUNT as u16).collect::<Vec<_>>(), n);
-            let row = (prop::array::uniform3(-0.57f32..0.57), -1f32..=1.0, prop::array::uniform3(0f32..=1.0))
+            let row = (
+                prop::array::uniform3(-0.57f32..0.57),
+                -1f32..=1.0,
+                prop::array::uniform3(0f32..=1.0),
+            )
                 .prop_map(|(n, d, c)| [n[0], n[1], n[2], d, c[0], c[1], c[2]]);
             (keys, prop::collection::vec(row, n))
         })
@@ -43,7 +53,8 @@ fn frame() -> impl Strategy<Value = Frame> {
         2 => points().prop_map(Visual::Points),
         1 => Just(Visual::None),
     ];
-    (visual, prop::collection::vec(-10f32..10.0, PROPRIO_DIM)).prop_map(|(visual, vector)| Frame { visual, vector })
+    (visual, prop::collection::vec(-10f32..10.0, PROPRIO_DIM))
+        .prop_map(|(visual, vector)| Frame { visual, vector })
 }
 
 /// One step: the new frame, action, reward, whether the episode ends, whether the camera
@@ -52,7 +63,13 @@ type Step = (Frame, [f32; ACTION_DIM], f32, bool, bool);
 
 /// Steps of one actor over one or more episodes.
 fn episode_steps() -> impl Strategy<Value = Vec<Step>> {
-    let step = (frame(), prop::array::uniform5(-1f32..=1.0), -10f32..10.0, prop::bool::weighted(0.2), prop::bool::weighted(0.15));
+    let step = (
+        frame(),
+        prop::array::uniform5(-1f32..=1.0),
+        -10f32..10.0,
+        prop::bool::weighted(0.2),
+        prop::bool::weighted(0.15),
+    );
     prop::collection::vec(step, 1..8)
 }
 
@@ -63,7 +80,11 @@ fn transitions(actor_id: u32, first: Frame, steps: Vec<Step>) -> Vec<Transition>
     let mut out = Vec::new();
     for (i, (frame, action, reward, done, jump)) in steps.into_iter().enumerate() {
         let newest = Arc::new(frame.clone());
-        let next_obs = if jump { Observation::after_reset(newest, STACK) } else { obs.push(newest) };
+        let next_obs = if jump {
+            Observation::after_reset(newest, STACK)
+        } else {
+            obs.push(newest)
+        };
         out.push(Transition {
             actor_id,
             episode_id: episode,
@@ -97,11 +118,18 @@ fn decode_everything(bytes: &[u8]) {
             match dec.decode(t) {
                 Ok(tr) => {
                     assert!(validated.is_ok());
-                    assert_eq!((tr.obs.frames.len(), tr.next_obs.frames.len()), (STACK, STACK));
-                    let again = TransitionDecoder::new().decode(&wire::encode_transition(&tr, false)).unwrap();
+                    assert_eq!(
+                        (tr.obs.frames.len(), tr.next_obs.frames.len()),
+                        (STACK, STACK)
+                    );
+                    let again = TransitionDecoder::new()
+                        .decode(&wire::encode_transition(&tr, false))
+                        .unwrap();
                     assert_eq!(again, tr);
                 }
-                Err(e) => assert!(validated.is_err() || e.reason == wire::RejectReason::MissingFrames),
+                Err(e) => {
+                    assert!(validated.is_err() || e.reason == wire::RejectReason::MissingFrames)
+                }
             }
         }
     }
@@ -121,7 +149,11 @@ fn decode_everything(bytes: &[u8]) {
 
 fn encoded_request(ts: &[Transition]) -> Vec<u8> {
     let mut enc = TransitionEncoder::new();
-    pb::InsertRequest { seq: 1, transitions: ts.iter().map(|t| enc.encode(t)).collect() }.encode_to_vec()
+    pb::InsertRequest {
+        seq: 1,
+        transitions: ts.iter().map(|t| enc.encode(t)).collect(),
+    }
+    .encode_to_vec()
 }
 
 proptest! {
@@ -264,12 +296,28 @@ fn write_fuzz_seeds() {
         let first = frame().new_tree(&mut runner).unwrap().current();
         let steps = episode_steps().new_tree(&mut runner).unwrap().current();
         let ts = transitions(i, first, steps);
-        write("transition_bytes", format!("request_{i}.bin"), &encoded_request(&ts));
-        write("transition_bytes", format!("full_{i}.bin"), &wire::encode_transition(&ts[0], false).encode_to_vec());
-        write("transition_bytes", format!("batch_{i}.bin"), &wire::encode_batch(&ts).encode_to_vec());
+        write(
+            "transition_bytes",
+            format!("request_{i}.bin"),
+            &encoded_request(&ts),
+        );
+        write(
+            "transition_bytes",
+            format!("full_{i}.bin"),
+            &wire::encode_transition(&ts[0], false).encode_to_vec(),
+        );
+        write(
+            "transition_bytes",
+            format!("batch_{i}.bin"),
+            &wire::encode_batch(&ts).encode_to_vec(),
+        );
         let tree = octree().new_tree(&mut runner).unwrap().current();
         write("octree_decode", format!("f16_{i}.bin"), &tree.encode());
-        write("octree_decode", format!("f32_{i}.bin"), &tree.encode_with(Precision::F32));
+        write(
+            "octree_decode",
+            format!("f32_{i}.bin"),
+            &tree.encode_with(Precision::F32),
+        );
     }
     let default = toml::to_string(&TrainConfig::default()).unwrap();
     write("config_parse", "default.toml".into(), default.as_bytes());
@@ -278,19 +326,34 @@ fn write_fuzz_seeds() {
         let path = entry.unwrap().path();
         if path.extension().is_some_and(|e| e == "toml") {
             let name = path.file_name().unwrap().to_string_lossy().into_owned();
-            write("config_parse", format!("configs_{name}"), &std::fs::read(&path).unwrap());
+            write(
+                "config_parse",
+                format!("configs_{name}"),
+                &std::fs::read(&path).unwrap(),
+            );
         }
     }
     // Every table and key name of the config, for libFuzzer's -dict.
     let mut words: Vec<String> = default
         .lines()
-        .filter_map(|l| l.strip_prefix('[').map(|s| s.trim_end_matches(']').to_string()).or_else(|| l.split_once(" = ").map(|(k, _)| k.to_string())))
+        .filter_map(|l| {
+            l.strip_prefix('[')
+                .map(|s| s.trim_end_matches(']').to_string())
+                .or_else(|| l.split_once(" = ").map(|(k, _)| k.to_string()))
+        })
         .collect();
     words.extend(["true", "false", "nan", "inf", "=", "[", "]", "\"", "\n"].map(String::from));
     words.sort();
     words.dedup();
     // libFuzzer's dictionary syntax: quoted, with \\, \" and \xNN escapes only.
-    let quote = |w: &str| w.replace('\\', "\\\\").replace('"', "\\\"").replace('\n', "\\x0A");
-    let dict: String = words.iter().map(|w| format!("\"{}\"\n", quote(w))).collect();
+    let quote = |w: &str| {
+        w.replace('\\', "\\\\")
+            .replace('"', "\\\"")
+            .replace('\n', "\\x0A")
+    };
+    let dict: String = words
+        .iter()
+        .map(|w| format!("\"{}\"\n", quote(w)))
+        .collect();
     std::fs::write(root.join("../config.dict"), dict).unwrap();
 }

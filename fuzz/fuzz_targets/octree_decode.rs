@@ -8,7 +8,11 @@ use libfuzzer_sys::fuzz_target;
 fuzz_target!(|data: &[u8]| {
     if let Ok(tree) = Octree::decode(data) {
         tree.validate().expect("decode returns only valid trees");
-        let precision = if data[0] == 1 { Precision::F16 } else { Precision::F32 };
+        let precision = if data[0] == 1 {
+            Precision::F16
+        } else {
+            Precision::F32
+        };
         assert_eq!(tree.encode_with(precision), data, "re-encoding differs");
     }
 });

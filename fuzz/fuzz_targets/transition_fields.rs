@@ -7,7 +7,7 @@ use libfuzzer_sys::fuzz_target;
 
 fuzz_target!(|data: &[u8]| {
     let mut u = arbitrary::Unstructured::new(data);
-    if let Ok(transitions) = lunar_grasp_fuzz::gen::transitions(&mut u) {
+    if let Ok(transitions) = lunar_grasp_fuzz::arbitrary_wire::transitions(&mut u) {
         lunar_grasp_fuzz::check_transitions(&transitions);
     }
 });

@@ -1,7 +1,7 @@
 //! Oracles shared by the fuzz targets. Beyond "never panics", each checks that whatever a
 //! decoder accepts is well formed and survives a re-encoding unchanged.
 
-pub mod gen;
+pub mod arbitrary_wire;
 
 use common::obs::STACK;
 use common::wire::{self, RejectReason, TransitionDecoder};
@@ -46,11 +46,17 @@ fn check_accepted(t: &common::obs::Transition) {
 
     let bytes = wire::encode_transition(t, false).encode_to_vec();
     let msg = pb::Transition::decode(bytes.as_slice()).expect("own encoding decodes");
-    let back = TransitionDecoder::new().decode(&msg).expect("own encoding validates");
+    let back = TransitionDecoder::new()
+        .decode(&msg)
+        .expect("own encoding validates");
     assert_eq!(&back, t, "full encoding round trip");
 
     let batch = wire::encode_batch(std::slice::from_ref(t)).encode_to_vec();
     let batch = pb::Batch::decode(batch.as_slice()).expect("own batch decodes");
     let sampled = wire::decode_batch(&batch).expect("own batch validates");
-    assert_eq!(sampled.as_slice(), std::slice::from_ref(t), "batch round trip");
+    assert_eq!(
+        sampled.as_slice(),
+        std::slice::from_ref(t),
+        "batch round trip"
+    );
 }

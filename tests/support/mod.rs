@@ -14,7 +14,10 @@ use proto::v1 as pb;
 /// The `replay` binary of this build: `target/release/deps/<test>` → `target/release/replay`.
 pub fn replay_binary() -> PathBuf {
     let exe = std::env::current_exe().expect("test executable path");
-    let dir = exe.parent().and_then(|d| d.parent()).expect("target/<profile>/deps");
+    let dir = exe
+        .parent()
+        .and_then(|d| d.parent())
+        .expect("target/<profile>/deps");
     let bin = dir.join("replay");
     if !bin.exists() {
         panic!(
@@ -27,7 +30,11 @@ pub fn replay_binary() -> PathBuf {
 }
 
 fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
 }
 
 /// A running `replay serve --transport grpc` child; killed on drop.
@@ -64,14 +71,22 @@ impl ReplayProcess {
                 .stderr(std::fs::File::create(&log).unwrap())
                 .spawn()
                 .expect("spawn replay");
-            let mut p = Self { child, addr, config, log };
+            let mut p = Self {
+                child,
+                addr,
+                config,
+                log,
+            };
             if p.wait_ready(Duration::from_secs(15)) {
                 return p;
             }
             // Most likely the port was taken between probing and binding: try another.
             let _ = p.child.kill();
         }
-        panic!("replay service did not start; see logs in {}", tmp.display());
+        panic!(
+            "replay service did not start; see logs in {}",
+            tmp.display()
+        );
     }
 
     fn wait_ready(&mut self, timeout: Duration) -> bool {
@@ -80,7 +95,8 @@ impl ReplayProcess {
             if self.child.try_wait().unwrap().is_some() {
                 return false;
             }
-            if std::net::TcpStream::connect_timeout(&self.addr, Duration::from_millis(100)).is_ok() {
+            if std::net::TcpStream::connect_timeout(&self.addr, Duration::from_millis(100)).is_ok()
+            {
                 return true;
             }
             std::thread::sleep(Duration::from_millis(50));
@@ -148,7 +164,10 @@ impl RawConnection {
         tokio::spawn(async move {
             let _ = conn.await;
         });
-        Self { send, authority: addr }
+        Self {
+            send,
+            authority: addr,
+        }
     }
 
     /// POSTs `body` verbatim (no framing added) to `path`, e.g. `/lunar_grasp.v1.Replay/Insert`.
@@ -173,7 +192,14 @@ impl RawConnection {
             body.extend_from_slice(&chunk);
         }
         let trailers = recv.trailers().await?.unwrap_or_default();
-        let header = |name: &str| parts.headers.get(name).or_else(|| trailers.get(name)).and_then(|v| v.to_str().ok()).map(str::to_string);
+        let header = |name: &str| {
+            parts
+                .headers
+                .get(name)
+                .or_else(|| trailers.get(name))
+                .and_then(|v| v.to_str().ok())
+                .map(str::to_string)
+        };
         Ok(RawReply {
             http,
             grpc_status: header("grpc-status").and_then(|s| s.parse().ok()),
@@ -203,7 +229,9 @@ impl Rng {
 }
 
 /// Tonic client of the replay service (large messages allowed on our side).
-pub async fn replay_client(endpoint: String) -> pb::replay_client::ReplayClient<tonic::transport::Channel> {
+pub async fn replay_client(
+    endpoint: String,
+) -> pb::replay_client::ReplayClient<tonic::transport::Channel> {
     pb::replay_client::ReplayClient::connect(endpoint)
         .await
         .expect("connect replay")
@@ -213,8 +241,14 @@ pub async fn replay_client(endpoint: String) -> pb::replay_client::ReplayClient<
 
 /// Runs an async test body on a small runtime, failing if it takes longer than `limit`.
 pub fn run_bounded<F: std::future::Future<Output = ()>>(limit: Duration, body: F) {
-    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
     rt.block_on(async {
-        tokio::time::timeout(limit, body).await.expect("test exceeded its time bound");
+        tokio::time::timeout(limit, body)
+            .await
+            .expect("test exceeded its time bound");
     });
 }

@@ -27,9 +27,17 @@ pub fn transitions(u: &mut Unstructured) -> Result<Vec<pb::Transition>> {
 }
 
 fn transition(u: &mut Unstructured) -> Result<pb::Transition> {
-    let wire_version = if u.ratio(15, 16)? { proto::WIRE_VERSION } else { u.arbitrary()? };
+    let wire_version = if u.ratio(15, 16)? {
+        proto::WIRE_VERSION
+    } else {
+        u.arbitrary()?
+    };
     let stack = |u: &mut Unstructured| -> Result<Vec<pb::Frame>> {
-        let n = if u.ratio(7, 8)? { STACK } else { u.int_in_range(0..=STACK + 1)? };
+        let n = if u.ratio(7, 8)? {
+            STACK
+        } else {
+            u.int_in_range(0..=STACK + 1)?
+        };
         (0..n).map(|_| frame(u)).collect()
     };
     let obs = stack(u)?;
@@ -39,12 +47,20 @@ fn transition(u: &mut Unstructured) -> Result<pb::Transition> {
         2 => (None, Vec::new()),
         _ => (Some(frame(u)?), Vec::new()),
     };
-    let action_len = if u.ratio(7, 8)? { ACTION_DIM } else { u.int_in_range(0..=ACTION_DIM + 1)? };
+    let action_len = if u.ratio(7, 8)? {
+        ACTION_DIM
+    } else {
+        u.int_in_range(0..=ACTION_DIM + 1)?
+    };
     Ok(pb::Transition {
         wire_version,
         actor_id: u.int_in_range(0..=2)?,
         episode_id: u.int_in_range(0..=2)?,
-        step: if u.ratio(7, 8)? { u.int_in_range(0..=3)? } else { u.arbitrary()? },
+        step: if u.ratio(7, 8)? {
+            u.int_in_range(0..=3)?
+        } else {
+            u.arbitrary()?
+        },
         policy_version: u.arbitrary()?,
         obs,
         obs_from_previous: u.ratio(1, 8)?,
@@ -54,7 +70,11 @@ fn transition(u: &mut Unstructured) -> Result<pb::Transition> {
         reward: number(u)?,
         terminated: u.arbitrary()?,
         truncated: u.arbitrary()?,
-        stages: if u.ratio(7, 8)? { u.int_in_range(0..=15)? } else { u.arbitrary()? },
+        stages: if u.ratio(7, 8)? {
+            u.int_in_range(0..=15)?
+        } else {
+            u.arbitrary()?
+        },
     })
 }
 
@@ -67,12 +87,16 @@ fn number(u: &mut Unstructured) -> Result<f32> {
         3 => f32::MAX,
         4 => -0.0,
         5 => f32::from_bits(u.arbitrary()?),
-        _ => u.int_in_range(-1000..=1000)? as f32 / 1000.0,
+        _ => u.int_in_range(-1000i32..=1000)? as f32 / 1000.0,
     })
 }
 
 fn f32_bytes(values: &[f32]) -> Bytes {
-    values.iter().flat_map(|v| v.to_le_bytes()).collect::<Vec<u8>>().into()
+    values
+        .iter()
+        .flat_map(|v| v.to_le_bytes())
+        .collect::<Vec<u8>>()
+        .into()
 }
 
 /// Sometimes drops or adds a byte, so lengths stop being multiples of the element size.
@@ -93,8 +117,15 @@ fn frame(u: &mut Unstructured) -> Result<pb::Frame> {
         1 | 2 => Some(pb::frame::Visual::Points(points(u)?)),
         _ => Some(pb::frame::Visual::Octree(octree(u)?)),
     };
-    let len = if u.ratio(7, 8)? { PROPRIO_DIM } else { u.int_in_range(0..=16)? };
-    Ok(pb::Frame { visual, vector: (0..len).map(|_| number(u)).collect::<Result<_>>()? })
+    let len = if u.ratio(7, 8)? {
+        PROPRIO_DIM
+    } else {
+        u.int_in_range(0..=16)?
+    };
+    Ok(pb::Frame {
+        visual,
+        vector: (0..len).map(|_| number(u)).collect::<Result<_>>()?,
+    })
 }
 
 fn octree(u: &mut Unstructured) -> Result<pb::OctreeFrame> {
@@ -105,17 +136,30 @@ fn octree(u: &mut Unstructured) -> Result<pb::OctreeFrame> {
         let mut k: u32 = u.int_in_range(0..=64)?;
         for _ in 0..n {
             keys.push(k.min(u16::MAX as u32) as u16);
-            k += if u.ratio(1, 16)? { u.int_in_range(0..=LEAF_COUNT as u32)? } else { u.int_in_range(1..=300)? };
+            k += if u.ratio(1, 16)? {
+                u.int_in_range(0..=LEAF_COUNT as u32)?
+            } else {
+                u.int_in_range(1..=300)?
+            };
         }
     } else {
         for _ in 0..n {
             keys.push(u.arbitrary()?);
         }
     }
-    let rows = if u.ratio(15, 16)? { n } else { u.int_in_range(0..=n + 1)? };
-    let features: Vec<f32> = (0..rows * CHANNELS).map(|_| number(u)).collect::<Result<_>>()?;
+    let rows = if u.ratio(15, 16)? {
+        n
+    } else {
+        u.int_in_range(0..=n + 1)?
+    };
+    let features: Vec<f32> = (0..rows * CHANNELS)
+        .map(|_| number(u))
+        .collect::<Result<_>>()?;
     let key_bytes = keys.iter().flat_map(|k| k.to_le_bytes()).collect();
-    Ok(pb::OctreeFrame { keys: jitter(u, key_bytes)?, features: jitter(u, f32_bytes(&features).to_vec())? })
+    Ok(pb::OctreeFrame {
+        keys: jitter(u, key_bytes)?,
+        features: jitter(u, f32_bytes(&features).to_vec())?,
+    })
 }
 
 fn points(u: &mut Unstructured) -> Result<pb::PointCloudFrame> {
@@ -123,8 +167,13 @@ fn points(u: &mut Unstructured) -> Result<pb::PointCloudFrame> {
     let xyz: Vec<f32> = (0..3 * n).map(|_| number(u)).collect::<Result<_>>()?;
     let rgb: Vec<f32> = match u.int_in_range(0..=3)? {
         0 => Vec::new(),
-        1 => (0..u.int_in_range(0..=3 * n + 3)?).map(|_| number(u)).collect::<Result<_>>()?,
+        1 => (0..u.int_in_range(0..=3 * n + 3)?)
+            .map(|_| number(u))
+            .collect::<Result<_>>()?,
         _ => (0..3 * n).map(|_| number(u)).collect::<Result<_>>()?,
     };
-    Ok(pb::PointCloudFrame { xyz: jitter(u, f32_bytes(&xyz).to_vec())?, rgb: jitter(u, f32_bytes(&rgb).to_vec())? })
+    Ok(pb::PointCloudFrame {
+        xyz: jitter(u, f32_bytes(&xyz).to_vec())?,
+        rgb: jitter(u, f32_bytes(&rgb).to_vec())?,
+    })
 }
