@@ -5,7 +5,9 @@
 #   scripts/fuzz.sh [SECONDS] [TARGET...]     default: 60 s for every target
 #
 # Environment: SANITIZER=none|address (default none: safe Rust, twice the speed),
-#              FUZZ_ARGS="..." extra libFuzzer flags (e.g. "-jobs=2 -workers=2").
+#              FUZZ_ARGS="..." extra libFuzzer flags (e.g. "-jobs=2 -workers=2"),
+#              BUILD_ARGS="..." extra cargo-fuzz build flags (e.g. "-O": no debug assertions
+#              or overflow checks, like the shipped release build).
 # Needs cargo-fuzz (`cargo install cargo-fuzz`). The toolchain is stable: RUSTC_BOOTSTRAP=1 lets
 # it accept the nightly-only flags cargo-fuzz passes (-Zsanitizer, sanitizer-coverage passes).
 # Exits 1 when a target crashed; the input is saved under fuzz/artifacts/<target>/.
@@ -23,7 +25,8 @@ if ! cargo fuzz --version >/dev/null 2>&1; then
 fi
 if [[ $# -gt 0 ]]; then targets=("$@"); else mapfile -t targets < <(cargo fuzz list); fi
 
-cargo fuzz build -s "$SANITIZER"
+# shellcheck disable=SC2086
+cargo fuzz build -s "$SANITIZER" ${BUILD_ARGS:-}
 
 summary=()
 failed=0
@@ -38,7 +41,7 @@ for t in "${targets[@]}"; do
   echo "== $t: ${SECS} s (log: fuzz/$log)"
   set +e
   # shellcheck disable=SC2086
-  cargo fuzz run -s "$SANITIZER" "$t" "${dirs[@]}" -- \
+  cargo fuzz run -s "$SANITIZER" ${BUILD_ARGS:-} "$t" "${dirs[@]}" -- \
     -max_total_time="$SECS" -timeout=10 -rss_limit_mb=2048 -print_final_stats=1 \
     "${extra[@]}" ${FUZZ_ARGS:-} >"$log" 2>&1
   rc=$?

@@ -12,6 +12,7 @@ use common::obs::{
 use common::octree::{Octree, Precision, CHANNELS, LEAF_COUNT};
 use common::wire::{self, TransitionDecoder, TransitionEncoder};
 use proptest::prelude::*;
+use proptest::strategy::ValueTree;
 use prost::Message;
 use proto::v1 as pb;
 
@@ -283,7 +284,6 @@ proptest! {
 #[test]
 #[ignore]
 fn write_fuzz_seeds() {
-    use proptest::strategy::ValueTree;
     use proptest::test_runner::TestRunner;
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz/seeds");
     let write = |target: &str, name: String, bytes: &[u8]| {
@@ -356,4 +356,23 @@ fn write_fuzz_seeds() {
         .map(|w| format!("\"{}\"\n", quote(w)))
         .collect();
     std::fs::write(root.join("../config.dict"), dict).unwrap();
+}
+
+/// A frame reference after a transition at step u32::MAX has no predecessor to resolve:
+/// MISSING_FRAMES. (Found by `fuzz/transition_fields`: the predecessor's `step + 1`
+/// overflows there, a panic in builds with overflow checks, e.g. `cargo test` without
+/// `--release`.)
+#[test]
+fn reference_after_the_last_step_is_missing_frames() {
+    let mut rng = proptest::test_runner::TestRunner::deterministic();
+    let first = frame().new_tree(&mut rng).unwrap().current();
+    let steps = episode_steps().new_tree(&mut rng).unwrap().current();
+    let mut t = transitions(5, first, steps).remove(0);
+    t.step = u32::MAX;
+    let mut dec = TransitionDecoder::new();
+    dec.decode(&wire::encode_transition(&t, false)).unwrap();
+    let mut next = wire::encode_transition(&t, true);
+    next.step = 3;
+    let e = dec.decode(&next).unwrap_err();
+    assert_eq!(e.reason, wire::RejectReason::MissingFrames, "{e}");
 }
