@@ -3,10 +3,9 @@
 
 pub mod arbitrary_wire;
 
-use std::collections::HashMap;
 
 use common::obs::STACK;
-use common::wire::{self, ObsFrames, RejectReason, TransitionDecoder};
+use common::wire::{self, RejectReason, TransitionDecoder};
 use prost::Message;
 use proto::v1 as pb;
 
@@ -27,8 +26,6 @@ pub fn check_wire_bytes(data: &[u8]) {
 /// checks every accepted one.
 pub fn check_transitions(transitions: &[pb::Transition]) {
     let mut decoder = TransitionDecoder::new();
-    // (episode, step) of each actor's last accepted transition.
-    let mut last: HashMap<u32, (u64, u32)> = HashMap::new();
     for t in transitions {
         let validated = wire::transition_from_proto(t);
         let resolved = decoder.decode(t);
@@ -36,10 +33,7 @@ pub fn check_transitions(transitions: &[pb::Transition]) {
             (Err(a), Err(b)) => assert_eq!(a, b, "resolution must report the validation error"),
             (Err(e), Ok(_)) => panic!("resolved a transition that validation rejects: {e}"),
             (Ok(_), Err(e)) => assert_eq!(e.reason, RejectReason::MissingFrames, "{e}"),
-            (Ok(_), Ok(tr)) => {
-                last.insert(tr.actor_id, (tr.episode_id, tr.step));
-                check_accepted(tr);
-            }
+            (Ok(_), Ok(tr)) => check_accepted(tr),
         }
     }
 }
