@@ -115,7 +115,7 @@ pub fn scalar(t: &Tensor) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use common::obs::Frame;
+    use common::obs::{Frame, Visual};
     use std::sync::Arc;
 
     fn transition(v: f32, terminated: bool) -> Transition {
