@@ -64,11 +64,7 @@ enum Command {
 }
 
 fn main() -> Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .init();
+    common::logging::init("warn");
     match Cli::parse().command {
         Command::Train { config, actors, run_id, resume, transport, device, quiet } => {
             let cfg = match config {

@@ -66,8 +66,11 @@ enum Command {
     /// Evaluate a policy export (or a learner checkpoint directory) over seeded episodes with
     /// deterministic actions and the initial persistent penalty.
     Eval {
+        #[arg(long, required_unless_present = "random")]
+        checkpoint: Option<PathBuf>,
+        /// Uniform random actions instead of a policy (the baseline to compare against).
         #[arg(long)]
-        checkpoint: PathBuf,
+        random: bool,
         #[arg(long, default_value_t = 200)]
         episodes: u32,
         #[arg(long, default_value_t = 0)]
@@ -163,11 +166,7 @@ fn bench(cfg: EnvConfig, steps: u64, seed: u64, json: bool) -> anyhow::Result<se
 }
 
 fn main() -> anyhow::Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .init();
+    common::logging::init("info");
     let cli = Cli::parse();
     let train_cfg = load_config(cli.config.as_deref())?;
     let cfg = train_cfg.env.clone();
@@ -189,14 +188,16 @@ fn main() -> anyhow::Result<()> {
                 actor::run::run(&train_cfg, &conn, actor_id, max_steps, &stop)?;
             }
         }
-        Command::Eval { checkpoint, episodes, seed, json } => {
+        Command::Eval { checkpoint, random, episodes, seed, json } => {
             tch::set_num_threads(1);
-            let policy = load_policy(&checkpoint)?;
-            let mut acting = actor::run::ActingPolicy::from_policy(policy, seed);
+            let mut acting = match checkpoint.filter(|_| !random) {
+                Some(c) => actor::run::ActingPolicy::from_policy(load_policy(&c)?, seed),
+                None => actor::run::ActingPolicy::new(seed, 0.0),
+            };
             let mut env = GraspEnv::new(cfg, seed)?;
             let start = Instant::now();
             let report = actor::evaluate::evaluate(&mut env, episodes, seed, |env, _| {
-                acting.act(env.observation(), true).expect("policy inference")
+                acting.act(env.observation(), true).unwrap_or_else(|e| panic!("policy inference: {e:#}"))
             });
             let mut v = serde_json::to_value(&report)?;
             v["wall_s"] = start.elapsed().as_secs_f64().into();

@@ -38,6 +38,7 @@ spec:
           imagePullPolicy: IfNotPresent
           args:
             - run
+            - --config=/etc/lunar-grasp/run.toml
             - --endpoint=http://replay:50051
             - --transport=grpc
           env:
@@ -57,3 +58,7 @@ spec:
             # One inference thread per actor: one CPU each, so actors never oversubscribe a node.
             requests: {cpu: "1", memory: 1Gi}
             limits: {cpu: "1", memory: 4Gi}
+          volumeMounts:
+            - {name: run-config, mountPath: /etc/lunar-grasp, readOnly: true}
+      volumes:
+        - {name: run-config, configMap: {name: run-config}}

@@ -6,6 +6,10 @@ kind: Kustomization
 namespace: lunar-grasp
 labels:
   - pairs: {app.kubernetes.io/part-of: lunar-grasp}
+# The run config every process reads (the same file format as configs/*.toml).
+configMapGenerator:
+  - name: run-config
+    files: [run.toml]
 resources:
   - namespace.yaml
   - replay.yaml

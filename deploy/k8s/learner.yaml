@@ -30,6 +30,7 @@ spec:
           imagePullPolicy: IfNotPresent
           args:
             - train
+            - --config=/etc/lunar-grasp/run.toml
             - --endpoint=http://replay:50051
             - --transport=grpc
             - --checkpoint-dir=/var/lib/lunar-grasp/checkpoints/learner
@@ -58,6 +59,9 @@ spec:
           volumeMounts:
             - {name: checkpoints, mountPath: /var/lib/lunar-grasp/checkpoints}
             - {name: logs, mountPath: /var/lib/lunar-grasp/logs}
+            - {name: run-config, mountPath: /etc/lunar-grasp, readOnly: true}
+      volumes:
+        - {name: run-config, configMap: {name: run-config}}
   volumeClaimTemplates:
     - metadata:
         name: checkpoints

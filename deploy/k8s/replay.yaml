@@ -33,6 +33,7 @@ spec:
             - --listen=0.0.0.0:50051
             - --transport=grpc
             - --checkpoint-dir=/var/lib/lunar-grasp/checkpoints/replay
+            - --config=/etc/lunar-grasp/run.toml
             - --run-id=k8s
           env:
             - {name: RUST_LOG, value: info}
@@ -58,6 +59,9 @@ spec:
             limits: {memory: 16Gi}
           volumeMounts:
             - {name: checkpoints, mountPath: /var/lib/lunar-grasp/checkpoints}
+            - {name: run-config, mountPath: /etc/lunar-grasp, readOnly: true}
+      volumes:
+        - {name: run-config, configMap: {name: run-config}}
   volumeClaimTemplates:
     - metadata:
         name: checkpoints

@@ -97,13 +97,7 @@ fn parse_device(s: &str) -> Result<Device> {
 }
 
 fn main() -> Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .init();
+    common::logging::init("info");
     let cli = Cli::parse();
     let device = parse_device(&cli.device)?;
     tch::set_num_threads(cli.threads);

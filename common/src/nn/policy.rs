@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 use tch::nn::{self, Module};
 use tch::{Device, Kind, Tensor};
 
-use super::extractor::{FeatureExtractor, ObsBatch};
+use super::extractor::{FeatureExtractor, FlatExtractor, ObsBatch};
 use super::mlp::{torch_linear, Mlp};
 
 pub const LOG_STD_MIN: f64 = -20.0;
@@ -74,19 +74,6 @@ pub fn build_extractor(p: &nn::Path, spec: &ExtractorSpec) -> Result<Box<dyn Fea
     }
 }
 
-/// The identity on the flat `vector` input (Pendulum, the flat benchmark). No variables.
-pub struct FlatExtractor {
-    pub dim: i64,
-}
-
-impl FeatureExtractor for FlatExtractor {
-    fn features_dim(&self) -> i64 {
-        self.dim
-    }
-    fn forward(&self, obs: &ObsBatch) -> Tensor {
-        obs.vector.shallow_clone()
-    }
-}
 
 /// The two actor heads.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
