@@ -12,7 +12,7 @@ use clap::{Parser, Subcommand};
 use common::config::train::TrainConfig;
 use common::transport::grpc::GrpcStatusClient;
 
-/// The quick preset: learning visible within minutes on a small machine.
+/// The quick preset: a whole run in about 8 minutes on a 2-core machine.
 const QUICK: &str = include_str!("../configs/quick.toml");
 
 #[derive(Parser)]
