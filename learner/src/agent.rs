@@ -262,6 +262,23 @@ impl Agent {
         loss.detach()
     }
 
+    /// The end of a SAC / TQC step: the Polyak target update every `target_update_interval`
+    /// gradient steps, the step counter, the step's statistics.
+    pub(crate) fn finish_entropy_step(
+        &mut self,
+        critic_loss: Tensor,
+        actor_loss: Tensor,
+        ent_coef: Tensor,
+        ent_coef_loss: Option<Tensor>,
+    ) -> StepStats {
+        #[allow(clippy::manual_is_multiple_of)] // is_multiple_of needs Rust 1.87 (MSRV 1.86)
+        if self.n_updates % self.cfg.target_update_interval as u64 == 0 {
+            self.polyak_critics();
+        }
+        self.n_updates += 1;
+        StepStats { critic_loss: critic_loss.detach(), actor_loss: Some(actor_loss), ent_coef: Some(ent_coef), ent_coef_loss }
+    }
+
     pub(crate) fn polyak_critics(&mut self) {
         polyak_update(&mut self.critic_polyak, self.cfg.tau);
     }

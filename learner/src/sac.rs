@@ -42,17 +42,7 @@ pub fn update(agent: &mut Agent, batch: &Batch) -> StepStats {
         (&ent_coef * &log_prob - min_q_pi).mean(Kind::Float)
     });
 
-    #[allow(clippy::manual_is_multiple_of)] // is_multiple_of needs Rust 1.87 (MSRV 1.86)
-    if agent.n_updates % agent.cfg.target_update_interval as u64 == 0 {
-        agent.polyak_critics();
-    }
-    agent.n_updates += 1;
-    StepStats {
-        critic_loss: critic_loss.detach(),
-        actor_loss: Some(actor_loss),
-        ent_coef: Some(ent_coef),
-        ent_coef_loss,
-    }
+    agent.finish_entropy_step(critic_loss, actor_loss, ent_coef, ent_coef_loss)
 }
 
 /// `sum_i mse(current[:, i], target)` for `current` [B, n_critics] and `target` [B, 1].

@@ -48,17 +48,7 @@ pub fn update(agent: &mut Agent, batch: &Batch) -> StepStats {
     });
 
     // 6. Target update.
-    #[allow(clippy::manual_is_multiple_of)] // is_multiple_of needs Rust 1.87 (MSRV 1.86)
-    if agent.n_updates % agent.cfg.target_update_interval as u64 == 0 {
-        agent.polyak_critics();
-    }
-    agent.n_updates += 1;
-    StepStats {
-        critic_loss: critic_loss.detach(),
-        actor_loss: Some(actor_loss),
-        ent_coef: Some(ent_coef),
-        ent_coef_loss,
-    }
+    agent.finish_entropy_step(critic_loss, actor_loss, ent_coef, ent_coef_loss)
 }
 
 /// Pools the target atoms [B, n_critics, n_quantiles] into [B, n_critics * n_quantiles], sorts

@@ -153,18 +153,25 @@ fn status_message(
     }
 }
 
+const ROLLOUT_STAGES: [&str; 4] = ["rollout/reach_rate", "rollout/touch_rate", "rollout/grasp_rate", "rollout/lift_rate"];
+const EVAL_STAGES: [&str; 4] = ["eval/reach_rate", "eval/touch_rate", "eval/grasp_rate", "eval/lift_rate"];
+
+/// Records the four per-stage rates under `names` (reach, touch, grasp, lift).
+fn record_stages(log: &mut MetricsLogger, names: [&'static str; 4], rates: &Option<pb::StageRates>) {
+    if let Some(r) = rates {
+        for (name, value) in names.into_iter().zip([r.reach, r.touch, r.grasp, r.lift]) {
+            log.record(name, value);
+        }
+    }
+}
+
 fn log_metrics(log: &mut MetricsLogger, stats: &pb::ReplayStats, train: &TrainStats, fps: f64) -> Result<()> {
     if let Some(ep) = &stats.episodes {
         if ep.episodes > 0 {
             log.record("rollout/ep_rew_mean", ep.ep_rew_mean);
             log.record("rollout/ep_len_mean", ep.ep_len_mean);
             log.record("rollout/success_rate", ep.success_rate);
-            if let Some(s) = &ep.stage_rates {
-                log.record("rollout/reach_rate", s.reach);
-                log.record("rollout/touch_rate", s.touch);
-                log.record("rollout/grasp_rate", s.grasp);
-                log.record("rollout/lift_rate", s.lift);
-            }
+            record_stages(log, ROLLOUT_STAGES, &ep.stage_rates);
         }
         log.record("time/episodes", ep.episodes as f64);
     }
@@ -195,12 +202,7 @@ fn log_evaluations(
         log.record("eval/mean_reward", e.mean_reward);
         log.record("eval/mean_ep_length", e.mean_ep_length);
         log.record("eval/success_rate", e.success_rate);
-        if let Some(r) = &e.stage_rates {
-            log.record("eval/reach_rate", r.reach);
-            log.record("eval/touch_rate", r.touch);
-            log.record("eval/grasp_rate", r.grasp);
-            log.record("eval/lift_rate", r.lift);
-        }
+        record_stages(log, EVAL_STAGES, &e.stage_rates);
         log.dump(e.at_timesteps)?;
         logged.insert(e.at_timesteps);
         tracing::info!(at = e.at_timesteps, success_rate = e.success_rate, mean_reward = e.mean_reward, "evaluation logged");
