@@ -221,3 +221,30 @@ fn random_actions_keep_the_world_finite() {
         );
     }
 }
+
+/// From every corner of the workspace (and with the wrist wound up), the arm can move back:
+/// the IK never leaves it stuck where a policy's actions have driven it. Near full extension
+/// the joint speed limit may cut a step short, so half the way is enough.
+#[test]
+fn arm_leaves_every_workspace_corner() {
+    for corner in 0..8u32 {
+        for yaw in [0.0f32, 1.0, -1.0] {
+            let mut e = env(7);
+            e.reset(Some(3));
+            let s = |bit: u32| if corner & (1 << bit) != 0 { 1.0f32 } else { -1.0 };
+            for _ in 0..15 {
+                e.step([1.0, s(0), s(1), s(2), yaw]);
+            }
+            let at = e.sim().robot.tcp().translation.vector;
+            e.step([1.0, -s(0) * 0.5, -s(1) * 0.5, -s(2) * 0.5, 0.0]);
+            let moved = e.sim().robot.tcp().translation.vector - at;
+            let wanted = Vector3::new(-s(0), -s(1), -s(2)).cast::<f64>() * 0.05;
+            let along = moved.dot(&wanted) / wanted.norm();
+            let across = (moved - wanted.normalize() * along).norm();
+            assert!(
+                along > 0.5 * wanted.norm() && across < 0.02,
+                "corner {corner}, yaw {yaw}: at {at}, moved {moved} instead of {wanted}"
+            );
+        }
+    }
+}

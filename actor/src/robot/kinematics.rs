@@ -175,6 +175,27 @@ impl ArmKinematics {
     }
 }
 
+impl ArmKinematics {
+    /// The joints that move the TCP to `position`, pointing down, and turn it by `yaw_delta`
+    /// about the vertical. The TCP lies on the last joint's axis, so the turn is that joint
+    /// alone: the IK solves the position at the current yaw and the wrist adds the turn.
+    /// Solving the turn by IK would spread it over the whole arm and, step after step, drift
+    /// the posture into the joint limits, where the arm can no longer follow its goals.
+    pub fn move_tcp(&self, q0: &Joints, position: &Vector3<f64>, yaw_delta: f64, rest: &Joints) -> IkSolution {
+        let yaw = yaw_of(&self.tcp(q0).rotation);
+        let target = Isometry3::from_parts((*position).into(), pointing_down(yaw));
+        // The wrist keeps its winding: pulling it towards rest would turn the whole arm.
+        let mut rest = *rest;
+        rest[DOF - 1] = q0[DOF - 1];
+        let mut sol = self.solve_ik(q0, &target, &rest);
+        sol.joints[DOF - 1] += WRIST_YAW_SIGN * yaw_delta;
+        sol
+    }
+}
+
+/// TCP yaw per radian of the last joint (its axis points up through the TCP, which points down).
+const WRIST_YAW_SIGN: f64 = 1.0;
+
 /// The TCP orientation pointing down (roll = pi, pitch = 0) at `yaw`.
 pub fn pointing_down(yaw: f64) -> UnitQuaternion<f64> {
     UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw)
@@ -259,6 +280,19 @@ mod tests {
             }
             q = sol.joints;
         }
+    }
+
+    #[test]
+    fn move_tcp_turns_the_wrist_only() {
+        let k = ArmKinematics::default();
+        let start = k.tcp(&INITIAL);
+        let p = start.translation.vector + Vector3::new(0.05, -0.03, -0.04);
+        let sol = k.move_tcp(&INITIAL, &p, 0.6, &INITIAL);
+        let reached = k.tcp(&sol.joints);
+        assert!((reached.translation.vector - p).norm() < 1e-3);
+        let turned = yaw_of(&reached.rotation) - yaw_of(&start.rotation);
+        assert!((turned - 0.6).abs() < 1e-3, "turned {turned}");
+        assert!(reached.rotation.angle_to(&pointing_down(yaw_of(&reached.rotation))) < 1e-3);
     }
 
     #[test]
