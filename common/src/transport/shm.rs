@@ -317,6 +317,17 @@ impl ShmTransitionSink {
 impl TransitionSink for ShmTransitionSink {
     fn send(&mut self, transition: &Transition) -> Result<InsertAck> {
         self.refresh_ack()?;
+        // While the rate limiter holds actors back, wait for it here rather than block in
+        // the publish: the service reads its publishers in a fixed order, so blocked
+        // publishers would be admitted in that order and the last ones starved. Waiting
+        // actors race when it opens, each with one transition at a time.
+        while self.ack.should_wait {
+            if self.last_stats.elapsed() > self.timeout {
+                anyhow::bail!("no stats from the replay service for {:?}", self.timeout);
+            }
+            std::thread::sleep(FAIR_WAIT_POLL);
+            self.refresh_ack()?;
+        }
         self.seq += 1;
         let req = pb::InsertRequest {
             seq: self.seq,
@@ -342,6 +353,9 @@ impl TransitionSink for ShmTransitionSink {
         Ok(self.ack)
     }
 }
+
+/// How often a held-back actor looks at the rate limiter again.
+const FAIR_WAIT_POLL: Duration = Duration::from_millis(1);
 
 /// An actor's weights subscriber (non-blocking: drains to the newest version).
 pub struct ShmWeightsSubscriber {
