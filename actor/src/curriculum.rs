@@ -1,7 +1,8 @@
 //! The thesis curriculum (section 4.3.6) with the reference's stage definitions: stages
 //! Reach, Touch, Grasp, Lift paid r0 * rb^(s-1) once each, in order; a persistent per-step
 //! reward on a schedule of the (externally counted) training steps; a dynamic or a fixed,
-//! incrementally paid lift height; optional single-object focus; success and arm-stuck ends.
+//! incrementally paid lift height; optional single-object focus; success and arm-stuck ends;
+//! an optional dense reach reward (off in the thesis).
 
 use common::config::env::{CurriculumConfig, LiftMode, PersistentSchedule, StageName};
 use common::obs::Stages;
@@ -74,6 +75,16 @@ pub struct Curriculum {
     lift_tenths_paid: u32,
     /// Joint motion norms of the recent steps.
     recent_motion: Vec<f32>,
+    /// TCP distance to the nearest object after the previous step (dense reach reward).
+    nearest: Option<f32>,
+}
+
+/// Distances beyond this (m) count as this in the dense reach reward: a rock knocked far
+/// away costs a bounded amount.
+const DENSE_REACH_RANGE: f32 = 1.0;
+
+fn nearest_distance(objects: &[ObjectState]) -> Option<f32> {
+    objects.iter().map(|o| o.tcp_distance.min(DENSE_REACH_RANGE)).min_by(f32::total_cmp)
 }
 
 impl Curriculum {
@@ -87,6 +98,7 @@ impl Curriculum {
             object: None,
             lift_tenths_paid: 0,
             recent_motion: Vec::new(),
+            nearest: None,
         }
     }
 
@@ -100,11 +112,13 @@ impl Curriculum {
         self.evaluation = on;
     }
 
-    pub fn reset(&mut self) {
+    /// Starts an episode; `objects` as they are at its start.
+    pub fn reset(&mut self, objects: &[ObjectState]) {
         self.stages = Stages::default();
         self.object = None;
         self.lift_tenths_paid = 0;
         self.recent_motion.clear();
+        self.nearest = nearest_distance(objects);
     }
 
     pub fn stages(&self) -> Stages {
@@ -167,6 +181,13 @@ impl Curriculum {
     pub fn step(&mut self, objects: &[ObjectState], joint_motion: f32) -> StepOutcome {
         let mut reward = 0.0;
         let height = self.required_lift_height();
+        let nearest = nearest_distance(objects);
+        if let (Some(before), Some(now)) = (self.nearest, nearest) {
+            if !self.stages.contains(Stages::REACH) {
+                reward += self.cfg.reach_dense_reward * (before - now);
+            }
+        }
+        self.nearest = nearest;
         loop {
             let next = self.stages.count();
             if next >= 4 {

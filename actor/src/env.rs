@@ -8,14 +8,15 @@ use std::time::Instant;
 
 use common::config::env::EnvConfig;
 use common::config::{ConfigError, Validate};
-use common::obs::{Frame, Observation, Stages, ACTION_DIM, PROPRIO_DIM, STACK};
-use nalgebra::{Isometry3, Vector3};
+use common::config::vision::ObservationKind;
+use common::obs::{Frame, Observation, Stages, ACTION_DIM, OBJECT_STATE_DIM, OBJECT_STATE_RANGE, PROPRIO_DIM, STACK};
+use nalgebra::Vector3;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
 use crate::curriculum::{Curriculum, ObjectState};
-use crate::robot::kinematics::{pointing_down, yaw_of, Joints, DOF};
+use crate::robot::kinematics::{Joints, DOF};
 use crate::sim::SimWorld;
 use crate::vision::scene::{Scene, SceneObject, Sun};
 use crate::vision::{Camera, VisionPipeline};
@@ -192,7 +193,8 @@ impl GraspEnv {
             self.camera = self.vision.random_camera(&mut ChaCha8Rng::seed_from_u64(0));
         }
         self.sun = self.random_sun();
-        self.curriculum.reset();
+        let objects = self.object_states();
+        self.curriculum.reset(&objects);
         self.steps = 0;
         self.done = false;
         self.gripper_closed = false;
@@ -256,24 +258,44 @@ impl GraspEnv {
         self.timings.render_ms += t.render_ms;
         self.timings.pointcloud_ms += t.pointcloud_ms;
         self.timings.octree_ms += t.octree_ms;
-        Arc::new(Frame {
-            visual,
-            vector: self.proprioception().to_vec(),
-        })
+        let mut vector = self.proprioception().to_vec();
+        if self.cfg.vision.observation == ObservationKind::State {
+            vector.extend(self.object_state());
+        }
+        Arc::new(Frame { visual, vector })
     }
 
-    /// The TCP goal of an action: relative translation and yaw, pointing down, clipped.
-    fn goal(&self, action: &[f32; ACTION_DIM]) -> Isometry3<f64> {
+    /// Privileged state of the rock nearest to the TCP (each value within
+    /// +-[`OBJECT_STATE_RANGE`] m): its offset from the TCP and its lift.
+    pub fn object_state(&self) -> [f32; OBJECT_STATE_DIM] {
+        let tcp = self.sim.robot.tcp().translation.vector.cast::<f32>();
+        let nearest = (0..self.sim.rocks.len()).min_by(|&a, &b| {
+            let da = (self.sim.rock_position(a) - tcp).norm();
+            let db = (self.sim.rock_position(b) - tcp).norm();
+            da.total_cmp(&db)
+        });
+        match nearest {
+            Some(i) => {
+                // Clipped: a rock knocked off the terrain patch must not feed the networks
+                // coordinates hundreds of metres away.
+                let d = self.sim.rock_position(i) - tcp;
+                [d.x, d.y, d.z, self.sim.rock_lift(i)].map(|v| v.clamp(-OBJECT_STATE_RANGE, OBJECT_STATE_RANGE))
+            }
+            None => [0.0; OBJECT_STATE_DIM],
+        }
+    }
+
+    /// The TCP goal of an action: the position after the relative translation, clipped to
+    /// the workspace, and the yaw turn.
+    fn goal(&self, action: &[f32; ACTION_DIM]) -> (Vector3<f64>, f64) {
         let a = &self.cfg.action;
-        let tcp = self.sim.robot.tcp();
-        let mut p = tcp.translation.vector;
+        let mut p = self.sim.robot.tcp().translation.vector;
         for i in 0..3 {
             let lo = (a.workspace_center[i] - a.workspace_size[i] / 2.0) as f64;
             let hi = (a.workspace_center[i] + a.workspace_size[i] / 2.0) as f64;
             p[i] = (p[i] + (action[i + 1] * a.translation_scale) as f64).clamp(lo, hi);
         }
-        let yaw = yaw_of(&tcp.rotation) + (action[4] * a.yaw_scale) as f64;
-        Isometry3::from_parts(p.into(), pointing_down(yaw))
+        (p, (action[4] * a.yaw_scale) as f64)
     }
 
     /// Applies an action in Box[-1, 1]^5 (values outside are clipped, NaN reads as 0).
@@ -306,14 +328,14 @@ impl GraspEnv {
             self.gripper_closed = false;
         }
         self.sim.robot.command_gripper(self.gripper_closed);
-        let goal = self.goal(&action);
+        let (position, yaw_delta) = self.goal(&action);
         let q_start = self.sim.robot.joints;
         let rest = self.cfg.robot.initial_joints.map(|v| v as f64);
         let q_goal = self
             .sim
             .robot
             .kinematics
-            .solve_ik(&q_start, &goal, &rest)
+            .move_tcp(&q_start, &position, yaw_delta, &rest)
             .joints;
         self.timings.ik_ms += t0.elapsed().as_secs_f64() * 1e3;
         self.track(q_start, q_goal);

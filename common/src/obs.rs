@@ -15,6 +15,11 @@ use crate::octree::Octree;
 pub const ACTION_DIM: usize = 5;
 /// Proprioception: gripper state (+1 open, -1 closed), TCP xyz, 6D rotation.
 pub const PROPRIO_DIM: usize = 10;
+/// Privileged object state (observation kind `state`): the nearest rock's position relative
+/// to the TCP (x, y, z, in the arm base frame) and its height above its resting height.
+pub const OBJECT_STATE_DIM: usize = 4;
+/// Bound of each object-state value (m).
+pub const OBJECT_STATE_RANGE: f32 = 1.0;
 /// Frames per observation (current and previous).
 pub const STACK: usize = 2;
 

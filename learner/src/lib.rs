@@ -13,6 +13,7 @@ pub mod critics;
 pub mod pendulum;
 pub mod plot;
 pub mod sac;
+pub mod summary;
 pub mod td3;
 pub mod train;
 pub mod tqc;

@@ -1,4 +1,4 @@
-//! `learner train | pendulum | bench | plot`.
+//! `learner train | pendulum | bench | plot | summary`.
 
 use anyhow::{bail, Result};
 use clap::{Parser, Subcommand};
@@ -77,6 +77,14 @@ enum Command {
         #[arg(long, default_value = "plots")]
         out: PathBuf,
     },
+    /// Final evaluation figures of several runs (seeds) of one config: per run, mean ± std.
+    Summary {
+        /// Run directories (each holding progress.csv, e.g. runs/<id>/tb).
+        #[arg(required = true)]
+        runs: Vec<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 fn parse_device(s: &str) -> Result<Device> {
@@ -145,6 +153,14 @@ fn main() -> Result<()> {
         Command::Plot { runs, out } => {
             for f in learner::plot::plot_runs(&runs, &out)? {
                 println!("{}", f.display());
+            }
+        }
+        Command::Summary { runs, json } => {
+            let summary = learner::summary::summarize(&runs)?;
+            if json {
+                println!("{}", serde_json::to_string(&summary)?);
+            } else {
+                print!("{}", learner::summary::render(&summary));
             }
         }
         Command::Bench { steps, octree_steps, json } => {

@@ -11,7 +11,7 @@ use anyhow::{Context, Result};
 use common::config::replay::TransportKind;
 use common::config::train::TrainConfig;
 use common::nn::policy::ExtractorSpec;
-use common::obs::{ACTION_DIM, PROPRIO_DIM, STACK};
+use common::obs::{ACTION_DIM, STACK};
 use common::transport::grpc::{GrpcBatchSource, GrpcReplayAdmin, GrpcStatusClient, GrpcWeightsPublisher};
 use common::transport::shm::{ShmBatchSource, ShmOptions, ShmWeightsPublisher};
 use common::transport::{BatchSource, PolicyWeights, WeightsPublisher};
@@ -45,9 +45,10 @@ fn unix_ms() -> u64 {
 /// The extractor the run's config names.
 pub fn extractor_spec(cfg: &TrainConfig) -> Result<ExtractorSpec> {
     use common::config::extractor::ExtractorKind;
+    let vector_dim = (STACK * cfg.env.vision.observation.frame_vector_dim()) as i64;
     Ok(match cfg.extractor.kind {
-        ExtractorKind::Flat => ExtractorSpec::flat((STACK * PROPRIO_DIM) as i64),
-        _ => ExtractorSpec::configured(&cfg.extractor, (STACK * PROPRIO_DIM) as i64),
+        ExtractorKind::Flat => ExtractorSpec::flat(vector_dim),
+        _ => ExtractorSpec::configured(&cfg.extractor, vector_dim),
     })
 }
 

@@ -124,7 +124,7 @@ impl VisionPipeline {
         rng: &mut R,
     ) -> (Visual, Timings) {
         let mut t = Timings::default();
-        if self.cfg.observation == ObservationKind::None {
+        if !self.cfg.observation.renders() {
             return (Visual::None, t);
         }
         let mut noise = NoiseRng::new(rng.random());
@@ -147,7 +147,7 @@ impl VisionPipeline {
                 t.pointcloud_ms = ms_since(start);
                 Visual::Points(pc)
             }
-            ObservationKind::None => Visual::None,
+            ObservationKind::None | ObservationKind::State => Visual::None,
         };
         (visual, t)
     }

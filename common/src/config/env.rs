@@ -166,8 +166,10 @@ impl Default for ActionConfig {
         Self {
             translation_scale: 0.1,
             yaw_scale: std::f32::consts::FRAC_PI_4,
-            workspace_center: [0.45, 0.0, 0.03],
-            workspace_size: [0.35, 0.35, 0.6],
+            // z from -0.19 m, just above the nominal ground (-0.2 m): the kinematic hand never
+            // digs into the terrain or squeezes a rock into it.
+            workspace_center: [0.45, 0.0, 0.07],
+            workspace_size: [0.35, 0.35, 0.52],
         }
     }
 }
@@ -217,6 +219,10 @@ pub struct CurriculumConfig {
     pub persistent_interval: u64,
     /// Reach: TCP within this distance of an object's origin (m).
     pub reach_distance: f32,
+    /// Until Reach: this times the decrease of the TCP's distance to the nearest object (per
+    /// metre) is paid each step, as the reference's `reach_dense_reward_multiplier`. 0 (the
+    /// thesis): the stage rewards alone, sparse.
+    pub reach_dense_reward: f32,
     pub lift_mode: LiftMode,
     pub lift_height_min: f32,
     pub lift_height_max: f32,
@@ -243,6 +249,7 @@ impl Default for CurriculumConfig {
             persistent_schedule: PersistentSchedule::Constant,
             persistent_interval: 125_000,
             reach_distance: 0.1,
+            reach_dense_reward: 0.0,
             lift_mode: LiftMode::Dynamic,
             lift_height_min: 0.075,
             lift_height_max: 0.15,
@@ -451,6 +458,7 @@ impl Validate for CurriculumConfig {
             u64::MAX,
         )?;
         check_range(p, "reach_distance", self.reach_distance, 0.0, 1.0)?;
+        check_range(p, "reach_dense_reward", self.reach_dense_reward, 0.0, 1000.0)?;
         check_range(p, "lift_height_min", self.lift_height_min, 0.0, 1.0)?;
         check_range(
             p,

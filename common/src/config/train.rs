@@ -131,13 +131,13 @@ impl Validate for TrainConfig {
         let wants = match self.env.vision.observation {
             ObservationKind::Octree => "octree",
             ObservationKind::PointCloud => "pointnet1, pointnet2 or dp3",
-            ObservationKind::None => "flat",
+            ObservationKind::None | ObservationKind::State => "flat",
         };
         let fits = matches!(
             (self.env.vision.observation, self.extractor.kind),
             (ObservationKind::Octree, ExtractorKind::Octree)
                 | (ObservationKind::PointCloud, ExtractorKind::Pointnet1 | ExtractorKind::Pointnet2 | ExtractorKind::Dp3)
-                | (ObservationKind::None, ExtractorKind::Flat)
+                | (ObservationKind::None | ObservationKind::State, ExtractorKind::Flat)
         );
         if !fits {
             return Err(ConfigError::invalid(

@@ -15,6 +15,27 @@ pub enum ObservationKind {
     PointCloud,
     /// No visual input (proprioception only); nothing is rendered.
     None,
+    /// No visual input; proprioception plus privileged simulator state of the nearest rock
+    /// (see [`crate::obs::OBJECT_STATE_DIM`]). A sanity and quick-check setting: it removes
+    /// perception from the problem, so it is not the thesis' vision-based task.
+    State,
+}
+
+impl ObservationKind {
+    /// Values in one frame's vector: proprioception, plus the object state for `State`.
+    pub fn frame_vector_dim(self) -> usize {
+        crate::obs::PROPRIO_DIM
+            + if self == Self::State {
+                crate::obs::OBJECT_STATE_DIM
+            } else {
+                0
+            }
+    }
+
+    /// Whether frames carry an image-derived visual part (octree or point cloud).
+    pub fn renders(self) -> bool {
+        matches!(self, Self::Octree | Self::PointCloud)
+    }
 }
 
 /// How a point-cloud observation is acquired (the thesis' future-work variants).
