@@ -17,6 +17,8 @@ use common::wire::{encode_transition, TransitionEncoder};
 use prost::Message;
 use serde::Serialize;
 
+use crate::procfs::rss_mb;
+
 #[derive(Clone, Debug)]
 pub struct BenchArgs {
     pub transport: TransportKind,
@@ -51,15 +53,6 @@ pub struct BenchReport {
     pub replay_size: u64,
     pub rejected_by_reason: std::collections::HashMap<String, u64>,
     pub rss_mb: f64,
-}
-
-pub fn rss_mb() -> f64 {
-    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    status
-        .lines()
-        .find_map(|l| l.strip_prefix("VmRSS:"))
-        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())
-        .map_or(0.0, |kb| kb / 1024.0)
 }
 
 /// A pool of one actor's transitions, replayed with fresh episode ids (cheap `Arc` clones).

@@ -7,6 +7,8 @@ pub mod core;
 pub mod episodes;
 pub mod grpc;
 pub mod limiter;
+pub mod procfs;
 pub mod serve;
 pub mod shm;
+pub mod soak;
 pub mod table;

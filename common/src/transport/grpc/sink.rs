@@ -71,6 +71,11 @@ impl GrpcTransitionSink {
         Ok(self.ack())
     }
 
+    /// Transitions queued or in flight and not acknowledged yet.
+    pub fn pending(&self) -> u64 {
+        self.shared.pending.load(Ordering::Acquire)
+    }
+
     /// The last rejection or stream error reported by the service.
     pub fn last_error(&self) -> Option<String> {
         self.shared.last_error.lock().unwrap().clone()

@@ -1,0 +1,281 @@
+//! `replay soak`: a bounded load test on loopback. `replay serve` runs as a child process;
+//! light actor threads stream synthetic transitions through the real gRPC insert sink and
+//! subscribe to weights; a learner thread samples as the rate limiter allows and publishes
+//! weights periodically. Every interval the service's memory, threads, descriptors, stats
+//! and the clients' queues are recorded; the report holds the rows and their summary.
+
+mod clients;
+pub mod report;
+mod service;
+mod table;
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use anyhow::Result;
+use serde::Serialize;
+
+use crate::procfs;
+use clients::{ClientConfig, Shared};
+pub use report::{Row, Summary};
+use service::{Service, ServiceConfig};
+pub use table::render;
+
+#[derive(Clone, Debug, Serialize)]
+pub struct SoakArgs {
+    pub actors: usize,
+    /// Seconds from the clients' start to the end, filling included.
+    pub duration_s: f64,
+    pub interval_s: f64,
+    /// Transitions per second per actor.
+    pub rate: f64,
+    pub leaves: usize,
+    pub episode_len: u32,
+    pub batch_size: usize,
+    pub learner_step_ms: f64,
+    pub capacity: usize,
+    pub min_size_to_sample: u64,
+    pub samples_per_insert: f64,
+    pub error_buffer: f64,
+    /// Seconds between weight publishes (0: none), and the size of each.
+    pub weights_interval_s: f64,
+    pub weights_kib: usize,
+    /// Loopback port of the service (0: a free one).
+    pub port: u16,
+    /// The `replay` binary to run as the service (None: this executable).
+    pub replay_bin: Option<PathBuf>,
+}
+
+#[derive(Debug, Serialize)]
+pub struct SoakReport {
+    pub args: SoakArgs,
+    pub offered_inserts_per_sec: f64,
+    /// Why the run ended early (the service exited), if it did.
+    pub service_exit: Option<String>,
+    pub last_error: Option<String>,
+    pub summary: Summary,
+    pub rows: Vec<Row>,
+}
+
+fn check(a: &SoakArgs) -> Result<()> {
+    let positive = |v: f64| v.is_finite() && v > 0.0;
+    anyhow::ensure!((1..=1024).contains(&a.actors), "--actors must be in 1..=1024");
+    anyhow::ensure!(positive(a.duration_s), "--duration must be > 0 seconds");
+    anyhow::ensure!(positive(a.interval_s), "--interval must be > 0 seconds");
+    anyhow::ensure!(positive(a.rate) && a.rate <= 10_000.0, "--rate must be in (0, 10000]");
+    anyhow::ensure!(a.batch_size >= 1, "--batch-size must be >= 1");
+    anyhow::ensure!(a.learner_step_ms.is_finite() && a.learner_step_ms >= 0.0, "--learner-step-ms must be >= 0");
+    anyhow::ensure!(
+        a.weights_interval_s.is_finite() && a.weights_interval_s >= 0.0,
+        "--weights-interval must be >= 0 seconds"
+    );
+    anyhow::ensure!(a.weights_kib <= 64 * 1024 - 1, "--weights-kib must be below 64 MiB");
+    Ok(())
+}
+
+/// Stops the clients when the run ends early (an error or a panic in the reporter).
+struct StopClients(Arc<Shared>);
+impl Drop for StopClients {
+    fn drop(&mut self) {
+        self.0.stop_actors.store(true, Ordering::Relaxed);
+        self.0.stop_learner.store(true, Ordering::Relaxed);
+    }
+}
+
+/// Joins the threads that finish within `timeout`; the rest (a learner blocked on the rate
+/// limiter once the actors stopped) are left to end with the process.
+fn join_within(threads: Vec<JoinHandle<()>>, timeout: Duration) -> usize {
+    let deadline = Instant::now() + timeout;
+    while Instant::now() < deadline && threads.iter().any(|t| !t.is_finished()) {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let mut left = 0;
+    for t in threads {
+        if t.is_finished() {
+            let _ = t.join();
+        } else {
+            left += 1;
+        }
+    }
+    left
+}
+
+/// Values of the previous poll that rates and deltas are computed from.
+struct Prev {
+    t: f64,
+    inserted: u64,
+    batches: u64,
+    replay_cpu_s: f64,
+    clients_cpu_s: f64,
+    per_actor: HashMap<u32, u64>,
+}
+
+pub fn run(args: &SoakArgs) -> Result<SoakReport> {
+    check(args)?;
+    let mut svc = Service::start(&ServiceConfig {
+        binary: args.replay_bin.clone(),
+        port: args.port,
+        capacity: args.capacity,
+        min_size_to_sample: args.min_size_to_sample,
+        samples_per_insert: args.samples_per_insert,
+        error_buffer: args.error_buffer,
+    })?;
+    let config = Arc::new(ClientConfig {
+        endpoint: svc.endpoint.clone(),
+        rate: args.rate,
+        leaves: args.leaves,
+        episode_len: args.episode_len,
+        batch_size: args.batch_size,
+        learner_step: Duration::from_secs_f64(args.learner_step_ms / 1e3),
+        weights_interval: Duration::from_secs_f64(args.weights_interval_s),
+        weights_bytes: args.weights_kib << 10,
+    });
+    let shared = Arc::new(Shared::new(args.actors));
+    let stop_guard = StopClients(shared.clone());
+    let learner = clients::spawn_learner(config.clone(), shared.clone())?;
+    let mut actors = Vec::with_capacity(args.actors);
+    for id in 0..args.actors {
+        actors.push(clients::spawn_actor(config.clone(), shared.clone(), id as u32, args.actors)?);
+    }
+    tracing::info!(actors = args.actors, rate = args.rate, "soak clients started");
+
+    let start = Instant::now();
+    let mut prev = Prev {
+        t: 0.0,
+        inserted: 0,
+        batches: 0,
+        replay_cpu_s: procfs::sample(Some(svc.pid())).map_or(0.0, |s| s.cpu_s),
+        clients_cpu_s: procfs::sample(None).map_or(0.0, |s| s.cpu_s),
+        per_actor: HashMap::new(),
+    };
+    let (mut rows, mut latencies, mut poll_errors) = (Vec::new(), Vec::new(), 0u64);
+    let mut service_exit = None;
+    let mut k = 1u32;
+    loop {
+        let tick = (args.interval_s * k as f64).min(args.duration_s);
+        let due = start + Duration::from_secs_f64(tick);
+        while Instant::now() < due && service_exit.is_none() {
+            std::thread::sleep((due - Instant::now()).min(Duration::from_millis(200)));
+            service_exit = svc.exited();
+        }
+        if let Some(why) = &service_exit {
+            tracing::error!("{why}: ending the soak early");
+            break;
+        }
+        k += 1;
+        match poll(&mut svc, &shared, &mut prev, start, args.batch_size) {
+            Ok((mut row, lat)) => {
+                row.errors += poll_errors;
+                tracing::info!(
+                    "t {:.0} s: size {}, {:.0} inserts/s, {:.0} samples/s, rss {:.1} MiB, \
+                     {} threads, {} fds, {} pending acks, errors {}",
+                    row.t_s, row.table_size, row.inserts_per_sec, row.samples_per_sec,
+                    row.replay_rss_mib, row.replay_threads, row.replay_fds, row.pending_acks,
+                    row.errors
+                );
+                latencies.extend(lat);
+                rows.push(row);
+            }
+            Err(e) => {
+                poll_errors += 1;
+                tracing::warn!("stats poll failed: {e:#}");
+            }
+        }
+        if tick >= args.duration_s {
+            break;
+        }
+    }
+
+    // Actors first, while the learner still drains the rate limiter (their sinks flush).
+    shared.stop_actors.store(true, Ordering::Relaxed);
+    let stuck_actors = join_within(actors, Duration::from_secs(10));
+    shared.stop_learner.store(true, Ordering::Relaxed);
+    drop(stop_guard);
+    svc.stop(Duration::from_secs(5));
+    let stuck = stuck_actors + join_within(vec![learner], Duration::from_secs(2));
+    if stuck > 0 {
+        tracing::debug!("{stuck} client threads still blocked at the end; left to exit");
+    }
+    let last_error = shared.last_error.lock().unwrap_or_else(|p| p.into_inner()).clone();
+    Ok(SoakReport {
+        summary: report::summarize(&rows, args.capacity as u64, &latencies),
+        args: args.clone(),
+        offered_inserts_per_sec: args.actors as f64 * args.rate,
+        service_exit,
+        last_error,
+        rows,
+    })
+}
+
+/// One row: the service's stats and /proc figures, the clients' counters.
+fn poll(
+    svc: &mut Service,
+    shared: &Shared,
+    prev: &mut Prev,
+    start: Instant,
+    batch_size: usize,
+) -> Result<(Row, Vec<f64>)> {
+    let stats = svc.stats()?;
+    let t = start.elapsed().as_secs_f64();
+    let dt = (t - prev.t).max(1e-3);
+    let replay = procfs::sample(Some(svc.pid())).unwrap_or_default();
+    let me = procfs::sample(None).unwrap_or_default();
+    let batches = shared.batches.load(Ordering::Relaxed);
+    let limiter = stats.rate_limiter.unwrap_or_default();
+    let per_actor: HashMap<u32, u64> =
+        stats.actors.iter().map(|a| (a.actor_id, a.inserted)).collect();
+    let actors_active = per_actor
+        .iter()
+        .filter(|(id, n)| prev.per_actor.get(id).is_none_or(|p| *n > p))
+        .count();
+    let published = shared.weights_published.load(Ordering::Relaxed);
+    let stalest = shared.actors.iter().map(|a| a.weights_version.load(Ordering::Relaxed)).min();
+    let lat = shared.take_latencies();
+    let row = Row {
+        t_s: t,
+        inserts_per_sec: stats.total_inserted.saturating_sub(prev.inserted) as f64 / dt,
+        batches_per_sec: batches.saturating_sub(prev.batches) as f64 / dt,
+        samples_per_sec: (batches.saturating_sub(prev.batches) * batch_size as u64) as f64 / dt,
+        table_size: stats.size,
+        frames: stats.frames,
+        frame_mib: stats.frame_bytes as f64 / (1 << 20) as f64,
+        replay_rss_mib: replay.rss_mb,
+        replay_threads: replay.threads,
+        replay_fds: replay.fds,
+        replay_cpu_pct: (replay.cpu_s - prev.replay_cpu_s) / dt * 100.0,
+        clients_rss_mib: me.rss_mb,
+        clients_cpu_pct: (me.cpu_s - prev.clients_cpu_s) / dt * 100.0,
+        blocked_inserts: limiter.blocked_inserts,
+        blocked_samples: limiter.blocked_samples,
+        prefetched: stats.prefetched_batches,
+        pending_acks: shared.actors.iter().map(|a| a.pending.load(Ordering::Relaxed)).sum(),
+        max_pending_acks_per_actor: shared
+            .actors
+            .iter()
+            .map(|a| a.max_pending.swap(0, Ordering::Relaxed))
+            .max()
+            .unwrap_or(0),
+        actors_active,
+        weights_published: published,
+        weights_lag: published.saturating_sub(stalest.unwrap_or(0)),
+        weights_latency_p50_ms: report::percentile(&lat, 0.5),
+        weights_latency_max_ms: report::percentile(&lat, 1.0),
+        errors: shared.actor_errors()
+            + shared.learner_errors.load(Ordering::Relaxed)
+            + stats.total_rejected,
+        load_avg_1m: procfs::load_avg_1m().unwrap_or(f64::NAN),
+    };
+    *prev = Prev {
+        t,
+        inserted: stats.total_inserted,
+        batches,
+        replay_cpu_s: replay.cpu_s,
+        clients_cpu_s: me.cpu_s,
+        per_actor,
+    };
+    Ok((row, lat))
+}
