@@ -28,19 +28,40 @@ fn soak_runs_end_to_end_and_reports() {
     let text = render(&r);
     assert!(r.service_exit.is_none() && r.last_error.is_none(), "{text}");
     assert!(r.rows.len() >= 5, "{text}");
-    assert!(s.fill_s.is_some_and(|t| t < 2.5) && s.post_fill_intervals >= 2, "{text}");
-    assert!(s.inserts_per_sec_mean > 0.5 * r.offered_inserts_per_sec, "{text}");
-    assert!(s.samples_per_sec_mean > 0.0 && s.inserts_per_sec_cv.is_finite(), "{text}");
-    assert!(s.rss_slope_mib_per_min.is_finite() && s.rss_end_mib > 1.0, "{text}");
-    assert!(r.rows.iter().all(|w| w.replay_threads > 0 && w.replay_fds > 0), "{text}");
+    assert!(
+        s.fill_s.is_some_and(|t| t < 2.5) && s.post_fill_intervals >= 2,
+        "{text}"
+    );
+    assert!(
+        s.inserts_per_sec_mean > 0.5 * r.offered_inserts_per_sec,
+        "{text}"
+    );
+    assert!(
+        s.samples_per_sec_mean > 0.0 && s.inserts_per_sec_cv.is_finite(),
+        "{text}"
+    );
+    assert!(
+        s.rss_slope_mib_per_min.is_finite() && s.rss_end_mib > 1.0,
+        "{text}"
+    );
+    assert!(
+        r.rows
+            .iter()
+            .all(|w| w.replay_threads > 0 && w.replay_fds > 0),
+        "{text}"
+    );
     assert!(r.rows.iter().all(|w| w.table_size <= 200), "{text}");
     assert_eq!(s.errors, 0, "{text}");
     assert!(s.weights_published >= 3 && s.max_weights_lag <= 2, "{text}");
-    assert!(s.weights_latency_p50_ms.is_finite() && s.weights_latency_p50_ms >= 0.0, "{text}");
+    assert!(
+        s.weights_latency_p50_ms.is_finite() && s.weights_latency_p50_ms >= 0.0,
+        "{text}"
+    );
     assert_eq!(s.min_actors_active, 4, "{text}");
     // The sinks' queues stay within their window (256 queued + 256 in flight).
     assert!(s.max_pending_acks_per_actor <= 512, "{text}");
-    let json: serde_json::Value = serde_json::from_str(&serde_json::to_string(&r).unwrap()).unwrap();
+    let json: serde_json::Value =
+        serde_json::from_str(&serde_json::to_string(&r).unwrap()).unwrap();
     assert_eq!(json["rows"].as_array().map(Vec::len), Some(r.rows.len()));
     assert!(json["summary"]["rss_slope_mib_per_min"].is_number());
 }

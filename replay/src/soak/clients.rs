@@ -70,11 +70,19 @@ impl Shared {
     }
 
     pub fn actor_errors(&self) -> u64 {
-        self.actors.iter().map(|a| a.errors.load(Ordering::Relaxed)).sum()
+        self.actors
+            .iter()
+            .map(|a| a.errors.load(Ordering::Relaxed))
+            .sum()
     }
 
     pub fn take_latencies(&self) -> Vec<f64> {
-        std::mem::take(&mut *self.weights_latency_ms.lock().unwrap_or_else(|p| p.into_inner()))
+        std::mem::take(
+            &mut *self
+                .weights_latency_ms
+                .lock()
+                .unwrap_or_else(|p| p.into_inner()),
+        )
     }
 
     fn record_error(&self, who: &str, e: &anyhow::Error) {
@@ -84,7 +92,9 @@ impl Shared {
 }
 
 fn unix_us() -> u64 {
-    SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_micros() as u64)
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_micros() as u64)
 }
 
 /// Waits until `until`, calling `tick` at least every 5 ms; false when `stop` was set.
@@ -113,7 +123,11 @@ fn take_weights(w: &mut dyn WeightsSubscriber, me: &ActorState, shared: &Shared)
     if let Some(stamp) = w.safetensors.get(..8) {
         let sent = u64::from_le_bytes(stamp.try_into().unwrap_or_default());
         let ms = unix_us().saturating_sub(sent) as f64 / 1e3;
-        shared.weights_latency_ms.lock().unwrap_or_else(|p| p.into_inner()).push(ms);
+        shared
+            .weights_latency_ms
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .push(ms);
     }
 }
 
@@ -198,7 +212,9 @@ pub fn spawn_learner(
 fn learn(c: &ClientConfig, shared: &Shared) -> Result<()> {
     let mut source = GrpcBatchSource::connect(&c.endpoint)?;
     let mut publisher = GrpcWeightsPublisher::connect(&c.endpoint)?;
-    let mut blob: Vec<u8> = (0..c.weights_bytes.max(8)).map(|i| (i * 31 % 251) as u8).collect();
+    let mut blob: Vec<u8> = (0..c.weights_bytes.max(8))
+        .map(|i| (i * 31 % 251) as u8)
+        .collect();
     let mut last_publish = Instant::now();
     while !shared.stop_learner.load(Ordering::Relaxed) {
         let batch = source.sample(c.batch_size)?;

@@ -5,11 +5,11 @@
 //! and the clients' queues are recorded; the report holds the rows and their summary.
 
 mod clients;
+mod poll;
 pub mod report;
 mod service;
 mod table;
 
-use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
@@ -21,6 +21,7 @@ use serde::Serialize;
 
 use crate::procfs;
 use clients::{ClientConfig, Shared};
+use poll::{poll, Prev};
 pub use report::{Row, Summary};
 use service::{Service, ServiceConfig};
 pub use table::render;
@@ -63,17 +64,29 @@ pub struct SoakReport {
 
 fn check(a: &SoakArgs) -> Result<()> {
     let positive = |v: f64| v.is_finite() && v > 0.0;
-    anyhow::ensure!((1..=1024).contains(&a.actors), "--actors must be in 1..=1024");
+    anyhow::ensure!(
+        (1..=1024).contains(&a.actors),
+        "--actors must be in 1..=1024"
+    );
     anyhow::ensure!(positive(a.duration_s), "--duration must be > 0 seconds");
     anyhow::ensure!(positive(a.interval_s), "--interval must be > 0 seconds");
-    anyhow::ensure!(positive(a.rate) && a.rate <= 10_000.0, "--rate must be in (0, 10000]");
+    anyhow::ensure!(
+        positive(a.rate) && a.rate <= 10_000.0,
+        "--rate must be in (0, 10000]"
+    );
     anyhow::ensure!(a.batch_size >= 1, "--batch-size must be >= 1");
-    anyhow::ensure!(a.learner_step_ms.is_finite() && a.learner_step_ms >= 0.0, "--learner-step-ms must be >= 0");
+    anyhow::ensure!(
+        a.learner_step_ms.is_finite() && a.learner_step_ms >= 0.0,
+        "--learner-step-ms must be >= 0"
+    );
     anyhow::ensure!(
         a.weights_interval_s.is_finite() && a.weights_interval_s >= 0.0,
         "--weights-interval must be >= 0 seconds"
     );
-    anyhow::ensure!(a.weights_kib <= 64 * 1024 - 1, "--weights-kib must be below 64 MiB");
+    anyhow::ensure!(
+        a.weights_kib < 64 * 1024,
+        "--weights-kib must be below 64 MiB"
+    );
     Ok(())
 }
 
@@ -104,16 +117,6 @@ fn join_within(threads: Vec<JoinHandle<()>>, timeout: Duration) -> usize {
     left
 }
 
-/// Values of the previous poll that rates and deltas are computed from.
-struct Prev {
-    t: f64,
-    inserted: u64,
-    batches: u64,
-    replay_cpu_s: f64,
-    clients_cpu_s: f64,
-    per_actor: HashMap<u32, u64>,
-}
-
 pub fn run(args: &SoakArgs) -> Result<SoakReport> {
     check(args)?;
     let mut svc = Service::start(&ServiceConfig {
@@ -139,9 +142,18 @@ pub fn run(args: &SoakArgs) -> Result<SoakReport> {
     let learner = clients::spawn_learner(config.clone(), shared.clone())?;
     let mut actors = Vec::with_capacity(args.actors);
     for id in 0..args.actors {
-        actors.push(clients::spawn_actor(config.clone(), shared.clone(), id as u32, args.actors)?);
+        actors.push(clients::spawn_actor(
+            config.clone(),
+            shared.clone(),
+            id as u32,
+            args.actors,
+        )?);
     }
-    tracing::info!(actors = args.actors, rate = args.rate, "soak clients started");
+    tracing::info!(
+        actors = args.actors,
+        rate = args.rate,
+        "soak clients started"
+    );
 
     let start = Instant::now();
     let mut prev = Prev {
@@ -150,7 +162,7 @@ pub fn run(args: &SoakArgs) -> Result<SoakReport> {
         batches: 0,
         replay_cpu_s: procfs::sample(Some(svc.pid())).map_or(0.0, |s| s.cpu_s),
         clients_cpu_s: procfs::sample(None).map_or(0.0, |s| s.cpu_s),
-        per_actor: HashMap::new(),
+        per_actor: Default::default(),
     };
     let (mut rows, mut latencies, mut poll_errors) = (Vec::new(), Vec::new(), 0u64);
     let mut service_exit = None;
@@ -173,8 +185,14 @@ pub fn run(args: &SoakArgs) -> Result<SoakReport> {
                 tracing::info!(
                     "t {:.0} s: size {}, {:.0} inserts/s, {:.0} samples/s, rss {:.1} MiB, \
                      {} threads, {} fds, {} pending acks, errors {}",
-                    row.t_s, row.table_size, row.inserts_per_sec, row.samples_per_sec,
-                    row.replay_rss_mib, row.replay_threads, row.replay_fds, row.pending_acks,
+                    row.t_s,
+                    row.table_size,
+                    row.inserts_per_sec,
+                    row.samples_per_sec,
+                    row.replay_rss_mib,
+                    row.replay_threads,
+                    row.replay_fds,
+                    row.pending_acks,
                     row.errors
                 );
                 latencies.extend(lat);
@@ -200,7 +218,11 @@ pub fn run(args: &SoakArgs) -> Result<SoakReport> {
     if stuck > 0 {
         tracing::debug!("{stuck} client threads still blocked at the end; left to exit");
     }
-    let last_error = shared.last_error.lock().unwrap_or_else(|p| p.into_inner()).clone();
+    let last_error = shared
+        .last_error
+        .lock()
+        .unwrap_or_else(|p| p.into_inner())
+        .clone();
     Ok(SoakReport {
         summary: report::summarize(&rows, args.capacity as u64, &latencies),
         args: args.clone(),
@@ -209,73 +231,4 @@ pub fn run(args: &SoakArgs) -> Result<SoakReport> {
         last_error,
         rows,
     })
-}
-
-/// One row: the service's stats and /proc figures, the clients' counters.
-fn poll(
-    svc: &mut Service,
-    shared: &Shared,
-    prev: &mut Prev,
-    start: Instant,
-    batch_size: usize,
-) -> Result<(Row, Vec<f64>)> {
-    let stats = svc.stats()?;
-    let t = start.elapsed().as_secs_f64();
-    let dt = (t - prev.t).max(1e-3);
-    let replay = procfs::sample(Some(svc.pid())).unwrap_or_default();
-    let me = procfs::sample(None).unwrap_or_default();
-    let batches = shared.batches.load(Ordering::Relaxed);
-    let limiter = stats.rate_limiter.unwrap_or_default();
-    let per_actor: HashMap<u32, u64> =
-        stats.actors.iter().map(|a| (a.actor_id, a.inserted)).collect();
-    let actors_active = per_actor
-        .iter()
-        .filter(|(id, n)| prev.per_actor.get(id).is_none_or(|p| *n > p))
-        .count();
-    let published = shared.weights_published.load(Ordering::Relaxed);
-    let stalest = shared.actors.iter().map(|a| a.weights_version.load(Ordering::Relaxed)).min();
-    let lat = shared.take_latencies();
-    let row = Row {
-        t_s: t,
-        inserts_per_sec: stats.total_inserted.saturating_sub(prev.inserted) as f64 / dt,
-        batches_per_sec: batches.saturating_sub(prev.batches) as f64 / dt,
-        samples_per_sec: (batches.saturating_sub(prev.batches) * batch_size as u64) as f64 / dt,
-        table_size: stats.size,
-        frames: stats.frames,
-        frame_mib: stats.frame_bytes as f64 / (1 << 20) as f64,
-        replay_rss_mib: replay.rss_mb,
-        replay_threads: replay.threads,
-        replay_fds: replay.fds,
-        replay_cpu_pct: (replay.cpu_s - prev.replay_cpu_s) / dt * 100.0,
-        clients_rss_mib: me.rss_mb,
-        clients_cpu_pct: (me.cpu_s - prev.clients_cpu_s) / dt * 100.0,
-        blocked_inserts: limiter.blocked_inserts,
-        blocked_samples: limiter.blocked_samples,
-        prefetched: stats.prefetched_batches,
-        pending_acks: shared.actors.iter().map(|a| a.pending.load(Ordering::Relaxed)).sum(),
-        max_pending_acks_per_actor: shared
-            .actors
-            .iter()
-            .map(|a| a.max_pending.swap(0, Ordering::Relaxed))
-            .max()
-            .unwrap_or(0),
-        actors_active,
-        weights_published: published,
-        weights_lag: published.saturating_sub(stalest.unwrap_or(0)),
-        weights_latency_p50_ms: report::percentile(&lat, 0.5),
-        weights_latency_max_ms: report::percentile(&lat, 1.0),
-        errors: shared.actor_errors()
-            + shared.learner_errors.load(Ordering::Relaxed)
-            + stats.total_rejected,
-        load_avg_1m: procfs::load_avg_1m().unwrap_or(f64::NAN),
-    };
-    *prev = Prev {
-        t,
-        inserted: stats.total_inserted,
-        batches,
-        replay_cpu_s: replay.cpu_s,
-        clients_cpu_s: me.cpu_s,
-        per_actor,
-    };
-    Ok((row, lat))
 }

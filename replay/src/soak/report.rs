@@ -151,12 +151,14 @@ pub fn summarize(rows: &[Row], capacity: u64, latencies_ms: &[f64]) -> Summary {
         samples_per_sec_cv: smp_cv,
         rss_at_fill_mib: at_fill.map_or(f64::NAN, |r| r.replay_rss_mib),
         rss_end_mib: rows.last().map_or(f64::NAN, |r| r.replay_rss_mib),
-        rss_max_mib: rows.iter().map(|r| r.replay_rss_mib).fold(f64::NAN, f64::max),
+        rss_max_mib: rows
+            .iter()
+            .map(|r| r.replay_rss_mib)
+            .fold(f64::NAN, f64::max),
         rss_slope_mib_per_min: slope_per_min(post, |r| r.replay_rss_mib),
-        rss_slope_last_half_mib_per_min: slope_per_min(
-            &post[post.len() / 2..],
-            |r| r.replay_rss_mib,
-        ),
+        rss_slope_last_half_mib_per_min: slope_per_min(&post[post.len() / 2..], |r| {
+            r.replay_rss_mib
+        }),
         clients_rss_slope_mib_per_min: slope_per_min(post, |r| r.clients_rss_mib),
         replay_threads_at_fill: at_fill.map_or(0, |r| r.replay_threads),
         replay_threads_max: max_u64(|r| r.replay_threads),
@@ -211,7 +213,11 @@ mod tests {
                     table_size: if full { 1000 } else { i * 300 },
                     inserts_per_sec: if i % 2 == 0 { 90.0 } else { 110.0 },
                     samples_per_sec: 200.0,
-                    replay_rss_mib: if full { 118.0 + (i - 3) as f64 * 0.5 } else { 100.0 + 6.0 * i as f64 },
+                    replay_rss_mib: if full {
+                        118.0 + (i - 3) as f64 * 0.5
+                    } else {
+                        100.0 + 6.0 * i as f64
+                    },
                     clients_rss_mib: 50.0,
                     replay_threads: 10 + i % 3,
                     pending_acks: i * 2,
@@ -226,11 +232,21 @@ mod tests {
     #[test]
     fn summary_excludes_the_filling_rows() {
         let s = summarize(&rows(), 1000, &[1.0, 5.0, 2.0]);
-        assert_eq!((s.intervals, s.post_fill_intervals, s.fill_s), (10, 7, Some(30.0)));
-        assert!((s.rss_slope_mib_per_min - 3.0).abs() < 1e-9, "{}", s.rss_slope_mib_per_min);
+        assert_eq!(
+            (s.intervals, s.post_fill_intervals, s.fill_s),
+            (10, 7, Some(30.0))
+        );
+        assert!(
+            (s.rss_slope_mib_per_min - 3.0).abs() < 1e-9,
+            "{}",
+            s.rss_slope_mib_per_min
+        );
         assert!((s.rss_slope_last_half_mib_per_min - 3.0).abs() < 1e-9);
         assert_eq!(s.clients_rss_slope_mib_per_min, 0.0);
-        assert_eq!((s.rss_at_fill_mib, s.rss_end_mib, s.rss_max_mib), (118.0, 121.5, 121.5));
+        assert_eq!(
+            (s.rss_at_fill_mib, s.rss_end_mib, s.rss_max_mib),
+            (118.0, 121.5, 121.5)
+        );
         // Post-fill inserts: 90, 110, 90, 110, 90, 110, 90 (rows 4..=10).
         let mean = 690.0 / 7.0;
         assert!((s.inserts_per_sec_mean - mean).abs() < 1e-9);
@@ -243,7 +259,10 @@ mod tests {
         assert_eq!(s.samples_per_sec_cv, 0.0);
         assert_eq!((s.max_pending_acks, s.max_pending_acks_per_actor), (20, 7));
         assert_eq!((s.replay_threads_max, s.min_actors_active), (12, 4));
-        assert_eq!((s.weights_latency_p50_ms, s.weights_latency_max_ms), (2.0, 5.0));
+        assert_eq!(
+            (s.weights_latency_p50_ms, s.weights_latency_max_ms),
+            (2.0, 5.0)
+        );
     }
 
     #[test]

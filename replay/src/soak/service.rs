@@ -53,7 +53,10 @@ impl Service {
             .arg(c.samples_per_insert.to_string())
             .arg("--error-buffer")
             .arg(c.error_buffer.to_string())
-            .env("RUST_LOG", std::env::var("RUST_LOG").unwrap_or_else(|_| "warn".into()))
+            .env(
+                "RUST_LOG",
+                std::env::var("RUST_LOG").unwrap_or_else(|_| "warn".into()),
+            )
             .stdin(Stdio::null())
             .stdout(Stdio::null())
             .spawn()
@@ -78,7 +81,11 @@ impl Service {
         match ready {
             Ok(admin) => {
                 tracing::info!(pid = child.id(), %endpoint, "replay serve ready");
-                Ok(Self { child, endpoint, admin })
+                Ok(Self {
+                    child,
+                    endpoint,
+                    admin,
+                })
             }
             Err(e) => {
                 let _ = child.kill();

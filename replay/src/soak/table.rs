@@ -39,7 +39,11 @@ pub fn render(r: &SoakReport) -> String {
         a.actors, a.rate, r.offered_inserts_per_sec, a.duration_s, a.capacity, a.samples_per_insert
     );
     let fill = s.fill_s.map_or("never".into(), |t| format!("at {t:.0} s"));
-    let _ = writeln!(o, "filled {fill}; {} of {} intervals after fill", s.post_fill_intervals, s.intervals);
+    let _ = writeln!(
+        o,
+        "filled {fill}; {} of {} intervals after fill",
+        s.post_fill_intervals, s.intervals
+    );
     let _ = writeln!(
         o,
         "after fill: inserts/s {} (CV {}), samples/s {} (CV {})",
@@ -86,7 +90,11 @@ pub fn render(r: &SoakReport) -> String {
         f(s.weights_latency_p99_ms, 1),
         f(s.weights_latency_max_ms, 1)
     );
-    let _ = writeln!(o, "errors {}; min actors active after fill {}", s.errors, s.min_actors_active);
+    let _ = writeln!(
+        o,
+        "errors {}; min actors active after fill {}",
+        s.errors, s.min_actors_active
+    );
     if let Some(e) = &r.service_exit {
         let _ = writeln!(o, "ended early: {e}");
     }
