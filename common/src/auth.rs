@@ -1,24 +1,62 @@
 //! Access control for every gRPC endpoint: a shared bearer token, read from a file or an
 //! environment variable, checked in constant time by a server interceptor and attached by a
-//! client interceptor. Refusals are counted and logged with the peer address.
+//! client interceptor; refusals are counted and logged with the peer address. Optional TLS
+//! (rustls) lives in [`tls`]. iceoryx2 needs neither: shared memory never leaves the host, and
+//! its files are protected by the file system.
 
-use std::path::PathBuf;
+use std::io::Write;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::Arc;
+use std::sync::{Arc, RwLock};
 
 use serde::{Deserialize, Serialize};
 use tonic::metadata::MetadataValue;
 use tonic::{Request, Status};
 
+use crate::config::{join, ConfigError, Validate};
+
+pub mod tls;
+
 /// Default environment variable holding the token.
 pub const TOKEN_ENV: &str = "LUNAR_GRASP_TOKEN";
+/// Environment variable naming a token file (read when no token file is configured).
+pub const TOKEN_FILE_ENV: &str = "LUNAR_GRASP_TOKEN_FILE";
+/// Environment variable naming the CA certificate clients trust (when `tls_ca` is unset).
+pub const TLS_CA_ENV: &str = "LUNAR_GRASP_TLS_CA";
 
-/// Where the shared secret comes from. Without a token file, `TOKEN_ENV` is read; with neither,
-/// authentication is off (only allowed on loopback: see [`check_bind`]).
+/// `[replay.auth]`: where the shared secret comes from, and TLS. Without a token file,
+/// `$LUNAR_GRASP_TOKEN_FILE` or `$LUNAR_GRASP_TOKEN` is read; with none, authentication is off
+/// (only allowed on loopback: see [`check_bind`]). TLS is on when the server has `tls_cert` and `tls_key`; clients verify
+/// it with `tls_ca` and an `https://` endpoint.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct AuthConfig {
     pub token_file: Option<PathBuf>,
+    /// Server certificate chain (PEM).
+    pub tls_cert: Option<PathBuf>,
+    /// Server private key (PEM).
+    pub tls_key: Option<PathBuf>,
+    /// CA certificate (PEM) clients trust for the server's certificate.
+    pub tls_ca: Option<PathBuf>,
+}
+
+impl Validate for AuthConfig {
+    fn validate(&self, prefix: &str) -> Result<(), ConfigError> {
+        let shown = |p: &Option<PathBuf>| p.as_ref().map_or("(unset)".into(), |p| p.display().to_string());
+        match (&self.tls_cert, &self.tls_key) {
+            (Some(_), None) => Err(ConfigError::invalid(
+                join(prefix, "tls_key"),
+                shown(&self.tls_key),
+                "must be set together with tls_cert",
+            )),
+            (None, Some(_)) => Err(ConfigError::invalid(
+                join(prefix, "tls_cert"),
+                shown(&self.tls_cert),
+                "must be set together with tls_key",
+            )),
+            _ => Ok(()),
+        }
+    }
 }
 
 /// A loaded shared secret.
@@ -39,17 +77,58 @@ impl Token {
         Ok(Self(secret.into()))
     }
 
-    /// The token from `cfg.token_file`, else from `$LUNAR_GRASP_TOKEN`, else none.
+    /// The token from `cfg.token_file`, else the file named by `$LUNAR_GRASP_TOKEN_FILE`, else
+    /// `$LUNAR_GRASP_TOKEN`, else none.
     pub fn load(cfg: &AuthConfig) -> anyhow::Result<Option<Self>> {
         if let Some(path) = &cfg.token_file {
-            let text = std::fs::read_to_string(path)
-                .map_err(|e| anyhow::anyhow!("auth.token_file {}: {e}", path.display()))?;
-            return Self::new(&text).map(Some);
+            return Self::read(path).map(Some);
+        }
+        if let Some(path) = std::env::var_os(TOKEN_FILE_ENV).filter(|p| !p.is_empty()) {
+            return Self::read_named(Path::new(&path), &format!("${TOKEN_FILE_ENV}")).map(Some);
         }
         match std::env::var(TOKEN_ENV) {
-            Ok(s) if !s.trim().is_empty() => Self::new(&s).map(Some),
+            Ok(s) if !s.trim().is_empty() => {
+                Self::new(&s).map(Some).map_err(|e| e.context(format!("${TOKEN_ENV}")))
+            }
             _ => Ok(None),
         }
+    }
+
+    /// A token file (surrounding whitespace ignored).
+    pub fn read(path: &Path) -> anyhow::Result<Self> {
+        Self::read_named(path, "replay.auth.token_file")
+    }
+
+    /// A token file; errors name `field`, where the path came from.
+    fn read_named(path: &Path, field: &str) -> anyhow::Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| anyhow::anyhow!("{field} {}: {e}", path.display()))?;
+        Self::new(&text).map_err(|e| e.context(format!("{field} {}", path.display())))
+    }
+
+    /// A fresh random token: 32 bytes from the operating system's generator, hex-encoded.
+    pub fn generate() -> anyhow::Result<Self> {
+        use rand::TryRngCore;
+        let mut bytes = [0u8; 32];
+        rand::rngs::OsRng
+            .try_fill_bytes(&mut bytes)
+            .map_err(|e| anyhow::anyhow!("the operating system's random number generator: {e}"))?;
+        let hex: String = bytes.iter().map(|b| format!("{b:02x}")).collect();
+        Ok(Self(hex.into()))
+    }
+
+    /// Writes the token to `path`, readable by its owner only (mode 0600).
+    pub fn write(&self, path: &Path) -> anyhow::Result<()> {
+        use std::os::unix::fs::OpenOptionsExt;
+        let _ = std::fs::remove_file(path);
+        let mut f = std::fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .mode(0o600)
+            .open(path)
+            .map_err(|e| anyhow::anyhow!("writing token file {}: {e}", path.display()))?;
+        writeln!(f, "{}", self.0)?;
+        Ok(())
     }
 
     fn header(&self) -> MetadataValue<tonic::metadata::Ascii> {
@@ -71,7 +150,17 @@ pub struct ServerAuth {
 
 impl ServerAuth {
     pub fn new(token: Option<Token>) -> Self {
-        Self { token, refused: Arc::new(AtomicU64::new(0)) }
+        Self::counting(token, Arc::new(AtomicU64::new(0)))
+    }
+
+    /// Counts refusals in `refused` (e.g. the replay service's stats counter).
+    pub fn counting(token: Option<Token>, refused: Arc<AtomicU64>) -> Self {
+        Self { token, refused }
+    }
+
+    /// Whether requests are checked at all.
+    pub fn enabled(&self) -> bool {
+        self.token.is_some()
     }
 
     /// Requests refused so far.
@@ -121,12 +210,64 @@ impl tonic::service::Interceptor for ClientAuth {
     }
 }
 
+/// What a client needs to reach a protected service: the token to attach and, for `https://`
+/// endpoints, the CA certificate (PEM) that signed the server's certificate.
+#[derive(Clone, Debug, Default)]
+pub struct ClientOptions {
+    pub token: Option<Token>,
+    pub tls_ca: Option<Arc<[u8]>>,
+}
+
+impl ClientOptions {
+    /// From `[replay.auth]` and the environment (see [`Token::load`]; the CA from `tls_ca`,
+    /// else `$LUNAR_GRASP_TLS_CA`).
+    pub fn load(cfg: &AuthConfig) -> anyhow::Result<Self> {
+        let token = Token::load(cfg)?;
+        let (ca, field) = match &cfg.tls_ca {
+            Some(p) => (Some(p.clone()), "replay.auth.tls_ca".to_string()),
+            None => (
+                std::env::var_os(TLS_CA_ENV).filter(|p| !p.is_empty()).map(PathBuf::from),
+                format!("${TLS_CA_ENV}"),
+            ),
+        };
+        let tls_ca = match ca {
+            Some(p) => Some(
+                std::fs::read(&p)
+                    .map_err(|e| anyhow::anyhow!("{field} {}: {e}", p.display()))?
+                    .into(),
+            ),
+            None => None,
+        };
+        Ok(Self { token, tls_ca })
+    }
+
+    pub fn with_token(token: Token) -> Self {
+        Self { token: Some(token), tls_ca: None }
+    }
+}
+
+static CLIENT_DEFAULTS: RwLock<Option<ClientOptions>> = RwLock::new(None);
+
+/// Sets what this process's clients use when connected without explicit options (binaries
+/// call it once their config is loaded).
+pub fn set_client_defaults(opts: ClientOptions) {
+    *CLIENT_DEFAULTS.write().unwrap_or_else(|p| p.into_inner()) = Some(opts);
+}
+
+/// The options set by [`set_client_defaults`], else those of the environment alone.
+pub fn client_defaults() -> anyhow::Result<ClientOptions> {
+    if let Some(o) = CLIENT_DEFAULTS.read().unwrap_or_else(|p| p.into_inner()).as_ref() {
+        return Ok(o.clone());
+    }
+    ClientOptions::load(&AuthConfig::default())
+}
+
 /// Refuses to serve without a token on a non-loopback address.
 pub fn check_bind(addr: &std::net::SocketAddr, token: &Option<Token>) -> anyhow::Result<()> {
     if token.is_none() && !addr.ip().is_loopback() {
         anyhow::bail!(
-            "refusing to listen on {addr} without an auth token: set auth.token_file or ${TOKEN_ENV}, \
-             or listen on 127.0.0.1"
+            "refusing to listen on {addr} without an auth token: set replay.auth.token_file \
+             (--token-file, ${TOKEN_FILE_ENV}) or ${TOKEN_ENV}, or listen on 127.0.0.1"
         );
     }
     Ok(())
@@ -173,5 +314,40 @@ mod tests {
         assert!(check_bind(&open, &None).is_err());
         assert!(check_bind(&local, &None).is_ok());
         assert!(check_bind(&open, &Some(Token::new(SECRET).unwrap())).is_ok());
+    }
+
+    #[test]
+    fn token_files_and_their_errors_name_the_field() {
+        let dir = std::env::temp_dir().join(format!("lg_auth_unit_{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("token");
+        let token = Token::generate().unwrap();
+        token.write(&path).unwrap();
+        use std::os::unix::fs::PermissionsExt;
+        assert_eq!(std::fs::metadata(&path).unwrap().permissions().mode() & 0o777, 0o600);
+        let cfg = AuthConfig { token_file: Some(path.clone()), ..Default::default() };
+        let loaded = ClientOptions::load(&cfg).unwrap().token.unwrap();
+        let mut client = ClientAuth::new(Some(loaded));
+        assert!(ServerAuth::new(Some(token)).call(client.call(Request::new(())).unwrap()).is_ok());
+
+        let missing = AuthConfig { token_file: Some(dir.join("nope")), ..Default::default() };
+        let e = format!("{:#}", Token::load(&missing).unwrap_err());
+        assert!(e.contains("replay.auth.token_file"), "{e}");
+        std::fs::write(&path, "short\n").unwrap();
+        let e = format!("{:#}", Token::load(&cfg).unwrap_err());
+        assert!(e.contains("replay.auth.token_file") && e.contains("16 characters"), "{e}");
+        let no_ca = AuthConfig { tls_ca: Some(dir.join("ca.pem")), ..cfg };
+        std::fs::write(&path, format!("{SECRET}\n")).unwrap();
+        let e = format!("{:#}", ClientOptions::load(&no_ca).unwrap_err());
+        assert!(e.contains("replay.auth.tls_ca"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn tls_cert_and_key_go_together() {
+        let both = AuthConfig { tls_cert: Some("c".into()), tls_key: Some("k".into()), ..Default::default() };
+        assert!(both.validate("replay.auth").is_ok());
+        let half = AuthConfig { tls_key: Some("k".into()), ..Default::default() };
+        assert!(half.validate("replay.auth").unwrap_err().to_string().contains("replay.auth.tls_cert"));
     }
 }

@@ -3,7 +3,7 @@
 
 use crate::episodes::Episodes;
 use std::collections::{BTreeMap, HashMap, VecDeque};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
@@ -87,6 +87,8 @@ pub struct Core {
     prefetched: Mutex<VecDeque<pb::Batch>>,
     prefetch_changed: Condvar,
     shutdown: AtomicBool,
+    /// gRPC requests refused for a missing or wrong token (counted by the interceptor).
+    pub auth_refused: Arc<AtomicU64>,
 }
 
 pub const MAX_BATCH: usize = 65_536;
@@ -115,6 +117,7 @@ impl Core {
             prefetched: Mutex::new(VecDeque::new()),
             prefetch_changed: Condvar::new(),
             shutdown: AtomicBool::new(false),
+            auth_refused: Arc::new(AtomicU64::new(0)),
         })
     }
 
@@ -399,6 +402,7 @@ impl Core {
             prefetched_batches: prefetched,
             last_checkpoint: inner.last_checkpoint.clone(),
             episodes: Some(inner.episodes.summary()),
+            auth_refused: self.auth_refused.load(Ordering::Relaxed),
         }
     }
 }

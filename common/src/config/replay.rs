@@ -3,6 +3,7 @@
 use serde::{Deserialize, Serialize};
 
 use super::{check_range, join, ConfigError, Validate};
+use crate::auth::AuthConfig;
 
 /// Which transport a process uses.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -50,8 +51,13 @@ pub struct ReplayConfig {
     pub max_message_mib: usize,
     /// Where `Checkpoint` and SIGTERM write, and where start-up restores from ("" = off).
     pub checkpoint_dir: String,
+    /// Seconds between periodic checkpoints into `checkpoint_dir` (0 = only on request and at
+    /// shutdown): a crash loses at most this much of acknowledged transitions.
+    pub checkpoint_every_s: u64,
     /// Learner: publish weights every this many gradient steps.
     pub weights_every_gradient_steps: u64,
+    /// `[replay.auth]`: bearer token and TLS of every gRPC endpoint.
+    pub auth: AuthConfig,
 }
 
 impl Default for ReplayConfig {
@@ -71,7 +77,9 @@ impl Default for ReplayConfig {
             max_actors: 64,
             max_message_mib: 64,
             checkpoint_dir: String::new(),
+            checkpoint_every_s: 60,
             weights_every_gradient_steps: 100,
+            auth: AuthConfig::default(),
         }
     }
 }
@@ -115,6 +123,8 @@ impl Validate for ReplayConfig {
         check_range(prefix, "prefetch_depth", self.prefetch_depth, 0, 1024)?;
         check_range(prefix, "max_actors", self.max_actors, 1, 1024)?;
         check_range(prefix, "max_message_mib", self.max_message_mib, 1, 2047)?;
+        check_range(prefix, "checkpoint_every_s", self.checkpoint_every_s, 0, 86_400)?;
+        self.auth.validate(&join(prefix, "auth"))?;
         check_range(
             prefix,
             "weights_every_gradient_steps",
@@ -164,6 +174,11 @@ mod tests {
         let c: ReplayConfig =
             from_toml("capacity = 100\nmin_size_to_sample = 10\ntransport = \"grpc\"").unwrap();
         assert_eq!((c.capacity, c.transport), (100, TransportKind::Grpc));
+        let c: ReplayConfig =
+            from_toml("checkpoint_every_s = 5\n[auth]\ntoken_file = \"/run/secrets/t\"").unwrap();
+        assert_eq!(c.checkpoint_every_s, 5);
+        assert_eq!(c.auth.token_file.as_deref(), Some(std::path::Path::new("/run/secrets/t")));
+        assert!(from_toml::<ReplayConfig>("[auth]\ntoken = \"x\"").is_err());
     }
 
     #[test]
@@ -186,6 +201,22 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("replay.run_id"));
+        let c = ReplayConfig {
+            checkpoint_every_s: 100_000,
+            ..Default::default()
+        };
+        assert!(c
+            .validate("replay")
+            .unwrap_err()
+            .to_string()
+            .contains("replay.checkpoint_every_s"));
+        let mut c = ReplayConfig::default();
+        c.auth.tls_cert = Some("cert.pem".into());
+        assert!(c
+            .validate("replay")
+            .unwrap_err()
+            .to_string()
+            .contains("replay.auth.tls_key"));
         let c = ReplayConfig {
             error_buffer: 1.0,
             ..Default::default()

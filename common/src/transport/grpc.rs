@@ -11,11 +11,13 @@ use proto::v1 as pb;
 use tokio::runtime::Runtime;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
+use tonic::service::interceptor::InterceptedService;
 use tonic::transport::{Channel, Endpoint};
 
 use super::{
     BatchSource, InsertAck, PolicyWeights, TransitionSink, WeightsPublisher, WeightsSubscriber,
 };
+use crate::auth::{ClientAuth, ClientOptions};
 use crate::obs::Transition;
 use crate::wire::{self, RejectReason, TransitionEncoder};
 
@@ -41,9 +43,16 @@ fn runtime(name: &str) -> Result<Runtime> {
         .context("tokio runtime")
 }
 
+/// A channel that attaches the bearer token (when one is configured) to every request.
+pub type AuthChannel = InterceptedService<Channel, ClientAuth>;
+
 /// A lazily connecting channel with the windows and timeouts tuned for bulk transfer.
 pub fn channel(endpoint: &str) -> Result<Channel> {
-    let ep = Endpoint::from_shared(endpoint.to_string())
+    endpoint_of(endpoint, None).map(|ep| ep.connect_lazy())
+}
+
+fn endpoint_of(endpoint: &str, tls_ca: Option<&[u8]>) -> Result<Endpoint> {
+    let mut ep = Endpoint::from_shared(endpoint.to_string())
         .with_context(|| format!("bad endpoint {endpoint}"))?
         .initial_stream_window_size(STREAM_WINDOW)
         .initial_connection_window_size(CONNECTION_WINDOW)
@@ -51,10 +60,39 @@ pub fn channel(endpoint: &str) -> Result<Channel> {
         .connect_timeout(Duration::from_secs(5))
         .http2_keep_alive_interval(Duration::from_secs(20))
         .keep_alive_while_idle(true);
-    Ok(ep.connect_lazy())
+    if let Some(tls) = crate::auth::tls::client_config(endpoint, tls_ca)? {
+        ep = ep.tls_config(tls).with_context(|| format!("TLS for {endpoint}"))?;
+    }
+    Ok(ep)
 }
 
-fn replay_client(ch: Channel) -> pb::replay_client::ReplayClient<Channel> {
+/// [`channel`] with `opts`: TLS for `https://` endpoints, the token on every request.
+pub fn auth_channel(endpoint: &str, opts: &ClientOptions) -> Result<AuthChannel> {
+    let ep = endpoint_of(endpoint, opts.tls_ca.as_deref())?;
+    if opts.token.is_some() && endpoint.starts_with("http://") && !is_loopback(ep.uri().host()) {
+        tracing::warn!("sending the auth token to {endpoint} unencrypted: use https:// (TLS)");
+    }
+    Ok(InterceptedService::new(ep.connect_lazy(), ClientAuth::new(opts.token.clone())))
+}
+
+fn is_loopback(host: Option<&str>) -> bool {
+    match host {
+        Some("localhost") => true,
+        Some(h) => h
+            .trim_start_matches('[')
+            .trim_end_matches(']')
+            .parse::<std::net::IpAddr>()
+            .is_ok_and(|ip| ip.is_loopback()),
+        None => false,
+    }
+}
+
+/// An unauthenticated service: retrying cannot help, the token must be fixed.
+fn fatal(s: &tonic::Status) -> bool {
+    matches!(s.code(), tonic::Code::Unauthenticated | tonic::Code::PermissionDenied)
+}
+
+fn replay_client(ch: AuthChannel) -> pb::replay_client::ReplayClient<AuthChannel> {
     pb::replay_client::ReplayClient::new(ch)
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES)
@@ -78,7 +116,7 @@ type BatchResult = Result<Vec<Transition>, String>;
 /// pops a ready batch.
 pub struct GrpcBatchSource {
     rt: Runtime,
-    ch: Channel,
+    ch: AuthChannel,
     stream: Option<(usize, mpsc::Receiver<BatchResult>)>,
     /// Batches decoded ahead on this side.
     pub depth: usize,
@@ -86,10 +124,14 @@ pub struct GrpcBatchSource {
 
 impl GrpcBatchSource {
     pub fn connect(endpoint: &str) -> Result<Self> {
+        Self::connect_with(endpoint, &crate::auth::client_defaults()?)
+    }
+
+    pub fn connect_with(endpoint: &str, opts: &ClientOptions) -> Result<Self> {
         let rt = runtime("grpc-batches")?;
         let ch = {
             let _g = rt.enter();
-            channel(endpoint)?
+            auth_channel(endpoint, opts)?
         };
         Ok(Self {
             rt,
@@ -133,7 +175,7 @@ impl BatchSource for GrpcBatchSource {
 }
 
 async fn drive_batches(
-    mut client: pb::replay_client::ReplayClient<Channel>,
+    mut client: pb::replay_client::ReplayClient<AuthChannel>,
     batch_size: usize,
     tx: mpsc::Sender<BatchResult>,
 ) {
@@ -158,7 +200,7 @@ async fn drive_batches(
                             }
                         }
                         Ok(None) => break,
-                        Err(s) if s.code() == tonic::Code::InvalidArgument => {
+                        Err(s) if s.code() == tonic::Code::InvalidArgument || fatal(&s) => {
                             let _ = tx.send(Err(s.to_string())).await;
                             return;
                         }
@@ -169,7 +211,10 @@ async fn drive_batches(
                     }
                 }
             }
-            Err(s) if s.code() == tonic::Code::InvalidArgument => {
+            Err(s) if s.code() == tonic::Code::InvalidArgument || fatal(&s) => {
+                if fatal(&s) {
+                    tracing::error!("sample stream refused: {}", s.message());
+                }
                 let _ = tx.send(Err(s.to_string())).await;
                 return;
             }
@@ -185,15 +230,19 @@ async fn drive_batches(
 /// Operator calls on the replay service: stats and checkpoints.
 pub struct GrpcReplayAdmin {
     rt: Runtime,
-    client: pb::replay_client::ReplayClient<Channel>,
+    client: pb::replay_client::ReplayClient<AuthChannel>,
 }
 
 impl GrpcReplayAdmin {
     pub fn connect(endpoint: &str) -> Result<Self> {
+        Self::connect_with(endpoint, &crate::auth::client_defaults()?)
+    }
+
+    pub fn connect_with(endpoint: &str, opts: &ClientOptions) -> Result<Self> {
         let rt = runtime("grpc-admin")?;
         let client = {
             let _g = rt.enter();
-            replay_client(channel(endpoint)?)
+            replay_client(auth_channel(endpoint, opts)?)
         };
         Ok(Self { rt, client })
     }
@@ -219,6 +268,9 @@ impl GrpcReplayAdmin {
         loop {
             match self.info() {
                 Ok(s) => return Ok(s),
+                Err(e) if e.downcast_ref::<tonic::Status>().is_some_and(fatal) => {
+                    return Err(e.context("replay service refused the connection"))
+                }
                 Err(e) if start.elapsed() > timeout => {
                     return Err(e.context("replay service not ready"))
                 }
@@ -228,7 +280,7 @@ impl GrpcReplayAdmin {
     }
 }
 
-fn weights_client(ch: Channel) -> pb::weights_client::WeightsClient<Channel> {
+fn weights_client(ch: AuthChannel) -> pb::weights_client::WeightsClient<AuthChannel> {
     pb::weights_client::WeightsClient::new(ch)
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES)
@@ -237,15 +289,19 @@ fn weights_client(ch: Channel) -> pb::weights_client::WeightsClient<Channel> {
 /// The learner publishes weights to the weights service (hosted by `replay serve`).
 pub struct GrpcWeightsPublisher {
     rt: Runtime,
-    client: pb::weights_client::WeightsClient<Channel>,
+    client: pb::weights_client::WeightsClient<AuthChannel>,
 }
 
 impl GrpcWeightsPublisher {
     pub fn connect(endpoint: &str) -> Result<Self> {
+        Self::connect_with(endpoint, &crate::auth::client_defaults()?)
+    }
+
+    pub fn connect_with(endpoint: &str, opts: &ClientOptions) -> Result<Self> {
         let rt = runtime("grpc-weights-pub")?;
         let client = {
             let _g = rt.enter();
-            weights_client(channel(endpoint)?)
+            weights_client(auth_channel(endpoint, opts)?)
         };
         Ok(Self { rt, client })
     }
@@ -263,44 +319,61 @@ impl WeightsPublisher for GrpcWeightsPublisher {
 pub struct GrpcWeightsSubscriber {
     _rt: Runtime,
     latest: Arc<Mutex<Option<PolicyWeights>>>,
+    /// Set when the service refuses the subscription (wrong or missing token).
+    refused: Arc<Mutex<Option<String>>>,
     returned: u64,
 }
 
 impl GrpcWeightsSubscriber {
     pub fn connect(endpoint: &str) -> Result<Self> {
+        Self::connect_with(endpoint, &crate::auth::client_defaults()?)
+    }
+
+    pub fn connect_with(endpoint: &str, opts: &ClientOptions) -> Result<Self> {
         let rt = runtime("grpc-weights-sub")?;
         let client = {
             let _g = rt.enter();
-            weights_client(channel(endpoint)?)
+            weights_client(auth_channel(endpoint, opts)?)
         };
         let latest = Arc::new(Mutex::new(None));
-        rt.spawn(drive_weights(client, latest.clone()));
+        let refused = Arc::new(Mutex::new(None));
+        rt.spawn(drive_weights(client, latest.clone(), refused.clone()));
         Ok(Self {
             _rt: rt,
             latest,
+            refused,
             returned: 0,
         })
     }
 }
 
 async fn drive_weights(
-    mut client: pb::weights_client::WeightsClient<Channel>,
+    mut client: pb::weights_client::WeightsClient<AuthChannel>,
     latest: Arc<Mutex<Option<PolicyWeights>>>,
+    refused: Arc<Mutex<Option<String>>>,
 ) {
     let mut backoff = Backoff::new();
     loop {
         let after = latest.lock().unwrap().as_ref().map_or(0, |w| w.version);
-        if let Ok(resp) = client
+        match client
             .subscribe(pb::SubscribeRequest {
                 after_version: after,
             })
             .await
         {
-            let mut stream = resp.into_inner();
-            while let Ok(Some(w)) = stream.message().await {
-                backoff = Backoff::new();
-                *latest.lock().unwrap() = Some(wire::weights_from_proto(&w));
+            Ok(resp) => {
+                let mut stream = resp.into_inner();
+                while let Ok(Some(w)) = stream.message().await {
+                    backoff = Backoff::new();
+                    *latest.lock().unwrap() = Some(wire::weights_from_proto(&w));
+                }
             }
+            Err(s) if fatal(&s) => {
+                tracing::error!("weights subscription refused: {}", s.message());
+                *refused.lock().unwrap() = Some(s.to_string());
+                return;
+            }
+            Err(s) => tracing::debug!("weights stream: {s}"),
         }
         backoff.wait().await;
     }
@@ -308,6 +381,9 @@ async fn drive_weights(
 
 impl WeightsSubscriber for GrpcWeightsSubscriber {
     fn poll_latest(&mut self) -> Result<Option<PolicyWeights>> {
+        if let Some(e) = self.refused.lock().unwrap().as_ref() {
+            anyhow::bail!("weights subscription: {e}");
+        }
         let guard = self.latest.lock().unwrap();
         match guard.as_ref() {
             Some(w) if w.version > self.returned => {
@@ -322,15 +398,21 @@ impl WeightsSubscriber for GrpcWeightsSubscriber {
 /// Reads and updates the training status (the learner updates, tools read).
 pub struct GrpcStatusClient {
     rt: Runtime,
-    client: pb::training_status_service_client::TrainingStatusServiceClient<Channel>,
+    client: pb::training_status_service_client::TrainingStatusServiceClient<AuthChannel>,
 }
 
 impl GrpcStatusClient {
     pub fn connect(endpoint: &str) -> Result<Self> {
+        Self::connect_with(endpoint, &crate::auth::client_defaults()?)
+    }
+
+    pub fn connect_with(endpoint: &str, opts: &ClientOptions) -> Result<Self> {
         let rt = runtime("grpc-status")?;
         let client = {
             let _g = rt.enter();
-            pb::training_status_service_client::TrainingStatusServiceClient::new(channel(endpoint)?)
+            pb::training_status_service_client::TrainingStatusServiceClient::new(auth_channel(
+                endpoint, opts,
+            )?)
         };
         Ok(Self { rt, client })
     }

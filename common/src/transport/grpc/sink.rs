@@ -24,10 +24,14 @@ pub struct GrpcTransitionSink {
 
 impl GrpcTransitionSink {
     pub fn connect(endpoint: &str) -> Result<Self> {
+        Self::connect_with(endpoint, &crate::auth::client_defaults()?)
+    }
+
+    pub fn connect_with(endpoint: &str, opts: &ClientOptions) -> Result<Self> {
         let rt = runtime("grpc-sink")?;
         let ch = {
             let _g = rt.enter();
-            channel(endpoint)?
+            auth_channel(endpoint, opts)?
         };
         let (tx, rx) = mpsc::channel(INSERT_WINDOW);
         let shared = Arc::new(SinkShared::default());
@@ -53,6 +57,9 @@ impl GrpcTransitionSink {
     pub fn flush(&mut self, timeout: Duration) -> Result<InsertAck> {
         let start = Instant::now();
         while self.shared.pending.load(Ordering::Acquire) > 0 {
+            if self.tx.as_ref().is_none_or(|tx| tx.is_closed()) {
+                anyhow::bail!("flush: {}", self.stream_ended());
+            }
             if start.elapsed() > timeout {
                 let err = self
                     .shared
@@ -71,6 +78,13 @@ impl GrpcTransitionSink {
         Ok(self.ack())
     }
 
+    fn stream_ended(&self) -> String {
+        match self.last_error() {
+            Some(e) => format!("insert stream ended: {e}"),
+            None => "insert stream ended".into(),
+        }
+    }
+
     /// The last rejection or stream error reported by the service.
     pub fn last_error(&self) -> Option<String> {
         self.shared.last_error.lock().unwrap().clone()
@@ -82,8 +96,9 @@ impl TransitionSink for GrpcTransitionSink {
         let msg = self.encoder.encode(transition);
         self.shared.pending.fetch_add(1, Ordering::AcqRel);
         let tx = self.tx.as_ref().context("sink closed")?;
-        tx.blocking_send((transition.clone(), msg))
-            .map_err(|_| anyhow::anyhow!("insert stream task ended"))?;
+        if tx.blocking_send((transition.clone(), msg)).is_err() {
+            anyhow::bail!("{}", self.stream_ended());
+        }
         Ok(self.ack())
     }
 }
@@ -104,7 +119,7 @@ impl Drop for GrpcTransitionSink {
 type Queued = (Transition, pb::Transition);
 
 /// The insert stream: reconnects with backoff and resends unacknowledged transitions in full.
-async fn drive_inserts(ch: Channel, mut rx: mpsc::Receiver<Queued>, shared: Arc<SinkShared>) {
+async fn drive_inserts(ch: AuthChannel, mut rx: mpsc::Receiver<Queued>, shared: Arc<SinkShared>) {
     let mut client = replay_client(ch);
     let mut in_flight: BTreeMap<u64, Vec<Queued>> = BTreeMap::new();
     let mut resend: Vec<Queued> = Vec::new();
@@ -125,6 +140,12 @@ async fn drive_inserts(ch: Channel, mut rx: mpsc::Receiver<Queued>, shared: Arc<
         let (req_tx, req_rx) = mpsc::channel::<pb::InsertRequest>(16);
         let mut responses = match client.insert(ReceiverStream::new(req_rx)).await {
             Ok(r) => r.into_inner(),
+            Err(e) if fatal(&e) => {
+                // A wrong or missing token: retrying cannot help.
+                tracing::error!("insert stream refused: {}", e.message());
+                *shared.last_error.lock().unwrap() = Some(e.to_string());
+                return;
+            }
             Err(e) => {
                 *shared.last_error.lock().unwrap() = Some(e.to_string());
                 tracing::debug!("insert stream: {e}; retrying");
