@@ -20,6 +20,7 @@ const FRAMES_MAGIC: &[u8; 8] = b"LGFRAME1";
 const ITEMS_MAGIC: &[u8; 8] = b"LGITEMS1";
 /// The checkpoint directory name inside `--checkpoint-dir`.
 pub const NAME: &str = "replay-checkpoint";
+static WRITING: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 #[derive(Debug, Serialize, Deserialize)]
 pub struct Meta {
@@ -86,6 +87,8 @@ fn encode_frame(out: &mut Vec<u8>, f: &Frame) {
 /// Writes the core's buffer under `dir/replay-checkpoint`. The table lock is held only while
 /// copying references; encoding and I/O happen outside it.
 pub fn write(core: &Core, dir: &Path) -> Result<Written> {
+    // One writer at a time (Checkpoint RPC, the periodic writer, shutdown share the paths).
+    let _writing = WRITING.lock().unwrap_or_else(|p| p.into_inner());
     let start = Instant::now();
     let (items, meta): (Vec<Transition>, Meta) = {
         let inner = core.lock();
@@ -141,13 +144,22 @@ pub fn write(core: &Core, dir: &Path) -> Result<Written> {
         f.write_all(bytes)?;
         f.sync_all()?;
     }
-    std::fs::write(tmp.join("meta.json"), serde_json::to_vec_pretty(&meta)?)?;
+    // meta.json last: a directory without it is never restored.
+    let mut f = std::fs::File::create(tmp.join("meta.json"))?;
+    f.write_all(&serde_json::to_vec_pretty(&meta)?)?;
+    f.sync_all()?;
+    sync_dir(&tmp);
+    // The last good checkpoint moves aside until the new one is in place; a crash between
+    // the two renames leaves it as `.old`, which `restore` falls back to.
     let old = dir.join(format!("{NAME}.old"));
-    let _ = std::fs::remove_dir_all(&old);
-    if final_dir.exists() {
+    if final_dir.join("meta.json").exists() {
+        let _ = std::fs::remove_dir_all(&old);
         std::fs::rename(&final_dir, &old)?;
+    } else {
+        let _ = std::fs::remove_dir_all(&final_dir);
     }
     std::fs::rename(&tmp, &final_dir)?;
+    sync_dir(dir);
     let _ = std::fs::remove_dir_all(&old);
     let w = Written {
         path: final_dir,
@@ -158,6 +170,13 @@ pub fn write(core: &Core, dir: &Path) -> Result<Written> {
     };
     core.lock().last_checkpoint = w.path.display().to_string();
     Ok(w)
+}
+
+/// Makes renames inside `dir` durable (best effort: not every file system supports it).
+fn sync_dir(dir: &Path) {
+    if let Ok(d) = std::fs::File::open(dir) {
+        let _ = d.sync_all();
+    }
 }
 
 struct Reader<'a> {
@@ -232,9 +251,15 @@ fn decode_frame(r: &mut Reader) -> Result<Frame> {
 /// of items, or `None` when there is no checkpoint.
 pub fn restore(core: &Core, dir: &Path) -> Result<Option<(u64, f64)>> {
     let start = Instant::now();
-    let path = dir.join(NAME);
+    let mut path = dir.join(NAME);
     if !path.join("meta.json").exists() {
-        return Ok(None);
+        // A crash between a write's two renames leaves only the previous checkpoint.
+        let old = dir.join(format!("{NAME}.old"));
+        if !old.join("meta.json").exists() {
+            return Ok(None);
+        }
+        tracing::warn!("{} missing: restoring the previous checkpoint {}", path.display(), old.display());
+        path = old;
     }
     let ctx = |f: &str| {
         format!(

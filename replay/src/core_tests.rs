@@ -103,3 +103,46 @@ fn checkpoint_round_trip_restores_items_frames_and_counters() {
     assert!(format!("{e:#}").contains("items.bin"), "{e:#}");
     let _ = std::fs::remove_dir_all(dir);
 }
+
+#[test]
+fn periodic_writer_leaves_a_restorable_checkpoint_and_a_crash_mid_write_keeps_the_last() {
+    let core = Core::new(config(1, 0.0, 0.0));
+    let (mut actor, mut enc) = (SyntheticActor::new(2, 3, 12, 6), TransitionEncoder::new());
+    for s in 0..40 {
+        core.insert_request(&request(&mut actor, &mut enc, s), true);
+    }
+    let dir = std::env::temp_dir().join(format!("replay-periodic-unit-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let writer =
+        crate::periodic::spawn(core.clone(), dir.clone(), Duration::from_millis(200)).unwrap();
+    let meta = dir.join(crate::checkpoint::NAME).join("meta.json");
+    let start = Instant::now();
+    while !meta.exists() {
+        assert!(start.elapsed() < Duration::from_secs(10), "no periodic checkpoint");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    // Nothing new inserted: the writer does not rewrite (the file stays the same).
+    let first = std::fs::metadata(&meta).unwrap().modified().unwrap();
+    std::thread::sleep(Duration::from_millis(600));
+    assert_eq!(std::fs::metadata(&meta).unwrap().modified().unwrap(), first);
+    core.shutdown();
+    writer.join().unwrap();
+    let restored = Core::new(config(1, 0.0, 0.0));
+    let (n, _) = crate::checkpoint::restore(&restored, &dir).unwrap().unwrap();
+    assert_eq!(n, 40);
+    assert!(core.lock().table.iter().eq(restored.lock().table.iter()));
+
+    // A crash between a write's two renames: only `.old` and a half-written `.tmp` remain.
+    let name = crate::checkpoint::NAME;
+    std::fs::rename(dir.join(name), dir.join(format!("{name}.old"))).unwrap();
+    std::fs::create_dir_all(dir.join(format!("{name}.tmp"))).unwrap();
+    std::fs::write(dir.join(format!("{name}.tmp")).join("items.bin"), b"partial").unwrap();
+    let again = Core::new(config(1, 0.0, 0.0));
+    let (n, _) = crate::checkpoint::restore(&again, &dir).unwrap().unwrap();
+    assert_eq!(n, 40, "the previous checkpoint survives a crash mid-write");
+    // The next write replaces both.
+    crate::checkpoint::write(&again, &dir).unwrap();
+    assert!(dir.join(name).join("meta.json").exists());
+    assert!(!dir.join(format!("{name}.old")).exists());
+    let _ = std::fs::remove_dir_all(dir);
+}

@@ -12,6 +12,8 @@ use tokio_stream::wrappers::ReceiverStream;
 use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status, Streaming};
 
+use common::auth::{AuthConfig, ServerAuth, Token};
+
 use crate::core::{Core, SampleError};
 
 type BoxStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send>>;
@@ -298,15 +300,51 @@ impl pb::training_status_service_server::TrainingStatusService for StatusService
     }
 }
 
-/// Serves the three services on `addr` until `shutdown` resolves.
+/// Access control of the servers: the token every request must carry and optional TLS.
+#[derive(Clone, Default)]
+pub struct Security {
+    pub token: Option<Token>,
+    pub tls: Option<tonic::transport::ServerTlsConfig>,
+}
+
+impl Security {
+    /// From `[replay.auth]` (and the token environment variables); fails naming the field.
+    pub fn load(cfg: &AuthConfig) -> anyhow::Result<Self> {
+        Ok(Self {
+            token: Token::load(cfg)?,
+            tls: common::auth::tls::server_config(cfg)?,
+        })
+    }
+}
+
+/// Serves the three services on `listener` until `shutdown` resolves, with the security of
+/// `core.config.auth`.
 pub async fn serve(
     core: Arc<Core>,
     listener: tokio::net::TcpListener,
     checkpoint_dir: Option<PathBuf>,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
+    let security = Security::load(&core.config.auth)?;
+    common::auth::check_bind(&listener.local_addr()?, &security.token)?;
+    let server = router(core, checkpoint_dir, security)?;
+    serve_router(server, listener, shutdown).await
+}
+
+/// The three services behind the token check (and TLS when configured). Fails on a bad
+/// certificate or key, before anything listens.
+pub fn router(
+    core: Arc<Core>,
+    checkpoint_dir: Option<PathBuf>,
+    security: Security,
+) -> anyhow::Result<tonic::transport::server::Router> {
     use common::transport::grpc::{CONNECTION_WINDOW, STREAM_WINDOW};
+    use tonic::service::interceptor::InterceptedService;
     let max = core.config.max_message_mib << 20;
+    if security.token.is_none() {
+        tracing::info!("no auth token configured: every client is accepted (loopback only)");
+    }
+    let auth = ServerAuth::counting(security.token, core.auth_refused.clone());
     let replay = pb::replay_server::ReplayServer::new(ReplayService {
         core,
         checkpoint_dir,
@@ -319,15 +357,30 @@ pub async fn serve(
     let status = pb::training_status_service_server::TrainingStatusServiceServer::new(
         StatusService::default(),
     );
-    tracing::info!("gRPC listening on {}", listener.local_addr()?);
-    let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
-    tonic::transport::Server::builder()
+    let mut builder = tonic::transport::Server::builder()
         .initial_stream_window_size(STREAM_WINDOW)
         .initial_connection_window_size(CONNECTION_WINDOW)
-        .tcp_nodelay(true)
-        .add_service(replay)
-        .add_service(weights)
-        .add_service(status)
+        .tcp_nodelay(true);
+    if let Some(tls) = security.tls {
+        builder = builder
+            .tls_config(tls)
+            .map_err(|e| anyhow::anyhow!("replay.auth.tls_cert / tls_key: {e}"))?;
+    }
+    Ok(builder
+        .add_service(InterceptedService::new(replay, auth.clone()))
+        .add_service(InterceptedService::new(weights, auth.clone()))
+        .add_service(InterceptedService::new(status, auth)))
+}
+
+/// Runs `server` on `listener` until `shutdown` resolves.
+pub async fn serve_router(
+    server: tonic::transport::server::Router,
+    listener: tokio::net::TcpListener,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<()> {
+    tracing::info!("gRPC listening on {}", listener.local_addr()?);
+    let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
+    server
         .serve_with_incoming_shutdown(incoming, shutdown)
         .await?;
     Ok(())

@@ -7,6 +7,7 @@ pub mod core;
 pub mod episodes;
 pub mod grpc;
 pub mod limiter;
+pub mod periodic;
 pub mod serve;
 pub mod shm;
 pub mod table;

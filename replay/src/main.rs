@@ -65,6 +65,13 @@ enum Command {
         /// Rate limiter error buffer (overrides the config).
         #[arg(long)]
         error_buffer: Option<f64>,
+        /// Seconds between periodic checkpoints, 0 = off (overrides the config).
+        #[arg(long)]
+        checkpoint_every_s: Option<u64>,
+        /// File holding the bearer token every client must send (overrides
+        /// `replay.auth.token_file`; else $LUNAR_GRASP_TOKEN_FILE or $LUNAR_GRASP_TOKEN).
+        #[arg(long)]
+        token_file: Option<PathBuf>,
     },
     /// End-to-end throughput with actor threads and one learner thread.
     Bench {
@@ -117,6 +124,8 @@ fn main() -> Result<()> {
             min_size_to_sample,
             samples_per_insert,
             error_buffer,
+            checkpoint_every_s,
+            token_file,
         } => {
             let mut c = replay::serve::load_config(config.as_deref())?;
             if let Some(v) = listen {
@@ -139,6 +148,12 @@ fn main() -> Result<()> {
             }
             if let Some(v) = error_buffer {
                 c.error_buffer = v;
+            }
+            if let Some(v) = checkpoint_every_s {
+                c.checkpoint_every_s = v;
+            }
+            if let Some(v) = token_file {
+                c.auth.token_file = Some(v);
             }
             let dir = checkpoint_dir.or_else(|| {
                 (!c.checkpoint_dir.is_empty()).then(|| PathBuf::from(&c.checkpoint_dir))

@@ -46,6 +46,10 @@ pub struct Running {
 
 pub fn start(config: ReplayConfig, checkpoint_dir: Option<PathBuf>) -> Result<Running> {
     config.validate("replay")?;
+    let addr: std::net::SocketAddr = config.listen.parse().context("listen address")?;
+    // Access control first: a bad token file, certificate or open bind fails start-up.
+    let security = crate::grpc::Security::load(&config.auth)?;
+    common::auth::check_bind(&addr, &security.token)?;
     let core = Core::new(config.clone());
     if let Some(dir) = &checkpoint_dir {
         match crate::checkpoint::restore(&core, dir)? {
@@ -71,20 +75,29 @@ pub fn start(config: ReplayConfig, checkpoint_dir: Option<PathBuf>) -> Result<Ru
         .enable_all()
         .thread_name("grpc")
         .build()?;
-    let addr: std::net::SocketAddr = config.listen.parse().context("listen address")?;
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
     // Bind first so a port clash fails start-up instead of a background task.
     let listener = rt
         .block_on(tokio::net::TcpListener::bind(addr))
         .with_context(|| format!("bind {addr}"))?;
-    let grpc = rt.spawn(crate::grpc::serve(
-        core.clone(),
-        listener,
-        checkpoint_dir.clone(),
-        async {
-            let _ = stop_rx.await;
-        },
-    ));
+    tracing::info!(
+        token = security.token.is_some(),
+        tls = security.tls.is_some(),
+        "access control"
+    );
+    let router = crate::grpc::router(core.clone(), checkpoint_dir.clone(), security)?;
+    let grpc = rt.spawn(crate::grpc::serve_router(router, listener, async {
+        let _ = stop_rx.await;
+    }));
+    if let Some(dir) = &checkpoint_dir {
+        if config.checkpoint_every_s > 0 {
+            threads.push(crate::periodic::spawn(
+                core.clone(),
+                dir.clone(),
+                Duration::from_secs(config.checkpoint_every_s),
+            )?);
+        }
+    }
     Ok(Running {
         core,
         checkpoint_dir,
