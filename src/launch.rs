@@ -161,7 +161,8 @@ pub fn train(mut cfg: TrainConfig, opts: &LaunchOptions) -> Result<PathBuf> {
     } else {
         bar.println(header);
     }
-    let mut status = GrpcStatusClient::connect(&format!("http://127.0.0.1:{port}"))?;
+    let client = common::auth::ClientOptions::load(&cfg.replay.auth)?;
+    let mut status = GrpcStatusClient::connect_with(&format!("http://127.0.0.1:{port}"), &client)?;
     let mut last_poll = Instant::now() - Duration::from_secs(5);
     let outcome = loop {
         if stop.load(Ordering::Relaxed) {

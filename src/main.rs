@@ -10,7 +10,8 @@ use std::time::Duration;
 use anyhow::Result;
 use clap::{Parser, Subcommand};
 use common::config::train::TrainConfig;
-use common::transport::grpc::GrpcStatusClient;
+use common::auth::{AuthConfig, ClientOptions};
+use common::transport::grpc::{GrpcReplayAdmin, GrpcStatusClient};
 
 /// The quick preset: a whole run in about 8 minutes on a 2-core machine.
 const QUICK: &str = include_str!("../configs/quick.toml");
@@ -60,6 +61,13 @@ enum Command {
         /// Refresh every second.
         #[arg(long)]
         watch: bool,
+        /// File holding the replay service's bearer token (else $LUNAR_GRASP_TOKEN_FILE or
+        /// $LUNAR_GRASP_TOKEN).
+        #[arg(long)]
+        token_file: Option<PathBuf>,
+        /// CA certificate (PEM) of an `https://` endpoint (else $LUNAR_GRASP_TLS_CA).
+        #[arg(long)]
+        tls_ca: Option<PathBuf>,
     },
 }
 
@@ -75,21 +83,33 @@ fn main() -> Result<()> {
             let dir = launch::train(cfg, &opts)?;
             println!("run finished: {}", dir.display());
         }
-        Command::Status { endpoint, run, json, watch } => {
+        Command::Status { endpoint, run, json, watch, token_file, tls_ca } => {
             let endpoint = match run {
                 Some(dir) => std::fs::read_to_string(dir.join("endpoint"))?.trim().to_string(),
                 None => endpoint,
             };
-            let mut client = GrpcStatusClient::connect(&endpoint)?;
+            let auth = AuthConfig { token_file, tls_ca, ..Default::default() };
+            let opts = ClientOptions::load(&auth)?;
+            let mut client = GrpcStatusClient::connect_with(&endpoint, &opts)?;
+            let mut replay = GrpcReplayAdmin::connect_with(&endpoint, &opts)?;
             loop {
                 let s = client.get()?;
+                // The replay service's own counter (not part of the learner's status).
+                let refused = replay.info().ok().map(|r| r.auth_refused);
                 if json {
-                    println!("{}", status::to_json(&s));
+                    let mut v = status::to_json(&s);
+                    if let Some(n) = refused {
+                        v["auth_refused"] = n.into();
+                    }
+                    println!("{v}");
                 } else {
                     if watch {
                         print!("\x1b[2J\x1b[H");
                     }
                     print!("{}", status::to_table(&s));
+                    if let Some(n) = refused {
+                        println!("  {:<22} {n}", "auth refused");
+                    }
                 }
                 if !watch {
                     break;

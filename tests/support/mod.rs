@@ -51,6 +51,11 @@ impl ReplayProcess {
     /// Starts the service with a MinSize rate limiter (sampling from one item, inserts never
     /// blocked) and the given largest accepted message.
     pub fn start(name: &str, max_message_mib: usize) -> Self {
+        Self::start_with(name, max_message_mib, "")
+    }
+
+    /// [`ReplayProcess::start`] with more TOML appended to the config (e.g. an `[auth]` table).
+    pub fn start_with(name: &str, max_message_mib: usize, extra_toml: &str) -> Self {
         let bin = replay_binary();
         let tmp = std::env::temp_dir();
         let tag = format!("lunar_grasp_{name}_{}", std::process::id());
@@ -61,13 +66,14 @@ impl ReplayProcess {
             let toml = format!(
                 "listen = \"{addr}\"\nendpoint = \"http://{addr}\"\ntransport = \"grpc\"\ncapacity = 100000\n\
                  min_size_to_sample = 1\nsamples_per_insert = 0.0\nmax_message_mib = {max_message_mib}\n\
-                 run_id = \"{tag}\"\nseed = 7\n"
+                 run_id = \"{tag}\"\nseed = 7\n{extra_toml}"
             );
             std::fs::write(&config, toml).unwrap();
             let child = Command::new(&bin)
                 .args(["serve", "--config"])
                 .arg(&config)
                 .env_remove(common::auth::TOKEN_ENV)
+                .env_remove(common::auth::TOKEN_FILE_ENV)
                 .env("RUST_LOG", "warn")
                 .stdout(Stdio::null())
                 .stderr(std::fs::File::create(&log).unwrap())
@@ -108,6 +114,11 @@ impl ReplayProcess {
 
     pub fn endpoint(&self) -> String {
         format!("http://{}", self.addr)
+    }
+
+    /// The service's log so far.
+    pub fn log(&self) -> String {
+        std::fs::read_to_string(&self.log).unwrap_or_default()
     }
 
     /// Panics with the service's log when the process has exited.
