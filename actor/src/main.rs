@@ -62,6 +62,10 @@ enum Command {
         /// `run.eval_every` steps; results to the training status), streaming nothing.
         #[arg(long)]
         evaluator: bool,
+        /// File holding the replay service's bearer token (overrides `replay.auth.token_file`;
+        /// else $LUNAR_GRASP_TOKEN_FILE or $LUNAR_GRASP_TOKEN).
+        #[arg(long)]
+        token_file: Option<PathBuf>,
     },
     /// Evaluate a policy export (or a learner checkpoint directory) over seeded episodes with
     /// deterministic actions and the initial persistent penalty.
@@ -171,7 +175,12 @@ fn main() -> anyhow::Result<()> {
     let train_cfg = load_config(cli.config.as_deref())?;
     let cfg = train_cfg.env.clone();
     match cli.command {
-        Command::Run { actor_id, transport, endpoint, max_steps, evaluator } => {
+        Command::Run { actor_id, transport, endpoint, max_steps, evaluator, token_file } => {
+            let mut auth = train_cfg.replay.auth.clone();
+            if token_file.is_some() {
+                auth.token_file = token_file;
+            }
+            common::auth::set_client_defaults(common::auth::ClientOptions::load(&auth)?);
             let conn = actor::run::Connection {
                 transport: transport.unwrap_or(train_cfg.replay.transport),
                 endpoint: endpoint.unwrap_or_else(|| train_cfg.replay.endpoint.clone()),

@@ -59,6 +59,7 @@ struct Endpoints {
 }
 
 fn connect(cfg: &TrainConfig, transport: TransportKind, endpoint: &str) -> Result<Endpoints> {
+    common::auth::set_client_defaults(common::auth::ClientOptions::load(&cfg.replay.auth)?);
     let mut admin = GrpcReplayAdmin::connect(endpoint)?;
     admin.wait_ready(Duration::from_secs(120)).context("waiting for the replay service")?;
     let opts = ShmOptions::new(&cfg.run.run_id, cfg.replay.max_actors);
