@@ -18,7 +18,9 @@ x-env: &env
   LG_RUN_ID: ${LG_RUN_ID:-default}
   NO_COLOR: "1" # plain log lines in docker logs
   LG_TRANSPORT: ${LG_TRANSPORT:-grpc}
-  LG_TOKEN: ${LG_TOKEN:-}
+  # Bearer token of every gRPC call (>= 16 printable characters). Required: replay listens on
+  # 0.0.0.0 inside the network and refuses to start without one.
+  LUNAR_GRASP_TOKEN: ${LG_TOKEN:-}
 
 services:
   replay:

@@ -21,6 +21,7 @@ export COMPOSE_PROJECT_NAME=${COMPOSE_PROJECT_NAME:-lgtest$$}
 export LG_REPLAY_PORT='' # an ephemeral loopback port: never collides with a local run
 export LG_RESTART=no                    # a crash must fail the test, not loop
 export LG_TRANSPORT=${LG_TEST_TRANSPORT:-grpc} # the stack phase in either mode
+export LG_TOKEN=${LG_TOKEN:-lgtest-token-$(date +%s%N)} # replay refuses 0.0.0.0 without one
 STACK_TIMEOUT=${STACK_TIMEOUT:-240}      # seconds for the stack to become healthy / make progress
 SERVICES=(replay learner actor)
 PY=python3

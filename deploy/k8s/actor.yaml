@@ -48,7 +48,7 @@ spec:
             - {name: LG_HEALTH_ADDR, value: "replay:50051"}
             - name: LG_ACTOR_ID
               valueFrom: {fieldRef: {fieldPath: metadata.name}}
-            - name: LG_TOKEN
+            - name: LUNAR_GRASP_TOKEN
               valueFrom: {secretKeyRef: {name: lunar-grasp-token, key: token, optional: true}}
           readinessProbe:
             exec: {command: [lg-healthcheck]}

@@ -40,7 +40,7 @@ spec:
             - {name: LG_RUN_ID, value: k8s}
             - {name: LG_TRANSPORT, value: grpc}
             - {name: LG_HEALTH_ADDR, value: "127.0.0.1:50051"}
-            - name: LG_TOKEN
+            - name: LUNAR_GRASP_TOKEN
               valueFrom: {secretKeyRef: {name: lunar-grasp-token, key: token, optional: true}}
           ports:
             - {name: grpc, containerPort: 50051}
