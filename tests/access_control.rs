@@ -18,7 +18,9 @@ use common::transport::grpc::{
     GrpcWeightsSubscriber,
 };
 use common::transport::synthetic::SyntheticActor;
-use common::transport::{BatchSource, PolicyWeights, TransitionSink, WeightsPublisher, WeightsSubscriber};
+use common::transport::{
+    BatchSource, PolicyWeights, TransitionSink, WeightsPublisher, WeightsSubscriber,
+};
 use proto::v1 as pb;
 use support::ReplayProcess;
 
@@ -38,12 +40,18 @@ fn write_token(dir: &Path, secret: &str) -> PathBuf {
 }
 
 fn code(e: &anyhow::Error) -> Option<tonic::Code> {
-    e.chain().find_map(|c| c.downcast_ref::<tonic::Status>()).map(|s| s.code())
+    e.chain()
+        .find_map(|c| c.downcast_ref::<tonic::Status>())
+        .map(|s| s.code())
 }
 
 fn assert_refused<T: std::fmt::Debug>(r: anyhow::Result<T>, what: &str) {
     let e = r.expect_err(&format!("{what}: accepted without the right token"));
-    assert_eq!(code(&e), Some(tonic::Code::Unauthenticated), "{what}: {e:#}");
+    assert_eq!(
+        code(&e),
+        Some(tonic::Code::Unauthenticated),
+        "{what}: {e:#}"
+    );
 }
 
 fn inserts(sink: &mut GrpcTransitionSink, actor: u32, n: usize) {
@@ -63,10 +71,16 @@ fn all_refused(ep: &str, opts: &ClientOptions) -> u64 {
     let mut status = GrpcStatusClient::connect_with(ep, opts).unwrap();
     assert_refused(status.get(), "status Get");
     let mut publisher = GrpcWeightsPublisher::connect_with(ep, opts).unwrap();
-    let w = PolicyWeights { version: 99, num_timesteps: 1, safetensors: vec![0; 16] };
+    let w = PolicyWeights {
+        version: 99,
+        num_timesteps: 1,
+        safetensors: vec![0; 16],
+    };
     assert_refused(publisher.publish(&w), "Publish");
     let mut source = GrpcBatchSource::connect_with(ep, opts).unwrap();
-    let e = source.sample(2).expect_err("SampleStream accepted without the right token");
+    let e = source
+        .sample(2)
+        .expect_err("SampleStream accepted without the right token");
     assert!(e.to_string().contains("bearer token"), "{e:#}");
     // The actor's sink ends its stream on the refusal, so sending or flushing fails.
     let mut sink = GrpcTransitionSink::connect_with(ep, opts).unwrap();
@@ -81,7 +95,10 @@ fn all_refused(ep: &str, opts: &ClientOptions) -> u64 {
     let e = loop {
         match sub.poll_latest() {
             Err(e) => break e,
-            Ok(_) => assert!(start.elapsed() < Duration::from_secs(10), "subscriber not refused"),
+            Ok(_) => assert!(
+                start.elapsed() < Duration::from_secs(10),
+                "subscriber not refused"
+            ),
         }
         std::thread::sleep(Duration::from_millis(20));
     };
@@ -97,7 +114,11 @@ fn all_work(ep: &str, opts: &ClientOptions) {
     let mut source = GrpcBatchSource::connect_with(ep, opts).unwrap();
     assert_eq!(source.sample(4).unwrap().len(), 4);
     let mut publisher = GrpcWeightsPublisher::connect_with(ep, opts).unwrap();
-    let w = PolicyWeights { version: 1, num_timesteps: 7, safetensors: vec![3; 64] };
+    let w = PolicyWeights {
+        version: 1,
+        num_timesteps: 7,
+        safetensors: vec![3; 64],
+    };
     publisher.publish(&w).unwrap();
     let mut sub = GrpcWeightsSubscriber::connect_with(ep, opts).unwrap();
     let start = Instant::now();
@@ -105,12 +126,20 @@ fn all_work(ep: &str, opts: &ClientOptions) {
         if let Some(w) = sub.poll_latest().unwrap() {
             break w;
         }
-        assert!(start.elapsed() < Duration::from_secs(10), "no weights with the right token");
+        assert!(
+            start.elapsed() < Duration::from_secs(10),
+            "no weights with the right token"
+        );
         std::thread::sleep(Duration::from_millis(10));
     };
     assert_eq!(got.version, 1);
     let mut status = GrpcStatusClient::connect_with(ep, opts).unwrap();
-    status.update(pb::TrainingStatus { global_env_steps: 42, ..Default::default() }).unwrap();
+    status
+        .update(pb::TrainingStatus {
+            global_env_steps: 42,
+            ..Default::default()
+        })
+        .unwrap();
     assert_eq!(status.get().unwrap().global_env_steps, 42);
 }
 
@@ -118,8 +147,11 @@ fn all_work(ep: &str, opts: &ClientOptions) {
 fn missing_and_wrong_tokens_are_refused_counted_and_logged() {
     let dir = temp_dir("token");
     let file = write_token(&dir, SECRET);
-    let mut server =
-        ReplayProcess::start_with("auth_token", 16, &format!("[auth]\ntoken_file = {file:?}\n"));
+    let mut server = ReplayProcess::start_with(
+        "auth_token",
+        16,
+        &format!("[auth]\ntoken_file = {file:?}\n"),
+    );
     let ep = server.endpoint();
     let right = ClientOptions::with_token(Token::new(SECRET).unwrap());
     let wrong = ClientOptions::with_token(Token::new("test-secret-0123456789abcdeX").unwrap());
@@ -130,12 +162,27 @@ fn missing_and_wrong_tokens_are_refused_counted_and_logged() {
     all_work(&ep, &right);
     server.assert_alive();
 
-    let stats = GrpcReplayAdmin::connect_with(&ep, &right).unwrap().info().unwrap();
-    assert_eq!(stats.auth_refused, refused, "refusals counted in ReplayStats.auth_refused");
-    assert_eq!(stats.size, 12, "only the authenticated actor's transitions are stored");
+    let stats = GrpcReplayAdmin::connect_with(&ep, &right)
+        .unwrap()
+        .info()
+        .unwrap();
+    assert_eq!(
+        stats.auth_refused, refused,
+        "refusals counted in ReplayStats.auth_refused"
+    );
+    assert_eq!(
+        stats.size, 12,
+        "only the authenticated actor's transitions are stored"
+    );
     let log = server.log();
-    let logged = log.lines().filter(|l| l.contains("refused request") && l.contains("127.0.0.1")).count();
-    assert_eq!(logged as u64, refused, "refusals logged with the peer address:\n{log}");
+    let logged = log
+        .lines()
+        .filter(|l| l.contains("refused request") && l.contains("127.0.0.1"))
+        .count();
+    assert_eq!(
+        logged as u64, refused,
+        "refusals logged with the peer address:\n{log}"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -143,7 +190,8 @@ fn missing_and_wrong_tokens_are_refused_counted_and_logged() {
 fn tls_and_token_round_trip() {
     let dir = temp_dir("tls");
     let file = write_token(&dir, SECRET);
-    let cert = rcgen::generate_simple_self_signed(vec!["localhost".into(), "127.0.0.1".into()]).unwrap();
+    let cert =
+        rcgen::generate_simple_self_signed(vec!["localhost".into(), "127.0.0.1".into()]).unwrap();
     let (cert_pem, key_pem) = (cert.cert.pem(), cert.signing_key.serialize_pem());
     let (cert_file, key_file) = (dir.join("cert.pem"), dir.join("key.pem"));
     std::fs::write(&cert_file, &cert_pem).unwrap();
@@ -151,24 +199,45 @@ fn tls_and_token_round_trip() {
     let mut server = ReplayProcess::start_with(
         "auth_tls",
         16,
-        &format!("[auth]\ntoken_file = {file:?}\ntls_cert = {cert_file:?}\ntls_key = {key_file:?}\n"),
+        &format!(
+            "[auth]\ntoken_file = {file:?}\ntls_cert = {cert_file:?}\ntls_key = {key_file:?}\n"
+        ),
     );
     let https = format!("https://{}", server.addr);
     let ca: std::sync::Arc<[u8]> = cert_pem.into_bytes().into();
-    let right = ClientOptions { token: Some(Token::new(SECRET).unwrap()), tls_ca: Some(ca.clone()) };
+    let right = ClientOptions {
+        token: Some(Token::new(SECRET).unwrap()),
+        tls_ca: Some(ca.clone()),
+    };
 
     // Plain HTTP/2 to a TLS port fails; https without a CA fails before connecting.
     let plain = ClientOptions::with_token(Token::new(SECRET).unwrap());
-    assert!(GrpcReplayAdmin::connect_with(&server.endpoint(), &plain).unwrap().info().is_err());
-    let e = GrpcReplayAdmin::connect_with(&https, &plain).err().expect("https without a CA");
+    assert!(GrpcReplayAdmin::connect_with(&server.endpoint(), &plain)
+        .unwrap()
+        .info()
+        .is_err());
+    let e = GrpcReplayAdmin::connect_with(&https, &plain)
+        .err()
+        .expect("https without a CA");
     assert!(e.to_string().contains("tls_ca"), "{e:#}");
     // TLS without the token is still refused.
-    let anonymous = ClientOptions { token: None, tls_ca: Some(ca) };
-    assert_refused(GrpcReplayAdmin::connect_with(&https, &anonymous).unwrap().info(), "Info over TLS");
+    let anonymous = ClientOptions {
+        token: None,
+        tls_ca: Some(ca),
+    };
+    assert_refused(
+        GrpcReplayAdmin::connect_with(&https, &anonymous)
+            .unwrap()
+            .info(),
+        "Info over TLS",
+    );
 
     all_work(&https, &right);
     server.assert_alive();
-    let stats = GrpcReplayAdmin::connect_with(&https, &right).unwrap().info().unwrap();
+    let stats = GrpcReplayAdmin::connect_with(&https, &right)
+        .unwrap()
+        .info()
+        .unwrap();
     assert_eq!((stats.size, stats.auth_refused), (12, 1));
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -197,22 +266,41 @@ fn serve_fails(args: &[&str]) -> String {
     };
     let mut err = String::new();
     std::io::Read::read_to_string(child.stderr.as_mut().unwrap(), &mut err).unwrap();
-    assert!(!status.success(), "replay serve {args:?} exited successfully:\n{err}");
+    assert!(
+        !status.success(),
+        "replay serve {args:?} exited successfully:\n{err}"
+    );
     err
 }
 
 #[test]
 fn open_bind_without_token_and_bad_token_files_fail_at_start() {
-    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
     let open = format!("0.0.0.0:{port}");
     let err = serve_fails(&["--transport", "grpc", "--listen", &open]);
     assert!(err.contains("without an auth token"), "{err}");
     let dir = temp_dir("bad");
     let missing = dir.join("missing").display().to_string();
-    let err = serve_fails(&["--transport", "grpc", "--listen", &open, "--token-file", &missing]);
+    let err = serve_fails(&[
+        "--transport",
+        "grpc",
+        "--listen",
+        &open,
+        "--token-file",
+        &missing,
+    ]);
     assert!(err.contains("replay.auth.token_file"), "{err}");
     let short = write_token(&dir, "short");
-    let err = serve_fails(&["--transport", "grpc", "--token-file", short.to_str().unwrap()]);
+    let err = serve_fails(&[
+        "--transport",
+        "grpc",
+        "--token-file",
+        short.to_str().unwrap(),
+    ]);
     assert!(err.contains("at least 16 characters"), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -42,7 +42,10 @@ pub struct AuthConfig {
 
 impl Validate for AuthConfig {
     fn validate(&self, prefix: &str) -> Result<(), ConfigError> {
-        let shown = |p: &Option<PathBuf>| p.as_ref().map_or("(unset)".into(), |p| p.display().to_string());
+        let shown = |p: &Option<PathBuf>| {
+            p.as_ref()
+                .map_or("(unset)".into(), |p| p.display().to_string())
+        };
         match (&self.tls_cert, &self.tls_key) {
             (Some(_), None) => Err(ConfigError::invalid(
                 join(prefix, "tls_key"),
@@ -72,8 +75,14 @@ impl std::fmt::Debug for Token {
 impl Token {
     pub fn new(secret: &str) -> anyhow::Result<Self> {
         let secret = secret.trim();
-        anyhow::ensure!(secret.len() >= 16, "auth token must have at least 16 characters");
-        anyhow::ensure!(secret.chars().all(|c| c.is_ascii_graphic()), "auth token must be printable ASCII");
+        anyhow::ensure!(
+            secret.len() >= 16,
+            "auth token must have at least 16 characters"
+        );
+        anyhow::ensure!(
+            secret.chars().all(|c| c.is_ascii_graphic()),
+            "auth token must be printable ASCII"
+        );
         Ok(Self(secret.into()))
     }
 
@@ -87,9 +96,9 @@ impl Token {
             return Self::read_named(Path::new(&path), &format!("${TOKEN_FILE_ENV}")).map(Some);
         }
         match std::env::var(TOKEN_ENV) {
-            Ok(s) if !s.trim().is_empty() => {
-                Self::new(&s).map(Some).map_err(|e| e.context(format!("${TOKEN_ENV}")))
-            }
+            Ok(s) if !s.trim().is_empty() => Self::new(&s)
+                .map(Some)
+                .map_err(|e| e.context(format!("${TOKEN_ENV}"))),
             _ => Ok(None),
         }
     }
@@ -132,7 +141,9 @@ impl Token {
     }
 
     fn header(&self) -> MetadataValue<tonic::metadata::Ascii> {
-        format!("Bearer {}", self.0).parse().expect("token is printable ASCII")
+        format!("Bearer {}", self.0)
+            .parse()
+            .expect("token is printable ASCII")
     }
 }
 
@@ -171,7 +182,9 @@ impl ServerAuth {
 
 impl tonic::service::Interceptor for ServerAuth {
     fn call(&mut self, request: Request<()>) -> Result<Request<()>, Status> {
-        let Some(token) = &self.token else { return Ok(request) };
+        let Some(token) = &self.token else {
+            return Ok(request);
+        };
         let expected = token.header();
         let ok = request
             .metadata()
@@ -182,7 +195,10 @@ impl tonic::service::Interceptor for ServerAuth {
             Ok(request)
         } else {
             let n = self.refused.fetch_add(1, Ordering::Relaxed) + 1;
-            let peer = request.remote_addr().map(|a| a.to_string()).unwrap_or_else(|| "unknown".into());
+            let peer = request
+                .remote_addr()
+                .map(|a| a.to_string())
+                .unwrap_or_else(|| "unknown".into());
             tracing::warn!(%peer, refused_total = n, "refused request: missing or wrong bearer token");
             Err(Status::unauthenticated("missing or wrong bearer token"))
         }
@@ -204,7 +220,9 @@ impl ClientAuth {
 impl tonic::service::Interceptor for ClientAuth {
     fn call(&mut self, mut request: Request<()>) -> Result<Request<()>, Status> {
         if let Some(token) = &self.token {
-            request.metadata_mut().insert("authorization", token.header());
+            request
+                .metadata_mut()
+                .insert("authorization", token.header());
         }
         Ok(request)
     }
@@ -226,7 +244,9 @@ impl ClientOptions {
         let (ca, field) = match &cfg.tls_ca {
             Some(p) => (Some(p.clone()), "replay.auth.tls_ca".to_string()),
             None => (
-                std::env::var_os(TLS_CA_ENV).filter(|p| !p.is_empty()).map(PathBuf::from),
+                std::env::var_os(TLS_CA_ENV)
+                    .filter(|p| !p.is_empty())
+                    .map(PathBuf::from),
                 format!("${TLS_CA_ENV}"),
             ),
         };
@@ -242,7 +262,10 @@ impl ClientOptions {
     }
 
     pub fn with_token(token: Token) -> Self {
-        Self { token: Some(token), tls_ca: None }
+        Self {
+            token: Some(token),
+            tls_ca: None,
+        }
     }
 }
 
@@ -256,7 +279,11 @@ pub fn set_client_defaults(opts: ClientOptions) {
 
 /// The options set by [`set_client_defaults`], else those of the environment alone.
 pub fn client_defaults() -> anyhow::Result<ClientOptions> {
-    if let Some(o) = CLIENT_DEFAULTS.read().unwrap_or_else(|p| p.into_inner()).as_ref() {
+    if let Some(o) = CLIENT_DEFAULTS
+        .read()
+        .unwrap_or_else(|p| p.into_inner())
+        .as_ref()
+    {
         return Ok(o.clone());
     }
     ClientOptions::load(&AuthConfig::default())
@@ -291,8 +318,12 @@ mod tests {
     #[test]
     fn right_token_passes_wrong_or_missing_is_refused_and_counted() {
         let mut server = ServerAuth::new(Some(Token::new(SECRET).unwrap()));
-        assert!(server.call(with_header(Some(&format!("Bearer {SECRET}")))).is_ok());
-        let e = server.call(with_header(Some("Bearer 0123456789abcdef-wrong!"))).unwrap_err();
+        assert!(server
+            .call(with_header(Some(&format!("Bearer {SECRET}"))))
+            .is_ok());
+        let e = server
+            .call(with_header(Some("Bearer 0123456789abcdef-wrong!")))
+            .unwrap_err();
         assert_eq!(e.code(), tonic::Code::Unauthenticated);
         assert!(server.call(with_header(None)).is_err());
         assert_eq!(server.refused(), 2);
@@ -324,19 +355,36 @@ mod tests {
         let token = Token::generate().unwrap();
         token.write(&path).unwrap();
         use std::os::unix::fs::PermissionsExt;
-        assert_eq!(std::fs::metadata(&path).unwrap().permissions().mode() & 0o777, 0o600);
-        let cfg = AuthConfig { token_file: Some(path.clone()), ..Default::default() };
+        assert_eq!(
+            std::fs::metadata(&path).unwrap().permissions().mode() & 0o777,
+            0o600
+        );
+        let cfg = AuthConfig {
+            token_file: Some(path.clone()),
+            ..Default::default()
+        };
         let loaded = ClientOptions::load(&cfg).unwrap().token.unwrap();
         let mut client = ClientAuth::new(Some(loaded));
-        assert!(ServerAuth::new(Some(token)).call(client.call(Request::new(())).unwrap()).is_ok());
+        assert!(ServerAuth::new(Some(token))
+            .call(client.call(Request::new(())).unwrap())
+            .is_ok());
 
-        let missing = AuthConfig { token_file: Some(dir.join("nope")), ..Default::default() };
+        let missing = AuthConfig {
+            token_file: Some(dir.join("nope")),
+            ..Default::default()
+        };
         let e = format!("{:#}", Token::load(&missing).unwrap_err());
         assert!(e.contains("replay.auth.token_file"), "{e}");
         std::fs::write(&path, "short\n").unwrap();
         let e = format!("{:#}", Token::load(&cfg).unwrap_err());
-        assert!(e.contains("replay.auth.token_file") && e.contains("16 characters"), "{e}");
-        let no_ca = AuthConfig { tls_ca: Some(dir.join("ca.pem")), ..cfg };
+        assert!(
+            e.contains("replay.auth.token_file") && e.contains("16 characters"),
+            "{e}"
+        );
+        let no_ca = AuthConfig {
+            tls_ca: Some(dir.join("ca.pem")),
+            ..cfg
+        };
         std::fs::write(&path, format!("{SECRET}\n")).unwrap();
         let e = format!("{:#}", ClientOptions::load(&no_ca).unwrap_err());
         assert!(e.contains("replay.auth.tls_ca"), "{e}");
@@ -345,9 +393,20 @@ mod tests {
 
     #[test]
     fn tls_cert_and_key_go_together() {
-        let both = AuthConfig { tls_cert: Some("c".into()), tls_key: Some("k".into()), ..Default::default() };
+        let both = AuthConfig {
+            tls_cert: Some("c".into()),
+            tls_key: Some("k".into()),
+            ..Default::default()
+        };
         assert!(both.validate("replay.auth").is_ok());
-        let half = AuthConfig { tls_key: Some("k".into()), ..Default::default() };
-        assert!(half.validate("replay.auth").unwrap_err().to_string().contains("replay.auth.tls_cert"));
+        let half = AuthConfig {
+            tls_key: Some("k".into()),
+            ..Default::default()
+        };
+        assert!(half
+            .validate("replay.auth")
+            .unwrap_err()
+            .to_string()
+            .contains("replay.auth.tls_cert"));
     }
 }

@@ -15,7 +15,11 @@ use crate::core::Core;
 const POLL: Duration = Duration::from_millis(100);
 
 /// Starts the writer thread; it ends when the core shuts down.
-pub fn spawn(core: Arc<Core>, dir: PathBuf, every: Duration) -> Result<std::thread::JoinHandle<()>> {
+pub fn spawn(
+    core: Arc<Core>,
+    dir: PathBuf,
+    every: Duration,
+) -> Result<std::thread::JoinHandle<()>> {
     tracing::info!("periodic checkpoint every {every:?} into {}", dir.display());
     std::thread::Builder::new()
         .name("checkpoint".into())
@@ -27,7 +31,11 @@ fn run(core: &Core, dir: &std::path::Path, every: Duration) {
     // What start-up restored is on disk already; an empty new buffer needs no file.
     let mut written = {
         let inner = core.lock();
-        if inner.last_checkpoint.is_empty() { 0 } else { inner.total_inserted }
+        if inner.last_checkpoint.is_empty() {
+            0
+        } else {
+            inner.total_inserted
+        }
     };
     let mut due = Instant::now() + every;
     while !core.is_shutdown() {

@@ -14,7 +14,12 @@ use support::*;
 fn kill_9_loses_at_most_one_period() {
     let ckpt = temp_dir("periodic");
     let dir = ckpt.display().to_string();
-    let args = ["--checkpoint-dir", dir.as_str(), "--checkpoint-every-s", "1"];
+    let args = [
+        "--checkpoint-dir",
+        dir.as_str(),
+        "--checkpoint-every-s",
+        "1",
+    ];
     let mut server = Server::start("grpc", &unique("p"), free_port(), &args);
     let sent = actor_transitions(0, 50);
     let mut sink = GrpcTransitionSink::connect(&server.endpoint).unwrap();
@@ -34,14 +39,25 @@ fn kill_9_loses_at_most_one_period() {
         if items == Some(50) {
             break;
         }
-        assert!(start.elapsed() < Duration::from_secs(10), "no periodic checkpoint of 50 items: {items:?}");
+        assert!(
+            start.elapsed() < Duration::from_secs(10),
+            "no periodic checkpoint of 50 items: {items:?}"
+        );
         std::thread::sleep(Duration::from_millis(50));
     }
     server.child.kill().unwrap(); // SIGKILL: no shutdown checkpoint.
     server.child.wait().unwrap();
 
-    let server = Server::start("grpc", &unique("p"), free_port(), &["--checkpoint-dir", dir.as_str()]);
-    let stats = GrpcReplayAdmin::connect(&server.endpoint).unwrap().info().unwrap();
+    let server = Server::start(
+        "grpc",
+        &unique("p"),
+        free_port(),
+        &["--checkpoint-dir", dir.as_str()],
+    );
+    let stats = GrpcReplayAdmin::connect(&server.endpoint)
+        .unwrap()
+        .info()
+        .unwrap();
     assert_eq!(stats.size, 50, "restored after kill -9");
     let expected = expected(1, 50);
     let mut learner = GrpcBatchSource::connect(&server.endpoint).unwrap();

@@ -26,7 +26,9 @@ pub fn server_config(cfg: &AuthConfig) -> Result<Option<ServerTlsConfig>> {
         (Some(_), None) => bail!("replay.auth.tls_key must be set together with tls_cert"),
         (None, Some(_)) => bail!("replay.auth.tls_cert must be set together with tls_key"),
     };
-    Ok(Some(ServerTlsConfig::new().identity(Identity::from_pem(cert, key))))
+    Ok(Some(
+        ServerTlsConfig::new().identity(Identity::from_pem(cert, key)),
+    ))
 }
 
 /// The client's TLS settings for `endpoint`: `None` for `http://`; for `https://` the CA
@@ -42,7 +44,9 @@ pub fn client_config(endpoint: &str, ca_pem: Option<&[u8]>) -> Result<Option<Cli
             super::TLS_CA_ENV
         );
     };
-    Ok(Some(ClientTlsConfig::new().ca_certificate(Certificate::from_pem(ca))))
+    Ok(Some(
+        ClientTlsConfig::new().ca_certificate(Certificate::from_pem(ca)),
+    ))
 }
 
 #[cfg(test)]
@@ -52,11 +56,15 @@ mod tests {
     #[test]
     fn http_needs_nothing_https_needs_a_ca() {
         assert!(client_config("http://127.0.0.1:1", None).unwrap().is_none());
-        let e = client_config("https://127.0.0.1:1", None).unwrap_err().to_string();
+        let e = client_config("https://127.0.0.1:1", None)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("tls_ca"), "{e}");
-        assert!(client_config("https://127.0.0.1:1", Some(b"-----BEGIN CERTIFICATE-----"))
-            .unwrap()
-            .is_some());
+        assert!(
+            client_config("https://127.0.0.1:1", Some(b"-----BEGIN CERTIFICATE-----"))
+                .unwrap()
+                .is_some()
+        );
     }
 
     #[test]
@@ -72,9 +80,18 @@ mod tests {
             ..Default::default()
         };
         let e = server_config(&cfg).unwrap_err().to_string();
-        assert!(e.contains("replay.auth.tls_cert") && e.contains("not a PEM"), "{e}");
-        let cfg = AuthConfig { tls_cert: Some(junk), ..Default::default() };
-        assert!(server_config(&cfg).unwrap_err().to_string().contains("tls_key"));
+        assert!(
+            e.contains("replay.auth.tls_cert") && e.contains("not a PEM"),
+            "{e}"
+        );
+        let cfg = AuthConfig {
+            tls_cert: Some(junk),
+            ..Default::default()
+        };
+        assert!(server_config(&cfg)
+            .unwrap_err()
+            .to_string()
+            .contains("tls_key"));
         let _ = std::fs::remove_dir_all(&dir);
     }
 }
