@@ -182,6 +182,18 @@ mod tests {
     }
 
     #[test]
+    fn serialized_configs_parse_back_with_and_without_auth() {
+        // The launcher writes the run's config with toml::to_string for its child processes.
+        let mut c = ReplayConfig::default();
+        let back: ReplayConfig = from_toml(&toml::to_string(&c).unwrap()).unwrap();
+        assert_eq!(back, c);
+        c.auth.token_file = Some("/run/secrets/t".into());
+        c.auth.tls_ca = Some("ca.pem".into());
+        let back: ReplayConfig = from_toml(&toml::to_string(&c).unwrap()).unwrap();
+        assert_eq!(back, c);
+    }
+
+    #[test]
     fn bad_values_name_the_field() {
         let c = ReplayConfig {
             min_size_to_sample: 60_000,
