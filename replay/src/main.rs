@@ -112,47 +112,8 @@ enum Command {
     /// Bounded load test on loopback: `replay serve` as a child, actors and a learner over
     /// gRPC; memory, throughput and queue depths every interval, and their summary.
     Soak {
-        #[arg(long, default_value_t = 64)]
-        actors: usize,
-        /// Seconds in all, filling the table included.
-        #[arg(long, default_value_t = 600.0)]
-        duration: f64,
-        /// Seconds between rows.
-        #[arg(long, default_value_t = 5.0)]
-        interval: f64,
-        /// Transitions per second per actor.
-        #[arg(long, default_value_t = 20.0)]
-        rate: f64,
-        #[arg(long, default_value_t = 300)]
-        leaves: usize,
-        #[arg(long, default_value_t = 100)]
-        episode_len: u32,
-        #[arg(long, default_value_t = 64)]
-        batch_size: usize,
-        /// Learner's simulated gradient-step time per batch.
-        #[arg(long, default_value_t = 0.0)]
-        learner_step_ms: f64,
-        #[arg(long, default_value_t = 20_000)]
-        capacity: usize,
-        #[arg(long, default_value_t = 1_000)]
-        min_size_to_sample: u64,
-        /// Rate limiter samples per insert (0: MinSize only).
-        #[arg(long, default_value_t = 2.0)]
-        samples_per_insert: f64,
-        #[arg(long, default_value_t = 6_400.0)]
-        error_buffer: f64,
-        /// Seconds between weight publishes (0: none).
-        #[arg(long, default_value_t = 2.0)]
-        weights_interval: f64,
-        /// Size of each published weights blob.
-        #[arg(long, default_value_t = 2048)]
-        weights_kib: usize,
-        /// Service port on 127.0.0.1 (0: a free one).
-        #[arg(long, default_value_t = 0)]
-        port: u16,
-        /// The `replay` binary to start as the service (default: this one).
-        #[arg(long)]
-        replay_bin: Option<PathBuf>,
+        #[command(flatten)]
+        args: replay::soak::SoakArgs,
         /// Print the report as JSON instead of a table.
         #[arg(long)]
         json: bool,
@@ -256,44 +217,7 @@ fn main() -> Result<()> {
                 println!("{r:#?}");
             }
         }
-        Command::Soak {
-            actors,
-            duration,
-            interval,
-            rate,
-            leaves,
-            episode_len,
-            batch_size,
-            learner_step_ms,
-            capacity,
-            min_size_to_sample,
-            samples_per_insert,
-            error_buffer,
-            weights_interval,
-            weights_kib,
-            port,
-            replay_bin,
-            json,
-            out,
-        } => {
-            let args = replay::soak::SoakArgs {
-                actors,
-                duration_s: duration,
-                interval_s: interval,
-                rate,
-                leaves,
-                episode_len,
-                batch_size,
-                learner_step_ms,
-                capacity,
-                min_size_to_sample,
-                samples_per_insert,
-                error_buffer,
-                weights_interval_s: weights_interval,
-                weights_kib,
-                port,
-                replay_bin,
-            };
+        Command::Soak { args, json, out } => {
             let r = replay::soak::run(&args)?;
             let text = serde_json::to_string(&r)?;
             if let Some(path) = out {

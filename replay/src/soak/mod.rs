@@ -26,28 +26,49 @@ pub use report::{Row, Summary};
 use service::{Service, ServiceConfig};
 pub use table::render;
 
-#[derive(Clone, Debug, Serialize)]
+/// `replay soak` options (also the report's record of what ran).
+#[derive(Clone, Debug, Serialize, clap::Args)]
 pub struct SoakArgs {
+    #[arg(long, default_value_t = 64)]
     pub actors: usize,
-    /// Seconds from the clients' start to the end, filling included.
+    /// Seconds from the clients' start to the end, filling the table included.
+    #[arg(long = "duration", default_value_t = 600.0)]
     pub duration_s: f64,
+    /// Seconds between rows.
+    #[arg(long = "interval", default_value_t = 5.0)]
     pub interval_s: f64,
     /// Transitions per second per actor.
+    #[arg(long, default_value_t = 20.0)]
     pub rate: f64,
+    #[arg(long, default_value_t = 300)]
     pub leaves: usize,
+    #[arg(long, default_value_t = 100)]
     pub episode_len: u32,
+    #[arg(long, default_value_t = 64)]
     pub batch_size: usize,
+    /// Learner's simulated gradient-step time per batch.
+    #[arg(long, default_value_t = 0.0)]
     pub learner_step_ms: f64,
+    #[arg(long, default_value_t = 20_000)]
     pub capacity: usize,
+    #[arg(long, default_value_t = 1_000)]
     pub min_size_to_sample: u64,
+    /// Rate limiter samples per insert (0: MinSize only).
+    #[arg(long, default_value_t = 2.0)]
     pub samples_per_insert: f64,
+    #[arg(long, default_value_t = 6_400.0)]
     pub error_buffer: f64,
-    /// Seconds between weight publishes (0: none), and the size of each.
+    /// Seconds between weight publishes (0: none).
+    #[arg(long = "weights-interval", default_value_t = 2.0)]
     pub weights_interval_s: f64,
+    /// Size of each published weights blob.
+    #[arg(long, default_value_t = 2048)]
     pub weights_kib: usize,
-    /// Loopback port of the service (0: a free one).
+    /// Service port on 127.0.0.1 (0: a free one).
+    #[arg(long, default_value_t = 0)]
     pub port: u16,
-    /// The `replay` binary to run as the service (None: this executable).
+    /// The `replay` binary to start as the service (default: this one).
+    #[arg(long)]
     pub replay_bin: Option<PathBuf>,
 }
 
