@@ -23,6 +23,12 @@ export LG_RESTART=no                    # a crash must fail the test, not loop
 export LG_TRANSPORT=${LG_TEST_TRANSPORT:-grpc} # the stack phase in either mode
 export LG_TOKEN=${LG_TOKEN:-lgtest-token-$(date +%s%N)} # replay refuses 0.0.0.0 without one
 STACK_TIMEOUT=${STACK_TIMEOUT:-240}      # seconds for the stack to become healthy / make progress
+# The quick preset with frequent learner checkpoints (the fault phase resumes from one) and no
+# end of training within the test.
+TEST_DIR=$(mktemp -d)
+sed -e 's/^checkpoint_every = .*/checkpoint_every = 100/' -e 's/^total_timesteps = .*/total_timesteps = 1000000/' \
+  "$ROOT/configs/quick.toml" >"$TEST_DIR/run.toml"
+export LG_CONFIG=${LG_CONFIG:-$TEST_DIR/run.toml}
 SERVICES=(replay learner actor)
 PY=python3
 /usr/bin/python3 -c 'import yaml' 2>/dev/null && PY=/usr/bin/python3 # docker-compose's own python
@@ -41,6 +47,7 @@ teardown() {
     dc logs --no-color --tail=40 >&2 2>/dev/null || true
   fi
   dc down -v --remove-orphans --timeout 10 >/dev/null 2>&1 || true
+  rm -rf "$TEST_DIR"
   exit "$rc"
 }
 trap teardown EXIT
@@ -158,7 +165,7 @@ LG_STATUS_SERVICE=${LG_STATUS_SERVICE:-replay}
 LG_STATUS_CMD=${LG_STATUS_CMD:-lunar-grasp status --endpoint=http://127.0.0.1:50051 --json}
 LG_STATUS_ENV_STEPS=${LG_STATUS_ENV_STEPS:-global_env_steps}
 LG_STATUS_GRAD_STEPS=${LG_STATUS_GRAD_STEPS:-gradient_steps}
-LG_STATUS_ACTORS=${LG_STATUS_ACTORS:-actors}
+LG_STATUS_ACTORS=${LG_STATUS_ACTORS:-live_actors}
 
 # Prints "env_steps gradient_steps actor_count" from one status query over gRPC.
 status_numbers() {
@@ -227,12 +234,12 @@ phase_stack() {
   dc up -d --scale actor=3 2>&1 | grep -v -E '^(Creating|Starting) ' >&2 || true
   wait_healthy "$STACK_TIMEOUT"
   local env grad
-  read -r env grad < <(wait_progress 3 0 0)
+  read -r env grad < <(wait_progress 3 0 0) || exit 1
   log "3 actors report; env steps $env, gradient steps $grad"
-  read -r env grad < <(wait_progress 3 "$env" "$grad")
+  read -r env grad < <(wait_progress 3 "$env" "$grad") || exit 1
   log "progress: env steps $env, gradient steps $grad"
   dc up -d --no-recreate --scale actor=5 2>&1 | grep -v -E '^(Creating|Starting) ' >&2 || true
-  read -r env grad < <(wait_progress 5 "$env" "$grad")
+  read -r env grad < <(wait_progress 5 "$env" "$grad") || exit 1
   log "5 actors report after scaling; env steps $env, gradient steps $grad"
   stack_ran=1
   phase_done stack
@@ -272,30 +279,54 @@ phase_actors() {
   phase_done actors
 }
 
-# Faults of issue 6 on the running stack (5 actors). Enabled with LG_FAULT_TESTS=1 once status
-# marks dead actors gone and services reconnect; LG_GONE_S bounds how fast status must notice.
+# Faults of issue 6 on the running stack (5 actors, gRPC), LG_FAULT_TESTS=1. Status must mark
+# a dead or cut-off actor gone within LG_GONE_S; the others, the learner and replay go on.
+LG_GONE_S=${LG_GONE_S:-30}
+# Waits until status shows $1 live actors (training need not advance); prints the seconds taken.
+wait_live() {
+  local want=$1 t=$SECONDS env grad actors
+  while :; do
+    if read -r env grad actors < <(status_numbers 2>/dev/null) && ((actors == want)); then
+      echo $((SECONDS - t))
+      return 0
+    fi
+    ((SECONDS - t < LG_GONE_S)) || fail "status did not show $want live actors within $LG_GONE_S s (last: ${actors:-?})"
+    sleep 1
+  done
+}
 phase_faults() {
-  local env grad id
-  read -r env grad < <(wait_progress 5 0 0)
+  local env grad id took container since
+  read -r env grad < <(wait_progress 5 0 0) || exit 1
   id=$(kill_actor)
-  read -r env grad < <(STACK_TIMEOUT=${LG_GONE_S:-30} wait_progress 4 "$env" "$grad")
-  log "kill -9 of actor $id: status shows 4 actors, training goes on (env $env, grad $grad)"
+  took=$(wait_live 4) || exit 1
+  read -r env grad < <(wait_progress 4 "$env" "$grad") || exit 1
+  log "kill -9 of actor ${id:0:12}: status shows it gone after ${took} s, training goes on (env $env, grad $grad)"
   dc up -d --no-recreate --scale actor=5 2>&1 | grep -v -E '^(Creating|Starting) ' >&2 || true
-  read -r env grad < <(wait_progress 5 "$env" "$grad")
+  read -r env grad < <(wait_progress 5 "$env" "$grad") || exit 1
   log "restarted actor rejoined: 5 actors (env $env, grad $grad)"
   id=$(dc ps -q actor | head -1)
   docker network disconnect "$NETWORK" "$id"
-  read -r env grad < <(STACK_TIMEOUT=${LG_GONE_S:-30} wait_progress 4 "$env" "$grad")
+  took=$(wait_live 4) || exit 1
+  read -r env grad < <(wait_progress 4 "$env" "$grad") || exit 1
+  log "actor ${id:0:12} cut off the network: gone after ${took} s, the others go on (env $env, grad $grad)"
   docker network connect "$NETWORK" "$id"
-  read -r env grad < <(wait_progress 5 "$env" "$grad")
-  log "actor cut off the network and reconnected: the others went on, it rejoined (env $env, grad $grad)"
-  docker kill -s KILL "$(dc ps -q learner)" >/dev/null
+  read -r env grad < <(wait_progress 5 "$env" "$grad") || exit 1
+  log "it reconnected and rejoined: 5 actors (env $env, grad $grad)"
+  container=$(dc ps -q learner)
+  docker kill -s KILL "$container" >/dev/null
+  docker wait "$container" >/dev/null || true
   dc start learner >/dev/null 2>&1
-  read -r env grad < <(wait_progress 5 "$env" "$grad")
-  log "learner killed and resumed: gradient steps went on from $grad"
+  read -r env grad < <(wait_progress 5 "$env" "$grad") || exit 1
+  docker logs "$container" 2>&1 | grep -E 'resumed.*n_updates=[1-9]' >&2 ||
+    fail "the restarted learner did not resume from a checkpoint"
+  log "learner killed and resumed from its checkpoint: gradient steps went on to $grad"
+  container=$(dc ps -q replay)
+  since=$(date -u +%Y-%m-%dT%H:%M:%S)
   dc restart -t 30 replay >/dev/null 2>&1
-  read -r env grad < <(wait_progress 5 "$env" "$grad")
-  log "replay restarted: actors and learner reconnected (env $env, grad $grad)"
+  read -r env grad < <(wait_progress 5 "$env" "$grad") || exit 1
+  docker logs --since "$since" "$container" 2>&1 | grep -E 'restored [1-9][0-9]* transitions' >&2 ||
+    fail "the restarted replay service restored nothing"
+  log "replay restarted from its checkpoint: actors and learner reconnected (env $env, grad $grad)"
   phase_done faults
 }
 

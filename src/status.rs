@@ -37,9 +37,11 @@ pub fn to_json(s: &pb::TrainingStatus) -> serde_json::Value {
             "ent_coef_loss": losses.ent_coef_loss, "learning_rate": losses.learning_rate,
         },
         "policy_version": s.policy_version,
+        "live_actors": s.live_actors,
         "actors": s.actors.iter().map(|a| serde_json::json!({
             "actor_id": a.actor_id, "host": a.host, "steps": a.steps, "episodes": a.episodes,
             "last_seen_unix_ms": a.last_seen_unix_ms, "policy_version": a.policy_version,
+            "alive": a.alive,
         })).collect::<Vec<_>>(),
         "evaluations": s.evaluations.iter().map(|e| serde_json::json!({
             "at_timesteps": e.at_timesteps, "episodes": e.episodes, "mean_reward": e.mean_reward,
@@ -87,6 +89,7 @@ pub fn to_table(s: &pb::TrainingStatus) -> String {
         ),
     );
     row("policy version", s.policy_version.to_string());
+    row("actors", format!("{} alive of {}", s.live_actors, s.actors.len()));
     out.push_str(&format!("\n  {:<6} {:<20} {:>10} {:>9} {:>8} {:>12}\n", "actor", "host", "steps", "episodes", "policy", "last seen"));
     for a in &s.actors {
         out.push_str(&format!(
@@ -96,7 +99,7 @@ pub fn to_table(s: &pb::TrainingStatus) -> String {
             a.steps,
             a.episodes,
             a.policy_version,
-            ago(a.last_seen_unix_ms)
+            if a.alive { ago(a.last_seen_unix_ms) } else { format!("gone, {}", ago(a.last_seen_unix_ms)) }
         ));
     }
     if !s.evaluations.is_empty() {
@@ -118,13 +121,20 @@ mod tests {
             run_id: "r1".into(),
             global_env_steps: 1234,
             gradient_steps: 56,
-            actors: vec![pb::ActorRow { actor_id: 3, host: "h".into(), steps: 99, ..Default::default() }],
+            actors: vec![
+                pb::ActorRow { actor_id: 3, host: "h".into(), steps: 99, alive: true, ..Default::default() },
+                pb::ActorRow { actor_id: 4, host: "h".into(), steps: 7, alive: false, last_seen_unix_ms: 1, ..Default::default() },
+            ],
+            live_actors: 1,
             ..Default::default()
         };
         let t = to_table(&s);
         assert!(t.contains("1234") && t.contains("56") && t.contains("99"), "{t}");
+        assert!(t.contains("1 alive of 2") && t.contains("gone,"), "{t}");
         let j = to_json(&s);
         assert_eq!(j["global_env_steps"], 1234);
         assert_eq!(j["actors"][0]["actor_id"], 3);
+        assert_eq!(j["live_actors"], 1);
+        assert_eq!(j["actors"][1]["alive"], false);
     }
 }

@@ -69,6 +69,27 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Pre-trains the PointNet encoder on synthetic shapes (sphere, box, cylinder, cone, torus,
+    /// slab; nothing downloaded) and writes its weights for `extractor.pretrained`.
+    PretrainPointnet {
+        /// Output safetensors file.
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 2000)]
+        steps: usize,
+        #[arg(long, default_value_t = 32)]
+        batch: usize,
+        /// Points per cloud.
+        #[arg(long, default_value_t = 256)]
+        points: usize,
+        /// XYZRGB input (pointnet with colour) instead of XYZ.
+        #[arg(long)]
+        colour: bool,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long)]
+        json: bool,
+    },
     /// Learning curves (success rate, mean reward, stage rates) of one or more runs to PNG.
     Plot {
         /// Run directories (each holding progress.csv, e.g. runs/<id>/tb); several = seeds.
@@ -149,6 +170,27 @@ fn main() -> Result<()> {
                 logs: log_dir.unwrap_or(defaults.logs),
             };
             learner::train::train(&cfg, &paths, transport, &endpoint, device, resume, &stop)?;
+        }
+        Command::PretrainPointnet { out, steps, batch, points, colour, seed, json } => {
+            use common::nn::pointnet_pretrain::{pretrain_pointnet, PretrainConfig};
+            let cfg = PretrainConfig { colour, steps, batch, points, seed, ..Default::default() };
+            let t = std::time::Instant::now();
+            let r = pretrain_pointnet(&cfg, &out)?;
+            let report = serde_json::json!({
+                "out": out.display().to_string(), "steps": steps, "seed": seed, "colour": colour,
+                "initial_loss": r.initial_loss, "final_loss": r.final_loss,
+                "test_accuracy": r.test_accuracy, "chance": 1.0 / common::nn::pointnet_pretrain::SHAPE_CLASSES as f64,
+                "wall_seconds": t.elapsed().as_secs_f64(),
+            });
+            if json {
+                println!("{report}");
+            } else {
+                println!(
+                    "{}: loss {:.3} -> {:.3}, test accuracy {:.3} (chance {:.3}), {:.0} s",
+                    out.display(), r.initial_loss, r.final_loss, r.test_accuracy,
+                    1.0 / common::nn::pointnet_pretrain::SHAPE_CLASSES as f64, t.elapsed().as_secs_f64()
+                );
+            }
         }
         Command::Plot { runs, out } => {
             for f in learner::plot::plot_runs(&runs, &out)? {

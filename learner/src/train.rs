@@ -148,8 +148,10 @@ fn status_message(
                 episodes: a.episodes,
                 last_seen_unix_ms: a.last_seen_unix_ms,
                 policy_version: a.last_policy_version,
+                alive: a.alive,
             })
             .collect(),
+        live_actors: stats.actors.iter().filter(|a| a.alive).count() as u32,
         evaluations: Vec::new(),
         updated_unix_ms: unix_ms(),
     }
@@ -212,6 +214,20 @@ fn log_evaluations(
     Ok(())
 }
 
+/// How long the learner waits for a restarting replay service before it gives up.
+const REPLAY_OUTAGE: Duration = Duration::from_secs(300);
+
+/// The replay service's stats; while it is unreachable (restarting), waits up to
+/// [`REPLAY_OUTAGE`] for it to come back.
+fn replay_info(admin: &mut GrpcReplayAdmin) -> Result<pb::ReplayStats> {
+    admin.info().or_else(|e| {
+        tracing::warn!("replay service unreachable ({e:#}); waiting up to {REPLAY_OUTAGE:?}");
+        let stats = admin.wait_ready(REPLAY_OUTAGE)?;
+        tracing::info!(size = stats.size, "replay service back");
+        Ok(stats)
+    })
+}
+
 fn save(agent: &Agent, num_timesteps: u64, dir: &Path) -> Result<()> {
     let t = Instant::now();
     checkpoint::save(agent, &Progress { num_timesteps, episodes: 0 }, dir)?;
@@ -241,7 +257,7 @@ pub fn train(
     let mut log = MetricsLogger::create(&paths.logs)?;
     let weights_every = cfg.replay.weights_every_gradient_steps.max(1);
     let mut version = agent.n_updates / weights_every;
-    let mut stats = ends.admin.info()?;
+    let mut stats = replay_info(&mut ends.admin)?;
     let (mut window, mut latest) = (Window::default(), TrainStats::default());
     let mut last_log_step = stats.total_inserted;
     let mut last_ckpt = agent.n_updates;
@@ -253,7 +269,7 @@ pub fn train(
     // Warm-up: actors act randomly until the first weights; report progress meanwhile.
     while !stop.load(Ordering::Relaxed) && stats.size < cfg.replay.min_size_to_sample && agent.n_updates == 0 {
         std::thread::sleep(Duration::from_millis(500));
-        stats = ends.admin.info()?;
+        stats = replay_info(&mut ends.admin)?;
         let dt = rate_t.elapsed().as_secs_f64();
         if dt >= 5.0 {
             rates = ((stats.total_inserted - rate_env) as f64 / dt, 0.0);
@@ -280,11 +296,14 @@ pub fn train(
         if agent.n_updates / weights_every > version || version == 0 {
             version = (agent.n_updates / weights_every).max(1);
             let w = PolicyWeights { version, num_timesteps: stats.total_inserted, safetensors: agent.export_policy()? };
-            ends.publisher.publish(&w)?;
-            tracing::debug!(version, "published weights");
+            match ends.publisher.publish(&w) {
+                Ok(()) => tracing::debug!(version, "published weights"),
+                // The replay service restarting: the next version goes out once it is back.
+                Err(e) => tracing::warn!(version, "publishing weights failed: {e:#}"),
+            }
         }
         if last_status.elapsed() >= Duration::from_secs(1) {
-            stats = ends.admin.info()?;
+            stats = replay_info(&mut ends.admin)?;
             let dt = rate_t.elapsed().as_secs_f64();
             if dt >= 5.0 {
                 rates = (

@@ -337,6 +337,7 @@ pub fn restore(core: &Core, dir: &Path) -> Result<Option<(u64, f64)>> {
             next_obs,
             stages,
         };
+        inner.recent.insert(actor_id, episode_id, step);
         inner.table.push(t).map_err(|e| anyhow::anyhow!("{e}"))?;
         n += 1;
     }

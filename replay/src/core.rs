@@ -12,6 +12,7 @@ use common::wire::{self, RejectReason, WireError};
 use proto::v1 as pb;
 
 use crate::limiter::RateLimiter;
+use crate::recent::RecentKeys;
 use crate::table::Table;
 
 pub fn unix_ms() -> u64 {
@@ -28,6 +29,35 @@ pub struct ActorStats {
     pub last_policy_version: u64,
     pub episodes: u64,
     pub host: String,
+    /// gRPC insert streams open from this actor now.
+    pub open_streams: u32,
+    /// Its iceoryx2 node is alive (checked by the iceoryx2 thread).
+    pub shm_node_alive: bool,
+}
+
+impl ActorStats {
+    /// Connected (an open stream or live node), or heard from within `timeout_ms`.
+    pub fn alive(&self, now_ms: u64, timeout_ms: u64) -> bool {
+        self.open_streams > 0
+            || self.shm_node_alive
+            || (self.last_seen_unix_ms > 0 && now_ms.saturating_sub(self.last_seen_unix_ms) < timeout_ms)
+    }
+}
+
+/// An open insert stream; dropping it closes the stream in the per-actor counters.
+pub struct StreamGuard {
+    core: Arc<Core>,
+    actor_id: u32,
+}
+
+impl Drop for StreamGuard {
+    fn drop(&mut self) {
+        let mut inner = self.core.lock();
+        let a = inner.actors.entry(self.actor_id).or_default();
+        // `last_seen` stays at its last transition: a peer found dead by keepalive is gone at once.
+        a.open_streams = a.open_streams.saturating_sub(1);
+        tracing::info!(actor_id = self.actor_id, open_streams = a.open_streams, "actor insert stream closed");
+    }
 }
 
 /// Inserts and samples per second over a sliding window of about 5 s.
@@ -64,6 +94,8 @@ pub struct Inner {
     pub blocked_samples: u32,
     pub last_checkpoint: String,
     pub episodes: Episodes,
+    pub recent: RecentKeys,
+    pub duplicates: u64,
     census: Option<(Instant, (usize, usize))>,
     rates: Rates,
 }
@@ -107,6 +139,8 @@ impl Core {
             blocked_samples: 0,
             last_checkpoint: String::new(),
             episodes: Episodes::default(),
+            recent: RecentKeys::default(),
+            duplicates: 0,
             census: None,
             rates: Rates::default(),
         };
@@ -134,6 +168,28 @@ impl Core {
         self.shutdown.load(Ordering::SeqCst)
     }
 
+    /// Counts an insert stream of `actor_id` as open until the guard drops.
+    pub fn open_stream(self: &Arc<Self>, actor_id: u32) -> StreamGuard {
+        let mut inner = self.lock();
+        let a = inner.actors.entry(actor_id).or_default();
+        a.open_streams += 1;
+        a.last_seen_unix_ms = unix_ms();
+        tracing::info!(actor_id, open_streams = a.open_streams, "actor connected");
+        StreamGuard { core: self.clone(), actor_id }
+    }
+
+    /// Marks which actors' iceoryx2 nodes are alive (all others are not).
+    pub fn set_shm_nodes_alive(&self, alive: &std::collections::HashSet<u32>) {
+        let mut inner = self.lock();
+        for (id, a) in inner.actors.iter_mut() {
+            let now = alive.contains(id);
+            if a.shm_node_alive && !now {
+                tracing::info!(actor_id = *id, "actor's iceoryx2 node gone");
+            }
+            a.shm_node_alive = now;
+        }
+    }
+
     fn count_rejection(inner: &mut Inner, actor_id: u32, e: &WireError) {
         inner.total_rejected += 1;
         *inner
@@ -153,6 +209,28 @@ impl Core {
 
     /// [`insert_request`](Self::insert_request) from a known peer (shown in the per-actor stats).
     pub fn insert_from(&self, req: &pb::InsertRequest, wait: bool, host: &str) -> pb::InsertResponse {
+        self.insert_inner(req, wait, host, None)
+    }
+
+    /// A waiting insert from a stream that may die meanwhile: once `cancelled` is set, the
+    /// rest of the request is left unstored (its sender resends it, unacknowledged, in full).
+    pub fn insert_cancellable(&self, req: &pb::InsertRequest, host: &str, cancelled: &AtomicBool) -> pb::InsertResponse {
+        self.insert_inner(req, true, host, Some(cancelled))
+    }
+
+    /// Notes that something arrived from `actor_id` now (liveness).
+    pub fn heard_from(&self, actor_id: u32) {
+        self.lock().actors.entry(actor_id).or_default().last_seen_unix_ms = unix_ms();
+    }
+
+    fn insert_inner(
+        &self,
+        req: &pb::InsertRequest,
+        wait: bool,
+        host: &str,
+        cancelled: Option<&AtomicBool>,
+    ) -> pb::InsertResponse {
+        let is_cancelled = || cancelled.is_some_and(|c| c.load(Ordering::Acquire));
         // Decode and validate outside the lock.
         let decoded: Vec<_> = req
             .transitions
@@ -173,9 +251,13 @@ impl Core {
                     continue;
                 }
             };
+            if inner.recent.contains(actor_id, w.header.episode_id, w.header.step) {
+                inner.duplicates += 1;
+                continue;
+            }
             if wait {
                 let mut counted = false;
-                while !inner.limiter.can_insert(1) && !self.is_shutdown() {
+                while !inner.limiter.can_insert(1) && !self.is_shutdown() && !is_cancelled() {
                     if !counted {
                         inner.blocked_inserts += 1;
                         counted = true;
@@ -189,6 +271,9 @@ impl Core {
                 if counted {
                     inner.blocked_inserts -= 1;
                 }
+                if is_cancelled() {
+                    break;
+                }
             }
             let header = w.header;
             match inner.table.insert(w) {
@@ -198,11 +283,11 @@ impl Core {
                     inner.total_inserted += 1;
                     let a = inner.actors.entry(actor_id).or_default();
                     a.inserted += 1;
-                    a.last_seen_unix_ms = unix_ms();
                     a.last_policy_version = header.policy_version;
                     if a.host.is_empty() && !host.is_empty() {
                         a.host = host.to_string();
                     }
+                    inner.recent.insert(actor_id, header.episode_id, header.step);
                     if header.step == 0 {
                         inner.episodes.drop_open(actor_id, header.episode_id);
                     }
@@ -370,6 +455,7 @@ impl Core {
             inner.rates.rates(total, sampled)
         };
         let batch = self.config.prefetch_batch_size as u64;
+        let now_ms = unix_ms();
         pb::ReplayStats {
             size: inner.table.len() as u64,
             capacity: inner.table.capacity() as u64,
@@ -388,6 +474,7 @@ impl Core {
                 .actors
                 .iter()
                 .map(|(&id, a)| pb::ActorCounters {
+                    alive: a.alive(now_ms, self.config.actor_timeout_s * 1000),
                     actor_id: id,
                     inserted: a.inserted,
                     rejected: a.rejected,
@@ -403,6 +490,7 @@ impl Core {
             last_checkpoint: inner.last_checkpoint.clone(),
             episodes: Some(inner.episodes.summary()),
             auth_refused: self.auth_refused.load(Ordering::Relaxed),
+            duplicates: inner.duplicates,
         }
     }
 }

@@ -146,3 +146,51 @@ fn periodic_writer_leaves_a_restorable_checkpoint_and_a_crash_mid_write_keeps_th
     assert!(!dir.join(format!("{name}.old")).exists());
     let _ = std::fs::remove_dir_all(dir);
 }
+
+#[test]
+fn resent_transitions_are_acknowledged_once_stored_even_across_a_restore() {
+    let core = Core::new(config(1, 0.0, 0.0));
+    let mut actor = SyntheticActor::new(3, 5, 8, 6);
+    let sent: Vec<_> = (0..10).map(|_| actor.next_transition()).collect();
+    let full = |ts: &[common::obs::Transition], seq| pb::InsertRequest {
+        seq,
+        transitions: ts.iter().map(|t| wire::encode_transition(t, false)).collect(),
+    };
+    core.insert_request(&full(&sent[..6], 1), true);
+    // The acknowledgement was lost: the client resends 4..6 with the new 6..10.
+    let resp = core.insert_request(&full(&sent[4..], 2), true);
+    assert!(resp.rejections.is_empty(), "{:?}", resp.rejections);
+    assert_eq!(resp.accepted, 10);
+    assert_eq!(core.stats(true).duplicates, 2);
+    assert_eq!(core.lock().table.len(), 10);
+    // After a restart from a checkpoint the stored keys are known again.
+    let dir = std::env::temp_dir().join(format!("replay-dup-unit-{}", std::process::id()));
+    crate::checkpoint::write(&core, &dir).unwrap();
+    let restored = Core::new(config(1, 0.0, 0.0));
+    crate::checkpoint::restore(&restored, &dir).unwrap().unwrap();
+    restored.insert_request(&full(&sent[7..], 3), true);
+    assert_eq!(restored.stats(true).duplicates, 3);
+    assert_eq!(restored.lock().table.len(), 10);
+    let _ = std::fs::remove_dir_all(dir);
+}
+
+#[test]
+fn a_cancelled_waiting_insert_stores_nothing_more() {
+    // spi 1, min 4, buffer 2: the 7th insert waits for a sample that never comes.
+    let core = Core::new(config(4, 1.0, 2.0));
+    let (mut actor, mut enc) = (SyntheticActor::new(0, 1, 4, 100), TransitionEncoder::new());
+    let mut reqs: Vec<_> = (0..7).map(|s| request(&mut actor, &mut enc, s)).collect();
+    let waiting = reqs.pop().unwrap();
+    for r in &reqs {
+        core.insert_request(r, true);
+    }
+    let cancelled = Arc::new(AtomicBool::new(false));
+    let (c, flag) = (core.clone(), cancelled.clone());
+    let waiter = std::thread::spawn(move || c.insert_cancellable(&waiting, "peer", &flag));
+    std::thread::sleep(Duration::from_millis(100));
+    assert_eq!(core.stats(true).rate_limiter.unwrap().blocked_inserts, 1);
+    cancelled.store(true, Ordering::Release);
+    waiter.join().unwrap();
+    assert_eq!(core.lock().table.len(), 6);
+    assert_eq!(core.stats(true).rate_limiter.unwrap().blocked_inserts, 0);
+}

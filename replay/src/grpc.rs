@@ -3,6 +3,7 @@
 
 use std::path::PathBuf;
 use std::pin::Pin;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -35,6 +36,77 @@ fn timeout_of(ms: u32) -> Option<Duration> {
     (ms > 0).then(|| Duration::from_millis(ms as u64))
 }
 
+/// Requests a stream holds received and not stored yet (our clients keep at most
+/// `INSERT_WINDOW` transitions, so at most as many requests, unacknowledged).
+const MAX_QUEUED_REQUESTS: usize = common::transport::grpc::INSERT_WINDOW;
+
+/// One insert stream. The reader keeps polling the connection while requests wait for the rate
+/// limiter, so a peer that goes away, or is found cut off by keepalive, closes its stream (and
+/// counts as gone) at once; what it sent and was not stored yet is dropped: the client resends
+/// every unacknowledged transition on its next stream.
+async fn insert_stream(
+    core: Arc<Core>,
+    mut incoming: Streaming<pb::InsertRequest>,
+    host: String,
+    tx: mpsc::Sender<Result<pb::InsertResponse, Status>>,
+) {
+    let (queue_tx, mut queue_rx) = mpsc::channel::<pb::InsertRequest>(MAX_QUEUED_REQUESTS);
+    let broken = Arc::new(AtomicBool::new(false));
+    let storer = {
+        let (core, broken, tx) = (core.clone(), broken.clone(), tx.clone());
+        tokio::spawn(async move {
+            while let Some(req) = queue_rx.recv().await {
+                let (c, host, flag) = (core.clone(), host.clone(), broken.clone());
+                // Validation, storage and rate-limiter waits block: keep them off the reactor.
+                let stored =
+                    tokio::task::spawn_blocking(move || c.insert_cancellable(&req, &host, &flag)).await;
+                if broken.load(Ordering::Acquire) {
+                    break;
+                }
+                let resp = stored.map_err(|e| Status::internal(format!("insert task: {e}")));
+                let failed = resp.is_err();
+                if tx.send(resp).await.is_err() || failed {
+                    break;
+                }
+            }
+        })
+    };
+    let mut open = None;
+    loop {
+        match incoming.next().await {
+            None => break,
+            Some(Ok(req)) => {
+                let Some(actor_id) = req.transitions.first().map(|t| t.actor_id) else { continue };
+                core.heard_from(actor_id);
+                if open.is_none() {
+                    open = Some(core.open_stream(actor_id));
+                }
+                // Beyond the window (a client that ignores acknowledgements) HTTP/2 flow control
+                // holds it back; our clients never get here, so their streams stay watched.
+                if queue_tx.send(req).await.is_err() {
+                    break;
+                }
+            }
+            Some(Err(status)) => {
+                // Undecodable or oversized messages end the stream with that status; a client
+                // that went away shows up here as a transport error.
+                if matches!(status.code(), tonic::Code::Unknown | tonic::Code::Cancelled) {
+                    tracing::debug!("insert stream closed: {status}");
+                } else {
+                    tracing::warn!("insert stream: {status}");
+                }
+                broken.store(true, Ordering::Release);
+                let _ = tx.send(Err(status)).await;
+                break;
+            }
+        }
+    }
+    drop(open);
+    // A clean end of the client's side: its last requests are still stored and acknowledged.
+    drop(queue_tx);
+    let _ = storer.await;
+}
+
 #[tonic::async_trait]
 impl pb::replay_server::Replay for ReplayService {
     type InsertStream = BoxStream<pb::InsertResponse>;
@@ -44,43 +116,8 @@ impl pb::replay_server::Replay for ReplayService {
         request: Request<Streaming<pb::InsertRequest>>,
     ) -> Result<Response<Self::InsertStream>, Status> {
         let host = request.remote_addr().map(|a| a.ip().to_string()).unwrap_or_default();
-        let mut incoming = request.into_inner();
-        let core = self.core.clone();
         let (tx, rx) = mpsc::channel(64);
-        tokio::spawn(async move {
-            loop {
-                let req = match incoming.next().await {
-                    None => break,
-                    Some(Ok(r)) => r,
-                    Some(Err(status)) => {
-                        // Undecodable or oversized messages end the stream with that status;
-                        // a client that went away shows up here as a transport error.
-                        if matches!(status.code(), tonic::Code::Unknown | tonic::Code::Cancelled) {
-                            tracing::debug!("insert stream closed: {status}");
-                        } else {
-                            tracing::warn!("insert stream: {status}");
-                        }
-                        let _ = tx.send(Err(status)).await;
-                        break;
-                    }
-                };
-                let (c, host) = (core.clone(), host.clone());
-                // Validation, storage and rate-limiter waits block: keep them off the reactor.
-                let resp =
-                    match tokio::task::spawn_blocking(move || c.insert_from(&req, true, &host)).await {
-                        Ok(r) => r,
-                        Err(e) => {
-                            let _ = tx
-                                .send(Err(Status::internal(format!("insert task: {e}"))))
-                                .await;
-                            break;
-                        }
-                    };
-                if tx.send(Ok(resp)).await.is_err() {
-                    break;
-                }
-            }
-        });
+        tokio::spawn(insert_stream(self.core.clone(), request.into_inner(), host, tx));
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
     }
 
@@ -317,6 +354,8 @@ impl Security {
     }
 }
 
+const KEEPALIVE: Duration = Duration::from_secs(5);
+
 /// Serves the three services on `listener` until `shutdown` resolves, with the security of
 /// `core.config.auth`.
 pub async fn serve(
@@ -360,7 +399,10 @@ pub fn router(
     let mut builder = tonic::transport::Server::builder()
         .initial_stream_window_size(STREAM_WINDOW)
         .initial_connection_window_size(CONNECTION_WINDOW)
-        .tcp_nodelay(true);
+        .tcp_nodelay(true)
+        // A peer cut off the network (no FIN) is found by ping within ~10 s, ending its streams.
+        .http2_keepalive_interval(Some(KEEPALIVE))
+        .http2_keepalive_timeout(Some(KEEPALIVE));
     if let Some(tls) = security.tls {
         builder = builder
             .tls_config(tls)

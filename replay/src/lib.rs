@@ -9,6 +9,7 @@ pub mod grpc;
 pub mod limiter;
 pub mod periodic;
 pub mod procfs;
+pub mod recent;
 pub mod serve;
 pub mod shm;
 pub mod soak;

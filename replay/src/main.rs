@@ -68,6 +68,10 @@ enum Command {
         /// Seconds between periodic checkpoints, 0 = off (overrides the config).
         #[arg(long)]
         checkpoint_every_s: Option<u64>,
+        /// Seconds of silence after which an actor without an open stream or live node
+        /// counts as gone (overrides the config).
+        #[arg(long)]
+        actor_timeout_s: Option<u64>,
         /// File holding the bearer token every client must send (overrides
         /// `replay.auth.token_file`; else $LUNAR_GRASP_TOKEN_FILE or $LUNAR_GRASP_TOKEN).
         #[arg(long)]
@@ -137,6 +141,7 @@ fn main() -> Result<()> {
             samples_per_insert,
             error_buffer,
             checkpoint_every_s,
+            actor_timeout_s,
             token_file,
         } => {
             let mut c = replay::serve::load_config(config.as_deref())?;
@@ -163,6 +168,9 @@ fn main() -> Result<()> {
             }
             if let Some(v) = checkpoint_every_s {
                 c.checkpoint_every_s = v;
+            }
+            if let Some(v) = actor_timeout_s {
+                c.actor_timeout_s = v;
             }
             if let Some(v) = token_file {
                 c.auth.token_file = Some(v);

@@ -15,6 +15,8 @@ use proto::v1 as pb;
 use crate::core::{self, Core};
 
 const STATS_EVERY: Duration = Duration::from_millis(20);
+/// How often the actors' iceoryx2 nodes are checked for liveness.
+const NODES_EVERY: Duration = Duration::from_secs(1);
 /// Transitions drained per loop iteration before serving the learner again.
 const DRAIN_PER_ROUND: usize = 512;
 /// How long a batch waits for its learner to attach before it is dropped.
@@ -60,6 +62,7 @@ fn run(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>>) -> Resu
     // Each sink numbers its messages: a gap means iceoryx2 lost or reordered one.
     let mut last_seq: std::collections::HashMap<u32, u64> = std::collections::HashMap::new();
     let mut last_stats = Instant::now() - STATS_EVERY;
+    let mut last_nodes = Instant::now() - NODES_EVERY;
     while !core.is_shutdown() {
         let mut busy = false;
         // Inserts: only while the limiter admits them; otherwise leave samples queued in
@@ -90,6 +93,7 @@ fn run(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>>) -> Resu
             match pb::InsertRequest::decode(bytes) {
                 Ok(req) => {
                     if let Some(t) = req.transitions.first() {
+                        core.heard_from(t.actor_id);
                         let prev = last_seq.insert(t.actor_id, req.seq).unwrap_or(0);
                         if req.seq != prev + 1 {
                             tracing::warn!(
@@ -141,6 +145,13 @@ fn run(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>>) -> Resu
                     pending.pop_front();
                 }
             }
+        }
+        if last_nodes.elapsed() >= NODES_EVERY {
+            match shm::alive_actor_nodes(&c.run_id) {
+                Ok(alive) => core.set_shm_nodes_alive(&alive),
+                Err(e) => tracing::debug!("{e:#}"),
+            }
+            last_nodes = Instant::now();
         }
         if last_stats.elapsed() >= STATS_EVERY {
             let _ = shm::publish(&stats_pub, &core.stats(false))?;

@@ -54,6 +54,9 @@ pub struct ReplayConfig {
     /// Seconds between periodic checkpoints into `checkpoint_dir` (0 = only on request and at
     /// shutdown): a crash loses at most this much of acknowledged transitions.
     pub checkpoint_every_s: u64,
+    /// An actor without an open insert stream (gRPC) or live node (iceoryx2) counts as gone
+    /// once nothing came from it for this many seconds (`alive` in the stats and status).
+    pub actor_timeout_s: u64,
     /// Learner: publish weights every this many gradient steps.
     pub weights_every_gradient_steps: u64,
     /// `[replay.auth]`: bearer token and TLS of every gRPC endpoint.
@@ -78,6 +81,7 @@ impl Default for ReplayConfig {
             max_message_mib: 64,
             checkpoint_dir: String::new(),
             checkpoint_every_s: 60,
+            actor_timeout_s: 10,
             weights_every_gradient_steps: 100,
             auth: AuthConfig::default(),
         }
@@ -124,6 +128,7 @@ impl Validate for ReplayConfig {
         check_range(prefix, "max_actors", self.max_actors, 1, 1024)?;
         check_range(prefix, "max_message_mib", self.max_message_mib, 1, 2047)?;
         check_range(prefix, "checkpoint_every_s", self.checkpoint_every_s, 0, 86_400)?;
+        check_range(prefix, "actor_timeout_s", self.actor_timeout_s, 1, 86_400)?;
         self.auth.validate(&join(prefix, "auth"))?;
         check_range(
             prefix,

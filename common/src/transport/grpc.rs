@@ -58,7 +58,9 @@ fn endpoint_of(endpoint: &str, tls_ca: Option<&[u8]>) -> Result<Endpoint> {
         .initial_connection_window_size(CONNECTION_WINDOW)
         .tcp_nodelay(true)
         .connect_timeout(Duration::from_secs(5))
-        .http2_keep_alive_interval(Duration::from_secs(20))
+        // A dead connection (peer gone, network cut) is found within ~20 s, then redialled.
+        .http2_keep_alive_interval(Duration::from_secs(10))
+        .keep_alive_timeout(Duration::from_secs(10))
         .keep_alive_while_idle(true);
     if let Some(tls) = crate::auth::tls::client_config(endpoint, tls_ca)? {
         ep = ep.tls_config(tls).with_context(|| format!("TLS for {endpoint}"))?;

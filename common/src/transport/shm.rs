@@ -22,6 +22,7 @@ use anyhow::{anyhow, Context, Result};
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::BackpressureAction;
+use iceoryx2::node::NodeView;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
 use prost::Message;
@@ -89,6 +90,30 @@ pub fn node(name: &str) -> Result<Node<Svc>> {
         );
     }
     Ok(node)
+}
+
+/// The iceoryx2 node name of actor `actor_id`'s transition sink in run `run_id`.
+pub fn actor_node_name(run_id: &str, actor_id: u32) -> String {
+    format!("lunar_grasp/{run_id}/actor-{actor_id}")
+}
+
+/// The actors of `run_id` whose transition-sink nodes are alive on this host (a process
+/// killed with its node still registered shows up as dead, not alive).
+pub fn alive_actor_nodes(run_id: &str) -> Result<std::collections::HashSet<u32>> {
+    let prefix = format!("lunar_grasp/{run_id}/actor-");
+    let mut alive = std::collections::HashSet::new();
+    Node::<Svc>::list(Config::global_config(), |state| {
+        if let NodeState::Alive(view) = state {
+            let id = view
+                .details()
+                .as_ref()
+                .and_then(|d| d.name().as_str().strip_prefix(&prefix).and_then(|id| id.parse::<u32>().ok()));
+            alive.extend(id);
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| anyhow!("iceoryx2 node list: {e:?}"))?;
+    Ok(alive)
 }
 
 /// Opens (or creates) a topic with the same settings on every side. `max_actors` sizes
@@ -270,7 +295,7 @@ const PUBLISH_ATTEMPT: Duration = Duration::from_secs(1);
 impl ShmTransitionSink {
     /// Connects and waits until the replay service subscribes.
     pub fn connect(opts: &ShmOptions, actor_id: u32) -> Result<Self> {
-        let node = node(&format!("actor-{actor_id}"))?;
+        let node = node(&actor_node_name(&opts.run_id, actor_id))?;
         let tf = open(&node, &opts.run_id, Topic::Transitions, opts.max_actors)?;
         let sf = open(&node, &opts.run_id, Topic::Stats, opts.max_actors)?;
         let publisher = publisher(&tf, 32 << 10, PUBLISH_ATTEMPT)?;
@@ -367,7 +392,7 @@ pub struct ShmWeightsSubscriber {
 
 impl ShmWeightsSubscriber {
     pub fn connect(opts: &ShmOptions, actor_id: u32) -> Result<Self> {
-        let node = node(&format!("actor-{actor_id}-weights"))?;
+        let node = node(&format!("{}-weights", actor_node_name(&opts.run_id, actor_id)))?;
         let factory = open(&node, &opts.run_id, Topic::Weights, opts.max_actors)?;
         let sub = subscriber(&factory)?;
         Ok(Self {
