@@ -238,6 +238,7 @@ impl Core {
             .map(wire::transition_from_proto)
             .collect();
         let mut rejections = Vec::new();
+        let now_ms = unix_ms();
         let mut inner = self.lock();
         let mut actor_id = req.transitions.first().map_or(0, |t| t.actor_id);
         for (i, d) in decoded.into_iter().enumerate() {
@@ -283,6 +284,10 @@ impl Core {
                     inner.total_inserted += 1;
                     let a = inner.actors.entry(actor_id).or_default();
                     a.inserted += 1;
+                    if cancelled.is_none() {
+                        // Stored on receipt (iceoryx2, tests); gRPC streams note arrivals themselves.
+                        a.last_seen_unix_ms = now_ms;
+                    }
                     a.last_policy_version = header.policy_version;
                     if a.host.is_empty() && !host.is_empty() {
                         a.host = host.to_string();

@@ -93,7 +93,6 @@ fn run(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>>) -> Resu
             match pb::InsertRequest::decode(bytes) {
                 Ok(req) => {
                     if let Some(t) = req.transitions.first() {
-                        core.heard_from(t.actor_id);
                         let prev = last_seq.insert(t.actor_id, req.seq).unwrap_or(0);
                         if req.seq != prev + 1 {
                             tracing::warn!(

@@ -82,7 +82,14 @@ impl TrainConfig {
     /// Reads, derives the replay table from `[learner]`, and validates a run config file.
     pub fn load(path: &std::path::Path) -> anyhow::Result<Self> {
         let text = std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("reading {}: {e}", path.display()))?;
-        Self::parse(&text).map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))
+        let mut cfg = Self::parse(&text).map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))?;
+        // A relative `extractor.pretrained` is relative to the config file's directory.
+        if let (Some(p), Some(dir)) = (&cfg.extractor.pretrained, path.parent()) {
+            if p.is_relative() {
+                cfg.extractor.pretrained = Some(dir.join(p));
+            }
+        }
+        Ok(cfg)
     }
 
     pub fn parse(text: &str) -> Result<Self, ConfigError> {

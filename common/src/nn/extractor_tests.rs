@@ -257,3 +257,22 @@ fn bad_batches_are_errors() {
     let (_vs, e) = build(ExtractorKind::Dp3, false);
     assert_eq!(e.forward(&b).size(), [1, 512]);
 }
+
+#[test]
+fn the_shipped_pointnet_weights_load_frozen_into_the_thesis_configs() {
+    let configs = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+    for name in ["pointnet1.toml", "pointnet2.toml"] {
+        let cfg = crate::config::train::TrainConfig::load(&configs.join(name)).unwrap();
+        let file = cfg.extractor.pretrained.clone().expect("pretrained weights configured");
+        let vs = nn::VarStore::new(Device::Cpu);
+        build_extractor(&vs.root(), &cfg.extractor, 20).unwrap();
+        let shipped = Tensor::read_safetensors(&file).unwrap();
+        assert!(!shipped.is_empty(), "{}", file.display());
+        let vars = vs.variables();
+        for (key, t) in &shipped {
+            let v = &vars[&format!("pointnet.encoder.{key}")];
+            assert!(v.equal(t), "{name}: {key} differs from {}", file.display());
+            assert!(!v.requires_grad(), "{name}: {key} is not frozen");
+        }
+    }
+}
