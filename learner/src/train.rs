@@ -14,7 +14,7 @@ use common::nn::policy::ExtractorSpec;
 use common::obs::{ACTION_DIM, STACK};
 use common::transport::grpc::{GrpcBatchSource, GrpcReplayAdmin, GrpcStatusClient, GrpcWeightsPublisher};
 use common::transport::shm::{ShmBatchSource, ShmOptions, ShmWeightsPublisher};
-use common::transport::{BatchSource, PolicyWeights, WeightsPublisher};
+use common::transport::{BatchSource, FanoutPublisher, PolicyWeights, WeightsPublisher};
 use proto::v1 as pb;
 use tch::Device;
 
@@ -68,9 +68,13 @@ fn connect(cfg: &TrainConfig, transport: TransportKind, endpoint: &str) -> Resul
         TransportKind::Grpc => {
             (Box::new(GrpcBatchSource::connect(endpoint)?), Box::new(GrpcWeightsPublisher::connect(endpoint)?))
         }
+        // Weights also go to replay's gRPC stream, for actors that run on gRPC.
         _ => (
             Box::new(ShmBatchSource::connect(&opts, cfg.replay.prefetch_depth)?),
-            Box::new(ShmWeightsPublisher::connect(&opts)?),
+            Box::new(FanoutPublisher(vec![
+                Box::new(ShmWeightsPublisher::connect(&opts)?),
+                Box::new(GrpcWeightsPublisher::connect(endpoint)?),
+            ])),
         ),
     };
     Ok(Endpoints { source, publisher, admin, status: GrpcStatusClient::connect(endpoint)? })

@@ -160,6 +160,36 @@ fn weights_over_iceoryx2_reach_late_joiners() {
 }
 
 #[test]
+fn weights_from_a_shm_learner_reach_grpc_and_shm_actors() {
+    use common::transport::grpc::{GrpcWeightsPublisher, GrpcWeightsSubscriber};
+    use common::transport::FanoutPublisher;
+    let run_id = unique("swb");
+    let server = Server::start("both", &run_id, free_port(), &[]);
+    let opts = ShmOptions::new(&run_id, MAX_ACTORS);
+    let mut learner = FanoutPublisher(vec![
+        Box::new(ShmWeightsPublisher::connect(&opts).unwrap()),
+        Box::new(GrpcWeightsPublisher::connect(&server.endpoint).unwrap()),
+    ]);
+    let w = PolicyWeights { version: 3, num_timesteps: 30, safetensors: vec![3; 50_000] };
+    learner.publish(&w).unwrap();
+    let mut subscribers: Vec<(&str, Box<dyn WeightsSubscriber>)> = vec![
+        ("grpc", Box::new(GrpcWeightsSubscriber::connect(&server.endpoint).unwrap())),
+        ("iceoryx2", Box::new(ShmWeightsSubscriber::connect(&opts, 1).unwrap())),
+    ];
+    for (name, sub) in &mut subscribers {
+        let start = Instant::now();
+        let got = loop {
+            if let Some(got) = sub.poll_latest().unwrap() {
+                break got;
+            }
+            assert!(start.elapsed() < Duration::from_secs(10), "{name} actor got no weights");
+            std::thread::sleep(Duration::from_millis(10));
+        };
+        assert_eq!(got, w, "{name}");
+    }
+}
+
+#[test]
 fn rate_limiter_back_pressures_shm_actors() {
     // As the gRPC case: spi 2, min 20, buffer 40, no prefetch: inserts stop at 40.
     let dir = temp_dir("srl");

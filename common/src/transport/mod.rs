@@ -42,6 +42,30 @@ pub trait WeightsPublisher: Send {
     fn publish(&mut self, weights: &PolicyWeights) -> anyhow::Result<()>;
 }
 
+/// Publishes to several transports at once: a learner on shared memory also feeds the replay
+/// service's gRPC weights stream, so actors on other hosts (or on gRPC by choice) get every
+/// version too. Fails only when every publisher failed.
+pub struct FanoutPublisher(pub Vec<Box<dyn WeightsPublisher>>);
+
+impl WeightsPublisher for FanoutPublisher {
+    fn publish(&mut self, weights: &PolicyWeights) -> anyhow::Result<()> {
+        let mut errors = Vec::new();
+        for p in &mut self.0 {
+            if let Err(e) = p.publish(weights) {
+                errors.push(format!("{e:#}"));
+            }
+        }
+        match errors.len() {
+            0 => Ok(()),
+            n if n == self.0.len() => anyhow::bail!("every weights publisher failed: {}", errors.join("; ")),
+            _ => {
+                tracing::warn!(version = weights.version, "a weights publisher failed: {}", errors.join("; "));
+                Ok(())
+            }
+        }
+    }
+}
+
 pub trait WeightsSubscriber: Send {
     /// The newest weights published since the last call, if any (non-blocking).
     /// A late joiner gets the latest version on its first call.
