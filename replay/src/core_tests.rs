@@ -90,6 +90,14 @@ fn checkpoint_round_trip_restores_items_frames_and_counters() {
         assert_eq!(a.table.frame_census(), b.table.frame_census());
         assert_eq!(a.limiter, b.limiter);
     }
+    // The actor's next transition refers to its last stored frames, which the restore kept.
+    let next = request(&mut actor, &mut enc, 130);
+    assert!(matches!(
+        wire::transition_from_proto(&next.transitions[0]).unwrap().obs,
+        wire::ObsFrames::FromPrevious
+    ));
+    let resp = restored.insert_request(&next, true);
+    assert!(resp.rejections.is_empty(), "{:?}", resp.rejections);
     // A truncated file is an error naming the file, not a panic.
     let items = dir.join(crate::checkpoint::NAME).join("items.bin");
     let len = std::fs::metadata(&items).unwrap().len();

@@ -76,26 +76,27 @@ impl Table {
                 frames: wire::share_frames(frames, &obs.frames),
             },
         };
-        // Keep the newest tail per actor (a resend of an older step must not replace it).
-        let newer = self
-            .tails
-            .get(&h.actor_id)
-            .is_none_or(|t| (h.episode_id, h.step) >= (t.episode_id, t.step));
-        if newer {
-            self.tails.insert(
-                h.actor_id,
-                ActorTail {
-                    episode_id: h.episode_id,
-                    step: h.step,
-                    next_obs: next_obs.clone(),
-                },
-            );
-        }
         self.push(wire::transition_from_parts(&h, obs, next_obs))
     }
 
-    /// Stores an already resolved transition (checkpoint restore).
+    /// Stores an already resolved transition (also at checkpoint restore, so the actors' next
+    /// transitions can still refer to the frames of their last stored one).
     pub fn push(&mut self, t: Transition) -> Result<usize, WireError> {
+        // Keep the newest tail per actor (a resend of an older step must not replace it).
+        let newer = self
+            .tails
+            .get(&t.actor_id)
+            .is_none_or(|tail| (t.episode_id, t.step) >= (tail.episode_id, tail.step));
+        if newer {
+            self.tails.insert(
+                t.actor_id,
+                ActorTail {
+                    episode_id: t.episode_id,
+                    step: t.step,
+                    next_obs: t.next_obs.clone(),
+                },
+            );
+        }
         let mut evicted = 0;
         while self.items.len() >= self.capacity {
             self.items.pop_front();
@@ -131,11 +132,6 @@ impl Table {
             }
         }
         (seen.len(), bytes)
-    }
-
-    /// Drops the per-actor tails (their frames stay alive only through items).
-    pub fn forget_tails(&mut self) {
-        self.tails.clear();
     }
 }
 
