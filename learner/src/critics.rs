@@ -80,8 +80,8 @@ impl Critics {
 pub fn polyak_update(pairs: &mut [(Tensor, Tensor)], tau: f64) {
     tch::no_grad(|| {
         for (source, target) in pairs.iter_mut() {
-            let _ = target.g_mul_scalar_(1.0 - tau);
-            let _ = target.g_add_(&(&*source * tau));
+            // One fused (and, for large tensors, parallel) pass: target + tau * (source - target).
+            let _ = target.lerp_(&*source, tau);
         }
     });
 }

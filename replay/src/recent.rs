@@ -4,6 +4,8 @@
 
 use std::collections::{HashMap, HashSet, VecDeque};
 
+use foldhash::fast::RandomState;
+
 /// Keys kept per actor: four insert windows (a client has at most 256 transitions in flight).
 pub const WINDOW: usize = 1024;
 
@@ -11,7 +13,7 @@ type Key = (u64, u32); // (episode_id, step)
 
 #[derive(Default)]
 pub struct RecentKeys {
-    per_actor: HashMap<u32, (HashSet<Key>, VecDeque<Key>)>,
+    per_actor: HashMap<u32, (HashSet<Key, RandomState>, VecDeque<Key>), RandomState>,
 }
 
 impl RecentKeys {

@@ -22,7 +22,23 @@ const DRAIN_PER_ROUND: usize = 512;
 /// How long a batch waits for its learner to attach before it is dropped.
 const BATCH_DELIVERY: Duration = Duration::from_millis(200);
 
+/// Marks which actors' iceoryx2 nodes are alive, every [`NODES_EVERY`] until shutdown (on its
+/// own thread: listing nodes reads the file system, which the polling thread must not wait on).
+fn watch_nodes(core: Arc<Core>) {
+    while !core.is_shutdown() {
+        match shm::alive_actor_nodes(&core.config.run_id) {
+            Ok(alive) => core.set_shm_nodes_alive(&alive),
+            Err(e) => tracing::debug!("{e:#}"),
+        }
+        std::thread::sleep(NODES_EVERY);
+    }
+}
+
 pub fn spawn(core: Arc<Core>) -> Result<std::thread::JoinHandle<()>> {
+    let watched = core.clone();
+    std::thread::Builder::new()
+        .name("iceoryx2-nodes".into())
+        .spawn(move || watch_nodes(watched))?;
     let (ready_tx, ready_rx) = std::sync::mpsc::channel();
     let handle = std::thread::Builder::new()
         .name("iceoryx2".into())
@@ -62,7 +78,6 @@ fn run(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>>) -> Resu
     // Each sink numbers its messages: a gap means iceoryx2 lost or reordered one.
     let mut last_seq: std::collections::HashMap<u32, u64> = std::collections::HashMap::new();
     let mut last_stats = Instant::now() - STATS_EVERY;
-    let mut last_nodes = Instant::now() - NODES_EVERY;
     while !core.is_shutdown() {
         let mut busy = false;
         // Inserts: only while the limiter admits them; otherwise leave samples queued in
@@ -144,13 +159,6 @@ fn run(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>>) -> Resu
                     pending.pop_front();
                 }
             }
-        }
-        if last_nodes.elapsed() >= NODES_EVERY {
-            match shm::alive_actor_nodes(&c.run_id) {
-                Ok(alive) => core.set_shm_nodes_alive(&alive),
-                Err(e) => tracing::debug!("{e:#}"),
-            }
-            last_nodes = Instant::now();
         }
         if last_stats.elapsed() >= STATS_EVERY {
             let _ = shm::publish(&stats_pub, &core.stats(false))?;
