@@ -2,16 +2,17 @@
 
 use anyhow::Result;
 use common::nn::extractor::{FeatureExtractor, ObsBatch};
-use common::nn::mlp::Mlp;
 use common::nn::policy::{build_extractor, ExtractorSpec};
-use tch::nn::{self, Module};
+use tch::nn;
 use tch::Tensor;
 
-/// `n` critics `q{i}`, each an MLP on `[features, action]` with `out_dim` outputs (25 quantiles
-/// for TQC, one Q-value for SAC and TD3), and optionally their own feature extractor.
+/// `n` critics, each an MLP on `[features, action]` with `out_dim` outputs (25 quantiles for
+/// TQC, one Q-value for SAC and TD3), and optionally their own feature extractor. The critics'
+/// layers are stacked (`q.{k}.weight` [n, in, out], `q.{k}.bias` [n, 1, out]) and run as one
+/// batched matmul per layer; each critic is initialised as its own `nn.Linear` stack would be.
 pub struct Critics {
     pub extractor: Option<Box<dyn FeatureExtractor>>,
-    nets: Vec<Mlp>,
+    layers: Vec<(Tensor, Tensor)>,
 }
 
 impl Critics {
@@ -28,17 +29,21 @@ impl Critics {
         let extractor = extractor
             .map(|spec| build_extractor(&(p / "extractor"), spec))
             .transpose()?;
-        let nets = (0..n_critics)
-            .map(|i| {
-                Mlp::head(
-                    &(p / format!("q{i}")),
-                    features_dim + action_dim,
-                    net_arch,
-                    out_dim,
-                )
-            })
-            .collect();
-        Ok(Self { extractor, nets })
+        let q = p / "q";
+        let mut last = features_dim + action_dim;
+        let mut layers = Vec::with_capacity(net_arch.len() + 1);
+        for (k, &width) in net_arch.iter().chain([&out_dim]).enumerate() {
+            // PyTorch's nn.Linear default: weights and biases uniform in ±1/sqrt(fan_in).
+            let bound = 1.0 / (last as f64).sqrt();
+            let init = nn::Init::Uniform { lo: -bound, up: bound };
+            let l = &q / k.to_string();
+            layers.push((
+                l.var("weight", &[n_critics, last, width], init),
+                l.var("bias", &[n_critics, 1, width], init),
+            ));
+            last = width;
+        }
+        Ok(Self { extractor, layers })
     }
 
     /// Features from the critics' own extractor, or the given (shared, detached) ones.
@@ -52,27 +57,35 @@ impl Critics {
     /// All critics at `(features, actions)`: [B, n_critics, out_dim].
     pub fn forward(&self, features: &Tensor, actions: &Tensor) -> Tensor {
         let input = Tensor::cat(&[features, actions], 1);
-        Tensor::stack(
-            &self
-                .nets
-                .iter()
-                .map(|q| q.forward(&input))
-                .collect::<Vec<_>>(),
-            1,
-        )
+        let [b, d] = input.size()[..] else { unreachable!("2-d input") };
+        let mut x = input.unsqueeze(0).expand([self.len() as i64, b, d], false);
+        for (k, (w, bias)) in self.layers.iter().enumerate() {
+            if k > 0 {
+                x = x.relu();
+            }
+            x = bias.baddbmm(&x, w, 1.0, 1.0);
+        }
+        x.transpose(0, 1)
     }
 
     /// The first critic only: [B, out_dim] (TD3's actor loss).
     pub fn forward_first(&self, features: &Tensor, actions: &Tensor) -> Tensor {
-        self.nets[0].forward(&Tensor::cat(&[features, actions], 1))
+        let mut x = Tensor::cat(&[features, actions], 1);
+        for (k, (w, bias)) in self.layers.iter().enumerate() {
+            if k > 0 {
+                x = x.relu();
+            }
+            x = bias.get(0).addmm(&x, &w.get(0));
+        }
+        x
     }
 
     pub fn len(&self) -> usize {
-        self.nets.len()
+        self.layers.first().map_or(0, |(w, _)| w.size()[0] as usize)
     }
 
     pub fn is_empty(&self) -> bool {
-        self.nets.is_empty()
+        self.len() == 0
     }
 }
 
@@ -119,10 +132,10 @@ mod tests {
         let f = Tensor::ones([4, 3], (Kind::Float, Device::Cpu));
         let a = Tensor::zeros([4, 2], (Kind::Float, Device::Cpu));
         assert_eq!(c.forward(&f, &a).size(), vec![4, 2, 5]);
-        assert!(c
-            .forward(&f, &a)
-            .select(1, 0)
-            .equal(&c.forward_first(&f, &a)));
-        assert!(vs.variables().contains_key("q1.2.weight"));
+        let all = c.forward(&f, &a);
+        assert!(all.select(1, 0).allclose(&c.forward_first(&f, &a), 1e-6, 1e-6, false));
+        assert!(!all.select(1, 0).allclose(&all.select(1, 1), 1e-3, 1e-3, false), "critics differ");
+        assert_eq!(vs.variables()["q.2.weight"].size(), vec![2, 8, 5]);
+        assert_eq!(vs.variables()["q.0.bias"].size(), vec![2, 1, 8]);
     }
 }

@@ -101,7 +101,7 @@ fn updates_change_networks_and_targets_slowly() {
     );
     // tau = 4e-5: targets move by at most tau * |critic - target| per step.
     let (c, t) = (a.critic_vs.variables(), a.critic_target_vs.variables());
-    let max_gap = (&c["q0.0.weight"] - &t["q0.0.weight"])
+    let max_gap = (&c["q.0.weight"] - &t["q.0.weight"])
         .abs()
         .max()
         .double_value(&[]);
@@ -176,7 +176,7 @@ fn td3_updates_the_actor_every_second_step() {
     let mut a = small(Algo::Td3, 2);
     let actor = |a: &Agent| a.actor_vs.variables()["mu.weight"].detach().copy();
     let target = |a: &Agent| {
-        a.critic_target_vs.variables()["q0.0.weight"]
+        a.critic_target_vs.variables()["q.0.weight"]
             .detach()
             .copy()
     };
