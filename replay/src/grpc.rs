@@ -76,10 +76,12 @@ async fn insert_stream(
         match incoming.next().await {
             None => break,
             Some(Ok(req)) => {
-                let Some(actor_id) = req.transitions.first().map(|t| t.actor_id) else { continue };
-                core.heard_from(actor_id);
-                if open.is_none() {
-                    open = Some(core.open_stream(actor_id));
+                // Every request is stored and acknowledged, an empty one too (as before).
+                if let Some(actor_id) = req.transitions.first().map(|t| t.actor_id) {
+                    match open {
+                        None => open = Some(core.open_stream(actor_id)), // notes the arrival too
+                        Some(_) => core.heard_from(actor_id),
+                    }
                 }
                 // Beyond the window (a client that ignores acknowledgements) HTTP/2 flow control
                 // holds it back; our clients never get here, so their streams stay watched.
