@@ -30,7 +30,10 @@ fn sibling(name: &str) -> Result<PathBuf> {
     let exe = std::env::current_exe()?;
     let path = exe.parent().context("binary has no directory")?.join(name);
     if !path.exists() {
-        bail!("{} not found: build the workspace first (`cargo build --release --workspace`)", path.display());
+        bail!(
+            "{} not found: build the workspace first (`cargo build --release --workspace`)",
+            path.display()
+        );
     }
     Ok(path)
 }
@@ -40,7 +43,12 @@ fn free_port() -> Result<u16> {
     Ok(TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
 }
 
-fn specs(cfg_file: &Path, cfg: &TrainConfig, opts: &LaunchOptions, port: u16) -> Result<Vec<ProcessSpec>> {
+fn specs(
+    cfg_file: &Path,
+    cfg: &TrainConfig,
+    opts: &LaunchOptions,
+    port: u16,
+) -> Result<Vec<ProcessSpec>> {
     let endpoint = format!("http://127.0.0.1:{port}");
     let config = cfg_file.display().to_string();
     let run_dir = cfg.run_dir();
@@ -49,11 +57,19 @@ fn specs(cfg_file: &Path, cfg: &TrainConfig, opts: &LaunchOptions, port: u16) ->
         "--config".into(),
         config.clone(),
         "--transport".into(),
-        if opts.transport == "grpc" { "grpc".into() } else { "both".into() },
+        if opts.transport == "grpc" {
+            "grpc".into()
+        } else {
+            "both".into()
+        },
         "--listen".into(),
         format!("127.0.0.1:{port}"),
         "--checkpoint-dir".into(),
-        run_dir.join("checkpoints").join("replay").display().to_string(),
+        run_dir
+            .join("checkpoints")
+            .join("replay")
+            .display()
+            .to_string(),
     ];
     let mut learner_args = vec![
         "train".into(),
@@ -70,8 +86,18 @@ fn specs(cfg_file: &Path, cfg: &TrainConfig, opts: &LaunchOptions, port: u16) ->
         learner_args.push("--resume".into());
     }
     let mut out = vec![
-        ProcessSpec { name: "replay".into(), program: sibling("replay")?, args: replay_args, restart: false },
-        ProcessSpec { name: "learner".into(), program: sibling("learner")?, args: learner_args, restart: false },
+        ProcessSpec {
+            name: "replay".into(),
+            program: sibling("replay")?,
+            args: replay_args,
+            restart: false,
+        },
+        ProcessSpec {
+            name: "learner".into(),
+            program: sibling("learner")?,
+            args: learner_args,
+            restart: false,
+        },
     ];
     for i in 0..cfg.run.actors {
         out.push(ProcessSpec {
@@ -135,7 +161,10 @@ pub fn train(mut cfg: TrainConfig, opts: &LaunchOptions) -> Result<PathBuf> {
     std::fs::write(&cfg_file, toml::to_string(&cfg)?).context("writing the run's config")?;
     let port = free_port()?;
     // Tools find the run's status endpoint here (`lunar-grasp status --run DIR`).
-    std::fs::write(run_dir.join("endpoint"), format!("http://127.0.0.1:{port}\n"))?;
+    std::fs::write(
+        run_dir.join("endpoint"),
+        format!("http://127.0.0.1:{port}\n"),
+    )?;
     let stop = Arc::new(AtomicBool::new(false));
     for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
         signal_hook::flag::register(sig, stop.clone())?;
@@ -145,9 +174,14 @@ pub fn train(mut cfg: TrainConfig, opts: &LaunchOptions) -> Result<PathBuf> {
         sup.start(spec)?;
     }
     let total = cfg.learner.total_timesteps;
-    let bar = if opts.quiet { ProgressBar::hidden() } else { ProgressBar::new(total) };
+    let bar = if opts.quiet {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(total)
+    };
     bar.set_style(
-        ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} env steps {msg}")?.progress_chars("=> "),
+        ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} env steps {msg}")?
+            .progress_chars("=> "),
     );
     let header = format!(
         "run {} in {} ({} actors; logs in {}/logs; status: lunar-grasp status --endpoint http://127.0.0.1:{port})",
@@ -172,7 +206,13 @@ pub fn train(mut cfg: TrainConfig, opts: &LaunchOptions) -> Result<PathBuf> {
         match sup.poll() {
             Ok(()) => {}
             Err(f) if f.name == "learner" && f.status.success() => break Ok(()),
-            Err(f) => break Err(anyhow::anyhow!("{} exited with {} (see its log)", f.name, f.status)),
+            Err(f) => {
+                break Err(anyhow::anyhow!(
+                    "{} exited with {} (see its log)",
+                    f.name,
+                    f.status
+                ))
+            }
         }
         if last_poll.elapsed() >= Duration::from_secs(1) {
             last_poll = Instant::now();

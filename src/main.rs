@@ -9,15 +9,18 @@ use std::time::Duration;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
-use common::config::train::TrainConfig;
 use common::auth::{AuthConfig, ClientOptions};
+use common::config::train::TrainConfig;
 use common::transport::grpc::{GrpcReplayAdmin, GrpcStatusClient};
 
 /// The quick preset: a whole run in about 8 minutes on a 2-core machine.
 const QUICK: &str = include_str!("../configs/quick.toml");
 
 #[derive(Parser)]
-#[command(version, about = "Distributed actor-learner training for vision-based lunar rock grasping")]
+#[command(
+    version,
+    about = "Distributed actor-learner training for vision-based lunar rock grasping"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -51,7 +54,11 @@ enum Command {
     },
     /// The training status of a run, as a table or JSON.
     Status {
-        #[arg(long, default_value = "http://127.0.0.1:50051", env = "LUNAR_GRASP_ENDPOINT")]
+        #[arg(
+            long,
+            default_value = "http://127.0.0.1:50051",
+            env = "LUNAR_GRASP_ENDPOINT"
+        )]
         endpoint: String,
         /// A local run's directory (runs/<id>): its endpoint instead of --endpoint.
         #[arg(long)]
@@ -74,21 +81,49 @@ enum Command {
 fn main() -> Result<()> {
     common::logging::init("warn");
     match Cli::parse().command {
-        Command::Train { config, actors, run_id, resume, transport, device, quiet } => {
+        Command::Train {
+            config,
+            actors,
+            run_id,
+            resume,
+            transport,
+            device,
+            quiet,
+        } => {
             let cfg = match config {
                 Some(p) => TrainConfig::load(&p)?,
                 None => TrainConfig::parse(QUICK)?,
             };
-            let opts = launch::LaunchOptions { actors, run_id, resume, transport, device, quiet };
+            let opts = launch::LaunchOptions {
+                actors,
+                run_id,
+                resume,
+                transport,
+                device,
+                quiet,
+            };
             let dir = launch::train(cfg, &opts)?;
             println!("run finished: {}", dir.display());
         }
-        Command::Status { endpoint, run, json, watch, token_file, tls_ca } => {
+        Command::Status {
+            endpoint,
+            run,
+            json,
+            watch,
+            token_file,
+            tls_ca,
+        } => {
             let endpoint = match run {
-                Some(dir) => std::fs::read_to_string(dir.join("endpoint"))?.trim().to_string(),
+                Some(dir) => std::fs::read_to_string(dir.join("endpoint"))?
+                    .trim()
+                    .to_string(),
                 None => endpoint,
             };
-            let auth = AuthConfig { token_file, tls_ca, ..Default::default() };
+            let auth = AuthConfig {
+                token_file,
+                tls_ca,
+                ..Default::default()
+            };
             let opts = ClientOptions::load(&auth)?;
             let mut client = GrpcStatusClient::connect_with(&endpoint, &opts)?;
             let mut replay = GrpcReplayAdmin::connect_with(&endpoint, &opts)?;

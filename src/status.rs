@@ -3,7 +3,10 @@
 use proto::v1 as pb;
 
 fn ago(unix_ms: u64) -> String {
-    let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_millis() as u64).unwrap_or(0);
+    let now = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_millis() as u64)
+        .unwrap_or(0);
     if unix_ms == 0 {
         return "never".into();
     }
@@ -58,11 +61,26 @@ pub fn to_table(s: &pb::TrainingStatus) -> String {
     let rl = s.rate_limiter.clone().unwrap_or_default();
     let mut out = String::new();
     let mut row = |k: &str, v: String| out.push_str(&format!("  {k:<22} {v}\n"));
-    row("run", format!("{} (updated {})", s.run_id, ago(s.updated_unix_ms)));
-    row("env steps", format!("{} ({:.1}/s)", s.global_env_steps, s.env_steps_per_sec));
-    row("gradient steps", format!("{} ({:.2}/s)", s.gradient_steps, s.gradient_steps_per_sec));
+    row(
+        "run",
+        format!("{} (updated {})", s.run_id, ago(s.updated_unix_ms)),
+    );
+    row(
+        "env steps",
+        format!("{} ({:.1}/s)", s.global_env_steps, s.env_steps_per_sec),
+    );
+    row(
+        "gradient steps",
+        format!("{} ({:.2}/s)", s.gradient_steps, s.gradient_steps_per_sec),
+    );
     row("episodes", s.episodes.to_string());
-    row("replay", format!("{} items, {:.0} inserts/s, {:.0} samples/s", s.replay_size, s.replay_insert_rate, s.replay_sample_rate));
+    row(
+        "replay",
+        format!(
+            "{} items, {:.0} inserts/s, {:.0} samples/s",
+            s.replay_size, s.replay_insert_rate, s.replay_sample_rate
+        ),
+    );
     row(
         "rate limiter",
         format!(
@@ -76,10 +94,16 @@ pub fn to_table(s: &pb::TrainingStatus) -> String {
         ),
     );
     row("success rate", format!("{:.3}", s.success_rate));
-    row("mean episode reward", format!("{:.2} (length {:.1})", s.mean_reward, s.mean_ep_length));
+    row(
+        "mean episode reward",
+        format!("{:.2} (length {:.1})", s.mean_reward, s.mean_ep_length),
+    );
     row(
         "stage rates",
-        format!("reach {:.2}  touch {:.2}  grasp {:.2}  lift {:.2}", stages.reach, stages.touch, stages.grasp, stages.lift),
+        format!(
+            "reach {:.2}  touch {:.2}  grasp {:.2}  lift {:.2}",
+            stages.reach, stages.touch, stages.grasp, stages.lift
+        ),
     );
     row(
         "losses",
@@ -89,8 +113,14 @@ pub fn to_table(s: &pb::TrainingStatus) -> String {
         ),
     );
     row("policy version", s.policy_version.to_string());
-    row("actors", format!("{} alive of {}", s.live_actors, s.actors.len()));
-    out.push_str(&format!("\n  {:<6} {:<20} {:>10} {:>9} {:>8} {:>12}\n", "actor", "host", "steps", "episodes", "policy", "last seen"));
+    row(
+        "actors",
+        format!("{} alive of {}", s.live_actors, s.actors.len()),
+    );
+    out.push_str(&format!(
+        "\n  {:<6} {:<20} {:>10} {:>9} {:>8} {:>12}\n",
+        "actor", "host", "steps", "episodes", "policy", "last seen"
+    ));
     for a in &s.actors {
         out.push_str(&format!(
             "  {:<6} {:<20} {:>10} {:>9} {:>8} {:>12}\n",
@@ -99,13 +129,23 @@ pub fn to_table(s: &pb::TrainingStatus) -> String {
             a.steps,
             a.episodes,
             a.policy_version,
-            if a.alive { ago(a.last_seen_unix_ms) } else { format!("gone, {}", ago(a.last_seen_unix_ms)) }
+            if a.alive {
+                ago(a.last_seen_unix_ms)
+            } else {
+                format!("gone, {}", ago(a.last_seen_unix_ms))
+            }
         ));
     }
     if !s.evaluations.is_empty() {
-        out.push_str(&format!("\n  {:<12} {:>9} {:>12} {:>9}\n", "evaluation", "episodes", "mean reward", "success"));
+        out.push_str(&format!(
+            "\n  {:<12} {:>9} {:>12} {:>9}\n",
+            "evaluation", "episodes", "mean reward", "success"
+        ));
         for e in &s.evaluations {
-            out.push_str(&format!("  {:<12} {:>9} {:>12.2} {:>9.3}\n", e.at_timesteps, e.episodes, e.mean_reward, e.success_rate));
+            out.push_str(&format!(
+                "  {:<12} {:>9} {:>12.2} {:>9.3}\n",
+                e.at_timesteps, e.episodes, e.mean_reward, e.success_rate
+            ));
         }
     }
     out
@@ -122,14 +162,30 @@ mod tests {
             global_env_steps: 1234,
             gradient_steps: 56,
             actors: vec![
-                pb::ActorRow { actor_id: 3, host: "h".into(), steps: 99, alive: true, ..Default::default() },
-                pb::ActorRow { actor_id: 4, host: "h".into(), steps: 7, alive: false, last_seen_unix_ms: 1, ..Default::default() },
+                pb::ActorRow {
+                    actor_id: 3,
+                    host: "h".into(),
+                    steps: 99,
+                    alive: true,
+                    ..Default::default()
+                },
+                pb::ActorRow {
+                    actor_id: 4,
+                    host: "h".into(),
+                    steps: 7,
+                    alive: false,
+                    last_seen_unix_ms: 1,
+                    ..Default::default()
+                },
             ],
             live_actors: 1,
             ..Default::default()
         };
         let t = to_table(&s);
-        assert!(t.contains("1234") && t.contains("56") && t.contains("99"), "{t}");
+        assert!(
+            t.contains("1234") && t.contains("56") && t.contains("99"),
+            "{t}"
+        );
         assert!(t.contains("1 alive of 2") && t.contains("gone,"), "{t}");
         let j = to_json(&s);
         assert_eq!(j["global_env_steps"], 1234);

@@ -63,13 +63,21 @@ fn signal(child: &Child, sig: i32) {
 impl Supervisor {
     pub fn new(log_dir: &Path) -> anyhow::Result<Self> {
         std::fs::create_dir_all(log_dir)?;
-        Ok(Self { log_dir: log_dir.to_path_buf(), procs: Vec::new() })
+        Ok(Self {
+            log_dir: log_dir.to_path_buf(),
+            procs: Vec::new(),
+        })
     }
 
     pub fn start(&mut self, spec: ProcessSpec) -> anyhow::Result<()> {
         tracing::info!(name = %spec.name, "starting");
         let child = spawn(&spec, &self.log_dir)?;
-        self.procs.push(Running { spec, child: Some(child), restarts: 0, next_start: None });
+        self.procs.push(Running {
+            spec,
+            child: Some(child),
+            restarts: 0,
+            next_start: None,
+        });
         Ok(())
     }
 
@@ -81,7 +89,10 @@ impl Supervisor {
                 if let Ok(Some(status)) = child.try_wait() {
                     p.child = None;
                     if !p.spec.restart {
-                        return Err(Fatal { name: p.spec.name.clone(), status });
+                        return Err(Fatal {
+                            name: p.spec.name.clone(),
+                            status,
+                        });
                     }
                     let backoff = Duration::from_secs((1u64 << p.restarts.min(5)).min(30));
                     tracing::warn!(name = %p.spec.name, %status, ?backoff, "process exited; restarting");
@@ -109,8 +120,11 @@ impl Supervisor {
     /// learner, then replay), SIGTERM first and SIGKILL after `grace`.
     pub fn stop(&mut self, order: &[&str], grace: Duration) {
         for prefix in order {
-            let group: Vec<&mut Running> =
-                self.procs.iter_mut().filter(|p| p.spec.name.starts_with(prefix)).collect();
+            let group: Vec<&mut Running> = self
+                .procs
+                .iter_mut()
+                .filter(|p| p.spec.name.starts_with(prefix))
+                .collect();
             for p in &group {
                 if let Some(c) = &p.child {
                     signal(c, libc::SIGTERM);
@@ -166,7 +180,8 @@ mod tests {
     fn crashed_restartable_process_comes_back_and_fatal_exit_is_reported() {
         let dir = std::env::temp_dir().join(format!("supervisor-test-{}", std::process::id()));
         let mut sup = Supervisor::new(&dir).unwrap();
-        sup.start(sh("actor-0", "echo started; exit 3", true)).unwrap();
+        sup.start(sh("actor-0", "echo started; exit 3", true))
+            .unwrap();
         sup.start(sh("learner", "sleep 30", false)).unwrap();
         let deadline = Instant::now() + Duration::from_secs(5);
         while Instant::now() < deadline {
@@ -178,7 +193,10 @@ mod tests {
             std::thread::sleep(Duration::from_millis(50));
         }
         let log = std::fs::read_to_string(dir.join("actor-0.log")).unwrap();
-        assert!(log.matches("started").count() >= 2, "actor was not restarted: {log:?}");
+        assert!(
+            log.matches("started").count() >= 2,
+            "actor was not restarted: {log:?}"
+        );
         sup.stop(&["actor", "learner"], Duration::from_secs(2));
         assert_eq!(sup.running(), 0);
         sup.start(sh("replay", "exit 7", false)).unwrap();

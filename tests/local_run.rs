@@ -45,7 +45,9 @@ fn scratch(name: &str) -> PathBuf {
 fn launch(dir: &Path, run_id: &str, resume: bool) -> Child {
     std::fs::write(dir.join("run.toml"), CONFIG).unwrap();
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_lunar-grasp"));
-    cmd.current_dir(dir).args(["train", "--quiet", "--config", "run.toml", "--run-id", run_id]);
+    cmd.current_dir(dir).args([
+        "train", "--quiet", "--config", "run.toml", "--run-id", run_id,
+    ]);
     if resume {
         cmd.arg("--resume");
     }
@@ -75,19 +77,39 @@ fn sigterm(child: &Child) {
 
 #[test]
 fn local_run_trains_evaluates_checkpoints_and_resumes() {
-    let bin_dir = PathBuf::from(env!("CARGO_BIN_EXE_lunar-grasp")).parent().unwrap().to_path_buf();
+    let bin_dir = PathBuf::from(env!("CARGO_BIN_EXE_lunar-grasp"))
+        .parent()
+        .unwrap()
+        .to_path_buf();
     for b in ["actor", "learner", "replay"] {
-        assert!(bin_dir.join(b).exists(), "{b} binary missing: run `cargo build --release --workspace` first");
+        assert!(
+            bin_dir.join(b).exists(),
+            "{b} binary missing: run `cargo build --release --workspace` first"
+        );
     }
     let dir = scratch("local-run");
     let mut child = launch(&dir, "e2e", false);
-    let ep = wait_for("the replay service", Duration::from_secs(60), || endpoint(&dir, "e2e"));
-    let mut status = GrpcStatusClient::connect(&ep).unwrap();
-    let first = wait_for("env steps", Duration::from_secs(60), || status.get().ok().filter(|s| s.global_env_steps > 0));
-    let trained = wait_for("gradient steps and two actors", Duration::from_secs(180), || {
-        status.get().ok().filter(|s| s.gradient_steps > 0 && s.actors.len() == 2 && s.policy_version > 0)
+    let ep = wait_for("the replay service", Duration::from_secs(60), || {
+        endpoint(&dir, "e2e")
     });
-    assert!(trained.global_env_steps > first.global_env_steps, "env steps did not advance");
+    let mut status = GrpcStatusClient::connect(&ep).unwrap();
+    let first = wait_for("env steps", Duration::from_secs(60), || {
+        status.get().ok().filter(|s| s.global_env_steps > 0)
+    });
+    let trained = wait_for(
+        "gradient steps and two actors",
+        Duration::from_secs(180),
+        || {
+            status
+                .get()
+                .ok()
+                .filter(|s| s.gradient_steps > 0 && s.actors.len() == 2 && s.policy_version > 0)
+        },
+    );
+    assert!(
+        trained.global_env_steps > first.global_env_steps,
+        "env steps did not advance"
+    );
     assert!(trained.episodes > 0);
 
     // Stop mid-run: checkpoints are written on SIGTERM.
@@ -95,19 +117,28 @@ fn local_run_trains_evaluates_checkpoints_and_resumes() {
     let exit = child.wait().unwrap();
     assert!(exit.success(), "launcher exit {exit}");
     let ckpt = dir.join("runs/e2e/checkpoints/learner/manifest.json");
-    let manifest: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&ckpt).unwrap()).unwrap();
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&ckpt).unwrap()).unwrap();
     let updates_at_stop = manifest["n_updates"].as_u64().unwrap();
     assert!(updates_at_stop > 0);
 
     // Resume: the learner continues from its counters and the run finishes.
     let mut child = launch(&dir, "e2e", true);
-    let ep = wait_for("the restarted run", Duration::from_secs(60), || endpoint(&dir, "e2e").filter(|e| *e != ep));
+    let ep = wait_for("the restarted run", Duration::from_secs(60), || {
+        endpoint(&dir, "e2e").filter(|e| *e != ep)
+    });
     let mut status = GrpcStatusClient::connect(&ep).unwrap();
     let resumed = wait_for("the resumed learner", Duration::from_secs(120), || {
         status.get().ok().filter(|s| s.gradient_steps > 0)
     });
-    assert!(resumed.gradient_steps >= updates_at_stop, "{} < {updates_at_stop}", resumed.gradient_steps);
-    let exit = wait_for("the run to finish", Duration::from_secs(300), || child.try_wait().unwrap());
+    assert!(
+        resumed.gradient_steps >= updates_at_stop,
+        "{} < {updates_at_stop}",
+        resumed.gradient_steps
+    );
+    let exit = wait_for("the run to finish", Duration::from_secs(300), || {
+        child.try_wait().unwrap()
+    });
     assert!(exit.success(), "launcher exit {exit}");
 
     let run = dir.join("runs/e2e");
@@ -115,12 +146,18 @@ fn local_run_trains_evaluates_checkpoints_and_resumes() {
     let csv = std::fs::read_to_string(run.join("tb/progress.csv")).unwrap();
     assert!(csv.lines().count() > 2, "{csv}");
     let has_events = std::fs::read_dir(run.join("tb")).unwrap().any(|e| {
-        e.unwrap().file_name().to_string_lossy().starts_with("events.out.tfevents")
+        e.unwrap()
+            .file_name()
+            .to_string_lossy()
+            .starts_with("events.out.tfevents")
     });
     assert!(has_events);
     let evals = csv.lines().skip(1).filter(|l| {
         let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
-        let col = header.iter().position(|h| *h == "eval/success_rate").unwrap();
+        let col = header
+            .iter()
+            .position(|h| *h == "eval/success_rate")
+            .unwrap();
         l.split(',').nth(col).is_some_and(|v| !v.is_empty())
     });
     assert!(evals.count() >= 1, "no evaluation logged: {csv}");

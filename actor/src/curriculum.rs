@@ -84,7 +84,10 @@ pub struct Curriculum {
 const DENSE_REACH_RANGE: f32 = 1.0;
 
 fn nearest_distance(objects: &[ObjectState]) -> Option<f32> {
-    objects.iter().map(|o| o.tcp_distance.min(DENSE_REACH_RANGE)).min_by(f32::total_cmp)
+    objects
+        .iter()
+        .map(|o| o.tcp_distance.min(DENSE_REACH_RANGE))
+        .min_by(f32::total_cmp)
 }
 
 impl Curriculum {

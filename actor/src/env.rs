@@ -7,9 +7,12 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use common::config::env::EnvConfig;
-use common::config::{ConfigError, Validate};
 use common::config::vision::ObservationKind;
-use common::obs::{Frame, Observation, Stages, ACTION_DIM, OBJECT_STATE_DIM, OBJECT_STATE_RANGE, PROPRIO_DIM, STACK};
+use common::config::{ConfigError, Validate};
+use common::obs::{
+    Frame, Observation, Stages, ACTION_DIM, OBJECT_STATE_DIM, OBJECT_STATE_RANGE, PROPRIO_DIM,
+    STACK,
+};
 use nalgebra::Vector3;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -279,7 +282,8 @@ impl GraspEnv {
                 // Clipped: a rock knocked off the terrain patch must not feed the networks
                 // coordinates hundreds of metres away.
                 let d = self.sim.rock_position(i) - tcp;
-                [d.x, d.y, d.z, self.sim.rock_lift(i)].map(|v| v.clamp(-OBJECT_STATE_RANGE, OBJECT_STATE_RANGE))
+                [d.x, d.y, d.z, self.sim.rock_lift(i)]
+                    .map(|v| v.clamp(-OBJECT_STATE_RANGE, OBJECT_STATE_RANGE))
             }
             None => [0.0; OBJECT_STATE_DIM],
         }

@@ -23,7 +23,10 @@ pub fn wilson(k: u32, n: u32) -> Estimate {
     let denom = 1.0 + z * z / n;
     let centre = (p + z * z / (2.0 * n)) / denom;
     let half = z * (p * (1.0 - p) / n + z * z / (4.0 * n * n)).sqrt() / denom;
-    Estimate { value: p, ci95: [(centre - half).max(0.0), (centre + half).min(1.0)] }
+    Estimate {
+        value: p,
+        ci95: [(centre - half).max(0.0), (centre + half).min(1.0)],
+    }
 }
 
 /// Mean with a normal-approximation interval (sample standard deviation).
@@ -33,9 +36,16 @@ pub fn mean_ci(xs: &[f64]) -> Estimate {
         return Estimate::default();
     }
     let mean = xs.iter().sum::<f64>() / n;
-    let var = if xs.len() > 1 { xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0) } else { 0.0 };
+    let var = if xs.len() > 1 {
+        xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0)
+    } else {
+        0.0
+    };
     let half = 1.959_964 * (var / n).sqrt();
-    Estimate { value: mean, ci95: [mean - half, mean + half] }
+    Estimate {
+        value: mean,
+        ci95: [mean - half, mean + half],
+    }
 }
 
 #[derive(Clone, Debug, Default, PartialEq, Serialize)]
@@ -97,7 +107,12 @@ pub fn evaluate(
         success_rate: wilson(successes, episodes),
         mean_reward: mean_ci(&returns),
         mean_ep_length: lengths as f64 / episodes.max(1) as f64,
-        stage_rates: StageEstimates { reach: rate(0), touch: rate(1), grasp: rate(2), lift: rate(3) },
+        stage_rates: StageEstimates {
+            reach: rate(0),
+            touch: rate(1),
+            grasp: rate(2),
+            lift: rate(3),
+        },
     }
 }
 
@@ -110,7 +125,10 @@ mod tests {
         // 8 of 10: Wilson 95% interval [0.490, 0.943].
         let e = wilson(8, 10);
         assert!((e.value - 0.8).abs() < 1e-12);
-        assert!((e.ci95[0] - 0.4902).abs() < 1e-3 && (e.ci95[1] - 0.9433).abs() < 1e-3, "{e:?}");
+        assert!(
+            (e.ci95[0] - 0.4902).abs() < 1e-3 && (e.ci95[1] - 0.9433).abs() < 1e-3,
+            "{e:?}"
+        );
         let zero = wilson(0, 50);
         assert_eq!(zero.ci95[0], 0.0);
         assert!(zero.ci95[1] > 0.05 && zero.ci95[1] < 0.09);

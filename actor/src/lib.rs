@@ -2,9 +2,9 @@
 
 pub mod curriculum;
 pub mod env;
+pub mod evaluate;
 pub mod robot;
+pub mod run;
 pub mod scripted;
 pub mod sim;
-pub mod evaluate;
-pub mod run;
 pub mod vision;

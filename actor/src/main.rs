@@ -100,7 +100,11 @@ fn load_config(path: Option<&Path>) -> anyhow::Result<TrainConfig> {
 
 /// A policy export file, or the policy export inside a learner checkpoint directory.
 fn load_policy(path: &Path) -> anyhow::Result<common::nn::policy::Policy> {
-    let file = if path.is_dir() { path.join("policy.safetensors") } else { path.to_path_buf() };
+    let file = if path.is_dir() {
+        path.join("policy.safetensors")
+    } else {
+        path.to_path_buf()
+    };
     let bytes = std::fs::read(&file).with_context(|| format!("reading {}", file.display()))?;
     common::nn::policy::Policy::from_safetensors(&bytes, tch::Device::Cpu)
 }
@@ -175,7 +179,14 @@ fn main() -> anyhow::Result<()> {
     let train_cfg = load_config(cli.config.as_deref())?;
     let cfg = train_cfg.env.clone();
     match cli.command {
-        Command::Run { actor_id, transport, endpoint, max_steps, evaluator, token_file } => {
+        Command::Run {
+            actor_id,
+            transport,
+            endpoint,
+            max_steps,
+            evaluator,
+            token_file,
+        } => {
             let mut auth = train_cfg.replay.auth.clone();
             if token_file.is_some() {
                 auth.token_file = token_file;
@@ -197,7 +208,13 @@ fn main() -> anyhow::Result<()> {
                 actor::run::run(&train_cfg, &conn, actor_id, max_steps, &stop)?;
             }
         }
-        Command::Eval { checkpoint, random, episodes, seed, json } => {
+        Command::Eval {
+            checkpoint,
+            random,
+            episodes,
+            seed,
+            json,
+        } => {
             tch::set_num_threads(1);
             let mut acting = match checkpoint.filter(|_| !random) {
                 Some(c) => actor::run::ActingPolicy::from_policy(load_policy(&c)?, seed),
@@ -206,23 +223,50 @@ fn main() -> anyhow::Result<()> {
             let mut env = GraspEnv::new(cfg, seed)?;
             let start = Instant::now();
             let report = actor::evaluate::evaluate(&mut env, episodes, seed, |env, _| {
-                acting.act(env.observation(), true).unwrap_or_else(|e| panic!("policy inference: {e:#}"))
+                acting
+                    .act(env.observation(), true)
+                    .unwrap_or_else(|e| panic!("policy inference: {e:#}"))
             });
             let mut v = serde_json::to_value(&report)?;
             v["wall_s"] = start.elapsed().as_secs_f64().into();
-            println!("{}", if json { v.to_string() } else { serde_json::to_string_pretty(&v)? });
+            println!(
+                "{}",
+                if json {
+                    v.to_string()
+                } else {
+                    serde_json::to_string_pretty(&v)?
+                }
+            );
         }
         Command::Bench { steps, seed, json } => {
             let v = bench(cfg, steps, seed, json)?;
-            println!("{}", if json { v.to_string() } else { serde_json::to_string_pretty(&v)? });
+            println!(
+                "{}",
+                if json {
+                    v.to_string()
+                } else {
+                    serde_json::to_string_pretty(&v)?
+                }
+            );
         }
-        Command::Scripted { episodes, seed, json } => {
+        Command::Scripted {
+            episodes,
+            seed,
+            json,
+        } => {
             let mut env = GraspEnv::new(cfg, seed)?;
             let start = Instant::now();
             let report = scripted::evaluate(&mut env, episodes, seed);
             let mut v = serde_json::to_value(&report)?;
             v["wall_s"] = start.elapsed().as_secs_f64().into();
-            println!("{}", if json { v.to_string() } else { serde_json::to_string_pretty(&v)? });
+            println!(
+                "{}",
+                if json {
+                    v.to_string()
+                } else {
+                    serde_json::to_string_pretty(&v)?
+                }
+            );
         }
         Command::Render { seed, out } => {
             std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
@@ -232,7 +276,8 @@ fn main() -> anyhow::Result<()> {
             let camera = env.camera().clone();
             // A separate stream for the pictures' noise, so rendering does not disturb the episode.
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-            let files = actor::vision::write_pictures(env.vision_mut(), &scene, &camera, &mut rng, &out)?;
+            let files =
+                actor::vision::write_pictures(env.vision_mut(), &scene, &camera, &mut rng, &out)?;
             for f in files {
                 println!("{}", f.display());
             }

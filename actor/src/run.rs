@@ -36,19 +36,30 @@ impl Connection {
     pub fn sink(&self, actor_id: u32) -> Result<Box<dyn TransitionSink>> {
         Ok(match self.transport {
             TransportKind::Grpc => Box::new(GrpcTransitionSink::connect(&self.endpoint)?),
-            _ => Box::new(ShmTransitionSink::connect(&ShmOptions::new(&self.run_id, self.max_actors), actor_id)?),
+            _ => Box::new(ShmTransitionSink::connect(
+                &ShmOptions::new(&self.run_id, self.max_actors),
+                actor_id,
+            )?),
         })
     }
 
     pub fn weights(&self, actor_id: u32) -> Result<Box<dyn WeightsSubscriber>> {
         Ok(match self.transport {
             TransportKind::Grpc => Box::new(GrpcWeightsSubscriber::connect(&self.endpoint)?),
-            _ => Box::new(ShmWeightsSubscriber::connect(&ShmOptions::new(&self.run_id, self.max_actors), actor_id)?),
+            _ => Box::new(ShmWeightsSubscriber::connect(
+                &ShmOptions::new(&self.run_id, self.max_actors),
+                actor_id,
+            )?),
         })
     }
 
     /// Connects, retrying with exponential backoff (0.5 s doubling to 10 s) until `deadline`.
-    pub fn with_backoff<T>(&self, what: &str, deadline: Duration, mut f: impl FnMut() -> Result<T>) -> Result<T> {
+    pub fn with_backoff<T>(
+        &self,
+        what: &str,
+        deadline: Duration,
+        mut f: impl FnMut() -> Result<T>,
+    ) -> Result<T> {
         let start = Instant::now();
         let mut wait = Duration::from_millis(500);
         loop {
@@ -100,11 +111,15 @@ impl ActingPolicy {
     /// uniform random actions without weights. `deterministic`: the policy's mean action.
     pub fn act(&mut self, obs: &Observation, deterministic: bool) -> Result<[f32; ACTION_DIM]> {
         let Some(policy) = &self.policy else {
-            return Ok(std::array::from_fn(|_| self.noise_rng.random_range(-1.0..=1.0)));
+            return Ok(std::array::from_fn(|_| {
+                self.noise_rng.random_range(-1.0..=1.0)
+            }));
         };
         let batch = ObsBatch::from_observations(&[obs], Device::Cpu)?;
         let noise = (!deterministic).then(|| {
-            let n: Vec<f32> = (0..ACTION_DIM).map(|_| StandardNormal.sample(&mut self.noise_rng)).collect();
+            let n: Vec<f32> = (0..ACTION_DIM)
+                .map(|_| StandardNormal.sample(&mut self.noise_rng))
+                .collect();
             Tensor::from_slice(&n).view([1, ACTION_DIM as i64])
         });
         let action = policy.act(&batch, noise.as_ref());
@@ -132,7 +147,8 @@ pub fn run(
     let mut env = GraspEnv::new(cfg.env.clone(), seed).context("environment config")?;
     let deadline = Duration::from_secs(120);
     let mut sink = conn.with_backoff("the replay service", deadline, || conn.sink(actor_id))?;
-    let mut weights = conn.with_backoff("the weights stream", deadline, || conn.weights(actor_id))?;
+    let mut weights =
+        conn.with_backoff("the weights stream", deadline, || conn.weights(actor_id))?;
     let mut policy = ActingPolicy::new(seed ^ 0xac70, cfg.learner.action_noise_std);
     let (mut steps, mut episode) = (0u64, 0u64);
     let started = Instant::now();
@@ -142,12 +158,17 @@ pub fn run(
             Ok(Some(w)) => {
                 policy.load(&w).context("loading published weights")?;
                 env.set_training_step(w.num_timesteps);
-                tracing::info!(version = w.version, num_timesteps = w.num_timesteps, "switched policy weights");
+                tracing::info!(
+                    version = w.version,
+                    num_timesteps = w.num_timesteps,
+                    "switched policy weights"
+                );
             }
             Ok(None) => {}
             Err(e) => {
                 tracing::warn!("weights stream: {e:#}; reconnecting");
-                weights = conn.with_backoff("the weights stream", deadline, || conn.weights(actor_id))?;
+                weights =
+                    conn.with_backoff("the weights stream", deadline, || conn.weights(actor_id))?;
             }
         }
         let episode_id = ((actor_id as u64) << 40) | episode;
@@ -195,7 +216,9 @@ pub fn run(
                 );
                 break;
             }
-            if stop.load(std::sync::atomic::Ordering::Relaxed) || max_steps.is_some_and(|m| steps >= m) {
+            if stop.load(std::sync::atomic::Ordering::Relaxed)
+                || max_steps.is_some_and(|m| steps >= m)
+            {
                 break 'episodes;
             }
         }
@@ -212,13 +235,20 @@ pub fn run(
 /// The periodic evaluator: whenever the published weights have seen another `run.eval_every`
 /// environment steps, runs `run.eval_episodes` deterministic episodes on the fixed seeds
 /// `run.eval_seed, +1, ...` (initial persistent penalty) and reports them to the status service.
-pub fn evaluate_loop(cfg: &TrainConfig, conn: &Connection, stop: &std::sync::atomic::AtomicBool) -> Result<()> {
+pub fn evaluate_loop(
+    cfg: &TrainConfig,
+    conn: &Connection,
+    stop: &std::sync::atomic::AtomicBool,
+) -> Result<()> {
     use common::transport::grpc::GrpcStatusClient;
     use proto::v1 as pb;
     tch::set_num_threads(1);
     let id = u32::MAX;
-    let mut env = GraspEnv::new(cfg.env.clone(), cfg.run.eval_seed).context("environment config")?;
-    let mut weights = conn.with_backoff("the weights stream", Duration::from_secs(120), || conn.weights(id))?;
+    let mut env =
+        GraspEnv::new(cfg.env.clone(), cfg.run.eval_seed).context("environment config")?;
+    let mut weights = conn.with_backoff("the weights stream", Duration::from_secs(120), || {
+        conn.weights(id)
+    })?;
     let mut status = GrpcStatusClient::connect(&conn.endpoint)?;
     let mut next = cfg.run.eval_every.max(1);
     let mut latest: Option<PolicyWeights> = None;
@@ -235,10 +265,23 @@ pub fn evaluate_loop(cfg: &TrainConfig, conn: &Connection, stop: &std::sync::ato
         let mut policy = ActingPolicy::new(0, 0.0);
         policy.load(w)?;
         let started = Instant::now();
-        let report = crate::evaluate::evaluate(&mut env, cfg.run.eval_episodes, cfg.run.eval_seed, |env, _| {
-            policy.act(env.observation(), true).unwrap_or([0.0; ACTION_DIM])
-        });
-        tracing::info!(at, version = w.version, secs = started.elapsed().as_secs_f64(), ?report, "evaluation");
+        let report = crate::evaluate::evaluate(
+            &mut env,
+            cfg.run.eval_episodes,
+            cfg.run.eval_seed,
+            |env, _| {
+                policy
+                    .act(env.observation(), true)
+                    .unwrap_or([0.0; ACTION_DIM])
+            },
+        );
+        tracing::info!(
+            at,
+            version = w.version,
+            secs = started.elapsed().as_secs_f64(),
+            ?report,
+            "evaluation"
+        );
         let s = &report.stage_rates;
         let e = pb::Evaluation {
             at_timesteps: at,
@@ -246,7 +289,9 @@ pub fn evaluate_loop(cfg: &TrainConfig, conn: &Connection, stop: &std::sync::ato
             mean_reward: report.mean_reward.value,
             mean_ep_length: report.mean_ep_length,
             success_rate: report.success_rate.value,
-            unix_ms: std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_millis() as u64),
+            unix_ms: std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| d.as_millis() as u64),
             stage_rates: Some(pb::StageRates {
                 reach: s.reach.value,
                 touch: s.touch.value,

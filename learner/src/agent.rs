@@ -276,7 +276,12 @@ impl Agent {
             self.polyak_critics();
         }
         self.n_updates += 1;
-        StepStats { critic_loss: critic_loss.detach(), actor_loss: Some(actor_loss), ent_coef: Some(ent_coef), ent_coef_loss }
+        StepStats {
+            critic_loss: critic_loss.detach(),
+            actor_loss: Some(actor_loss),
+            ent_coef: Some(ent_coef),
+            ent_coef_loss,
+        }
     }
 
     pub(crate) fn polyak_critics(&mut self) {

@@ -56,7 +56,10 @@ pub fn collate(transitions: &[Transition], action_dim: usize, device: Device) ->
 }
 
 /// Stacks observations through the extractors' own collation (`ObsBatch::from_observations`).
-pub fn obs_batch<'a>(obs: impl ExactSizeIterator<Item = &'a Observation>, device: Device) -> Result<ObsBatch> {
+pub fn obs_batch<'a>(
+    obs: impl ExactSizeIterator<Item = &'a Observation>,
+    device: Device,
+) -> Result<ObsBatch> {
     let obs: Vec<&Observation> = obs.collect();
     Ok(ObsBatch::from_observations(&obs, device)?)
 }

@@ -35,7 +35,10 @@ impl Critics {
         for (k, &width) in net_arch.iter().chain([&out_dim]).enumerate() {
             // PyTorch's nn.Linear default: weights and biases uniform in ±1/sqrt(fan_in).
             let bound = 1.0 / (last as f64).sqrt();
-            let init = nn::Init::Uniform { lo: -bound, up: bound };
+            let init = nn::Init::Uniform {
+                lo: -bound,
+                up: bound,
+            };
             let l = &q / k.to_string();
             layers.push((
                 l.var("weight", &[n_critics, last, width], init),
@@ -57,7 +60,9 @@ impl Critics {
     /// All critics at `(features, actions)`: [B, n_critics, out_dim].
     pub fn forward(&self, features: &Tensor, actions: &Tensor) -> Tensor {
         let input = Tensor::cat(&[features, actions], 1);
-        let [b, d] = input.size()[..] else { unreachable!("2-d input") };
+        let [b, d] = input.size()[..] else {
+            unreachable!("2-d input")
+        };
         let mut x = input.unsqueeze(0).expand([self.len() as i64, b, d], false);
         for (k, (w, bias)) in self.layers.iter().enumerate() {
             if k > 0 {
@@ -133,8 +138,14 @@ mod tests {
         let a = Tensor::zeros([4, 2], (Kind::Float, Device::Cpu));
         assert_eq!(c.forward(&f, &a).size(), vec![4, 2, 5]);
         let all = c.forward(&f, &a);
-        assert!(all.select(1, 0).allclose(&c.forward_first(&f, &a), 1e-6, 1e-6, false));
-        assert!(!all.select(1, 0).allclose(&all.select(1, 1), 1e-3, 1e-3, false), "critics differ");
+        assert!(all
+            .select(1, 0)
+            .allclose(&c.forward_first(&f, &a), 1e-6, 1e-6, false));
+        assert!(
+            !all.select(1, 0)
+                .allclose(&all.select(1, 1), 1e-3, 1e-3, false),
+            "critics differ"
+        );
         assert_eq!(vs.variables()["q.2.weight"].size(), vec![2, 8, 5]);
         assert_eq!(vs.variables()["q.0.bias"].size(), vec![2, 1, 8]);
     }

@@ -7,16 +7,17 @@ pub mod batch;
 pub mod bench;
 pub mod buffer;
 pub mod checkpoint;
+pub mod critics;
+pub mod malloc;
 pub mod metrics;
 pub mod octree_bench;
-pub mod critics;
 pub mod pendulum;
 pub mod plot;
 pub mod sac;
 pub mod summary;
 pub mod td3;
-pub mod train;
 pub mod tqc;
+pub mod train;
 
 #[cfg(test)]
 mod tests;

@@ -126,6 +126,7 @@ fn parse_device(s: &str) -> Result<Device> {
 }
 
 fn main() -> Result<()> {
+    learner::malloc::keep_freed_memory();
     common::logging::init("info");
     let cli = Cli::parse();
     let device = parse_device(&cli.device)?;
@@ -153,7 +154,14 @@ fn main() -> Result<()> {
                 );
             }
         }
-        Command::Train { config, endpoint, transport, resume, checkpoint_dir, log_dir } => {
+        Command::Train {
+            config,
+            endpoint,
+            transport,
+            resume,
+            checkpoint_dir,
+            log_dir,
+        } => {
             let cfg = match config {
                 Some(p) => TrainConfig::load(&p)?,
                 None => TrainConfig::parse("")?,
@@ -171,9 +179,24 @@ fn main() -> Result<()> {
             };
             learner::train::train(&cfg, &paths, transport, &endpoint, device, resume, &stop)?;
         }
-        Command::PretrainPointnet { out, steps, batch, points, colour, seed, json } => {
+        Command::PretrainPointnet {
+            out,
+            steps,
+            batch,
+            points,
+            colour,
+            seed,
+            json,
+        } => {
             use common::nn::pointnet_pretrain::{pretrain_pointnet, PretrainConfig};
-            let cfg = PretrainConfig { colour, steps, batch, points, seed, ..Default::default() };
+            let cfg = PretrainConfig {
+                colour,
+                steps,
+                batch,
+                points,
+                seed,
+                ..Default::default()
+            };
             let t = std::time::Instant::now();
             let r = pretrain_pointnet(&cfg, &out)?;
             let report = serde_json::json!({
@@ -187,8 +210,12 @@ fn main() -> Result<()> {
             } else {
                 println!(
                     "{}: loss {:.3} -> {:.3}, test accuracy {:.3} (chance {:.3}), {:.0} s",
-                    out.display(), r.initial_loss, r.final_loss, r.test_accuracy,
-                    1.0 / common::nn::pointnet_pretrain::SHAPE_CLASSES as f64, t.elapsed().as_secs_f64()
+                    out.display(),
+                    r.initial_loss,
+                    r.final_loss,
+                    r.test_accuracy,
+                    1.0 / common::nn::pointnet_pretrain::SHAPE_CLASSES as f64,
+                    t.elapsed().as_secs_f64()
                 );
             }
         }
@@ -205,7 +232,11 @@ fn main() -> Result<()> {
                 print!("{}", learner::summary::render(&summary));
             }
         }
-        Command::Bench { steps, octree_steps, json } => {
+        Command::Bench {
+            steps,
+            octree_steps,
+            json,
+        } => {
             let flat = bench::flat(steps, device)?;
             let mut out = serde_json::to_value(&flat)?;
             out["device"] = format!("{device:?}").into();
@@ -216,7 +247,8 @@ fn main() -> Result<()> {
                 }
             }
             if octree_steps > 0 {
-                out["octree_steps_per_sec"] = learner::octree_bench::octree_steps_per_sec(device, octree_steps)?.into();
+                out["octree_steps_per_sec"] =
+                    learner::octree_bench::octree_steps_per_sec(device, octree_steps)?.into();
             }
             if json {
                 println!("{out}");

@@ -80,7 +80,10 @@ fn write_record(out: &mut impl Write, data: &[u8]) -> std::io::Result<()> {
 }
 
 fn now() -> f64 {
-    SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs_f64()).unwrap_or(0.0)
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_secs_f64())
+        .unwrap_or(0.0)
 }
 
 /// Writes scalars to `<dir>/events.out.tfevents.*` and `<dir>/progress.csv`.
@@ -94,19 +97,38 @@ pub struct MetricsLogger {
 impl MetricsLogger {
     /// Creates the directory and both files. An existing `progress.csv` is appended to (resume).
     pub fn create(dir: &Path) -> anyhow::Result<Self> {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating log dir {}", dir.display()))?;
+        std::fs::create_dir_all(dir)
+            .with_context(|| format!("creating log dir {}", dir.display()))?;
         let host = std::env::var("HOSTNAME").unwrap_or_else(|_| "localhost".into());
-        let name = format!("events.out.tfevents.{}.{host}.{}", now() as u64, std::process::id());
+        let name = format!(
+            "events.out.tfevents.{}.{host}.{}",
+            now() as u64,
+            std::process::id()
+        );
         let mut events = BufWriter::new(File::create(dir.join(name))?);
-        let header = Event { wall_time: now(), file_version: Some("brain.Event:2".into()), ..Default::default() };
+        let header = Event {
+            wall_time: now(),
+            file_version: Some("brain.Event:2".into()),
+            ..Default::default()
+        };
         write_record(&mut events, &header.encode_to_vec())?;
         let csv_path = dir.join("progress.csv");
         let fresh = !csv_path.exists();
-        let mut csv = BufWriter::new(std::fs::OpenOptions::new().create(true).append(true).open(&csv_path)?);
+        let mut csv = BufWriter::new(
+            std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(&csv_path)?,
+        );
         if fresh {
             writeln!(csv, "step,{}", METRICS.join(","))?;
         }
-        Ok(Self { events, csv, pending: BTreeMap::new(), dir: dir.to_path_buf() })
+        Ok(Self {
+            events,
+            csv,
+            pending: BTreeMap::new(),
+            dir: dir.to_path_buf(),
+        })
     }
 
     pub fn dir(&self) -> &Path {
@@ -129,12 +151,27 @@ impl MetricsLogger {
         let value = self
             .pending
             .iter()
-            .map(|(tag, v)| SummaryValue { tag: tag.to_string(), simple_value: Some(*v as f32) })
+            .map(|(tag, v)| SummaryValue {
+                tag: tag.to_string(),
+                simple_value: Some(*v as f32),
+            })
             .collect();
-        let event = Event { wall_time: now(), step: step as i64, summary: Some(Summary { value }), ..Default::default() };
+        let event = Event {
+            wall_time: now(),
+            step: step as i64,
+            summary: Some(Summary { value }),
+            ..Default::default()
+        };
         write_record(&mut self.events, &event.encode_to_vec())?;
-        let row: Vec<String> =
-            METRICS.iter().map(|m| self.pending.get(m).map(|v| v.to_string()).unwrap_or_default()).collect();
+        let row: Vec<String> = METRICS
+            .iter()
+            .map(|m| {
+                self.pending
+                    .get(m)
+                    .map(|v| v.to_string())
+                    .unwrap_or_default()
+            })
+            .collect();
         writeln!(self.csv, "{step},{}", row.join(","))?;
         self.events.flush()?;
         self.csv.flush()?;
@@ -152,9 +189,19 @@ pub fn read_events(path: &Path) -> anyhow::Result<Vec<(i64, String, f32)>> {
         let len_bytes = &bytes[at..at + 8];
         let len = u64::from_le_bytes(len_bytes.try_into()?) as usize;
         let len_crc = u32::from_le_bytes(bytes[at + 8..at + 12].try_into()?);
-        anyhow::ensure!(len_crc == masked_crc(len_bytes), "bad length crc at byte {at}");
-        let data = bytes.get(at + 12..at + 12 + len).context("truncated record")?;
-        let crc = u32::from_le_bytes(bytes.get(at + 12 + len..at + 16 + len).context("truncated crc")?.try_into()?);
+        anyhow::ensure!(
+            len_crc == masked_crc(len_bytes),
+            "bad length crc at byte {at}"
+        );
+        let data = bytes
+            .get(at + 12..at + 12 + len)
+            .context("truncated record")?;
+        let crc = u32::from_le_bytes(
+            bytes
+                .get(at + 12 + len..at + 16 + len)
+                .context("truncated crc")?
+                .try_into()?,
+        );
         anyhow::ensure!(crc == masked_crc(data), "bad data crc at byte {at}");
         let event = Event::decode(data)?;
         for v in event.summary.map(|s| s.value).unwrap_or_default() {
@@ -188,7 +235,12 @@ mod tests {
         let event_file = std::fs::read_dir(&dir)
             .unwrap()
             .map(|e| e.unwrap().path())
-            .find(|p| p.file_name().unwrap().to_string_lossy().starts_with("events.out.tfevents"))
+            .find(|p| {
+                p.file_name()
+                    .unwrap()
+                    .to_string_lossy()
+                    .starts_with("events.out.tfevents")
+            })
             .unwrap();
         let scalars = read_events(&event_file).unwrap();
         assert_eq!(

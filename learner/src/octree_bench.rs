@@ -240,7 +240,12 @@ pub fn octree_steps_per_sec(device: Device, steps: usize) -> anyhow::Result<f64>
     use common::obs::{Stages, Transition, ACTION_DIM};
 
     let frames: Vec<Arc<Frame>> = (0..32)
-        .map(|i| Arc::new(Frame { visual: Visual::Octree(surface_octree(i)), vector: vec![0.1; PROPRIO_DIM] }))
+        .map(|i| {
+            Arc::new(Frame {
+                visual: Visual::Octree(surface_octree(i)),
+                vector: vec![0.1; PROPRIO_DIM],
+            })
+        })
         .collect();
     let mut buffer = ReplayBuffer::new(1024, 0);
     for i in 0..512usize {
@@ -250,16 +255,23 @@ pub fn octree_steps_per_sec(device: Device, steps: usize) -> anyhow::Result<f64>
             episode_id: 0,
             step: i as u32,
             policy_version: 0,
-            obs: Observation { frames: vec![f(i), f(i + 1)] },
+            obs: Observation {
+                frames: vec![f(i), f(i + 1)],
+            },
             action: [0.1; ACTION_DIM],
             reward: -0.1,
             terminated: false,
             truncated: false,
-            next_obs: Observation { frames: vec![f(i + 2), f(i)] },
+            next_obs: Observation {
+                frames: vec![f(i + 2), f(i)],
+            },
             stages: Stages::default(),
         });
     }
-    let cfg = LearnerConfig { learning_starts: 0, ..LearnerConfig::default() };
+    let cfg = LearnerConfig {
+        learning_starts: 0,
+        ..LearnerConfig::default()
+    };
     let spec = ExtractorSpec::configured(&ExtractorConfig::default(), (STACK * PROPRIO_DIM) as i64);
     let mut agent = Agent::new(cfg, spec, ACTION_DIM as i64, device)?;
     agent.train(&mut buffer, 2, 0)?;

@@ -10,14 +10,17 @@ use plotters::style::register_font;
 /// One curve: (step, value) points of one run.
 type Series = Vec<(f64, f64)>;
 
-const FONT_PATHS: &[&str] =
-    &["/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf", "/usr/share/fonts/TTF/DejaVuSans.ttf"];
+const FONT_PATHS: &[&str] = &[
+    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/TTF/DejaVuSans.ttf",
+];
 
 fn register_default_font() -> anyhow::Result<()> {
     for path in FONT_PATHS {
         if let Ok(bytes) = std::fs::read(path) {
             let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
-            register_font("sans-serif", FontStyle::Normal, bytes).map_err(|_| anyhow::anyhow!("bad font {path}"))?;
+            register_font("sans-serif", FontStyle::Normal, bytes)
+                .map_err(|_| anyhow::anyhow!("bad font {path}"))?;
             return Ok(());
         }
     }
@@ -26,10 +29,14 @@ fn register_default_font() -> anyhow::Result<()> {
 
 /// Reads column `name` of a `progress.csv`: rows where it is empty are skipped.
 pub fn read_column(csv: &Path, name: &str) -> anyhow::Result<Series> {
-    let text = std::fs::read_to_string(csv).with_context(|| format!("reading {}", csv.display()))?;
+    let text =
+        std::fs::read_to_string(csv).with_context(|| format!("reading {}", csv.display()))?;
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().context("empty csv")?.split(',').collect();
-    let col = header.iter().position(|h| *h == name).with_context(|| format!("no column {name}"))?;
+    let col = header
+        .iter()
+        .position(|h| *h == name)
+        .with_context(|| format!("no column {name}"))?;
     let mut out = Vec::new();
     for line in lines {
         let cells: Vec<&str> = line.split(',').collect();
@@ -48,7 +55,10 @@ pub fn moving_average(series: &Series, window: usize) -> Series {
         .map(|i| {
             let lo = (i + 1).saturating_sub(window);
             let slice = &series[lo..=i];
-            (series[i].0, slice.iter().map(|p| p.1).sum::<f64>() / slice.len() as f64)
+            (
+                series[i].0,
+                slice.iter().map(|p| p.1).sum::<f64>() / slice.len() as f64,
+            )
         })
         .collect()
 }
@@ -96,11 +106,20 @@ fn draw(out: &Path, title: &str, curves: &[(String, Vec<(f64, f64, f64)>)]) -> a
             .collect();
         chart.draw_series(std::iter::once(Polygon::new(band, color.mix(0.15))))?;
         chart
-            .draw_series(LineSeries::new(curve.iter().map(|&(x, m, _)| (x, m)), color.stroke_width(2)))?
+            .draw_series(LineSeries::new(
+                curve.iter().map(|&(x, m, _)| (x, m)),
+                color.stroke_width(2),
+            ))?
             .label(name.clone())
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+            });
     }
-    chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw()?;
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()?;
     root.present()?;
     Ok(())
 }
@@ -111,31 +130,57 @@ pub fn plot_runs(runs: &[PathBuf], out: &Path) -> anyhow::Result<Vec<PathBuf>> {
     register_default_font()?;
     std::fs::create_dir_all(out)?;
     let csvs: Vec<PathBuf> = runs.iter().map(|r| r.join("progress.csv")).collect();
-    let prefix = if read_column(&csvs[0], "eval/success_rate").map(|s| !s.is_empty()).unwrap_or(false) {
+    let prefix = if read_column(&csvs[0], "eval/success_rate")
+        .map(|s| !s.is_empty())
+        .unwrap_or(false)
+    {
         "eval"
     } else {
         "rollout"
     };
-    let reward = if prefix == "eval" { "eval/mean_reward" } else { "rollout/ep_rew_mean" };
+    let reward = if prefix == "eval" {
+        "eval/mean_reward"
+    } else {
+        "rollout/ep_rew_mean"
+    };
     let curve = |column: &str| -> anyhow::Result<Vec<(f64, f64, f64)>> {
-        let series = csvs.iter().map(|c| read_column(c, column).map(|s| moving_average(&s, 3)));
+        let series = csvs
+            .iter()
+            .map(|c| read_column(c, column).map(|s| moving_average(&s, 3)));
         Ok(mean_std(&series.collect::<anyhow::Result<Vec<_>>>()?))
     };
     let figures: [(&str, &str, Vec<String>); 3] = [
-        ("success_rate.png", "Success rate", vec![format!("{prefix}/success_rate")]),
-        ("mean_reward.png", "Mean episode reward", vec![reward.to_string()]),
+        (
+            "success_rate.png",
+            "Success rate",
+            vec![format!("{prefix}/success_rate")],
+        ),
+        (
+            "mean_reward.png",
+            "Mean episode reward",
+            vec![reward.to_string()],
+        ),
         (
             "stage_rates.png",
             "Stage rates",
-            ["reach", "touch", "grasp", "lift"].iter().map(|s| format!("{prefix}/{s}_rate")).collect(),
+            ["reach", "touch", "grasp", "lift"]
+                .iter()
+                .map(|s| format!("{prefix}/{s}_rate"))
+                .collect(),
         ),
     ];
     let mut written = Vec::new();
     for (file, title, columns) in figures {
-        let curves =
-            columns.iter().map(|c| Ok((c.clone(), curve(c)?))).collect::<anyhow::Result<Vec<_>>>()?;
+        let curves = columns
+            .iter()
+            .map(|c| Ok((c.clone(), curve(c)?)))
+            .collect::<anyhow::Result<Vec<_>>>()?;
         let path = out.join(file);
-        draw(&path, &format!("{title} ({} run(s), moving average 3)", runs.len()), &curves)?;
+        draw(
+            &path,
+            &format!("{title} ({} run(s), moving average 3)", runs.len()),
+            &curves,
+        )?;
         written.push(path);
     }
     Ok(written)
@@ -148,7 +193,10 @@ mod tests {
     #[test]
     fn moving_average_of_three() {
         let s = vec![(1.0, 3.0), (2.0, 6.0), (3.0, 9.0), (4.0, 0.0)];
-        assert_eq!(moving_average(&s, 3), vec![(1.0, 3.0), (2.0, 4.5), (3.0, 6.0), (4.0, 5.0)]);
+        assert_eq!(
+            moving_average(&s, 3),
+            vec![(1.0, 3.0), (2.0, 4.5), (3.0, 6.0), (4.0, 5.0)]
+        );
     }
 
     #[test]

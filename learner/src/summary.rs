@@ -9,7 +9,14 @@ use serde::Serialize;
 use crate::plot::read_column;
 
 /// The metrics summarised, without their `eval/` or `rollout/` prefix.
-const METRICS: &[&str] = &["success_rate", "reward", "reach_rate", "touch_rate", "grasp_rate", "lift_rate"];
+const METRICS: &[&str] = &[
+    "success_rate",
+    "reward",
+    "reach_rate",
+    "touch_rate",
+    "grasp_rate",
+    "lift_rate",
+];
 
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct MetricSummary {
@@ -52,7 +59,10 @@ pub fn mean_std(values: &[f64]) -> (f64, f64) {
 }
 
 fn last_value(csv: &Path, column: &str) -> anyhow::Result<(f64, f64)> {
-    read_column(csv, column)?.last().copied().with_context(|| format!("{}: no `{column}` values", csv.display()))
+    read_column(csv, column)?
+        .last()
+        .copied()
+        .with_context(|| format!("{}: no `{column}` values", csv.display()))
 }
 
 /// Summarises `runs` (directories holding `progress.csv`, e.g. `runs/<id>/tb`).
@@ -61,30 +71,56 @@ pub fn summarize(runs: &[PathBuf]) -> anyhow::Result<Summary> {
         bail!("no runs given");
     }
     let csvs: Vec<PathBuf> = runs.iter().map(|r| r.join("progress.csv")).collect();
-    let has_eval = csvs.iter().all(|c| read_column(c, "eval/success_rate").is_ok_and(|s| !s.is_empty()));
+    let has_eval = csvs
+        .iter()
+        .all(|c| read_column(c, "eval/success_rate").is_ok_and(|s| !s.is_empty()));
     let source = if has_eval { "eval" } else { "rollout" };
     let mut timesteps = Vec::new();
     let mut metrics = Vec::new();
     for metric in METRICS {
         let column = column_name(source, metric);
-        let values = csvs.iter().map(|c| last_value(c, &column)).collect::<anyhow::Result<Vec<_>>>()?;
+        let values = csvs
+            .iter()
+            .map(|c| last_value(c, &column))
+            .collect::<anyhow::Result<Vec<_>>>()?;
         if timesteps.is_empty() {
             timesteps = values.iter().map(|v| v.0).collect();
         }
         let per_run: Vec<f64> = values.iter().map(|v| v.1).collect();
         let (mean, std) = mean_std(&per_run);
-        metrics.push(MetricSummary { name: column, per_run, mean, std });
+        metrics.push(MetricSummary {
+            name: column,
+            per_run,
+            mean,
+            std,
+        });
     }
-    Ok(Summary { runs: runs.to_vec(), source: source.into(), timesteps, metrics })
+    Ok(Summary {
+        runs: runs.to_vec(),
+        source: source.into(),
+        timesteps,
+        metrics,
+    })
 }
 
 /// A readable table: one row per metric, mean ± std and each run's value.
 pub fn render(s: &Summary) -> String {
-    let mut out = format!("{} run(s), final {} rows at timesteps {:?}\n", s.runs.len(), s.source, s.timesteps);
+    let mut out = format!(
+        "{} run(s), final {} rows at timesteps {:?}\n",
+        s.runs.len(),
+        s.source,
+        s.timesteps
+    );
     out += &format!("{:<22} {:>18}  per run\n", "metric", "mean ± std");
     for m in &s.metrics {
         let runs: Vec<String> = m.per_run.iter().map(|v| format!("{v:.3}")).collect();
-        out += &format!("{:<22} {:>9.3} ± {:<6.3}  {}\n", m.name, m.mean, m.std, runs.join("  "));
+        out += &format!(
+            "{:<22} {:>9.3} ± {:<6.3}  {}\n",
+            m.name,
+            m.mean,
+            m.std,
+            runs.join("  ")
+        );
     }
     out
 }
@@ -97,7 +133,11 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("lg-summary-{}-{name}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let header = "step,eval/mean_reward,eval/success_rate,eval/reach_rate,eval/touch_rate,eval/grasp_rate,eval/lift_rate";
-        std::fs::write(dir.join("progress.csv"), format!("{header}\n{}\n", rows.join("\n"))).unwrap();
+        std::fs::write(
+            dir.join("progress.csv"),
+            format!("{header}\n{}\n", rows.join("\n")),
+        )
+        .unwrap();
         dir
     }
 
@@ -108,7 +148,11 @@ mod tests {
         let s = summarize(&[a, b]).unwrap();
         assert_eq!(s.source, "eval");
         assert_eq!(s.timesteps, vec![200.0, 200.0]);
-        let reward = s.metrics.iter().find(|m| m.name == "eval/mean_reward").unwrap();
+        let reward = s
+            .metrics
+            .iter()
+            .find(|m| m.name == "eval/mean_reward")
+            .unwrap();
         assert_eq!(reward.per_run, vec![-3.0, -1.0]);
         assert!((reward.mean + 2.0).abs() < 1e-12);
         assert!((reward.std - 2f64.sqrt()).abs() < 1e-12);

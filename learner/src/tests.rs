@@ -175,11 +175,7 @@ fn bad_hyperparameters_are_rejected() {
 fn td3_updates_the_actor_every_second_step() {
     let mut a = small(Algo::Td3, 2);
     let actor = |a: &Agent| a.actor_vs.variables()["mu.weight"].detach().copy();
-    let target = |a: &Agent| {
-        a.critic_target_vs.variables()["q.0.weight"]
-            .detach()
-            .copy()
-    };
+    let target = |a: &Agent| a.critic_target_vs.variables()["q.0.weight"].detach().copy();
     let (actor0, target0) = (actor(&a), target(&a));
     let s = a.train(&mut buffer(), 1, 0).unwrap();
     assert_eq!(s.actor_loss, 0.0, "no actor step after the first update");

@@ -12,7 +12,9 @@ use common::config::replay::TransportKind;
 use common::config::train::TrainConfig;
 use common::nn::policy::ExtractorSpec;
 use common::obs::{ACTION_DIM, STACK};
-use common::transport::grpc::{GrpcBatchSource, GrpcReplayAdmin, GrpcStatusClient, GrpcWeightsPublisher};
+use common::transport::grpc::{
+    GrpcBatchSource, GrpcReplayAdmin, GrpcStatusClient, GrpcWeightsPublisher,
+};
 use common::transport::shm::{ShmBatchSource, ShmOptions, ShmWeightsPublisher};
 use common::transport::{BatchSource, FanoutPublisher, PolicyWeights, WeightsPublisher};
 use proto::v1 as pb;
@@ -34,12 +36,18 @@ pub struct Paths {
 impl Paths {
     pub fn for_run(cfg: &TrainConfig) -> Self {
         let dir = cfg.run_dir();
-        Self { checkpoint: dir.join("checkpoints").join("learner"), logs: dir.join("tb") }
+        Self {
+            checkpoint: dir.join("checkpoints").join("learner"),
+            logs: dir.join("tb"),
+        }
     }
 }
 
 fn unix_ms() -> u64 {
-    SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_millis() as u64).unwrap_or(0)
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_millis() as u64)
+        .unwrap_or(0)
 }
 
 /// The extractor the run's config names.
@@ -62,12 +70,15 @@ struct Endpoints {
 fn connect(cfg: &TrainConfig, transport: TransportKind, endpoint: &str) -> Result<Endpoints> {
     common::auth::set_client_defaults(common::auth::ClientOptions::load(&cfg.replay.auth)?);
     let mut admin = GrpcReplayAdmin::connect(endpoint)?;
-    admin.wait_ready(Duration::from_secs(120)).context("waiting for the replay service")?;
+    admin
+        .wait_ready(Duration::from_secs(120))
+        .context("waiting for the replay service")?;
     let opts = ShmOptions::new(&cfg.run.run_id, cfg.replay.max_actors);
     let (source, publisher): (Box<dyn BatchSource>, Box<dyn WeightsPublisher>) = match transport {
-        TransportKind::Grpc => {
-            (Box::new(GrpcBatchSource::connect(endpoint)?), Box::new(GrpcWeightsPublisher::connect(endpoint)?))
-        }
+        TransportKind::Grpc => (
+            Box::new(GrpcBatchSource::connect(endpoint)?),
+            Box::new(GrpcWeightsPublisher::connect(endpoint)?),
+        ),
         // Weights also go to replay's gRPC stream, for actors that run on gRPC.
         _ => (
             Box::new(ShmBatchSource::connect(&opts, cfg.replay.prefetch_depth)?),
@@ -77,7 +88,12 @@ fn connect(cfg: &TrainConfig, transport: TransportKind, endpoint: &str) -> Resul
             ])),
         ),
     };
-    Ok(Endpoints { source, publisher, admin, status: GrpcStatusClient::connect(endpoint)? })
+    Ok(Endpoints {
+        source,
+        publisher,
+        admin,
+        status: GrpcStatusClient::connect(endpoint)?,
+    })
 }
 
 /// Running means of the `train/*` values between two metric dumps.
@@ -161,11 +177,25 @@ fn status_message(
     }
 }
 
-const ROLLOUT_STAGES: [&str; 4] = ["rollout/reach_rate", "rollout/touch_rate", "rollout/grasp_rate", "rollout/lift_rate"];
-const EVAL_STAGES: [&str; 4] = ["eval/reach_rate", "eval/touch_rate", "eval/grasp_rate", "eval/lift_rate"];
+const ROLLOUT_STAGES: [&str; 4] = [
+    "rollout/reach_rate",
+    "rollout/touch_rate",
+    "rollout/grasp_rate",
+    "rollout/lift_rate",
+];
+const EVAL_STAGES: [&str; 4] = [
+    "eval/reach_rate",
+    "eval/touch_rate",
+    "eval/grasp_rate",
+    "eval/lift_rate",
+];
 
 /// Records the four per-stage rates under `names` (reach, touch, grasp, lift).
-fn record_stages(log: &mut MetricsLogger, names: [&'static str; 4], rates: &Option<pb::StageRates>) {
+fn record_stages(
+    log: &mut MetricsLogger,
+    names: [&'static str; 4],
+    rates: &Option<pb::StageRates>,
+) {
     if let Some(r) = rates {
         for (name, value) in names.into_iter().zip([r.reach, r.touch, r.grasp, r.lift]) {
             log.record(name, value);
@@ -173,7 +203,12 @@ fn record_stages(log: &mut MetricsLogger, names: [&'static str; 4], rates: &Opti
     }
 }
 
-fn log_metrics(log: &mut MetricsLogger, stats: &pb::ReplayStats, train: &TrainStats, fps: f64) -> Result<()> {
+fn log_metrics(
+    log: &mut MetricsLogger,
+    stats: &pb::ReplayStats,
+    train: &TrainStats,
+    fps: f64,
+) -> Result<()> {
     if let Some(ep) = &stats.episodes {
         if ep.episodes > 0 {
             log.record("rollout/ep_rew_mean", ep.ep_rew_mean);
@@ -213,7 +248,12 @@ fn log_evaluations(
         record_stages(log, EVAL_STAGES, &e.stage_rates);
         log.dump(e.at_timesteps)?;
         logged.insert(e.at_timesteps);
-        tracing::info!(at = e.at_timesteps, success_rate = e.success_rate, mean_reward = e.mean_reward, "evaluation logged");
+        tracing::info!(
+            at = e.at_timesteps,
+            success_rate = e.success_rate,
+            mean_reward = e.mean_reward,
+            "evaluation logged"
+        );
     }
     Ok(())
 }
@@ -234,9 +274,21 @@ fn replay_info(admin: &mut GrpcReplayAdmin) -> Result<pb::ReplayStats> {
 
 fn save(agent: &Agent, num_timesteps: u64, dir: &Path) -> Result<()> {
     let t = Instant::now();
-    checkpoint::save(agent, &Progress { num_timesteps, episodes: 0 }, dir)?;
+    checkpoint::save(
+        agent,
+        &Progress {
+            num_timesteps,
+            episodes: 0,
+        },
+        dir,
+    )?;
     std::fs::write(dir.join("policy.safetensors"), agent.export_policy()?)?;
-    tracing::info!(n_updates = agent.n_updates, num_timesteps, ms = t.elapsed().as_millis() as u64, "checkpoint written");
+    tracing::info!(
+        n_updates = agent.n_updates,
+        num_timesteps,
+        ms = t.elapsed().as_millis() as u64,
+        "checkpoint written"
+    );
     Ok(())
 }
 
@@ -252,10 +304,19 @@ pub fn train(
 ) -> Result<()> {
     let mut agent = if resume && paths.checkpoint.join(checkpoint::MANIFEST_FILE).exists() {
         let (agent, manifest) = checkpoint::load(&paths.checkpoint, device)?;
-        tracing::info!(n_updates = agent.n_updates, num_timesteps = manifest.progress.num_timesteps, "resumed");
+        tracing::info!(
+            n_updates = agent.n_updates,
+            num_timesteps = manifest.progress.num_timesteps,
+            "resumed"
+        );
         agent
     } else {
-        Agent::new(cfg.learner.clone(), extractor_spec(cfg)?, ACTION_DIM as i64, device)?
+        Agent::new(
+            cfg.learner.clone(),
+            extractor_spec(cfg)?,
+            ACTION_DIM as i64,
+            device,
+        )?
     };
     let mut ends = connect(cfg, transport, endpoint)?;
     let mut log = MetricsLogger::create(&paths.logs)?;
@@ -265,13 +326,17 @@ pub fn train(
     let (mut window, mut latest) = (Window::default(), TrainStats::default());
     let mut last_log_step = stats.total_inserted;
     let mut last_ckpt = agent.n_updates;
-    let (mut rate_t, mut rate_env, mut rate_grad) = (Instant::now(), stats.total_inserted, agent.n_updates);
+    let (mut rate_t, mut rate_env, mut rate_grad) =
+        (Instant::now(), stats.total_inserted, agent.n_updates);
     let mut rates = (0.0, 0.0);
     let mut last_status = Instant::now() - Duration::from_secs(10);
     let mut logged_evals = std::collections::BTreeSet::new();
     tracing::info!(algo = ?cfg.learner.algo, ?device, "learner ready; waiting for learning_starts transitions");
     // Warm-up: actors act randomly until the first weights; report progress meanwhile.
-    while !stop.load(Ordering::Relaxed) && stats.size < cfg.replay.min_size_to_sample && agent.n_updates == 0 {
+    while !stop.load(Ordering::Relaxed)
+        && stats.size < cfg.replay.min_size_to_sample
+        && agent.n_updates == 0
+    {
         std::thread::sleep(Duration::from_millis(500));
         stats = replay_info(&mut ends.admin)?;
         let dt = rate_t.elapsed().as_secs_f64();
@@ -279,7 +344,10 @@ pub fn train(
             rates = ((stats.total_inserted - rate_env) as f64 / dt, 0.0);
             (rate_t, rate_env) = (Instant::now(), stats.total_inserted);
         }
-        if let Err(e) = ends.status.update(status_message(cfg, &stats, &latest, version, rates)) {
+        if let Err(e) = ends
+            .status
+            .update(status_message(cfg, &stats, &latest, version, rates))
+        {
             tracing::warn!("status update failed: {e:#}");
         }
         if stats.total_inserted >= last_log_step + cfg.run.log_every {
@@ -299,7 +367,11 @@ pub fn train(
         }
         if agent.n_updates / weights_every > version || version == 0 {
             version = (agent.n_updates / weights_every).max(1);
-            let w = PolicyWeights { version, num_timesteps: stats.total_inserted, safetensors: agent.export_policy()? };
+            let w = PolicyWeights {
+                version,
+                num_timesteps: stats.total_inserted,
+                safetensors: agent.export_policy()?,
+            };
             match ends.publisher.publish(&w) {
                 Ok(()) => tracing::debug!(version, "published weights"),
                 // The replay service restarting: the next version goes out once it is back.
@@ -314,9 +386,13 @@ pub fn train(
                     (stats.total_inserted - rate_env) as f64 / dt,
                     (agent.n_updates - rate_grad) as f64 / dt,
                 );
-                (rate_t, rate_env, rate_grad) = (Instant::now(), stats.total_inserted, agent.n_updates);
+                (rate_t, rate_env, rate_grad) =
+                    (Instant::now(), stats.total_inserted, agent.n_updates);
             }
-            if let Err(e) = ends.status.update(status_message(cfg, &stats, &latest, version, rates)) {
+            if let Err(e) = ends
+                .status
+                .update(status_message(cfg, &stats, &latest, version, rates))
+            {
                 tracing::warn!("status update failed: {e:#}");
             }
             log_evaluations(&mut log, &mut ends.status, &mut logged_evals)?;
@@ -333,6 +409,10 @@ pub fn train(
         }
     }
     save(&agent, stats.total_inserted, &paths.checkpoint)?;
-    tracing::info!(n_updates = agent.n_updates, num_timesteps = stats.total_inserted, "learner stopped");
+    tracing::info!(
+        n_updates = agent.n_updates,
+        num_timesteps = stats.total_inserted,
+        "learner stopped"
+    );
     Ok(())
 }

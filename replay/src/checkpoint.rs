@@ -258,7 +258,11 @@ pub fn restore(core: &Core, dir: &Path) -> Result<Option<(u64, f64)>> {
         if !old.join("meta.json").exists() {
             return Ok(None);
         }
-        tracing::warn!("{} missing: restoring the previous checkpoint {}", path.display(), old.display());
+        tracing::warn!(
+            "{} missing: restoring the previous checkpoint {}",
+            path.display(),
+            old.display()
+        );
         path = old;
     }
     let ctx = |f: &str| {

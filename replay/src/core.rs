@@ -40,7 +40,8 @@ impl ActorStats {
     pub fn alive(&self, now_ms: u64, timeout_ms: u64) -> bool {
         self.open_streams > 0
             || self.shm_node_alive
-            || (self.last_seen_unix_ms > 0 && now_ms.saturating_sub(self.last_seen_unix_ms) < timeout_ms)
+            || (self.last_seen_unix_ms > 0
+                && now_ms.saturating_sub(self.last_seen_unix_ms) < timeout_ms)
     }
 }
 
@@ -56,7 +57,11 @@ impl Drop for StreamGuard {
         let a = inner.actors.entry(self.actor_id).or_default();
         // `last_seen` stays at its last transition: a peer found dead by keepalive is gone at once.
         a.open_streams = a.open_streams.saturating_sub(1);
-        tracing::info!(actor_id = self.actor_id, open_streams = a.open_streams, "actor insert stream closed");
+        tracing::info!(
+            actor_id = self.actor_id,
+            open_streams = a.open_streams,
+            "actor insert stream closed"
+        );
     }
 }
 
@@ -175,7 +180,10 @@ impl Core {
         a.open_streams += 1;
         a.last_seen_unix_ms = unix_ms();
         tracing::info!(actor_id, open_streams = a.open_streams, "actor connected");
-        StreamGuard { core: self.clone(), actor_id }
+        StreamGuard {
+            core: self.clone(),
+            actor_id,
+        }
     }
 
     /// Marks which actors' iceoryx2 nodes are alive (all others are not).
@@ -208,19 +216,33 @@ impl Core {
     }
 
     /// [`insert_request`](Self::insert_request) from a known peer (shown in the per-actor stats).
-    pub fn insert_from(&self, req: &pb::InsertRequest, wait: bool, host: &str) -> pb::InsertResponse {
+    pub fn insert_from(
+        &self,
+        req: &pb::InsertRequest,
+        wait: bool,
+        host: &str,
+    ) -> pb::InsertResponse {
         self.insert_inner(req, wait, host, None)
     }
 
     /// A waiting insert from a stream that may die meanwhile: once `cancelled` is set, the
     /// rest of the request is left unstored (its sender resends it, unacknowledged, in full).
-    pub fn insert_cancellable(&self, req: &pb::InsertRequest, host: &str, cancelled: &AtomicBool) -> pb::InsertResponse {
+    pub fn insert_cancellable(
+        &self,
+        req: &pb::InsertRequest,
+        host: &str,
+        cancelled: &AtomicBool,
+    ) -> pb::InsertResponse {
         self.insert_inner(req, true, host, Some(cancelled))
     }
 
     /// Notes that something arrived from `actor_id` now (liveness).
     pub fn heard_from(&self, actor_id: u32) {
-        self.lock().actors.entry(actor_id).or_default().last_seen_unix_ms = unix_ms();
+        self.lock()
+            .actors
+            .entry(actor_id)
+            .or_default()
+            .last_seen_unix_ms = unix_ms();
     }
 
     fn insert_inner(
@@ -252,7 +274,10 @@ impl Core {
                     continue;
                 }
             };
-            if inner.recent.contains(actor_id, w.header.episode_id, w.header.step) {
+            if inner
+                .recent
+                .contains(actor_id, w.header.episode_id, w.header.step)
+            {
                 inner.duplicates += 1;
                 continue;
             }
@@ -292,7 +317,9 @@ impl Core {
                     if a.host.is_empty() && !host.is_empty() {
                         a.host = host.to_string();
                     }
-                    inner.recent.insert(actor_id, header.episode_id, header.step);
+                    inner
+                        .recent
+                        .insert(actor_id, header.episode_id, header.step);
                     if header.step == 0 {
                         inner.episodes.drop_open(actor_id, header.episode_id);
                     }

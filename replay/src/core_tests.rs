@@ -93,7 +93,9 @@ fn checkpoint_round_trip_restores_items_frames_and_counters() {
     // The actor's next transition refers to its last stored frames, which the restore kept.
     let next = request(&mut actor, &mut enc, 130);
     assert!(matches!(
-        wire::transition_from_proto(&next.transitions[0]).unwrap().obs,
+        wire::transition_from_proto(&next.transitions[0])
+            .unwrap()
+            .obs,
         wire::ObsFrames::FromPrevious
     ));
     let resp = restored.insert_request(&next, true);
@@ -126,7 +128,10 @@ fn periodic_writer_leaves_a_restorable_checkpoint_and_a_crash_mid_write_keeps_th
     let meta = dir.join(crate::checkpoint::NAME).join("meta.json");
     let start = Instant::now();
     while !meta.exists() {
-        assert!(start.elapsed() < Duration::from_secs(10), "no periodic checkpoint");
+        assert!(
+            start.elapsed() < Duration::from_secs(10),
+            "no periodic checkpoint"
+        );
         std::thread::sleep(Duration::from_millis(20));
     }
     // Nothing new inserted: the writer does not rewrite (the file stays the same).
@@ -136,7 +141,9 @@ fn periodic_writer_leaves_a_restorable_checkpoint_and_a_crash_mid_write_keeps_th
     core.shutdown();
     writer.join().unwrap();
     let restored = Core::new(config(1, 0.0, 0.0));
-    let (n, _) = crate::checkpoint::restore(&restored, &dir).unwrap().unwrap();
+    let (n, _) = crate::checkpoint::restore(&restored, &dir)
+        .unwrap()
+        .unwrap();
     assert_eq!(n, 40);
     assert!(core.lock().table.iter().eq(restored.lock().table.iter()));
 
@@ -144,7 +151,11 @@ fn periodic_writer_leaves_a_restorable_checkpoint_and_a_crash_mid_write_keeps_th
     let name = crate::checkpoint::NAME;
     std::fs::rename(dir.join(name), dir.join(format!("{name}.old"))).unwrap();
     std::fs::create_dir_all(dir.join(format!("{name}.tmp"))).unwrap();
-    std::fs::write(dir.join(format!("{name}.tmp")).join("items.bin"), b"partial").unwrap();
+    std::fs::write(
+        dir.join(format!("{name}.tmp")).join("items.bin"),
+        b"partial",
+    )
+    .unwrap();
     let again = Core::new(config(1, 0.0, 0.0));
     let (n, _) = crate::checkpoint::restore(&again, &dir).unwrap().unwrap();
     assert_eq!(n, 40, "the previous checkpoint survives a crash mid-write");
@@ -162,7 +173,10 @@ fn resent_transitions_are_acknowledged_once_stored_even_across_a_restore() {
     let sent: Vec<_> = (0..10).map(|_| actor.next_transition()).collect();
     let full = |ts: &[common::obs::Transition], seq| pb::InsertRequest {
         seq,
-        transitions: ts.iter().map(|t| wire::encode_transition(t, false)).collect(),
+        transitions: ts
+            .iter()
+            .map(|t| wire::encode_transition(t, false))
+            .collect(),
     };
     core.insert_request(&full(&sent[..6], 1), true);
     // The acknowledgement was lost: the client resends 4..6 with the new 6..10.
@@ -175,7 +189,9 @@ fn resent_transitions_are_acknowledged_once_stored_even_across_a_restore() {
     let dir = std::env::temp_dir().join(format!("replay-dup-unit-{}", std::process::id()));
     crate::checkpoint::write(&core, &dir).unwrap();
     let restored = Core::new(config(1, 0.0, 0.0));
-    crate::checkpoint::restore(&restored, &dir).unwrap().unwrap();
+    crate::checkpoint::restore(&restored, &dir)
+        .unwrap()
+        .unwrap();
     restored.insert_request(&full(&sent[7..], 3), true);
     assert_eq!(restored.stats(true).duplicates, 3);
     assert_eq!(restored.lock().table.len(), 10);

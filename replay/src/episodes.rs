@@ -38,7 +38,11 @@ impl Episodes {
         }
         let (ret, len) = self.open.remove(&key).unwrap_or_default();
         // An episode whose start was lost (actor restart) still counts with its own length.
-        self.recent.push_back(Finished { ret, len: len.max(h.step + 1), stages: h.stages });
+        self.recent.push_back(Finished {
+            ret,
+            len: len.max(h.step + 1),
+            stages: h.stages,
+        });
         if self.recent.len() > WINDOW {
             self.recent.pop_front();
         }
@@ -48,12 +52,19 @@ impl Episodes {
 
     /// Forgets the episodes an actor left unfinished (it crashed or restarted).
     pub fn drop_open(&mut self, actor_id: u32, except_episode: u64) {
-        self.open.retain(|&(a, e), _| a != actor_id || e == except_episode);
+        self.open
+            .retain(|&(a, e), _| a != actor_id || e == except_episode);
     }
 
     pub fn summary(&self) -> pb::EpisodeStats {
         let n = self.recent.len().max(1) as f64;
-        let rate = |bit: u8| self.recent.iter().filter(|e| e.stages.contains(bit)).count() as f64 / n;
+        let rate = |bit: u8| {
+            self.recent
+                .iter()
+                .filter(|e| e.stages.contains(bit))
+                .count() as f64
+                / n
+        };
         pb::EpisodeStats {
             episodes: self.total,
             window: self.recent.len() as u32,
@@ -74,7 +85,14 @@ impl Episodes {
 mod tests {
     use super::*;
 
-    fn h(actor: u32, episode: u64, step: u32, reward: f32, done: bool, stages: u8) -> TransitionHeader {
+    fn h(
+        actor: u32,
+        episode: u64,
+        step: u32,
+        reward: f32,
+        done: bool,
+        stages: u8,
+    ) -> TransitionHeader {
         TransitionHeader {
             actor_id: actor,
             episode_id: episode,
@@ -108,7 +126,14 @@ mod tests {
     fn window_keeps_the_last_hundred() {
         let mut e = Episodes::default();
         for i in 0..150 {
-            e.record(&h(0, i, 0, if i < 50 { 100.0 } else { 1.0 }, true, Stages::LIFT));
+            e.record(&h(
+                0,
+                i,
+                0,
+                if i < 50 { 100.0 } else { 1.0 },
+                true,
+                Stages::LIFT,
+            ));
         }
         let s = e.summary();
         assert_eq!((s.episodes, s.window), (150, 100));

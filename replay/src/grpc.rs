@@ -59,7 +59,8 @@ async fn insert_stream(
                 let (c, host, flag) = (core.clone(), host.clone(), broken.clone());
                 // Validation, storage and rate-limiter waits block: keep them off the reactor.
                 let stored =
-                    tokio::task::spawn_blocking(move || c.insert_cancellable(&req, &host, &flag)).await;
+                    tokio::task::spawn_blocking(move || c.insert_cancellable(&req, &host, &flag))
+                        .await;
                 if broken.load(Ordering::Acquire) {
                     break;
                 }
@@ -117,9 +118,17 @@ impl pb::replay_server::Replay for ReplayService {
         &self,
         request: Request<Streaming<pb::InsertRequest>>,
     ) -> Result<Response<Self::InsertStream>, Status> {
-        let host = request.remote_addr().map(|a| a.ip().to_string()).unwrap_or_default();
+        let host = request
+            .remote_addr()
+            .map(|a| a.ip().to_string())
+            .unwrap_or_default();
         let (tx, rx) = mpsc::channel(64);
-        tokio::spawn(insert_stream(self.core.clone(), request.into_inner(), host, tx));
+        tokio::spawn(insert_stream(
+            self.core.clone(),
+            request.into_inner(),
+            host,
+            tx,
+        ));
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
     }
 
@@ -330,10 +339,14 @@ impl pb::training_status_service_server::TrainingStatusService for StatusService
     ) -> Result<Response<pb::UpdateStatusResponse>, Status> {
         let e = request.into_inner();
         if !(e.success_rate.is_finite() && e.mean_reward.is_finite()) || e.episodes == 0 {
-            return Err(Status::invalid_argument("evaluation needs episodes > 0 and finite results"));
+            return Err(Status::invalid_argument(
+                "evaluation needs episodes > 0 and finite results",
+            ));
         }
         let mut stored = self.status.lock().unwrap_or_else(|p| p.into_inner());
-        stored.evaluations.retain(|old| old.at_timesteps != e.at_timesteps);
+        stored
+            .evaluations
+            .retain(|old| old.at_timesteps != e.at_timesteps);
         stored.evaluations.push(e);
         Ok(Response::new(pb::UpdateStatusResponse {}))
     }

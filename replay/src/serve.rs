@@ -68,7 +68,7 @@ pub fn start(config: ReplayConfig, checkpoint_dir: Option<PathBuf>) -> Result<Ru
         config.transport,
         TransportKind::Iceoryx2 | TransportKind::Both
     ) {
-        threads.push(crate::shm::spawn(core.clone())?);
+        threads.extend(crate::shm::spawn(core.clone())?);
     }
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)

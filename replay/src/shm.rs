@@ -1,6 +1,8 @@
-//! The iceoryx2 side of the service: one polling thread drains the actors' transitions
-//! (pausing while the rate limiter blocks inserts, which back-pressures the publishers),
-//! answers sample requests from the prefetch queue, and publishes stats for the actors.
+//! The iceoryx2 side of the service, on two polling threads with their own nodes:
+//! - ingest: drains the actors' transitions (pausing while the rate limiter blocks inserts,
+//!   which back-pressures the publishers) and publishes stats for the actors;
+//! - batches: answers the learner's sample requests from the prefetch queue, so a batch
+//!   never waits behind a round of inserts.
 
 use std::collections::VecDeque;
 use std::sync::Arc;
@@ -21,6 +23,8 @@ const NODES_EVERY: Duration = Duration::from_secs(1);
 const DRAIN_PER_ROUND: usize = 512;
 /// How long a batch waits for its learner to attach before it is dropped.
 const BATCH_DELIVERY: Duration = Duration::from_millis(200);
+/// How long the batch thread waits on the prefetch queue before polling requests again.
+const BATCH_WAIT: Duration = Duration::from_millis(2);
 
 /// Marks which actors' iceoryx2 nodes are alive, every [`NODES_EVERY`] until shutdown (on its
 /// own thread: listing nodes reads the file system, which the polling thread must not wait on).
@@ -34,39 +38,49 @@ fn watch_nodes(core: Arc<Core>) {
     }
 }
 
-pub fn spawn(core: Arc<Core>) -> Result<std::thread::JoinHandle<()>> {
+pub fn spawn(core: Arc<Core>) -> Result<Vec<std::thread::JoinHandle<()>>> {
     let watched = core.clone();
     std::thread::Builder::new()
         .name("iceoryx2-nodes".into())
         .spawn(move || watch_nodes(watched))?;
+    let ingest = spawn_polling("iceoryx2", core.clone(), ingest)?;
+    let batches = spawn_polling("iceoryx2-batches", core, serve_batches)?;
+    Ok(vec![ingest, batches])
+}
+
+type Polling = fn(&Core, &std::sync::mpsc::Sender<Result<(), String>>) -> Result<()>;
+
+/// Starts one polling thread and waits until its ports are open.
+fn spawn_polling(
+    name: &str,
+    core: Arc<Core>,
+    body: Polling,
+) -> Result<std::thread::JoinHandle<()>> {
     let (ready_tx, ready_rx) = std::sync::mpsc::channel();
+    let thread = name.to_string();
     let handle = std::thread::Builder::new()
-        .name("iceoryx2".into())
+        .name(thread.clone())
         .spawn(move || {
-            if let Err(e) = run(&core, &ready_tx) {
-                tracing::error!("iceoryx2 transport stopped: {e:#}");
+            if let Err(e) = body(&core, &ready_tx) {
+                tracing::error!("{thread} transport stopped: {e:#}");
                 let _ = ready_tx.send(Err(format!("{e:#}")));
             }
         })?;
     match ready_rx.recv() {
         Ok(Ok(())) => Ok(handle),
         Ok(Err(e)) => anyhow::bail!(e),
-        Err(_) => anyhow::bail!("iceoryx2 thread ended before it was ready"),
+        Err(_) => anyhow::bail!("{name} thread ended before it was ready"),
     }
 }
 
-fn run(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>>) -> Result<()> {
+fn ingest(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>>) -> Result<()> {
     let c = &core.config;
     let node = shm::node("replay")?;
     let give_up = Duration::from_secs(5);
     let tf = shm::open(&node, &c.run_id, Topic::Transitions, c.max_actors)?;
     let sf = shm::open(&node, &c.run_id, Topic::Stats, c.max_actors)?;
-    let rf = shm::open(&node, &c.run_id, Topic::SampleRequests, c.max_actors)?;
-    let bf = shm::open(&node, &c.run_id, Topic::Batches, c.max_actors)?;
     let transitions = shm::subscriber(&tf)?;
     let stats_pub = shm::publisher(&sf, 4096, give_up)?;
-    let requests = shm::subscriber(&rf)?;
-    let batches = shm::publisher(&bf, 2 << 20, give_up)?;
     let _ = ready.send(Ok(()));
     tracing::info!(
         "iceoryx2 services under lunar_grasp/{}/ (max {} actors)",
@@ -74,7 +88,6 @@ fn run(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>>) -> Resu
         c.max_actors
     );
     let max_bytes = c.max_message_mib << 20;
-    let mut pending: VecDeque<pb::SampleRequest> = VecDeque::new();
     // Each sink numbers its messages: a gap means iceoryx2 lost or reordered one.
     let mut last_seq: std::collections::HashMap<u32, u64> = std::collections::HashMap::new();
     let mut last_stats = Instant::now() - STATS_EVERY;
@@ -129,37 +142,6 @@ fn run(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>>) -> Resu
                 Err(e) => count_bad(core, 0, &core::undecodable(&e)),
             }
         }
-        while let Some(req) = shm::receive::<pb::SampleRequest>(&requests)? {
-            pending.push_back(req);
-        }
-        while let Some(req) = pending.front() {
-            match core.take_batch(req.batch_size as usize, Some(Duration::ZERO)) {
-                Ok(batch) => {
-                    let resp = pb::SampleResponse {
-                        request_id: req.request_id,
-                        batch: Some(batch),
-                        error: String::new(),
-                    };
-                    shm::publish_delivered(&batches, &resp, BATCH_DELIVERY).unwrap_or_else(|e| {
-                        tracing::debug!("iceoryx2: batch for request {}: {e}", req.request_id)
-                    });
-                    pending.pop_front();
-                    busy = true;
-                }
-                Err(core::SampleError::Timeout(..)) => break,
-                Err(e) => {
-                    let resp = pb::SampleResponse {
-                        request_id: req.request_id,
-                        batch: None,
-                        error: e.to_string(),
-                    };
-                    shm::publish_delivered(&batches, &resp, BATCH_DELIVERY).unwrap_or_else(|e| {
-                        tracing::debug!("iceoryx2: batch for request {}: {e}", req.request_id)
-                    });
-                    pending.pop_front();
-                }
-            }
-        }
         if last_stats.elapsed() >= STATS_EVERY {
             let _ = shm::publish(&stats_pub, &core.stats(false))?;
             last_stats = Instant::now();
@@ -167,6 +149,43 @@ fn run(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>>) -> Resu
         if !busy {
             std::thread::sleep(Duration::from_micros(50));
         }
+    }
+    Ok(())
+}
+
+/// Answers sample requests in arrival order, each from the prefetch queue as soon as a batch
+/// is ready there.
+fn serve_batches(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>>) -> Result<()> {
+    let c = &core.config;
+    let node = shm::node("replay-batches")?;
+    let rf = shm::open(&node, &c.run_id, Topic::SampleRequests, c.max_actors)?;
+    let bf = shm::open(&node, &c.run_id, Topic::Batches, c.max_actors)?;
+    let requests = shm::subscriber(&rf)?;
+    let batches = shm::publisher(&bf, 2 << 20, Duration::from_secs(5))?;
+    let _ = ready.send(Ok(()));
+    let mut pending: VecDeque<pb::SampleRequest> = VecDeque::new();
+    while !core.is_shutdown() {
+        while let Some(req) = shm::receive::<pb::SampleRequest>(&requests)? {
+            pending.push_back(req);
+        }
+        let Some(req) = pending.front() else {
+            std::thread::sleep(Duration::from_micros(50));
+            continue;
+        };
+        let (batch, error) = match core.take_batch(req.batch_size as usize, Some(BATCH_WAIT)) {
+            Ok(batch) => (Some(batch), String::new()),
+            Err(core::SampleError::Timeout(..)) => continue,
+            Err(e) => (None, e.to_string()),
+        };
+        let resp = pb::SampleResponse {
+            request_id: req.request_id,
+            batch,
+            error,
+        };
+        shm::publish_delivered(&batches, &resp, BATCH_DELIVERY).unwrap_or_else(|e| {
+            tracing::debug!("iceoryx2: batch for request {}: {e}", req.request_id)
+        });
+        pending.pop_front();
     }
     Ok(())
 }

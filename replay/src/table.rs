@@ -64,7 +64,9 @@ impl Table {
                 frames: wire::share_frames(frames, &[]),
             },
             ObsFrames::FromPrevious => match self.tails.get(&h.actor_id) {
-                Some(t) if t.episode_id == h.episode_id && h.step.checked_sub(1) == Some(t.step) => {
+                Some(t)
+                    if t.episode_id == h.episode_id && h.step.checked_sub(1) == Some(t.step) =>
+                {
                     t.next_obs.clone()
                 }
                 _ => return Err(wire::missing_frames(&h)),

@@ -35,25 +35,43 @@ fn child_silent_actor() {
 }
 
 fn actor_row(admin: &mut GrpcReplayAdmin) -> Option<pb::ActorCounters> {
-    admin.info().unwrap().actors.into_iter().find(|a| a.actor_id == ACTOR)
+    admin
+        .info()
+        .unwrap()
+        .actors
+        .into_iter()
+        .find(|a| a.actor_id == ACTOR)
 }
 
 /// Polls until `done` holds for this actor's row, for at most `limit`; returns the time taken.
-fn wait_for(admin: &mut GrpcReplayAdmin, limit: Duration, what: &str, done: impl Fn(&pb::ActorCounters) -> bool) -> Duration {
+fn wait_for(
+    admin: &mut GrpcReplayAdmin,
+    limit: Duration,
+    what: &str,
+    done: impl Fn(&pb::ActorCounters) -> bool,
+) -> Duration {
     let start = Instant::now();
     loop {
         let row = actor_row(admin);
         if row.as_ref().is_some_and(&done) {
             return start.elapsed();
         }
-        assert!(start.elapsed() < limit, "{what} not within {limit:?}: {row:?}");
+        assert!(
+            start.elapsed() < limit,
+            "{what} not within {limit:?}: {row:?}"
+        );
         std::thread::sleep(Duration::from_millis(50));
     }
 }
 
 fn killed_actor_turns_gone(transport: &str) {
     let run_id = unique("live");
-    let server = Server::start(transport, &run_id, free_port(), &["--actor-timeout-s", TIMEOUT_S]);
+    let server = Server::start(
+        transport,
+        &run_id,
+        free_port(),
+        &["--actor-timeout-s", TIMEOUT_S],
+    );
     let mut admin = GrpcReplayAdmin::connect(&server.endpoint).unwrap();
     let mut child = spawn_child(
         "child_silent_actor",
@@ -63,14 +81,27 @@ fn killed_actor_turns_gone(transport: &str) {
             ("LG_RUN_ID", run_id.clone()),
         ],
     );
-    wait_for(&mut admin, Duration::from_secs(20), "all transitions in", |a| a.inserted == SENT as u64 && a.alive);
+    wait_for(
+        &mut admin,
+        Duration::from_secs(20),
+        "all transitions in",
+        |a| a.inserted == SENT as u64 && a.alive,
+    );
     // Silent for three timeouts, yet connected: still alive.
     std::thread::sleep(Duration::from_secs(3));
     let row = actor_row(&mut admin).unwrap();
-    assert!(row.alive, "{transport}: a connected silent actor was marked gone: {row:?}");
+    assert!(
+        row.alive,
+        "{transport}: a connected silent actor was marked gone: {row:?}"
+    );
     child.kill().unwrap();
     child.wait().unwrap();
-    let took = wait_for(&mut admin, Duration::from_secs(8), "gone after kill -9", |a| !a.alive);
+    let took = wait_for(
+        &mut admin,
+        Duration::from_secs(8),
+        "gone after kill -9",
+        |a| !a.alive,
+    );
     eprintln!("{transport}: actor gone {took:?} after kill -9");
     let row = actor_row(&mut admin).unwrap();
     assert_eq!(row.inserted, SENT as u64, "its counters stay: {row:?}");

@@ -170,11 +170,21 @@ fn weights_from_a_shm_learner_reach_grpc_and_shm_actors() {
         Box::new(ShmWeightsPublisher::connect(&opts).unwrap()),
         Box::new(GrpcWeightsPublisher::connect(&server.endpoint).unwrap()),
     ]);
-    let w = PolicyWeights { version: 3, num_timesteps: 30, safetensors: vec![3; 50_000] };
+    let w = PolicyWeights {
+        version: 3,
+        num_timesteps: 30,
+        safetensors: vec![3; 50_000],
+    };
     learner.publish(&w).unwrap();
     let mut subscribers: Vec<(&str, Box<dyn WeightsSubscriber>)> = vec![
-        ("grpc", Box::new(GrpcWeightsSubscriber::connect(&server.endpoint).unwrap())),
-        ("iceoryx2", Box::new(ShmWeightsSubscriber::connect(&opts, 1).unwrap())),
+        (
+            "grpc",
+            Box::new(GrpcWeightsSubscriber::connect(&server.endpoint).unwrap()),
+        ),
+        (
+            "iceoryx2",
+            Box::new(ShmWeightsSubscriber::connect(&opts, 1).unwrap()),
+        ),
     ];
     for (name, sub) in &mut subscribers {
         let start = Instant::now();
@@ -182,7 +192,10 @@ fn weights_from_a_shm_learner_reach_grpc_and_shm_actors() {
             if let Some(got) = sub.poll_latest().unwrap() {
                 break got;
             }
-            assert!(start.elapsed() < Duration::from_secs(10), "{name} actor got no weights");
+            assert!(
+                start.elapsed() < Duration::from_secs(10),
+                "{name} actor got no weights"
+            );
             std::thread::sleep(Duration::from_millis(10));
         };
         assert_eq!(got, w, "{name}");
@@ -229,7 +242,10 @@ fn rate_limiter_back_pressures_shm_actors() {
         assert_eq!(learner.sample(64).unwrap().len(), 64);
     }
     let longest = actor.join().unwrap();
-    assert!(longest >= Duration::from_millis(300), "no send was held back: {longest:?}");
+    assert!(
+        longest >= Duration::from_millis(300),
+        "no send was held back: {longest:?}"
+    );
     let s = wait_size(&mut admin, 200);
     let r = s.rate_limiter.unwrap();
     assert_eq!((s.size, r.inserts, r.samples), (200, 200, 384));

@@ -206,16 +206,28 @@ fn arm_stuck_after_twenty_still_steps() {
 
 #[test]
 fn dense_reach_reward_pays_the_approach_until_reach() {
-    let at = |d: f32| ObjectState { tcp_distance: d, ..Default::default() };
-    let cfg = CurriculumConfig { reach_dense_reward: 5.0, ..Default::default() };
+    let at = |d: f32| ObjectState {
+        tcp_distance: d,
+        ..Default::default()
+    };
+    let cfg = CurriculumConfig {
+        reach_dense_reward: 5.0,
+        ..Default::default()
+    };
     let mut c = Curriculum::new(cfg);
     c.reset(&[at(0.5), at(0.9)]);
     // 0.5 -> 0.3: +5 * 0.2, plus the persistent -0.1.
     assert!(close(c.step(&[at(0.3), at(0.9)], MOVING).reward, 1.0 - 0.1));
     // Moving away costs as much.
-    assert!(close(c.step(&[at(0.4), at(0.9)], MOVING).reward, -0.5 - 0.1));
+    assert!(close(
+        c.step(&[at(0.4), at(0.9)], MOVING).reward,
+        -0.5 - 0.1
+    ));
     // Reach (0.4 -> 0.05): the approach plus the stage reward; then no more shaping.
-    assert!(close(c.step(&[at(0.05), at(0.9)], MOVING).reward, 5.0 * 0.35 + 1.0 - 0.1));
+    assert!(close(
+        c.step(&[at(0.05), at(0.9)], MOVING).reward,
+        5.0 * 0.35 + 1.0 - 0.1
+    ));
     assert!(close(c.step(&[at(0.5), at(0.9)], MOVING).reward, -0.1));
     // Off by default (the thesis).
     let mut sparse = Curriculum::new(CurriculumConfig::default());

@@ -231,7 +231,13 @@ fn arm_leaves_every_workspace_corner() {
         for yaw in [0.0f32, 1.0, -1.0] {
             let mut e = env(7);
             e.reset(Some(3));
-            let s = |bit: u32| if corner & (1 << bit) != 0 { 1.0f32 } else { -1.0 };
+            let s = |bit: u32| {
+                if corner & (1 << bit) != 0 {
+                    1.0f32
+                } else {
+                    -1.0
+                }
+            };
             for _ in 0..15 {
                 e.step([1.0, s(0), s(1), s(2), yaw]);
             }

@@ -181,7 +181,13 @@ impl ArmKinematics {
     /// alone: the IK solves the position at the current yaw and the wrist adds the turn.
     /// Solving the turn by IK would spread it over the whole arm and, step after step, drift
     /// the posture into the joint limits, where the arm can no longer follow its goals.
-    pub fn move_tcp(&self, q0: &Joints, position: &Vector3<f64>, yaw_delta: f64, rest: &Joints) -> IkSolution {
+    pub fn move_tcp(
+        &self,
+        q0: &Joints,
+        position: &Vector3<f64>,
+        yaw_delta: f64,
+        rest: &Joints,
+    ) -> IkSolution {
         let yaw = yaw_of(&self.tcp(q0).rotation);
         let target = Isometry3::from_parts((*position).into(), pointing_down(yaw));
         // The wrist keeps its winding: pulling it towards rest would turn the whole arm.
@@ -292,7 +298,12 @@ mod tests {
         assert!((reached.translation.vector - p).norm() < 1e-3);
         let turned = yaw_of(&reached.rotation) - yaw_of(&start.rotation);
         assert!((turned - 0.6).abs() < 1e-3, "turned {turned}");
-        assert!(reached.rotation.angle_to(&pointing_down(yaw_of(&reached.rotation))) < 1e-3);
+        assert!(
+            reached
+                .rotation
+                .angle_to(&pointing_down(yaw_of(&reached.rotation)))
+                < 1e-3
+        );
     }
 
     #[test]

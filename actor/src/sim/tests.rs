@@ -87,6 +87,9 @@ fn grasp_needs_two_links_with_opposing_normals() {
     c.normals[1] = -Vector3::x();
     assert!(c.opposing(std::f32::consts::PI / 8.0));
     // The hand alone does not count as a finger touch.
-    let hand = RockContact { links: [false, false, false, true], ..Default::default() };
+    let hand = RockContact {
+        links: [false, false, false, true],
+        ..Default::default()
+    };
     assert!(!hand.finger_touch());
 }

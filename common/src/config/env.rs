@@ -458,7 +458,13 @@ impl Validate for CurriculumConfig {
             u64::MAX,
         )?;
         check_range(p, "reach_distance", self.reach_distance, 0.0, 1.0)?;
-        check_range(p, "reach_dense_reward", self.reach_dense_reward, 0.0, 1000.0)?;
+        check_range(
+            p,
+            "reach_dense_reward",
+            self.reach_dense_reward,
+            0.0,
+            1000.0,
+        )?;
         check_range(p, "lift_height_min", self.lift_height_min, 0.0, 1.0)?;
         check_range(
             p,

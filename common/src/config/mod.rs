@@ -87,8 +87,8 @@ mod tests {
     }
 }
 pub mod env;
-pub mod replay;
 pub mod extractor;
-pub mod vision;
 pub mod learner;
+pub mod replay;
 pub mod train;
+pub mod vision;

@@ -127,7 +127,13 @@ impl Validate for ReplayConfig {
         check_range(prefix, "prefetch_depth", self.prefetch_depth, 0, 1024)?;
         check_range(prefix, "max_actors", self.max_actors, 1, 1024)?;
         check_range(prefix, "max_message_mib", self.max_message_mib, 1, 2047)?;
-        check_range(prefix, "checkpoint_every_s", self.checkpoint_every_s, 0, 86_400)?;
+        check_range(
+            prefix,
+            "checkpoint_every_s",
+            self.checkpoint_every_s,
+            0,
+            86_400,
+        )?;
         check_range(prefix, "actor_timeout_s", self.actor_timeout_s, 1, 86_400)?;
         self.auth.validate(&join(prefix, "auth"))?;
         check_range(
@@ -182,7 +188,10 @@ mod tests {
         let c: ReplayConfig =
             from_toml("checkpoint_every_s = 5\n[auth]\ntoken_file = \"/run/secrets/t\"").unwrap();
         assert_eq!(c.checkpoint_every_s, 5);
-        assert_eq!(c.auth.token_file.as_deref(), Some(std::path::Path::new("/run/secrets/t")));
+        assert_eq!(
+            c.auth.token_file.as_deref(),
+            Some(std::path::Path::new("/run/secrets/t"))
+        );
         assert!(from_toml::<ReplayConfig>("[auth]\ntoken = \"x\"").is_err());
     }
 

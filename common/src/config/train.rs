@@ -57,13 +57,26 @@ impl Validate for RunConfig {
     fn validate(&self, prefix: &str) -> Result<(), ConfigError> {
         let id_ok = !self.run_id.is_empty()
             && self.run_id.len() <= 48
-            && self.run_id.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
+            && self
+                .run_id
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
         if !id_ok {
-            return Err(ConfigError::invalid(join(prefix, "run_id"), &self.run_id, "1-48 characters of [A-Za-z0-9_-]"));
+            return Err(ConfigError::invalid(
+                join(prefix, "run_id"),
+                &self.run_id,
+                "1-48 characters of [A-Za-z0-9_-]",
+            ));
         }
         check_range(prefix, "actors", self.actors, 1, 256)?;
         check_range(prefix, "eval_episodes", self.eval_episodes, 1, 100_000)?;
-        check_range(prefix, "checkpoint_every", self.checkpoint_every, 1, u64::MAX)?;
+        check_range(
+            prefix,
+            "checkpoint_every",
+            self.checkpoint_every,
+            1,
+            u64::MAX,
+        )?;
         check_range(prefix, "log_every", self.log_every, 1, u64::MAX)
     }
 }
@@ -81,8 +94,10 @@ pub struct TrainConfig {
 impl TrainConfig {
     /// Reads, derives the replay table from `[learner]`, and validates a run config file.
     pub fn load(path: &std::path::Path) -> anyhow::Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("reading {}: {e}", path.display()))?;
-        let mut cfg = Self::parse(&text).map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))?;
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| anyhow::anyhow!("reading {}: {e}", path.display()))?;
+        let mut cfg =
+            Self::parse(&text).map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))?;
         // A relative `extractor.pretrained` is relative to the config file's directory.
         if let (Some(p), Some(dir)) = (&cfg.extractor.pretrained, path.parent()) {
             if p.is_relative() {
@@ -116,7 +131,8 @@ impl TrainConfig {
         self.replay.samples_per_insert =
             (l.batch_size as f64 * l.gradient_steps as f64) / self.steps_per_round() as f64;
         // The learner may lag by at most one training round of samples (as in SB3's loop).
-        self.replay.error_buffer = (l.batch_size as f64 * l.gradient_steps as f64).max(l.batch_size as f64 * 2.0);
+        self.replay.error_buffer =
+            (l.batch_size as f64 * l.gradient_steps as f64).max(l.batch_size as f64 * 2.0);
         self.replay.prefetch_batch_size = l.batch_size;
         self.replay.run_id = self.run.run_id.clone();
         self.replay.seed = self.run.seed;
@@ -143,14 +159,23 @@ impl Validate for TrainConfig {
         let fits = matches!(
             (self.env.vision.observation, self.extractor.kind),
             (ObservationKind::Octree, ExtractorKind::Octree)
-                | (ObservationKind::PointCloud, ExtractorKind::Pointnet1 | ExtractorKind::Pointnet2 | ExtractorKind::Dp3)
-                | (ObservationKind::None | ObservationKind::State, ExtractorKind::Flat)
+                | (
+                    ObservationKind::PointCloud,
+                    ExtractorKind::Pointnet1 | ExtractorKind::Pointnet2 | ExtractorKind::Dp3
+                )
+                | (
+                    ObservationKind::None | ObservationKind::State,
+                    ExtractorKind::Flat
+                )
         );
         if !fits {
             return Err(ConfigError::invalid(
                 join(prefix, "extractor.kind"),
                 format!("{:?}", self.extractor.kind).to_lowercase(),
-                format!("must be {wants} for env.vision.observation = {:?}", self.env.vision.observation),
+                format!(
+                    "must be {wants} for env.vision.observation = {:?}",
+                    self.env.vision.observation
+                ),
             ));
         }
         Ok(())
@@ -191,6 +216,10 @@ mod tests {
                 n += 1;
             }
         }
-        assert!(n >= 9, "expected the thesis' experiment configs in {}", dir.display());
+        assert!(
+            n >= 9,
+            "expected the thesis' experiment configs in {}",
+            dir.display()
+        );
     }
 }

@@ -263,7 +263,11 @@ fn the_shipped_pointnet_weights_load_frozen_into_the_thesis_configs() {
     let configs = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
     for name in ["pointnet1.toml", "pointnet2.toml"] {
         let cfg = crate::config::train::TrainConfig::load(&configs.join(name)).unwrap();
-        let file = cfg.extractor.pretrained.clone().expect("pretrained weights configured");
+        let file = cfg
+            .extractor
+            .pretrained
+            .clone()
+            .expect("pretrained weights configured");
         let vs = nn::VarStore::new(Device::Cpu);
         build_extractor(&vs.root(), &cfg.extractor, 20).unwrap();
         let shipped = Tensor::read_safetensors(&file).unwrap();

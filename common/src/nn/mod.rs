@@ -3,10 +3,10 @@
 pub mod dp3;
 pub mod extractor;
 pub mod layers;
+pub mod mlp;
 pub mod octree_cnn;
 pub mod octree_index;
 pub mod pointnet;
 pub mod pointnet_pretrain;
-pub mod synthetic;
-pub mod mlp;
 pub mod policy;
+pub mod synthetic;

@@ -75,12 +75,18 @@ impl OctreeBatch {
 /// `weight` is `[Cout, Cin, 3, 3, 3]` with kernel axes `(dz, dy, dx)`.
 pub fn octree_conv(rows: &Tensor, level: &LevelTensors, weight: &Tensor) -> Tensor {
     let cin = rows.size()[1];
-    let blocks = Tensor::embedding(rows, &level.block, -1, false, false);
+    let blocks = gather_rows(rows, &level.block, level.num_rows);
     // [octets, z, y, x, C] viewed as NCDHW: the channels-last layout conv3d handles natively.
     let blocks = blocks
         .view([level.num_octets, 4, 4, 4, cin])
         .permute([0, 4, 1, 2, 3]);
     blocks.conv3d(weight, None::<Tensor>, [1, 1, 1], [0, 0, 0], [1, 1, 1], 1)
+}
+
+/// `rows[index]`, whose backward skips the references to the zero row `sentinel` (half of
+/// all block entries): that row is a ReLU output at zero, so no gradient flows through it.
+fn gather_rows(rows: &Tensor, index: &Tensor, sentinel: i64) -> Tensor {
+    Tensor::embedding(rows, index, sentinel, false, false)
 }
 
 /// Max over the 8 children of each octet: `[octets, C, 2, 2, 2]` -> `[octets, C]`.
@@ -135,7 +141,7 @@ impl OctreeCnn {
         ))
         .relu();
         let d2 = pool_children(&octree_conv(&d3, &batch.level3, &self.conv3)).relu();
-        let full = Tensor::embedding(&d2, &batch.full, -1, false, false);
+        let full = gather_rows(&d2, &batch.full, batch.level3.num_octets - 1);
         self.conv1x1.forward(&full).relu().view([
             batch.num_octrees,
             FULL_NODES as i64,

@@ -222,3 +222,52 @@ fn parameter_count_matches_table_4_1() {
     // 27*7*32 + 27*32*64 + (64*16 + 16) + (1024*248 + 248)
     assert_eq!(params, 6048 + 55296 + 1040 + 254200);
 }
+
+/// The backward pass (which skips the zero sentinel rows) gives the dense reference's weight
+/// gradients.
+#[test]
+fn weight_gradients_match_the_dense_reference() {
+    tch::manual_seed(2);
+    let trees = trees_of_different_sizes();
+    let refs: Vec<&Octree> = trees.iter().collect();
+    let batch = OctreeBatch::new(&OctreeIndex::build(&refs).unwrap(), Device::Cpu);
+    let vs = nn::VarStore::new(Device::Cpu);
+    let net = OctreeCnn::new(&vs.root(), 248);
+    let n = trees.len() as i64;
+    let (grid, mask4) = dense_input(&trees);
+    let mask3 = coarser_mask(&mask4);
+    let dense3 = pool(&(dense_conv(&grid, &net.conv4) * &mask4).relu());
+    let dense2 = pool(&(dense_conv(&dense3, &net.conv3) * &mask3).relu());
+    // [n, z, y, x, 16] in Morton order of the depth-2 nodes, as `depth2` returns it.
+    let morton: Vec<i64> = (0..FULL_NODES)
+        .map(|q| {
+            let (x, y, z) = morton_decode(q, 2);
+            (z * 16 + y * 4 + x) as i64
+        })
+        .collect();
+    let dense_out = dense2
+        .permute([0, 2, 3, 4, 1])
+        .linear(&net.conv1x1.ws, Some(&net.conv1x1.bs))
+        .relu()
+        .reshape([n, FULL_NODES as i64, 16])
+        .index_select(1, &Tensor::from_slice(&morton));
+    let weights = Tensor::randn([n, FULL_NODES as i64, 16], (Kind::Float, Device::Cpu));
+    let grads = |out: Tensor| {
+        for mut p in vs.trainable_variables() {
+            p.zero_grad();
+        }
+        (out * &weights).sum(Kind::Float).backward();
+        [&net.conv4, &net.conv3].map(|w| w.grad().copy())
+    };
+    let dense = grads(dense_out);
+    let ours = grads(net.depth2(&batch));
+    for (d, o) in dense.iter().zip(&ours) {
+        let scale = d.abs().max().double_value(&[]);
+        assert!(scale > 0.0, "the test must exercise non-zero gradients");
+        assert!(
+            max_abs_diff(d, o) < 1e-4 * scale,
+            "{} vs {scale}",
+            max_abs_diff(d, o)
+        );
+    }
+}

@@ -36,7 +36,10 @@ impl ExtractorSpec {
     /// One of the configured extractors (octree CNN, PointNet, DP3) over stacked frames whose
     /// vectors total `vector_dim` values (2 frames x 10 proprioceptive values when grasping).
     pub fn configured(cfg: &crate::config::extractor::ExtractorConfig, vector_dim: i64) -> Self {
-        Self { kind: "extractor".into(), config: serde_json::json!({ "extractor": cfg, "vector_dim": vector_dim }) }
+        Self {
+            kind: "extractor".into(),
+            config: serde_json::json!({ "extractor": cfg, "vector_dim": vector_dim }),
+        }
     }
 
     /// The identity on `ObsBatch::vector` of width `dim`.
@@ -67,13 +70,16 @@ pub fn build_extractor(p: &nn::Path, spec: &ExtractorSpec) -> Result<Box<dyn Fea
             let cfg: crate::config::extractor::ExtractorConfig =
                 serde_json::from_value(spec.config.get("extractor").cloned().unwrap_or_default())
                     .context("bad extractor config in the policy metadata")?;
-            let vector_dim = spec.config.get("vector_dim").and_then(|d| d.as_i64()).context("extractor needs `vector_dim`")?;
+            let vector_dim = spec
+                .config
+                .get("vector_dim")
+                .and_then(|d| d.as_i64())
+                .context("extractor needs `vector_dim`")?;
             crate::nn::extractor::build_extractor(p, &cfg, vector_dim)
         }
         other => bail!("unknown feature extractor `{other}`"),
     }
 }
-
 
 /// The two actor heads.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]

@@ -63,7 +63,9 @@ fn endpoint_of(endpoint: &str, tls_ca: Option<&[u8]>) -> Result<Endpoint> {
         .keep_alive_timeout(Duration::from_secs(10))
         .keep_alive_while_idle(true);
     if let Some(tls) = crate::auth::tls::client_config(endpoint, tls_ca)? {
-        ep = ep.tls_config(tls).with_context(|| format!("TLS for {endpoint}"))?;
+        ep = ep
+            .tls_config(tls)
+            .with_context(|| format!("TLS for {endpoint}"))?;
     }
     Ok(ep)
 }
@@ -74,7 +76,10 @@ pub fn auth_channel(endpoint: &str, opts: &ClientOptions) -> Result<AuthChannel>
     if opts.token.is_some() && endpoint.starts_with("http://") && !is_loopback(ep.uri().host()) {
         tracing::warn!("sending the auth token to {endpoint} unencrypted: use https:// (TLS)");
     }
-    Ok(InterceptedService::new(ep.connect_lazy(), ClientAuth::new(opts.token.clone())))
+    Ok(InterceptedService::new(
+        ep.connect_lazy(),
+        ClientAuth::new(opts.token.clone()),
+    ))
 }
 
 fn is_loopback(host: Option<&str>) -> bool {
@@ -91,7 +96,10 @@ fn is_loopback(host: Option<&str>) -> bool {
 
 /// An unauthenticated service: retrying cannot help, the token must be fixed.
 fn fatal(s: &tonic::Status) -> bool {
-    matches!(s.code(), tonic::Code::Unauthenticated | tonic::Code::PermissionDenied)
+    matches!(
+        s.code(),
+        tonic::Code::Unauthenticated | tonic::Code::PermissionDenied
+    )
 }
 
 fn replay_client(ch: AuthChannel) -> pb::replay_client::ReplayClient<AuthChannel> {
@@ -429,7 +437,8 @@ impl GrpcStatusClient {
         Ok(())
     }
     pub fn report_evaluation(&mut self, evaluation: pb::Evaluation) -> Result<()> {
-        self.rt.block_on(self.client.report_evaluation(evaluation))?;
+        self.rt
+            .block_on(self.client.report_evaluation(evaluation))?;
         Ok(())
     }
 }

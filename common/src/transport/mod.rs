@@ -57,9 +57,15 @@ impl WeightsPublisher for FanoutPublisher {
         }
         match errors.len() {
             0 => Ok(()),
-            n if n == self.0.len() => anyhow::bail!("every weights publisher failed: {}", errors.join("; ")),
+            n if n == self.0.len() => {
+                anyhow::bail!("every weights publisher failed: {}", errors.join("; "))
+            }
             _ => {
-                tracing::warn!(version = weights.version, "a weights publisher failed: {}", errors.join("; "));
+                tracing::warn!(
+                    version = weights.version,
+                    "a weights publisher failed: {}",
+                    errors.join("; ")
+                );
                 Ok(())
             }
         }

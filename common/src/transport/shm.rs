@@ -19,10 +19,10 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Context, Result};
+use iceoryx2::node::NodeView;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::BackpressureAction;
-use iceoryx2::node::NodeView;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
 use prost::Message;
@@ -104,10 +104,12 @@ pub fn alive_actor_nodes(run_id: &str) -> Result<std::collections::HashSet<u32>>
     let mut alive = std::collections::HashSet::new();
     Node::<Svc>::list(Config::global_config(), |state| {
         if let NodeState::Alive(view) = state {
-            let id = view
-                .details()
-                .as_ref()
-                .and_then(|d| d.name().as_str().strip_prefix(&prefix).and_then(|id| id.parse::<u32>().ok()));
+            let id = view.details().as_ref().and_then(|d| {
+                d.name()
+                    .as_str()
+                    .strip_prefix(&prefix)
+                    .and_then(|id| id.parse::<u32>().ok())
+            });
             alive.extend(id);
         }
         CallbackProgression::Continue
@@ -392,7 +394,10 @@ pub struct ShmWeightsSubscriber {
 
 impl ShmWeightsSubscriber {
     pub fn connect(opts: &ShmOptions, actor_id: u32) -> Result<Self> {
-        let node = node(&format!("{}-weights", actor_node_name(&opts.run_id, actor_id)))?;
+        let node = node(&format!(
+            "{}-weights",
+            actor_node_name(&opts.run_id, actor_id)
+        ))?;
         let factory = open(&node, &opts.run_id, Topic::Weights, opts.max_actors)?;
         let sub = subscriber(&factory)?;
         Ok(Self {

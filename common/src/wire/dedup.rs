@@ -53,7 +53,9 @@ impl TransitionEncoder {
     pub fn encode(&mut self, t: &Transition) -> pb::Transition {
         let from_previous = t.step > 0
             && self.last.get(&t.actor_id).is_some_and(|(ep, step, next)| {
-                *ep == t.episode_id && t.step.checked_sub(1) == Some(*step) && same_stack(next, &t.obs)
+                *ep == t.episode_id
+                    && t.step.checked_sub(1) == Some(*step)
+                    && same_stack(next, &t.obs)
             });
         self.last
             .insert(t.actor_id, (t.episode_id, t.step, t.next_obs.clone()));
@@ -118,7 +120,9 @@ impl TransitionDecoder {
                 frames: share_frames(frames, &[]),
             },
             ObsFrames::FromPrevious => match self.last.get(&h.actor_id) {
-                Some((ep, step, next)) if *ep == h.episode_id && h.step.checked_sub(1) == Some(*step) => {
+                Some((ep, step, next))
+                    if *ep == h.episode_id && h.step.checked_sub(1) == Some(*step) =>
+                {
                     next.clone()
                 }
                 _ => return Err(missing_frames(&h)),

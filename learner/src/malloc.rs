@@ -1,0 +1,21 @@
+//! glibc malloc settings for tensor work: freed memory stays in the heap for the next op.
+//!
+//! libtorch allocates every op's output afresh. By default glibc serves blocks above its mmap
+//! threshold (128 KB, growing to at most 32 MB) with `mmap` and unmaps them on `free`, so each
+//! large activation or gradient is page-faulted in again on every gradient step: 300k+ minor
+//! faults per `learner bench` run, and a fault costs microseconds on a virtual machine. With
+//! mmap off and trimming off, the heaps grow to the working set once and are reused; resident
+//! memory stays at its peak instead of shrinking between steps. (Arenas stay per thread: one
+//! shared arena made the multi-threaded replay service twice as slow.)
+
+/// Applies the settings; a no-op outside glibc. Call before the first tensor is allocated.
+pub fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only changes allocator parameters; it is called at start-up, before
+    // other threads allocate.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_MAX, 0);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+        libc::mallopt(libc::M_TOP_PAD, 64 << 20);
+    }
+}
