@@ -85,6 +85,9 @@ fn specs(
     if opts.resume {
         learner_args.push("--resume".into());
     }
+    if cfg.run.eval_every > 0 {
+        learner_args.extend(["--await-evaluation-s".into(), "60".into()]);
+    }
     let mut out = vec![
         ProcessSpec {
             name: "replay".into(),

@@ -57,6 +57,10 @@ enum Command {
         /// TensorBoard / CSV directory (default: runs/<run_id>/tb).
         #[arg(long)]
         log_dir: Option<PathBuf>,
+        /// At the end, wait up to this many seconds for the evaluator's report on the final
+        /// weights (`lunar-grasp train` sets it when it starts an evaluator).
+        #[arg(long, default_value_t = 0)]
+        await_evaluation_s: u64,
     },
     /// Gradient steps per second (flat 520-dimensional observation and octree observations)
     /// and the octree extractor's forward / backward times.
@@ -161,6 +165,7 @@ fn main() -> Result<()> {
             resume,
             checkpoint_dir,
             log_dir,
+            await_evaluation_s,
         } => {
             let cfg = match config {
                 Some(p) => TrainConfig::load(&p)?,
@@ -177,7 +182,16 @@ fn main() -> Result<()> {
                 checkpoint: checkpoint_dir.unwrap_or(defaults.checkpoint),
                 logs: log_dir.unwrap_or(defaults.logs),
             };
-            learner::train::train(&cfg, &paths, transport, &endpoint, device, resume, &stop)?;
+            learner::train::train(
+                &cfg,
+                &paths,
+                transport,
+                &endpoint,
+                device,
+                resume,
+                std::time::Duration::from_secs(await_evaluation_s),
+                &stop,
+            )?;
         }
         Command::PretrainPointnet {
             out,

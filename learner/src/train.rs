@@ -293,6 +293,9 @@ fn save(agent: &Agent, num_timesteps: u64, dir: &Path) -> Result<()> {
 }
 
 /// Trains until `learner.total_timesteps` environment steps or until `stop` is set.
+/// `await_evaluation`: at the end of the run, how long to wait for an evaluator (started
+/// beside this learner) to report the evaluation of the final weights; zero: no wait.
+#[allow(clippy::too_many_arguments)]
 pub fn train(
     cfg: &TrainConfig,
     paths: &Paths,
@@ -300,6 +303,7 @@ pub fn train(
     endpoint: &str,
     device: Device,
     resume: bool,
+    await_evaluation: Duration,
     stop: &AtomicBool,
 ) -> Result<()> {
     let mut agent = if resume && paths.checkpoint.join(checkpoint::MANIFEST_FILE).exists() {
@@ -409,6 +413,32 @@ pub fn train(
         }
     }
     save(&agent, stats.total_inserted, &paths.checkpoint)?;
+    if !stop.load(Ordering::Relaxed) && !await_evaluation.is_zero() && cfg.run.eval_every > 0 {
+        // The final weights, then the evaluation that they make due.
+        let w = PolicyWeights {
+            version: version + 1,
+            num_timesteps: stats.total_inserted,
+            safetensors: agent.export_policy()?,
+        };
+        if let Err(e) = ends.publisher.publish(&w) {
+            tracing::warn!("publishing the final weights failed: {e:#}");
+        }
+        let last_due = stats.total_inserted / cfg.run.eval_every * cfg.run.eval_every;
+        let waited = Instant::now();
+        while !logged_evals.iter().any(|&at| at >= last_due)
+            && waited.elapsed() < await_evaluation
+            && !stop.load(Ordering::Relaxed)
+        {
+            std::thread::sleep(Duration::from_millis(250));
+            log_evaluations(&mut log, &mut ends.status, &mut logged_evals)?;
+        }
+        if !logged_evals.iter().any(|&at| at >= last_due) {
+            tracing::warn!(
+                last_due,
+                "no evaluation of the final weights within {await_evaluation:?}"
+            );
+        }
+    }
     tracing::info!(
         n_updates = agent.n_updates,
         num_timesteps = stats.total_inserted,
