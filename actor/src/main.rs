@@ -229,25 +229,10 @@ fn main() -> anyhow::Result<()> {
             });
             let mut v = serde_json::to_value(&report)?;
             v["wall_s"] = start.elapsed().as_secs_f64().into();
-            println!(
-                "{}",
-                if json {
-                    v.to_string()
-                } else {
-                    serde_json::to_string_pretty(&v)?
-                }
-            );
+            print_report(&v, json)?;
         }
         Command::Bench { steps, seed, json } => {
-            let v = bench(cfg, steps, seed, json)?;
-            println!(
-                "{}",
-                if json {
-                    v.to_string()
-                } else {
-                    serde_json::to_string_pretty(&v)?
-                }
-            );
+            print_report(&bench(cfg, steps, seed, json)?, json)?;
         }
         Command::Scripted {
             episodes,
@@ -259,14 +244,7 @@ fn main() -> anyhow::Result<()> {
             let report = scripted::evaluate(&mut env, episodes, seed);
             let mut v = serde_json::to_value(&report)?;
             v["wall_s"] = start.elapsed().as_secs_f64().into();
-            println!(
-                "{}",
-                if json {
-                    v.to_string()
-                } else {
-                    serde_json::to_string_pretty(&v)?
-                }
-            );
+            print_report(&v, json)?;
         }
         Command::Render { seed, out } => {
             std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
@@ -282,6 +260,16 @@ fn main() -> anyhow::Result<()> {
                 println!("{}", f.display());
             }
         }
+    }
+    Ok(())
+}
+
+/// One JSON line with `--json`, indented JSON for a reader otherwise.
+fn print_report(v: &serde_json::Value, json: bool) -> anyhow::Result<()> {
+    if json {
+        println!("{v}");
+    } else {
+        println!("{}", serde_json::to_string_pretty(v)?);
     }
     Ok(())
 }

@@ -292,6 +292,26 @@ fn save(agent: &Agent, num_timesteps: u64, dir: &Path) -> Result<()> {
     Ok(())
 }
 
+/// Publishes the policy as `version`. A failure is only logged: while the replay service
+/// restarts, the next version goes out once it is back.
+fn publish_weights(
+    agent: &Agent,
+    publisher: &mut dyn WeightsPublisher,
+    version: u64,
+    num_timesteps: u64,
+) -> Result<()> {
+    let w = PolicyWeights {
+        version,
+        num_timesteps,
+        safetensors: agent.export_policy()?,
+    };
+    match publisher.publish(&w) {
+        Ok(()) => tracing::debug!(version, "published weights"),
+        Err(e) => tracing::warn!(version, "publishing weights failed: {e:#}"),
+    }
+    Ok(())
+}
+
 /// Trains until `learner.total_timesteps` environment steps or until `stop` is set.
 /// `await_evaluation`: at the end of the run, how long to wait for an evaluator (started
 /// beside this learner) to report the evaluation of the final weights; zero: no wait.
@@ -371,16 +391,12 @@ pub fn train(
         }
         if agent.n_updates / weights_every > version || version == 0 {
             version = (agent.n_updates / weights_every).max(1);
-            let w = PolicyWeights {
+            publish_weights(
+                &agent,
+                ends.publisher.as_mut(),
                 version,
-                num_timesteps: stats.total_inserted,
-                safetensors: agent.export_policy()?,
-            };
-            match ends.publisher.publish(&w) {
-                Ok(()) => tracing::debug!(version, "published weights"),
-                // The replay service restarting: the next version goes out once it is back.
-                Err(e) => tracing::warn!(version, "publishing weights failed: {e:#}"),
-            }
+                stats.total_inserted,
+            )?;
         }
         if last_status.elapsed() >= Duration::from_secs(1) {
             stats = replay_info(&mut ends.admin)?;
@@ -415,14 +431,12 @@ pub fn train(
     save(&agent, stats.total_inserted, &paths.checkpoint)?;
     if !stop.load(Ordering::Relaxed) && !await_evaluation.is_zero() && cfg.run.eval_every > 0 {
         // The final weights, then the evaluation that they make due.
-        let w = PolicyWeights {
-            version: version + 1,
-            num_timesteps: stats.total_inserted,
-            safetensors: agent.export_policy()?,
-        };
-        if let Err(e) = ends.publisher.publish(&w) {
-            tracing::warn!("publishing the final weights failed: {e:#}");
-        }
+        publish_weights(
+            &agent,
+            ends.publisher.as_mut(),
+            version + 1,
+            stats.total_inserted,
+        )?;
         let last_due = stats.total_inserted / cfg.run.eval_every * cfg.run.eval_every;
         let waited = Instant::now();
         while !logged_evals.iter().any(|&at| at >= last_due)

@@ -25,6 +25,40 @@ const DRAIN_PER_ROUND: usize = 512;
 const BATCH_DELIVERY: Duration = Duration::from_millis(200);
 /// How long the batch thread waits on the prefetch queue before polling requests again.
 const BATCH_WAIT: Duration = Duration::from_millis(2);
+/// Poll interval while traffic flows, and after [`IDLE_AFTER`] without any.
+const POLL_BUSY: Duration = Duration::from_micros(50);
+const POLL_IDLE: Duration = Duration::from_millis(1);
+const IDLE_AFTER: Duration = Duration::from_millis(100);
+
+/// Sleeps between polls: briefly while messages arrive, longer once the topic has been quiet
+/// for [`IDLE_AFTER`], so an idle service does not wake 20,000 times a second per thread.
+struct Backoff {
+    last_busy: Instant,
+}
+
+impl Backoff {
+    fn new() -> Self {
+        Self {
+            last_busy: Instant::now(),
+        }
+    }
+
+    fn busy(&mut self) {
+        self.last_busy = Instant::now();
+    }
+
+    fn interval(&self) -> Duration {
+        if self.last_busy.elapsed() < IDLE_AFTER {
+            POLL_BUSY
+        } else {
+            POLL_IDLE
+        }
+    }
+
+    fn idle(&self) {
+        std::thread::sleep(self.interval());
+    }
+}
 
 /// Marks which actors' iceoryx2 nodes are alive, every [`NODES_EVERY`] until shutdown (on its
 /// own thread: listing nodes reads the file system, which the polling thread must not wait on).
@@ -91,6 +125,7 @@ fn ingest(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>>) -> R
     // Each sink numbers its messages: a gap means iceoryx2 lost or reordered one.
     let mut last_seq: std::collections::HashMap<u32, u64> = std::collections::HashMap::new();
     let mut last_stats = Instant::now() - STATS_EVERY;
+    let mut backoff = Backoff::new();
     while !core.is_shutdown() {
         let mut busy = false;
         // Inserts: only while the limiter admits them; otherwise leave samples queued in
@@ -146,8 +181,10 @@ fn ingest(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>>) -> R
             let _ = shm::publish(&stats_pub, &core.stats(false))?;
             last_stats = Instant::now();
         }
-        if !busy {
-            std::thread::sleep(Duration::from_micros(50));
+        if busy {
+            backoff.busy();
+        } else {
+            backoff.idle();
         }
     }
     Ok(())
@@ -164,12 +201,14 @@ fn serve_batches(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>
     let batches = shm::publisher(&bf, 2 << 20, Duration::from_secs(5))?;
     let _ = ready.send(Ok(()));
     let mut pending: VecDeque<pb::SampleRequest> = VecDeque::new();
+    let mut backoff = Backoff::new();
     while !core.is_shutdown() {
         while let Some(req) = shm::receive::<pb::SampleRequest>(&requests)? {
             pending.push_back(req);
+            backoff.busy();
         }
         let Some(req) = pending.front() else {
-            std::thread::sleep(Duration::from_micros(50));
+            backoff.idle();
             continue;
         };
         let (batch, error) = match core.take_batch(req.batch_size as usize, Some(BATCH_WAIT)) {
@@ -199,4 +238,19 @@ fn count_bad(core: &Core, actor_id: u32, e: &WireError) {
         .entry(e.reason.as_str_name().to_string())
         .or_default() += 1;
     inner.actors.entry(actor_id).or_default().rejected += 1;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn backoff_polls_fast_while_busy_and_slowly_once_idle() {
+        let mut b = Backoff::new();
+        assert_eq!(b.interval(), POLL_BUSY);
+        b.last_busy = Instant::now() - IDLE_AFTER;
+        assert_eq!(b.interval(), POLL_IDLE);
+        b.busy();
+        assert_eq!(b.interval(), POLL_BUSY);
+    }
 }

@@ -4,10 +4,14 @@ use super::*;
 
 type BatchResult = Result<Vec<Transition>, String>;
 
-/// The learner's batch source: a polling thread keeps `depth` requests outstanding and
-/// decodes the answers, so `sample` pops a ready batch.
+/// The learner's batch source: a polling thread keeps `depth` batches requested or decoded
+/// ahead of the learner, so `sample` pops a ready batch. The queue to the learner is never
+/// full, so taking a batch wakes no thread (a woken decoder would preempt the learner on its
+/// core and run its decode inside `sample`).
 pub struct ShmBatchSource {
     rx: std_mpsc::Receiver<BatchResult>,
+    /// Batches requested and not yet taken by `sample`.
+    ahead: Arc<AtomicUsize>,
     batch_size: Arc<AtomicUsize>,
     stop: Arc<AtomicBool>,
     thread: Option<std::thread::JoinHandle<()>>,
@@ -15,15 +19,27 @@ pub struct ShmBatchSource {
 
 impl ShmBatchSource {
     pub fn connect(opts: &ShmOptions, depth: usize) -> Result<Self> {
-        let (tx, rx) = std_mpsc::sync_channel(depth.max(1));
+        let (tx, rx) = std_mpsc::channel();
         let (ready_tx, ready_rx) = std_mpsc::channel();
+        let ahead = Arc::new(AtomicUsize::new(0));
         let batch_size = Arc::new(AtomicUsize::new(0));
         let stop = Arc::new(AtomicBool::new(false));
-        let (o, bs, st) = (opts.clone(), batch_size.clone(), stop.clone());
+        let (o, ah, bs, st) = (
+            opts.clone(),
+            ahead.clone(),
+            batch_size.clone(),
+            stop.clone(),
+        );
         let thread = std::thread::Builder::new()
             .name("shm-batches".into())
             .spawn(move || {
-                if let Err(e) = batch_loop(&o, depth.max(1), &bs, &st, &tx, &ready_tx) {
+                let ends = LoopEnds {
+                    ahead: &ah,
+                    batch_size: &bs,
+                    stop: &st,
+                    tx: &tx,
+                };
+                if let Err(e) = batch_loop(&o, depth.max(1), ends, &ready_tx) {
                     let _ = ready_tx.send(Err(e.to_string()));
                     let _ = tx.send(Err(e.to_string()));
                 }
@@ -35,6 +51,7 @@ impl ShmBatchSource {
         }
         Ok(Self {
             rx,
+            ahead,
             batch_size,
             stop,
             thread: Some(thread),
@@ -42,14 +59,33 @@ impl ShmBatchSource {
     }
 }
 
+/// One batch fewer ahead of the learner (saturating: a failed thread's error counts none).
+fn taken(ahead: &AtomicUsize) {
+    let _ = ahead.fetch_update(Ordering::AcqRel, Ordering::Acquire, |a| {
+        Some(a.saturating_sub(1))
+    });
+}
+
+/// What the polling thread shares with its `ShmBatchSource`.
+struct LoopEnds<'a> {
+    ahead: &'a AtomicUsize,
+    batch_size: &'a AtomicUsize,
+    stop: &'a AtomicBool,
+    tx: &'a std_mpsc::Sender<BatchResult>,
+}
+
 fn batch_loop(
     o: &ShmOptions,
     depth: usize,
-    batch_size: &AtomicUsize,
-    stop: &AtomicBool,
-    tx: &std_mpsc::SyncSender<BatchResult>,
+    ends: LoopEnds,
     ready: &std_mpsc::Sender<Result<(), String>>,
 ) -> Result<()> {
+    let LoopEnds {
+        ahead,
+        batch_size,
+        stop,
+        tx,
+    } = ends;
     let node = node("learner-batches")?;
     let rf = open(&node, &o.run_id, Topic::SampleRequests, o.max_actors)?;
     let bf = open(&node, &o.run_id, Topic::Batches, o.max_actors)?;
@@ -71,7 +107,8 @@ fn batch_loop(
             current = want;
         }
         let mut idle = true;
-        while current > 0 && outstanding.len() < depth {
+        while current > 0 && ahead.load(Ordering::Acquire) < depth {
+            ahead.fetch_add(1, Ordering::AcqRel);
             next_id += 1;
             let id = tag | (next_id & 0xFFFF_FFFF);
             publish_delivered(
@@ -95,6 +132,7 @@ fn batch_loop(
             let (_, size) = outstanding.swap_remove(pos);
             idle = false;
             if size != current {
+                taken(ahead);
                 continue;
             }
             let result = if resp.error.is_empty() {
@@ -120,8 +158,9 @@ impl BatchSource for ShmBatchSource {
             let batch = self
                 .rx
                 .recv()
-                .map_err(|_| anyhow!("iceoryx2 batch thread ended"))?
-                .map_err(|e| anyhow!(e))?;
+                .map_err(|_| anyhow!("iceoryx2 batch thread ended"))?;
+            taken(&self.ahead);
+            let batch = batch.map_err(|e| anyhow!(e))?;
             if batch.len() == batch_size {
                 return Ok(batch);
             }
@@ -132,8 +171,6 @@ impl BatchSource for ShmBatchSource {
 impl Drop for ShmBatchSource {
     fn drop(&mut self) {
         self.stop.store(true, Ordering::Relaxed);
-        // Unblock a thread waiting on a full channel.
-        while self.rx.try_recv().is_ok() {}
         if let Some(t) = self.thread.take() {
             let _ = t.join();
         }
