@@ -15,9 +15,9 @@ fn ago(unix_ms: u64) -> String {
 
 /// The status as a JSON object (field names as in `proto/v1/status.proto`).
 pub fn to_json(s: &pb::TrainingStatus) -> serde_json::Value {
-    let stages = s.stage_rates.clone().unwrap_or_default();
-    let losses = s.losses.clone().unwrap_or_default();
-    let rl = s.rate_limiter.clone().unwrap_or_default();
+    let stages = s.stage_rates.unwrap_or_default();
+    let losses = s.losses.unwrap_or_default();
+    let rl = s.rate_limiter.unwrap_or_default();
     serde_json::json!({
         "run_id": s.run_id,
         "global_env_steps": s.global_env_steps,
@@ -56,9 +56,9 @@ pub fn to_json(s: &pb::TrainingStatus) -> serde_json::Value {
 
 /// The status as a table for a terminal.
 pub fn to_table(s: &pb::TrainingStatus) -> String {
-    let stages = s.stage_rates.clone().unwrap_or_default();
-    let losses = s.losses.clone().unwrap_or_default();
-    let rl = s.rate_limiter.clone().unwrap_or_default();
+    let stages = s.stage_rates.unwrap_or_default();
+    let losses = s.losses.unwrap_or_default();
+    let rl = s.rate_limiter.unwrap_or_default();
     let mut out = String::new();
     let mut row = |k: &str, v: String| out.push_str(&format!("  {k:<22} {v}\n"));
     row(

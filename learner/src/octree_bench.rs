@@ -189,47 +189,6 @@ pub fn run_with(device: Device, size: BenchSize) -> anyhow::Result<serde_json::V
     }))
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn bench_reports_every_figure() {
-        let v = run_with(
-            Device::Cpu,
-            BenchSize {
-                batch: 4,
-                warmup: 0,
-                repeats: 1,
-            },
-        )
-        .unwrap();
-        assert_eq!(v["octrees"], 8);
-        assert_eq!(v["features_dim"], 512);
-        for k in [
-            "index_build_ms",
-            "batch_build_ms",
-            "octree_forward_ms",
-            "octree_forward_backward_ms",
-        ] {
-            assert!(v[k].as_f64().unwrap() > 0.0, "{k}");
-        }
-        let nodes = v["depth4_nodes_per_octree"].as_f64().unwrap();
-        assert!((300.0..1200.0).contains(&nodes), "{nodes}");
-    }
-
-    /// The published figures: `cargo test --release -p learner octree_bench -- --ignored --nocapture`.
-    #[test]
-    #[ignore]
-    fn octree_bench_full() {
-        tch::set_num_threads(2);
-        println!("{}", run(Device::Cpu).unwrap());
-        if tch::Cuda::is_available() {
-            println!("{}", run(Device::Cuda(0)).unwrap());
-        }
-    }
-}
-
 /// Full TQC gradient steps per second with the octree extractor (thesis Table 5.1 sizes:
 /// batch 64, [512, 512], 2 critics x 25 quantiles, drop 3) on synthetic terrain octrees.
 pub fn octree_steps_per_sec(device: Device, steps: usize) -> anyhow::Result<f64> {
@@ -280,4 +239,45 @@ pub fn octree_steps_per_sec(device: Device, steps: usize) -> anyhow::Result<f64>
     agent.train(&mut buffer, steps, 0)?;
     sync(device);
     Ok(steps as f64 / start.elapsed().as_secs_f64())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bench_reports_every_figure() {
+        let v = run_with(
+            Device::Cpu,
+            BenchSize {
+                batch: 4,
+                warmup: 0,
+                repeats: 1,
+            },
+        )
+        .unwrap();
+        assert_eq!(v["octrees"], 8);
+        assert_eq!(v["features_dim"], 512);
+        for k in [
+            "index_build_ms",
+            "batch_build_ms",
+            "octree_forward_ms",
+            "octree_forward_backward_ms",
+        ] {
+            assert!(v[k].as_f64().unwrap() > 0.0, "{k}");
+        }
+        let nodes = v["depth4_nodes_per_octree"].as_f64().unwrap();
+        assert!((300.0..1200.0).contains(&nodes), "{nodes}");
+    }
+
+    /// The published figures: `cargo test --release -p learner octree_bench -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn octree_bench_full() {
+        tch::set_num_threads(2);
+        println!("{}", run(Device::Cpu).unwrap());
+        if tch::Cuda::is_available() {
+            println!("{}", run(Device::Cuda(0)).unwrap());
+        }
+    }
 }

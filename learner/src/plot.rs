@@ -63,8 +63,11 @@ pub fn moving_average(series: &Series, window: usize) -> Series {
         .collect()
 }
 
+/// (step, mean, standard deviation) points.
+pub type Band = Vec<(f64, f64, f64)>;
+
 /// Mean and standard deviation across runs at the steps of the shortest run.
-pub fn mean_std(runs: &[Series]) -> Vec<(f64, f64, f64)> {
+pub fn mean_std(runs: &[Series]) -> Band {
     let len = runs.iter().map(|r| r.len()).min().unwrap_or(0);
     (0..len)
         .map(|i| {
@@ -77,7 +80,7 @@ pub fn mean_std(runs: &[Series]) -> Vec<(f64, f64, f64)> {
 }
 
 /// Draws one PNG with one line (+ std band) per metric.
-fn draw(out: &Path, title: &str, curves: &[(String, Vec<(f64, f64, f64)>)]) -> anyhow::Result<()> {
+fn draw(out: &Path, title: &str, curves: &[(String, Band)]) -> anyhow::Result<()> {
     let root = BitMapBackend::new(out, (900, 540)).into_drawing_area();
     root.fill(&WHITE)?;
     let points = curves.iter().flat_map(|(_, c)| c.iter());
@@ -143,7 +146,7 @@ pub fn plot_runs(runs: &[PathBuf], out: &Path) -> anyhow::Result<Vec<PathBuf>> {
     } else {
         "rollout/ep_rew_mean"
     };
-    let curve = |column: &str| -> anyhow::Result<Vec<(f64, f64, f64)>> {
+    let curve = |column: &str| -> anyhow::Result<Band> {
         let series = csvs
             .iter()
             .map(|c| read_column(c, column).map(|s| moving_average(&s, 3)));

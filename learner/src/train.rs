@@ -134,7 +134,7 @@ fn status_message(
     version: u64,
     rates: (f64, f64),
 ) -> pb::TrainingStatus {
-    let ep = stats.episodes.clone().unwrap_or_default();
+    let ep = stats.episodes.unwrap_or_default();
     pb::TrainingStatus {
         run_id: cfg.run.run_id.clone(),
         global_env_steps: stats.total_inserted,
@@ -145,11 +145,11 @@ fn status_message(
         replay_size: stats.size,
         replay_insert_rate: stats.insert_rate,
         replay_sample_rate: stats.sample_rate,
-        rate_limiter: stats.rate_limiter.clone(),
+        rate_limiter: stats.rate_limiter,
         success_rate: ep.success_rate,
         mean_reward: ep.ep_rew_mean,
         mean_ep_length: ep.ep_len_mean,
-        stage_rates: ep.stage_rates.clone(),
+        stage_rates: ep.stage_rates,
         losses: Some(pb::Losses {
             actor_loss: latest.actor_loss,
             critic_loss: latest.critic_loss,

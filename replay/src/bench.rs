@@ -42,7 +42,10 @@ pub struct BenchReport {
     pub transition_bytes_full: usize,
     /// Mean encoded size on the wire with frame de-duplication.
     pub transition_bytes_wire: usize,
+    /// Over the whole run: half of it with the learner sampling as fast as it can.
     pub inserts_per_sec: f64,
+    /// While the learner samples one batch per `learner_step_ms` (second half).
+    pub inserts_per_sec_paced: f64,
     pub batches_per_sec: f64,
     pub batch_size: usize,
     /// Latency of `sample` while the learner spends `learner_step_ms` per gradient step
@@ -125,6 +128,7 @@ pub fn run(args: &BenchArgs) -> Result<BenchReport> {
         }));
     }
     let learner = {
+        let core = server.core.clone();
         let (stop, transport, endpoint, opts, n) = (
             stop.clone(),
             args.transport,
@@ -136,7 +140,7 @@ pub fn run(args: &BenchArgs) -> Result<BenchReport> {
             Duration::from_secs_f64(args.seconds / 2.0),
             Duration::from_secs_f64(args.learner_step_ms / 1e3),
         );
-        std::thread::spawn(move || -> Result<(u64, Vec<f64>, Duration)> {
+        std::thread::spawn(move || -> Result<(u64, Vec<f64>, Duration, f64)> {
             let mut source: Box<dyn BatchSource> = match transport {
                 TransportKind::Grpc => Box::new(GrpcBatchSource::connect(&endpoint)?),
                 _ => Box::new(ShmBatchSource::connect(&opts, 4)?),
@@ -153,6 +157,7 @@ pub fn run(args: &BenchArgs) -> Result<BenchReport> {
             }
             let throughput_time = start.elapsed();
             // Phase 2: paced like a learner doing gradient steps (latency).
+            let (paced, inserted0) = (Instant::now(), core.lock().total_inserted);
             let mut lat = Vec::new();
             while !stop.load(Ordering::Relaxed) {
                 let t = Instant::now();
@@ -164,7 +169,9 @@ pub fn run(args: &BenchArgs) -> Result<BenchReport> {
                     std::hint::spin_loop();
                 }
             }
-            Ok((batches, lat, throughput_time))
+            let paced_rate =
+                (core.lock().total_inserted - inserted0) as f64 / paced.elapsed().as_secs_f64();
+            Ok((batches, lat, throughput_time, paced_rate))
         })
     };
     let start = Instant::now();
@@ -177,7 +184,7 @@ pub fn run(args: &BenchArgs) -> Result<BenchReport> {
     for a in actors {
         a.join().map_err(|_| anyhow::anyhow!("actor panicked"))??;
     }
-    let (batches, mut lat, learn_time) = learner
+    let (batches, mut lat, learn_time, inserts_per_sec_paced) = learner
         .join()
         .map_err(|_| anyhow::anyhow!("learner panicked"))??;
     lat.sort_by(|a, b| a.total_cmp(b));
@@ -192,6 +199,7 @@ pub fn run(args: &BenchArgs) -> Result<BenchReport> {
         transition_bytes_full,
         transition_bytes_wire,
         inserts_per_sec: inserted as f64 / elapsed,
+        inserts_per_sec_paced,
         batches_per_sec: batches as f64 / learn_time.as_secs_f64(),
         batch_size: args.batch_size,
         learner_step_ms: args.learner_step_ms,

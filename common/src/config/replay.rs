@@ -174,6 +174,18 @@ impl Validate for ReplayConfig {
     }
 }
 
+impl std::str::FromStr for TransportKind {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "iceoryx2" | "shm" => Ok(Self::Iceoryx2),
+            "grpc" => Ok(Self::Grpc),
+            "both" => Ok(Self::Both),
+            _ => Err(format!("unknown transport `{s}` (iceoryx2, grpc or both)")),
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -252,17 +264,5 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("replay.error_buffer"));
-    }
-}
-
-impl std::str::FromStr for TransportKind {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "iceoryx2" | "shm" => Ok(Self::Iceoryx2),
-            "grpc" => Ok(Self::Grpc),
-            "both" => Ok(Self::Both),
-            _ => Err(format!("unknown transport `{s}` (iceoryx2, grpc or both)")),
-        }
     }
 }
