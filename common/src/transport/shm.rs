@@ -194,14 +194,21 @@ pub fn subscriber(factory: &PubSubFactory<Svc, [u8], ()>) -> Result<BytesSubscri
 }
 
 /// Encodes `msg` directly into a loaned sample and sends it; returns how many subscribers
-/// received it.
+/// received it. The sample is loaned uninitialised: zero-filling it first would write every
+/// byte twice (a batch is ~1.7 MB).
 pub fn publish<M: Message>(publisher: &BytesPublisher, msg: &M) -> Result<usize> {
     let len = msg.encoded_len();
     let mut sample = publisher
-        .loan_slice(len)
+        .loan_slice_uninit(len)
         .map_err(|e| anyhow!("iceoryx2 loan {len} bytes: {e:?}"))?;
-    let mut buf: &mut [u8] = sample.payload_mut();
+    let mut buf: &mut [std::mem::MaybeUninit<u8>] = sample.payload_mut();
     msg.encode(&mut buf).context("encode into sample")?;
+    // prost writes exactly `encoded_len` bytes; zero whatever it might have left.
+    buf.iter_mut().for_each(|b| {
+        b.write(0);
+    });
+    // SAFETY: every byte of the payload has been written above.
+    let sample = unsafe { sample.assume_init() };
     sample.send().map_err(|e| anyhow!("iceoryx2 send: {e:?}"))
 }
 
