@@ -2,7 +2,7 @@
 //! owns a small tokio runtime so callers stay synchronous; streams reconnect with backoff.
 
 use std::collections::BTreeMap;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -122,14 +122,26 @@ impl Backoff {
 
 type BatchResult = Result<Vec<Transition>, String>;
 
+/// How often the stream task checks whether the learner has taken a batch, while `depth`
+/// are waiting.
+const AHEAD_POLL: Duration = Duration::from_micros(500);
+
 /// The learner's end: a server stream of batches decoded in the background, so `sample`
-/// pops a ready batch.
+/// pops a ready batch. The task polls how many batches wait instead of blocking on a full
+/// queue: a task woken by `sample` would take the learner's core for its next decode.
 pub struct GrpcBatchSource {
     rt: Runtime,
     ch: AuthChannel,
-    stream: Option<(usize, mpsc::Receiver<BatchResult>)>,
+    stream: Option<BatchStream>,
     /// Batches decoded ahead on this side.
     pub depth: usize,
+}
+
+struct BatchStream {
+    batch_size: usize,
+    rx: mpsc::UnboundedReceiver<BatchResult>,
+    /// Decoded batches not yet taken by `sample`.
+    ahead: Arc<AtomicUsize>,
 }
 
 impl GrpcBatchSource {
@@ -166,17 +178,32 @@ impl GrpcBatchSource {
 
 impl BatchSource for GrpcBatchSource {
     fn sample(&mut self, batch_size: usize) -> Result<Vec<Transition>> {
-        if self.stream.as_ref().map(|s| s.0) != Some(batch_size) {
-            let (tx, rx) = mpsc::channel(self.depth);
+        if self.stream.as_ref().map(|s| s.batch_size) != Some(batch_size) {
+            let (tx, rx) = mpsc::unbounded_channel();
+            let ahead = Arc::new(AtomicUsize::new(0));
             self.rt.spawn(drive_batches(
                 replay_client(self.ch.clone()),
                 batch_size,
-                tx,
+                Ahead {
+                    tx,
+                    count: ahead.clone(),
+                    depth: self.depth.max(1),
+                },
             ));
-            self.stream = Some((batch_size, rx));
+            self.stream = Some(BatchStream {
+                batch_size,
+                rx,
+                ahead,
+            });
         }
-        let rx = &mut self.stream.as_mut().expect("stream set").1;
-        match rx.blocking_recv() {
+        let stream = self.stream.as_mut().expect("stream set");
+        let next = stream.rx.blocking_recv();
+        let _ = stream
+            .ahead
+            .fetch_update(Ordering::AcqRel, Ordering::Acquire, |a| {
+                Some(a.saturating_sub(1))
+            });
+        match next {
             Some(Ok(batch)) => Ok(batch),
             Some(Err(e)) => anyhow::bail!("sample: {e}"),
             None => anyhow::bail!("sample stream task ended"),
@@ -184,10 +211,35 @@ impl BatchSource for GrpcBatchSource {
     }
 }
 
+/// The stream task's end of the queue to `sample`.
+struct Ahead {
+    tx: mpsc::UnboundedSender<BatchResult>,
+    count: Arc<AtomicUsize>,
+    depth: usize,
+}
+
+impl Ahead {
+    fn send(&self, batch: BatchResult) -> bool {
+        self.count.fetch_add(1, Ordering::AcqRel);
+        self.tx.send(batch).is_ok()
+    }
+
+    /// Waits until fewer than `depth` batches wait; false once `sample`'s side is gone.
+    async fn room(&self) -> bool {
+        while self.count.load(Ordering::Acquire) >= self.depth {
+            if self.tx.is_closed() {
+                return false;
+            }
+            tokio::time::sleep(AHEAD_POLL).await;
+        }
+        true
+    }
+}
+
 async fn drive_batches(
     mut client: pb::replay_client::ReplayClient<AuthChannel>,
     batch_size: usize,
-    tx: mpsc::Sender<BatchResult>,
+    tx: Ahead,
 ) {
     let mut backoff = Backoff::new();
     loop {
@@ -200,18 +252,21 @@ async fn drive_batches(
             Ok(resp) => {
                 let mut stream = resp.into_inner();
                 loop {
+                    if !tx.room().await {
+                        return;
+                    }
                     match stream.message().await {
                         Ok(Some(r)) => {
                             backoff = Backoff::new();
                             let batch = wire::decode_batch(&r.batch.unwrap_or_default())
                                 .map_err(|e| e.to_string());
-                            if tx.send(batch).await.is_err() {
+                            if !tx.send(batch) {
                                 return;
                             }
                         }
                         Ok(None) => break,
                         Err(s) if s.code() == tonic::Code::InvalidArgument || fatal(&s) => {
-                            let _ = tx.send(Err(s.to_string())).await;
+                            tx.send(Err(s.to_string()));
                             return;
                         }
                         Err(s) => {
@@ -225,12 +280,12 @@ async fn drive_batches(
                 if fatal(&s) {
                     tracing::error!("sample stream refused: {}", s.message());
                 }
-                let _ = tx.send(Err(s.to_string())).await;
+                tx.send(Err(s.to_string()));
                 return;
             }
             Err(s) => tracing::debug!("sample stream: {s}"),
         }
-        if tx.is_closed() {
+        if tx.tx.is_closed() {
             return;
         }
         backoff.wait().await;
