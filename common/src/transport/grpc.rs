@@ -2,7 +2,7 @@
 //! owns a small tokio runtime so callers stay synchronous; streams reconnect with backoff.
 
 use std::collections::BTreeMap;
-use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -15,7 +15,8 @@ use tonic::service::interceptor::InterceptedService;
 use tonic::transport::{Channel, Endpoint};
 
 use super::{
-    BatchSource, InsertAck, PolicyWeights, TransitionSink, WeightsPublisher, WeightsSubscriber,
+    Ahead, BatchSource, InsertAck, PolicyWeights, TransitionSink, WeightsPublisher,
+    WeightsSubscriber,
 };
 use crate::auth::{ClientAuth, ClientOptions};
 use crate::obs::Transition;
@@ -140,8 +141,7 @@ pub struct GrpcBatchSource {
 struct BatchStream {
     batch_size: usize,
     rx: mpsc::UnboundedReceiver<BatchResult>,
-    /// Decoded batches not yet taken by `sample`.
-    ahead: Arc<AtomicUsize>,
+    ahead: Ahead,
 }
 
 impl GrpcBatchSource {
@@ -180,13 +180,13 @@ impl BatchSource for GrpcBatchSource {
     fn sample(&mut self, batch_size: usize) -> Result<Vec<Transition>> {
         if self.stream.as_ref().map(|s| s.batch_size) != Some(batch_size) {
             let (tx, rx) = mpsc::unbounded_channel();
-            let ahead = Arc::new(AtomicUsize::new(0));
+            let ahead = Ahead::default();
             self.rt.spawn(drive_batches(
                 replay_client(self.ch.clone()),
                 batch_size,
-                Ahead {
+                BatchQueue {
                     tx,
-                    count: ahead.clone(),
+                    ahead: ahead.clone(),
                     depth: self.depth.max(1),
                 },
             ));
@@ -198,11 +198,7 @@ impl BatchSource for GrpcBatchSource {
         }
         let stream = self.stream.as_mut().expect("stream set");
         let next = stream.rx.blocking_recv();
-        let _ = stream
-            .ahead
-            .fetch_update(Ordering::AcqRel, Ordering::Acquire, |a| {
-                Some(a.saturating_sub(1))
-            });
+        stream.ahead.taken();
         match next {
             Some(Ok(batch)) => Ok(batch),
             Some(Err(e)) => anyhow::bail!("sample: {e}"),
@@ -212,22 +208,26 @@ impl BatchSource for GrpcBatchSource {
 }
 
 /// The stream task's end of the queue to `sample`.
-struct Ahead {
+struct BatchQueue {
     tx: mpsc::UnboundedSender<BatchResult>,
-    count: Arc<AtomicUsize>,
+    ahead: Ahead,
     depth: usize,
 }
 
-impl Ahead {
+impl BatchQueue {
     fn send(&self, batch: BatchResult) -> bool {
-        self.count.fetch_add(1, Ordering::AcqRel);
+        self.ahead.add();
         self.tx.send(batch).is_ok()
+    }
+
+    fn closed(&self) -> bool {
+        self.tx.is_closed()
     }
 
     /// Waits until fewer than `depth` batches wait; false once `sample`'s side is gone.
     async fn room(&self) -> bool {
-        while self.count.load(Ordering::Acquire) >= self.depth {
-            if self.tx.is_closed() {
+        while self.ahead.count() >= self.depth {
+            if self.closed() {
                 return false;
             }
             tokio::time::sleep(AHEAD_POLL).await;
@@ -239,7 +239,7 @@ impl Ahead {
 async fn drive_batches(
     mut client: pb::replay_client::ReplayClient<AuthChannel>,
     batch_size: usize,
-    tx: Ahead,
+    tx: BatchQueue,
 ) {
     let mut backoff = Backoff::new();
     loop {
@@ -285,7 +285,7 @@ async fn drive_batches(
             }
             Err(s) => tracing::debug!("sample stream: {s}"),
         }
-        if tx.tx.is_closed() {
+        if tx.closed() {
             return;
         }
         backoff.wait().await;

@@ -31,6 +31,32 @@ pub trait TransitionSink: Send {
     fn send(&mut self, transition: &Transition) -> anyhow::Result<InsertAck>;
 }
 
+/// How many batches a batch source's background side holds ahead of `sample` (requested,
+/// in flight or decoded). The producer checks it instead of blocking on a full queue: a
+/// producer woken by `sample` would take the learner's core and run its next decode there.
+#[derive(Clone, Debug, Default)]
+pub(crate) struct Ahead(std::sync::Arc<std::sync::atomic::AtomicUsize>);
+
+impl Ahead {
+    pub(crate) fn count(&self) -> usize {
+        self.0.load(std::sync::atomic::Ordering::Acquire)
+    }
+
+    pub(crate) fn add(&self) {
+        self.0.fetch_add(1, std::sync::atomic::Ordering::AcqRel);
+    }
+
+    /// One fewer (saturating: a failed producer's error message was never counted).
+    pub(crate) fn taken(&self) {
+        use std::sync::atomic::Ordering;
+        let _ = self
+            .0
+            .fetch_update(Ordering::AcqRel, Ordering::Acquire, |a| {
+                Some(a.saturating_sub(1))
+            });
+    }
+}
+
 /// The learner's end: sampled batches, paced by the replay service's rate limiter.
 pub trait BatchSource: Send {
     /// Blocks until the rate limiter allows a batch of `batch_size` uniformly sampled transitions.

@@ -29,7 +29,8 @@ use prost::Message;
 use proto::v1 as pb;
 
 use super::{
-    BatchSource, InsertAck, PolicyWeights, TransitionSink, WeightsPublisher, WeightsSubscriber,
+    Ahead, BatchSource, InsertAck, PolicyWeights, TransitionSink, WeightsPublisher,
+    WeightsSubscriber,
 };
 use crate::obs::Transition;
 use crate::wire::{self, TransitionEncoder};

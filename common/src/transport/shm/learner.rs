@@ -10,8 +10,7 @@ type BatchResult = Result<Vec<Transition>, String>;
 /// core and run its decode inside `sample`).
 pub struct ShmBatchSource {
     rx: std_mpsc::Receiver<BatchResult>,
-    /// Batches requested and not yet taken by `sample`.
-    ahead: Arc<AtomicUsize>,
+    ahead: Ahead,
     batch_size: Arc<AtomicUsize>,
     stop: Arc<AtomicBool>,
     thread: Option<std::thread::JoinHandle<()>>,
@@ -21,7 +20,7 @@ impl ShmBatchSource {
     pub fn connect(opts: &ShmOptions, depth: usize) -> Result<Self> {
         let (tx, rx) = std_mpsc::channel();
         let (ready_tx, ready_rx) = std_mpsc::channel();
-        let ahead = Arc::new(AtomicUsize::new(0));
+        let ahead = Ahead::default();
         let batch_size = Arc::new(AtomicUsize::new(0));
         let stop = Arc::new(AtomicBool::new(false));
         let (o, ah, bs, st) = (
@@ -59,16 +58,9 @@ impl ShmBatchSource {
     }
 }
 
-/// One batch fewer ahead of the learner (saturating: a failed thread's error counts none).
-fn taken(ahead: &AtomicUsize) {
-    let _ = ahead.fetch_update(Ordering::AcqRel, Ordering::Acquire, |a| {
-        Some(a.saturating_sub(1))
-    });
-}
-
 /// What the polling thread shares with its `ShmBatchSource`.
 struct LoopEnds<'a> {
-    ahead: &'a AtomicUsize,
+    ahead: &'a Ahead,
     batch_size: &'a AtomicUsize,
     stop: &'a AtomicBool,
     tx: &'a std_mpsc::Sender<BatchResult>,
@@ -107,8 +99,8 @@ fn batch_loop(
             current = want;
         }
         let mut idle = true;
-        while current > 0 && ahead.load(Ordering::Acquire) < depth {
-            ahead.fetch_add(1, Ordering::AcqRel);
+        while current > 0 && ahead.count() < depth {
+            ahead.add();
             next_id += 1;
             let id = tag | (next_id & 0xFFFF_FFFF);
             publish_delivered(
@@ -132,7 +124,7 @@ fn batch_loop(
             let (_, size) = outstanding.swap_remove(pos);
             idle = false;
             if size != current {
-                taken(ahead);
+                ahead.taken();
                 continue;
             }
             let result = if resp.error.is_empty() {
@@ -159,7 +151,7 @@ impl BatchSource for ShmBatchSource {
                 .rx
                 .recv()
                 .map_err(|_| anyhow!("iceoryx2 batch thread ended"))?;
-            taken(&self.ahead);
+            self.ahead.taken();
             let batch = batch.map_err(|e| anyhow!(e))?;
             if batch.len() == batch_size {
                 return Ok(batch);
