@@ -160,16 +160,31 @@ fn fused_cpu_step(
             std::slice::from_raw_parts_mut(v.data_ptr() as *mut f32, n),
         )
     };
-    let (w1, b2, w2) = ((1.0 - BETA1) as f32, BETA2 as f32, (1.0 - BETA2) as f32);
-    for i in 0..n {
-        let gi = g[i];
-        let mi = m[i] + w1 * (gi - m[i]);
-        let vi = v[i] * b2 + w2 * gi * gi;
-        m[i] = mi;
-        v[i] = vi;
-        p[i] -= step_size * (mi / (vi.sqrt() / bc2_sqrt + eps));
-    }
+    adam_kernel(p, g, m, v, step_size, bc2_sqrt, eps);
     true
+}
+
+/// The element-wise update, compiled for the widest vector unit the CPU has (chosen at run
+/// time; every lane does the same IEEE operations in the same order, so the result is the same
+/// bit for bit on any of them).
+#[multiversion::multiversion(targets("x86_64+avx512f", "x86_64+avx2"))]
+fn adam_kernel(
+    p: &mut [f32],
+    g: &[f32],
+    m: &mut [f32],
+    v: &mut [f32],
+    step_size: f32,
+    bc2_sqrt: f32,
+    eps: f32,
+) {
+    let (w1, b2, w2) = ((1.0 - BETA1) as f32, BETA2 as f32, (1.0 - BETA2) as f32);
+    for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+        let mi = *m + w1 * (g - *m);
+        let vi = *v * b2 + w2 * g * g;
+        *m = mi;
+        *v = vi;
+        *p -= step_size * (mi / (vi.sqrt() / bc2_sqrt + eps));
+    }
 }
 
 #[cfg(test)]

@@ -72,6 +72,11 @@ enum Command {
         octree_steps: usize,
         #[arg(long)]
         json: bool,
+        /// Only write the octree benchmark's 128 octrees (batch 64 x 2 frames, frame-major)
+        /// with each frame's proprioception to this JSON file, for
+        /// scripts/ocnn_octree_bench.py, then exit without benchmarking.
+        #[arg(long, value_name = "PATH")]
+        dump_octrees: Option<PathBuf>,
     },
     /// Pre-trains the PointNet encoder on synthetic shapes (sphere, box, cylinder, cone, torus,
     /// slab; nothing downloaded) and writes its weights for `extractor.pretrained`.
@@ -250,7 +255,13 @@ fn main() -> Result<()> {
             steps,
             octree_steps,
             json,
+            dump_octrees,
         } => {
+            if let Some(path) = dump_octrees {
+                let n = learner::octree_bench::dump_octrees(&path)?;
+                eprintln!("{n} octrees written to {}", path.display());
+                return Ok(());
+            }
             let flat = bench::flat(steps, device)?;
             let mut out = serde_json::to_value(&flat)?;
             out["device"] = format!("{device:?}").into();

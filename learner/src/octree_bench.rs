@@ -2,7 +2,10 @@
 //! (batch 64 x 2 stacked frames) of terrain-with-rocks surfaces, about 600 depth-4 nodes each.
 //! Reports medians after warm-up: batch building (index construction on the CPU, then upload),
 //! forward, and forward + backward of the whole extractor (octree CNN + proprioception layer).
+//! [`dump_octrees`] writes the same octrees to JSON for the ocnn baseline
+//! (`scripts/ocnn_octree_bench.py`).
 
+use std::path::Path;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -12,7 +15,7 @@ use common::nn::extractor::{build_extractor, ObsBatch, VisualBatch};
 use common::nn::octree_index::OctreeIndex;
 use common::nn::synthetic::surface_octree;
 use common::obs::{Frame, Observation, Visual, PROPRIO_DIM, STACK};
-use common::octree::Octree;
+use common::octree::{Octree, DEPTH, FEATURES, FULL_DEPTH};
 use serde_json::json;
 use tch::{nn, Device, Kind};
 
@@ -109,18 +112,56 @@ fn observations(batch: usize) -> Vec<Observation> {
         .collect()
 }
 
+/// All frames of `obs`, frame-major (entry `f * batch + i` is frame `f` of observation `i`),
+/// the order in which [`ObsBatch::from_observations`] hands octrees to the extractor.
+fn frame_major(obs: &[Observation]) -> impl Iterator<Item = &Frame> {
+    (0..STACK).flat_map(move |f| obs.iter().map(move |o| &*o.frames[f]))
+}
+
+fn octree_of(frame: &Frame) -> &Octree {
+    match &frame.visual {
+        Visual::Octree(t) => t,
+        _ => unreachable!("octree observations"),
+    }
+}
+
+/// Writes the octrees of the benchmark's default batch (and each frame's proprioception) to
+/// `path` as JSON, frame-major, for an outside baseline on exactly the same inputs. Returns
+/// the number of octrees written.
+pub fn dump_octrees(path: &Path) -> anyhow::Result<usize> {
+    let obs = observations(BenchSize::default().batch);
+    let octrees: Vec<serde_json::Value> = frame_major(&obs)
+        .map(|f| {
+            let t = octree_of(f);
+            let s = t.structure();
+            json!({
+                "keys": t.keys, "features": t.features, "vector": f.vector,
+                // The implied node counts, for the baseline to check its own octree against.
+                "depth4_nodes": s.depth4.len(), "depth3_nodes": s.depth3.len(),
+            })
+        })
+        .collect();
+    let n = octrees.len();
+    let doc = json!({
+        "depth": DEPTH,
+        "full_depth": FULL_DEPTH,
+        "batch": obs.len(),
+        "stack": STACK,
+        "order": "frame-major: entry f * batch + i is stacked frame f of observation i",
+        "key_order": "Morton keys of the occupied depth-4 leaves, x in the lowest bit of each triple",
+        "channels": FEATURES,
+        "octrees": octrees,
+    });
+    std::fs::write(path, serde_json::to_vec(&doc)?)
+        .with_context(|| format!("writing {}", path.display()))?;
+    Ok(n)
+}
+
 pub fn run_with(device: Device, size: BenchSize) -> anyhow::Result<serde_json::Value> {
     tch::manual_seed(0);
     let obs = observations(size.batch);
     let refs: Vec<&Observation> = obs.iter().collect();
-    let trees: Vec<&Octree> = (0..STACK)
-        .flat_map(|f| {
-            obs.iter().map(move |o| match &o.frames[f].visual {
-                Visual::Octree(t) => t,
-                _ => unreachable!("octree observations"),
-            })
-        })
-        .collect();
+    let trees: Vec<&Octree> = frame_major(&obs).map(octree_of).collect();
 
     let index_build = time_it(size, Device::Cpu, || {
         OctreeIndex::build(&trees)?;

@@ -102,28 +102,24 @@ fn quantile_huber_cpu(current: &Tensor, target: &Tensor) -> Option<(Tensor, Tens
     let (b, c, q) = (b as usize, c as usize, q as usize);
     let t = tgt.len() / b;
     let inv_n = 1.0 / (b * c * q * t) as f64;
+    let tau: Vec<f32> = (0..c * q)
+        .map(|k| ((k % q) as f32 + 0.5) / q as f32)
+        .collect();
     let mut grad = vec![0f32; cur.len()];
     let mut total = 0f64;
+    let (mut loss, mut g) = (vec![0f32; c * q], vec![0f32; c * q]);
     for bi in 0..b {
-        let targets = &tgt[bi * t..(bi + 1) * t];
-        for k in 0..c * q {
-            let idx = bi * c * q + k;
-            let tau = ((k % q) as f32 + 0.5) / q as f32;
-            let x = cur[idx];
-            let (mut loss, mut g) = (0f32, 0f32);
-            for &y in targets {
-                let delta = y - x;
-                let w = if delta < 0.0 { 1.0 - tau } else { tau };
-                let a = delta.abs();
-                loss += w * if a > 1.0 {
-                    a - 0.5
-                } else {
-                    0.5 * delta * delta
-                };
-                g += w * delta.clamp(-1.0, 1.0);
-            }
-            total += loss as f64;
-            grad[idx] = (-(g as f64) * inv_n) as f32;
+        let rows = bi * c * q..(bi + 1) * c * q;
+        huber_row(
+            &cur[rows.clone()],
+            &tgt[bi * t..(bi + 1) * t],
+            &tau,
+            &mut loss,
+            &mut g,
+        );
+        for (k, idx) in rows.enumerate() {
+            total += loss[k] as f64;
+            grad[idx] = (-(g[k] as f64) * inv_n) as f32;
         }
     }
     let value = Tensor::from_slice(&[(total * inv_n) as f32]).squeeze();
@@ -131,6 +127,29 @@ fn quantile_huber_cpu(current: &Tensor, target: &Tensor) -> Option<(Tensor, Tens
         value,
         Tensor::from_slice(&grad).view([b as i64, c as i64, q as i64]),
     ))
+}
+
+/// One batch row: for each current atom `x[k]`, the sums over all targets of the weighted
+/// Huber loss and of its weighted clamped residual. The loop over atoms is innermost, so it runs
+/// on vector lanes (compiled for the widest unit the CPU has) while each atom still sums its
+/// targets in order: the same values bit for bit as a scalar loop.
+#[multiversion::multiversion(targets("x86_64+avx512f", "x86_64+avx2"))]
+fn huber_row(x: &[f32], targets: &[f32], tau: &[f32], loss: &mut [f32], g: &mut [f32]) {
+    loss.fill(0.0);
+    g.fill(0.0);
+    for &y in targets {
+        for (((&x, &tau), l), g) in x.iter().zip(tau).zip(loss.iter_mut()).zip(g.iter_mut()) {
+            let delta = y - x;
+            let w = if delta < 0.0 { 1.0 - tau } else { tau };
+            let a = delta.abs();
+            *l += w * if a > 1.0 {
+                a - 0.5
+            } else {
+                0.5 * delta * delta
+            };
+            *g += w * delta.clamp(-1.0, 1.0);
+        }
+    }
 }
 
 #[cfg(test)]
