@@ -23,13 +23,15 @@ use crate::octree::{Octree, CHANNELS, RESOLUTION};
 mod batch;
 mod dedup;
 mod frame;
+mod reply;
 
 pub use batch::{decode_batch, encode_batch, weights_from_proto, weights_to_proto};
 pub use dedup::{
     encode_transition, missing_frames, share_frames, TransitionDecoder, TransitionEncoder,
 };
-use frame::check_finite;
+use frame::{check_finite, encode_frame, frame_from_parts, frame_len, nested_len, VisualBytes};
 pub use frame::{frame_from_proto, frame_to_proto};
+pub use reply::{decode_sample_response, DecodedReply, SampleReply};
 
 /// Most occupied leaves an octree can have (every depth-4 voxel).
 pub const MAX_LEAVES: usize = RESOLUTION * RESOLUTION * RESOLUTION;

@@ -8,6 +8,7 @@ use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use common::config::replay::ReplayConfig;
+use common::obs::Transition;
 use common::wire::{self, RejectReason, WireError};
 use proto::v1 as pb;
 
@@ -116,12 +117,28 @@ pub enum SampleError {
     Shutdown,
 }
 
+/// A batch as cut from the table: the sampled items (sharing the stored frames) and the rate
+/// limiter's state then. It is encoded only when sent: as a `pb::Batch` over gRPC, straight
+/// into the shared-memory sample over iceoryx2 (`wire::SampleReply`).
+pub struct Cut {
+    pub items: Vec<Transition>,
+    pub rate_limiter: pb::RateLimiterState,
+}
+
+impl Cut {
+    pub fn to_proto(&self) -> pb::Batch {
+        let mut batch = wire::encode_batch(&self.items);
+        batch.rate_limiter = Some(self.rate_limiter);
+        batch
+    }
+}
+
 pub struct Core {
     pub config: ReplayConfig,
     inner: Mutex<Inner>,
     /// Signalled on every insert, sample and shutdown.
     changed: Condvar,
-    prefetched: Mutex<VecDeque<pb::Batch>>,
+    prefetched: Mutex<VecDeque<Cut>>,
     prefetch_changed: Condvar,
     shutdown: AtomicBool,
     /// gRPC requests refused for a missing or wrong token (counted by the interceptor).
@@ -352,6 +369,11 @@ impl Core {
         n: usize,
         timeout: Option<Duration>,
     ) -> Result<pb::Batch, SampleError> {
+        self.cut_now(n, timeout).map(|c| c.to_proto())
+    }
+
+    /// [`sample_now`](Self::sample_now) without the encoding.
+    pub fn cut_now(&self, n: usize, timeout: Option<Duration>) -> Result<Cut, SampleError> {
         if n == 0 || n > MAX_BATCH {
             return Err(SampleError::BadSize(n, MAX_BATCH));
         }
@@ -392,9 +414,10 @@ impl Core {
             .state(n as u64, inner.blocked_inserts, inner.blocked_samples);
         drop(inner);
         self.changed.notify_all();
-        let mut batch = wire::encode_batch(&items);
-        batch.rate_limiter = Some(state);
-        Ok(batch)
+        Ok(Cut {
+            items,
+            rate_limiter: state,
+        })
     }
 
     /// A batch: from the prefetch queue when `n` is the prefetch size, else cut now.
@@ -403,8 +426,13 @@ impl Core {
         n: usize,
         timeout: Option<Duration>,
     ) -> Result<pb::Batch, SampleError> {
+        self.take_cut(n, timeout).map(|c| c.to_proto())
+    }
+
+    /// [`take_batch`](Self::take_batch) without the encoding.
+    pub fn take_cut(&self, n: usize, timeout: Option<Duration>) -> Result<Cut, SampleError> {
         if n != self.config.prefetch_batch_size || self.config.prefetch_depth == 0 {
-            return self.sample_now(n, timeout);
+            return self.cut_now(n, timeout);
         }
         let start = Instant::now();
         let mut q = self.prefetched.lock().unwrap_or_else(|p| p.into_inner());
@@ -452,7 +480,7 @@ impl Core {
                                 .0;
                         }
                     }
-                    match core.sample_now(n, Some(Duration::from_millis(100))) {
+                    match core.cut_now(n, Some(Duration::from_millis(100))) {
                         Ok(b) => {
                             core.prefetched
                                 .lock()

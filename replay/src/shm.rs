@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::Result;
 use common::transport::shm::{self, Topic};
-use common::wire::WireError;
+use common::wire::{SampleReply, WireError};
 use prost::Message;
 use proto::v1 as pb;
 
@@ -153,7 +153,8 @@ fn ingest(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>>) -> R
                 );
                 continue;
             }
-            match pb::InsertRequest::decode(bytes) {
+            // One copy into `Bytes`: the frames' bytes fields become slices of it.
+            match pb::InsertRequest::decode(bytes::Bytes::copy_from_slice(bytes)) {
                 Ok(req) => {
                     if let Some(t) = req.transitions.first() {
                         let prev = last_seq.insert(t.actor_id, req.seq).unwrap_or(0);
@@ -211,15 +212,15 @@ fn serve_batches(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>
             backoff.idle();
             continue;
         };
-        let (batch, error) = match core.take_batch(req.batch_size as usize, Some(BATCH_WAIT)) {
-            Ok(batch) => (Some(batch), String::new()),
+        let cut = match core.take_cut(req.batch_size as usize, Some(BATCH_WAIT)) {
+            Ok(cut) => Ok(cut),
             Err(core::SampleError::Timeout(..)) => continue,
-            Err(e) => (None, e.to_string()),
+            Err(e) => Err(e.to_string()),
         };
-        let resp = pb::SampleResponse {
-            request_id: req.request_id,
-            batch,
-            error,
+        // Encoded from the stored frames straight into the sample (one copy of each frame).
+        let resp = match &cut {
+            Ok(c) => SampleReply::batch(req.request_id, &c.items, Some(c.rate_limiter)),
+            Err(e) => SampleReply::error(req.request_id, e.clone()),
         };
         shm::publish_delivered(&batches, &resp, BATCH_DELIVERY).unwrap_or_else(|e| {
             tracing::debug!("iceoryx2: batch for request {}: {e}", req.request_id)

@@ -194,17 +194,44 @@ pub fn subscriber(factory: &PubSubFactory<Svc, [u8], ()>) -> Result<BytesSubscri
         .map_err(|e| anyhow!("iceoryx2 subscriber: {e:?}"))
 }
 
+/// What a sample can carry: any prost message, or a hand-made encoding of one.
+pub trait Encode {
+    fn payload_len(&self) -> usize;
+    /// Writes exactly `payload_len` bytes.
+    fn write_payload(&self, buf: &mut &mut [std::mem::MaybeUninit<u8>]) -> Result<()>;
+}
+
+impl<M: Message> Encode for M {
+    fn payload_len(&self) -> usize {
+        Message::encoded_len(self)
+    }
+    fn write_payload(&self, buf: &mut &mut [std::mem::MaybeUninit<u8>]) -> Result<()> {
+        self.encode(buf).context("encode into sample")
+    }
+}
+
+impl Encode for wire::SampleReply<'_> {
+    fn payload_len(&self) -> usize {
+        self.encoded_len()
+    }
+    fn write_payload(&self, buf: &mut &mut [std::mem::MaybeUninit<u8>]) -> Result<()> {
+        anyhow::ensure!(buf.len() >= self.encoded_len(), "sample too small");
+        self.encode(buf);
+        Ok(())
+    }
+}
+
 /// Encodes `msg` directly into a loaned sample and sends it; returns how many subscribers
 /// received it. The sample is loaned uninitialised: zero-filling it first would write every
 /// byte twice (a batch is ~1.7 MB).
-pub fn publish<M: Message>(publisher: &BytesPublisher, msg: &M) -> Result<usize> {
-    let len = msg.encoded_len();
+pub fn publish(publisher: &BytesPublisher, msg: &impl Encode) -> Result<usize> {
+    let len = msg.payload_len();
     let mut sample = publisher
         .loan_slice_uninit(len)
         .map_err(|e| anyhow!("iceoryx2 loan {len} bytes: {e:?}"))?;
     let mut buf: &mut [std::mem::MaybeUninit<u8>] = sample.payload_mut();
-    msg.encode(&mut buf).context("encode into sample")?;
-    // prost writes exactly `encoded_len` bytes; zero whatever it might have left.
+    msg.write_payload(&mut buf)?;
+    // The encoders write exactly `encoded_len` bytes; zero whatever they might have left.
     buf.iter_mut().for_each(|b| {
         b.write(0);
     });
@@ -216,9 +243,9 @@ pub fn publish<M: Message>(publisher: &BytesPublisher, msg: &M) -> Result<usize>
 /// Publishes until at least one subscriber received the message. iceoryx2 silently skips
 /// a subscriber whose buffer is full while it has not attached the publisher's channel yet
 /// (a new actor under load), so lossless topics check the delivery count.
-pub fn publish_delivered<M: Message>(
+pub fn publish_delivered(
     publisher: &BytesPublisher,
-    msg: &M,
+    msg: &impl Encode,
     timeout: Duration,
 ) -> Result<()> {
     let start = Instant::now();
@@ -240,7 +267,11 @@ pub fn receive<M: Message + Default>(sub: &BytesSubscriber) -> Result<Option<M>>
         .map_err(|e| anyhow!("iceoryx2 receive: {e:?}"))?
     {
         None => Ok(None),
-        Some(sample) => Ok(Some(M::decode(sample.payload()).context("decode message")?)),
+        // One copy into `Bytes`: the message's bytes fields become slices of it (decoding
+        // from the sample itself would allocate and copy each of them apart).
+        Some(sample) => Ok(Some(
+            M::decode(bytes::Bytes::copy_from_slice(sample.payload())).context("decode message")?,
+        )),
     }
 }
 

@@ -2,52 +2,64 @@
 
 use super::*;
 
-/// Encodes sampled transitions as a batch: each distinct frame (by identity) travels once.
-pub fn encode_batch(transitions: &[Transition]) -> pb::Batch {
+/// The distinct frames of `transitions` (by identity, in first-use order) and the transitions
+/// referring to them by index.
+pub(crate) fn index_frames(
+    transitions: &[Transition],
+) -> (Vec<&Frame>, Vec<pb::SampledTransition>) {
     let mut index: HashMap<*const Frame, u32> = HashMap::new();
     let mut frames = Vec::new();
-    let mut refer = |f: &Arc<Frame>| -> u32 {
+    let mut refer = |f: &'_ Arc<Frame>| -> u32 {
         *index.entry(Arc::as_ptr(f)).or_insert_with(|| {
-            frames.push(frame_to_proto(f));
+            frames.push(Arc::as_ptr(f));
             (frames.len() - 1) as u32
         })
     };
-    let mut out = Vec::with_capacity(transitions.len());
-    for t in transitions {
-        let obs = t.obs.frames.iter().map(&mut refer).collect();
-        let next_obs = t.next_obs.frames.iter().map(&mut refer).collect();
-        out.push(pb::SampledTransition {
+    let out = transitions
+        .iter()
+        .map(|t| pb::SampledTransition {
             actor_id: t.actor_id,
             episode_id: t.episode_id,
             step: t.step,
             policy_version: t.policy_version,
-            obs,
-            next_obs,
+            obs: t.obs.frames.iter().map(&mut refer).collect(),
+            next_obs: t.next_obs.frames.iter().map(&mut refer).collect(),
             action: t.action.to_vec(),
             reward: t.reward,
             terminated: t.terminated,
             truncated: t.truncated,
             stages: t.stages.0 as u32,
-        });
-    }
+        })
+        .collect();
+    // SAFETY: each pointer comes from an `Arc` held by `transitions`, which outlives the result.
+    let frames = frames.into_iter().map(|f| unsafe { &*f }).collect();
+    (frames, out)
+}
+
+/// Encodes sampled transitions as a batch: each distinct frame (by identity) travels once.
+pub fn encode_batch(transitions: &[Transition]) -> pb::Batch {
+    let (frames, transitions) = index_frames(transitions);
     pb::Batch {
-        frames,
-        transitions: out,
+        frames: frames.into_iter().map(frame_to_proto).collect(),
+        transitions,
         rate_limiter: None,
     }
 }
 
 /// Decodes a batch; transitions sharing a frame share its `Arc`.
 pub fn decode_batch(batch: &pb::Batch) -> Result<Vec<Transition>, WireError> {
-    let frames: Vec<Arc<Frame>> = batch
-        .frames
-        .iter()
+    let frames = batch.frames.iter().map(frame_from_proto);
+    sampled_transitions(frames, &batch.transitions)
+}
+
+/// The transitions of a batch from its decoded `frames` (each a `frame_from_proto` result).
+pub(crate) fn sampled_transitions(
+    frames: impl Iterator<Item = Result<Frame, WireError>>,
+    transitions: &[pb::SampledTransition],
+) -> Result<Vec<Transition>, WireError> {
+    let frames: Vec<Arc<Frame>> = frames
         .enumerate()
-        .map(|(i, f)| {
-            frame_from_proto(f)
-                .map(Arc::new)
-                .map_err(|e| e.at(&format!("frames[{i}]")))
-        })
+        .map(|(i, f)| f.map(Arc::new).map_err(|e| e.at(&format!("frames[{i}]"))))
         .collect::<Result<_, _>>()?;
     let stack = |field: &str, idx: &[u32]| -> Result<Observation, WireError> {
         let frames = idx
@@ -63,8 +75,7 @@ pub fn decode_batch(batch: &pb::Batch) -> Result<Vec<Transition>, WireError> {
             .collect::<Result<_, _>>()?;
         Ok(Observation { frames })
     };
-    batch
-        .transitions
+    transitions
         .iter()
         .map(|s| {
             let action = s.action.as_slice().try_into().map_err(|_| {

@@ -114,11 +114,15 @@ fn batch_loop(
             )?;
             outstanding.push((id, current));
         }
-        while let Some(resp) = receive::<pb::SampleResponse>(&batches)? {
-            let Some(pos) = outstanding
-                .iter()
-                .position(|(id, _)| *id == resp.request_id)
-            else {
+        while let Some(sample) = batches
+            .receive()
+            .map_err(|e| anyhow!("iceoryx2 receive: {e:?}"))?
+        {
+            // Straight from shared memory into frames (no copy of the message in between).
+            let (request_id, result) =
+                wire::decode_sample_response(sample.payload()).context("decode batch")?;
+            drop(sample);
+            let Some(pos) = outstanding.iter().position(|(id, _)| *id == request_id) else {
                 continue;
             };
             let (_, size) = outstanding.swap_remove(pos);
@@ -127,11 +131,6 @@ fn batch_loop(
                 ahead.taken();
                 continue;
             }
-            let result = if resp.error.is_empty() {
-                wire::decode_batch(&resp.batch.unwrap_or_default()).map_err(|e| e.to_string())
-            } else {
-                Err(resp.error)
-            };
             if tx.send(result).is_err() {
                 return Ok(());
             }
