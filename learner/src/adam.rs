@@ -42,14 +42,27 @@ impl Adam {
         &self.params
     }
 
-    pub fn zero_grad(&mut self) {
-        for p in &mut self.params {
-            p.zero_grad();
-        }
+    /// One Adam step down the gradient of `loss` with respect to the parameters. The gradients
+    /// are computed as fresh tensors (`torch.autograd.grad`), never accumulated into `.grad`:
+    /// what `zero_grad(set_to_none=True)` + `backward()` give in PyTorch, without zeroing and
+    /// re-adding 1.6M gradient values per step.
+    /// Frozen parameters (`requires_grad` off, e.g. a pre-trained encoder) are left alone.
+    pub fn minimise(&mut self, loss: &Tensor) {
+        let trained: Vec<&Tensor> = self.params.iter().filter(|p| p.requires_grad()).collect();
+        let mut fresh = Tensor::run_backward(&[loss], &trained, false, false).into_iter();
+        let grads: Vec<Tensor> = self
+            .params
+            .iter()
+            .map(|p| match p.requires_grad() {
+                true => fresh.next().unwrap_or_else(Tensor::new),
+                false => Tensor::new(),
+            })
+            .collect();
+        self.step(&grads);
     }
 
-    /// One Adam step on the parameters' current gradients (parameters without one are skipped).
-    pub fn step(&mut self) {
+    /// One Adam step with `grads` (one per parameter; undefined ones are skipped).
+    fn step(&mut self, grads: &[Tensor]) {
         self.step += 1;
         let t = self.step as f64;
         let bias_correction1 = 1.0 - BETA1.powf(t);
@@ -60,26 +73,31 @@ impl Adam {
             bias_correction2_sqrt as f32,
             self.eps as f32,
         );
+        let mut fused = Vec::with_capacity(self.params.len());
         tch::no_grad(|| {
-            for ((p, m), v) in self
+            for (((p, m), v), g) in self
                 .params
                 .iter_mut()
                 .zip(&mut self.exp_avg)
                 .zip(&mut self.exp_avg_sq)
+                .zip(grads)
             {
-                let g = p.grad();
                 if !g.defined() {
                     continue;
                 }
-                if !fused_cpu_step(p, &g, m, v, lr1, lr2, eps) {
-                    let _ = m.lerp_(&g, 1.0 - BETA1);
-                    let _ = v.g_mul_scalar_(BETA2);
-                    let _ = v.addcmul_(&(&g * (1.0 - BETA2)), &g);
-                    let denom = (v.sqrt() / bias_correction2_sqrt) + self.eps;
-                    let _ = p.addcdiv_(&(&*m * -step_size), &denom);
+                match FusedJob::new(p, g, m, v) {
+                    Some(job) => fused.push(job),
+                    None => {
+                        let _ = m.lerp_(g, 1.0 - BETA1);
+                        let _ = v.g_mul_scalar_(BETA2);
+                        let _ = v.addcmul_(&(g * (1.0 - BETA2)), g);
+                        let denom = (v.sqrt() / bias_correction2_sqrt) + self.eps;
+                        let _ = p.addcdiv_(&(&*m * -step_size), &denom);
+                    }
                 }
             }
         });
+        run_fused(&fused, lr1, lr2, eps);
     }
 
     /// The moments as named tensors `{prefix}.exp_avg.{name}` and `{prefix}.exp_avg_sq.{name}`.
@@ -132,36 +150,69 @@ impl Adam {
     }
 }
 
-/// The same element-wise update in one pass over contiguous f32 CPU tensors (no temporaries);
-/// `false` (nothing done) for other tensors, which take the tensor-op path.
-fn fused_cpu_step(
-    p: &Tensor,
-    g: &Tensor,
-    m: &Tensor,
-    v: &Tensor,
-    step_size: f32,
-    bc2_sqrt: f32,
-    eps: f32,
-) -> bool {
-    let all = [p, g, m, v];
-    let n = p.numel();
-    if all.iter().any(|t| {
-        t.device() != Device::Cpu || t.kind() != Kind::Float || !t.is_contiguous() || t.numel() != n
-    }) {
-        return false;
+/// One parameter's update in one pass over contiguous f32 CPU tensors (no temporaries): the
+/// parameter, its gradient and the two moments, as raw parts.
+struct FusedJob {
+    p: *mut f32,
+    g: *const f32,
+    m: *mut f32,
+    v: *mut f32,
+    n: usize,
+}
+
+// SAFETY: each job's four buffers are distinct live tensors that nothing else touches during
+// `run_fused`, and threads write disjoint ranges of them.
+unsafe impl Sync for FusedJob {}
+
+impl FusedJob {
+    /// `None` for tensors the fused pass cannot take (device, dtype, layout), which take the
+    /// tensor-op path.
+    fn new(p: &Tensor, g: &Tensor, m: &Tensor, v: &Tensor) -> Option<Self> {
+        let n = p.numel();
+        let ok = [p, g, m, v].iter().all(|t| {
+            t.device() == Device::Cpu
+                && t.kind() == Kind::Float
+                && t.is_contiguous()
+                && t.numel() == n
+        });
+        ok.then(|| Self {
+            p: p.data_ptr() as *mut f32,
+            g: g.data_ptr() as *const f32,
+            m: m.data_ptr() as *mut f32,
+            v: v.data_ptr() as *mut f32,
+            n,
+        })
     }
-    // SAFETY: four distinct live contiguous f32 CPU tensors of `n` elements (a parameter, its
-    // gradient and two moment buffers), not accessed elsewhere during this call.
-    let (p, g, m, v) = unsafe {
-        (
-            std::slice::from_raw_parts_mut(p.data_ptr() as *mut f32, n),
-            std::slice::from_raw_parts(g.data_ptr() as *const f32, n),
-            std::slice::from_raw_parts_mut(m.data_ptr() as *mut f32, n),
-            std::slice::from_raw_parts_mut(v.data_ptr() as *mut f32, n),
-        )
+}
+
+/// Runs the jobs on libtorch's threads, each thread taking its share of every tensor (below
+/// 32k values in all, on the caller alone). Every element's result is the same however the
+/// work is split.
+fn run_fused(jobs: &[FusedJob], step_size: f32, bc2_sqrt: f32, eps: f32) {
+    let total: usize = jobs.iter().map(|j| j.n).sum();
+    let threads = if total < 1 << 15 {
+        1
+    } else {
+        tch::get_num_threads().max(1) as usize
     };
-    adam_kernel(p, g, m, v, step_size, bc2_sqrt, eps);
-    true
+    crate::omp::parallel(threads, |t, threads| {
+        for j in jobs {
+            let (lo, hi) = crate::omp::share(j.n, t, threads);
+            let len = hi - lo;
+            // SAFETY: see `FusedJob`: `[lo, hi)` is this thread's own range of each buffer.
+            unsafe {
+                adam_kernel(
+                    std::slice::from_raw_parts_mut(j.p.add(lo), len),
+                    std::slice::from_raw_parts(j.g.add(lo), len),
+                    std::slice::from_raw_parts_mut(j.m.add(lo), len),
+                    std::slice::from_raw_parts_mut(j.v.add(lo), len),
+                    step_size,
+                    bc2_sqrt,
+                    eps,
+                )
+            };
+        }
+    });
 }
 
 /// The element-wise update, compiled for the widest vector unit the CPU has (chosen at run
@@ -197,19 +248,13 @@ mod tests {
         let p = Tensor::from_slice(&[1.0f32, -2.0, 3.0]).set_requires_grad(true);
         let mut opt = Adam::new(vec![("p".into(), p.shallow_clone())], 0.1, 1e-8);
         let loss = (&p * Tensor::from_slice(&[2.0f32, -3.0, 0.5])).sum(Kind::Float);
-        opt.zero_grad();
-        loss.backward();
-        opt.step();
+        opt.minimise(&loss);
         let got = Vec::<f32>::try_from(&p.detach()).unwrap();
         for (g, e) in got.iter().zip([0.9f32, -1.9, 2.9]) {
             assert!((g - e).abs() < 1e-6, "{got:?}");
         }
         // Second step with the same gradient: still lr per step (m/sqrt(v) = 1 for constant g).
-        opt.zero_grad();
-        (&p * Tensor::from_slice(&[2.0f32, -3.0, 0.5]))
-            .sum(Kind::Float)
-            .backward();
-        opt.step();
+        opt.minimise(&(&p * Tensor::from_slice(&[2.0f32, -3.0, 0.5])).sum(Kind::Float));
         let got = Vec::<f32>::try_from(&p.detach()).unwrap();
         assert!((got[0] - 0.8).abs() < 1e-5, "{got:?}");
         assert_eq!(opt.step, 2);
@@ -224,7 +269,12 @@ mod tests {
             Tensor::from_slice(&[0.01f32, 0.2, 0.0, 3.0]),
         );
         let (pf, mf, vf) = (p.copy(), m.copy(), v.copy());
-        assert!(fused_cpu_step(&pf, &g, &mf, &vf, 0.01, 0.3, 1e-8));
+        run_fused(
+            &[FusedJob::new(&pf, &g, &mf, &vf).unwrap()],
+            0.01,
+            0.3,
+            1e-8,
+        );
         let mut mt = m.copy();
         let _ = mt.lerp_(&g, 1.0 - BETA1);
         let vt = &v * BETA2 + &g * &g * (1.0 - BETA2);
@@ -233,6 +283,43 @@ mod tests {
             assert!((a - b).abs().max().double_value(&[]) < 1e-6);
         }
         let strided = Tensor::zeros([4, 2], (Kind::Float, Device::Cpu)).select(1, 0);
-        assert!(!fused_cpu_step(&strided, &g, &m, &v, 0.01, 0.3, 1e-8));
+        assert!(FusedJob::new(&strided, &g, &m, &v).is_none());
+    }
+
+    #[test]
+    fn frozen_parameters_are_left_alone() {
+        let p = Tensor::from_slice(&[1.0f32, -2.0]).set_requires_grad(true);
+        let frozen = Tensor::from_slice(&[3.0f32]);
+        let mut opt = Adam::new(
+            vec![
+                ("a".into(), frozen.shallow_clone()),
+                ("b".into(), p.shallow_clone()),
+            ],
+            0.1,
+            1e-8,
+        );
+        opt.minimise(&((&p * 2.0).sum(Kind::Float) + frozen.sum(Kind::Float)));
+        assert_eq!(Vec::<f32>::try_from(&frozen).unwrap(), vec![3.0]);
+        let moved = Vec::<f32>::try_from(&p.detach()).unwrap();
+        assert!(
+            (moved[0] - 0.9).abs() < 1e-6 && (moved[1] + 2.1).abs() < 1e-6,
+            "{moved:?}"
+        );
+    }
+
+    /// Split over libtorch's threads, the update is bit for bit the serial one.
+    #[test]
+    fn parallel_fused_step_equals_the_serial_one() {
+        tch::manual_seed(3);
+        let rand = || Tensor::randn([100_003], (Kind::Float, Device::Cpu));
+        let (p, g, m, v) = (rand(), rand(), rand(), rand().abs());
+        let [mut ps, mut ms, mut vs] = [&p, &m, &v].map(|t| Vec::<f32>::try_from(t).unwrap());
+        let gs = Vec::<f32>::try_from(&g).unwrap();
+        adam_kernel(&mut ps, &gs, &mut ms, &mut vs, 1e-3, 0.7, 1e-8);
+        run_fused(&[FusedJob::new(&p, &g, &m, &v).unwrap()], 1e-3, 0.7, 1e-8);
+        for (t, serial) in [(&p, &ps), (&m, &ms), (&v, &vs)] {
+            let bits = |x: &[f32]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&Vec::<f32>::try_from(t).unwrap()), bits(serial));
+        }
     }
 }

@@ -237,17 +237,13 @@ impl Agent {
         };
         let target = self.cfg.target_entropy_for(self.meta.action_dim);
         let loss = -(&self.log_ent_coef * (log_prob + target).detach()).mean(Kind::Float);
-        opt.zero_grad();
-        loss.backward();
-        opt.step();
+        opt.minimise(&loss);
         (ent_coef, Some(loss.detach()))
     }
 
     /// One Adam step of the critics on `loss`.
     pub(crate) fn critic_step(&mut self, loss: &Tensor) {
-        self.critic_opt.zero_grad();
-        loss.backward();
-        self.critic_opt.step();
+        self.critic_opt.minimise(loss);
     }
 
     /// One Adam step of the actor on `loss`; `critic_forward` builds the loss with the critics
@@ -256,9 +252,7 @@ impl Agent {
         crate::critics::set_requires_grad(&self.critic_params, false);
         let loss = loss(self);
         crate::critics::set_requires_grad(&self.critic_params, true);
-        self.actor_opt.zero_grad();
-        loss.backward();
-        self.actor_opt.step();
+        self.actor_opt.minimise(&loss);
         loss.detach()
     }
 

@@ -11,6 +11,7 @@ pub mod critics;
 pub mod malloc;
 pub mod metrics;
 pub mod octree_bench;
+mod omp;
 pub mod pendulum;
 pub mod plot;
 pub mod sac;
