@@ -54,7 +54,7 @@ impl Adam {
             .params
             .iter()
             .map(|p| match p.requires_grad() {
-                true => fresh.next().unwrap_or_else(Tensor::new),
+                true => fresh.next().unwrap_or_default(),
                 false => Tensor::new(),
             })
             .collect();

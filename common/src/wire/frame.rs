@@ -9,17 +9,44 @@ fn le_bytes<T: LeBytes>(values: &[T]) -> Bytes {
     Bytes::from(out)
 }
 
+/// Values any bytes are a valid instance of.
+///
+/// # Safety
+/// Only for plain numbers and arrays of them (no padding, no invalid bit patterns).
+unsafe trait AnyBits: Copy {}
+// SAFETY: every bit pattern is some f32, some u16.
+unsafe impl AnyBits for f32 {}
+// SAFETY: as above.
+unsafe impl AnyBits for u16 {}
+// SAFETY: arrays of f32 have no padding.
+unsafe impl<const K: usize> AnyBits for [f32; K] {}
+
+/// The values whose little-endian bytes `bytes` holds (a whole number of them), copied once
+/// (no zero-fill of the vector first).
+#[cfg(target_endian = "little")]
+fn copied<T: AnyBits>(bytes: &[u8]) -> Vec<T> {
+    let n = bytes.len() / std::mem::size_of::<T>();
+    debug_assert_eq!(n * std::mem::size_of::<T>(), bytes.len());
+    let mut out = Vec::<T>::with_capacity(n);
+    // SAFETY: `out` has room for n values (n * size_of::<T>() bytes), all of which are written
+    // before `set_len`; any bytes are a valid T (`AnyBits`).
+    unsafe {
+        std::ptr::copy_nonoverlapping(
+            bytes.as_ptr(),
+            out.as_mut_ptr().cast::<u8>(),
+            n * std::mem::size_of::<T>(),
+        );
+        out.set_len(n);
+    }
+    out
+}
+
 /// Decodes little-endian f32s (length already checked to be a multiple of 4).
 pub(crate) fn le_f32s(bytes: &[u8]) -> Vec<f32> {
     let n = bytes.len() / 4;
     #[cfg(target_endian = "little")]
     {
-        let mut out = vec![0f32; n];
-        // SAFETY: `out` has exactly n * 4 writable bytes; every bit pattern is a valid f32.
-        unsafe {
-            std::ptr::copy_nonoverlapping(bytes.as_ptr(), out.as_mut_ptr().cast::<u8>(), n * 4)
-        };
-        out
+        copied(&bytes[..n * 4])
     }
     #[cfg(not(target_endian = "little"))]
     {
@@ -216,6 +243,9 @@ fn octree_from_bytes(keys: &[u8], features: &[u8]) -> Result<Octree, WireError> 
             n * CHANNELS * 4
         )));
     }
+    #[cfg(target_endian = "little")]
+    let keys: Vec<u16> = copied(keys);
+    #[cfg(not(target_endian = "little"))]
     let keys: Vec<u16> = keys
         .chunks_exact(2)
         .map(|c| u16::from_le_bytes([c[0], c[1]]))
@@ -225,17 +255,10 @@ fn octree_from_bytes(keys: &[u8], features: &[u8]) -> Result<Octree, WireError> 
     if !ordered || keys.last().is_some_and(|&k| k as usize >= MAX_LEAVES) {
         return Err(key_error(&keys));
     }
-    let bytes = features;
-    let mut features = vec![[0f32; CHANNELS]; n];
     #[cfg(target_endian = "little")]
-    // SAFETY: `features` has exactly n * CHANNELS * 4 bytes (checked above); any bits are valid f32s.
-    unsafe {
-        std::ptr::copy_nonoverlapping(
-            bytes.as_ptr(),
-            features.as_mut_ptr().cast::<u8>(),
-            bytes.len(),
-        )
-    };
+    let features: Vec<[f32; CHANNELS]> = copied(features);
+    #[cfg(not(target_endian = "little"))]
+    let (bytes, mut features) = (features, vec![[0f32; CHANNELS]; n]);
     #[cfg(not(target_endian = "little"))]
     for (dst, c) in features
         .as_flattened_mut()
