@@ -20,6 +20,19 @@ pub fn check_wire_bytes(data: &[u8]) {
     if let Ok(batch) = pb::Batch::decode(data) {
         let _ = wire::decode_batch(&batch);
     }
+    // The iceoryx2 batch reader gives prost's result on any bytes.
+    let reference = pb::SampleResponse::decode(data).map(|r| {
+        let batch = match r.error.is_empty() {
+            true => wire::decode_batch(&r.batch.unwrap_or_default()).map_err(|e| e.to_string()),
+            false => Err(r.error),
+        };
+        (r.request_id, batch)
+    });
+    match (wire::decode_sample_response(data), reference) {
+        (Ok(a), Ok(b)) => assert_eq!(a, b, "direct and prost decoding differ"),
+        (Err(_), Err(_)) => {}
+        (a, b) => panic!("direct {:?} vs prost {:?}", a.is_ok(), b.is_ok()),
+    }
 }
 
 /// Validates a stream of transitions (one actor connection) the way a receiver does, and
@@ -51,6 +64,18 @@ fn check_accepted(t: &common::obs::Transition) {
         .decode(&msg)
         .expect("own encoding validates");
     assert_eq!(&back, t, "full encoding round trip");
+
+    // The iceoryx2 batch writer gives prost's bytes.
+    let one = std::slice::from_ref(t);
+    let mut direct = Vec::new();
+    wire::SampleReply::batch(1, one, None).encode(&mut direct);
+    let prost_bytes = pb::SampleResponse {
+        request_id: 1,
+        batch: Some(wire::encode_batch(one)),
+        error: String::new(),
+    }
+    .encode_to_vec();
+    assert!(direct == prost_bytes, "SampleReply differs from prost's encoding");
 
     let batch = wire::encode_batch(std::slice::from_ref(t)).encode_to_vec();
     let batch = pb::Batch::decode(batch.as_slice()).expect("own batch decodes");
