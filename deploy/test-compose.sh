@@ -29,6 +29,12 @@ TEST_DIR=$(mktemp -d)
 sed -e 's/^checkpoint_every = .*/checkpoint_every = 100/' -e 's/^total_timesteps = .*/total_timesteps = 1000000/' \
   "$ROOT/configs/quick.toml" >"$TEST_DIR/run.toml"
 export LG_CONFIG=${LG_CONFIG:-$TEST_DIR/run.toml}
+# Without a learner, replay's rate limiter holds inserts back once learning_starts (plus one
+# round of samples) are stored: two quick actors can fill that before a third has started.
+# The actors phase therefore lets replay take a whole buffer before it waits for sampling.
+ACTORS_CONFIG=$TEST_DIR/actors.toml
+buffer_size=$(sed -n 's/^buffer_size = \([0-9]*\).*/\1/p' "$LG_CONFIG")
+sed -e "s/^learning_starts = .*/learning_starts = ${buffer_size:-20000}/" "$LG_CONFIG" >"$ACTORS_CONFIG"
 SERVICES=(replay learner actor)
 PY=python3
 /usr/bin/python3 -c 'import yaml' 2>/dev/null && PY=/usr/bin/python3 # docker-compose's own python
@@ -259,7 +265,7 @@ phase_actors() {
     return 0
   fi
   for transport in grpc iceoryx2; do
-    LG_TRANSPORT=$transport dc up -d --scale actor=3 replay actor 2>&1 | grep -v -E '^(Creating|Starting) ' >&2 || true
+    LG_CONFIG=$ACTORS_CONFIG LG_TRANSPORT=$transport dc up -d --scale actor=3 replay actor 2>&1 | grep -v -E '^(Creating|Starting) ' >&2 || true
     wait_healthy 90
     deadline=$((SECONDS + STACK_TIMEOUT))
     while :; do

@@ -4,14 +4,14 @@ use super::*;
 
 /// The distinct frames of `transitions` (by identity, in first-use order) and the transitions
 /// referring to them by index.
-pub(crate) fn index_frames(
-    transitions: &[Transition],
-) -> (Vec<&Frame>, Vec<pb::SampledTransition>) {
+pub(crate) fn index_frames<'a>(
+    transitions: &'a [Transition],
+) -> (Vec<&'a Frame>, Vec<pb::SampledTransition>) {
     let mut index: HashMap<*const Frame, u32> = HashMap::new();
-    let mut frames = Vec::new();
-    let mut refer = |f: &'_ Arc<Frame>| -> u32 {
+    let mut frames: Vec<&'a Frame> = Vec::new();
+    let mut refer = |f: &'a Arc<Frame>| -> u32 {
         *index.entry(Arc::as_ptr(f)).or_insert_with(|| {
-            frames.push(Arc::as_ptr(f));
+            frames.push(f);
             (frames.len() - 1) as u32
         })
     };
@@ -31,8 +31,6 @@ pub(crate) fn index_frames(
             stages: t.stages.0 as u32,
         })
         .collect();
-    // SAFETY: each pointer comes from an `Arc` held by `transitions`, which outlives the result.
-    let frames = frames.into_iter().map(|f| unsafe { &*f }).collect();
     (frames, out)
 }
 
