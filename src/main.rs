@@ -1,5 +1,6 @@
 //! `lunar-grasp`: runs distributed grasping training on this machine and reports its status.
 
+mod experiment;
 mod launch;
 mod status;
 mod supervisor;
@@ -51,6 +52,45 @@ enum Command {
         /// No progress bar.
         #[arg(long)]
         quiet: bool,
+    },
+    /// Every config × seed as a local run (a few at a time; a second call resumes), then a
+    /// comparison table: per config the final evaluation's success rate and mean reward over
+    /// seeds (mean ± sample std, 95% CI); per pair the difference in success (bootstrap 95% CI,
+    /// Welch's t-test p-value); learning curves (mean ± std) as PNG.
+    ///
+    /// Runs are `<config stem>-s<seed>` under --out; finished runs (trained to the end, final
+    /// evaluation logged) are not run again, half-done ones continue with --resume. Writes
+    /// experiment.txt, experiment.json and plots/ there.
+    Experiment {
+        /// Run configs (TOML), comma-separated; each file's stem names its runs.
+        #[arg(long, value_delimiter = ',', required = true)]
+        configs: Vec<PathBuf>,
+        /// Seeds per config: run.seed + 0, 1, ..., N - 1 (learner.seed likewise).
+        #[arg(long, default_value_t = 3)]
+        seeds: u64,
+        /// Scale runs to K environment steps: total_timesteps = K; when K is below a config's
+        /// total, learning_starts, eval_every (keeping the number of evaluations), log_every,
+        /// checkpoint_every and env.curriculum.persistent_interval shrink by the same factor.
+        #[arg(long, value_name = "K")]
+        steps: Option<u64>,
+        /// Runs at once (default: max(1, cores / 2)).
+        #[arg(long)]
+        parallel: Option<usize>,
+        /// Print the result (or, with --dry-run, the plan) as JSON.
+        #[arg(long)]
+        json: bool,
+        /// Directory of the runs and the results.
+        #[arg(long, default_value = "runs/experiment")]
+        out: PathBuf,
+        /// Print the plan (runs, configs, seeds, steps, state) and exit.
+        #[arg(long)]
+        dry_run: bool,
+        /// iceoryx2 (shared memory) or grpc.
+        #[arg(long, default_value = "iceoryx2")]
+        transport: String,
+        /// Learner device: cpu or cuda.
+        #[arg(long, default_value = "cpu")]
+        device: String,
     },
     /// The training status of a run, as a table or JSON.
     Status {
@@ -105,6 +145,27 @@ fn main() -> Result<()> {
             let dir = launch::train(cfg, &opts)?;
             println!("run finished: {}", dir.display());
         }
+        Command::Experiment {
+            configs,
+            seeds,
+            steps,
+            parallel,
+            json,
+            out,
+            dry_run,
+            transport,
+            device,
+        } => experiment::run(&experiment::ExperimentOptions {
+            configs,
+            seeds,
+            steps,
+            parallel,
+            out,
+            json,
+            dry_run,
+            transport,
+            device,
+        })?,
         Command::Status {
             endpoint,
             run,

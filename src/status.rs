@@ -28,7 +28,8 @@ pub fn to_json(s: &pb::TrainingStatus) -> serde_json::Value {
         "replay": {"size": s.replay_size, "insert_rate": s.replay_insert_rate, "sample_rate": s.replay_sample_rate},
         "rate_limiter": {
             "inserts": rl.inserts, "samples": rl.samples, "min_size_to_sample": rl.min_size_to_sample,
-            "samples_per_insert": rl.samples_per_insert, "can_insert": rl.can_insert, "can_sample": rl.can_sample,
+            "samples_per_insert": rl.samples_per_insert, "samples_per_episode": rl.samples_per_episode,
+            "episodes": rl.episodes, "can_insert": rl.can_insert, "can_sample": rl.can_sample,
             "blocked_inserts": rl.blocked_inserts, "blocked_samples": rl.blocked_samples,
         },
         "success_rate": s.success_rate,
@@ -84,8 +85,14 @@ pub fn to_table(s: &pb::TrainingStatus) -> String {
     row(
         "rate limiter",
         format!(
-            "{} samples/insert, min size {}, insert {}, sample {} (blocked: {} inserts, {} samples)",
-            rl.samples_per_insert,
+            "{}, min size {}, insert {}, sample {} (blocked: {} inserts, {} samples)",
+            match rl.samples_per_episode > 0.0 {
+                true => format!(
+                    "{} samples/episode ({} episodes)",
+                    rl.samples_per_episode, rl.episodes
+                ),
+                false => format!("{} samples/insert", rl.samples_per_insert),
+            },
             rl.min_size_to_sample,
             if rl.can_insert { "open" } else { "waiting" },
             if rl.can_sample { "open" } else { "waiting" },

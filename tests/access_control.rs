@@ -75,6 +75,7 @@ fn all_refused(ep: &str, opts: &ClientOptions) -> u64 {
         version: 99,
         num_timesteps: 1,
         safetensors: vec![0; 16],
+        curriculum: None,
     };
     assert_refused(publisher.publish(&w), "Publish");
     let mut source = GrpcBatchSource::connect_with(ep, opts).unwrap();
@@ -118,6 +119,7 @@ fn all_work(ep: &str, opts: &ClientOptions) {
         version: 1,
         num_timesteps: 7,
         safetensors: vec![3; 64],
+        curriculum: None,
     };
     publisher.publish(&w).unwrap();
     let mut sub = GrpcWeightsSubscriber::connect_with(ep, opts).unwrap();

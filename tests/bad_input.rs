@@ -195,6 +195,7 @@ fn garbage_and_truncated_grpc_messages_get_error_status() {
             version: 1,
             num_timesteps: 2,
             safetensors: vec![1u8; 64].into(),
+            curriculum: None,
         }
         .encode_to_vec();
         let valid_checkpoint = pb::CheckpointRequest {

@@ -2,9 +2,12 @@
 //! Reach, Touch, Grasp, Lift paid r0 * rb^(s-1) once each, in order; a persistent per-step
 //! reward on a schedule of the (externally counted) training steps; a dynamic or a fixed,
 //! incrementally paid lift height; optional single-object focus; success and arm-stuck ends;
-//! an optional dense reach reward (off in the thesis).
+//! an optional dense reach reward (off in the thesis). In evaluation it judges episodes under
+//! an [`EvalProtocol`].
 
+pub use common::config::env::EvalProtocol;
 use common::config::env::{CurriculumConfig, LiftMode, PersistentSchedule, StageName};
+pub use common::curriculum::SuccessRate;
 use common::obs::Stages;
 
 /// What the curriculum needs to know about one object after a step.
@@ -31,26 +34,6 @@ pub struct StepOutcome {
     pub arm_stuck: bool,
 }
 
-/// Success rate driving the dynamic lift height: a plain mean for the first episodes, then an
-/// exponential moving average.
-#[derive(Clone, Copy, Debug, Default)]
-pub struct SuccessRate {
-    pub episodes: u64,
-    pub value: f32,
-}
-
-impl SuccessRate {
-    pub fn record(&mut self, success: bool, warmup: u32, alpha: f32) {
-        let x = if success { 1.0 } else { 0.0 };
-        self.episodes += 1;
-        if self.episodes <= warmup as u64 {
-            self.value += (x - self.value) / self.episodes as f32;
-        } else {
-            self.value += alpha * (x - self.value);
-        }
-    }
-}
-
 const STAGE_BITS: [u8; 4] = [Stages::REACH, Stages::TOUCH, Stages::GRASP, Stages::LIFT];
 
 fn stage_index(s: StageName) -> usize {
@@ -66,8 +49,11 @@ fn stage_index(s: StageName) -> usize {
 pub struct Curriculum {
     cfg: CurriculumConfig,
     training_step: u64,
-    evaluation: bool,
+    evaluation: Option<EvalProtocol>,
     pub success_rate: SuccessRate,
+    /// The success rate is the run's (all actors', kept by the replay service): this
+    /// curriculum's own episodes no longer update it.
+    run_wide: bool,
     // Episode state.
     stages: Stages,
     object: Option<u8>,
@@ -95,8 +81,9 @@ impl Curriculum {
         Self {
             cfg,
             training_step: 0,
-            evaluation: false,
+            evaluation: None,
             success_rate: SuccessRate::default(),
+            run_wide: false,
             stages: Stages::default(),
             object: None,
             lift_tenths_paid: 0,
@@ -109,10 +96,18 @@ impl Curriculum {
         self.training_step = step;
     }
 
-    /// Evaluation: the persistent reward keeps its initial value, episodes leave the success
-    /// rate alone.
-    pub fn set_evaluation(&mut self, on: bool) {
-        self.evaluation = on;
+    /// Adopts the run's success rate (every actor's episodes, thesis §4.3.6's one
+    /// environment); from now on only such updates change it.
+    pub fn set_run_success_rate(&mut self, rate: SuccessRate) {
+        (self.success_rate, self.run_wide) = (rate, true);
+    }
+
+    /// Evaluation under `protocol` (none: training): the persistent reward keeps its initial
+    /// value, episodes leave the success rate alone; `Final` also requires the full lift height
+    /// and drops the single-object focus, while `Periodic` keeps the curriculum's current
+    /// lift height (from `success_rate`) and focus.
+    pub fn set_evaluation(&mut self, protocol: Option<EvalProtocol>) {
+        self.evaluation = protocol;
     }
 
     /// Starts an episode; `objects` as they are at its start.
@@ -136,20 +131,28 @@ impl Curriculum {
     /// The persistent per-step reward at the current training step.
     pub fn persistent_reward(&self) -> f32 {
         let base = self.cfg.persistent_reward;
-        if self.evaluation {
+        if self.evaluation.is_some() {
             return base;
         }
-        let t = self.training_step as f64 / self.cfg.persistent_interval as f64;
-        match self.cfg.persistent_schedule {
-            PersistentSchedule::Constant => base,
-            PersistentSchedule::Linear => (base as f64 * (1.0 + t)) as f32,
-            PersistentSchedule::Exponential => (base as f64 * 2f64.powf(t)) as f32,
-        }
+        let interval = self.cfg.persistent_interval;
+        let t = self.training_step as f64 / interval as f64;
+        let k = (self.training_step / interval) as f64;
+        let factor = match self.cfg.persistent_schedule {
+            PersistentSchedule::Constant => 1.0,
+            PersistentSchedule::Linear => 1.0 + k,
+            PersistentSchedule::Exponential => 2f64.powf(k),
+            PersistentSchedule::LinearRamp => 1.0 + t,
+            PersistentSchedule::ExponentialRamp => 2f64.powf(t),
+        };
+        (base as f64 * factor) as f32
     }
 
     /// The lift height required for success now.
     pub fn required_lift_height(&self) -> f32 {
         let c = &self.cfg;
+        if self.evaluation == Some(EvalProtocol::Final) {
+            return c.lift_height_max;
+        }
         match c.lift_mode {
             LiftMode::Incremental => c.lift_height_max,
             LiftMode::Dynamic => {
@@ -161,7 +164,7 @@ impl Curriculum {
 
     /// Call once when an episode ends (success or not).
     pub fn end_episode(&mut self, success: bool) {
-        if !self.evaluation {
+        if self.evaluation.is_none() && !self.run_wide {
             self.success_rate.record(
                 success,
                 self.cfg.success_rate_warmup,
@@ -171,6 +174,9 @@ impl Curriculum {
     }
 
     fn focus_object(&self, next_stage: usize) -> Option<u8> {
+        if self.evaluation == Some(EvalProtocol::Final) {
+            return None;
+        }
         let after = stage_index(self.cfg.single_object_after?);
         if next_stage > after {
             self.object

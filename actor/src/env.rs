@@ -18,7 +18,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
-use crate::curriculum::{Curriculum, ObjectState};
+use crate::curriculum::{Curriculum, EvalProtocol, ObjectState};
 use crate::robot::kinematics::{Joints, DOF};
 use crate::sim::SimWorld;
 use crate::vision::scene::{Scene, SceneObject, Sun};
@@ -133,9 +133,9 @@ impl GraspEnv {
         self.curriculum.set_training_step(step);
     }
 
-    /// Evaluation mode: initial persistent reward, success rate left alone.
-    pub fn set_evaluation(&mut self, on: bool) {
-        self.curriculum.set_evaluation(on);
+    /// Evaluation under `protocol` (see [`Curriculum::set_evaluation`]); none: training.
+    pub fn set_evaluation(&mut self, protocol: Option<EvalProtocol>) {
+        self.curriculum.set_evaluation(protocol);
     }
 
     pub fn observation(&self) -> &Observation {
@@ -144,6 +144,10 @@ impl GraspEnv {
 
     pub fn curriculum(&self) -> &Curriculum {
         &self.curriculum
+    }
+
+    pub fn curriculum_mut(&mut self) -> &mut Curriculum {
+        &mut self.curriculum
     }
 
     /// Privileged access to the simulator (scripted policies, tests, tools).
@@ -385,7 +389,8 @@ impl GraspEnv {
 
     /// Moves the arm from `q_start` to `q_goal` along a straight joint-space line with smooth
     /// start and stop, within the speed limit (done by 75% of the step), over the physics
-    /// substeps of one agent step.
+    /// substeps of one agent step. The motion stops where it would drive a link deeper into
+    /// the terrain (as a real arm stops at contact; the thesis' arm was planned by MoveIt).
     fn track(&mut self, q_start: Joints, q_goal: Joints) {
         let p = &self.cfg.physics;
         let substeps = (p.agent_step / p.dt).round().max(1.0) as usize;
@@ -395,11 +400,22 @@ impl GraspEnv {
             .fold(0.0, f64::max);
         let duration =
             (max_delta / self.cfg.robot.max_joint_speed as f64).max(0.75 * p.agent_step as f64);
+        let (mut q, mut clearance, mut stopped) =
+            (q_start, self.sim.ground_clearance(&q_start), false);
         for k in 1..=substeps {
-            // Smoothstep timing: no velocity jumps for the fingers to absorb.
-            let tau = ((k as f64 * dt) / duration).min(1.0);
-            let s = tau * tau * (3.0 - 2.0 * tau);
-            let q: Joints = std::array::from_fn(|i| q_start[i] + s * (q_goal[i] - q_start[i]));
+            if !stopped {
+                // Smoothstep timing: no velocity jumps for the fingers to absorb.
+                let tau = ((k as f64 * dt) / duration).min(1.0);
+                let s = tau * tau * (3.0 - 2.0 * tau);
+                let next: Joints =
+                    std::array::from_fn(|i| q_start[i] + s * (q_goal[i] - q_start[i]));
+                let c = self.sim.ground_clearance(&next);
+                if c < 0.0 && c < clearance {
+                    stopped = true;
+                } else {
+                    (q, clearance) = (next, c);
+                }
+            }
             self.sim.step(q);
         }
     }

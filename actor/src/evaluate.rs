@@ -4,6 +4,7 @@
 use common::obs::{Stages, ACTION_DIM};
 use serde::Serialize;
 
+use crate::curriculum::EvalProtocol;
 use crate::env::GraspEnv;
 
 /// An estimate with its 95% confidence interval.
@@ -59,6 +60,9 @@ pub struct StageEstimates {
 /// Results of evaluation episodes.
 #[derive(Clone, Debug, Default, PartialEq, Serialize)]
 pub struct EvalReport {
+    pub protocol: EvalProtocol,
+    /// The lift height success required (m).
+    pub lift_height: f32,
     pub episodes: u32,
     /// First episode seed; episode `i` used `seed + i`.
     pub seed: u64,
@@ -68,15 +72,19 @@ pub struct EvalReport {
     pub stage_rates: StageEstimates,
 }
 
-/// Runs `episodes` episodes with seeds `seed, seed + 1, ...` in evaluation mode (the initial
-/// persistent penalty, the success-rate average untouched), acting with `policy`.
+/// Runs `episodes` episodes with seeds `seed, seed + 1, ...` in evaluation mode under
+/// `protocol` (the initial persistent penalty, the success-rate average untouched; `Final`:
+/// full lift height, no single-object focus), acting with `policy`.
 pub fn evaluate(
     env: &mut GraspEnv,
+    protocol: EvalProtocol,
     episodes: u32,
     seed: u64,
     mut policy: impl FnMut(&GraspEnv, bool) -> [f32; ACTION_DIM],
 ) -> EvalReport {
-    env.set_evaluation(true);
+    env.set_evaluation(Some(protocol));
+    // Fixed for the whole evaluation: its episodes leave the success rate alone.
+    let lift_height = env.curriculum().required_lift_height();
     let (mut returns, mut lengths) = (Vec::new(), 0u64);
     let (mut stage_counts, mut successes) = ([0u32; 4], 0u32);
     for e in 0..episodes {
@@ -98,10 +106,12 @@ pub fn evaluate(
         }
         returns.push(ret);
     }
-    env.set_evaluation(false);
+    env.set_evaluation(None);
     let rate = |i: usize| wilson(stage_counts[i], episodes);
     debug_assert_eq!(Stages::NAMES.len(), 4);
     EvalReport {
+        protocol,
+        lift_height,
         episodes,
         seed,
         success_rate: wilson(successes, episodes),
@@ -132,6 +142,31 @@ mod tests {
         let zero = wilson(0, 50);
         assert_eq!(zero.ci95[0], 0.0);
         assert!(zero.ci95[1] > 0.05 && zero.ci95[1] < 0.09);
+    }
+
+    #[test]
+    fn report_names_protocol_and_lift_height() {
+        let mut cfg = common::config::env::EnvConfig::default();
+        cfg.physics.max_episode_steps = 2;
+        let mut env = GraspEnv::new(cfg, 0).unwrap();
+        let idle = |_: &GraspEnv, _| [0.0; ACTION_DIM];
+        let periodic = evaluate(&mut env, EvalProtocol::Periodic, 1, 5, idle);
+        let last = evaluate(&mut env, EvalProtocol::Final, 1, 5, idle);
+        assert_eq!(
+            (periodic.protocol, periodic.lift_height),
+            (EvalProtocol::Periodic, 0.075)
+        );
+        assert_eq!(
+            (last.protocol, last.lift_height),
+            (EvalProtocol::Final, 0.15)
+        );
+        assert_eq!(
+            env.curriculum().required_lift_height(),
+            0.075,
+            "training again"
+        );
+        let json = serde_json::to_value(&last).unwrap();
+        assert_eq!(json["protocol"], "final");
     }
 
     #[test]

@@ -8,7 +8,7 @@ use actor::env::GraspEnv;
 use actor::scripted;
 use anyhow::Context;
 use clap::{Parser, Subcommand};
-use common::config::env::EnvConfig;
+use common::config::env::{EnvConfig, EvalProtocol};
 use common::config::replay::TransportKind;
 use common::config::train::TrainConfig;
 use common::obs::ACTION_DIM;
@@ -75,6 +75,12 @@ enum Command {
         /// Uniform random actions instead of a policy (the baseline to compare against).
         #[arg(long)]
         random: bool,
+        /// `final`: the full lift height `lift_height_max` whatever the lift mode, no
+        /// single-object focus (the thesis' final figures, over 200 episodes). `periodic`: the
+        /// training curriculum as configured; here a fresh one (zero success rate, so a dynamic
+        /// lift requires `lift_height_min`).
+        #[arg(long, default_value = "final")]
+        protocol: EvalProtocol,
         #[arg(long, default_value_t = 200)]
         episodes: u32,
         #[arg(long, default_value_t = 0)]
@@ -211,6 +217,7 @@ fn main() -> anyhow::Result<()> {
         Command::Eval {
             checkpoint,
             random,
+            protocol,
             episodes,
             seed,
             json,
@@ -222,7 +229,7 @@ fn main() -> anyhow::Result<()> {
             };
             let mut env = GraspEnv::new(cfg, seed)?;
             let start = Instant::now();
-            let report = actor::evaluate::evaluate(&mut env, episodes, seed, |env, _| {
+            let report = actor::evaluate::evaluate(&mut env, protocol, episodes, seed, |env, _| {
                 acting
                     .act(env.observation(), true)
                     .unwrap_or_else(|e| panic!("policy inference: {e:#}"))

@@ -20,6 +20,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal, StandardNormal};
 use tch::{Device, Tensor};
 
+use crate::curriculum::EvalProtocol;
 use crate::env::GraspEnv;
 
 /// How an actor reaches the replay service.
@@ -157,7 +158,12 @@ pub fn run(
         match weights.poll_latest() {
             Ok(Some(w)) => {
                 policy.load(&w).context("loading published weights")?;
+                // The run's curriculum state: the penalty schedule follows its environment
+                // steps, the dynamic lift height its success rate (a restarted actor resumes it).
                 env.set_training_step(w.num_timesteps);
+                if let Some(rate) = w.curriculum {
+                    env.curriculum_mut().set_run_success_rate(rate);
+                }
                 tracing::info!(
                     version = w.version,
                     num_timesteps = w.num_timesteps,
@@ -234,7 +240,13 @@ pub fn run(
 
 /// The periodic evaluator: whenever the published weights have seen another `run.eval_every`
 /// environment steps, runs `run.eval_episodes` deterministic episodes on the fixed seeds
-/// `run.eval_seed, +1, ...` (initial persistent penalty) and reports them to the status service.
+/// `run.eval_seed, +1, ...` and reports them to the status service. These follow the
+/// [`EvalProtocol::Periodic`] protocol, with the run's curriculum state as the weights carry
+/// it (the success rate, so a dynamic lift height, of the training episodes; without it the
+/// evaluator's own curriculum, which evaluations never advance: `lift_height_min`).
+/// The final weights (`learner.total_timesteps` reached, published at the end of the run) are
+/// evaluated once, under [`EvalProtocol::Final`] instead: that evaluation is the run's last
+/// `eval/` row and is also written to `<run dir>/final_eval.json`.
 pub fn evaluate_loop(
     cfg: &TrainConfig,
     conn: &Connection,
@@ -252,21 +264,35 @@ pub fn evaluate_loop(
     let mut status = GrpcStatusClient::connect(&conn.endpoint)?;
     let mut next = cfg.run.eval_every.max(1);
     let mut latest: Option<PolicyWeights> = None;
+    let mut final_done = false;
+    let is_final = |w: &PolicyWeights| w.num_timesteps >= cfg.learner.total_timesteps;
     while !stop.load(std::sync::atomic::Ordering::Relaxed) {
         if let Some(w) = weights.poll_latest()? {
             latest = Some(w);
         }
-        let due = latest.as_ref().filter(|w| w.num_timesteps >= next);
+        let due = latest
+            .as_ref()
+            .filter(|w| w.num_timesteps >= next || (is_final(w) && !final_done));
         let Some(w) = due else {
             std::thread::sleep(Duration::from_millis(500));
             continue;
         };
         let at = w.num_timesteps;
+        let protocol = if is_final(w) {
+            final_done = true;
+            EvalProtocol::Final
+        } else {
+            if let Some(rate) = w.curriculum {
+                env.curriculum_mut().set_run_success_rate(rate);
+            }
+            EvalProtocol::Periodic
+        };
         let mut policy = ActingPolicy::new(0, 0.0);
         policy.load(w)?;
         let started = Instant::now();
         let report = crate::evaluate::evaluate(
             &mut env,
+            protocol,
             cfg.run.eval_episodes,
             cfg.run.eval_seed,
             |env, _| {
@@ -282,6 +308,14 @@ pub fn evaluate_loop(
             ?report,
             "evaluation"
         );
+        if protocol == EvalProtocol::Final {
+            let mut v = serde_json::to_value(&report)?;
+            (v["at_timesteps"], v["policy_version"]) = (at.into(), w.version.into());
+            let file = cfg.run_dir().join("final_eval.json");
+            if let Err(e) = std::fs::write(&file, format!("{v:#}\n")) {
+                tracing::warn!("writing {}: {e}", file.display());
+            }
+        }
         let s = &report.stage_rates;
         let e = pb::Evaluation {
             at_timesteps: at,

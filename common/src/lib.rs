@@ -2,6 +2,7 @@
 
 pub mod auth;
 pub mod config;
+pub mod curriculum;
 pub mod logging;
 #[cfg(feature = "nn")]
 pub mod nn;

@@ -6,6 +6,8 @@ use std::collections::HashMap;
 use anyhow::{bail, Context, Result};
 use tch::{Device, Kind, Tensor};
 
+use crate::simd::Isa;
+
 pub const BETA1: f64 = 0.9;
 pub const BETA2: f64 = 0.999;
 
@@ -202,6 +204,7 @@ fn run_fused(jobs: &[FusedJob], step_size: f32, bc2_sqrt: f32, eps: f32) {
             // SAFETY: see `FusedJob`: `[lo, hi)` is this thread's own range of each buffer.
             unsafe {
                 adam_kernel(
+                    Isa::best(),
                     std::slice::from_raw_parts_mut(j.p.add(lo), len),
                     std::slice::from_raw_parts(j.g.add(lo), len),
                     std::slice::from_raw_parts_mut(j.m.add(lo), len),
@@ -215,32 +218,34 @@ fn run_fused(jobs: &[FusedJob], step_size: f32, bc2_sqrt: f32, eps: f32) {
     });
 }
 
-/// The element-wise update, compiled for the widest vector unit the CPU has (chosen at run
-/// time; every lane does the same IEEE operations in the same order, so the result is the same
-/// bit for bit on any of them).
-#[multiversion::multiversion(targets("x86_64+avx512f", "x86_64+avx2"))]
-fn adam_kernel(
-    p: &mut [f32],
-    g: &[f32],
-    m: &mut [f32],
-    v: &mut [f32],
-    step_size: f32,
-    bc2_sqrt: f32,
-    eps: f32,
-) {
-    let (w1, b2, w2) = ((1.0 - BETA1) as f32, BETA2 as f32, (1.0 - BETA2) as f32);
-    for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
-        let mi = *m + w1 * (g - *m);
-        let vi = *v * b2 + w2 * g * g;
-        *m = mi;
-        *v = vi;
-        *p -= step_size * (mi / (vi.sqrt() / bc2_sqrt + eps));
+crate::simd::kernel! {
+    /// The element-wise update, compiled for each vector unit (see [`crate::simd`]): every lane
+    /// does the same IEEE operations in the same order, so the result is the same bit for bit
+    /// on any of them.
+    fn adam_kernel(
+        p: &mut [f32],
+        g: &[f32],
+        m: &mut [f32],
+        v: &mut [f32],
+        step_size: f32,
+        bc2_sqrt: f32,
+        eps: f32,
+    ) {
+        let (w1, b2, w2) = ((1.0 - BETA1) as f32, BETA2 as f32, (1.0 - BETA2) as f32);
+        for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+            let mi = *m + w1 * (g - *m);
+            let vi = *v * b2 + w2 * g * g;
+            *m = mi;
+            *v = vi;
+            *p -= step_size * (mi / (vi.sqrt() / bc2_sqrt + eps));
+        }
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::approx::assert_tensors_close;
 
     /// Adam's first step moves each parameter by lr * sign(grad) (bias-corrected moments).
     #[test]
@@ -260,6 +265,7 @@ mod tests {
         assert_eq!(opt.step, 2);
     }
 
+    /// libtorch's tensor ops and the fused pass agree to a few ulps on any vector unit.
     #[test]
     fn fused_path_matches_tensor_ops() {
         let p = Tensor::from_slice(&[0.5f32, -1.5, 2.0, 0.0]);
@@ -279,8 +285,8 @@ mod tests {
         let _ = mt.lerp_(&g, 1.0 - BETA1);
         let vt = &v * BETA2 + &g * &g * (1.0 - BETA2);
         let pt = &p - &mt * 0.01 / (vt.sqrt() / 0.3 + 1e-8);
-        for (a, b) in [(&pf, &pt), (&mf, &mt), (&vf, &vt)] {
-            assert!((a - b).abs().max().double_value(&[]) < 1e-6);
+        for (a, b, what) in [(&pf, &pt, "p"), (&mf, &mt, "m"), (&vf, &vt, "v")] {
+            assert_tensors_close(a, b, 4.0, what);
         }
         let strided = Tensor::zeros([4, 2], (Kind::Float, Device::Cpu)).select(1, 0);
         assert!(FusedJob::new(&strided, &g, &m, &v).is_none());
@@ -315,11 +321,30 @@ mod tests {
         let (p, g, m, v) = (rand(), rand(), rand(), rand().abs());
         let [mut ps, mut ms, mut vs] = [&p, &m, &v].map(|t| Vec::<f32>::try_from(t).unwrap());
         let gs = Vec::<f32>::try_from(&g).unwrap();
-        adam_kernel(&mut ps, &gs, &mut ms, &mut vs, 1e-3, 0.7, 1e-8);
+        adam_kernel(Isa::best(), &mut ps, &gs, &mut ms, &mut vs, 1e-3, 0.7, 1e-8);
         run_fused(&[FusedJob::new(&p, &g, &m, &v).unwrap()], 1e-3, 0.7, 1e-8);
         for (t, serial) in [(&p, &ps), (&m, &ms), (&v, &vs)] {
             let bits = |x: &[f32]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
             assert_eq!(bits(&Vec::<f32>::try_from(t).unwrap()), bits(serial));
+        }
+    }
+
+    /// Each vector unit this processor runs gives the plain kernel's bits.
+    #[test]
+    fn every_supported_vector_unit_gives_the_plain_update() {
+        tch::manual_seed(4);
+        let rand =
+            || Vec::<f32>::try_from(Tensor::randn([1_037], (Kind::Float, Device::Cpu))).unwrap();
+        let (p, g, m) = (rand(), rand(), rand());
+        let v: Vec<f32> = rand().iter().map(|x| x.abs()).collect();
+        let run = |isa| {
+            let (mut p, mut m, mut v) = (p.clone(), m.clone(), v.clone());
+            adam_kernel(isa, &mut p, &g, &mut m, &mut v, 1e-3, 0.7, 1e-8);
+            [p, m, v].map(|x| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>())
+        };
+        let plain = run(Isa::Baseline);
+        for isa in Isa::supported() {
+            assert_eq!(run(isa), plain, "{isa:?}");
         }
     }
 }

@@ -3,6 +3,8 @@
 
 pub mod adam;
 pub mod agent;
+#[cfg(test)]
+mod approx;
 pub mod batch;
 pub mod bench;
 pub mod buffer;
@@ -15,6 +17,8 @@ mod omp;
 pub mod pendulum;
 pub mod plot;
 pub mod sac;
+mod simd;
+pub mod stats;
 pub mod summary;
 pub mod td3;
 pub mod tqc;

@@ -1,11 +1,14 @@
 //! `learner plot`: learning curves from one or more runs' `progress.csv` to PNG, as in the
-//! thesis' figures (moving average of 3 over evaluation points; mean and ±1 std over seeds).
+//! thesis' figures (moving average of 3 over evaluation points; mean ± 1 sample standard
+//! deviation over seeds, see [`crate::stats`]).
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context};
 use plotters::prelude::*;
 use plotters::style::register_font;
+
+use crate::stats;
 
 /// One curve: (step, value) points of one run.
 type Series = Vec<(f64, f64)>;
@@ -66,15 +69,13 @@ pub fn moving_average(series: &Series, window: usize) -> Series {
 /// (step, mean, standard deviation) points.
 pub type Band = Vec<(f64, f64, f64)>;
 
-/// Mean and standard deviation across runs at the steps of the shortest run.
+/// Mean and sample standard deviation (n − 1) across runs at the steps of the shortest run.
 pub fn mean_std(runs: &[Series]) -> Band {
     let len = runs.iter().map(|r| r.len()).min().unwrap_or(0);
     (0..len)
         .map(|i| {
             let vals: Vec<f64> = runs.iter().map(|r| r[i].1).collect();
-            let mean = vals.iter().sum::<f64>() / vals.len() as f64;
-            let var = vals.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / vals.len() as f64;
-            (runs[0][i].0, mean, var.sqrt())
+            (runs[0][i].0, stats::mean(&vals), stats::sample_std(&vals))
         })
         .collect()
 }
@@ -127,31 +128,40 @@ fn draw(out: &Path, title: &str, curves: &[(String, Band)]) -> anyhow::Result<()
     Ok(())
 }
 
+/// `eval` when the first run logged evaluations, else `rollout`; and that source's reward column.
+fn source(csvs: &[PathBuf]) -> (&'static str, &'static str) {
+    let has_eval = csvs
+        .first()
+        .is_some_and(|c| read_column(c, "eval/success_rate").is_ok_and(|s| !s.is_empty()));
+    if has_eval {
+        ("eval", "eval/mean_reward")
+    } else {
+        ("rollout", "rollout/ep_rew_mean")
+    }
+}
+
+/// Column `column` of every csv, smoothed (moving average of 3), as mean ± sample std.
+fn curve(csvs: &[PathBuf], column: &str) -> anyhow::Result<Band> {
+    let series = csvs
+        .iter()
+        .map(|c| read_column(c, column).map(|s| moving_average(&s, 3)));
+    Ok(mean_std(&series.collect::<anyhow::Result<Vec<_>>>()?))
+}
+
+fn progress_csvs(runs: &[PathBuf]) -> anyhow::Result<Vec<PathBuf>> {
+    if runs.is_empty() {
+        bail!("no runs given");
+    }
+    Ok(runs.iter().map(|r| r.join("progress.csv")).collect())
+}
+
 /// Renders success rate, mean reward and per-stage rates of `runs` (directories holding
 /// `progress.csv`) into `out`. Uses `eval/*` columns when present, else `rollout/*`.
 pub fn plot_runs(runs: &[PathBuf], out: &Path) -> anyhow::Result<Vec<PathBuf>> {
+    let csvs = progress_csvs(runs)?;
     register_default_font()?;
     std::fs::create_dir_all(out)?;
-    let csvs: Vec<PathBuf> = runs.iter().map(|r| r.join("progress.csv")).collect();
-    let prefix = if read_column(&csvs[0], "eval/success_rate")
-        .map(|s| !s.is_empty())
-        .unwrap_or(false)
-    {
-        "eval"
-    } else {
-        "rollout"
-    };
-    let reward = if prefix == "eval" {
-        "eval/mean_reward"
-    } else {
-        "rollout/ep_rew_mean"
-    };
-    let curve = |column: &str| -> anyhow::Result<Band> {
-        let series = csvs
-            .iter()
-            .map(|c| read_column(c, column).map(|s| moving_average(&s, 3)));
-        Ok(mean_std(&series.collect::<anyhow::Result<Vec<_>>>()?))
-    };
+    let (prefix, reward) = source(&csvs);
     let figures: [(&str, &str, Vec<String>); 3] = [
         (
             "success_rate.png",
@@ -176,12 +186,47 @@ pub fn plot_runs(runs: &[PathBuf], out: &Path) -> anyhow::Result<Vec<PathBuf>> {
     for (file, title, columns) in figures {
         let curves = columns
             .iter()
-            .map(|c| Ok((c.clone(), curve(c)?)))
+            .map(|c| Ok((c.clone(), curve(&csvs, c)?)))
             .collect::<anyhow::Result<Vec<_>>>()?;
         let path = out.join(file);
         draw(
             &path,
             &format!("{title} ({} run(s), moving average 3)", runs.len()),
+            &curves,
+        )?;
+        written.push(path);
+    }
+    Ok(written)
+}
+
+/// Compares groups of runs (e.g. the seeds of each config): `success_rate.png` and
+/// `mean_reward.png` in `out` with one mean ± sample std curve per group, named by the group.
+/// All groups use the first group's source (`eval/*` when it logged evaluations).
+pub fn plot_groups(groups: &[(String, Vec<PathBuf>)], out: &Path) -> anyhow::Result<Vec<PathBuf>> {
+    let csvs = groups
+        .iter()
+        .map(|(name, runs)| Ok((name, progress_csvs(runs)?)))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let Some((_, first)) = csvs.first() else {
+        bail!("no groups given")
+    };
+    register_default_font()?;
+    std::fs::create_dir_all(out)?;
+    let (prefix, reward) = source(first);
+    let success = format!("{prefix}/success_rate");
+    let mut written = Vec::new();
+    for (file, title, column) in [
+        ("success_rate.png", "Success rate", success.as_str()),
+        ("mean_reward.png", "Mean episode reward", reward),
+    ] {
+        let curves = csvs
+            .iter()
+            .map(|(name, c)| Ok((name.to_string(), curve(c, column)?)))
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        let path = out.join(file);
+        draw(
+            &path,
+            &format!("{title} ({column}; mean ± std over seeds, moving average 3)"),
             &curves,
         )?;
         written.push(path);
@@ -206,6 +251,10 @@ mod tests {
     fn mean_and_std_across_runs() {
         let a = vec![(1.0, 1.0), (2.0, 2.0)];
         let b = vec![(1.0, 3.0), (2.0, 2.0), (3.0, 7.0)];
-        assert_eq!(mean_std(&[a, b]), vec![(1.0, 2.0, 1.0), (2.0, 2.0, 0.0)]);
+        // Sample std of [1, 3]: √((1 + 1) / 1) = √2.
+        assert_eq!(
+            mean_std(&[a, b]),
+            vec![(1.0, 2.0, 2f64.sqrt()), (2.0, 2.0, 0.0)]
+        );
     }
 }

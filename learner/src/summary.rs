@@ -1,5 +1,6 @@
-//! `learner summary`: the final figures of several runs (seeds) of one config, and their mean
-//! and standard deviation across runs, from each run's `progress.csv`.
+//! `learner summary`: the final figures of several runs (seeds) of one config, and their mean,
+//! sample standard deviation and 95% confidence interval across runs (see [`crate::stats`]),
+//! from each run's `progress.csv`.
 
 use std::path::{Path, PathBuf};
 
@@ -7,6 +8,7 @@ use anyhow::{bail, Context};
 use serde::Serialize;
 
 use crate::plot::read_column;
+use crate::stats;
 
 /// The metrics summarised, without their `eval/` or `rollout/` prefix.
 const METRICS: &[&str] = &[
@@ -26,6 +28,8 @@ pub struct MetricSummary {
     pub mean: f64,
     /// Sample standard deviation (n - 1); 0 for one run.
     pub std: f64,
+    /// 95% confidence interval of the mean (Student's t); null for one run.
+    pub ci95: [f64; 2],
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize)]
@@ -44,18 +48,6 @@ fn column_name(source: &str, metric: &str) -> String {
         ("rollout", "reward") => "rollout/ep_rew_mean".into(),
         _ => format!("{source}/{metric}"),
     }
-}
-
-/// Mean and sample standard deviation.
-pub fn mean_std(values: &[f64]) -> (f64, f64) {
-    let n = values.len() as f64;
-    let mean = values.iter().sum::<f64>() / n;
-    let var = if values.len() > 1 {
-        values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0)
-    } else {
-        0.0
-    };
-    (mean, var.sqrt())
 }
 
 fn last_value(csv: &Path, column: &str) -> anyhow::Result<(f64, f64)> {
@@ -87,12 +79,12 @@ pub fn summarize(runs: &[PathBuf]) -> anyhow::Result<Summary> {
             timesteps = values.iter().map(|v| v.0).collect();
         }
         let per_run: Vec<f64> = values.iter().map(|v| v.1).collect();
-        let (mean, std) = mean_std(&per_run);
         metrics.push(MetricSummary {
             name: column,
+            mean: stats::mean(&per_run),
+            std: stats::sample_std(&per_run),
+            ci95: stats::ci95(&per_run),
             per_run,
-            mean,
-            std,
         });
     }
     Ok(Summary {
@@ -103,7 +95,7 @@ pub fn summarize(runs: &[PathBuf]) -> anyhow::Result<Summary> {
     })
 }
 
-/// A readable table: one row per metric, mean ± std and each run's value.
+/// A readable table: one row per metric, mean ± std, the 95% CI and each run's value.
 pub fn render(s: &Summary) -> String {
     let mut out = format!(
         "{} run(s), final {} rows at timesteps {:?}\n",
@@ -111,11 +103,19 @@ pub fn render(s: &Summary) -> String {
         s.source,
         s.timesteps
     );
-    out += &format!("{:<22} {:>18}  per run\n", "metric", "mean ± std");
+    out += &format!(
+        "{:<22} {:>18}  {:>19}  per run\n",
+        "metric", "mean ± std", "95% CI"
+    );
     for m in &s.metrics {
         let runs: Vec<String> = m.per_run.iter().map(|v| format!("{v:.3}")).collect();
+        let ci = if m.ci95[0].is_nan() {
+            "-".to_string()
+        } else {
+            format!("[{:.3}, {:.3}]", m.ci95[0], m.ci95[1])
+        };
         out += &format!(
-            "{:<22} {:>9.3} ± {:<6.3}  {}\n",
+            "{:<22} {:>9.3} ± {:<6.3}  {ci:>19}  {}\n",
             m.name,
             m.mean,
             m.std,
@@ -156,6 +156,12 @@ mod tests {
         assert_eq!(reward.per_run, vec![-3.0, -1.0]);
         assert!((reward.mean + 2.0).abs() < 1e-12);
         assert!((reward.std - 2f64.sqrt()).abs() < 1e-12);
+        // t(0.975, 1) = 12.706; ± 12.706 · √2 / √2.
+        assert!(
+            (reward.ci95[1] + 2.0 - 12.7062).abs() < 1e-3,
+            "{:?}",
+            reward.ci95
+        );
         assert!(render(&s).contains("eval/success_rate"));
     }
 

@@ -111,6 +111,7 @@ fn quantile_huber_cpu(current: &Tensor, target: &Tensor) -> Option<(Tensor, Tens
     for bi in 0..b {
         let rows = bi * c * q..(bi + 1) * c * q;
         huber_row(
+            crate::simd::Isa::best(),
             &cur[rows.clone()],
             &tgt[bi * t..(bi + 1) * t],
             &tau,
@@ -129,25 +130,26 @@ fn quantile_huber_cpu(current: &Tensor, target: &Tensor) -> Option<(Tensor, Tens
     ))
 }
 
-/// One batch row: for each current atom `x[k]`, the sums over all targets of the weighted
-/// Huber loss and of its weighted clamped residual. The loop over atoms is innermost, so it runs
-/// on vector lanes (compiled for the widest unit the CPU has) while each atom still sums its
-/// targets in order: the same values bit for bit as a scalar loop.
-#[multiversion::multiversion(targets("x86_64+avx512f", "x86_64+avx2"))]
-fn huber_row(x: &[f32], targets: &[f32], tau: &[f32], loss: &mut [f32], g: &mut [f32]) {
-    loss.fill(0.0);
-    g.fill(0.0);
-    for &y in targets {
-        for (((&x, &tau), l), g) in x.iter().zip(tau).zip(loss.iter_mut()).zip(g.iter_mut()) {
-            let delta = y - x;
-            let w = if delta < 0.0 { 1.0 - tau } else { tau };
-            let a = delta.abs();
-            *l += w * if a > 1.0 {
-                a - 0.5
-            } else {
-                0.5 * delta * delta
-            };
-            *g += w * delta.clamp(-1.0, 1.0);
+crate::simd::kernel! {
+    /// One batch row: for each current atom `x[k]`, the sums over all targets of the weighted
+    /// Huber loss and of its weighted clamped residual. The loop over atoms is innermost, so it runs
+    /// on vector lanes (compiled for each vector unit, see [`crate::simd`]) while each atom still sums its
+    /// targets in order: the same values bit for bit as a scalar loop.
+    fn huber_row(x: &[f32], targets: &[f32], tau: &[f32], loss: &mut [f32], g: &mut [f32]) {
+        loss.fill(0.0);
+        g.fill(0.0);
+        for &y in targets {
+            for (((&x, &tau), l), g) in x.iter().zip(tau).zip(loss.iter_mut()).zip(g.iter_mut()) {
+                let delta = y - x;
+                let w = if delta < 0.0 { 1.0 - tau } else { tau };
+                let a = delta.abs();
+                *l += w * if a > 1.0 {
+                    a - 0.5
+                } else {
+                    0.5 * delta * delta
+                };
+                *g += w * delta.clamp(-1.0, 1.0);
+            }
         }
     }
 }
@@ -155,6 +157,8 @@ fn huber_row(x: &[f32], targets: &[f32], tau: &[f32], loss: &mut [f32], g: &mut 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::approx::{assert_close, assert_tensors_close};
+    use crate::simd::Isa;
 
     #[test]
     fn truncation_keeps_the_lowest_pooled_atoms() {
@@ -176,7 +180,7 @@ mod tests {
         // huber: 0.125, 2.5, 1.0, 0.5; weights: 0.25, 0.25, |0.75-1| = 0.25, 0.75.
         let expected = (0.25 * 0.125 + 0.25 * 2.5 + 0.25 * 1.0 + 0.75 * 0.5) / 4.0;
         let loss = quantile_huber_loss(&current, &target).double_value(&[]);
-        assert!((loss - expected).abs() < 1e-7, "{loss} vs {expected}");
+        assert_close(&[loss as f32], &[expected as f32], 4.0, "loss");
     }
 
     #[test]
@@ -186,7 +190,12 @@ mod tests {
         let target = Tensor::from_slice(&[0.25f32]).view([1, 1, 1]);
         quantile_huber_loss(&current, &target).backward();
         // d/dc of 0.5 * 0.5 * (0.25 - c)^2 at 0 = -0.125.
-        assert!((current.grad().double_value(&[0, 0, 0]) + 0.125).abs() < 1e-7);
+        assert_close(
+            &[current.grad().double_value(&[0, 0, 0]) as f32],
+            &[-0.125],
+            4.0,
+            "grad",
+        );
     }
 
     #[test]
@@ -197,8 +206,8 @@ mod tests {
         let target = Tensor::randn([3, 1, 7], (Kind::Float, Device::Cpu)) * 2.0;
         let (v_cpu, g_cpu) = quantile_huber_cpu(&current, &target).unwrap();
         let (v_t, g_t) = tch::no_grad(|| quantile_huber_tensors(&current, &target));
-        assert!((v_cpu.double_value(&[]) - v_t.double_value(&[])).abs() < 1e-6);
-        assert!((&g_cpu - &g_t).abs().max().double_value(&[]) < 1e-7);
+        assert_tensors_close(&v_cpu, &v_t, 16.0, "loss");
+        assert_tensors_close(&g_cpu, &g_t, 16.0, "gradient");
         // Plain autograd through sb3-contrib's formula gives the same gradient.
         let tau = ((Tensor::arange(5, (Kind::Float, Device::Cpu)) + 0.5) / 5.0).view([1, 1, -1, 1]);
         let delta = target.unsqueeze(-2) - current.unsqueeze(-1);
@@ -210,8 +219,30 @@ mod tests {
         let reference = current.grad().copy();
         current.zero_grad();
         let ours = quantile_huber_loss(&current, &target);
-        assert!((ours.double_value(&[]) - loss.double_value(&[])).abs() < 1e-6);
+        assert_tensors_close(&ours, &loss, 16.0, "loss against autograd");
         ours.backward();
-        assert!((current.grad() - reference).abs().max().double_value(&[]) < 1e-7);
+        assert_tensors_close(
+            &current.grad(),
+            &reference,
+            16.0,
+            "gradient against autograd",
+        );
+    }
+
+    /// Each vector unit this processor runs gives the plain row's bits.
+    #[test]
+    fn every_supported_vector_unit_gives_the_plain_huber_row() {
+        let x: Vec<f32> = (0..75).map(|i| (i as f32 * 0.61).sin() * 2.0).collect();
+        let targets: Vec<f32> = (0..46).map(|i| (i as f32 * 0.23).cos() * 3.0).collect();
+        let tau: Vec<f32> = (0..75).map(|k| ((k % 25) as f32 + 0.5) / 25.0).collect();
+        let run = |isa| {
+            let (mut loss, mut g) = (vec![0f32; 75], vec![0f32; 75]);
+            huber_row(isa, &x, &targets, &tau, &mut loss, &mut g);
+            [loss, g].map(|x| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>())
+        };
+        let plain = run(Isa::Baseline);
+        for isa in Isa::supported() {
+            assert_eq!(run(isa), plain, "{isa:?}");
+        }
     }
 }

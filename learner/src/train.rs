@@ -294,16 +294,22 @@ fn save(agent: &Agent, num_timesteps: u64, dir: &Path) -> Result<()> {
 
 /// Publishes the policy as `version`. A failure is only logged: while the replay service
 /// restarts, the next version goes out once it is back.
+/// Publishes the policy with the run's progress as replay last reported it: environment steps
+/// and the curriculum state.
 fn publish_weights(
     agent: &Agent,
     publisher: &mut dyn WeightsPublisher,
     version: u64,
-    num_timesteps: u64,
+    stats: &pb::ReplayStats,
 ) -> Result<()> {
     let w = PolicyWeights {
         version,
-        num_timesteps,
+        num_timesteps: stats.total_inserted,
         safetensors: agent.export_policy()?,
+        curriculum: stats
+            .curriculum
+            .as_ref()
+            .map(common::curriculum::SuccessRate::from_proto),
     };
     match publisher.publish(&w) {
         Ok(()) => tracing::debug!(version, "published weights"),
@@ -391,12 +397,7 @@ pub fn train(
         }
         if agent.n_updates / weights_every > version || version == 0 {
             version = (agent.n_updates / weights_every).max(1);
-            publish_weights(
-                &agent,
-                ends.publisher.as_mut(),
-                version,
-                stats.total_inserted,
-            )?;
+            publish_weights(&agent, ends.publisher.as_mut(), version, &stats)?;
         }
         if last_status.elapsed() >= Duration::from_secs(1) {
             stats = replay_info(&mut ends.admin)?;
@@ -431,13 +432,10 @@ pub fn train(
     save(&agent, stats.total_inserted, &paths.checkpoint)?;
     if !stop.load(Ordering::Relaxed) && !await_evaluation.is_zero() && cfg.run.eval_every > 0 {
         // The final weights, then the evaluation that they make due.
-        publish_weights(
-            &agent,
-            ends.publisher.as_mut(),
-            version + 1,
-            stats.total_inserted,
-        )?;
-        let last_due = stats.total_inserted / cfg.run.eval_every * cfg.run.eval_every;
+        publish_weights(&agent, ends.publisher.as_mut(), version + 1, &stats)?;
+        // The evaluator judges the final weights (at the run's last step) under the final
+        // protocol, whatever the periodic cadence.
+        let last_due = stats.total_inserted;
         let waited = Instant::now();
         while !logged_evals.iter().any(|&at| at >= last_due)
             && waited.elapsed() < await_evaluation

@@ -30,6 +30,14 @@ pub struct Meta {
     pub inserts: u64,
     pub deletes: u64,
     pub samples: u64,
+    /// Episodes the rate limiter credited (absent in checkpoints before the episode ratio).
+    #[serde(default)]
+    pub episodes: u64,
+    /// The run's curriculum success rate (absent before it was kept here).
+    #[serde(default)]
+    pub success_episodes: u64,
+    #[serde(default)]
+    pub success_rate: f32,
     pub total_inserted: u64,
     pub total_rejected: u64,
 }
@@ -101,6 +109,9 @@ pub fn write(core: &Core, dir: &Path) -> Result<Written> {
             inserts: st.inserts,
             deletes: st.deletes,
             samples: st.samples,
+            episodes: st.episodes,
+            success_episodes: inner.episodes.success_rate.episodes,
+            success_rate: inner.episodes.success_rate.value,
             total_inserted: inner.total_inserted,
             total_rejected: inner.total_rejected,
         };
@@ -347,7 +358,11 @@ pub fn restore(core: &Core, dir: &Path) -> Result<Option<(u64, f64)>> {
     }
     inner
         .limiter
-        .restore(meta.inserts, meta.deletes, meta.samples);
+        .restore(meta.inserts, meta.deletes, meta.samples, meta.episodes);
+    inner.episodes.success_rate = common::curriculum::SuccessRate {
+        episodes: meta.success_episodes,
+        value: meta.success_rate,
+    };
     inner.total_inserted = meta.total_inserted;
     inner.total_rejected = meta.total_rejected;
     inner.last_checkpoint = path.display().to_string();

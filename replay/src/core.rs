@@ -160,7 +160,7 @@ impl Core {
             blocked_inserts: 0,
             blocked_samples: 0,
             last_checkpoint: String::new(),
-            episodes: Episodes::default(),
+            episodes: Episodes::new(config.success_rate_warmup, config.success_rate_ema),
             recent: RecentKeys::default(),
             duplicates: 0,
             census: None,
@@ -298,9 +298,13 @@ impl Core {
                 inner.duplicates += 1;
                 continue;
             }
+            let ends_episode = (w.header.terminated || w.header.truncated) as u64;
             if wait {
                 let mut counted = false;
-                while !inner.limiter.can_insert(1) && !self.is_shutdown() && !is_cancelled() {
+                while !inner.limiter.can_insert(1, ends_episode)
+                    && !self.is_shutdown()
+                    && !is_cancelled()
+                {
                     if !counted {
                         inner.blocked_inserts += 1;
                         counted = true;
@@ -321,7 +325,7 @@ impl Core {
             let header = w.header;
             match inner.table.insert(w) {
                 Ok(evicted) => {
-                    inner.limiter.record_insert(1);
+                    inner.limiter.record_insert(1, ends_episode);
                     inner.limiter.record_delete(evicted as u64);
                     inner.total_inserted += 1;
                     let a = inner.actors.entry(actor_id).or_default();
@@ -351,7 +355,8 @@ impl Core {
             }
         }
         let a = inner.actors.get(&actor_id).cloned().unwrap_or_default();
-        let should_wait = !inner.limiter.can_insert(1);
+        // Whether the next episode's end would wait (per insert: the next transition).
+        let should_wait = !inner.limiter.can_insert(1, 1);
         drop(inner);
         self.changed.notify_all();
         pb::InsertResponse {
@@ -551,6 +556,7 @@ impl Core {
             episodes: Some(inner.episodes.summary()),
             auth_refused: self.auth_refused.load(Ordering::Relaxed),
             duplicates: inner.duplicates,
+            curriculum: Some(inner.episodes.success_rate.to_proto()),
         }
     }
 }

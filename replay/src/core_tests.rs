@@ -89,6 +89,11 @@ fn checkpoint_round_trip_restores_items_frames_and_counters() {
         assert!(a.table.iter().eq(b.table.iter()));
         assert_eq!(a.table.frame_census(), b.table.frame_census());
         assert_eq!(a.limiter, b.limiter);
+        assert_eq!(a.episodes.success_rate, b.episodes.success_rate);
+        assert!(
+            a.episodes.success_rate.episodes > 0,
+            "the synthetic actor ends episodes"
+        );
     }
     // The actor's next transition refers to its last stored frames, which the restore kept.
     let next = request(&mut actor, &mut enc, 130);

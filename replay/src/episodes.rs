@@ -4,6 +4,7 @@
 
 use std::collections::{HashMap, VecDeque};
 
+use common::curriculum::SuccessRate;
 use common::obs::Stages;
 use common::wire::TransitionHeader;
 use proto::v1 as pb;
@@ -24,9 +25,22 @@ pub struct Episodes {
     open: HashMap<(u32, u64), (f64, u32)>,
     recent: VecDeque<Finished>,
     pub total: u64,
+    /// The run's curriculum success rate over every actor's episodes, in arrival order.
+    pub success_rate: SuccessRate,
+    /// Its plain-mean episodes and moving-average weight.
+    warmup: u32,
+    alpha: f32,
 }
 
 impl Episodes {
+    pub fn new(success_rate_warmup: u32, success_rate_ema: f32) -> Self {
+        Self {
+            warmup: success_rate_warmup,
+            alpha: success_rate_ema,
+            ..Self::default()
+        }
+    }
+
     /// Adds a stored transition; returns true when it finished an episode.
     pub fn record(&mut self, h: &TransitionHeader) -> bool {
         let key = (h.actor_id, h.episode_id);
@@ -46,6 +60,8 @@ impl Episodes {
         if self.recent.len() > WINDOW {
             self.recent.pop_front();
         }
+        self.success_rate
+            .record(h.stages.contains(Stages::LIFT), self.warmup, self.alpha);
         self.total += 1;
         true
     }
@@ -108,7 +124,7 @@ mod tests {
 
     #[test]
     fn returns_lengths_and_rates_over_interleaved_actors() {
-        let mut e = Episodes::default();
+        let mut e = Episodes::new(100, 0.01);
         assert!(!e.record(&h(0, 1, 0, 1.0, false, 0)));
         assert!(!e.record(&h(1, 7, 0, -0.1, false, 0)));
         assert!(e.record(&h(0, 1, 1, 8.0, true, 0b0011)));
@@ -124,7 +140,7 @@ mod tests {
 
     #[test]
     fn window_keeps_the_last_hundred() {
-        let mut e = Episodes::default();
+        let mut e = Episodes::new(100, 0.01);
         for i in 0..150 {
             e.record(&h(
                 0,
@@ -139,5 +155,17 @@ mod tests {
         assert_eq!((s.episodes, s.window), (150, 100));
         assert_eq!(s.ep_rew_mean, 1.0);
         assert_eq!(s.success_rate, 1.0);
+    }
+
+    /// The run's curriculum success rate follows every actor's finished episodes in order.
+    #[test]
+    fn run_success_rate_over_all_actors() {
+        let mut e = Episodes::new(2, 0.5);
+        e.record(&h(0, 1, 0, 0.0, true, Stages::LIFT | Stages::GRASP));
+        e.record(&h(1, 1, 0, 0.0, true, 0));
+        assert_eq!(e.success_rate.value, 0.5);
+        e.record(&h(1, 2, 0, 0.0, false, Stages::LIFT));
+        e.record(&h(2, 1, 0, 0.0, true, Stages::LIFT));
+        assert_eq!((e.success_rate.episodes, e.success_rate.value), (3, 0.75));
     }
 }

@@ -1,23 +1,35 @@
 //! A rate limiter with DeepMind Reverb's semantics (`SampleToInsertRatio` / `MinSize`).
 //!
-//! With `diff = inserts * samples_per_insert - samples` (samples count sampled items):
+//! With `diff = credit - samples` (samples count sampled items) and `credit = inserts *
+//! samples_per_insert + episodes * samples_per_episode`:
 //! - an insert of `n` may proceed while the size after it is `<= min_size_to_sample`, or
-//!   when `(inserts + n) * samples_per_insert - samples <= max_diff`;
+//!   when the diff after it (with the credit of the episodes it ends) is `<= max_diff`;
 //! - a sample of `n` may proceed once `inserts - deletes >= min_size_to_sample` and
-//!   `inserts * samples_per_insert - samples - n >= min_diff`;
-//! - `min_diff = spi * min_size - error_buffer`, `max_diff = spi * min_size + error_buffer`.
+//!   `diff - n >= min_diff`;
+//! - `min_diff = offset - error_buffer`, `max_diff = offset + error_buffer`, where `offset`
+//!   is the credit earned by the time sampling opens (Reverb: `spi * min_size`).
+//!
+//! Per episode (`samples_per_episode > 0`, SB3's `train_freq = (1, "episode")` with
+//! `gradient_steps`): a transition earns nothing and each episode that ends once sampling is
+//! open earns `batch_size * gradient_steps` samples, whatever its length, as SB3 runs that
+//! many gradient steps after every episode; episodes of the warm-up earn nothing (SB3 trains
+//! only after `learning_starts`), so `offset = 0`. Per insert (Reverb's own ratio): every
+//! transition earns `samples_per_insert`.
 
 use proto::v1 as pb;
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct RateLimiter {
     samples_per_insert: f64,
+    samples_per_episode: f64,
     min_size_to_sample: u64,
     min_diff: f64,
     max_diff: f64,
     inserts: u64,
     deletes: u64,
     samples: u64,
+    /// Episodes that ended while sampling was open (each earns `samples_per_episode`).
+    episodes: u64,
 }
 
 impl RateLimiter {
@@ -30,12 +42,30 @@ impl RateLimiter {
         let offset = samples_per_insert * min_size_to_sample as f64;
         Self {
             samples_per_insert,
+            samples_per_episode: 0.0,
             min_size_to_sample,
             min_diff: offset - error_buffer,
             max_diff: offset + error_buffer,
             inserts: 0,
             deletes: 0,
             samples: 0,
+            episodes: 0,
+        }
+    }
+
+    /// `samples_per_episode` samples for every episode that ends once the table holds
+    /// `min_size_to_sample` items (see the module's doc).
+    pub fn sample_to_episode_ratio(
+        samples_per_episode: f64,
+        min_size_to_sample: u64,
+        error_buffer: f64,
+    ) -> Self {
+        Self {
+            samples_per_insert: 0.0,
+            samples_per_episode,
+            min_diff: -error_buffer,
+            max_diff: error_buffer,
+            ..Self::sample_to_insert_ratio(0.0, min_size_to_sample, 0.0)
         }
     }
 
@@ -43,18 +73,22 @@ impl RateLimiter {
     pub fn min_size(min_size_to_sample: u64) -> Self {
         Self {
             samples_per_insert: 1.0,
-            min_size_to_sample,
             min_diff: f64::NEG_INFINITY,
             max_diff: f64::INFINITY,
-            inserts: 0,
-            deletes: 0,
-            samples: 0,
+            ..Self::sample_to_insert_ratio(1.0, min_size_to_sample, 0.0)
         }
     }
 
-    /// From the config: `samples_per_insert == 0` selects `MinSize`.
+    /// From the config: `samples_per_episode > 0` selects the episode ratio, else
+    /// `samples_per_insert > 0` the insert ratio, else `MinSize`.
     pub fn from_config(c: &common::config::replay::ReplayConfig) -> Self {
-        if c.samples_per_insert > 0.0 {
+        if c.samples_per_episode > 0.0 {
+            Self::sample_to_episode_ratio(
+                c.samples_per_episode,
+                c.min_size_to_sample,
+                c.error_buffer,
+            )
+        } else if c.samples_per_insert > 0.0 {
             Self::sample_to_insert_ratio(c.samples_per_insert, c.min_size_to_sample, c.error_buffer)
         } else {
             Self::min_size(c.min_size_to_sample)
@@ -65,23 +99,37 @@ impl RateLimiter {
         self.inserts - self.deletes
     }
 
-    pub fn can_insert(&self, n: u64) -> bool {
-        if self.inserts + n - self.deletes <= self.min_size_to_sample {
+    fn diff(&self, inserts: u64, episodes: u64) -> f64 {
+        inserts as f64 * self.samples_per_insert + episodes as f64 * self.samples_per_episode
+            - self.samples as f64
+    }
+
+    /// Whether `n` items, ending `episode_ends` episodes, may be inserted now.
+    pub fn can_insert(&self, n: u64, episode_ends: u64) -> bool {
+        let size_after = self.inserts + n - self.deletes;
+        if size_after <= self.min_size_to_sample {
             return true;
         }
-        let diff = (self.inserts + n) as f64 * self.samples_per_insert - self.samples as f64;
-        diff <= self.max_diff
+        let credited = if self.size() >= self.min_size_to_sample {
+            episode_ends
+        } else {
+            0
+        };
+        self.diff(self.inserts + n, self.episodes + credited) <= self.max_diff
     }
 
     pub fn can_sample(&self, n: u64) -> bool {
         if self.size() < self.min_size_to_sample {
             return false;
         }
-        let diff = self.inserts as f64 * self.samples_per_insert - self.samples as f64 - n as f64;
-        diff >= self.min_diff
+        self.diff(self.inserts, self.episodes) - n as f64 >= self.min_diff
     }
 
-    pub fn record_insert(&mut self, n: u64) {
+    /// `n` items stored, ending `episode_ends` episodes (credited once sampling is open).
+    pub fn record_insert(&mut self, n: u64, episode_ends: u64) {
+        if self.size() >= self.min_size_to_sample {
+            self.episodes += episode_ends;
+        }
         self.inserts += n;
     }
     pub fn record_delete(&mut self, n: u64) {
@@ -92,8 +140,9 @@ impl RateLimiter {
     }
 
     /// Counters restored from a checkpoint.
-    pub fn restore(&mut self, inserts: u64, deletes: u64, samples: u64) {
-        (self.inserts, self.deletes, self.samples) = (inserts, deletes, samples);
+    pub fn restore(&mut self, inserts: u64, deletes: u64, samples: u64, episodes: u64) {
+        (self.inserts, self.deletes, self.samples, self.episodes) =
+            (inserts, deletes, samples, episodes);
     }
 
     /// The state for stats; `batch` is the sample size used for `can_sample`.
@@ -111,10 +160,12 @@ impl RateLimiter {
             samples_per_insert: self.samples_per_insert,
             min_diff: self.min_diff,
             max_diff: self.max_diff,
-            can_insert: self.can_insert(1),
+            can_insert: self.can_insert(1, 0),
             can_sample: self.can_sample(batch),
             blocked_inserts,
             blocked_samples,
+            samples_per_episode: self.samples_per_episode,
+            episodes: self.episodes,
         }
     }
 }
@@ -155,9 +206,9 @@ mod tests {
         ];
         for (i, &(spi, min, eb, ins, del, smp, n, ci, cs)) in cases.iter().enumerate() {
             let mut l = RateLimiter::sample_to_insert_ratio(spi, min, eb);
-            l.restore(ins, del, smp);
+            l.restore(ins, del, smp, 0);
             assert_eq!(
-                (l.can_insert(n), l.can_sample(n)),
+                (l.can_insert(n, 0), l.can_sample(n)),
                 (ci, cs),
                 "case {i}: {l:?} n={n}"
             );
@@ -168,10 +219,10 @@ mod tests {
     fn min_size_never_blocks_inserts() {
         let mut l = RateLimiter::min_size(5);
         assert!(!l.can_sample(1));
-        l.record_insert(5);
-        assert!(l.can_sample(1_000_000) && l.can_insert(1_000_000));
+        l.record_insert(5, 0);
+        assert!(l.can_sample(1_000_000) && l.can_insert(1_000_000, 0));
         l.record_sample(1_000_000_000);
-        assert!(l.can_sample(1) && l.can_insert(1));
+        assert!(l.can_sample(1) && l.can_insert(1, 0));
     }
 
     #[test]
@@ -180,8 +231,8 @@ mod tests {
         let mut l = RateLimiter::sample_to_insert_ratio(4.0, 2, 4.0);
         let (mut ins, mut smp) = (0u64, 0u64);
         for _ in 0..1000 {
-            if l.can_insert(1) {
-                l.record_insert(1);
+            if l.can_insert(1, 0) {
+                l.record_insert(1, 0);
                 ins += 1;
             }
             while l.can_sample(1) {
@@ -191,5 +242,65 @@ mod tests {
         }
         let ratio = smp as f64 / ins as f64;
         assert!((ratio - 4.0).abs() < 0.1, "ratio {ratio}");
+    }
+
+    /// Actors inserting episodes of `lengths` (cycled) while a learner samples all it may, in
+    /// batches of 64: the gradient steps per episode, counted after 100 warm-up episodes.
+    fn gradient_steps_per_episode(mut l: RateLimiter, lengths: &[u64]) -> f64 {
+        let (mut episodes, mut batches) = (0u64, 0u64);
+        for e in 0..500 {
+            if e == 100 {
+                (episodes, batches) = (0, 0);
+            }
+            let len = lengths[e % lengths.len()];
+            for step in 0..len {
+                let ends = (step + 1 == len) as u64;
+                while !l.can_insert(1, ends) {
+                    assert!(l.can_sample(64), "deadlock: {l:?}");
+                    l.record_sample(64);
+                    batches += 1;
+                }
+                l.record_insert(1, ends);
+            }
+            episodes += 1;
+            while l.can_sample(64) {
+                l.record_sample(64);
+                batches += 1;
+            }
+        }
+        batches as f64 / episodes as f64
+    }
+
+    /// SB3's `train_freq = (1, "episode")`, `gradient_steps = 100`: 100 gradient steps per
+    /// episode, short or long; the per-insert ratio gives short episodes fewer.
+    #[test]
+    fn episode_ratio_gives_every_episode_its_gradient_steps() {
+        for lengths in [&[100u64][..], &[20], &[7, 100, 35]] {
+            let per_episode = RateLimiter::sample_to_episode_ratio(6400.0, 1000, 6400.0);
+            let g = gradient_steps_per_episode(per_episode, lengths);
+            assert!((g - 100.0).abs() < 1.0, "{lengths:?}: {g} per episode");
+        }
+        let per_insert = RateLimiter::sample_to_insert_ratio(64.0, 1000, 6400.0);
+        let g = gradient_steps_per_episode(per_insert, &[20]);
+        assert!((g - 20.0).abs() < 1.0, "per insert, 20-step episodes: {g}");
+    }
+
+    /// Episodes of the warm-up earn nothing; sampling opens with one round of credit.
+    #[test]
+    fn episode_ratio_warm_up_and_restore() {
+        let mut l = RateLimiter::sample_to_episode_ratio(6400.0, 100, 6400.0);
+        for _ in 0..10 {
+            l.record_insert(10, 1);
+        }
+        assert!(l.can_sample(6400) && !l.can_sample(6401));
+        l.record_sample(6400);
+        assert!(!l.can_sample(1));
+        assert!(l.can_insert(1, 1) && l.can_insert(1, 0));
+        l.record_insert(1, 1);
+        assert!(l.can_sample(6400));
+        let mut r = RateLimiter::sample_to_episode_ratio(6400.0, 100, 6400.0);
+        let st = l.state(64, 0, 0);
+        r.restore(st.inserts, st.deletes, st.samples, st.episodes);
+        assert_eq!(r, l);
     }
 }

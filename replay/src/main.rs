@@ -161,7 +161,8 @@ fn main() -> Result<()> {
                 c.min_size_to_sample = v;
             }
             if let Some(v) = samples_per_insert {
-                c.samples_per_insert = v;
+                // An explicit per-insert ratio replaces a run config's per-episode one.
+                (c.samples_per_insert, c.samples_per_episode) = (v, 0.0);
             }
             if let Some(v) = error_buffer {
                 c.error_buffer = v;

@@ -131,7 +131,7 @@ fn ingest(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>>) -> R
         // Inserts: only while the limiter admits them; otherwise leave samples queued in
         // shared memory so the actors' publishers wait.
         for _ in 0..DRAIN_PER_ROUND {
-            if !core.lock().limiter.can_insert(1) {
+            if !core.lock().limiter.can_insert(1, 1) {
                 break;
             }
             let Some(sample) = transitions

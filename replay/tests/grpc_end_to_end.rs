@@ -120,6 +120,7 @@ fn weights_reach_late_joiners_and_status_round_trips() {
                 version: v,
                 num_timesteps: v * 100,
                 safetensors: vec![v as u8; 3 << 20],
+                curriculum: None,
             })
             .unwrap();
     }
@@ -145,6 +146,7 @@ fn weights_reach_late_joiners_and_status_round_trips() {
             version: 3,
             num_timesteps: 300,
             safetensors: vec![1, 2, 3],
+            curriculum: None,
         })
         .unwrap();
     let start = std::time::Instant::now();
@@ -161,7 +163,8 @@ fn weights_reach_late_joiners_and_status_round_trips() {
         .publish(&PolicyWeights {
             version: 2,
             num_timesteps: 0,
-            safetensors: vec![]
+            safetensors: vec![],
+            curriculum: None,
         })
         .is_err());
 

@@ -131,6 +131,7 @@ fn weights_over_iceoryx2_reach_late_joiners() {
             version: 1,
             num_timesteps: 10,
             safetensors: vec![1; 1000],
+            curriculum: None,
         })
         .unwrap();
     publisher
@@ -138,6 +139,7 @@ fn weights_over_iceoryx2_reach_late_joiners() {
             version: 2,
             num_timesteps: 20,
             safetensors: vec![2; 200_000],
+            curriculum: None,
         })
         .unwrap();
     std::thread::sleep(Duration::from_millis(50));
@@ -174,6 +176,7 @@ fn weights_from_a_shm_learner_reach_grpc_and_shm_actors() {
         version: 3,
         num_timesteps: 30,
         safetensors: vec![3; 50_000],
+        curriculum: None,
     };
     learner.publish(&w).unwrap();
     let mut subscribers: Vec<(&str, Box<dyn WeightsSubscriber>)> = vec![

@@ -82,42 +82,130 @@ fn later_stage_needs_the_earlier_ones() {
     assert!(close(o.reward, -0.1));
 }
 
-#[test]
-fn persistent_schedules() {
-    let cfg = |s| CurriculumConfig {
+fn schedule(s: PersistentSchedule) -> Curriculum {
+    Curriculum::new(CurriculumConfig {
         persistent_schedule: s,
         ..Default::default()
-    };
-    let mut lin = Curriculum::new(cfg(PersistentSchedule::Linear));
-    let mut exp = Curriculum::new(cfg(PersistentSchedule::Exponential));
-    let con = Curriculum::new(cfg(PersistentSchedule::Constant));
+    })
+}
+
+fn penalty_at(c: &mut Curriculum, t: u64) -> f32 {
+    c.set_training_step(t);
+    c.persistent_reward()
+}
+
+#[test]
+fn linear_penalty_adds_the_initial_value_every_interval() {
+    let mut c = schedule(PersistentSchedule::Linear);
+    for (t, want) in [
+        (0u64, -0.1),
+        (62_500, -0.1),
+        (124_999, -0.1),
+        (125_000, -0.2),
+        (249_999, -0.2),
+        (250_000, -0.3),
+        (374_999, -0.3),
+        (375_000, -0.4),
+        (500_000, -0.5),
+    ] {
+        let got = penalty_at(&mut c, t);
+        assert!(close(got, want), "linear at {t}: {got}");
+    }
+}
+
+#[test]
+fn exponential_penalty_doubles_every_interval() {
+    let mut c = schedule(PersistentSchedule::Exponential);
+    for (t, want) in [
+        (0u64, -0.1),
+        (62_500, -0.1),
+        (124_999, -0.1),
+        (125_000, -0.2),
+        (249_999, -0.2),
+        (250_000, -0.4),
+        (374_999, -0.4),
+        (375_000, -0.8),
+        (500_000, -1.6),
+    ] {
+        let got = penalty_at(&mut c, t);
+        assert!(close(got, want), "exponential at {t}: {got}");
+    }
+    for p in [EvalProtocol::Periodic, EvalProtocol::Final] {
+        c.set_evaluation(Some(p));
+        assert!(
+            close(c.persistent_reward(), -0.1),
+            "{p:?} evaluation uses the initial value"
+        );
+    }
+}
+
+#[test]
+fn ramp_penalties_grow_between_the_steps() {
+    let mut lin = schedule(PersistentSchedule::LinearRamp);
+    let mut exp = schedule(PersistentSchedule::ExponentialRamp);
     for (t, l, e) in [
         (0u64, -0.1, -0.1),
+        (62_500, -0.15, -0.141_421_36),
         (125_000, -0.2, -0.2),
         (250_000, -0.3, -0.4),
-        (62_500, -0.15, -0.141_421_36),
     ] {
-        lin.set_training_step(t);
-        exp.set_training_step(t);
-        assert!(
-            close(lin.persistent_reward(), l),
-            "linear at {t}: {}",
-            lin.persistent_reward()
-        );
-        assert!(
-            close(exp.persistent_reward(), e),
-            "exponential at {t}: {}",
-            exp.persistent_reward()
-        );
-        assert!(close(con.persistent_reward(), -0.1));
+        let (gl, ge) = (penalty_at(&mut lin, t), penalty_at(&mut exp, t));
+        assert!(close(gl, l) && close(ge, e), "ramps at {t}: {gl} {ge}");
     }
-    exp.set_training_step(500_000);
-    assert!(close(exp.persistent_reward(), -1.6));
-    exp.set_evaluation(true);
+    let mut con = schedule(PersistentSchedule::Constant);
+    assert!(close(penalty_at(&mut con, 400_000), -0.1));
+}
+
+#[test]
+fn final_protocol_judges_dynamic_lift_at_full_height() {
+    let mut c = Curriculum::new(CurriculumConfig::default());
+    // Low success rate: 1 in 100 episodes.
+    for i in 0..100 {
+        c.end_episode(i == 0);
+    }
+    let training = c.required_lift_height();
+    assert!(close(training, 0.075 + 0.075 * 0.01 / 0.33), "{training}");
+    c.set_evaluation(Some(EvalProtocol::Periodic));
     assert!(
-        close(exp.persistent_reward(), -0.1),
-        "evaluation uses the initial value"
+        close(c.required_lift_height(), training),
+        "periodic follows the curriculum"
     );
+    c.set_evaluation(Some(EvalProtocol::Final));
+    assert!(close(c.required_lift_height(), 0.15));
+    // A grasp at 8 cm succeeds in training but not under the final protocol.
+    let lifted = |c: &mut Curriculum| {
+        c.reset(&[grasped(0.0)]);
+        c.step(&[grasped(0.0)], MOVING);
+        c.step(&[grasped(0.08)], MOVING).success
+    };
+    assert!(!lifted(&mut c));
+    c.set_evaluation(Some(EvalProtocol::Periodic));
+    assert!(lifted(&mut c));
+    c.set_evaluation(None);
+    assert!(lifted(&mut c));
+    // Zero success rate: exactly the minimum in training and periodic evaluation.
+    let mut c = Curriculum::new(CurriculumConfig::default());
+    c.set_evaluation(Some(EvalProtocol::Periodic));
+    assert!(close(c.required_lift_height(), 0.075));
+    c.set_evaluation(Some(EvalProtocol::Final));
+    assert!(close(c.required_lift_height(), 0.15));
+}
+
+#[test]
+fn final_protocol_drops_single_object_focus() {
+    let cfg = CurriculumConfig {
+        single_object_after: Some(StageName::Touch),
+        ..Default::default()
+    };
+    let grasp_other = |protocol| {
+        let mut c = Curriculum::new(cfg.clone());
+        c.set_evaluation(protocol);
+        c.step(&[touched(), far()], MOVING);
+        c.step(&[touched(), grasped(0.0)], MOVING).stages.count()
+    };
+    assert_eq!(grasp_other(None), 2, "training keeps the focus");
+    assert_eq!(grasp_other(Some(EvalProtocol::Periodic)), 2);
+    assert_eq!(grasp_other(Some(EvalProtocol::Final)), 3);
 }
 
 #[test]
@@ -140,9 +228,11 @@ fn dynamic_lift_height_follows_success_rate() {
     c.end_episode(false);
     assert!(close(c.success_rate.value, 0.91 * 0.99));
     // Evaluation episodes do not count.
-    c.set_evaluation(true);
-    c.end_episode(false);
-    assert!(close(c.success_rate.value, 0.91 * 0.99));
+    for p in [EvalProtocol::Periodic, EvalProtocol::Final] {
+        c.set_evaluation(Some(p));
+        c.end_episode(false);
+        assert!(close(c.success_rate.value, 0.91 * 0.99));
+    }
 }
 
 #[test]
@@ -233,4 +323,28 @@ fn dense_reach_reward_pays_the_approach_until_reach() {
     let mut sparse = Curriculum::new(CurriculumConfig::default());
     sparse.reset(&[at(0.5)]);
     assert!(close(sparse.step(&[at(0.3)], MOVING).reward, -0.1));
+}
+
+/// Two actors' curricula on the run's success rate: both require the height it gives, and
+/// their own episodes no longer move it.
+#[test]
+fn actors_share_the_runs_success_rate() {
+    let cfg = CurriculumConfig::default();
+    let run = SuccessRate {
+        episodes: 500,
+        value: 0.33,
+    };
+    let mut actors = [Curriculum::new(cfg.clone()), Curriculum::new(cfg.clone())];
+    for c in &mut actors {
+        c.set_run_success_rate(run);
+        c.end_episode(false);
+        assert_eq!(c.success_rate, run);
+        assert!((c.required_lift_height() - cfg.lift_height_max).abs() < 1e-6);
+    }
+    let mut own = Curriculum::new(cfg);
+    own.end_episode(true);
+    assert_eq!(
+        own.success_rate.episodes, 1,
+        "without the run's state an actor keeps its own"
+    );
 }

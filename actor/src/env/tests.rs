@@ -1,5 +1,6 @@
 use super::*;
 use crate::scripted;
+use common::config::env::RandomizeConfig;
 
 fn env(seed: u64) -> GraspEnv {
     GraspEnv::new(EnvConfig::default(), seed).unwrap()
@@ -47,6 +48,7 @@ fn seeded_episodes_are_identical() {
 fn observation_layout_and_truncation() {
     let mut cfg = EnvConfig::default();
     cfg.physics.max_episode_steps = 5;
+    cfg.randomize.joint_noise = false;
     let mut e = GraspEnv::new(cfg, 9).unwrap();
     let obs = e.observation().clone();
     assert_eq!(obs.frames.len(), 2);
@@ -253,4 +255,49 @@ fn arm_leaves_every_workspace_corner() {
             );
         }
     }
+}
+
+/// Driving the hand straight down into a hill: the arm stops at the ground instead of
+/// passing through it; on the flat nominal ground it reaches the workspace floor.
+#[test]
+fn arm_stops_at_a_hill_instead_of_entering_it() {
+    let cfg = EnvConfig {
+        randomize: RandomizeConfig::none(),
+        ..Default::default()
+    };
+    let down = [1.0, 0.0, 0.0, -1.0, 0.0];
+    let lowest = |e: &mut GraspEnv| {
+        let mut lowest_clearance = f64::INFINITY;
+        for _ in 0..8 {
+            e.step(down);
+            lowest_clearance = lowest_clearance.min(e.sim.ground_clearance(&e.sim.robot.joints));
+        }
+        (e.sim.robot.tcp().translation.z, lowest_clearance)
+    };
+    let mut flat = GraspEnv::new(cfg.clone(), 3).unwrap();
+    let (flat_z, _) = lowest(&mut flat);
+    let floor = (cfg.action.workspace_center[2] - cfg.action.workspace_size[2] / 2.0) as f64;
+    assert!(
+        (flat_z - floor).abs() < 0.01,
+        "flat ground: TCP at {flat_z}, floor {floor}"
+    );
+
+    let mut hill = GraspEnv::new(cfg, 3).unwrap();
+    for h in &mut hill.sim.terrain.heights {
+        *h += 0.12;
+    }
+    let start = hill.sim.ground_clearance(&hill.sim.robot.joints);
+    assert!(
+        start > 0.0,
+        "the raised ground is still below the arm at the start ({start})"
+    );
+    let (hill_z, clearance) = lowest(&mut hill);
+    assert!(
+        clearance >= -0.005,
+        "a link went {clearance} m into the hill"
+    );
+    assert!(
+        hill_z > flat_z + 0.05,
+        "stopped at {hill_z}, the floor is at {flat_z}"
+    );
 }

@@ -295,6 +295,22 @@ impl Robot {
         self.kinematics.tcp(&self.joints)
     }
 
+    /// Points along the arm's link capsules (hand included) at joints `q`, base frame, each
+    /// with its capsule radius: what must stay above the terrain.
+    pub fn link_surface_points(&self, q: &Joints) -> impl Iterator<Item = (Vector3<f64>, f64)> {
+        const SAMPLES: usize = 5;
+        let poses = self.kinematics.link_poses(q);
+        (0..DOF).flat_map(move |i| {
+            let (a, b, r) = link_segment(i);
+            let pose = poses[i];
+            (0..SAMPLES).map(move |k| {
+                let t = k as f32 / (SAMPLES - 1) as f32;
+                let local = (a + (b - a) * t).cast::<f64>();
+                (pose.transform_point(&local.into()).coords, r as f64)
+            })
+        })
+    }
+
     /// Finger joint angles measured from the bodies (rad).
     pub fn finger_angles(&self, bodies: &RigidBodySet) -> [f32; 3] {
         let hand: Isometry3<f32> = (*bodies[self.links[DOF - 1]].position()).into();

@@ -117,7 +117,11 @@ impl SimWorld {
             Some(ground),
         );
 
-        let mut specs: Vec<RockSpec> = (0..cfg.rocks.count)
+        let count = match rnd.rock_count {
+            true => rng.random_range(1..=cfg.rocks.count),
+            false => cfg.rocks.count,
+        };
+        let mut specs: Vec<RockSpec> = (0..count)
             .map(|_| {
                 rocks::random_rock(
                     &cfg.rocks,
@@ -225,6 +229,16 @@ impl SimWorld {
         } = &mut self.world;
         self.robot.drive(bodies, impulse_joints, q, dt);
         self.world.step();
+    }
+
+    /// The smallest height of the arm's link surfaces above the terrain at joints `q` (m;
+    /// negative: a link is in the ground). The kinematic links do not collide with the
+    /// terrain in the physics, so motions are checked with this.
+    pub fn ground_clearance(&self, q: &Joints) -> f64 {
+        self.robot
+            .link_surface_points(q)
+            .map(|(p, r)| p.z - r - self.terrain.height_at(p.x as f32, p.y as f32) as f64)
+            .fold(f64::INFINITY, f64::min)
     }
 
     pub fn rock_position(&self, i: usize) -> Vector3<f32> {

@@ -86,7 +86,8 @@ impl Default for WorldConfig {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct RockConfig {
-    /// Rocks per episode (1..=4).
+    /// Rocks per episode (1..=4); with `randomize.rock_count` the most, each episode drawing
+    /// uniformly from 1 to it (the thesis randomises the rocks' "amount", §4.2).
     pub count: usize,
     /// Range of a rock's mean radius (m).
     pub radius: [f32; 2],
@@ -184,16 +185,51 @@ pub enum StageName {
     Lift,
 }
 
-/// How the persistent (per-step) reward develops with the training-step count.
+/// How the persistent (per-step) reward develops with the training-step count `t`. The thesis'
+/// growing penalties (section 5.3.2) are the stepped `linear` and `exponential`; the `_ramp`
+/// forms grow smoothly between the steps instead.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
+#[serde(rename_all = "snake_case")]
 pub enum PersistentSchedule {
     /// The initial value throughout.
     Constant,
-    /// initial * (1 + t / interval): one more initial value every interval.
+    /// One more initial value at every full interval: initial * (1 + floor(t / interval));
+    /// -0.1 until 125k, -0.2 from 125k, -0.3 from 250k, ...
     Linear,
-    /// initial * 2^(t / interval): doubling every interval.
+    /// Doubling at every full interval: initial * 2^floor(t / interval); -0.1 until 125k,
+    /// -0.2 from 125k, -0.4 from 250k, -0.8 from 375k.
     Exponential,
+    /// initial * (1 + t / interval), growing continuously (-0.15 at 62.5k).
+    LinearRamp,
+    /// initial * 2^(t / interval), growing continuously.
+    ExponentialRamp,
+}
+
+/// The conditions of an evaluation (thesis sections 5.1.1, 5.3.3). Both use the initial
+/// persistent penalty and leave the success rate alone.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EvalProtocol {
+    /// During training (thesis: 50 episodes every 25k steps): the training curriculum's
+    /// current state, i.e. its dynamic lift height and its single-object focus.
+    Periodic,
+    /// The final figures (thesis: 200 episodes): the full lift height `lift_height_max`
+    /// whatever the lift mode, no single-object focus.
+    #[default]
+    Final,
+}
+
+impl std::str::FromStr for EvalProtocol {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "periodic" => Ok(Self::Periodic),
+            "final" => Ok(Self::Final),
+            _ => Err(format!(
+                "unknown evaluation protocol `{s}` (periodic or final)"
+            )),
+        }
+    }
 }
 
 /// How the Lift stage is judged and paid.
@@ -214,6 +250,9 @@ pub struct CurriculumConfig {
     pub stage_reward_multiplier: f32,
     /// Reward of every non-success step at training step 0 (negative: a penalty).
     pub persistent_reward: f32,
+    /// `constant`, the thesis' stepped `linear` / `exponential` (another initial value /
+    /// doubling at every `persistent_interval`), or the smooth `linear_ramp` /
+    /// `exponential_ramp`. Evaluations always use the initial value.
     pub persistent_schedule: PersistentSchedule,
     /// Training steps per growth interval of the persistent reward.
     pub persistent_interval: u64,
@@ -277,7 +316,11 @@ pub struct RandomizeConfig {
     pub rock_color: bool,
     pub sun: bool,
     pub camera_pose: bool,
-    /// Noise on the initial joints (the reference meant it but never applied it: off).
+    /// The number of rocks, uniform in 1..=`rocks.count` (§4.2: the objects' amount).
+    pub rock_count: bool,
+    /// Gaussian noise of `robot.joint_noise_std` on the initial joints (§4.2: "the initial
+    /// joint configuration of its robotic arm"; the reference's intended std pi/20, which its
+    /// code never applied).
     pub joint_noise: bool,
 }
 
@@ -293,7 +336,8 @@ impl Default for RandomizeConfig {
             rock_color: true,
             sun: true,
             camera_pose: true,
-            joint_noise: false,
+            rock_count: true,
+            joint_noise: true,
         }
     }
 }
@@ -311,6 +355,7 @@ impl RandomizeConfig {
             rock_color: false,
             sun: false,
             camera_pose: false,
+            rock_count: false,
             joint_noise: false,
         }
     }
@@ -554,5 +599,22 @@ mod tests {
             from_toml::<EnvConfig>("[curriculum]\nlift_mode = \"sideways\"\n"),
             Err(ConfigError::Parse(_))
         ));
+    }
+
+    #[test]
+    fn persistent_schedule_names() {
+        for (name, s) in [
+            ("linear", PersistentSchedule::Linear),
+            ("exponential", PersistentSchedule::Exponential),
+            ("linear_ramp", PersistentSchedule::LinearRamp),
+            ("exponential_ramp", PersistentSchedule::ExponentialRamp),
+        ] {
+            let c: EnvConfig =
+                from_toml(&format!("[curriculum]\npersistent_schedule = \"{name}\"\n")).unwrap();
+            assert_eq!(c.curriculum.persistent_schedule, s);
+        }
+        assert_eq!("periodic".parse(), Ok(EvalProtocol::Periodic));
+        assert_eq!("final".parse(), Ok(EvalProtocol::Final));
+        assert!("best".parse::<EvalProtocol>().is_err());
     }
 }

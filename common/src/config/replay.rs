@@ -31,6 +31,10 @@ pub struct ReplayConfig {
     /// Rate limiter: sampled transitions per inserted transition (batch_size * gradient
     /// steps / train_freq for SB3-style training). 0 disables the ratio (MinSize limiter).
     pub samples_per_insert: f64,
+    /// Rate limiter: sampled transitions per episode that ends once sampling is open,
+    /// whatever its length (batch_size * gradient_steps / train_freq for SB3's
+    /// `train_freq = (n, "episode")`); > 0 replaces `samples_per_insert`.
+    pub samples_per_episode: f64,
     /// Rate limiter: tolerated deviation, in samples, from the configured ratio.
     pub error_buffer: f64,
     /// Batch size assembled by the prefetcher (requests of other sizes are cut on demand).
@@ -59,6 +63,10 @@ pub struct ReplayConfig {
     pub actor_timeout_s: u64,
     /// Learner: publish weights every this many gradient steps.
     pub weights_every_gradient_steps: u64,
+    /// The run's curriculum success rate (kept here from every actor's episodes): episodes
+    /// averaged plainly, then the moving average's weight (`env.curriculum`'s values).
+    pub success_rate_warmup: u32,
+    pub success_rate_ema: f32,
     /// `[replay.auth]`: bearer token and TLS of every gRPC endpoint.
     pub auth: AuthConfig,
 }
@@ -70,6 +78,7 @@ impl Default for ReplayConfig {
             seed: 0,
             min_size_to_sample: 1_000,
             samples_per_insert: 64.0,
+            samples_per_episode: 0.0,
             error_buffer: 6_400.0,
             prefetch_batch_size: 64,
             prefetch_depth: 8,
@@ -83,6 +92,8 @@ impl Default for ReplayConfig {
             checkpoint_every_s: 60,
             actor_timeout_s: 10,
             weights_every_gradient_steps: 100,
+            success_rate_warmup: 100,
+            success_rate_ema: 0.01,
             auth: AuthConfig::default(),
         }
     }
@@ -105,16 +116,25 @@ impl Validate for ReplayConfig {
             0.0,
             1e6,
         )?;
+        check_range(
+            prefix,
+            "samples_per_episode",
+            self.samples_per_episode,
+            0.0,
+            1e9,
+        )?;
         check_range(prefix, "error_buffer", self.error_buffer, 0.0, 1e12)?;
-        if self.samples_per_insert > 0.0 && self.error_buffer < self.samples_per_insert.max(1.0) {
-            // Reverb: the buffer must at least admit one insert between samples.
+        check_range(prefix, "success_rate_ema", self.success_rate_ema, 0.0, 1.0)?;
+        // Reverb: the buffer must at least admit one insert (or one episode) between samples.
+        let (name, earned) = match self.samples_per_episode > 0.0 {
+            true => ("samples_per_episode", self.samples_per_episode),
+            false => ("samples_per_insert", self.samples_per_insert),
+        };
+        if earned > 0.0 && self.error_buffer < earned.max(1.0) {
             return Err(ConfigError::invalid(
                 join(prefix, "error_buffer"),
                 self.error_buffer,
-                format!(
-                    "must be >= max(1, samples_per_insert) = {}",
-                    self.samples_per_insert.max(1.0)
-                ),
+                format!("must be >= max(1, {name}) = {}", earned.max(1.0)),
             ));
         }
         check_range(

@@ -128,13 +128,24 @@ impl TrainConfig {
         let l = &self.learner;
         self.replay.capacity = l.buffer_size;
         self.replay.min_size_to_sample = l.learning_starts.max(l.batch_size as u64);
-        self.replay.samples_per_insert =
-            (l.batch_size as f64 * l.gradient_steps as f64) / self.steps_per_round() as f64;
+        let per_round = l.batch_size as f64 * l.gradient_steps as f64;
+        self.replay.samples_per_insert = per_round / self.steps_per_round() as f64;
+        // SB3's `train_freq = (n, "episode")`: every episode earns its share of a round,
+        // however many steps it took.
+        self.replay.samples_per_episode = match l.train_freq_unit {
+            TrainFreqUnit::Episode => per_round / l.train_freq as f64,
+            TrainFreqUnit::Step => 0.0,
+        };
         // The learner may lag by at most one training round of samples (as in SB3's loop).
         self.replay.error_buffer =
             (l.batch_size as f64 * l.gradient_steps as f64).max(l.batch_size as f64 * 2.0);
         self.replay.prefetch_batch_size = l.batch_size;
         self.replay.run_id = self.run.run_id.clone();
+        let c = &self.env.curriculum;
+        (
+            self.replay.success_rate_warmup,
+            self.replay.success_rate_ema,
+        ) = (c.success_rate_warmup, c.success_rate_ema);
         self.replay.seed = self.run.seed;
     }
 
@@ -175,6 +186,16 @@ impl Validate for TrainConfig {
                 format!(
                     "must be {wants} for env.vision.observation = {:?}",
                     self.env.vision.observation
+                ),
+            ));
+        }
+        if self.extractor.kind.uses_points() && self.extractor.colour != self.env.vision.color {
+            return Err(ConfigError::invalid(
+                join(prefix, "extractor.colour"),
+                self.extractor.colour,
+                format!(
+                    "must equal env.vision.color = {} (the points' channels)",
+                    self.env.vision.color
                 ),
             ));
         }

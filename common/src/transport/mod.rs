@@ -13,6 +13,8 @@ pub struct PolicyWeights {
     pub num_timesteps: u64,
     /// The policy export: a safetensors file (actor network + feature extractor).
     pub safetensors: Vec<u8>,
+    /// The run's curriculum state, kept by the replay service (none: actors keep their own).
+    pub curriculum: Option<crate::curriculum::SuccessRate>,
 }
 
 /// What the replay service answered to inserted transitions.

@@ -108,6 +108,7 @@ pub fn weights_to_proto(w: &crate::transport::PolicyWeights) -> pb::PolicyWeight
         version: w.version,
         num_timesteps: w.num_timesteps,
         safetensors: Bytes::copy_from_slice(&w.safetensors),
+        curriculum: w.curriculum.map(|c| c.to_proto()),
     }
 }
 
@@ -116,5 +117,9 @@ pub fn weights_from_proto(w: &pb::PolicyWeights) -> crate::transport::PolicyWeig
         version: w.version,
         num_timesteps: w.num_timesteps,
         safetensors: w.safetensors.to_vec(),
+        curriculum: w
+            .curriculum
+            .as_ref()
+            .map(crate::curriculum::SuccessRate::from_proto),
     }
 }

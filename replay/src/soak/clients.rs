@@ -237,6 +237,7 @@ fn learn(c: &ClientConfig, shared: &Shared) -> Result<()> {
                 version,
                 num_timesteps: n * c.batch_size as u64,
                 safetensors: blob.clone(),
+                curriculum: None,
             })?;
             shared.weights_published.store(version, Ordering::Relaxed);
         }
