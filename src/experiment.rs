@@ -221,6 +221,7 @@ fn run_all(runs: &[PlannedRun], parallel: usize, opts: &ExperimentOptions) -> Re
                 let launch = LaunchOptions {
                     actors: None,
                     run_id: None,
+                    seed: None,
                     resume: r.state == RunState::Resume,
                     transport: opts.transport.clone(),
                     device: opts.device.clone(),

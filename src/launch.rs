@@ -19,6 +19,8 @@ use crate::supervisor::{ProcessSpec, Supervisor};
 pub struct LaunchOptions {
     pub actors: Option<usize>,
     pub run_id: Option<String>,
+    /// Seeds the actors, replay (`run.seed`) and the learner's initialisation (`learner.seed`).
+    pub seed: Option<u64>,
     pub resume: bool,
     pub transport: String,
     pub device: String,
@@ -147,6 +149,9 @@ pub fn train(mut cfg: TrainConfig, opts: &LaunchOptions) -> Result<PathBuf> {
     }
     if let Some(id) = &opts.run_id {
         cfg.run.run_id = id.clone();
+    }
+    if let Some(seed) = opts.seed {
+        (cfg.run.seed, cfg.learner.seed) = (seed, seed);
     }
     cfg.derive();
     common::config::Validate::validate(&cfg, "").map_err(|e| anyhow::anyhow!("{e}"))?;

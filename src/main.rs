@@ -40,6 +40,10 @@ enum Command {
         /// Run id (overrides run.run_id): namespaces services, ports and the run directory.
         #[arg(long)]
         run_id: Option<String>,
+        /// Seed of the run (overrides run.seed and learner.seed): a run id alone does not
+        /// change the seeds.
+        #[arg(long)]
+        seed: Option<u64>,
         /// Continue from the run's checkpoints.
         #[arg(long)]
         resume: bool,
@@ -125,6 +129,7 @@ fn main() -> Result<()> {
             config,
             actors,
             run_id,
+            seed,
             resume,
             transport,
             device,
@@ -137,6 +142,7 @@ fn main() -> Result<()> {
             let opts = launch::LaunchOptions {
                 actors,
                 run_id,
+                seed,
                 resume,
                 transport,
                 device,

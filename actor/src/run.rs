@@ -11,7 +11,7 @@ use common::config::replay::TransportKind;
 use common::config::train::TrainConfig;
 use common::nn::extractor::ObsBatch;
 use common::nn::policy::Policy;
-use common::obs::{Observation, Transition, ACTION_DIM};
+use common::obs::{Observation, Transition, ACTION_DIM, DEMO_POLICY_VERSION};
 use common::transport::grpc::{GrpcTransitionSink, GrpcWeightsSubscriber};
 use common::transport::shm::{ShmOptions, ShmTransitionSink, ShmWeightsSubscriber};
 use common::transport::{PolicyWeights, TransitionSink, WeightsSubscriber};
@@ -135,6 +135,40 @@ impl ActingPolicy {
     }
 }
 
+/// Demonstration episodes: a `run.demo_fraction` of the episodes, drawn from a seeded stream,
+/// are driven by the privileged scripted oracle with Gaussian action noise. Their transitions
+/// are ordinary ones (the policy's observation, the oracle's action), so the replay buffer
+/// holds successful grasps from the start (DDPGfD's demonstrations in replay).
+struct Demonstrations {
+    fraction: f64,
+    rng: ChaCha8Rng,
+    noise: Normal<f32>,
+    oracle: crate::scripted::ScriptedPolicy,
+}
+
+impl Demonstrations {
+    fn new(cfg: &TrainConfig, seed: u64) -> Self {
+        Self {
+            fraction: cfg.run.demo_fraction,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            noise: Normal::new(0.0, cfg.run.demo_action_noise_std as f32).expect("validated std"),
+            oracle: Default::default(),
+        }
+    }
+
+    /// Whether the episode starting now is a demonstration.
+    fn start_episode(&mut self) -> bool {
+        self.oracle.reset();
+        self.fraction > 0.0 && self.rng.random_bool(self.fraction)
+    }
+
+    fn act(&mut self, env: &GraspEnv) -> [f32; ACTION_DIM] {
+        self.oracle
+            .act(env)
+            .map(|a| (a + self.noise.sample(&mut self.rng)).clamp(-1.0, 1.0))
+    }
+}
+
 /// Runs actor `actor_id` until `stop` is set (SIGTERM) or `max_steps` env steps are done.
 pub fn run(
     cfg: &TrainConfig,
@@ -151,6 +185,7 @@ pub fn run(
     let mut weights =
         conn.with_backoff("the weights stream", deadline, || conn.weights(actor_id))?;
     let mut policy = ActingPolicy::new(seed ^ 0xac70, cfg.learner.action_noise_std);
+    let mut demos = Demonstrations::new(cfg, seed ^ 0xde70);
     let (mut steps, mut episode) = (0u64, 0u64);
     let started = Instant::now();
     let mut obs = env.reset(None);
@@ -179,15 +214,22 @@ pub fn run(
         }
         let episode_id = ((actor_id as u64) << 40) | episode;
         let mut ret = 0.0f64;
+        let demo = demos.start_episode();
         for step in 0.. {
-            let action = policy.act(&obs, false)?;
+            let action = match demo {
+                true => demos.act(&env),
+                false => policy.act(&obs, false)?,
+            };
             let r = env.step(action);
             ret += r.reward as f64;
             let t = Transition {
                 actor_id,
                 episode_id,
                 step,
-                policy_version: policy.version,
+                policy_version: match demo {
+                    true => DEMO_POLICY_VERSION,
+                    false => policy.version,
+                },
                 obs,
                 action,
                 reward: r.reward,
@@ -217,6 +259,7 @@ pub fn run(
                     ep_len = r.info.steps,
                     success = r.info.success,
                     stages = r.info.stages.count(),
+                    demo,
                     fps = steps as f64 / started.elapsed().as_secs_f64(),
                     "episode"
                 );

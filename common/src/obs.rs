@@ -23,6 +23,10 @@ pub const OBJECT_STATE_RANGE: f32 = 1.0;
 /// Frames per observation (current and previous).
 pub const STACK: usize = 2;
 
+/// The `policy_version` of a transition whose action the scripted oracle chose (a
+/// demonstration, `run.demo_fraction`); 0 is the random warm-up, others the learner's versions.
+pub const DEMO_POLICY_VERSION: u64 = u64::MAX;
+
 /// A point cloud in the arm base frame: `xyz` always, `rgb` in [0, 1] when colour is on.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct PointCloud {

@@ -50,6 +50,8 @@ pub struct StepStats {
     pub actor_loss: Option<Tensor>,
     pub ent_coef: Option<Tensor>,
     pub ent_coef_loss: Option<Tensor>,
+    /// Further `train/*` values of this step (scalar tensors), by metric name.
+    pub diagnostics: Vec<(&'static str, Tensor)>,
 }
 
 /// Means over a training round, named like SB3's `train/*` metrics.
@@ -61,6 +63,8 @@ pub struct TrainStats {
     pub ent_coef_loss: f64,
     pub learning_rate: f64,
     pub n_updates: u64,
+    /// Means of the steps' [`StepStats::diagnostics`], by metric name.
+    pub diagnostics: Vec<(&'static str, f64)>,
 }
 
 impl Agent {
@@ -275,6 +279,7 @@ impl Agent {
             actor_loss: Some(actor_loss),
             ent_coef: Some(ent_coef),
             ent_coef_loss,
+            diagnostics: Vec::new(),
         }
     }
 
@@ -340,5 +345,25 @@ fn summarise(steps: &[StepStats], lr: f64, n_updates: u64) -> TrainStats {
         ),
         learning_rate: lr,
         n_updates,
+        diagnostics: steps
+            .first()
+            .map(|first| {
+                let names = first.diagnostics.iter().map(|(name, _)| *name);
+                names
+                    .enumerate()
+                    .map(|(i, name)| {
+                        (
+                            name,
+                            mean(
+                                steps
+                                    .iter()
+                                    .filter_map(|s| s.diagnostics.get(i).map(|d| &d.1))
+                                    .collect(),
+                            ),
+                        )
+                    })
+                    .collect()
+            })
+            .unwrap_or_default(),
     }
 }

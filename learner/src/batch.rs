@@ -2,19 +2,21 @@
 
 use anyhow::{bail, Result};
 use common::nn::extractor::ObsBatch;
-use common::obs::{Observation, Transition};
+use common::obs::{Observation, Transition, DEMO_POLICY_VERSION};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 use tch::{Device, Tensor};
 
-/// A training batch: `actions` [B, A], `rewards` and `terminated` [B, 1] (float 0/1).
+/// A training batch: `actions` [B, A], `rewards`, `terminated` and `demo` [B, 1] (float 0/1;
+/// `demo`: the scripted oracle chose the action).
 pub struct Batch {
     pub obs: ObsBatch,
     pub actions: Tensor,
     pub rewards: Tensor,
     pub terminated: Tensor,
+    pub demo: Tensor,
     pub next_obs: ObsBatch,
 }
 
@@ -38,10 +40,13 @@ pub fn collate(transitions: &[Transition], action_dim: usize, device: Device) ->
     let mut actions = Vec::with_capacity(transitions.len() * action_dim);
     let mut rewards = Vec::with_capacity(transitions.len());
     let mut terminated = Vec::with_capacity(transitions.len());
+    let mut demo = Vec::with_capacity(transitions.len());
+    let flag = |b: bool| if b { 1.0f32 } else { 0.0 };
     for t in transitions {
         actions.extend_from_slice(&t.action[..action_dim]);
         rewards.push(t.reward);
-        terminated.push(if t.terminated { 1.0f32 } else { 0.0 });
+        terminated.push(flag(t.terminated));
+        demo.push(flag(t.policy_version == DEMO_POLICY_VERSION));
     }
     let col = |v: Vec<f32>| Tensor::from_slice(&v).view([b, 1]).to_device(device);
     Ok(Batch {
@@ -51,6 +56,7 @@ pub fn collate(transitions: &[Transition], action_dim: usize, device: Device) ->
             .to_device(device),
         rewards: col(rewards),
         terminated: col(terminated),
+        demo: col(demo),
         next_obs: obs_batch(transitions.iter().map(|t| &t.next_obs), device)?,
     })
 }

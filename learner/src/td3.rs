@@ -63,5 +63,6 @@ pub fn update(agent: &mut Agent, batch: &Batch) -> StepStats {
         actor_loss,
         ent_coef: None,
         ent_coef_loss: None,
+        diagnostics: Vec::new(),
     }
 }

@@ -36,19 +36,57 @@ pub fn update(agent: &mut Agent, batch: &Batch) -> StepStats {
     let critic_loss = quantile_huber_loss(&current, &target);
     agent.critic_step(&critic_loss);
 
-    // 5. Actor step on the mean of all atoms of the updated critics (no truncation).
+    // 5. Actor step on the mean of all atoms of the updated critics (no truncation), plus
+    //    the Q-filtered behaviour cloning of demonstrations when `bc_coef > 0`.
     let critic_features = tch::no_grad(|| agent.critic.features(&batch.obs, &features));
+    let bc_coef = agent.cfg.bc_coef;
+    let mut diagnostics: Vec<(&'static str, Tensor)> = Vec::new();
     let actor_loss = agent.actor_step(|a| {
-        let qf_pi = a
-            .critic
-            .forward(&critic_features, &actions_pi)
-            .mean_dim(2, false, Kind::Float)
-            .mean_dim(1, true, Kind::Float);
-        (&ent_coef * &log_prob - qf_pi).mean(Kind::Float)
+        let q = |actions: &Tensor| {
+            a.critic
+                .forward(&critic_features, actions)
+                .mean_dim(2, false, Kind::Float)
+                .mean_dim(1, true, Kind::Float)
+        };
+        let qf_pi = q(&actions_pi);
+        let rl = (&ent_coef * &log_prob - &qf_pi).mean(Kind::Float);
+        let q_pi = qf_pi.detach();
+        diagnostics.push(("train/q_pi_mean", q_pi.mean(Kind::Float)));
+        if bc_coef == 0.0 {
+            return rl;
+        }
+        let q_demo = tch::no_grad(|| q(&batch.actions));
+        let mean_action = a.actor.deterministic(&features);
+        let (bc, kept) = q_filtered_bc(&mean_action, batch, &q_demo, &q_pi);
+        diagnostics.push(("train/demo_fraction", batch.demo.mean(Kind::Float)));
+        diagnostics.push(("train/bc_loss", bc.detach()));
+        diagnostics.push(("train/bc_kept", kept));
+        rl + bc_coef * q_pi.abs().mean(Kind::Float) * bc
     });
 
     // 6. Target update.
-    agent.finish_entropy_step(critic_loss, actor_loss, ent_coef, ent_coef_loss)
+    let mut stats = agent.finish_entropy_step(critic_loss, actor_loss, ent_coef, ent_coef_loss);
+    stats.diagnostics = diagnostics;
+    stats
+}
+
+/// Nair et al. 2018's behaviour-cloning term: the mean over the batch's demonstrations of
+/// `||mu(s) - a_demo||^2`, counting only those the critic rates above the policy's own action
+/// (`q_demo > q_pi`, the Q-filter); 0 without demonstrations. Also the fraction of the
+/// demonstrations the filter kept.
+pub fn q_filtered_bc(
+    mean_action: &Tensor,
+    batch: &Batch,
+    q_demo: &Tensor,
+    q_pi: &Tensor,
+) -> (Tensor, Tensor) {
+    let kept = &batch.demo * q_demo.gt_tensor(q_pi).to_kind(Kind::Float);
+    let sq = (mean_action - &batch.actions)
+        .square()
+        .sum_dim_intlist(1, true, Kind::Float);
+    let demos = batch.demo.sum(Kind::Float).clamp_min(1.0);
+    let kept_fraction = kept.sum(Kind::Float).detach() / &demos;
+    ((sq * kept).sum(Kind::Float) / demos, kept_fraction)
 }
 
 /// Pools the target atoms [B, n_critics, n_quantiles] into [B, n_critics * n_quantiles], sorts
@@ -244,5 +282,31 @@ mod tests {
         for isa in Isa::supported() {
             assert_eq!(run(isa), plain, "{isa:?}");
         }
+    }
+
+    /// The BC term on hand-computed values: two demonstrations, one rejected by the Q-filter,
+    /// and one non-demonstration that never counts.
+    #[test]
+    fn q_filtered_bc_on_hand_computed_values() {
+        let t = |v: &[f32], cols: i64| Tensor::from_slice(v).view([-1, cols]);
+        let batch = Batch {
+            obs: common::nn::extractor::ObsBatch {
+                vector: Tensor::zeros([3, 1], (Kind::Float, Device::Cpu)),
+                visual: common::nn::extractor::VisualBatch::None,
+            },
+            actions: t(&[1.0, 0.0, 0.0, 1.0, 0.5, 0.5], 2),
+            rewards: t(&[0.0; 3], 1),
+            terminated: t(&[0.0; 3], 1),
+            demo: t(&[1.0, 1.0, 0.0], 1),
+            next_obs: common::nn::extractor::ObsBatch {
+                vector: Tensor::zeros([3, 1], (Kind::Float, Device::Cpu)),
+                visual: common::nn::extractor::VisualBatch::None,
+            },
+        };
+        let mean_action = t(&[0.0, 0.0, 0.0, 0.0, 0.0, 0.0], 2);
+        // Demo 0: Q 2 > 1, kept, ||(0,0)-(1,0)||^2 = 1; demo 1: Q 0 < 1, filtered; row 2: no demo.
+        let (q_demo, q_pi) = (t(&[2.0, 0.0, 9.0], 1), t(&[1.0, 1.0, 1.0], 1));
+        let (bc, kept) = q_filtered_bc(&mean_action, &batch, &q_demo, &q_pi);
+        assert_eq!((bc.double_value(&[]), kept.double_value(&[])), (0.5, 0.5));
     }
 }

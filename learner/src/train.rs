@@ -111,6 +111,12 @@ impl Window {
         self.sum.ent_coef_loss += s.ent_coef_loss;
         self.sum.learning_rate = s.learning_rate;
         self.sum.n_updates = s.n_updates;
+        for &(name, v) in &s.diagnostics {
+            match self.sum.diagnostics.iter_mut().find(|d| d.0 == name) {
+                Some(d) => d.1 += v,
+                None => self.sum.diagnostics.push((name, v)),
+            }
+        }
         self.rounds += 1;
     }
 
@@ -123,6 +129,9 @@ impl Window {
             ent_coef_loss: self.sum.ent_coef_loss / n,
             learning_rate: self.sum.learning_rate,
             n_updates: self.sum.n_updates,
+            diagnostics: (self.sum.diagnostics.iter())
+                .map(|&(name, v)| (name, v / n))
+                .collect(),
         }
     }
 }
@@ -227,6 +236,9 @@ fn log_metrics(
         log.record("train/ent_coef_loss", train.ent_coef_loss);
         log.record("train/learning_rate", train.learning_rate);
         log.record("train/n_updates", train.n_updates as f64);
+        for &(name, v) in &train.diagnostics {
+            log.record(name, v);
+        }
     }
     log.dump(stats.total_inserted)
 }

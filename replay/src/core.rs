@@ -334,7 +334,9 @@ impl Core {
                         // Stored on receipt (iceoryx2, tests); gRPC streams note arrivals themselves.
                         a.last_seen_unix_ms = now_ms;
                     }
-                    a.last_policy_version = header.policy_version;
+                    if header.policy_version != common::obs::DEMO_POLICY_VERSION {
+                        a.last_policy_version = header.policy_version;
+                    }
                     if a.host.is_empty() && !host.is_empty() {
                         a.host = host.to_string();
                     }

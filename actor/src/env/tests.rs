@@ -301,3 +301,21 @@ fn arm_stops_at_a_hill_instead_of_entering_it() {
         "stopped at {hill_z}, the floor is at {flat_z}"
     );
 }
+
+/// §4.2: the number of rocks is randomised, 1 to `rocks.count`, unless switched off.
+#[test]
+fn rock_count_is_drawn_from_one_to_the_most() {
+    let counts = |cfg: EnvConfig| {
+        let mut e = GraspEnv::new(cfg, 0).unwrap();
+        (0..24)
+            .map(|s| {
+                e.reset(Some(s));
+                e.sim().rocks.len()
+            })
+            .collect::<std::collections::BTreeSet<_>>()
+    };
+    assert_eq!(counts(EnvConfig::default()), (1..=4).collect());
+    let mut fixed = EnvConfig::default();
+    fixed.randomize.rock_count = false;
+    assert_eq!(counts(fixed), [4].into());
+}

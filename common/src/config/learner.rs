@@ -125,6 +125,12 @@ pub struct LearnerConfig {
     pub ent_coef_init: f64,
     /// Target entropy of the automatic entropy coefficient; `None`: -dim(A).
     pub target_entropy: Option<f64>,
+    /// Behaviour cloning of demonstrations (`run.demo_fraction`) in the actor loss, filtered by
+    /// the critic (Nair et al. 2018's Q-filter: only where Q(s, a_demo) > Q(s, pi(s))) and
+    /// weighted by mean |Q| as TD3+BC (Fujimoto & Gu 2021) does, so this coefficient does not
+    /// depend on the reward scale: `bc_coef * mean|Q| * mean_demo ||mu(s) - a_demo||^2`.
+    /// 0 (the thesis): pure TQC.
+    pub bc_coef: f64,
     /// One feature extractor owned by the actor, critics get detached features (the reference);
     /// `false`: the critics own a second extractor trained by the critic loss.
     pub share_features_extractor: bool,
@@ -153,6 +159,7 @@ impl Default for LearnerConfig {
             net_arch: vec![512, 512],
             n_critics: 2,
             action_noise_std: 0.025,
+            bc_coef: 0.0,
             ent_coef_auto: true,
             ent_coef_init: 1.0,
             target_entropy: None,
@@ -244,6 +251,7 @@ impl Validate for LearnerConfig {
         }
         check_range(prefix, "n_critics", self.n_critics, 1, 100)?;
         check_range(prefix, "action_noise_std", self.action_noise_std, 0.0, 10.0)?;
+        check_range(prefix, "bc_coef", self.bc_coef, 0.0, 1e3)?;
         check_range(prefix, "ent_coef_init", self.ent_coef_init, 1e-12, 1e6)?;
         if let Some(t) = self.target_entropy {
             check_range(prefix, "target_entropy", t, -1e6, 1e6)?;

@@ -35,6 +35,12 @@ pub struct RunConfig {
     pub checkpoint_every: u64,
     /// Log `rollout/*` and `train/*` metrics every this many environment steps.
     pub log_every: u64,
+    /// Demonstrations in replay (DDPGfD, Večerík et al. 2017; Nair et al. 2018): the fraction of
+    /// each actor's training episodes driven by the scripted grasping oracle, which uses the
+    /// simulator's privileged state (the policy never sees it). 0 (the thesis): none.
+    pub demo_fraction: f64,
+    /// Std of the Gaussian noise on the oracle's actions in demonstrations (action units).
+    pub demo_action_noise_std: f64,
 }
 
 impl Default for RunConfig {
@@ -49,6 +55,8 @@ impl Default for RunConfig {
             eval_seed: 1_000_000,
             checkpoint_every: 5_000,
             log_every: 1_000,
+            demo_fraction: 0.0,
+            demo_action_noise_std: 0.03,
         }
     }
 }
@@ -76,6 +84,14 @@ impl Validate for RunConfig {
             self.checkpoint_every,
             1,
             u64::MAX,
+        )?;
+        check_range(prefix, "demo_fraction", self.demo_fraction, 0.0, 1.0)?;
+        check_range(
+            prefix,
+            "demo_action_noise_std",
+            self.demo_action_noise_std,
+            0.0,
+            2.0,
         )?;
         check_range(prefix, "log_every", self.log_every, 1, u64::MAX)
     }
