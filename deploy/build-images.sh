@@ -34,10 +34,11 @@ if [[ ${SKIP_CARGO:-0} != 1 ]]; then
   bash scripts/setup.sh
   # Two builds: cargo unifies features across the packages of one build, and actor/learner turn on
   # common's `nn` (libtorch); built on their own, replay and the launcher link no libtorch.
+  # The launcher's `experiment` command (default feature) needs the learner crate: the images'
+  # launcher is built without it.
   cargo build --release --locked -p learner -p actor --bins
-  no_torch=(-p replay)
-  grep -q '^name = "lunar-grasp"' Cargo.toml && no_torch+=(-p lunar-grasp)
-  cargo build --release --locked "${no_torch[@]}" --bins
+  cargo build --release --locked -p replay --bins
+  cargo build --release --locked -p lunar-grasp --no-default-features --bins
   phase "cargo build --release"
 fi
 

@@ -1,5 +1,6 @@
 //! `lunar-grasp`: runs distributed grasping training on this machine and reports its status.
 
+#[cfg(feature = "experiment")]
 mod experiment;
 mod launch;
 mod status;
@@ -57,6 +58,7 @@ enum Command {
         #[arg(long)]
         quiet: bool,
     },
+    #[cfg(feature = "experiment")]
     /// Every config × seed as a local run (a few at a time; a second call resumes), then a
     /// comparison table: per config the final evaluation's success rate and mean reward over
     /// seeds (mean ± sample std, 95% CI); per pair the difference in success (bootstrap 95% CI,
@@ -151,6 +153,7 @@ fn main() -> Result<()> {
             let dir = launch::train(cfg, &opts)?;
             println!("run finished: {}", dir.display());
         }
+        #[cfg(feature = "experiment")]
         Command::Experiment {
             configs,
             seeds,
