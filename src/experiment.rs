@@ -226,6 +226,7 @@ fn run_all(runs: &[PlannedRun], parallel: usize, opts: &ExperimentOptions) -> Re
                     transport: opts.transport.clone(),
                     device: opts.device.clone(),
                     quiet: true,
+                    summary: false,
                 };
                 let started = Instant::now();
                 match launch::train(r.cfg.clone(), &launch) {

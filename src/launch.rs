@@ -13,6 +13,7 @@ use common::config::train::TrainConfig;
 use common::transport::grpc::GrpcStatusClient;
 use indicatif::{ProgressBar, ProgressStyle};
 
+use crate::run_summary;
 use crate::supervisor::{ProcessSpec, Supervisor};
 
 /// Options of a local run besides its config file.
@@ -25,6 +26,8 @@ pub struct LaunchOptions {
     pub transport: String,
     pub device: String,
     pub quiet: bool,
+    /// Print the end-of-run summary (`lunar-grasp experiment` prints its own table instead).
+    pub summary: bool,
 }
 
 /// The `actor`, `learner` and `replay` binaries next to this one.
@@ -142,8 +145,10 @@ fn specs(
     Ok(out)
 }
 
-/// Runs training to the end (or Ctrl-C) and returns the run directory.
+/// Runs training to the end (or Ctrl-C), prints the end-of-run summary and returns the run
+/// directory.
 pub fn train(mut cfg: TrainConfig, opts: &LaunchOptions) -> Result<PathBuf> {
+    let started = Instant::now();
     if let Some(n) = opts.actors {
         cfg.run.actors = n;
     }
@@ -198,7 +203,8 @@ pub fn train(mut cfg: TrainConfig, opts: &LaunchOptions) -> Result<PathBuf> {
         cfg.run.actors,
         run_dir.display()
     );
-    if opts.quiet {
+    // A hidden bar (quiet, or no terminal) drops its lines: print the header directly.
+    if bar.is_hidden() {
         eprintln!("{header}");
     } else {
         bar.println(header);
@@ -206,9 +212,18 @@ pub fn train(mut cfg: TrainConfig, opts: &LaunchOptions) -> Result<PathBuf> {
     let client = common::auth::ClientOptions::load(&cfg.replay.auth)?;
     let mut status = GrpcStatusClient::connect_with(&format!("http://127.0.0.1:{port}"), &client)?;
     let mut last_poll = Instant::now() - Duration::from_secs(5);
+    // Without a terminal (a pipe, nohup, CI) the bar is hidden: a progress line every 10 s.
+    let plain_progress = !opts.quiet && !std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let mut last_line = Instant::now();
+    let mut counters = run_summary::Counters::default();
     let outcome = loop {
         if stop.load(Ordering::Relaxed) {
-            bar.println("stopping (Ctrl-C): learner, actors, replay; checkpoints are written");
+            let msg = "stopping (Ctrl-C): actors, learner, replay; checkpoints are written";
+            if bar.is_hidden() {
+                eprintln!("{msg}");
+            } else {
+                bar.println(msg);
+            }
             break Ok(());
         }
         match sup.poll() {
@@ -225,22 +240,68 @@ pub fn train(mut cfg: TrainConfig, opts: &LaunchOptions) -> Result<PathBuf> {
         if last_poll.elapsed() >= Duration::from_secs(1) {
             last_poll = Instant::now();
             if let Ok(s) = status.get() {
-                bar.set_position(s.global_env_steps.min(total));
-                bar.set_message(format!(
+                counters = run_summary::Counters {
+                    env_steps: s.global_env_steps,
+                    gradient_steps: s.gradient_steps,
+                };
+                let fields = format!(
                     "| {} grad steps | ep_rew {:.1} | success {:.2} | reach {:.2} | {} actors",
                     s.gradient_steps,
                     s.mean_reward,
                     s.success_rate,
                     s.stage_rates.map(|r| r.reach).unwrap_or(0.0),
                     s.actors.len()
-                ));
+                );
+                if plain_progress && last_line.elapsed() >= Duration::from_secs(10) {
+                    last_line = Instant::now();
+                    let t = started.elapsed().as_secs();
+                    eprintln!(
+                        "{:02}:{:02}:{:02} {}/{total} env steps {fields}",
+                        t / 3600,
+                        t / 60 % 60,
+                        t % 60,
+                        s.global_env_steps.min(total)
+                    );
+                }
+                bar.set_position(s.global_env_steps.min(total));
+                bar.set_message(fields);
             }
         }
         std::thread::sleep(Duration::from_millis(100));
     };
-    sup.stop(&["learner"], Duration::from_secs(120));
+    // Clients first (a stopping actor gives up a send the rate limiter holds back), then the
+    // learner (its checkpoint at the interrupt), then replay (its checkpoint).
     sup.stop(&["actor"], Duration::from_secs(10));
+    sup.stop(&["learner"], Duration::from_secs(120));
     sup.stop(&["replay"], Duration::from_secs(60));
-    bar.finish();
-    outcome.map(|_| run_dir)
+    bar.finish_and_clear();
+    outcome?;
+    if stop.load(Ordering::Relaxed) {
+        eprintln!(
+            "run {} stopped: checkpoints in {}/checkpoints; continue with --resume",
+            cfg.run.run_id,
+            run_dir.display()
+        );
+    } else if opts.summary {
+        let final_eval: Option<serde_json::Value> =
+            std::fs::read_to_string(run_dir.join("final_eval.json"))
+                .ok()
+                .and_then(|s| serde_json::from_str(&s).ok());
+        let random = final_eval
+            .as_ref()
+            .and_then(|e| run_summary::random_baseline(&sibling("actor").ok()?, &cfg_file, e));
+        print!(
+            "{}",
+            run_summary::render(
+                &run_dir,
+                &cfg.run.run_id,
+                &cfg_file,
+                started.elapsed(),
+                counters,
+                final_eval.as_ref(),
+                random.as_ref(),
+            )
+        );
+    }
+    Ok(run_dir)
 }

@@ -3,6 +3,7 @@
 #[cfg(feature = "experiment")]
 mod experiment;
 mod launch;
+mod run_summary;
 mod status;
 mod supervisor;
 
@@ -149,9 +150,9 @@ fn main() -> Result<()> {
                 transport,
                 device,
                 quiet,
+                summary: true,
             };
-            let dir = launch::train(cfg, &opts)?;
-            println!("run finished: {}", dir.display());
+            launch::train(cfg, &opts)?;
         }
         #[cfg(feature = "experiment")]
         Command::Experiment {

@@ -42,6 +42,7 @@ fn scratch(name: &str) -> PathBuf {
     dir
 }
 
+/// `resume` also captures the launcher's output (the end-of-run summary).
 fn launch(dir: &Path, run_id: &str, resume: bool) -> Child {
     std::fs::write(dir.join("run.toml"), CONFIG).unwrap();
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_lunar-grasp"));
@@ -49,7 +50,9 @@ fn launch(dir: &Path, run_id: &str, resume: bool) -> Child {
         "train", "--quiet", "--config", "run.toml", "--run-id", run_id,
     ]);
     if resume {
-        cmd.arg("--resume");
+        cmd.arg("--resume")
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped());
     }
     cmd.spawn().expect("lunar-grasp runs")
 }
@@ -139,7 +142,34 @@ fn local_run_trains_evaluates_checkpoints_and_resumes() {
     let exit = wait_for("the run to finish", Duration::from_secs(300), || {
         child.try_wait().unwrap()
     });
-    assert!(exit.success(), "launcher exit {exit}");
+    let mut out = String::new();
+    let mut err = String::new();
+    use std::io::Read;
+    child
+        .stdout
+        .take()
+        .unwrap()
+        .read_to_string(&mut out)
+        .unwrap();
+    child
+        .stderr
+        .take()
+        .unwrap()
+        .read_to_string(&mut err)
+        .unwrap();
+    assert!(exit.success(), "launcher exit {exit}: {err}");
+    // A normal end: the summary with the final evaluation beside the random policy, and no
+    // process had to be killed.
+    for want in [
+        "final evaluation",
+        "policy ",
+        "random ",
+        "policy export:",
+        "next:",
+    ] {
+        assert!(out.contains(want), "no `{want}` in the summary:\n{out}");
+    }
+    assert!(!err.contains("did not stop in time"), "{err}");
 
     let run = dir.join("runs/e2e");
     assert!(run.join("checkpoints/learner/policy.safetensors").exists());

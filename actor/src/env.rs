@@ -9,9 +9,10 @@ use std::time::Instant;
 use common::config::env::EnvConfig;
 use common::config::vision::ObservationKind;
 use common::config::{ConfigError, Validate};
+use common::nn::perception::ObjectEstimator;
 use common::obs::{
-    Frame, Observation, Stages, ACTION_DIM, OBJECT_STATE_DIM, OBJECT_STATE_RANGE, PROPRIO_DIM,
-    STACK,
+    Frame, Observation, Stages, Visual, ACTION_DIM, OBJECT_STATE_DIM, OBJECT_STATE_RANGE,
+    PROPRIO_DIM, STACK,
 };
 use nalgebra::Vector3;
 use rand::{Rng, SeedableRng};
@@ -62,6 +63,8 @@ pub struct EnvTimings {
     pub render_ms: f64,
     pub pointcloud_ms: f64,
     pub octree_ms: f64,
+    /// The perception network of `observation = "estimated_state"`.
+    pub perception_ms: f64,
 }
 
 pub struct GraspEnv {
@@ -80,6 +83,8 @@ pub struct GraspEnv {
     done: bool,
     gripper_closed: bool,
     scene: Vec<SceneObject>,
+    /// The frozen perception network of `observation = "estimated_state"`.
+    perception: Option<ObjectEstimator>,
     pub timings: EnvTimings,
 }
 
@@ -94,6 +99,14 @@ impl GraspEnv {
         let sim = SimWorld::build(&cfg, &mut rng, q0);
         let vision = VisionPipeline::new(&cfg.vision);
         let camera = vision.random_camera(&mut rng);
+        let perception = match (&cfg.vision.observation, &cfg.vision.perception) {
+            (ObservationKind::EstimatedState, Some(file)) => {
+                Some(ObjectEstimator::load(file, tch::Device::Cpu).map_err(|e| {
+                    ConfigError::invalid("env.vision.perception", file.display(), format!("{e:#}"))
+                })?)
+            }
+            _ => None,
+        };
         let mut env = Self {
             curriculum: Curriculum::new(cfg.curriculum.clone()),
             sun: Sun {
@@ -112,6 +125,7 @@ impl GraspEnv {
             gripper_closed: false,
             scene: Vec::new(),
             timings: EnvTimings::default(),
+            perception,
         };
         env.start_episode(first, false);
         Ok(env)
@@ -266,10 +280,27 @@ impl GraspEnv {
         self.timings.pointcloud_ms += t.pointcloud_ms;
         self.timings.octree_ms += t.octree_ms;
         let mut vector = self.proprioception().to_vec();
-        if self.cfg.vision.observation == ObservationKind::State {
-            vector.extend(self.object_state());
+        match (self.cfg.vision.observation, &self.perception, visual) {
+            (ObservationKind::State, _, visual) => {
+                vector.extend(self.object_state());
+                Arc::new(Frame { visual, vector })
+            }
+            (ObservationKind::EstimatedState, Some(net), Visual::Octree(tree)) => {
+                let start = Instant::now();
+                // A frame the network cannot read (it validated when built) estimates zeros.
+                let estimate = net.estimate(&tree, &vector).unwrap_or_else(|e| {
+                    tracing::warn!("perception: {e:#}");
+                    [0.0; OBJECT_STATE_DIM]
+                });
+                self.timings.perception_ms += start.elapsed().as_secs_f64() * 1e3;
+                vector.extend(estimate.map(|v| v.clamp(-OBJECT_STATE_RANGE, OBJECT_STATE_RANGE)));
+                Arc::new(Frame {
+                    visual: Visual::None,
+                    vector,
+                })
+            }
+            (_, _, visual) => Arc::new(Frame { visual, vector }),
         }
-        Arc::new(Frame { visual, vector })
     }
 
     /// Privileged state of the rock nearest to the TCP (each value within

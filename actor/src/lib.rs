@@ -1,6 +1,7 @@
 //! The headless lunar grasping simulator and the acting loop.
 
 pub mod curriculum;
+pub mod dataset;
 pub mod env;
 pub mod evaluate;
 pub mod robot;

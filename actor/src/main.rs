@@ -40,6 +40,10 @@ enum Command {
     Scripted {
         #[arg(long, default_value_t = 50)]
         episodes: u32,
+        /// With `observation = "estimated_state"`: aim at the rock where the perception
+        /// network estimates it instead of its true position (perception's effect on grasping).
+        #[arg(long)]
+        perceived: bool,
         #[arg(long, default_value_t = 0)]
         seed: u64,
         #[arg(long)]
@@ -87,6 +91,19 @@ enum Command {
         seed: u64,
         #[arg(long)]
         json: bool,
+    },
+    /// Frames labelled with the privileged object state (oracle and random behaviour, the
+    /// config's task and randomisation, octree observations) for `learner pretrain-perception`.
+    Dataset {
+        #[arg(long, default_value_t = 20000)]
+        frames: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Environments collecting at once, one thread each (seeds seed, seed + 1, ...).
+        #[arg(long, default_value_t = 1)]
+        workers: usize,
+        #[arg(long)]
+        out: PathBuf,
     },
     /// PNG pictures of what the agent sees after a reset.
     Render {
@@ -167,6 +184,7 @@ fn bench(cfg: EnvConfig, steps: u64, seed: u64, json: bool) -> anyhow::Result<se
             "render": per(t.render_ms),
             "pointcloud": per(t.pointcloud_ms),
             "octree": per(t.octree_ms),
+            "perception": per(t.perception_ms),
             "reset": per(reset_ms),
         },
         "physics_substeps_per_step": (env.config().physics.agent_step / env.config().physics.dt).round(),
@@ -243,15 +261,41 @@ fn main() -> anyhow::Result<()> {
         }
         Command::Scripted {
             episodes,
+            perceived,
             seed,
             json,
         } => {
+            if perceived
+                && cfg.vision.observation != common::config::vision::ObservationKind::EstimatedState
+            {
+                anyhow::bail!("--perceived needs env.vision.observation = \"estimated_state\"");
+            }
             let mut env = GraspEnv::new(cfg, seed)?;
             let start = Instant::now();
-            let report = scripted::evaluate(&mut env, episodes, seed);
+            let report = scripted::evaluate(&mut env, episodes, seed, perceived);
             let mut v = serde_json::to_value(&report)?;
             v["wall_s"] = start.elapsed().as_secs_f64().into();
             print_report(&v, json)?;
+        }
+        Command::Dataset {
+            frames,
+            seed,
+            workers,
+            out,
+        } => {
+            let start = Instant::now();
+            let data = actor::dataset::collect(&cfg, frames, seed, workers)?;
+            data.save(&out)?;
+            let leaves: usize = data.octrees.iter().map(|o| o.keys.len()).sum();
+            print_report(
+                &serde_json::json!({
+                    "frames": data.len(),
+                    "mean_leaves": leaves as f64 / data.len().max(1) as f64,
+                    "out": out,
+                    "wall_s": start.elapsed().as_secs_f64(),
+                }),
+                false,
+            )?;
         }
         Command::Render { seed, out } => {
             std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;

@@ -175,13 +175,18 @@ pub fn run(
     conn: &Connection,
     actor_id: u32,
     max_steps: Option<u64>,
-    stop: &std::sync::atomic::AtomicBool,
+    stop: &std::sync::Arc<std::sync::atomic::AtomicBool>,
 ) -> Result<()> {
     tch::set_num_threads(1);
     let seed = cfg.run.seed * 1000 + actor_id as u64;
     let mut env = GraspEnv::new(cfg.env.clone(), seed).context("environment config")?;
     let deadline = Duration::from_secs(120);
-    let mut sink = conn.with_backoff("the replay service", deadline, || conn.sink(actor_id))?;
+    let connect_sink = || -> Result<Box<dyn TransitionSink>> {
+        let mut sink = conn.sink(actor_id)?;
+        sink.set_stop(stop.clone());
+        Ok(sink)
+    };
+    let mut sink = conn.with_backoff("the replay service", deadline, &connect_sink)?;
     let mut weights =
         conn.with_backoff("the weights stream", deadline, || conn.weights(actor_id))?;
     let mut policy = ActingPolicy::new(seed ^ 0xac70, cfg.learner.action_noise_std);
@@ -244,7 +249,7 @@ pub fn run(
                     break 'episodes;
                 }
                 tracing::warn!("sending transition: {e:#}; reconnecting");
-                sink = conn.with_backoff("the replay service", deadline, || conn.sink(actor_id))?;
+                sink = conn.with_backoff("the replay service", deadline, &connect_sink)?;
                 ack = sink.send(&t);
             }
             if ack.is_ok_and(|a| a.should_wait) {
@@ -344,11 +349,22 @@ pub fn evaluate_loop(
                     .unwrap_or([0.0; ACTION_DIM])
             },
         );
+        let s = &report.stage_rates;
         tracing::info!(
             at,
             version = w.version,
+            protocol = ?protocol,
+            episodes = report.episodes,
+            success_rate = report.success_rate.value,
+            success_ci_low = report.success_rate.ci95[0],
+            success_ci_high = report.success_rate.ci95[1],
+            mean_reward = report.mean_reward.value,
+            mean_ep_length = report.mean_ep_length,
+            reach = s.reach.value,
+            touch = s.touch.value,
+            grasp = s.grasp.value,
+            lift = s.lift.value,
             secs = started.elapsed().as_secs_f64(),
-            ?report,
             "evaluation"
         );
         if protocol == EvalProtocol::Final {
@@ -359,7 +375,6 @@ pub fn evaluate_loop(
                 tracing::warn!("writing {}: {e}", file.display());
             }
         }
-        let s = &report.stage_rates;
         let e = pb::Evaluation {
             at_timesteps: at,
             episodes: report.episodes,

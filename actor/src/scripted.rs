@@ -1,7 +1,7 @@
 //! A scripted grasping policy with privileged state (true rock and TCP positions): above the
 //! nearest rock, descend, close, lift. It proves that grasping and lifting work in the physics.
 
-use common::obs::{Stages, ACTION_DIM};
+use common::obs::{Stages, ACTION_DIM, PROPRIO_DIM};
 use nalgebra::Vector3;
 use serde::Serialize;
 
@@ -26,6 +26,8 @@ pub struct ScriptedPolicy {
     phase: Phase,
     target: Option<usize>,
     timer: u32,
+    /// Aim where the observation's (estimated) object state puts the nearest rock.
+    pub perceived: bool,
 }
 
 impl Default for ScriptedPolicy {
@@ -34,6 +36,7 @@ impl Default for ScriptedPolicy {
             phase: Phase::Approach,
             target: None,
             timer: 0,
+            perceived: false,
         }
     }
 }
@@ -51,7 +54,10 @@ fn towards(env: &GraspEnv, tcp: Vector3<f32>, goal: Vector3<f32>) -> [f32; 3] {
 
 impl ScriptedPolicy {
     pub fn reset(&mut self) {
-        *self = Self::default();
+        *self = Self {
+            perceived: self.perceived,
+            ..Self::default()
+        };
     }
 
     pub fn act(&mut self, env: &GraspEnv) -> [f32; ACTION_DIM] {
@@ -66,7 +72,13 @@ impl ScriptedPolicy {
                 })
                 .unwrap_or(0)
         });
-        let rock = sim.rock_position(target);
+        let rock = if self.perceived {
+            let v = &env.observation().newest().vector;
+            let d = &v[PROPRIO_DIM..PROPRIO_DIM + 3];
+            tcp + Vector3::new(d[0], d[1], d[2])
+        } else {
+            sim.rock_position(target)
+        };
         let ground = sim.terrain.height_at(rock.x, rock.y);
         let grasp_z = (rock.z + 0.008).max(ground + TCP_ABOVE_GROUND);
         let (gripper, goal) = match self.phase {
@@ -143,8 +155,12 @@ pub struct StageRates {
 }
 
 /// Runs `episodes` episodes with seeds `seed, seed + 1, ...`.
-pub fn evaluate(env: &mut GraspEnv, episodes: u32, seed: u64) -> ScriptedReport {
-    let mut policy = ScriptedPolicy::default();
+/// `perceived`: see [`ScriptedPolicy::perceived`].
+pub fn evaluate(env: &mut GraspEnv, episodes: u32, seed: u64, perceived: bool) -> ScriptedReport {
+    let mut policy = ScriptedPolicy {
+        perceived,
+        ..Default::default()
+    };
     let mut counts = [0u32; 4];
     let (mut successes, mut steps, mut ret) = (0u32, 0u64, 0.0f64);
     for e in 0..episodes {

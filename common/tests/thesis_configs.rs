@@ -127,3 +127,42 @@ fn point_cloud_runs_sections_5_4_and_5_5_use_the_linear_penalty_reference() {
         }
     }
 }
+
+#[test]
+fn state_and_vision_presets_keep_the_full_task() {
+    let defaults = TrainConfig::parse("").unwrap().env;
+    for (name, observation) in [
+        ("state", ObservationKind::State),
+        ("vision_fast", ObservationKind::EstimatedState),
+    ] {
+        let cfg = load(name);
+        let env = &cfg.env;
+        assert_eq!(env.vision.observation, observation, "{name}");
+        assert_eq!(
+            (
+                &env.randomize,
+                &env.rocks,
+                &env.robot,
+                &env.world,
+                &env.action
+            ),
+            (
+                &defaults.randomize,
+                &defaults.rocks,
+                &defaults.robot,
+                &defaults.world,
+                &defaults.action
+            ),
+            "{name}: the thesis' randomisation and rocks"
+        );
+        assert_eq!(cfg.extractor.kind, ExtractorKind::Flat, "{name}");
+    }
+    let vision = load("vision_fast");
+    let weights = vision.env.vision.perception.as_ref().unwrap();
+    assert!(
+        weights.is_absolute(),
+        "{}: resolved against the config's directory",
+        weights.display()
+    );
+    assert!(weights.exists(), "{} is shipped", weights.display());
+}

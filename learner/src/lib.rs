@@ -15,6 +15,7 @@ pub mod metrics;
 pub mod octree_bench;
 mod omp;
 pub mod pendulum;
+pub mod perception;
 pub mod plot;
 pub mod sac;
 mod simd;

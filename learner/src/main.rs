@@ -99,6 +99,24 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Trains the perception network (octree + proprioception -> object state) on frames from
+    /// `actor dataset` and writes its weights for `env.vision.perception`.
+    PretrainPerception {
+        /// Labelled frames (`actor dataset --out`).
+        #[arg(long)]
+        data: PathBuf,
+        /// Output safetensors file.
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 6000)]
+        steps: usize,
+        #[arg(long, default_value_t = 64)]
+        batch: usize,
+        #[arg(long, default_value_t = 1e-3)]
+        lr: f64,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
     /// Learning curves (success rate, mean reward, stage rates) of one or more runs to PNG.
     Plot {
         /// Run directories (each holding progress.csv, e.g. runs/<id>/tb); several = seeds.
@@ -237,6 +255,30 @@ fn main() -> Result<()> {
                     t.elapsed().as_secs_f64()
                 );
             }
+        }
+        Command::PretrainPerception {
+            data,
+            out,
+            steps,
+            batch,
+            lr,
+            seed,
+        } => {
+            let t = std::time::Instant::now();
+            let frames = common::nn::perception::PerceptionDataset::load(&data)?;
+            let cfg = learner::perception::PerceptionTraining {
+                steps,
+                batch,
+                lr,
+                seed,
+            };
+            let report = learner::perception::pretrain(&frames, &cfg, &out)?;
+            let mut v = serde_json::to_value(&report)?;
+            (v["out"], v["wall_s"]) = (
+                out.display().to_string().into(),
+                t.elapsed().as_secs_f64().into(),
+            );
+            println!("{v}");
         }
         Command::Plot { runs, out } => {
             for f in learner::plot::plot_runs(&runs, &out)? {

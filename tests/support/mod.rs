@@ -105,7 +105,10 @@ impl ReplayProcess {
             }
             if std::net::TcpStream::connect_timeout(&self.addr, Duration::from_millis(100)).is_ok()
             {
-                return true;
+                // Another test's service may hold the port (probed free, then taken): ours
+                // then fails to bind and exits, so it must still be alive a moment later.
+                std::thread::sleep(Duration::from_millis(200));
+                return self.child.try_wait().unwrap().is_none();
             }
             std::thread::sleep(Duration::from_millis(50));
         }

@@ -109,7 +109,7 @@ fn actions_move_the_tcp_and_clip_to_workspace() {
 #[test]
 fn scripted_policy_grasps_and_lifts() {
     let mut e = env(0);
-    let report = scripted::evaluate(&mut e, 6, 1000);
+    let report = scripted::evaluate(&mut e, 6, 1000, false);
     println!("{report:?}");
     assert!(report.success_rate >= 0.8, "{report:?}");
 }

@@ -132,7 +132,7 @@ impl VisionPipeline {
         self.render(scene, camera, &mut noise);
         t.render_ms = ms_since(start);
         let visual = match self.cfg.observation {
-            ObservationKind::Octree => {
+            ObservationKind::Octree | ObservationKind::EstimatedState => {
                 let start = Instant::now();
                 self.oriented_cloud(camera, &mut noise);
                 t.pointcloud_ms = ms_since(start);

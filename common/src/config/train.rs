@@ -114,10 +114,23 @@ impl TrainConfig {
             .map_err(|e| anyhow::anyhow!("reading {}: {e}", path.display()))?;
         let mut cfg =
             Self::parse(&text).map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))?;
-        // A relative `extractor.pretrained` is relative to the config file's directory.
-        if let (Some(p), Some(dir)) = (&cfg.extractor.pretrained, path.parent()) {
-            if p.is_relative() {
-                cfg.extractor.pretrained = Some(dir.join(p));
+        // Relative weight files (`extractor.pretrained`, `env.vision.perception`) are relative
+        // to the config file's directory; made absolute, so a copy of the config elsewhere (a
+        // run directory's config.toml) names the same files.
+        let dir = match path.parent() {
+            Some(d) if !d.as_os_str().is_empty() => d,
+            _ => std::path::Path::new("."),
+        };
+        let dir = std::fs::canonicalize(dir).unwrap_or_else(|_| dir.to_path_buf());
+        for file in [
+            &mut cfg.extractor.pretrained,
+            &mut cfg.env.vision.perception,
+        ]
+        .into_iter()
+        .flatten()
+        {
+            if file.is_relative() {
+                *file = dir.join(&*file);
             }
         }
         Ok(cfg)
@@ -181,7 +194,9 @@ impl Validate for TrainConfig {
         let wants = match self.env.vision.observation {
             ObservationKind::Octree => "octree",
             ObservationKind::PointCloud => "pointnet1, pointnet2 or dp3",
-            ObservationKind::None | ObservationKind::State => "flat",
+            ObservationKind::None | ObservationKind::State | ObservationKind::EstimatedState => {
+                "flat"
+            }
         };
         let fits = matches!(
             (self.env.vision.observation, self.extractor.kind),
@@ -191,7 +206,9 @@ impl Validate for TrainConfig {
                     ExtractorKind::Pointnet1 | ExtractorKind::Pointnet2 | ExtractorKind::Dp3
                 )
                 | (
-                    ObservationKind::None | ObservationKind::State,
+                    ObservationKind::None
+                        | ObservationKind::State
+                        | ObservationKind::EstimatedState,
                     ExtractorKind::Flat
                 )
         );

@@ -19,13 +19,18 @@ pub enum ObservationKind {
     /// (see [`crate::obs::OBJECT_STATE_DIM`]). A sanity and quick-check setting: it removes
     /// perception from the problem, so it is not the thesis' vision-based task.
     State,
+    /// The octree is rendered and the frozen perception network `perception` estimates the
+    /// object state from it and the proprioception ([`crate::nn::perception`]); the frame
+    /// carries proprioception plus that estimate, laid out like `State`. The policy sees only
+    /// what the thesis' agent sees; the privileged state is used in training labels only.
+    EstimatedState,
 }
 
 impl ObservationKind {
     /// Values in one frame's vector: proprioception, plus the object state for `State`.
     pub fn frame_vector_dim(self) -> usize {
         crate::obs::PROPRIO_DIM
-            + if self == Self::State {
+            + if matches!(self, Self::State | Self::EstimatedState) {
                 crate::obs::OBJECT_STATE_DIM
             } else {
                 0
@@ -34,7 +39,7 @@ impl ObservationKind {
 
     /// Whether frames carry an image-derived visual part (octree or point cloud).
     pub fn renders(self) -> bool {
-        matches!(self, Self::Octree | Self::PointCloud)
+        matches!(self, Self::Octree | Self::PointCloud | Self::EstimatedState)
     }
 }
 
@@ -103,6 +108,9 @@ pub struct VisionConfig {
     /// Neighbour radius (m) of both normal methods and neighbour limit of the radius method.
     pub normal_radius: f32,
     pub normal_max_neighbours: usize,
+    /// Perception network weights (`learner pretrain-perception`) for
+    /// `observation = "estimated_state"`; never downloaded.
+    pub perception: Option<std::path::PathBuf>,
 }
 
 impl Default for VisionConfig {
@@ -136,6 +144,7 @@ impl Default for VisionConfig {
             normals: NormalMethod::Image,
             normal_radius: 0.05,
             normal_max_neighbours: 10,
+            perception: None,
         }
     }
 }
@@ -190,6 +199,23 @@ impl Validate for VisionConfig {
             }
         }
         check_range(prefix, "volume_edge", self.volume_edge, 0.05, 5.0)?;
+        match (self.observation, &self.perception) {
+            (ObservationKind::EstimatedState, None) => {
+                return Err(ConfigError::invalid(
+                    join(prefix, "perception"),
+                    "(unset)",
+                    "observation = \"estimated_state\" needs the perception network's weights file",
+                ))
+            }
+            (ObservationKind::EstimatedState, Some(_)) | (_, None) => {}
+            (_, Some(p)) => {
+                return Err(ConfigError::invalid(
+                    join(prefix, "perception"),
+                    p.display(),
+                    "is only used with observation = \"estimated_state\"",
+                ))
+            }
+        }
         check_range(prefix, "points", self.points, 1, 65536)?;
         check_range(
             prefix,
@@ -256,5 +282,20 @@ mod tests {
         .unwrap_err();
         assert!(e.to_string().contains("`v.mounts`"), "{e}");
         assert!(from_toml::<VisionConfig>("colour = true").is_err());
+    }
+
+    #[test]
+    fn estimated_state_needs_perception_weights_and_only_it_takes_them() {
+        let e = from_toml::<VisionConfig>("observation = \"estimated_state\"").unwrap_err();
+        assert!(e.to_string().contains("`perception`"), "{e}");
+        let c: VisionConfig =
+            from_toml("observation = \"estimated_state\"\nperception = \"p.safetensors\"").unwrap();
+        assert!(c.observation.renders());
+        assert_eq!(
+            c.observation.frame_vector_dim(),
+            ObservationKind::State.frame_vector_dim()
+        );
+        let e = from_toml::<VisionConfig>("perception = \"p.safetensors\"").unwrap_err();
+        assert!(e.to_string().contains("only used with"), "{e}");
     }
 }

@@ -6,6 +6,7 @@ pub mod layers;
 pub mod mlp;
 pub mod octree_cnn;
 pub mod octree_index;
+pub mod perception;
 pub mod pointnet;
 pub mod pointnet_pretrain;
 pub mod policy;

@@ -123,9 +123,15 @@ fn xavier_conv(path: &nn::Path, name: &str, cin: i64, cout: i64) -> Tensor {
 
 impl OctreeCnn {
     pub fn new(path: &nn::Path, out_dim: i64) -> Self {
+        Self::with_input_channels(path, CHANNELS as i64, out_dim)
+    }
+
+    /// The same network over leaf rows of `in_channels` values (e.g. the features plus
+    /// coordinates, [`super::perception`]); feed it with [`Self::forward_rows`].
+    pub fn with_input_channels(path: &nn::Path, in_channels: i64, out_dim: i64) -> Self {
         let [c4, c3, c2] = CONV_CHANNELS;
         Self {
-            conv4: xavier_conv(path, "conv_d4", CHANNELS as i64, c4),
+            conv4: xavier_conv(path, "conv_d4", in_channels, c4),
             conv3: xavier_conv(path, "conv_d3", c4, c3),
             conv1x1: Linear::new(&(path / "conv1x1_d2"), c3, c2, true),
             fc: Linear::new(&(path / "fc"), c2 * FULL_NODES as i64, out_dim, true),
@@ -134,12 +140,12 @@ impl OctreeCnn {
 
     /// The full depth-2 level after the 1x1 convolution: `[octrees, 64 nodes, 16]`.
     pub fn depth2(&self, batch: &OctreeBatch) -> Tensor {
-        let d3 = pool_children(&octree_conv(
-            &batch.leaf_features,
-            &batch.level4,
-            &self.conv4,
-        ))
-        .relu();
+        self.depth2_rows(&batch.leaf_features, batch)
+    }
+
+    /// [`Self::depth2`] with the leaf rows given (`[leaves + 1, in_channels]`, last row zero).
+    fn depth2_rows(&self, leaf_rows: &Tensor, batch: &OctreeBatch) -> Tensor {
+        let d3 = pool_children(&octree_conv(leaf_rows, &batch.level4, &self.conv4)).relu();
         let d2 = pool_children(&octree_conv(&d3, &batch.level3, &self.conv3)).relu();
         let full = gather_rows(&d2, &batch.full, batch.level3.num_octets - 1);
         self.conv1x1.forward(&full).relu().view([
@@ -150,8 +156,17 @@ impl OctreeCnn {
     }
 
     pub fn forward(&self, batch: &OctreeBatch) -> Tensor {
+        self.forward_rows(&batch.leaf_features, batch)
+    }
+
+    /// [`Self::forward`] with the leaf rows given instead of `batch.leaf_features`.
+    pub fn forward_rows(&self, leaf_rows: &Tensor, batch: &OctreeBatch) -> Tensor {
         self.fc
-            .forward(&self.depth2(batch).view([batch.num_octrees, -1]))
+            .forward(
+                &self
+                    .depth2_rows(leaf_rows, batch)
+                    .view([batch.num_octrees, -1]),
+            )
             .relu()
     }
 }

@@ -31,6 +31,9 @@ pub struct InsertAck {
 /// The actor's end of the transition stream.
 pub trait TransitionSink: Send {
     fn send(&mut self, transition: &Transition) -> anyhow::Result<InsertAck>;
+    /// A flag that, once set (SIGTERM), makes a `send` waiting on the rate limiter give up
+    /// with an error instead of waiting on: a stopping actor never hangs in a send.
+    fn set_stop(&mut self, _stop: std::sync::Arc<std::sync::atomic::AtomicBool>) {}
 }
 
 /// How many batches a batch source's background side holds ahead of `sample` (requested,

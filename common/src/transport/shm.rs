@@ -326,6 +326,7 @@ pub struct ShmTransitionSink {
     ack: InsertAck,
     timeout: Duration,
     last_stats: Instant,
+    stop: Option<std::sync::Arc<std::sync::atomic::AtomicBool>>,
 }
 
 /// How long one publish attempt waits on a full buffer before the sink checks that the
@@ -355,6 +356,7 @@ impl ShmTransitionSink {
             ack: InsertAck::default(),
             timeout: opts.timeout,
             last_stats: Instant::now(),
+            stop: None,
         })
     }
 
@@ -388,6 +390,7 @@ impl TransitionSink for ShmTransitionSink {
         // publishers would be admitted in that order and the last ones starved. Waiting
         // actors race when it opens, each with one transition at a time.
         while self.ack.should_wait {
+            self.check_stop()?;
             if self.last_stats.elapsed() > self.timeout {
                 anyhow::bail!("no stats from the replay service for {:?}", self.timeout);
             }
@@ -405,6 +408,7 @@ impl TransitionSink for ShmTransitionSink {
             match publish_delivered(&self.publisher, &req, PUBLISH_ATTEMPT) {
                 Ok(()) => break,
                 Err(e) => {
+                    self.check_stop()?;
                     self.refresh_ack()?;
                     if self.last_stats.elapsed() > self.timeout {
                         return Err(e.context(format!(
@@ -417,6 +421,21 @@ impl TransitionSink for ShmTransitionSink {
         }
         self.refresh_ack()?;
         Ok(self.ack)
+    }
+
+    fn set_stop(&mut self, stop: std::sync::Arc<std::sync::atomic::AtomicBool>) {
+        self.stop = Some(stop);
+    }
+}
+
+impl ShmTransitionSink {
+    fn check_stop(&self) -> Result<()> {
+        match &self.stop {
+            Some(s) if s.load(std::sync::atomic::Ordering::Relaxed) => {
+                anyhow::bail!("stopping: the transition was not sent")
+            }
+            _ => Ok(()),
+        }
     }
 }
 

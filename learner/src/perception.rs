@@ -1,0 +1,227 @@
+//! `learner pretrain-perception`: supervised regression of the object state (the labels of
+//! `actor dataset`) by the perception network, Adam on the Huber loss in centimetres, with a
+//! held-out tenth of the frames for the report. The trained network is frozen afterwards
+//! (`env.vision.perception`).
+
+use std::path::Path;
+
+use anyhow::{ensure, Result};
+use common::nn::perception::{ObjectEstimator, PerceptionBatch, PerceptionDataset};
+use common::obs::{OBJECT_STATE_DIM, PROPRIO_DIM};
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+use tch::nn::OptimizerConfig;
+use tch::{Device, Kind, Reduction, Tensor};
+
+#[derive(Clone, Debug)]
+pub struct PerceptionTraining {
+    pub steps: usize,
+    pub batch: usize,
+    pub lr: f64,
+    pub seed: u64,
+}
+
+impl Default for PerceptionTraining {
+    fn default() -> Self {
+        Self {
+            steps: 6000,
+            batch: 64,
+            lr: 1e-3,
+            seed: 0,
+        }
+    }
+}
+
+/// Held-out errors of the estimate (m): per component, and of the 3D offset.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct PerceptionReport {
+    pub train_frames: usize,
+    pub test_frames: usize,
+    pub steps: usize,
+    /// Mean training loss over the first and the last tenth of the steps.
+    pub initial_loss: f64,
+    pub final_loss: f64,
+    /// Root mean squared error of dx, dy, dz, lift on the held-out frames.
+    pub rmse: [f64; OBJECT_STATE_DIM],
+    /// Median and 90th percentile of the 3D offset error.
+    pub offset_error_median: f64,
+    pub offset_error_p90: f64,
+    /// The same figures for predicting the training mean (what the network must beat).
+    pub baseline_rmse: [f64; OBJECT_STATE_DIM],
+}
+
+fn batch_of(
+    data: &PerceptionDataset,
+    idx: &[usize],
+    device: Device,
+) -> Result<(PerceptionBatch, Tensor)> {
+    let octrees: Vec<_> = idx.iter().map(|&i| &data.octrees[i]).collect();
+    let mut proprio = Vec::with_capacity(idx.len() * PROPRIO_DIM);
+    let mut labels = Vec::with_capacity(idx.len() * OBJECT_STATE_DIM);
+    for &i in idx {
+        proprio.extend_from_slice(&data.proprio[i * PROPRIO_DIM..(i + 1) * PROPRIO_DIM]);
+        labels.extend_from_slice(&data.labels[i * OBJECT_STATE_DIM..(i + 1) * OBJECT_STATE_DIM]);
+    }
+    let batch = PerceptionBatch::new(&octrees, &proprio, device)?;
+    let labels = Tensor::from_slice(&labels)
+        .view([idx.len() as i64, OBJECT_STATE_DIM as i64])
+        .to_device(device);
+    Ok((batch, labels))
+}
+
+/// Trains a fresh network on `data` and writes it to `out`.
+pub fn pretrain(
+    data: &PerceptionDataset,
+    cfg: &PerceptionTraining,
+    out: &Path,
+) -> Result<PerceptionReport> {
+    ensure!(
+        data.len() >= 20,
+        "{} frames: too few to train and test on",
+        data.len()
+    );
+    tch::manual_seed(cfg.seed as i64);
+    let device = Device::Cpu;
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+    let mut order: Vec<usize> = (0..data.len()).collect();
+    order.shuffle(&mut rng);
+    let test_n = (data.len() / 10).max(1);
+    let (test, train) = order.split_at(test_n);
+    let net = ObjectEstimator::new(device);
+    let mut opt = tch::nn::Adam::default().build(net.var_store(), cfg.lr)?;
+    let tenth = (cfg.steps / 10).max(1);
+    let (mut first, mut last) = (0.0, 0.0);
+    let mut pool: Vec<usize> = Vec::new();
+    for step in 0..cfg.steps {
+        if pool.len() < cfg.batch {
+            pool = train.to_vec();
+            pool.shuffle(&mut rng);
+        }
+        let idx: Vec<usize> = pool.split_off(pool.len() - cfg.batch.min(train.len()));
+        let (batch, labels) = batch_of(data, &idx, device)?;
+        // Cosine decay to a tenth of the rate.
+        let progress = step as f64 / cfg.steps as f64;
+        opt.set_lr(cfg.lr * (0.1 + 0.9 * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos())));
+        // Huber loss in centimetres: robust to the few frames whose nearest rock switches.
+        let loss =
+            (net.forward(&batch) * 100.0).huber_loss(&(labels * 100.0), Reduction::Mean, 1.0);
+        opt.backward_step(&loss);
+        let l = loss.double_value(&[]);
+        if step < tenth {
+            first += l / tenth as f64;
+        }
+        if step >= cfg.steps - tenth {
+            last += l / tenth as f64;
+        }
+        if step % 500 == 0 {
+            tracing::info!(step, loss = l, "pretrain-perception");
+        }
+    }
+    net.save(out)?;
+    let mut report = evaluate(&net, data, test, train)?;
+    (report.steps, report.initial_loss, report.final_loss) = (cfg.steps, first, last);
+    Ok(report)
+}
+
+/// Held-out errors of `net` on `test`, and of the mean of `train` as a baseline.
+fn evaluate(
+    net: &ObjectEstimator,
+    data: &PerceptionDataset,
+    test: &[usize],
+    train: &[usize],
+) -> Result<PerceptionReport> {
+    let label = |i: usize, k: usize| data.labels[i * OBJECT_STATE_DIM + k] as f64;
+    let mean: Vec<f64> = (0..OBJECT_STATE_DIM)
+        .map(|k| train.iter().map(|&i| label(i, k)).sum::<f64>() / train.len() as f64)
+        .collect();
+    let mut sq = [0.0; OBJECT_STATE_DIM];
+    let mut base = [0.0; OBJECT_STATE_DIM];
+    let mut offset_errors = Vec::with_capacity(test.len());
+    for chunk in test.chunks(128) {
+        let (batch, _) = batch_of(data, chunk, Device::Cpu)?;
+        let y = tch::no_grad(|| net.forward(&batch)).to_kind(Kind::Double);
+        let y = Vec::<f64>::try_from(y.view([-1]))?;
+        for (j, &i) in chunk.iter().enumerate() {
+            let mut o = 0.0;
+            for k in 0..OBJECT_STATE_DIM {
+                let e = y[j * OBJECT_STATE_DIM + k] - label(i, k);
+                sq[k] += e * e;
+                base[k] += (mean[k] - label(i, k)).powi(2);
+                if k < 3 {
+                    o += e * e;
+                }
+            }
+            offset_errors.push(o.sqrt());
+        }
+    }
+    let n = test.len() as f64;
+    let rmse = |s: [f64; OBJECT_STATE_DIM]| s.map(|v| (v / n).sqrt());
+    Ok(PerceptionReport {
+        train_frames: train.len(),
+        test_frames: test.len(),
+        rmse: rmse(sq),
+        baseline_rmse: rmse(base),
+        offset_error_median: crate::stats::percentile(&offset_errors, 50.0),
+        offset_error_p90: crate::stats::percentile(&offset_errors, 90.0),
+        ..Default::default()
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use common::octree::Octree;
+
+    /// A single-voxel "rock" at key `k` on a fixed floor; the label is a function of `k`,
+    /// so a working loop must fit it far better than the mean.
+    fn toy(n: usize) -> PerceptionDataset {
+        let mut d = PerceptionDataset::default();
+        let unit = 1.0 / 3f32.sqrt();
+        for i in 0..n {
+            let k = (i * 37 % 4096) as u16;
+            let mut keys: Vec<u16> = (0..16).map(|j| j * 256).collect();
+            if !keys.contains(&k) {
+                keys.push(k);
+            }
+            keys.sort_unstable();
+            let features = keys
+                .iter()
+                .map(|_| [unit, unit, unit, 0.0, 0.5, 0.5, 0.5])
+                .collect();
+            let c = common::nn::perception::voxel_centre(k);
+            d.push(
+                Octree { keys, features },
+                &[0.0; PROPRIO_DIM],
+                &[c[0] * 0.2, c[1] * 0.2, c[2] * 0.2, 0.0],
+            );
+        }
+        d
+    }
+
+    #[test]
+    fn regression_beats_the_mean_on_a_toy_task() {
+        let data = toy(400);
+        let out =
+            std::env::temp_dir().join(format!("perception_toy_{}.safetensors", std::process::id()));
+        let cfg = PerceptionTraining {
+            steps: 300,
+            batch: 32,
+            lr: 3e-3,
+            seed: 1,
+        };
+        let r = pretrain(&data, &cfg, &out).unwrap();
+        let net = ObjectEstimator::load(&out, Device::Cpu).unwrap();
+        std::fs::remove_file(&out).ok();
+        assert!(r.final_loss < r.initial_loss, "{r:?}");
+        for k in 0..3 {
+            assert!(r.rmse[k] < 0.5 * r.baseline_rmse[k], "{r:?}");
+        }
+        // The written file is the trained network.
+        let e = net
+            .estimate(&data.octrees[0], &data.proprio[..PROPRIO_DIM])
+            .unwrap();
+        assert!(e.iter().all(|v| v.is_finite()));
+    }
+}
