@@ -203,12 +203,12 @@ pub fn train(mut cfg: TrainConfig, opts: &LaunchOptions) -> Result<PathBuf> {
         cfg.run.actors,
         run_dir.display()
     );
-    // A hidden bar (quiet, or no terminal) drops its lines: print the header directly.
-    if bar.is_hidden() {
-        eprintln!("{header}");
-    } else {
-        bar.println(header);
-    }
+    // A hidden bar (quiet, or no terminal) drops its lines: print them directly then.
+    let say = |line: &str| match bar.is_hidden() {
+        true => eprintln!("{line}"),
+        false => bar.println(line),
+    };
+    say(&header);
     let client = common::auth::ClientOptions::load(&cfg.replay.auth)?;
     let mut status = GrpcStatusClient::connect_with(&format!("http://127.0.0.1:{port}"), &client)?;
     let mut last_poll = Instant::now() - Duration::from_secs(5);
@@ -218,12 +218,7 @@ pub fn train(mut cfg: TrainConfig, opts: &LaunchOptions) -> Result<PathBuf> {
     let mut counters = run_summary::Counters::default();
     let outcome = loop {
         if stop.load(Ordering::Relaxed) {
-            let msg = "stopping (Ctrl-C): actors, learner, replay; checkpoints are written";
-            if bar.is_hidden() {
-                eprintln!("{msg}");
-            } else {
-                bar.println(msg);
-            }
+            say("stopping (Ctrl-C): actors, learner, replay; checkpoints are written");
             break Ok(());
         }
         match sup.poll() {

@@ -280,11 +280,12 @@ impl GraspEnv {
         self.timings.pointcloud_ms += t.pointcloud_ms;
         self.timings.octree_ms += t.octree_ms;
         let mut vector = self.proprioception().to_vec();
-        match (self.cfg.vision.observation, &self.perception, visual) {
+        let visual = match (self.cfg.vision.observation, &self.perception, visual) {
             (ObservationKind::State, _, visual) => {
                 vector.extend(self.object_state());
-                Arc::new(Frame { visual, vector })
+                visual
             }
+            // The octree becomes the estimate: replay stores and the learner sees only that.
             (ObservationKind::EstimatedState, Some(net), Visual::Octree(tree)) => {
                 let start = Instant::now();
                 // A frame the network cannot read (it validated when built) estimates zeros.
@@ -294,13 +295,11 @@ impl GraspEnv {
                 });
                 self.timings.perception_ms += start.elapsed().as_secs_f64() * 1e3;
                 vector.extend(estimate.map(|v| v.clamp(-OBJECT_STATE_RANGE, OBJECT_STATE_RANGE)));
-                Arc::new(Frame {
-                    visual: Visual::None,
-                    vector,
-                })
+                Visual::None
             }
-            (_, _, visual) => Arc::new(Frame { visual, vector }),
-        }
+            (_, _, visual) => visual,
+        };
+        Arc::new(Frame { visual, vector })
     }
 
     /// Privileged state of the rock nearest to the TCP (each value within
