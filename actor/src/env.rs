@@ -85,6 +85,9 @@ pub struct GraspEnv {
     scene: Vec<SceneObject>,
     /// The frozen perception network of `observation = "estimated_state"`.
     perception: Option<ObjectEstimator>,
+    /// Evaluation: frames carry NaN where `privileged_critic` puts the true object state, so
+    /// a policy that read it would fail visibly.
+    hide_privileged: bool,
     pub timings: EnvTimings,
 }
 
@@ -126,6 +129,7 @@ impl GraspEnv {
             scene: Vec::new(),
             timings: EnvTimings::default(),
             perception,
+            hide_privileged: false,
         };
         env.start_episode(first, false);
         Ok(env)
@@ -147,9 +151,11 @@ impl GraspEnv {
         self.curriculum.set_training_step(step);
     }
 
-    /// Evaluation under `protocol` (see [`Curriculum::set_evaluation`]); none: training.
+    /// Evaluation under `protocol` (see [`Curriculum::set_evaluation`]); none: training. In
+    /// evaluation, `privileged_critic` frames carry NaN instead of the true object state.
     pub fn set_evaluation(&mut self, protocol: Option<EvalProtocol>) {
         self.curriculum.set_evaluation(protocol);
+        self.hide_privileged = protocol.is_some();
     }
 
     pub fn observation(&self) -> &Observation {
@@ -295,6 +301,13 @@ impl GraspEnv {
                 });
                 self.timings.perception_ms += start.elapsed().as_secs_f64() * 1e3;
                 vector.extend(estimate.map(|v| v.clamp(-OBJECT_STATE_RANGE, OBJECT_STATE_RANGE)));
+                if self.cfg.vision.privileged_critic {
+                    vector.extend(if self.hide_privileged {
+                        [f32::NAN; OBJECT_STATE_DIM]
+                    } else {
+                        self.object_state()
+                    });
+                }
                 Visual::None
             }
             (_, _, visual) => visual,

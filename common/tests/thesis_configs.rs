@@ -134,6 +134,8 @@ fn state_and_vision_presets_keep_the_full_task() {
     for (name, observation) in [
         ("state", ObservationKind::State),
         ("vision_fast", ObservationKind::EstimatedState),
+        ("vision_dagger", ObservationKind::EstimatedState),
+        ("vision_plain", ObservationKind::EstimatedState),
     ] {
         let cfg = load(name);
         let env = &cfg.env;
@@ -165,4 +167,18 @@ fn state_and_vision_presets_keep_the_full_task() {
         weights.display()
     );
     assert!(weights.exists(), "{} is shipped", weights.display());
+    assert!(
+        vision.env.vision.privileged_critic && !vision.learner.share_features_extractor,
+        "vision_fast: the asymmetric critic reads the true state through its own extractor"
+    );
+    assert!(!load("state").env.vision.privileged_critic);
+    assert!(!load("vision_plain").env.vision.privileged_critic);
+    let dagger = load("vision_dagger");
+    let teacher = dagger.learner.teacher.as_ref().unwrap();
+    assert!(
+        teacher.is_absolute() && teacher.exists(),
+        "{}",
+        teacher.display()
+    );
+    assert!(dagger.env.vision.privileged_critic);
 }

@@ -14,6 +14,7 @@ use tch::{nn, Device, Kind, Tensor};
 use crate::adam::Adam;
 use crate::batch::{collate, scalar, Batch, NoiseRng};
 use crate::critics::{polyak_update, Critics};
+use crate::teacher::Teacher;
 use crate::{sac, td3, tqc};
 
 pub struct Agent {
@@ -25,6 +26,9 @@ pub struct Agent {
     pub actor: Actor,
     pub critic_vs: nn::VarStore,
     pub critic: Critics,
+    /// The critics' extractor where it is not the actor's: an asymmetric critic (Pinto et al.
+    /// 2018) that also reads privileged values the policy never sees.
+    pub critic_extractor: Option<ExtractorSpec>,
     /// Target critics, always with their own extractor copy.
     pub critic_target_vs: nn::VarStore,
     pub critic_target: Critics,
@@ -37,6 +41,8 @@ pub struct Agent {
     pub ent_coef_opt: Option<Adam>,
     /// Noise of the updates (policy samples, TD3's target smoothing).
     pub noise: NoiseRng,
+    /// `learner.teacher`: the actor step distils it (DAgger) instead of the RL objective.
+    pub teacher: Option<Teacher>,
     /// Gradient steps done.
     pub n_updates: u64,
     critic_params: Vec<Tensor>,
@@ -75,8 +81,28 @@ impl Agent {
         action_dim: i64,
         device: Device,
     ) -> Result<Self> {
+        Self::with_critic_extractor(cfg, extractor, None, action_dim, device)
+    }
+
+    /// [`Agent::new`] with critics that read the observation through `critic_extractor`
+    /// instead of the actor's extractor (asymmetric actor-critic; needs
+    /// `share_features_extractor = false`).
+    pub fn with_critic_extractor(
+        cfg: LearnerConfig,
+        extractor: ExtractorSpec,
+        critic_extractor: Option<ExtractorSpec>,
+        action_dim: i64,
+        device: Device,
+    ) -> Result<Self> {
         use common::config::Validate;
         cfg.validate("learner")?;
+        anyhow::ensure!(
+            critic_extractor.is_none() || !cfg.share_features_extractor,
+            "learner.share_features_extractor: an asymmetric critic needs its own extractor"
+        );
+        let critic_spec = critic_extractor
+            .clone()
+            .unwrap_or_else(|| extractor.clone());
         tch::manual_seed(cfg.seed as i64);
         let kind = match cfg.algo {
             Algo::Td3 => ActorKind::Deterministic,
@@ -98,7 +124,7 @@ impl Agent {
         } else {
             1
         };
-        let own = (!cfg.share_features_extractor).then_some(&extractor);
+        let own = (!cfg.share_features_extractor).then_some(&critic_spec);
         let new_critics = |vs: &nn::VarStore, ext| {
             Critics::new(
                 &vs.root(),
@@ -113,7 +139,7 @@ impl Agent {
         let critic_vs = nn::VarStore::new(device);
         let critic = new_critics(&critic_vs, own)?;
         let critic_target_vs = nn::VarStore::new(device);
-        let critic_target = new_critics(&critic_target_vs, Some(&extractor))?;
+        let critic_target = new_critics(&critic_target_vs, Some(&critic_spec))?;
 
         // Target critics track the critics and the extractor the critics read (SB3 Polyak-averages
         // `critic.parameters()`, which include the shared extractor).
@@ -160,6 +186,7 @@ impl Agent {
         let critic_params = critic_vs.trainable_variables();
         Ok(Self {
             noise: NoiseRng::new(cfg.seed.wrapping_add(0x5EED)),
+            teacher: None,
             cfg,
             device,
             meta,
@@ -167,6 +194,7 @@ impl Agent {
             actor,
             critic_vs,
             critic,
+            critic_extractor,
             critic_target_vs,
             critic_target,
             actor_target,

@@ -7,7 +7,7 @@ use std::path::Path;
 
 use anyhow::{bail, Context, Result};
 use common::config::learner::LearnerConfig;
-use common::nn::policy::{read_tensors, write_tensors, PolicyMeta};
+use common::nn::policy::{read_tensors, write_tensors, ExtractorSpec, PolicyMeta};
 use serde::{Deserialize, Serialize};
 use tch::{nn, Device, Tensor};
 
@@ -30,6 +30,9 @@ pub struct Manifest {
     pub format: u32,
     pub config: LearnerConfig,
     pub policy: PolicyMeta,
+    /// The critics' extractor where it is not the policy's (an asymmetric critic).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub critic_extractor: Option<ExtractorSpec>,
     pub progress: Progress,
     /// `1 - num_timesteps / total_timesteps`, for readers (the schedule recomputes it).
     pub progress_remaining: f64,
@@ -68,6 +71,7 @@ pub fn save(agent: &Agent, progress: &Progress, dir: &Path) -> Result<()> {
         format: FORMAT,
         config: cfg.clone(),
         policy: agent.meta.clone(),
+        critic_extractor: agent.critic_extractor.clone(),
         progress: progress.clone(),
         progress_remaining: 1.0 - progress.num_timesteps as f64 / cfg.total_timesteps as f64,
         n_updates: agent.n_updates,
@@ -94,9 +98,10 @@ pub fn load(dir: &Path, device: Device) -> Result<(Agent, Manifest)> {
     }
     let bytes = std::fs::read(dir.join(TENSORS_FILE))?;
     let tensors: HashMap<String, Tensor> = read_tensors(&bytes)?.0.into_iter().collect();
-    let mut agent = Agent::new(
+    let mut agent = Agent::with_critic_extractor(
         m.config.clone(),
         m.policy.extractor.clone(),
+        m.critic_extractor.clone(),
         m.policy.action_dim,
         device,
     )?;

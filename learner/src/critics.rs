@@ -16,7 +16,8 @@ pub struct Critics {
 }
 
 impl Critics {
-    /// `extractor`: build one under `p/extractor` (separate critic extractor, or a target copy).
+    /// `extractor`: build one under `p/extractor` (separate critic extractor, or a target copy);
+    /// the MLP then reads its features, otherwise `features_dim` shared ones.
     pub fn new(
         p: &nn::Path,
         features_dim: i64,
@@ -30,6 +31,9 @@ impl Critics {
             .map(|spec| build_extractor(&(p / "extractor"), spec))
             .transpose()?;
         let q = p / "q";
+        let features_dim = extractor
+            .as_ref()
+            .map_or(features_dim, |e| e.features_dim());
         let mut last = features_dim + action_dim;
         let mut layers = Vec::with_capacity(net_arch.len() + 1);
         for (k, &width) in net_arch.iter().chain([&out_dim]).enumerate() {

@@ -22,6 +22,7 @@ mod simd;
 pub mod stats;
 pub mod summary;
 pub mod td3;
+pub mod teacher;
 pub mod tqc;
 pub mod train;
 

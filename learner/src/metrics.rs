@@ -35,6 +35,7 @@ pub const METRICS: &[&str] = &[
     "train/demo_fraction",
     "train/bc_loss",
     "train/bc_kept",
+    "train/teacher_mse",
     "eval/mean_reward",
     "eval/mean_ep_length",
     "eval/success_rate",

@@ -114,6 +114,7 @@ pub fn zoo_config(algo: Algo, seed: u64, total_timesteps: u64) -> LearnerConfig 
         n_critics: 2,
         action_noise_std: 0.0,
         bc_coef: 0.0,
+        teacher: None,
         ent_coef_auto: true,
         ent_coef_init: 1.0,
         target_entropy: None,

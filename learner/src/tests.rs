@@ -154,6 +154,74 @@ fn separate_critic_extractor_is_wired() {
         .is_finite());
 }
 
+/// An asymmetric critic (Pinto et al. 2018): the critics read all `OBS` values, the actor
+/// only the first 4; training runs and a checkpoint brings the same agent back.
+#[test]
+fn asymmetric_critic_reads_what_the_actor_does_not() {
+    use common::nn::extractor::{ObsBatch, VisualBatch};
+    let cfg = LearnerConfig {
+        share_features_extractor: false,
+        net_arch: vec![16],
+        batch_size: 8,
+        total_timesteps: 1000,
+        ..Default::default()
+    };
+    let actor = ExtractorSpec::flat_columns(&[0, 1, 2, 3]);
+    let critic = Some(ExtractorSpec::flat(OBS as i64));
+    let new = |cfg: LearnerConfig| {
+        Agent::with_critic_extractor(cfg, actor.clone(), critic.clone(), 5, Device::Cpu)
+    };
+    let mut a = new(cfg.clone()).unwrap();
+    assert_eq!(a.actor.extractor.features_dim(), 4);
+    for vs in [&a.critic_vs, &a.critic_target_vs] {
+        assert_eq!(
+            vs.variables()["q.0.weight"].size(),
+            vec![2, OBS as i64 + 5, 16]
+        );
+    }
+    let clean = Tensor::randn([3, OBS as i64], (tch::Kind::Float, Device::Cpu));
+    let changed = clean.copy();
+    let _ = changed.narrow(1, 4, 2).fill_(9.0);
+    let obs = |v: &Tensor| ObsBatch {
+        vector: v.shallow_clone(),
+        visual: VisualBatch::None,
+    };
+    let (pc, pd) = (
+        a.actor.features(&obs(&clean)),
+        a.actor.features(&obs(&changed)),
+    );
+    assert!(
+        pc.equal(&pd),
+        "the policy never reads the privileged columns"
+    );
+    let act = Tensor::zeros([3, 5], (tch::Kind::Float, Device::Cpu));
+    let q = |v: &Tensor| {
+        a.critic
+            .forward(&a.critic.features(&obs(v), &Tensor::new()), &act)
+    };
+    assert!(!q(&clean).equal(&q(&changed)), "the critics do");
+
+    let mut buf = buffer();
+    a.train(&mut buf, 2, 0).unwrap();
+    let dir = std::env::temp_dir().join(format!("learner-asym-test-{}", std::process::id()));
+    let progress = checkpoint::Progress {
+        num_timesteps: 10,
+        episodes: 1,
+    };
+    checkpoint::save(&a, &progress, &dir).unwrap();
+    let (b, _) = checkpoint::load(&dir, Device::Cpu).unwrap();
+    assert_eq!(b.critic_extractor, critic);
+    assert_same(&a, &b);
+    std::fs::remove_dir_all(&dir).unwrap();
+
+    let shared = LearnerConfig {
+        share_features_extractor: true,
+        ..cfg
+    };
+    let e = new(shared).err().unwrap();
+    assert!(e.to_string().contains("share_features_extractor"), "{e}");
+}
+
 #[test]
 fn bad_hyperparameters_are_rejected() {
     let cfg = LearnerConfig {

@@ -6,6 +6,7 @@ use tch::{Device, Kind, Tensor};
 
 use crate::agent::{Agent, StepStats};
 use crate::batch::Batch;
+use crate::teacher::imitation_loss;
 
 pub fn update(agent: &mut Agent, batch: &Batch) -> StepStats {
     let n_critics = agent.cfg.n_critics;
@@ -37,7 +38,8 @@ pub fn update(agent: &mut Agent, batch: &Batch) -> StepStats {
     agent.critic_step(&critic_loss);
 
     // 5. Actor step on the mean of all atoms of the updated critics (no truncation), plus
-    //    the Q-filtered behaviour cloning of demonstrations when `bc_coef > 0`.
+    //    the Q-filtered behaviour cloning of demonstrations when `bc_coef > 0`; with a
+    //    teacher, DAgger's imitation of its actions instead.
     let critic_features = tch::no_grad(|| agent.critic.features(&batch.obs, &features));
     let bc_coef = agent.cfg.bc_coef;
     let mut diagnostics: Vec<(&'static str, Tensor)> = Vec::new();
@@ -52,6 +54,17 @@ pub fn update(agent: &mut Agent, batch: &Batch) -> StepStats {
         let rl = (&ent_coef * &log_prob - &qf_pi).mean(Kind::Float);
         let q_pi = qf_pi.detach();
         diagnostics.push(("train/q_pi_mean", q_pi.mean(Kind::Float)));
+        if let Some(teacher) = &a.teacher {
+            // DAgger: the teacher's actions at the states the student visited are the target.
+            let target = tch::no_grad(|| teacher.actions(&batch.obs));
+            let mse = tch::no_grad(|| {
+                (a.actor.deterministic(&features) - &target)
+                    .square()
+                    .mean(Kind::Float)
+            });
+            diagnostics.push(("train/teacher_mse", mse));
+            return imitation_loss(&a.actor, &features, &target);
+        }
         if bc_coef == 0.0 {
             return rl;
         }

@@ -11,7 +11,7 @@ use anyhow::{Context, Result};
 use common::config::replay::TransportKind;
 use common::config::train::TrainConfig;
 use common::nn::policy::ExtractorSpec;
-use common::obs::{ACTION_DIM, STACK};
+use common::obs::{ACTION_DIM, PROPRIO_DIM, STACK};
 use common::transport::grpc::{
     GrpcBatchSource, GrpcReplayAdmin, GrpcStatusClient, GrpcWeightsPublisher,
 };
@@ -23,6 +23,7 @@ use tch::Device;
 use crate::agent::{Agent, TrainStats};
 use crate::checkpoint::{self, Progress};
 use crate::metrics::MetricsLogger;
+use crate::teacher::Teacher;
 
 /// Longest time between two checks of the stop flag, statistics and status.
 const ROUND: Duration = Duration::from_millis(1000);
@@ -50,14 +51,55 @@ fn unix_ms() -> u64 {
         .unwrap_or(0)
 }
 
-/// The extractor the run's config names.
+/// The extractor the run's config names. With `env.vision.privileged_critic`, the policy's
+/// flat extractor selects each frame's vector without its privileged tail.
 pub fn extractor_spec(cfg: &TrainConfig) -> Result<ExtractorSpec> {
     use common::config::extractor::ExtractorKind;
-    let vector_dim = (STACK * cfg.env.vision.observation.frame_vector_dim()) as i64;
+    let vision = &cfg.env.vision;
+    let frame = vision.frame_vector_dim() as i64;
+    let vector_dim = STACK as i64 * frame;
     Ok(match cfg.extractor.kind {
+        ExtractorKind::Flat if vision.privileged_critic => {
+            let seen = frame - vision.privileged_dim() as i64;
+            let columns: Vec<i64> = (0..STACK as i64)
+                .flat_map(|f| (0..seen).map(move |c| f * frame + c))
+                .collect();
+            ExtractorSpec::flat_columns(&columns)
+        }
         ExtractorKind::Flat => ExtractorSpec::flat(vector_dim),
+        _ if vision.privileged_critic => {
+            anyhow::bail!("env.vision.privileged_critic needs extractor.kind = \"flat\"")
+        }
         _ => ExtractorSpec::configured(&cfg.extractor, vector_dim),
     })
+}
+
+/// The teacher of `learner.teacher`, reading each frame's proprioception and privileged tail
+/// (the `state` observation's layout).
+pub fn teacher(cfg: &TrainConfig, device: Device) -> Result<Option<Teacher>> {
+    let Some(file) = &cfg.learner.teacher else {
+        return Ok(None);
+    };
+    let vision = &cfg.env.vision;
+    let frame = vision.frame_vector_dim() as i64;
+    let privileged = frame - vision.privileged_dim() as i64;
+    let columns: Vec<i64> = (0..STACK as i64)
+        .flat_map(|f| {
+            (0..PROPRIO_DIM as i64)
+                .chain(privileged..frame)
+                .map(move |c| f * frame + c)
+        })
+        .collect();
+    Teacher::load(file, &columns, ACTION_DIM as i64, device).map(Some)
+}
+
+/// The critics' extractor where it differs from the policy's: the whole vector, privileged
+/// tail included (an asymmetric critic, Pinto et al. 2018).
+pub fn critic_extractor_spec(cfg: &TrainConfig) -> Option<ExtractorSpec> {
+    let vision = &cfg.env.vision;
+    vision
+        .privileged_critic
+        .then(|| ExtractorSpec::flat((STACK * vision.frame_vector_dim()) as i64))
 }
 
 struct Endpoints {
@@ -353,13 +395,15 @@ pub fn train(
         );
         agent
     } else {
-        Agent::new(
+        Agent::with_critic_extractor(
             cfg.learner.clone(),
             extractor_spec(cfg)?,
+            critic_extractor_spec(cfg),
             ACTION_DIM as i64,
             device,
         )?
     };
+    agent.teacher = teacher(cfg, device)?;
     let mut ends = connect(cfg, transport, endpoint)?;
     let mut log = MetricsLogger::create(&paths.logs)?;
     let weights_every = cfg.replay.weights_every_gradient_steps.max(1);

@@ -319,3 +319,35 @@ fn rock_count_is_drawn_from_one_to_the_most() {
     fixed.randomize.rock_count = false;
     assert_eq!(counts(fixed), [4].into());
 }
+
+/// `privileged_critic`: each estimated-state frame ends with the true object state in
+/// training, and with NaN in evaluation (a policy that read it would fail visibly).
+#[test]
+fn privileged_tail_is_the_true_state_in_training_and_nan_in_evaluation() {
+    use common::config::vision::ObservationKind;
+    use common::obs::OBJECT_STATE_DIM;
+    let mut cfg = EnvConfig::default();
+    cfg.vision.observation = ObservationKind::EstimatedState;
+    cfg.vision.perception = Some(
+        concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../configs/weights/perception.safetensors"
+        )
+        .into(),
+    );
+    cfg.vision.privileged_critic = true;
+    let mut e = GraspEnv::new(cfg, 4).unwrap();
+    let seen = PROPRIO_DIM + OBJECT_STATE_DIM;
+    let first_step = |e: &mut GraspEnv| {
+        e.reset(Some(8));
+        let r = e.step([1.0, 0.3, 0.0, -0.2, 0.0]);
+        r.obs.newest().vector.clone()
+    };
+    let v = first_step(&mut e);
+    assert_eq!(v.len(), seen + OBJECT_STATE_DIM);
+    assert_eq!(v[seen..], e.object_state()[..]);
+    e.set_evaluation(Some(crate::curriculum::EvalProtocol::Final));
+    let v = first_step(&mut e);
+    assert!(v[..seen].iter().all(|x| x.is_finite()));
+    assert!(v[seen..].iter().all(|x| x.is_nan()));
+}

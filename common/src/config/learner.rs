@@ -131,6 +131,14 @@ pub struct LearnerConfig {
     /// depend on the reward scale: `bc_coef * mean|Q| * mean_demo ||mu(s) - a_demo||^2`.
     /// 0 (the thesis): pure TQC.
     pub bc_coef: f64,
+    /// A privileged teacher to distil into the policy (DAgger, Ross et al. 2011): a policy
+    /// export trained on the true object state (`configs/state.toml`). The actors run the
+    /// student, the replay buffer aggregates what it visits, the teacher labels every sampled
+    /// state from the frames' privileged tail (`env.vision.privileged_critic`), and the actor
+    /// step maximises the likelihood of the teacher's action instead of the RL objective (the
+    /// critics still train, for the logged values). A relative path is relative to the config
+    /// file. `None`: no teacher.
+    pub teacher: Option<std::path::PathBuf>,
     /// One feature extractor owned by the actor, critics get detached features (the reference);
     /// `false`: the critics own a second extractor trained by the critic loss.
     pub share_features_extractor: bool,
@@ -160,6 +168,7 @@ impl Default for LearnerConfig {
             n_critics: 2,
             action_noise_std: 0.025,
             bc_coef: 0.0,
+            teacher: None,
             ent_coef_auto: true,
             ent_coef_init: 1.0,
             target_entropy: None,
@@ -250,6 +259,13 @@ impl Validate for LearnerConfig {
             check_range(prefix, &format!("net_arch[{i}]"), width, 1, 1 << 16)?;
         }
         check_range(prefix, "n_critics", self.n_critics, 1, 100)?;
+        if let (Some(t), false) = (&self.teacher, self.algo == Algo::Tqc) {
+            return Err(ConfigError::invalid(
+                join(prefix, "teacher"),
+                t.display(),
+                "is distilled by the TQC update only (algo = \"tqc\")",
+            ));
+        }
         check_range(prefix, "action_noise_std", self.action_noise_std, 0.0, 10.0)?;
         check_range(prefix, "bc_coef", self.bc_coef, 0.0, 1e3)?;
         check_range(prefix, "ent_coef_init", self.ent_coef_init, 1e-12, 1e6)?;
@@ -309,6 +325,9 @@ mod tests {
         assert!(e.to_string().contains("`net_arch[1]` = 0"), "{e}");
         let e = from_toml::<LearnerConfig>("batch_sise = 3").unwrap_err();
         assert!(matches!(e, ConfigError::Parse(_)), "{e}");
+        let e =
+            from_toml::<LearnerConfig>("algo = \"sac\"\nteacher = \"t.safetensors\"").unwrap_err();
+        assert!(e.to_string().contains("`teacher`"), "{e}");
         let e = LearnerConfig::default().validate("learner").map(|_| ());
         assert!(e.is_ok());
         let bad = LearnerConfig {

@@ -114,9 +114,9 @@ impl TrainConfig {
             .map_err(|e| anyhow::anyhow!("reading {}: {e}", path.display()))?;
         let mut cfg =
             Self::parse(&text).map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))?;
-        // Relative weight files (`extractor.pretrained`, `env.vision.perception`) are relative
-        // to the config file's directory; made absolute, so a copy of the config elsewhere (a
-        // run directory's config.toml) names the same files.
+        // Relative weight files (`extractor.pretrained`, `env.vision.perception`,
+        // `learner.teacher`) are relative to the config file's directory; made absolute, so a
+        // copy of the config elsewhere (a run directory's config.toml) names the same files.
         let dir = match path.parent() {
             Some(d) if !d.as_os_str().is_empty() => d,
             _ => std::path::Path::new("."),
@@ -125,6 +125,7 @@ impl TrainConfig {
         for file in [
             &mut cfg.extractor.pretrained,
             &mut cfg.env.vision.perception,
+            &mut cfg.learner.teacher,
         ]
         .into_iter()
         .flatten()
@@ -230,6 +231,20 @@ impl Validate for TrainConfig {
                     "must equal env.vision.color = {} (the points' channels)",
                     self.env.vision.color
                 ),
+            ));
+        }
+        if self.learner.teacher.is_some() && !self.env.vision.privileged_critic {
+            return Err(ConfigError::invalid(
+                join(prefix, "learner.teacher"),
+                "set",
+                "needs env.vision.privileged_critic = true (the teacher reads the true object state)",
+            ));
+        }
+        if self.env.vision.privileged_critic && self.learner.share_features_extractor {
+            return Err(ConfigError::invalid(
+                join(prefix, "learner.share_features_extractor"),
+                true,
+                "must be false with env.vision.privileged_critic (the critics read the privileged state through their own extractor)",
             ));
         }
         Ok(())

@@ -111,6 +111,28 @@ pub struct VisionConfig {
     /// Perception network weights (`learner pretrain-perception`) for
     /// `observation = "estimated_state"`; never downloaded.
     pub perception: Option<std::path::PathBuf>,
+    /// With `observation = "estimated_state"`: each frame also carries the true object state
+    /// after the estimate, for an asymmetric actor-critic (Pinto et al. 2018): the learner's
+    /// critics read it, the policy never does (its extractor selects the proprioception and
+    /// the estimate), and evaluation episodes carry NaN in its place.
+    pub privileged_critic: bool,
+}
+
+impl VisionConfig {
+    /// Values in one frame's vector: [`ObservationKind::frame_vector_dim`], plus the true
+    /// object state with `privileged_critic`.
+    pub fn frame_vector_dim(&self) -> usize {
+        self.observation.frame_vector_dim() + self.privileged_dim()
+    }
+
+    /// Values at the end of each frame's vector that only the critics read.
+    pub fn privileged_dim(&self) -> usize {
+        if self.privileged_critic {
+            crate::obs::OBJECT_STATE_DIM
+        } else {
+            0
+        }
+    }
 }
 
 impl Default for VisionConfig {
@@ -145,6 +167,7 @@ impl Default for VisionConfig {
             normal_radius: 0.05,
             normal_max_neighbours: 10,
             perception: None,
+            privileged_critic: false,
         }
     }
 }
@@ -215,6 +238,13 @@ impl Validate for VisionConfig {
                     "is only used with observation = \"estimated_state\"",
                 ))
             }
+        }
+        if self.privileged_critic && self.observation != ObservationKind::EstimatedState {
+            return Err(ConfigError::invalid(
+                join(prefix, "privileged_critic"),
+                true,
+                "needs observation = \"estimated_state\" (with `state` the policy already sees it)",
+            ));
         }
         check_range(prefix, "points", self.points, 1, 65536)?;
         check_range(
@@ -297,5 +327,18 @@ mod tests {
         );
         let e = from_toml::<VisionConfig>("perception = \"p.safetensors\"").unwrap_err();
         assert!(e.to_string().contains("only used with"), "{e}");
+    }
+
+    #[test]
+    fn privileged_critic_adds_the_true_state_to_estimated_state_frames_only() {
+        let c: VisionConfig = from_toml(
+            "observation = \"estimated_state\"\nperception = \"p.safetensors\"\nprivileged_critic = true",
+        )
+        .unwrap();
+        assert_eq!(c.frame_vector_dim(), 18);
+        assert_eq!(c.privileged_dim(), 4);
+        let e = from_toml::<VisionConfig>("observation = \"state\"\nprivileged_critic = true")
+            .unwrap_err();
+        assert!(e.to_string().contains("`privileged_critic`"), "{e}");
     }
 }

@@ -186,9 +186,27 @@ pub trait VisualEncoder: Send {
     fn encode(&self, visual: &VisualBatch) -> Tensor;
 }
 
-/// The observation vector itself (tasks without vision).
+/// The observation vector itself (tasks without vision), or the chosen columns of it (a
+/// policy that must not read a privileged part of the vector).
 pub struct FlatExtractor {
-    pub dim: i64,
+    dim: i64,
+    /// Indices into `ObsBatch::vector`, in order; `None`: all of it.
+    columns: Option<Tensor>,
+}
+
+impl FlatExtractor {
+    /// The identity on a vector of `dim` values.
+    pub fn new(dim: i64) -> Self {
+        Self { dim, columns: None }
+    }
+
+    /// `columns` of the vector, in that order, on `device`.
+    pub fn select(columns: &[i64], device: Device) -> Self {
+        Self {
+            dim: columns.len() as i64,
+            columns: Some(Tensor::from_slice(columns).to_device(device)),
+        }
+    }
 }
 
 impl FeatureExtractor for FlatExtractor {
@@ -196,7 +214,10 @@ impl FeatureExtractor for FlatExtractor {
         self.dim
     }
     fn forward(&self, obs: &ObsBatch) -> Tensor {
-        obs.vector.shallow_clone()
+        match &self.columns {
+            Some(c) => obs.vector.index_select(1, c),
+            None => obs.vector.shallow_clone(),
+        }
     }
 }
 
@@ -250,7 +271,7 @@ pub fn build_extractor(
     use crate::config::Validate;
     cfg.validate("extractor")?;
     if cfg.kind == ExtractorKind::Flat {
-        return Ok(Box::new(FlatExtractor { dim: vector_dim }));
+        return Ok(Box::new(FlatExtractor::new(vector_dim)));
     }
     let p = PROPRIO_DIM as i64;
     anyhow::ensure!(

@@ -49,6 +49,14 @@ impl ExtractorSpec {
             config: serde_json::json!({ "dim": dim }),
         }
     }
+
+    /// `columns` of `ObsBatch::vector`, in that order (a policy kept off privileged values).
+    pub fn flat_columns(columns: &[i64]) -> Self {
+        Self {
+            kind: "flat".into(),
+            config: serde_json::json!({ "dim": columns.len(), "columns": columns }),
+        }
+    }
 }
 
 /// Builds the extractor a spec names, with its variables under `p`.
@@ -63,8 +71,15 @@ pub fn build_extractor(p: &nn::Path, spec: &ExtractorSpec) -> Result<Box<dyn Fea
             if dim <= 0 {
                 bail!("flat extractor: dim must be positive, got {dim}");
             }
-            let _ = p;
-            Ok(Box::new(FlatExtractor { dim }))
+            let Some(columns) = spec.config.get("columns") else {
+                return Ok(Box::new(FlatExtractor::new(dim)));
+            };
+            let columns: Vec<i64> = serde_json::from_value(columns.clone())
+                .context("flat extractor: `columns` must be a list of indices")?;
+            if columns.len() as i64 != dim || columns.iter().any(|&c| c < 0) {
+                bail!("flat extractor: {dim} non-negative `columns` expected, got {columns:?}");
+            }
+            Ok(Box::new(FlatExtractor::select(&columns, p.device())))
         }
         "extractor" => {
             let cfg: crate::config::extractor::ExtractorConfig =
@@ -399,6 +414,41 @@ mod tests {
         assert!(policy.act(&obs, Some(&noise)).equal(&a));
         assert!(a.abs().max().double_value(&[]) <= 1.0);
         assert!(Policy::from_safetensors(&bytes[..bytes.len() - 4], Device::Cpu).is_err());
+    }
+
+    /// A policy over chosen columns acts the same whatever the other columns hold (NaN
+    /// included), before and after an export round trip.
+    #[test]
+    fn column_policy_never_reads_the_other_columns() {
+        tch::manual_seed(5);
+        let meta = PolicyMeta {
+            extractor: ExtractorSpec::flat_columns(&[0, 2, 3]),
+            ..meta(ActorKind::SquashedGaussian)
+        };
+        let policy = Policy::new(meta, Device::Cpu).unwrap();
+        let loaded = Policy::from_safetensors(
+            &export_policy(policy.var_store(), &policy.meta).unwrap(),
+            Device::Cpu,
+        )
+        .unwrap();
+        let clean = Tensor::randn([4, 5], (Kind::Float, Device::Cpu));
+        let hidden = clean.copy();
+        let _ = hidden.narrow(1, 1, 1).fill_(f64::NAN);
+        let _ = hidden.narrow(1, 4, 1).fill_(f64::NAN);
+        let obs = |v: &Tensor| ObsBatch {
+            vector: v.shallow_clone(),
+            visual: VisualBatch::None,
+        };
+        let a = policy.act(&obs(&clean), None);
+        assert!(a.isfinite().all().int64_value(&[]) == 1);
+        assert!(a.equal(&policy.act(&obs(&hidden), None)));
+        assert!(a.equal(&loaded.act(&obs(&hidden), None)));
+        let bad = ExtractorSpec {
+            kind: "flat".into(),
+            config: serde_json::json!({ "dim": 2, "columns": [0, -1] }),
+        };
+        let vs = nn::VarStore::new(Device::Cpu);
+        assert!(build_extractor(&vs.root(), &bad).is_err());
     }
 
     #[test]
