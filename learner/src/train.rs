@@ -61,10 +61,7 @@ pub fn extractor_spec(cfg: &TrainConfig) -> Result<ExtractorSpec> {
     Ok(match cfg.extractor.kind {
         ExtractorKind::Flat if vision.privileged_critic => {
             let seen = frame - vision.privileged_dim() as i64;
-            let columns: Vec<i64> = (0..STACK as i64)
-                .flat_map(|f| (0..seen).map(move |c| f * frame + c))
-                .collect();
-            ExtractorSpec::flat_columns(&columns)
+            ExtractorSpec::flat_columns(&stacked_columns(frame, 0..seen))
         }
         ExtractorKind::Flat => ExtractorSpec::flat(vector_dim),
         _ if vision.privileged_critic => {
@@ -83,14 +80,16 @@ pub fn teacher(cfg: &TrainConfig, device: Device) -> Result<Option<Teacher>> {
     let vision = &cfg.env.vision;
     let frame = vision.frame_vector_dim() as i64;
     let privileged = frame - vision.privileged_dim() as i64;
-    let columns: Vec<i64> = (0..STACK as i64)
-        .flat_map(|f| {
-            (0..PROPRIO_DIM as i64)
-                .chain(privileged..frame)
-                .map(move |c| f * frame + c)
-        })
-        .collect();
+    let columns = stacked_columns(frame, (0..PROPRIO_DIM as i64).chain(privileged..frame));
     Teacher::load(file, &columns, ACTION_DIM as i64, device).map(Some)
+}
+
+/// The columns `per_frame` (indices within one frame of `frame` values) of every stacked frame
+/// of the observation vector, frame by frame.
+fn stacked_columns(frame: i64, per_frame: impl Iterator<Item = i64> + Clone) -> Vec<i64> {
+    (0..STACK as i64)
+        .flat_map(|f| per_frame.clone().map(move |c| f * frame + c))
+        .collect()
 }
 
 /// The critics' extractor where it differs from the policy's: the whole vector, privileged
