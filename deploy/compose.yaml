@@ -34,7 +34,6 @@ services:
       - --config=/etc/lunar-grasp/run.toml
     environment:
       <<: *env
-      LG_HEALTH_ADDR: 127.0.0.1:50051
     # Owner of the shared IPC namespace and /dev/shm (Docker's default 64 MB is too small).
     ipc: shareable
     shm_size: ${LG_SHM_SIZE:-2gb}
@@ -46,7 +45,8 @@ services:
       - iceoryx2:/tmp/iceoryx2
       - ${LG_CONFIG:-../configs/quick.toml}:/etc/lunar-grasp/run.toml:ro
     healthcheck:
-      test: [CMD, lg-healthcheck]
+      # The standard gRPC health check (grpc.health.v1), answered SERVING once replay serves.
+      test: [CMD, replay, health, --addr=http://127.0.0.1:50051]
       interval: 5s
       timeout: 4s
       retries: 3

@@ -4,8 +4,6 @@
 
 use std::net::TcpListener;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
@@ -13,6 +11,7 @@ use common::config::train::TrainConfig;
 use common::transport::grpc::GrpcStatusClient;
 use indicatif::{ProgressBar, ProgressStyle};
 
+use crate::interrupt::Interrupt;
 use crate::run_summary;
 use crate::supervisor::{ProcessSpec, Supervisor};
 
@@ -145,9 +144,16 @@ fn specs(
     Ok(out)
 }
 
-/// Runs training to the end (or Ctrl-C), prints the end-of-run summary and returns the run
-/// directory.
-pub fn train(mut cfg: TrainConfig, opts: &LaunchOptions) -> Result<PathBuf> {
+/// How a run ended.
+pub struct RunEnd {
+    /// The status to exit with when a signal stopped the run (130 after Ctrl-C).
+    pub exit_code: Option<i32>,
+    /// Processes that had to be killed at the stop.
+    pub killed: Vec<String>,
+}
+
+/// Runs training to the end (or Ctrl-C), prints the end-of-run summary and says how it ended.
+pub fn train(mut cfg: TrainConfig, opts: &LaunchOptions) -> Result<RunEnd> {
     let started = Instant::now();
     if let Some(n) = opts.actors {
         cfg.run.actors = n;
@@ -178,10 +184,7 @@ pub fn train(mut cfg: TrainConfig, opts: &LaunchOptions) -> Result<PathBuf> {
         run_dir.join("endpoint"),
         format!("http://127.0.0.1:{port}\n"),
     )?;
-    let stop = Arc::new(AtomicBool::new(false));
-    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-        signal_hook::flag::register(sig, stop.clone())?;
-    }
+    let interrupt = Interrupt::global()?;
     let mut sup = Supervisor::new(&run_dir.join("logs"))?;
     for spec in specs(&cfg_file, &cfg, opts, port)? {
         sup.start(spec)?;
@@ -217,8 +220,11 @@ pub fn train(mut cfg: TrainConfig, opts: &LaunchOptions) -> Result<PathBuf> {
     let mut last_line = Instant::now();
     let mut counters = run_summary::Counters::default();
     let outcome = loop {
-        if stop.load(Ordering::Relaxed) {
-            say("stopping (Ctrl-C): actors, learner, replay; checkpoints are written");
+        if interrupt.requested() {
+            say(&format!(
+                "stopping ({}): actors, learner, replay; checkpoints are written (again: kill everything now)",
+                interrupt.name()
+            ));
             break Ok(());
         }
         match sup.poll() {
@@ -266,12 +272,34 @@ pub fn train(mut cfg: TrainConfig, opts: &LaunchOptions) -> Result<PathBuf> {
     };
     // Clients first (a stopping actor gives up a send the rate limiter holds back), then the
     // learner (its checkpoint at the interrupt), then replay (its checkpoint).
-    sup.stop(&["actor"], Duration::from_secs(10));
-    sup.stop(&["learner"], Duration::from_secs(120));
-    sup.stop(&["replay"], Duration::from_secs(60));
+    let hurry = || interrupt.forced();
+    let mut killed = sup.stop(&["actor"], Duration::from_secs(10), &hurry);
+    killed.extend(sup.stop(&["learner"], Duration::from_secs(120), &hurry));
+    killed.extend(sup.stop(&["replay"], Duration::from_secs(60), &hurry));
     bar.finish_and_clear();
     outcome?;
-    if stop.load(Ordering::Relaxed) {
+    let end = RunEnd {
+        exit_code: interrupt.exit_code(),
+        killed,
+    };
+    if interrupt.forced() {
+        eprintln!(
+            "run {} killed ({} twice): checkpoints as of the last periodic ones in {}/checkpoints",
+            cfg.run.run_id,
+            interrupt.name(),
+            run_dir.display()
+        );
+        return Ok(end);
+    }
+    if !end.killed.is_empty() {
+        eprintln!(
+            "run {}: {} did not stop within the grace period and had to be killed (see logs in {}/logs)",
+            cfg.run.run_id,
+            end.killed.join(", "),
+            run_dir.display()
+        );
+    }
+    if interrupt.requested() {
         eprintln!(
             "run {} stopped: checkpoints in {}/checkpoints; continue with --resume",
             cfg.run.run_id,
@@ -298,5 +326,5 @@ pub fn train(mut cfg: TrainConfig, opts: &LaunchOptions) -> Result<PathBuf> {
             )
         );
     }
-    Ok(run_dir)
+    Ok(end)
 }

@@ -2,6 +2,7 @@
 
 #[cfg(feature = "experiment")]
 mod experiment;
+mod interrupt;
 mod launch;
 mod run_summary;
 mod status;
@@ -152,7 +153,13 @@ fn main() -> Result<()> {
                 quiet,
                 summary: true,
             };
-            launch::train(cfg, &opts)?;
+            let end = launch::train(cfg, &opts)?;
+            if let Some(code) = end.exit_code {
+                std::process::exit(code);
+            }
+            if !end.killed.is_empty() {
+                std::process::exit(1);
+            }
         }
         #[cfg(feature = "experiment")]
         Command::Experiment {

@@ -1,5 +1,7 @@
-//! Starts the training processes of a local run, keeps their logs, restarts crashed actors
-//! with backoff, and stops everything in order (SIGTERM, then SIGKILL after a grace period).
+//! Starts the training processes of a local run, each in a process group of its own (a
+//! terminal's Ctrl-C reaches only the launcher), keeps their logs, restarts crashed actors with
+//! backoff, and stops everything in order (SIGTERM, then SIGKILL after a grace period or when
+//! told to hurry).
 
 use std::fs::File;
 use std::path::{Path, PathBuf};
@@ -44,8 +46,18 @@ fn spawn(spec: &ProcessSpec, log_dir: &Path) -> anyhow::Result<Child> {
         .append(true)
         .open(log_dir.join(format!("{}.log", spec.name)))
         .with_context(|| format!("opening log of {}", spec.name))?;
-    Command::new(&spec.program)
-        .args(&spec.args)
+    use std::os::unix::process::CommandExt;
+    let mut cmd = Command::new(&spec.program);
+    // SAFETY: prctl(2) only, between fork and exec: a child gets SIGTERM (and writes its
+    // checkpoint) if the launcher dies without stopping it.
+    unsafe {
+        cmd.pre_exec(|| {
+            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+            Ok(())
+        });
+    }
+    cmd.args(&spec.args)
+        .process_group(0)
         .stdin(Stdio::null())
         .stdout(log.try_clone()?)
         .stderr(log)
@@ -53,11 +65,17 @@ fn spawn(spec: &ProcessSpec, log_dir: &Path) -> anyhow::Result<Child> {
         .with_context(|| format!("starting {} ({})", spec.name, spec.program.display()))
 }
 
+/// Signals the child's process group (it leads one: everything it started gets it too).
 fn signal(child: &Child, sig: i32) {
-    // SAFETY: kill(2) on a pid we own; at worst it fails with ESRCH.
+    // SAFETY: kill(2) on a process group we created; at worst it fails with ESRCH.
     unsafe {
-        libc::kill(child.id() as i32, sig);
+        libc::kill(-(child.id() as i32), sig);
     }
+}
+
+fn kill(child: &mut Child) {
+    signal(child, libc::SIGKILL);
+    let _ = child.wait();
 }
 
 impl Supervisor {
@@ -117,8 +135,15 @@ impl Supervisor {
     }
 
     /// Stops processes whose names start with each prefix in turn (e.g. actors first, then the
-    /// learner, then replay), SIGTERM first and SIGKILL after `grace`.
-    pub fn stop(&mut self, order: &[&str], grace: Duration) {
+    /// learner, then replay), SIGTERM first and SIGKILL after `grace`, or at once when `hurry`
+    /// says so. Returns the names of the processes that had to be killed.
+    pub fn stop(
+        &mut self,
+        order: &[&str],
+        grace: Duration,
+        hurry: &dyn Fn() -> bool,
+    ) -> Vec<String> {
+        let mut killed = Vec::new();
         for prefix in order {
             let group: Vec<&mut Running> = self
                 .procs
@@ -137,10 +162,12 @@ impl Supervisor {
                     loop {
                         match c.try_wait() {
                             Ok(Some(_)) => break,
-                            _ if Instant::now() >= deadline => {
-                                tracing::warn!(name = %p.spec.name, "did not stop in time; killing");
-                                let _ = c.kill();
-                                let _ = c.wait();
+                            _ if hurry() || Instant::now() >= deadline => {
+                                if !hurry() {
+                                    tracing::warn!(name = %p.spec.name, "did not stop in time; killing");
+                                }
+                                kill(&mut c);
+                                killed.push(p.spec.name.clone());
                                 break;
                             }
                             _ => std::thread::sleep(Duration::from_millis(50)),
@@ -149,6 +176,7 @@ impl Supervisor {
                 }
             }
         }
+        killed
     }
 }
 
@@ -156,8 +184,7 @@ impl Drop for Supervisor {
     fn drop(&mut self) {
         for p in &mut self.procs {
             if let Some(c) = &mut p.child {
-                let _ = c.kill();
-                let _ = c.wait();
+                kill(c);
             }
         }
     }
@@ -197,8 +224,28 @@ mod tests {
             log.matches("started").count() >= 2,
             "actor was not restarted: {log:?}"
         );
-        sup.stop(&["actor", "learner"], Duration::from_secs(2));
+        assert!(sup
+            .stop(&["actor", "learner"], Duration::from_secs(2), &|| false)
+            .is_empty());
         assert_eq!(sup.running(), 0);
+        // One that ignores SIGTERM is killed after the grace period, or at once when hurried.
+        sup.start(sh("learner", "trap '' TERM; sleep 30", false))
+            .unwrap();
+        std::thread::sleep(Duration::from_millis(200));
+        let t = Instant::now();
+        assert_eq!(
+            sup.stop(&["learner"], Duration::from_millis(300), &|| false),
+            ["learner"]
+        );
+        assert!(t.elapsed() < Duration::from_secs(3));
+        sup.start(sh("learner", "trap '' TERM; sleep 30", false))
+            .unwrap();
+        let t = Instant::now();
+        assert_eq!(
+            sup.stop(&["learner"], Duration::from_secs(60), &|| true),
+            ["learner"]
+        );
+        assert!(t.elapsed() < Duration::from_secs(3));
         sup.start(sh("replay", "exit 7", false)).unwrap();
         let deadline = Instant::now() + Duration::from_secs(5);
         let fatal = loop {

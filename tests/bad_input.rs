@@ -220,6 +220,14 @@ fn garbage_and_truncated_grpc_messages_get_error_status() {
                     .unwrap_or_else(|_| panic!("{path}, {what}: no answer within 5 s"))
                     .unwrap_or_else(|e| panic!("{path}, {what}: HTTP/2 error {e}"));
                 assert!(reply.is_error(), "{path}, {what}: accepted ({reply:?})");
+                if what.starts_with("garbage") || what.starts_with("message cut") {
+                    // A whole frame that does not parse: the sender's fault.
+                    assert_eq!(
+                        reply.grpc_status,
+                        Some(tonic::Code::InvalidArgument as i32),
+                        "{path}, {what}: {reply:?}"
+                    );
+                }
                 calls += 1;
             }
         }

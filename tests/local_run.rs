@@ -115,10 +115,14 @@ fn local_run_trains_evaluates_checkpoints_and_resumes() {
     );
     assert!(trained.episodes > 0);
 
-    // Stop mid-run: checkpoints are written on SIGTERM.
+    // Stop mid-run: checkpoints are written on SIGTERM; the status says a signal stopped it.
     sigterm(&child);
     let exit = child.wait().unwrap();
-    assert!(exit.success(), "launcher exit {exit}");
+    assert_eq!(
+        exit.code(),
+        Some(128 + libc::SIGTERM),
+        "launcher exit {exit}"
+    );
     let ckpt = dir.join("runs/e2e/checkpoints/learner/manifest.json");
     let manifest: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&ckpt).unwrap()).unwrap();
@@ -191,5 +195,83 @@ fn local_run_trains_evaluates_checkpoints_and_resumes() {
         l.split(',').nth(col).is_some_and(|v| !v.is_empty())
     });
     assert!(evals.count() >= 1, "no evaluation logged: {csv}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Ctrl-C the way a shell delivers it: the launcher runs in a pseudo-terminal (`script`) and
+/// ^C is typed into it, so the terminal signals its foreground process group. Only the
+/// launcher is in it (the children have their own groups); it stops them in order, the
+/// learner writes its checkpoint at the interrupt, and the run ends within 10 s with status
+/// 130 and no error line, leaving no process behind.
+#[test]
+fn ctrl_c_in_a_terminal_stops_the_run_in_order_with_status_130() {
+    use std::io::{Read, Write};
+    use std::process::Stdio;
+    if Command::new("script").arg("--version").output().is_err() {
+        panic!("`script` (util-linux) is needed for the pseudo-terminal");
+    }
+    let dir = scratch("pty");
+    std::fs::write(dir.join("run.toml"), CONFIG.replace("700", "100000")).unwrap();
+    let launcher = env!("CARGO_BIN_EXE_lunar-grasp");
+    let mut child = Command::new("script")
+        .current_dir(&dir)
+        .args(["-qefc"])
+        .arg(format!(
+            "exec {launcher} train --config run.toml --run-id pty --transport iceoryx2"
+        ))
+        .arg("/dev/null")
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("script runs");
+    let ep = wait_for("the replay service", Duration::from_secs(60), || {
+        endpoint(&dir, "pty")
+    });
+    let mut status = GrpcStatusClient::connect(&ep).unwrap();
+    wait_for("gradient steps", Duration::from_secs(180), || {
+        status.get().ok().filter(|s| s.gradient_steps > 0)
+    });
+    let mut tty = child.stdin.take().unwrap();
+    tty.write_all(b"\x03").unwrap();
+    tty.flush().unwrap();
+    let typed = Instant::now();
+    let exit = wait_for("the run to stop", Duration::from_secs(30), || {
+        child.try_wait().unwrap()
+    });
+    let took = typed.elapsed();
+    drop(tty);
+    let mut out = String::new();
+    child
+        .stdout
+        .take()
+        .unwrap()
+        .read_to_string(&mut out)
+        .unwrap();
+    assert!(
+        took <= Duration::from_secs(10),
+        "stopped after {took:?}:\n{out}"
+    );
+    assert_eq!(exit.code(), Some(130), "{out}");
+    assert!(out.contains("stopping (Ctrl-C)"), "{out}");
+    assert!(out.contains("continue with --resume"), "{out}");
+    for bad in ["Error", "did not stop", "killed"] {
+        assert!(!out.contains(bad), "`{bad}` in:\n{out}");
+    }
+    let manifest: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.join("runs/pty/checkpoints/learner/manifest.json")).unwrap(),
+    )
+    .unwrap();
+    assert!(manifest["n_updates"].as_u64().unwrap() > 0);
+    assert!(dir.join("runs/pty/checkpoints/replay").exists());
+    let left = Command::new("pgrep")
+        .args(["-f", "runs/pty/config.toml"])
+        .output()
+        .unwrap();
+    assert!(
+        left.stdout.is_empty(),
+        "left running: {}",
+        String::from_utf8_lossy(&left.stdout)
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -121,17 +121,6 @@ fn load_config(path: Option<&Path>) -> anyhow::Result<TrainConfig> {
     }
 }
 
-/// A policy export file, or the policy export inside a learner checkpoint directory.
-fn load_policy(path: &Path) -> anyhow::Result<common::nn::policy::Policy> {
-    let file = if path.is_dir() {
-        path.join("policy.safetensors")
-    } else {
-        path.to_path_buf()
-    };
-    let bytes = std::fs::read(&file).with_context(|| format!("reading {}", file.display()))?;
-    common::nn::policy::Policy::from_safetensors(&bytes, tch::Device::Cpu)
-}
-
 /// CPU time this process has run (s), from the scheduler's ns counter: robust to other
 /// processes sharing the cores, unlike wall time.
 fn cpu_seconds() -> Option<f64> {
@@ -242,7 +231,10 @@ fn main() -> anyhow::Result<()> {
         } => {
             tch::set_num_threads(1);
             let mut acting = match checkpoint.filter(|_| !random) {
-                Some(c) => actor::run::ActingPolicy::from_policy(load_policy(&c)?, seed),
+                Some(c) => actor::run::ActingPolicy::from_policy(
+                    common::nn::policy::Policy::load(&c, tch::Device::Cpu)?,
+                    seed,
+                ),
                 None => actor::run::ActingPolicy::new(seed, 0.0),
             };
             let mut env = GraspEnv::new(cfg, seed)?;

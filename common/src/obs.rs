@@ -62,6 +62,32 @@ pub struct Frame {
     pub vector: Vec<f32>,
 }
 
+impl Frame {
+    pub fn schema(&self) -> FrameSchema {
+        FrameSchema {
+            visual: match self.visual {
+                Visual::Octree(_) => "octree",
+                Visual::Points(_) => "point cloud",
+                Visual::None => "no visual",
+            },
+            vector_len: self.vector.len(),
+        }
+    }
+}
+
+/// The shape every frame of a run shares: its kind of visual input and its vector length.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct FrameSchema {
+    pub visual: &'static str,
+    pub vector_len: usize,
+}
+
+impl std::fmt::Display for FrameSchema {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{} + {} values", self.visual, self.vector_len)
+    }
+}
+
 /// A stack of [`STACK`] frames, newest first. After a reset the first frame is repeated.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Observation {

@@ -78,9 +78,11 @@ impl WireError {
 /// The gRPC status code of each rejection reason (documented in `replay.proto`).
 pub fn reason_code(reason: RejectReason) -> tonic::Code {
     match reason {
-        RejectReason::BadShape | RejectReason::NonFinite | RejectReason::Unspecified => {
-            tonic::Code::InvalidArgument
-        }
+        RejectReason::BadShape
+        | RejectReason::NonFinite
+        | RejectReason::OutOfRange
+        | RejectReason::SchemaMismatch
+        | RejectReason::Unspecified => tonic::Code::InvalidArgument,
         RejectReason::UnknownVersion => tonic::Code::Unimplemented,
         RejectReason::Oversized => tonic::Code::ResourceExhausted,
         RejectReason::MissingFrames => tonic::Code::FailedPrecondition,
@@ -160,6 +162,12 @@ pub fn transition_from_proto(t: &pb::Transition) -> Result<WireTransition, WireE
         ))
     })?;
     check_finite("action", &action)?;
+    if let Some(i) = action.iter().position(|a| a.abs() > 1.0) {
+        return Err(WireError::new(
+            RejectReason::OutOfRange,
+            format!("action[{i}] = {} is outside [-1, 1]", action[i]),
+        ));
+    }
     if !t.reward.is_finite() {
         return Err(WireError::new(
             RejectReason::NonFinite,

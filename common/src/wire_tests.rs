@@ -71,6 +71,21 @@ fn rejects_wrong_action_shape() {
     assert!(e.message.contains("action"), "{e}");
 }
 
+/// `transition.proto`: each action value is in [-1, 1]; the bounds themselves are accepted.
+#[test]
+fn rejects_actions_outside_their_range() {
+    let mut t = base();
+    t.action[2] = 9.0;
+    let e = transition_from_proto(&t).unwrap_err();
+    assert_eq!(
+        (e.reason, e.code()),
+        (RejectReason::OutOfRange, tonic::Code::InvalidArgument)
+    );
+    assert!(e.message.contains("action[2] = 9"), "{e}");
+    t.action = vec![1.0, -1.0, 0.0, 1.0, -1.0];
+    assert!(transition_from_proto(&t).is_ok());
+}
+
 #[test]
 fn rejects_wrong_stack_and_feature_shape() {
     let mut t = base();

@@ -135,6 +135,7 @@ fn state_and_vision_presets_keep_the_full_task() {
         ("state", ObservationKind::State),
         ("vision_fast", ObservationKind::EstimatedState),
         ("vision_dagger", ObservationKind::EstimatedState),
+        ("vision_warm", ObservationKind::EstimatedState),
         ("vision_plain", ObservationKind::EstimatedState),
     ] {
         let cfg = load(name);
@@ -181,4 +182,8 @@ fn state_and_vision_presets_keep_the_full_task() {
         teacher.display()
     );
     assert!(dagger.env.vision.privileged_critic);
+    let warm = load("vision_warm");
+    let init = warm.learner.init_policy.as_ref().unwrap();
+    assert!(init.is_absolute() && init.exists(), "{}", init.display());
+    assert!(warm.learner.critic_warmup_steps > 0);
 }

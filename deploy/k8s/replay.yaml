@@ -39,17 +39,17 @@ spec:
             - {name: RUST_LOG, value: info}
             - {name: LG_RUN_ID, value: k8s}
             - {name: LG_TRANSPORT, value: grpc}
-            - {name: LG_HEALTH_ADDR, value: "127.0.0.1:50051"}
             - name: LUNAR_GRASP_TOKEN
               valueFrom: {secretKeyRef: {name: lunar-grasp-token, key: token, optional: true}}
           ports:
             - {name: grpc, containerPort: 50051}
+          # Kubernetes' native gRPC probes (grpc.health.v1; the health service needs no token).
           readinessProbe:
-            exec: {command: [lg-healthcheck]}
+            grpc: {port: 50051, service: lunar_grasp.v1.Replay}
             periodSeconds: 5
             timeoutSeconds: 4
           livenessProbe:
-            exec: {command: [lg-healthcheck]}
+            grpc: {port: 50051}
             initialDelaySeconds: 30
             periodSeconds: 10
             timeoutSeconds: 4

@@ -5,7 +5,7 @@ use anyhow::{Context, Result};
 use common::config::learner::{Algo, LearnerConfig};
 use common::nn::extractor::ObsBatch;
 use common::nn::policy::{
-    export_policy, Actor, ActorKind, ExtractorSpec, PolicyMeta, EXPORT_FORMAT,
+    export_policy, Actor, ActorKind, ExtractorSpec, Policy, PolicyMeta, EXPORT_FORMAT,
 };
 use common::transport::BatchSource;
 use serde::Serialize;
@@ -262,9 +262,11 @@ impl Agent {
     /// The entropy coefficient for this step, read before its own update, and the update
     /// (SB3 order: `ent_coef = exp(log_ent_coef)`, then one Adam step on
     /// `-(log_ent_coef * (log_prob + target_entropy).detach()).mean()`).
+    /// No update during `critic_warmup_steps`: the policy it would adapt to is held.
     pub(crate) fn entropy_step(&mut self, log_prob: &Tensor) -> (Tensor, Option<Tensor>) {
         let ent_coef = self.log_ent_coef.detach().exp();
-        let Some(opt) = &mut self.ent_coef_opt else {
+        let warming_up = self.n_updates < self.cfg.critic_warmup_steps;
+        let Some(opt) = self.ent_coef_opt.as_mut().filter(|_| !warming_up) else {
             return (ent_coef, None);
         };
         let target = self.cfg.target_entropy_for(self.meta.action_dim);
@@ -280,12 +282,57 @@ impl Agent {
 
     /// One Adam step of the actor on `loss`; `critic_forward` builds the loss with the critics
     /// frozen, so no critic weight gradients are computed.
+    /// During the first `critic_warmup_steps` gradient steps the loss is only computed (and
+    /// logged): the policy keeps its weights.
     pub(crate) fn actor_step(&mut self, loss: impl FnOnce(&Self) -> Tensor) -> Tensor {
         crate::critics::set_requires_grad(&self.critic_params, false);
         let loss = loss(self);
         crate::critics::set_requires_grad(&self.critic_params, true);
-        self.actor_opt.minimise(&loss);
+        if self.n_updates >= self.cfg.critic_warmup_steps {
+            self.actor_opt.minimise(&loss);
+        }
         loss.detach()
+    }
+
+    /// A warm start (`learner.init_policy`): the policy takes the weights of `policy`, an
+    /// export of the same architecture (kind, `net_arch`, actions, input width); TD3's target
+    /// actor too. Its input columns may differ (a `state` policy for an estimate of the state).
+    pub fn warm_start(&mut self, policy: &Policy) -> Result<()> {
+        let (theirs, ours) = (&policy.meta, &self.meta);
+        anyhow::ensure!(
+            theirs.kind == ours.kind
+                && theirs.net_arch == ours.net_arch
+                && theirs.action_dim == ours.action_dim
+                && policy.actor.extractor.features_dim() == self.actor.extractor.features_dim(),
+            "learner.init_policy: a {:?} policy of net_arch {:?} on {} values with {} actions; \
+             this run's is a {:?} policy of net_arch {:?} on {} values with {} actions",
+            theirs.kind,
+            theirs.net_arch,
+            policy.actor.extractor.features_dim(),
+            theirs.action_dim,
+            ours.kind,
+            ours.net_arch,
+            self.actor.extractor.features_dim(),
+            ours.action_dim
+        );
+        let source = policy.var_store().variables();
+        let pairs =
+            pair_by_name(&self.actor_vs, |name| source.get(name)).context("learner.init_policy")?;
+        tch::no_grad(|| -> Result<()> {
+            for (src, mut dst) in pairs {
+                anyhow::ensure!(
+                    src.size() == dst.size(),
+                    "learner.init_policy: shape {:?} where this run has {:?}",
+                    src.size(),
+                    dst.size()
+                );
+                dst.copy_(&src.to_device(self.device));
+            }
+            if let Some((vs, _)) = &mut self.actor_target {
+                vs.copy(&self.actor_vs)?;
+            }
+            Ok(())
+        })
     }
 
     /// The end of a SAC / TQC step: the Polyak target update every `target_update_interval`

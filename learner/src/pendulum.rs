@@ -115,6 +115,8 @@ pub fn zoo_config(algo: Algo, seed: u64, total_timesteps: u64) -> LearnerConfig 
         action_noise_std: 0.0,
         bc_coef: 0.0,
         teacher: None,
+        init_policy: None,
+        critic_warmup_steps: 0,
         ent_coef_auto: true,
         ent_coef_init: 1.0,
         target_entropy: None,

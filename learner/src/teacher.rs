@@ -18,17 +18,10 @@ pub struct Teacher {
     columns: Tensor,
 }
 
-/// A teacher action this close to ±1 is moved inside, so its pre-squash value stays finite
-/// (atanh(0.999) = 3.8).
-const ACTION_BOUND: f64 = 0.999;
-
 impl Teacher {
     /// Loads the export `file`; `columns` of the learner's observation vector are its input.
     pub fn load(file: &Path, columns: &[i64], action_dim: i64, device: Device) -> Result<Self> {
-        let bytes = std::fs::read(file)
-            .with_context(|| format!("learner.teacher: cannot read {}", file.display()))?;
-        let policy = Policy::from_safetensors(&bytes, device)
-            .with_context(|| format!("learner.teacher: {}", file.display()))?;
+        let policy = Policy::load(file, device).context("learner.teacher")?;
         Self::new(policy, columns, action_dim)
     }
 
@@ -58,19 +51,16 @@ impl Teacher {
     }
 }
 
-/// DAgger's loss for a squashed-Gaussian student: the mean over the batch of the negative
-/// log-likelihood of the teacher's pre-squash action `atanh(a_teacher)` under the student's
-/// Gaussian, without the constant `log sqrt(2 pi)` and tanh-correction terms. It trains the
-/// mean towards the teacher and the standard deviation towards the remaining error.
+/// DAgger's loss: the squared error of the student's deterministic action `tanh(mean)`
+/// against the teacher's, summed over the action's dimensions and averaged over the batch.
+/// In action space a saturated teacher action is a bounded target. (The Gaussian likelihood of
+/// the teacher's pre-squash action, tried first, let a few overconfident rows — error over a
+/// tiny standard deviation — steer the shared layers: the imitation error rose as training
+/// went on.)
 pub fn imitation_loss(student: &Actor, features: &Tensor, teacher_actions: &Tensor) -> Tensor {
-    let (mean, log_std) = student.mean_log_std(features);
-    let target = teacher_actions.clamp(-ACTION_BOUND, ACTION_BOUND).atanh();
-    let nll = match log_std {
-        Some(log_std) => (&target - &mean).square() / (log_std.exp().square() * 2.0) + log_std,
-        // A deterministic head: the squared error.
-        None => (&target - &mean).square(),
-    };
-    nll.sum_dim_intlist(-1, false, Kind::Float)
+    (student.deterministic(features) - teacher_actions)
+        .square()
+        .sum_dim_intlist(-1, false, Kind::Float)
         .mean(Kind::Float)
 }
 
@@ -129,34 +119,24 @@ mod tests {
         );
     }
 
-    /// The loss on hand-computed values: the student's mean and log-std set through its
-    /// output biases (weights zeroed), so they are known exactly.
+    /// The loss on hand-computed values: the student's mean set through its output bias
+    /// (weights zeroed), so its action is known exactly.
     #[test]
     fn imitation_loss_on_hand_computed_values() {
         let p = policy(1);
         tch::no_grad(|| {
             for (name, t) in p.var_store().variables() {
                 let _ = t.shallow_clone().zero_();
-                let bias = match name.as_str() {
-                    "mu.bias" => Some([0.5f32, 0.0]),
-                    "log_std.bias" => Some([0.0f32, 2.0f32.ln()]),
-                    _ => None,
-                };
-                if let Some(b) = bias {
-                    let _ = t.shallow_clone().copy_(&Tensor::from_slice(&b));
+                if name == "mu.bias" {
+                    t.shallow_clone().copy_(&Tensor::from_slice(&[0.5f32, 0.0]));
                 }
             }
         });
         let features = Tensor::zeros([1, 1], (Kind::Float, Device::Cpu));
-        let teacher = Tensor::from_slice(&[0.0f32, 3.0f32.tanh()]).view([1, 2]);
-        // dim 0: (0 - 0.5)^2 / 2 + 0 = 0.125; dim 1: (3 - 0)^2 / (2 * 4) + ln 2 = 1.125 + 0.693.
+        let teacher = Tensor::from_slice(&[0.0f32, 1.0]).view([1, 2]);
+        // (tanh 0.5 - 0)^2 + (tanh 0 - 1)^2.
         let loss = imitation_loss(&p.actor, &features, &teacher).double_value(&[]);
-        let expected = 0.125 + 1.125 + 2.0f64.ln();
-        assert!((loss - expected).abs() < 1e-4, "{loss} vs {expected}");
-        // At ±1 the label is moved inside: finite.
-        let saturated = Tensor::from_slice(&[1.0f32, -1.0]).view([1, 2]);
-        assert!(imitation_loss(&p.actor, &features, &saturated)
-            .double_value(&[])
-            .is_finite());
+        let expected = 0.5f64.tanh().powi(2) + 1.0;
+        assert!((loss - expected).abs() < 1e-5, "{loss} vs {expected}");
     }
 }

@@ -222,6 +222,128 @@ fn asymmetric_critic_reads_what_the_actor_does_not() {
     assert!(e.to_string().contains("share_features_extractor"), "{e}");
 }
 
+/// A warm start (`learner.init_policy`): the policy takes an export's weights even where its
+/// extractor reads other columns; during `critic_warmup_steps` only the critics move.
+#[test]
+fn warm_start_copies_the_policy_and_critic_warmup_holds_it() {
+    use common::nn::policy::Policy;
+    let cfg = LearnerConfig {
+        share_features_extractor: false,
+        net_arch: vec![16],
+        batch_size: 8,
+        total_timesteps: 1000,
+        critic_warmup_steps: 3,
+        ..Default::default()
+    };
+    let source = small(Algo::Tqc, 7);
+    let export = Policy::from_safetensors(&source.export_policy().unwrap(), Device::Cpu);
+    // `small` has net_arch [32, 32]: another architecture is refused, naming the option.
+    let mut a = Agent::new(cfg.clone(), ExtractorSpec::flat(OBS as i64), 5, Device::Cpu).unwrap();
+    let e = a.warm_start(export.as_ref().unwrap()).unwrap_err();
+    assert!(e.to_string().contains("learner.init_policy"), "{e}");
+
+    let donor = Agent::new(
+        LearnerConfig {
+            seed: 9,
+            ..cfg.clone()
+        },
+        ExtractorSpec::flat(OBS as i64),
+        5,
+        Device::Cpu,
+    )
+    .unwrap();
+    let export = Policy::from_safetensors(&donor.export_policy().unwrap(), Device::Cpu).unwrap();
+    let actor = ExtractorSpec::flat_columns(&(0..OBS as i64).rev().collect::<Vec<_>>());
+    let mut a = Agent::with_critic_extractor(cfg, actor, None, 5, Device::Cpu).unwrap();
+    a.warm_start(&export).unwrap();
+    let actor_vars = |a: &Agent| {
+        let mut v: Vec<_> = a.actor_vs.variables().into_iter().collect();
+        v.sort_by(|x, y| x.0.cmp(&y.0));
+        v.into_iter().map(|(_, t)| t.copy()).collect::<Vec<_>>()
+    };
+    let started = actor_vars(&a);
+    assert!(started
+        .iter()
+        .zip(actor_vars(&donor))
+        .all(|(x, y)| x.equal(&y)));
+    let critic_before = a.critic_vs.variables()["q.0.weight"].copy();
+    let ent_coef = a.log_ent_coef.copy();
+    let mut buf = buffer();
+    a.train(&mut buf, 3, 0).unwrap();
+    assert!(started.iter().zip(actor_vars(&a)).all(|(x, y)| x.equal(&y)));
+    assert!(
+        a.log_ent_coef.equal(&ent_coef),
+        "the entropy coefficient waits too"
+    );
+    assert!(!a.critic_vs.variables()["q.0.weight"].equal(&critic_before));
+    a.train(&mut buf, 1, 0).unwrap();
+    assert!(!started.iter().zip(actor_vars(&a)).all(|(x, y)| x.equal(&y)));
+    assert!(!a.log_ent_coef.equal(&ent_coef));
+}
+
+/// A teacher's labels drive the policy: DAgger (`bc_coef = 0`) fits them — the imitation error
+/// falls well below where it started — and kickstarting (`bc_coef > 0`) clones them through the
+/// Q-filter beside the RL objective.
+#[test]
+fn teacher_labels_are_fitted_by_dagger_and_filtered_by_kickstarting() {
+    use crate::teacher::Teacher;
+    use common::nn::policy::{ActorKind, Policy, PolicyMeta, EXPORT_FORMAT};
+    let teacher = || {
+        tch::manual_seed(5);
+        let meta = PolicyMeta {
+            format: EXPORT_FORMAT,
+            algo: "tqc".into(),
+            kind: ActorKind::SquashedGaussian,
+            action_dim: 5,
+            net_arch: vec![8],
+            extractor: ExtractorSpec::flat(3),
+        };
+        // The teacher reads the values the student sees, so its labels can be fitted exactly.
+        Teacher::new(Policy::new(meta, Device::Cpu).unwrap(), &[0, 1, 2], 5).unwrap()
+    };
+    let agent = |bc_coef: f64| {
+        let cfg = LearnerConfig {
+            share_features_extractor: false,
+            net_arch: vec![32],
+            batch_size: 32,
+            total_timesteps: 1000,
+            learning_rate: 1e-3,
+            bc_coef,
+            ..Default::default()
+        };
+        let mut a = Agent::with_critic_extractor(
+            cfg,
+            ExtractorSpec::flat_columns(&[0, 1, 2]),
+            Some(ExtractorSpec::flat(OBS as i64)),
+            5,
+            Device::Cpu,
+        )
+        .unwrap();
+        a.teacher = Some(teacher());
+        a
+    };
+    let value = |stats: &crate::agent::TrainStats, name: &str| {
+        stats
+            .diagnostics
+            .iter()
+            .find(|(n, _)| *n == name)
+            .map(|(_, v)| *v)
+            .unwrap_or_else(|| panic!("no {name}"))
+    };
+    let mut buf = buffer();
+    let mut dagger = agent(0.0);
+    let first = value(&dagger.train(&mut buf, 1, 0).unwrap(), "train/teacher_mse");
+    dagger.train(&mut buf, 300, 0).unwrap();
+    let last = value(&dagger.train(&mut buf, 20, 0).unwrap(), "train/teacher_mse");
+    assert!(last < 0.3 * first, "imitation error {first} -> {last}");
+
+    let mut kick = agent(1.0);
+    let stats = kick.train(&mut buf, 5, 0).unwrap();
+    let kept = value(&stats, "train/bc_kept");
+    assert!((0.0..=1.0).contains(&kept), "{kept}");
+    value(&stats, "train/teacher_mse");
+}
+
 #[test]
 fn bad_hyperparameters_are_rejected() {
     let cfg = LearnerConfig {

@@ -54,24 +54,30 @@ pub fn update(agent: &mut Agent, batch: &Batch) -> StepStats {
         let rl = (&ent_coef * &log_prob - &qf_pi).mean(Kind::Float);
         let q_pi = qf_pi.detach();
         diagnostics.push(("train/q_pi_mean", q_pi.mean(Kind::Float)));
-        if let Some(teacher) = &a.teacher {
-            // DAgger: the teacher's actions at the states the student visited are the target.
-            let target = tch::no_grad(|| teacher.actions(&batch.obs));
-            let mse = tch::no_grad(|| {
-                (a.actor.deterministic(&features) - &target)
-                    .square()
-                    .mean(Kind::Float)
-            });
-            diagnostics.push(("train/teacher_mse", mse));
-            return imitation_loss(&a.actor, &features, &target);
-        }
-        if bc_coef == 0.0 {
-            return rl;
-        }
-        let q_demo = tch::no_grad(|| q(&batch.actions));
         let mean_action = a.actor.deterministic(&features);
-        let (bc, kept) = q_filtered_bc(&mean_action, batch, &q_demo, &q_pi);
-        diagnostics.push(("train/demo_fraction", batch.demo.mean(Kind::Float)));
+        // The behaviour-cloning targets: the teacher's actions at every sampled state, or the
+        // demonstrations' own actions.
+        let (targets, cloned) = match &a.teacher {
+            Some(teacher) => {
+                let target = tch::no_grad(|| teacher.actions(&batch.obs));
+                let mse = tch::no_grad(|| (&mean_action - &target).square().mean(Kind::Float));
+                diagnostics.push(("train/teacher_mse", mse));
+                if bc_coef == 0.0 {
+                    // DAgger: the teacher's actions at the states the student visited.
+                    return imitation_loss(&a.actor, &features, &target);
+                }
+                // Kickstarting (Schmitt et al. 2018): the RL objective plus the Q-filtered
+                // cloning of the teacher.
+                (target, Tensor::ones_like(&batch.demo))
+            }
+            None if bc_coef == 0.0 => return rl,
+            None => {
+                diagnostics.push(("train/demo_fraction", batch.demo.mean(Kind::Float)));
+                (batch.actions.shallow_clone(), batch.demo.shallow_clone())
+            }
+        };
+        let q_target = tch::no_grad(|| q(&targets));
+        let (bc, kept) = q_filtered_bc(&mean_action, &targets, &cloned, &q_target, &q_pi);
         diagnostics.push(("train/bc_loss", bc.detach()));
         diagnostics.push(("train/bc_kept", kept));
         rl + bc_coef * q_pi.abs().mean(Kind::Float) * bc
@@ -83,23 +89,24 @@ pub fn update(agent: &mut Agent, batch: &Batch) -> StepStats {
     stats
 }
 
-/// Nair et al. 2018's behaviour-cloning term: the mean over the batch's demonstrations of
-/// `||mu(s) - a_demo||^2`, counting only those the critic rates above the policy's own action
-/// (`q_demo > q_pi`, the Q-filter); 0 without demonstrations. Also the fraction of the
-/// demonstrations the filter kept.
+/// Nair et al. 2018's behaviour-cloning term: the mean over the rows marked in `cloned`
+/// ([B, 1]: the demonstrations, or every row for a teacher) of `||mu(s) - a_target||^2`,
+/// counting only those whose target the critic rates above the policy's own action
+/// (`q_target > q_pi`, the Q-filter); 0 without marked rows. Also the fraction the filter kept.
 pub fn q_filtered_bc(
     mean_action: &Tensor,
-    batch: &Batch,
-    q_demo: &Tensor,
+    targets: &Tensor,
+    cloned: &Tensor,
+    q_target: &Tensor,
     q_pi: &Tensor,
 ) -> (Tensor, Tensor) {
-    let kept = &batch.demo * q_demo.gt_tensor(q_pi).to_kind(Kind::Float);
-    let sq = (mean_action - &batch.actions)
+    let kept = cloned * q_target.gt_tensor(q_pi).to_kind(Kind::Float);
+    let sq = (mean_action - targets)
         .square()
         .sum_dim_intlist(1, true, Kind::Float);
-    let demos = batch.demo.sum(Kind::Float).clamp_min(1.0);
-    let kept_fraction = kept.sum(Kind::Float).detach() / &demos;
-    ((sq * kept).sum(Kind::Float) / demos, kept_fraction)
+    let marked = cloned.sum(Kind::Float).clamp_min(1.0);
+    let kept_fraction = kept.sum(Kind::Float).detach() / &marked;
+    ((sq * kept).sum(Kind::Float) / marked, kept_fraction)
 }
 
 /// Pools the target atoms [B, n_critics, n_quantiles] into [B, n_critics * n_quantiles], sorts
@@ -319,7 +326,7 @@ mod tests {
         let mean_action = t(&[0.0, 0.0, 0.0, 0.0, 0.0, 0.0], 2);
         // Demo 0: Q 2 > 1, kept, ||(0,0)-(1,0)||^2 = 1; demo 1: Q 0 < 1, filtered; row 2: no demo.
         let (q_demo, q_pi) = (t(&[2.0, 0.0, 9.0], 1), t(&[1.0, 1.0, 1.0], 1));
-        let (bc, kept) = q_filtered_bc(&mean_action, &batch, &q_demo, &q_pi);
+        let (bc, kept) = q_filtered_bc(&mean_action, &batch.actions, &batch.demo, &q_demo, &q_pi);
         assert_eq!((bc.double_value(&[]), kept.double_value(&[])), (0.5, 0.5));
     }
 }

@@ -10,7 +10,7 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use anyhow::{Context, Result};
 use common::config::replay::TransportKind;
 use common::config::train::TrainConfig;
-use common::nn::policy::ExtractorSpec;
+use common::nn::policy::{ExtractorSpec, Policy};
 use common::obs::{ACTION_DIM, PROPRIO_DIM, STACK};
 use common::transport::grpc::{
     GrpcBatchSource, GrpcReplayAdmin, GrpcStatusClient, GrpcWeightsPublisher,
@@ -108,12 +108,21 @@ struct Endpoints {
     status: GrpcStatusClient,
 }
 
-fn connect(cfg: &TrainConfig, transport: TransportKind, endpoint: &str) -> Result<Endpoints> {
+/// The replay service's endpoints once it answers; `None` when `stop` is set first.
+fn connect(
+    cfg: &TrainConfig,
+    transport: TransportKind,
+    endpoint: &str,
+    stop: &AtomicBool,
+) -> Result<Option<Endpoints>> {
     common::auth::set_client_defaults(common::auth::ClientOptions::load(&cfg.replay.auth)?);
     let mut admin = GrpcReplayAdmin::connect(endpoint)?;
-    admin
-        .wait_ready(Duration::from_secs(120))
+    let ready = admin
+        .wait_ready_unless(Duration::from_secs(120), &|| stop.load(Ordering::Relaxed))
         .context("waiting for the replay service")?;
+    if ready.is_none() {
+        return Ok(None);
+    }
     let opts = ShmOptions::new(&cfg.run.run_id, cfg.replay.max_actors);
     let (source, publisher): (Box<dyn BatchSource>, Box<dyn WeightsPublisher>) = match transport {
         TransportKind::Grpc => (
@@ -129,12 +138,12 @@ fn connect(cfg: &TrainConfig, transport: TransportKind, endpoint: &str) -> Resul
             ])),
         ),
     };
-    Ok(Endpoints {
+    Ok(Some(Endpoints {
         source,
         publisher,
         admin,
         status: GrpcStatusClient::connect(endpoint)?,
-    })
+    }))
 }
 
 /// Running means of the `train/*` values between two metric dumps.
@@ -315,13 +324,21 @@ fn log_evaluations(
 const REPLAY_OUTAGE: Duration = Duration::from_secs(300);
 
 /// The replay service's stats; while it is unreachable (restarting), waits up to
-/// [`REPLAY_OUTAGE`] for it to come back.
-fn replay_info(admin: &mut GrpcReplayAdmin) -> Result<pb::ReplayStats> {
+/// [`REPLAY_OUTAGE`] for it to come back, or until `stop` is set (then the stats before).
+fn replay_info(
+    admin: &mut GrpcReplayAdmin,
+    stop: &AtomicBool,
+    before: &pb::ReplayStats,
+) -> Result<pb::ReplayStats> {
     admin.info().or_else(|e| {
         tracing::warn!("replay service unreachable ({e:#}); waiting up to {REPLAY_OUTAGE:?}");
-        let stats = admin.wait_ready(REPLAY_OUTAGE)?;
-        tracing::info!(size = stats.size, "replay service back");
-        Ok(stats)
+        match admin.wait_ready_unless(REPLAY_OUTAGE, &|| stop.load(Ordering::Relaxed))? {
+            Some(stats) => {
+                tracing::info!(size = stats.size, "replay service back");
+                Ok(stats)
+            }
+            None => Ok(before.clone()),
+        }
     })
 }
 
@@ -394,20 +411,28 @@ pub fn train(
         );
         agent
     } else {
-        Agent::with_critic_extractor(
+        let mut agent = Agent::with_critic_extractor(
             cfg.learner.clone(),
             extractor_spec(cfg)?,
             critic_extractor_spec(cfg),
             ACTION_DIM as i64,
             device,
-        )?
+        )?;
+        if let Some(file) = &cfg.learner.init_policy {
+            agent.warm_start(&Policy::load(file, device).context("learner.init_policy")?)?;
+            tracing::info!(file = %file.display(), "policy warm-started");
+        }
+        agent
     };
     agent.teacher = teacher(cfg, device)?;
-    let mut ends = connect(cfg, transport, endpoint)?;
+    let Some(mut ends) = connect(cfg, transport, endpoint, stop)? else {
+        tracing::info!("stopped before the replay service answered");
+        return Ok(());
+    };
     let mut log = MetricsLogger::create(&paths.logs)?;
     let weights_every = cfg.replay.weights_every_gradient_steps.max(1);
     let mut version = agent.n_updates / weights_every;
-    let mut stats = replay_info(&mut ends.admin)?;
+    let mut stats = replay_info(&mut ends.admin, stop, &pb::ReplayStats::default())?;
     let (mut window, mut latest) = (Window::default(), TrainStats::default());
     let mut last_log_step = stats.total_inserted;
     let mut last_ckpt = agent.n_updates;
@@ -417,13 +442,18 @@ pub fn train(
     let mut last_status = Instant::now() - Duration::from_secs(10);
     let mut logged_evals = std::collections::BTreeSet::new();
     tracing::info!(algo = ?cfg.learner.algo, ?device, "learner ready; waiting for learning_starts transitions");
+    if cfg.learner.init_policy.is_some() && version == 0 {
+        // A warm-started policy acts from the first step instead of random actions.
+        version = 1;
+        publish_weights(&agent, ends.publisher.as_mut(), version, &stats)?;
+    }
     // Warm-up: actors act randomly until the first weights; report progress meanwhile.
     while !stop.load(Ordering::Relaxed)
         && stats.size < cfg.replay.min_size_to_sample
         && agent.n_updates == 0
     {
         std::thread::sleep(Duration::from_millis(500));
-        stats = replay_info(&mut ends.admin)?;
+        stats = replay_info(&mut ends.admin, stop, &stats)?;
         let dt = rate_t.elapsed().as_secs_f64();
         if dt >= 5.0 {
             rates = ((stats.total_inserted - rate_env) as f64 / dt, 0.0);
@@ -455,7 +485,7 @@ pub fn train(
             publish_weights(&agent, ends.publisher.as_mut(), version, &stats)?;
         }
         if last_status.elapsed() >= Duration::from_secs(1) {
-            stats = replay_info(&mut ends.admin)?;
+            stats = replay_info(&mut ends.admin, stop, &stats)?;
             let dt = rate_t.elapsed().as_secs_f64();
             if dt >= 5.0 {
                 rates = (

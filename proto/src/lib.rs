@@ -3,9 +3,15 @@
 
 #![allow(clippy::large_enum_variant, clippy::doc_lazy_continuation)]
 
+pub mod codec;
+
 pub mod v1 {
     tonic::include_proto!("lunar_grasp.v1");
 }
+
+/// The encoded descriptors of `v1/*.proto`, served by gRPC server reflection.
+pub const FILE_DESCRIPTOR_SET: &[u8] =
+    include_bytes!(concat!(env!("OUT_DIR"), "/lunar_grasp_v1.bin"));
 
 /// The only wire version this build reads and writes.
 pub const WIRE_VERSION: u32 = 1;

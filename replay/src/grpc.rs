@@ -381,17 +381,26 @@ pub async fn serve(
 ) -> anyhow::Result<()> {
     let security = Security::load(&core.config.auth)?;
     common::auth::check_bind(&listener.local_addr()?, &security.token)?;
-    let server = router(core, checkpoint_dir, security)?;
+    let (server, _health) = router(core, checkpoint_dir, security).await?;
     serve_router(server, listener, shutdown).await
 }
 
-/// The three services behind the token check (and TLS when configured). Fails on a bad
-/// certificate or key, before anything listens.
-pub fn router(
+/// The gRPC health service's name of the replay service (`grpc.health.v1`).
+pub const HEALTH_SERVICE: &str = "lunar_grasp.v1.Replay";
+
+/// The three services behind the token check (and TLS when configured), the standard health
+/// service (`grpc.health.v1`, open: Kubernetes' gRPC probes send no token) and server
+/// reflection (behind the token), and the reporter that sets the health status: SERVING for
+/// the server ("") and [`HEALTH_SERVICE`]. Fails on a bad certificate or key, before
+/// anything listens.
+pub async fn router(
     core: Arc<Core>,
     checkpoint_dir: Option<PathBuf>,
     security: Security,
-) -> anyhow::Result<tonic::transport::server::Router> {
+) -> anyhow::Result<(
+    tonic::transport::server::Router,
+    tonic_health::server::HealthReporter,
+)> {
     use common::transport::grpc::{CONNECTION_WINDOW, STREAM_WINDOW};
     use tonic::service::interceptor::InterceptedService;
     let max = core.config.max_message_mib << 20;
@@ -423,10 +432,21 @@ pub fn router(
             .tls_config(tls)
             .map_err(|e| anyhow::anyhow!("replay.auth.tls_cert / tls_key: {e}"))?;
     }
-    Ok(builder
+    let (health, health_service) = tonic_health::server::health_reporter();
+    health
+        .set_service_status(HEALTH_SERVICE, tonic_health::ServingStatus::Serving)
+        .await;
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()?;
+    let router = builder
+        .add_service(health_service)
+        .add_service(InterceptedService::new(reflection, auth.clone()))
         .add_service(InterceptedService::new(replay, auth.clone()))
         .add_service(InterceptedService::new(weights, auth.clone()))
-        .add_service(InterceptedService::new(status, auth)))
+        .add_service(InterceptedService::new(status, auth));
+    Ok((router, health))
 }
 
 /// Runs `server` on `listener` until `shutdown` resolves.

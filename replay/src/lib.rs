@@ -6,6 +6,7 @@ pub mod checkpoint;
 pub mod core;
 pub mod episodes;
 pub mod grpc;
+pub mod health;
 pub mod limiter;
 pub mod periodic;
 pub mod procfs;

@@ -77,6 +77,17 @@ enum Command {
         #[arg(long)]
         token_file: Option<PathBuf>,
     },
+    /// The standard gRPC health check (`grpc.health.v1`) of a running service: exit status 0
+    /// when it answers SERVING (the containers' healthcheck).
+    Health {
+        #[arg(long, default_value = "http://127.0.0.1:50051")]
+        addr: String,
+        /// The service asked about: "" is the whole server.
+        #[arg(long, default_value = replay::grpc::HEALTH_SERVICE)]
+        service: String,
+        #[arg(long, default_value_t = 3.0)]
+        timeout_s: f64,
+    },
     /// End-to-end throughput with actor threads and one learner thread.
     Bench {
         #[arg(long, value_enum, default_value = "iceoryx2")]
@@ -183,6 +194,16 @@ fn main() -> Result<()> {
             tracing::info!("replay service ready");
             running.wait_for_signal()?;
             running.shutdown()?;
+        }
+        Command::Health {
+            addr,
+            service,
+            timeout_s,
+        } => {
+            let timeout = std::time::Duration::try_from_secs_f64(timeout_s)
+                .with_context(|| format!("--timeout-s {timeout_s}"))?;
+            replay::health::check(&addr, &service, timeout)?;
+            println!("{addr}: {service:?} SERVING");
         }
         Command::Bench {
             transport,

@@ -39,6 +39,8 @@ pub struct Running {
     pub core: Arc<Core>,
     pub checkpoint_dir: Option<PathBuf>,
     rt: tokio::runtime::Runtime,
+    /// The `grpc.health.v1` status: NOT_SERVING from the start of the shutdown.
+    health: tonic_health::server::HealthReporter,
     grpc: Option<tokio::task::JoinHandle<Result<()>>>,
     stop_grpc: Option<tokio::sync::oneshot::Sender<()>>,
     threads: Vec<std::thread::JoinHandle<()>>,
@@ -85,7 +87,11 @@ pub fn start(config: ReplayConfig, checkpoint_dir: Option<PathBuf>) -> Result<Ru
         tls = security.tls.is_some(),
         "access control"
     );
-    let router = crate::grpc::router(core.clone(), checkpoint_dir.clone(), security)?;
+    let (router, health) = rt.block_on(crate::grpc::router(
+        core.clone(),
+        checkpoint_dir.clone(),
+        security,
+    ))?;
     let grpc = rt.spawn(crate::grpc::serve_router(router, listener, async {
         let _ = stop_rx.await;
     }));
@@ -102,6 +108,7 @@ pub fn start(config: ReplayConfig, checkpoint_dir: Option<PathBuf>) -> Result<Ru
         core,
         checkpoint_dir,
         rt,
+        health,
         grpc: Some(grpc),
         stop_grpc: Some(stop_tx),
         threads,
@@ -124,6 +131,13 @@ impl Running {
 
     /// Stops the transports, then writes the final checkpoint (when configured).
     pub fn shutdown(mut self) -> Result<()> {
+        self.rt.block_on(async {
+            for service in ["", crate::grpc::HEALTH_SERVICE] {
+                self.health
+                    .set_service_status(service, tonic_health::ServingStatus::NotServing)
+                    .await;
+            }
+        });
         self.core.shutdown();
         if let Some(tx) = self.stop_grpc.take() {
             let _ = tx.send(());

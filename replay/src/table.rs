@@ -5,8 +5,8 @@
 use std::collections::{HashMap, HashSet, VecDeque};
 use std::sync::Arc;
 
-use common::obs::{Frame, Observation, Transition, Visual};
-use common::wire::{self, NextFrames, ObsFrames, WireError, WireTransition};
+use common::obs::{Frame, FrameSchema, Observation, Transition, Visual};
+use common::wire::{self, NextFrames, ObsFrames, RejectReason, WireError, WireTransition};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -33,6 +33,9 @@ pub struct Table {
     items: VecDeque<Transition>,
     tails: HashMap<u32, ActorTail>,
     rng: ChaCha8Rng,
+    /// Fixed by the first stored transition: a frame of another shape is refused, so one
+    /// misconfigured actor cannot put frames in the buffer that the learner cannot batch.
+    schema: Option<FrameSchema>,
 }
 
 impl Table {
@@ -42,6 +45,7 @@ impl Table {
             items: VecDeque::with_capacity(capacity.min(1 << 20)),
             tails: HashMap::new(),
             rng: ChaCha8Rng::seed_from_u64(seed),
+            schema: None,
         }
     }
 
@@ -58,6 +62,7 @@ impl Table {
     /// Resolves frame references and stores the transition, evicting the oldest item at
     /// capacity. Returns the number of evicted items (0 or 1).
     pub fn insert(&mut self, w: WireTransition) -> Result<usize, WireError> {
+        self.check_schema(&w)?;
         let h = w.header;
         let obs = match w.obs {
             ObsFrames::Stack(frames) => Observation {
@@ -81,9 +86,52 @@ impl Table {
         self.push(wire::transition_from_parts(&h, obs, next_obs))
     }
 
+    /// The run's frame schema, once a transition is stored.
+    pub fn schema(&self) -> Option<FrameSchema> {
+        self.schema
+    }
+
+    /// Every frame the transition brings has the schema of the stored ones.
+    fn check_schema(&self, w: &WireTransition) -> Result<(), WireError> {
+        let obs = match &w.obs {
+            ObsFrames::Stack(frames) => frames.as_slice(),
+            ObsFrames::FromPrevious => &[],
+        };
+        let next = match &w.next {
+            NextFrames::Newest(f) => std::slice::from_ref(f),
+            NextFrames::Stack(frames) => frames.as_slice(),
+        };
+        let frames = obs
+            .iter()
+            .map(|f| ("obs", f))
+            .chain(next.iter().map(|f| ("next_obs", f)));
+        let mut expected = self.schema;
+        for (field, frame) in frames {
+            let got = frame.schema();
+            match expected {
+                Some(want) if want != got => {
+                    let source = if self.schema.is_some() {
+                        "the run's frames (fixed by the first stored transition)"
+                    } else {
+                        "this transition's other frames"
+                    };
+                    return Err(WireError::new(
+                        RejectReason::SchemaMismatch,
+                        format!("{field}: a frame of {got}, where {source} are {want}"),
+                    ));
+                }
+                _ => expected = Some(got),
+            }
+        }
+        Ok(())
+    }
+
     /// Stores an already resolved transition (also at checkpoint restore, so the actors' next
     /// transitions can still refer to the frames of their last stored one).
     pub fn push(&mut self, t: Transition) -> Result<usize, WireError> {
+        if self.schema.is_none() {
+            self.schema = t.obs.frames.first().map(|f| f.schema());
+        }
         // Keep the newest tail per actor (a resend of an older step must not replace it).
         let newer = self
             .tails
@@ -203,6 +251,55 @@ mod tests {
         let e = table.insert(w).unwrap_err();
         assert_eq!(e.reason, common::wire::RejectReason::MissingFrames);
         assert!(table.is_empty());
+    }
+
+    /// The first stored transition fixes the frame schema; a frame of another vector length
+    /// or visual kind is refused, naming both, and nothing is stored.
+    #[test]
+    fn frames_of_another_schema_are_refused() {
+        let mut table = Table::new(10, 0);
+        let mut actor = SyntheticActor::new(0, 1, 8, 100);
+        let sent = feed(&mut table, &mut actor, &mut TransitionEncoder::new(), 2);
+        let want = sent[0].obs.frames[0].schema();
+        assert_eq!(table.schema(), Some(want));
+        let reshaped = |t: &Transition, f: &dyn Fn(&mut Frame)| {
+            let mut t = t.clone();
+            for o in [&mut t.obs, &mut t.next_obs] {
+                for frame in &mut o.frames {
+                    let mut copy = (**frame).clone();
+                    f(&mut copy);
+                    *frame = Arc::new(copy);
+                }
+            }
+            t.episode_id += 1;
+            t
+        };
+        for (t, got) in [
+            (
+                reshaped(&sent[1], &|f| f.vector.truncate(3)),
+                "octree + 3 values",
+            ),
+            (
+                reshaped(&sent[1], &|f| f.visual = Visual::None),
+                "no visual",
+            ),
+        ] {
+            let w = transition_from_proto(&TransitionEncoder::new().encode(&t)).unwrap();
+            let e = table.insert(w).unwrap_err();
+            assert_eq!(e.reason, common::wire::RejectReason::SchemaMismatch);
+            assert!(
+                e.message.contains(got) && e.message.contains(&want.to_string()),
+                "{e}"
+            );
+            assert_eq!(table.len(), 2);
+        }
+        // A fresh table takes whatever schema comes first.
+        let mut other = Table::new(10, 0);
+        let t = reshaped(&sent[1], &|f| f.vector.truncate(3));
+        other
+            .insert(transition_from_proto(&TransitionEncoder::new().encode(&t)).unwrap())
+            .unwrap();
+        assert_eq!(other.schema().unwrap().vector_len, 3);
     }
 
     #[test]

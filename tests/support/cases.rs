@@ -91,6 +91,18 @@ pub fn bad_cases() -> Vec<(&'static str, Mutation, RejectReason, &'static str)> 
             "action[2] = inf",
         ),
         (
+            "action out of range",
+            |t| t.action[1] = 9.0,
+            OutOfRange,
+            "action[1] = 9 is outside [-1, 1]",
+        ),
+        (
+            "3-value frame vector",
+            |t| t.next_frame.as_mut().unwrap().vector.truncate(3),
+            SchemaMismatch,
+            "next_obs: a frame of octree + 3 values",
+        ),
+        (
             "NaN proprioception",
             |t| t.next_frame.as_mut().unwrap().vector[3] = f32::NAN,
             NonFinite,

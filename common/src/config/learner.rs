@@ -131,14 +131,26 @@ pub struct LearnerConfig {
     /// depend on the reward scale: `bc_coef * mean|Q| * mean_demo ||mu(s) - a_demo||^2`.
     /// 0 (the thesis): pure TQC.
     pub bc_coef: f64,
-    /// A privileged teacher to distil into the policy (DAgger, Ross et al. 2011): a policy
-    /// export trained on the true object state (`configs/state.toml`). The actors run the
-    /// student, the replay buffer aggregates what it visits, the teacher labels every sampled
-    /// state from the frames' privileged tail (`env.vision.privileged_critic`), and the actor
-    /// step maximises the likelihood of the teacher's action instead of the RL objective (the
-    /// critics still train, for the logged values). A relative path is relative to the config
-    /// file. `None`: no teacher.
+    /// A privileged teacher to distil into the policy: a policy export trained on the true
+    /// object state (`configs/state.toml`). The actors run the student, the replay buffer
+    /// aggregates what it visits, and the teacher labels every sampled state from the frames'
+    /// privileged tail (`env.vision.privileged_critic`). With `bc_coef = 0` the actor step
+    /// maximises the likelihood of the teacher's actions instead of the RL objective (DAgger,
+    /// Ross et al. 2011; the critics still train, for the logged values); with `bc_coef > 0`
+    /// the teacher's actions replace the demonstrations' as the Q-filtered cloning targets, on
+    /// every sampled state, beside the RL objective (kickstarting, Schmitt et al. 2018). A
+    /// relative path is relative to the config file. `None`: no teacher.
     pub teacher: Option<std::path::PathBuf>,
+    /// A warm start: a policy export whose weights initialise the policy (same `net_arch`,
+    /// action and input widths), e.g. a `state` policy for a vision run, which reads the
+    /// perception's estimate where the `state` policy read the true object state. Used when a
+    /// run starts, not when it resumes. A relative path is relative to the config file.
+    /// `None`: random initial weights.
+    pub init_policy: Option<std::path::PathBuf>,
+    /// Gradient steps at the start of a run in which only the critics learn: the policy and
+    /// the entropy coefficient keep their values, so a warm-started policy is not moved by
+    /// untrained critics (nor the coefficient driven by a policy that cannot respond). 0: none.
+    pub critic_warmup_steps: u64,
     /// One feature extractor owned by the actor, critics get detached features (the reference);
     /// `false`: the critics own a second extractor trained by the critic loss.
     pub share_features_extractor: bool,
@@ -169,6 +181,8 @@ impl Default for LearnerConfig {
             action_noise_std: 0.025,
             bc_coef: 0.0,
             teacher: None,
+            init_policy: None,
+            critic_warmup_steps: 0,
             ent_coef_auto: true,
             ent_coef_init: 1.0,
             target_entropy: None,

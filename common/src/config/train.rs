@@ -115,7 +115,7 @@ impl TrainConfig {
         let mut cfg =
             Self::parse(&text).map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))?;
         // Relative weight files (`extractor.pretrained`, `env.vision.perception`,
-        // `learner.teacher`) are relative to the config file's directory; made absolute, so a
+        // `learner.teacher`, `learner.init_policy`) are relative to the config file's directory; made absolute, so a
         // copy of the config elsewhere (a run directory's config.toml) names the same files.
         let dir = match path.parent() {
             Some(d) if !d.as_os_str().is_empty() => d,
@@ -126,6 +126,7 @@ impl TrainConfig {
             &mut cfg.extractor.pretrained,
             &mut cfg.env.vision.perception,
             &mut cfg.learner.teacher,
+            &mut cfg.learner.init_policy,
         ]
         .into_iter()
         .flatten()

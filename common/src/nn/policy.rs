@@ -231,6 +231,18 @@ impl Policy {
         Ok(policy)
     }
 
+    /// Reads a policy export file, or the export inside a learner checkpoint directory
+    /// (`policy.safetensors`).
+    pub fn load(path: &std::path::Path, device: Device) -> Result<Self> {
+        let file = if path.is_dir() {
+            path.join("policy.safetensors")
+        } else {
+            path.to_path_buf()
+        };
+        let bytes = std::fs::read(&file).with_context(|| format!("reading {}", file.display()))?;
+        Self::from_safetensors(&bytes, device).with_context(|| file.display().to_string())
+    }
+
     /// Copies exported tensors into the variables; every variable must be present with its shape.
     pub fn load_tensors(&mut self, tensors: &[(String, Tensor)]) -> Result<()> {
         let by_name: HashMap<&str, &Tensor> =

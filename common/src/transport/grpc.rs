@@ -329,10 +329,24 @@ impl GrpcReplayAdmin {
     }
     /// Waits until the service answers (e.g. right after starting it).
     pub fn wait_ready(&mut self, timeout: Duration) -> Result<pb::ReplayStats> {
+        self.wait_ready_unless(timeout, &|| false)
+            .map(|s| s.expect("never stopped"))
+    }
+
+    /// [`wait_ready`](Self::wait_ready) that gives up, with `None`, as soon as `stop` says
+    /// so (a SIGTERM while the service is away).
+    pub fn wait_ready_unless(
+        &mut self,
+        timeout: Duration,
+        stop: &dyn Fn() -> bool,
+    ) -> Result<Option<pb::ReplayStats>> {
         let start = Instant::now();
         loop {
+            if stop() {
+                return Ok(None);
+            }
             match self.info() {
-                Ok(s) => return Ok(s),
+                Ok(s) => return Ok(Some(s)),
                 Err(e) if e.downcast_ref::<tonic::Status>().is_some_and(fatal) => {
                     return Err(e.context("replay service refused the connection"))
                 }
@@ -495,5 +509,29 @@ impl GrpcStatusClient {
         self.rt
             .block_on(self.client.report_evaluation(evaluation))?;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A stop request ends the wait for a service that is not there at once, and the wait
+    /// otherwise ends at its timeout with an error.
+    #[test]
+    fn waiting_for_an_absent_service_ends_on_stop_or_timeout() {
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap()
+            .port();
+        let mut admin = GrpcReplayAdmin::connect(&format!("http://127.0.0.1:{port}")).unwrap();
+        let t = Instant::now();
+        let stopped = admin.wait_ready_unless(Duration::from_secs(60), &|| {
+            t.elapsed() > Duration::from_millis(200)
+        });
+        assert!(matches!(stopped, Ok(None)));
+        assert!(t.elapsed() < Duration::from_secs(5));
+        assert!(admin.wait_ready(Duration::from_millis(200)).is_err());
     }
 }
