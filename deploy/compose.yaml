@@ -32,8 +32,11 @@ services:
       - --transport=${LG_TRANSPORT:-grpc}
       - --checkpoint-dir=/var/lib/lunar-grasp/checkpoints/replay
       - --config=/etc/lunar-grasp/run.toml
+      - --metrics-listen=0.0.0.0:9464
     environment:
       <<: *env
+    # Prometheus scrapes replay:9464/metrics from inside the network (no host port).
+    expose: ["9464"]
     # Owner of the shared IPC namespace and /dev/shm (Docker's default 64 MB is too small).
     ipc: shareable
     shm_size: ${LG_SHM_SIZE:-2gb}

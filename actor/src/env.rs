@@ -288,7 +288,15 @@ impl GraspEnv {
         let mut vector = self.proprioception().to_vec();
         let visual = match (self.cfg.vision.observation, &self.perception, visual) {
             (ObservationKind::State, _, visual) => {
-                vector.extend(self.object_state());
+                let mut state = self.object_state();
+                let std = self.cfg.vision.state_noise_std;
+                if std > 0.0 {
+                    let noise = Normal::new(0.0, std).expect("validated std");
+                    state
+                        .iter_mut()
+                        .for_each(|v| *v += noise.sample(&mut self.rng));
+                }
+                vector.extend(state);
                 visual
             }
             // The octree becomes the estimate: replay stores and the learner sees only that.

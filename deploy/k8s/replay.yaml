@@ -21,6 +21,8 @@ spec:
   template:
     metadata:
       labels: {app.kubernetes.io/name: replay, app.kubernetes.io/component: replay}
+      # Prometheus' pod discovery convention: scrape /metrics on the metrics port.
+      annotations: {prometheus.io/scrape: "true", prometheus.io/port: "9464"}
     spec:
       terminationGracePeriodSeconds: 60 # SIGTERM -> checkpoint
       securityContext: {runAsUser: 10001, runAsGroup: 10001, fsGroup: 10001, runAsNonRoot: true}
@@ -35,6 +37,7 @@ spec:
             - --checkpoint-dir=/var/lib/lunar-grasp/checkpoints/replay
             - --config=/etc/lunar-grasp/run.toml
             - --run-id=k8s
+            - --metrics-listen=0.0.0.0:9464
           env:
             - {name: RUST_LOG, value: info}
             - {name: LG_RUN_ID, value: k8s}
@@ -43,6 +46,7 @@ spec:
               valueFrom: {secretKeyRef: {name: lunar-grasp-token, key: token, optional: true}}
           ports:
             - {name: grpc, containerPort: 50051}
+            - {name: metrics, containerPort: 9464}
           # Kubernetes' native gRPC probes (grpc.health.v1; the health service needs no token).
           readinessProbe:
             grpc: {port: 50051, service: lunar_grasp.v1.Replay}

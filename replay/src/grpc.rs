@@ -300,10 +300,11 @@ impl pb::weights_server::Weights for WeightsService {
     }
 }
 
-/// The in-memory training status: the learner writes it with `Update`, tools `Get` it.
+/// The in-memory training status: the learner writes it with `Update`, tools `Get` it (and
+/// `/metrics` reads it).
 #[derive(Default)]
 pub struct StatusService {
-    status: Mutex<pb::TrainingStatus>,
+    status: Arc<Mutex<pb::TrainingStatus>>,
 }
 
 #[tonic::async_trait]
@@ -381,26 +382,31 @@ pub async fn serve(
 ) -> anyhow::Result<()> {
     let security = Security::load(&core.config.auth)?;
     common::auth::check_bind(&listener.local_addr()?, &security.token)?;
-    let (server, _health) = router(core, checkpoint_dir, security).await?;
-    serve_router(server, listener, shutdown).await
+    let served = router(core, checkpoint_dir, security).await?;
+    serve_router(served.router, listener, shutdown).await
+}
+
+/// The gRPC server and the handles the process keeps.
+pub struct Served {
+    pub router: tonic::transport::server::Router,
+    /// Sets the `grpc.health.v1` status.
+    pub health: tonic_health::server::HealthReporter,
+    /// The learner's latest training status.
+    pub training: Arc<Mutex<pb::TrainingStatus>>,
 }
 
 /// The gRPC health service's name of the replay service (`grpc.health.v1`).
 pub const HEALTH_SERVICE: &str = "lunar_grasp.v1.Replay";
 
 /// The three services behind the token check (and TLS when configured), the standard health
-/// service (`grpc.health.v1`, open: Kubernetes' gRPC probes send no token) and server
-/// reflection (behind the token), and the reporter that sets the health status: SERVING for
-/// the server ("") and [`HEALTH_SERVICE`]. Fails on a bad certificate or key, before
-/// anything listens.
+/// service (`grpc.health.v1`, open: Kubernetes' gRPC probes send no token; SERVING for the
+/// server "" and [`HEALTH_SERVICE`]) and server reflection (behind the token). Fails on a bad
+/// certificate or key, before anything listens.
 pub async fn router(
     core: Arc<Core>,
     checkpoint_dir: Option<PathBuf>,
     security: Security,
-) -> anyhow::Result<(
-    tonic::transport::server::Router,
-    tonic_health::server::HealthReporter,
-)> {
+) -> anyhow::Result<Served> {
     use common::transport::grpc::{CONNECTION_WINDOW, STREAM_WINDOW};
     use tonic::service::interceptor::InterceptedService;
     let max = core.config.max_message_mib << 20;
@@ -417,9 +423,10 @@ pub async fn router(
     let weights = pb::weights_server::WeightsServer::new(WeightsService::default())
         .max_decoding_message_size(max)
         .max_encoding_message_size(max);
-    let status = pb::training_status_service_server::TrainingStatusServiceServer::new(
-        StatusService::default(),
-    );
+    let status_service = StatusService::default();
+    let training = status_service.status.clone();
+    let status =
+        pb::training_status_service_server::TrainingStatusServiceServer::new(status_service);
     let mut builder = tonic::transport::Server::builder()
         .initial_stream_window_size(STREAM_WINDOW)
         .initial_connection_window_size(CONNECTION_WINDOW)
@@ -446,7 +453,11 @@ pub async fn router(
         .add_service(InterceptedService::new(replay, auth.clone()))
         .add_service(InterceptedService::new(weights, auth.clone()))
         .add_service(InterceptedService::new(status, auth));
-    Ok((router, health))
+    Ok(Served {
+        router,
+        health,
+        training,
+    })
 }
 
 /// Runs `server` on `listener` until `shutdown` resolves.

@@ -8,6 +8,7 @@ pub mod episodes;
 pub mod grpc;
 pub mod health;
 pub mod limiter;
+pub mod metrics;
 pub mod periodic;
 pub mod procfs;
 pub mod recent;

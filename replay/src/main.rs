@@ -43,6 +43,9 @@ enum Command {
         /// gRPC listen address (overrides the config), e.g. 0.0.0.0:50051.
         #[arg(long)]
         listen: Option<String>,
+        /// Prometheus `/metrics` address (overrides the config), e.g. 0.0.0.0:9464.
+        #[arg(long)]
+        metrics_listen: Option<String>,
         /// Data path for actors and learner; gRPC always serves stats, checkpoints,
         /// weights and training status.
         #[arg(long, value_enum)]
@@ -144,6 +147,7 @@ fn main() -> Result<()> {
         Command::Serve {
             config,
             listen,
+            metrics_listen,
             transport,
             checkpoint_dir,
             run_id,
@@ -158,6 +162,9 @@ fn main() -> Result<()> {
             let mut c = replay::serve::load_config(config.as_deref())?;
             if let Some(v) = listen {
                 c.listen = v;
+            }
+            if let Some(v) = metrics_listen {
+                c.metrics_listen = v;
             }
             if let Some(v) = transport {
                 c.transport = v.into();

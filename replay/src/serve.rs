@@ -87,12 +87,28 @@ pub fn start(config: ReplayConfig, checkpoint_dir: Option<PathBuf>) -> Result<Ru
         tls = security.tls.is_some(),
         "access control"
     );
-    let (router, health) = rt.block_on(crate::grpc::router(
+    let served = rt.block_on(crate::grpc::router(
         core.clone(),
         checkpoint_dir.clone(),
         security,
     ))?;
-    let grpc = rt.spawn(crate::grpc::serve_router(router, listener, async {
+    if !config.metrics_listen.is_empty() {
+        let addr = &config.metrics_listen;
+        let metrics = rt
+            .block_on(tokio::net::TcpListener::bind(addr.as_str()))
+            .with_context(|| format!("bind replay.metrics_listen {addr}"))?;
+        let sources = crate::metrics::Sources {
+            core: core.clone(),
+            training: served.training.clone(),
+        };
+        rt.spawn(async move {
+            if let Err(e) = crate::metrics::serve(metrics, sources).await {
+                tracing::error!("metrics endpoint: {e:#}");
+            }
+        });
+    }
+    let health = served.health;
+    let grpc = rt.spawn(crate::grpc::serve_router(served.router, listener, async {
         let _ = stop_rx.await;
     }));
     if let Some(dir) = &checkpoint_dir {

@@ -1,6 +1,7 @@
-//! The gRPC conventions tools expect, answered by real clients: the standard health service
-//! (`grpc.health.v1`, as Kubernetes' gRPC probes and `replay health` ask it) and server
-//! reflection (as grpcurl lists the services without the `.proto` files).
+//! The conventions operators' tools expect, answered by real clients: the standard health
+//! service (`grpc.health.v1`, as Kubernetes' gRPC probes and `replay health` ask it), server
+//! reflection (as grpcurl lists the services without the `.proto` files) and a Prometheus
+//! scrape of `/metrics`.
 
 mod support;
 
@@ -22,9 +23,30 @@ fn runtime() -> tokio::runtime::Runtime {
         .unwrap()
 }
 
+/// `GET /metrics` over plain HTTP/1.1, as Prometheus scrapes: the response's head and body.
+fn scrape(addr: &str) -> (String, String) {
+    use std::io::{Read, Write};
+    let mut tcp = std::net::TcpStream::connect(addr).unwrap();
+    write!(
+        tcp,
+        "GET /metrics HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n"
+    )
+    .unwrap();
+    let mut reply = String::new();
+    tcp.read_to_string(&mut reply).unwrap();
+    let (head, body) = reply.split_once("\r\n\r\n").unwrap();
+    (head.to_string(), body.to_string())
+}
+
 #[test]
 fn health_answers_serving_and_reflection_lists_the_services() {
-    let server = Server::start("grpc", &unique("health"), free_port(), &[]);
+    let metrics = format!("127.0.0.1:{}", free_port());
+    let server = Server::start(
+        "grpc",
+        &unique("health"),
+        free_port(),
+        &["--metrics-listen", &metrics, "--capacity", "777"],
+    );
     let endpoint = server.endpoint.clone();
     runtime().block_on(async {
         let channel = common::transport::grpc::channel(&endpoint).unwrap();
@@ -90,6 +112,23 @@ fn health_answers_serving_and_reflection_lists_the_services() {
             "{reply:?}"
         );
     });
+
+    // Prometheus: the service's values under their documented names.
+    let (head, body) = scrape(&metrics);
+    assert!(head.starts_with("HTTP/1.1 200"), "{head}");
+    assert!(
+        head.to_lowercase()
+            .contains("content-type: application/openmetrics-text"),
+        "{head}"
+    );
+    for line in [
+        "lunar_grasp_replay_capacity 777.0",
+        "lunar_grasp_replay_size 0.0",
+        "lunar_grasp_replay_inserted_total 0",
+        "# EOF",
+    ] {
+        assert!(body.lines().any(|l| l == line), "no `{line}` in:\n{body}");
+    }
 
     // The containers' healthcheck: `replay health` exits 0 here, non-zero where none serves.
     let probe = |addr: &str| {

@@ -44,6 +44,9 @@ pub struct ReplayConfig {
     pub prefetch_depth: usize,
     /// gRPC listen address of `replay serve`.
     pub listen: String,
+    /// Where `replay serve` answers Prometheus scrapes (`GET /metrics`, no token), e.g.
+    /// 0.0.0.0:9464; "" = off.
+    pub metrics_listen: String,
     /// Address clients connect to (`http://host:port`).
     pub endpoint: String,
     pub transport: TransportKind,
@@ -83,6 +86,7 @@ impl Default for ReplayConfig {
             prefetch_batch_size: 64,
             prefetch_depth: 8,
             listen: "127.0.0.1:50051".into(),
+            metrics_listen: String::new(),
             endpoint: "http://127.0.0.1:50051".into(),
             transport: TransportKind::Iceoryx2,
             run_id: "default".into(),
@@ -170,6 +174,15 @@ impl Validate for ReplayConfig {
                 "must be host:port, e.g. 0.0.0.0:50051",
             ));
         }
+        if !self.metrics_listen.is_empty()
+            && self.metrics_listen.parse::<std::net::SocketAddr>().is_err()
+        {
+            return Err(ConfigError::invalid(
+                join(prefix, "metrics_listen"),
+                &self.metrics_listen,
+                "must be host:port, e.g. 0.0.0.0:9464, or empty (off)",
+            ));
+        }
         if !(self.endpoint.starts_with("http://") || self.endpoint.starts_with("https://")) {
             return Err(ConfigError::invalid(
                 join(prefix, "endpoint"),
@@ -241,6 +254,15 @@ mod tests {
 
     #[test]
     fn bad_values_name_the_field() {
+        let c = ReplayConfig {
+            metrics_listen: "9464".into(),
+            ..Default::default()
+        };
+        assert!(c
+            .validate("replay")
+            .unwrap_err()
+            .to_string()
+            .contains("replay.metrics_listen"));
         let c = ReplayConfig {
             min_size_to_sample: 60_000,
             ..Default::default()

@@ -116,6 +116,10 @@ pub struct VisionConfig {
     /// critics read it, the policy never does (its extractor selects the proprioception and
     /// the estimate), and evaluation episodes carry NaN in its place.
     pub privileged_critic: bool,
+    /// With `observation = "state"`: Gaussian noise of this standard deviation (m) on each of
+    /// the 4 object-state values, to measure how precisely a policy needs the rock's position
+    /// (the perception network's 3D offset error has median 1.65 cm). 0: exact.
+    pub state_noise_std: f32,
 }
 
 impl VisionConfig {
@@ -168,6 +172,7 @@ impl Default for VisionConfig {
             normal_max_neighbours: 10,
             perception: None,
             privileged_critic: false,
+            state_noise_std: 0.0,
         }
     }
 }
@@ -244,6 +249,14 @@ impl Validate for VisionConfig {
                 join(prefix, "privileged_critic"),
                 true,
                 "needs observation = \"estimated_state\" (with `state` the policy already sees it)",
+            ));
+        }
+        check_range(prefix, "state_noise_std", self.state_noise_std, 0.0, 1.0)?;
+        if self.state_noise_std > 0.0 && self.observation != ObservationKind::State {
+            return Err(ConfigError::invalid(
+                join(prefix, "state_noise_std"),
+                self.state_noise_std,
+                "needs observation = \"state\"",
             ));
         }
         check_range(prefix, "points", self.points, 1, 65536)?;
@@ -327,6 +340,21 @@ mod tests {
         );
         let e = from_toml::<VisionConfig>("perception = \"p.safetensors\"").unwrap_err();
         assert!(e.to_string().contains("only used with"), "{e}");
+    }
+
+    #[test]
+    fn state_noise_needs_the_state_observation_and_a_sane_std() {
+        assert!(
+            from_toml::<VisionConfig>("observation = \"state\"\nstate_noise_std = 0.01").is_ok()
+        );
+        for bad in [
+            "observation = \"state\"\nstate_noise_std = -0.01",
+            "observation = \"state\"\nstate_noise_std = 2.0",
+            "state_noise_std = 0.01",
+        ] {
+            let e = from_toml::<VisionConfig>(bad).unwrap_err();
+            assert!(e.to_string().contains("`state_noise_std`"), "{bad}: {e}");
+        }
     }
 
     #[test]
