@@ -5,8 +5,8 @@
 //! in success (bootstrap 95% CI, Welch's t-test) — and learning curves as PNG.
 
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Mutex;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
@@ -189,16 +189,13 @@ fn run_all(runs: &[PlannedRun], parallel: usize, opts: &ExperimentOptions) -> Re
         .iter()
         .filter(|r| r.state != RunState::Finished)
         .collect();
-    let stop = Arc::new(AtomicBool::new(false));
-    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-        signal_hook::flag::register(sig, stop.clone())?;
-    }
+    let interrupt = crate::interrupt::Interrupt::global()?;
     let (next, failed) = (AtomicUsize::new(0), Mutex::new(Vec::new()));
     std::thread::scope(|s| {
         for _ in 0..parallel.min(todo.len()) {
             s.spawn(|| loop {
                 let i = next.fetch_add(1, Ordering::SeqCst);
-                if stop.load(Ordering::Relaxed) || i >= todo.len() {
+                if interrupt.requested() || i >= todo.len() {
                     break;
                 }
                 let r = todo[i];

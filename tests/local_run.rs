@@ -74,6 +74,13 @@ fn wait_for<T>(what: &str, timeout: Duration, mut f: impl FnMut() -> Option<T>) 
     }
 }
 
+/// Everything a captured pipe of an exited child holds.
+fn read_all(pipe: Option<impl std::io::Read>) -> String {
+    let mut text = String::new();
+    pipe.expect("captured").read_to_string(&mut text).unwrap();
+    text
+}
+
 fn sigterm(child: &Child) {
     unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
 }
@@ -146,21 +153,8 @@ fn local_run_trains_evaluates_checkpoints_and_resumes() {
     let exit = wait_for("the run to finish", Duration::from_secs(300), || {
         child.try_wait().unwrap()
     });
-    let mut out = String::new();
-    let mut err = String::new();
-    use std::io::Read;
-    child
-        .stdout
-        .take()
-        .unwrap()
-        .read_to_string(&mut out)
-        .unwrap();
-    child
-        .stderr
-        .take()
-        .unwrap()
-        .read_to_string(&mut err)
-        .unwrap();
+    let out = read_all(child.stdout.take());
+    let err = read_all(child.stderr.take());
     assert!(exit.success(), "launcher exit {exit}: {err}");
     // A normal end: the summary with the final evaluation beside the random policy, and no
     // process had to be killed.
@@ -205,7 +199,7 @@ fn local_run_trains_evaluates_checkpoints_and_resumes() {
 /// 130 and no error line, leaving no process behind.
 #[test]
 fn ctrl_c_in_a_terminal_stops_the_run_in_order_with_status_130() {
-    use std::io::{Read, Write};
+    use std::io::Write;
     use std::process::Stdio;
     if Command::new("script").arg("--version").output().is_err() {
         panic!("`script` (util-linux) is needed for the pseudo-terminal");
@@ -241,13 +235,7 @@ fn ctrl_c_in_a_terminal_stops_the_run_in_order_with_status_130() {
     });
     let took = typed.elapsed();
     drop(tty);
-    let mut out = String::new();
-    child
-        .stdout
-        .take()
-        .unwrap()
-        .read_to_string(&mut out)
-        .unwrap();
+    let out = read_all(child.stdout.take());
     assert!(
         took <= Duration::from_secs(10),
         "stopped after {took:?}:\n{out}"

@@ -39,7 +39,8 @@ pub fn update(agent: &mut Agent, batch: &Batch) -> StepStats {
 
     // 5. Actor step on the mean of all atoms of the updated critics (no truncation), plus
     //    the Q-filtered behaviour cloning of demonstrations when `bc_coef > 0`; with a
-    //    teacher, DAgger's imitation of its actions instead.
+    //    teacher, the cloning of its actions on every state (kickstarting), or with
+    //    `bc_coef = 0` DAgger's imitation of them instead of the RL objective.
     let critic_features = tch::no_grad(|| agent.critic.features(&batch.obs, &features));
     let bc_coef = agent.cfg.bc_coef;
     let mut diagnostics: Vec<(&'static str, Tensor)> = Vec::new();
