@@ -14,6 +14,7 @@ use common::obs::{
     Frame, Observation, Stages, Visual, ACTION_DIM, OBJECT_STATE_DIM, OBJECT_STATE_RANGE,
     PROPRIO_DIM, STACK,
 };
+use common::octree::Octree;
 use nalgebra::Vector3;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -85,6 +86,8 @@ pub struct GraspEnv {
     scene: Vec<SceneObject>,
     /// The frozen perception network of `observation = "estimated_state"`.
     perception: Option<ObjectEstimator>,
+    /// The octree the perception network read for the newest frame.
+    perceived_octree: Option<Octree>,
     /// Evaluation: frames carry NaN where `privileged_critic` puts the true object state, so
     /// a policy that read it would fail visibly.
     hide_privileged: bool,
@@ -129,6 +132,7 @@ impl GraspEnv {
             scene: Vec::new(),
             timings: EnvTimings::default(),
             perception,
+            perceived_octree: None,
             hide_privileged: false,
         };
         env.start_episode(first, false);
@@ -308,6 +312,7 @@ impl GraspEnv {
                     [0.0; OBJECT_STATE_DIM]
                 });
                 self.timings.perception_ms += start.elapsed().as_secs_f64() * 1e3;
+                self.perceived_octree = Some(tree);
                 vector.extend(estimate.map(|v| v.clamp(-OBJECT_STATE_RANGE, OBJECT_STATE_RANGE)));
                 if self.cfg.vision.privileged_critic {
                     vector.extend(if self.hide_privileged {
@@ -321,6 +326,12 @@ impl GraspEnv {
             (_, _, visual) => visual,
         };
         Arc::new(Frame { visual, vector })
+    }
+
+    /// With `observation = "estimated_state"`: the octree the perception network turned into
+    /// the newest frame's estimate (the frame itself carries only the estimate).
+    pub fn perceived_octree(&self) -> Option<&Octree> {
+        self.perceived_octree.as_ref()
     }
 
     /// Privileged state of the rock nearest to the TCP (each value within
@@ -485,6 +496,16 @@ impl GraspEnv {
             })
             .collect()
     }
+}
+
+/// The shipped perception network (`configs/weights`), for tests of `estimated_state`.
+#[cfg(test)]
+pub(crate) fn shipped_perception() -> std::path::PathBuf {
+    concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../configs/weights/perception.safetensors"
+    )
+    .into()
 }
 
 #[cfg(test)]

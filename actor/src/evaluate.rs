@@ -1,7 +1,11 @@
 //! Evaluation over fixed seeds: success, reward and per-stage rates with 95% confidence
-//! intervals (Wilson score for rates, normal approximation for the mean reward).
+//! intervals (Wilson score for rates, normal approximation for the mean reward), and with
+//! `observation = "estimated_state"` the perception's errors against the true object state
+//! per stage of the episode and per distance to the rock.
 
-use common::obs::{Stages, ACTION_DIM};
+use common::config::vision::ObservationKind;
+use common::obs::{Stages, ACTION_DIM, OBJECT_STATE_DIM, PROPRIO_DIM};
+use common::stats::percentile;
 use serde::Serialize;
 
 use crate::curriculum::EvalProtocol;
@@ -70,6 +74,118 @@ pub struct EvalReport {
     pub mean_reward: Estimate,
     pub mean_ep_length: f64,
     pub stage_rates: StageEstimates,
+    /// The perception's errors (`observation = "estimated_state"` only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub perception: Option<PerceptionErrors>,
+}
+
+/// Errors of the perception's estimate (the newest frame's) against the true state of the
+/// nearest rock, over the evaluation's frames.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct PerceptionErrors {
+    pub all: ErrorSummary,
+    /// By the last stage the episode had reached when the frame was taken: `none`, `reach`,
+    /// `touch`, `grasp`, `lift`.
+    pub by_stage: Vec<(String, ErrorSummary)>,
+    /// By the true distance from the TCP to the rock: `< 3 cm`, `3-10 cm`, `>= 10 cm`.
+    pub by_distance: Vec<(String, ErrorSummary)>,
+    /// By the number of rocks in the episode (the nearest one's identity can switch).
+    pub by_rocks: Vec<(String, ErrorSummary)>,
+    /// Over the frames of failed episodes only, by the stage reached.
+    pub failed_by_stage: Vec<(String, ErrorSummary)>,
+}
+
+/// Error figures of a set of frames (m).
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct ErrorSummary {
+    pub frames: usize,
+    /// Median, 90th percentile and maximum of the 3D offset error.
+    pub offset_median: f64,
+    pub offset_p90: f64,
+    pub offset_max: f64,
+    /// Root mean squared error of the estimated lift.
+    pub lift_rmse: f64,
+}
+
+impl ErrorSummary {
+    fn of(errors: &[(f64, f64)]) -> Self {
+        let offsets: Vec<f64> = errors.iter().map(|e| e.0).collect();
+        let lift_sq = errors.iter().map(|e| e.1 * e.1).sum::<f64>();
+        Self {
+            frames: errors.len(),
+            offset_median: percentile(&offsets, 50.0),
+            offset_p90: percentile(&offsets, 90.0),
+            offset_max: offsets.iter().copied().fold(f64::NAN, f64::max),
+            lift_rmse: (lift_sq / errors.len().max(1) as f64).sqrt(),
+        }
+    }
+}
+
+/// One frame's error: (3D offset error, lift error), its stage and distance to the rock.
+struct FrameError {
+    offset: f64,
+    lift: f64,
+    stage: usize,
+    distance: f64,
+    rocks: usize,
+}
+
+impl FrameError {
+    /// The newest frame's estimate against the truth; `None` without an estimate.
+    fn of(env: &GraspEnv, stages: Stages) -> Option<Self> {
+        if env.config().vision.observation != ObservationKind::EstimatedState {
+            return None;
+        }
+        let v = &env.observation().newest().vector;
+        let estimate = v.get(PROPRIO_DIM..PROPRIO_DIM + OBJECT_STATE_DIM)?;
+        let truth = env.object_state();
+        let d = |k: usize| (estimate[k] - truth[k]) as f64;
+        let norm = |x: &[f32]| x.iter().map(|v| (*v as f64).powi(2)).sum::<f64>().sqrt();
+        Some(Self {
+            offset: (d(0).powi(2) + d(1).powi(2) + d(2).powi(2)).sqrt(),
+            lift: d(3),
+            stage: stages.count(),
+            distance: norm(&truth[..3]),
+            rocks: env.sim().rocks.len(),
+        })
+    }
+}
+
+impl PerceptionErrors {
+    const STAGES: [&'static str; 5] = ["none", "reach", "touch", "grasp", "lift"];
+    const DISTANCES: [&'static str; 3] = ["< 3 cm", "3-10 cm", ">= 10 cm"];
+    const ROCKS: [&'static str; 5] = ["0", "1", "2", "3", "4"];
+
+    /// `frames` with whether their episode failed.
+    fn of(frames: &[(FrameError, bool)]) -> Option<Self> {
+        if frames.is_empty() {
+            return None;
+        }
+        let group = |keep: &dyn Fn(&FrameError, bool) -> bool| {
+            let e: Vec<(f64, f64)> = frames
+                .iter()
+                .filter(|(f, failed)| keep(f, *failed))
+                .map(|(f, _)| (f.offset, f.lift))
+                .collect();
+            ErrorSummary::of(&e)
+        };
+        let distance_bin = |d: f64| (d >= 0.03) as usize + (d >= 0.10) as usize;
+        let named = |names: &[&str], keep: &dyn Fn(usize, &FrameError, bool) -> bool| {
+            names
+                .iter()
+                .enumerate()
+                .map(|(i, n)| (n.to_string(), group(&|f, failed| keep(i, f, failed))))
+                .filter(|(_, s)| s.frames > 0)
+                .collect()
+        };
+        Some(Self {
+            all: group(&|_, _| true),
+            by_stage: named(&Self::STAGES, &|i, f, _| f.stage == i),
+            by_distance: named(&Self::DISTANCES, &|i, f, _| distance_bin(f.distance) == i),
+            by_rocks: named(&Self::ROCKS, &|i, f, _| f.rocks == i),
+            failed_by_stage: named(&Self::STAGES, &|i, f, failed| failed && f.stage == i),
+        })
+    }
 }
 
 /// Runs `episodes` episodes with seeds `seed, seed + 1, ...` in evaluation mode under
@@ -87,15 +203,21 @@ pub fn evaluate(
     let lift_height = env.curriculum().required_lift_height();
     let (mut returns, mut lengths) = (Vec::new(), 0u64);
     let (mut stage_counts, mut successes) = ([0u32; 4], 0u32);
+    let mut frame_errors = Vec::new();
     for e in 0..episodes {
         env.reset(Some(seed + e as u64));
         let mut ret = 0.0;
         let mut first = true;
+        let mut episode_errors: Vec<FrameError> =
+            FrameError::of(env, Stages(0)).into_iter().collect();
         loop {
             let r = env.step(policy(env, first));
             first = false;
             ret += r.reward as f64;
+            episode_errors.extend(FrameError::of(env, r.info.stages));
             if r.terminated || r.truncated {
+                let failed = !r.info.success;
+                frame_errors.extend(episode_errors.drain(..).map(|f| (f, failed)));
                 for (i, count) in stage_counts.iter_mut().enumerate() {
                     *count += r.info.stages.contains(1 << i) as u32;
                 }
@@ -123,6 +245,7 @@ pub fn evaluate(
             grasp: rate(2),
             lift: rate(3),
         },
+        perception: PerceptionErrors::of(&frame_errors),
     }
 }
 
@@ -167,6 +290,44 @@ mod tests {
         );
         let json = serde_json::to_value(&last).unwrap();
         assert_eq!(json["protocol"], "final");
+    }
+
+    /// The perception's errors cover every frame of an estimated-state evaluation (the reset's
+    /// and each step's) and are absent with the true state as observation.
+    #[test]
+    fn perception_errors_cover_every_frame_of_estimated_state_episodes() {
+        use common::config::vision::ObservationKind;
+        let mut cfg = common::config::env::EnvConfig::default();
+        cfg.physics.max_episode_steps = 3;
+        cfg.vision.observation = ObservationKind::State;
+        let idle = |_: &GraspEnv, _| [0.0; ACTION_DIM];
+        let state = evaluate(
+            &mut GraspEnv::new(cfg.clone(), 0).unwrap(),
+            EvalProtocol::Final,
+            1,
+            5,
+            idle,
+        );
+        assert_eq!(state.perception, None);
+        cfg.vision.observation = ObservationKind::EstimatedState;
+        cfg.vision.perception = Some(crate::env::shipped_perception());
+        let r = evaluate(
+            &mut GraspEnv::new(cfg, 0).unwrap(),
+            EvalProtocol::Final,
+            2,
+            5,
+            idle,
+        );
+        let p = r.perception.expect("estimated state reports its errors");
+        assert_eq!(p.all.frames, 2 * 4);
+        assert!(p.all.offset_median.is_finite() && p.all.offset_median >= 0.0);
+        assert!(p.all.offset_p90 >= p.all.offset_median && p.all.offset_max >= p.all.offset_p90);
+        let frames = |g: &[(String, ErrorSummary)]| g.iter().map(|(_, s)| s.frames).sum::<usize>();
+        assert_eq!(frames(&p.by_stage), 8);
+        assert_eq!(frames(&p.by_distance), 8);
+        assert_eq!(frames(&p.by_rocks), 8);
+        // Idle episodes fail: every frame is a failed episode's.
+        assert_eq!(frames(&p.failed_by_stage), 8);
     }
 
     #[test]

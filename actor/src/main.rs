@@ -44,6 +44,9 @@ enum Command {
         /// network estimates it instead of its true position (perception's effect on grasping).
         #[arg(long)]
         perceived: bool,
+        /// As for `eval`.
+        #[arg(long, default_value = "final")]
+        protocol: EvalProtocol,
         #[arg(long, default_value_t = 0)]
         seed: u64,
         #[arg(long)]
@@ -102,6 +105,11 @@ enum Command {
         /// Environments collecting at once, one thread each (seeds seed, seed + 1, ...).
         #[arg(long, default_value_t = 1)]
         workers: usize,
+        /// Fraction of episodes in which the oracle aims where the configured perception
+        /// network (`observation = "estimated_state"`) puts the rock: the frames its errors
+        /// lead to, for training its successor.
+        #[arg(long, default_value_t = 0.0)]
+        perceived_fraction: f64,
         #[arg(long)]
         out: PathBuf,
     },
@@ -254,6 +262,7 @@ fn main() -> anyhow::Result<()> {
         Command::Scripted {
             episodes,
             perceived,
+            protocol,
             seed,
             json,
         } => {
@@ -264,7 +273,7 @@ fn main() -> anyhow::Result<()> {
             }
             let mut env = GraspEnv::new(cfg, seed)?;
             let start = Instant::now();
-            let report = scripted::evaluate(&mut env, episodes, seed, perceived);
+            let report = scripted::evaluate(&mut env, protocol, episodes, seed, perceived);
             let mut v = serde_json::to_value(&report)?;
             v["wall_s"] = start.elapsed().as_secs_f64().into();
             print_report(&v, json)?;
@@ -273,10 +282,11 @@ fn main() -> anyhow::Result<()> {
             frames,
             seed,
             workers,
+            perceived_fraction,
             out,
         } => {
             let start = Instant::now();
-            let data = actor::dataset::collect(&cfg, frames, seed, workers)?;
+            let data = actor::dataset::collect(&cfg, frames, seed, workers, perceived_fraction)?;
             data.save(&out)?;
             let leaves: usize = data.octrees.iter().map(|o| o.keys.len()).sum();
             print_report(

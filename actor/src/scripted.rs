@@ -1,11 +1,12 @@
 //! A scripted grasping policy with privileged state (true rock and TCP positions): above the
 //! nearest rock, descend, close, lift. It proves that grasping and lifting work in the physics.
 
-use common::obs::{Stages, ACTION_DIM, PROPRIO_DIM};
+use common::obs::{ACTION_DIM, PROPRIO_DIM};
 use nalgebra::Vector3;
-use serde::Serialize;
 
+use crate::curriculum::EvalProtocol;
 use crate::env::GraspEnv;
+use crate::evaluate::EvalReport;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum Phase {
@@ -135,73 +136,23 @@ impl ScriptedPolicy {
     }
 }
 
-/// Results of scripted episodes.
-#[derive(Clone, Debug, Default, Serialize)]
-pub struct ScriptedReport {
-    pub episodes: u32,
-    pub success_rate: f64,
-    pub mean_steps: f64,
-    pub mean_return: f64,
-    /// Fraction of episodes reaching each stage.
-    pub stage_rates: StageRates,
-}
-
-#[derive(Clone, Debug, Default, Serialize)]
-pub struct StageRates {
-    pub reach: f64,
-    pub touch: f64,
-    pub grasp: f64,
-    pub lift: f64,
-}
-
-/// Runs `episodes` episodes with seeds `seed, seed + 1, ...`.
-/// `perceived`: see [`ScriptedPolicy::perceived`].
-pub fn evaluate(env: &mut GraspEnv, episodes: u32, seed: u64, perceived: bool) -> ScriptedReport {
+/// Runs `episodes` evaluation episodes (seeds `seed, seed + 1, ...`) under `protocol`, acting
+/// with the oracle; `perceived`: see [`ScriptedPolicy::perceived`].
+pub fn evaluate(
+    env: &mut GraspEnv,
+    protocol: EvalProtocol,
+    episodes: u32,
+    seed: u64,
+    perceived: bool,
+) -> EvalReport {
     let mut policy = ScriptedPolicy {
         perceived,
         ..Default::default()
     };
-    let mut counts = [0u32; 4];
-    let (mut successes, mut steps, mut ret) = (0u32, 0u64, 0.0f64);
-    for e in 0..episodes {
-        env.reset(Some(seed + e as u64));
-        policy.reset();
-        loop {
-            let action = policy.act(env);
-            let r = env.step(action);
-            ret += r.reward as f64;
-            if r.terminated || r.truncated {
-                for (i, bit) in [Stages::REACH, Stages::TOUCH, Stages::GRASP, Stages::LIFT]
-                    .iter()
-                    .enumerate()
-                {
-                    if r.info.stages.contains(*bit) {
-                        counts[i] += 1;
-                    }
-                }
-                successes += r.info.success as u32;
-                steps += r.info.steps as u64;
-                tracing::debug!(
-                    episode = e,
-                    success = r.info.success,
-                    steps = r.info.steps,
-                    "scripted episode"
-                );
-                break;
-            }
+    crate::evaluate::evaluate(env, protocol, episodes, seed, |env, first| {
+        if first {
+            policy.reset();
         }
-    }
-    let n = episodes.max(1) as f64;
-    ScriptedReport {
-        episodes,
-        success_rate: successes as f64 / n,
-        mean_steps: steps as f64 / n,
-        mean_return: ret / n,
-        stage_rates: StageRates {
-            reach: counts[0] as f64 / n,
-            touch: counts[1] as f64 / n,
-            grasp: counts[2] as f64 / n,
-            lift: counts[3] as f64 / n,
-        },
-    }
+        policy.act(env)
+    })
 }

@@ -8,5 +8,6 @@ pub mod logging;
 pub mod nn;
 pub mod obs;
 pub mod octree;
+pub mod stats;
 pub mod transport;
 pub mod wire;

@@ -117,6 +117,14 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+    /// Errors of trained perception weights on labelled frames they were not trained on.
+    EvalPerception {
+        #[arg(long)]
+        weights: PathBuf,
+        /// Labelled frames (`actor dataset --out`).
+        #[arg(long)]
+        data: PathBuf,
+    },
     /// Learning curves (success rate, mean reward, stage rates) of one or more runs to PNG.
     Plot {
         /// Run directories (each holding progress.csv, e.g. runs/<id>/tb); several = seeds.
@@ -279,6 +287,11 @@ fn main() -> Result<()> {
                 t.elapsed().as_secs_f64().into(),
             );
             println!("{v}");
+        }
+        Command::EvalPerception { weights, data } => {
+            let frames = common::nn::perception::PerceptionDataset::load(&data)?;
+            let report = learner::perception::evaluate_weights(&weights, &frames)?;
+            println!("{}", serde_json::to_value(&report)?);
         }
         Command::Plot { runs, out } => {
             for f in learner::plot::plot_runs(&runs, &out)? {

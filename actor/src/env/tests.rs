@@ -109,9 +109,15 @@ fn actions_move_the_tcp_and_clip_to_workspace() {
 #[test]
 fn scripted_policy_grasps_and_lifts() {
     let mut e = env(0);
-    let report = scripted::evaluate(&mut e, 6, 1000, false);
+    let report = scripted::evaluate(
+        &mut e,
+        crate::curriculum::EvalProtocol::Final,
+        6,
+        1000,
+        false,
+    );
     println!("{report:?}");
-    assert!(report.success_rate >= 0.8, "{report:?}");
+    assert!(report.success_rate.value >= 0.8, "{report:?}");
 }
 
 #[test]
@@ -328,13 +334,7 @@ fn privileged_tail_is_the_true_state_in_training_and_nan_in_evaluation() {
     use common::obs::OBJECT_STATE_DIM;
     let mut cfg = EnvConfig::default();
     cfg.vision.observation = ObservationKind::EstimatedState;
-    cfg.vision.perception = Some(
-        concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/../configs/weights/perception.safetensors"
-        )
-        .into(),
-    );
+    cfg.vision.perception = Some(crate::env::shipped_perception());
     cfg.vision.privileged_critic = true;
     let mut e = GraspEnv::new(cfg, 4).unwrap();
     let seen = PROPRIO_DIM + OBJECT_STATE_DIM;
