@@ -1,7 +1,7 @@
 //! Evaluation over fixed seeds: success, reward and per-stage rates with 95% confidence
 //! intervals (Wilson score for rates, normal approximation for the mean reward), and with
 //! `observation = "estimated_state"` the perception's errors against the true object state
-//! per stage of the episode and per distance to the rock.
+//! per stage of the episode, distance to the rock and rock count.
 
 use common::config::vision::ObservationKind;
 use common::obs::{Stages, ACTION_DIM, OBJECT_STATE_DIM, PROPRIO_DIM};
@@ -121,7 +121,8 @@ impl ErrorSummary {
     }
 }
 
-/// One frame's error: (3D offset error, lift error), its stage and distance to the rock.
+/// One frame's errors (3D offset, lift), the stages reached, the distance to the rock and the
+/// episode's rock count.
 struct FrameError {
     offset: f64,
     lift: f64,
@@ -139,13 +140,12 @@ impl FrameError {
         let v = &env.observation().newest().vector;
         let estimate = v.get(PROPRIO_DIM..PROPRIO_DIM + OBJECT_STATE_DIM)?;
         let truth = env.object_state();
-        let d = |k: usize| (estimate[k] - truth[k]) as f64;
-        let norm = |x: &[f32]| x.iter().map(|v| (*v as f64).powi(2)).sum::<f64>().sqrt();
+        let norm = |x: [f32; 3]| x.iter().map(|v| (*v as f64).powi(2)).sum::<f64>().sqrt();
         Some(Self {
-            offset: (d(0).powi(2) + d(1).powi(2) + d(2).powi(2)).sqrt(),
-            lift: d(3),
+            offset: norm(std::array::from_fn(|k| estimate[k] - truth[k])),
+            lift: (estimate[3] - truth[3]) as f64,
             stage: stages.count(),
-            distance: norm(&truth[..3]),
+            distance: norm([truth[0], truth[1], truth[2]]),
             rocks: env.sim().rocks.len(),
         })
     }

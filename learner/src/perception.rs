@@ -1,7 +1,7 @@
 //! `learner pretrain-perception`: supervised regression of the object state (the labels of
 //! `actor dataset`) by the perception network, Adam on the Huber loss in centimetres, with the
-//! last tenth of the frames (whole episodes) held out for the report. The trained network is frozen afterwards
-//! (`env.vision.perception`).
+//! last tenth of the frames (whole episodes) held out for the report. The trained network is
+//! frozen afterwards (`env.vision.perception`).
 
 use std::path::Path;
 
