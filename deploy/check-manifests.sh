@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
 # Checks the deployment files without a cluster: yamllint, `docker-compose config` of each mode,
+# `docker stack config` of the Swarm stack,
 # Kubernetes schemas (kubernetes-validate --strict, schemas bundled, offline), the consistency
 # checks of deploy/check_manifests.py, and `kubectl kustomize` where kubectl exists.
 # Tools go into a venv under target/deploy (PyPI), so a fresh machine needs only python3.
@@ -22,6 +23,8 @@ for transport in grpc iceoryx2; do
 done
 docker-compose -f deploy/compose.yaml -f deploy/test/plumbing.yaml config -q
 log "docker-compose config (grpc, iceoryx2, plumbing): ok"
+LG_TOKEN_FILE=/dev/null docker stack config -c deploy/stack.yaml >/dev/null
+log "docker stack config (Swarm): ok"
 
 k8s_files=()
 for f in deploy/k8s/*.yaml; do [[ $f == */kustomization.yaml ]] || k8s_files+=("$f"); done

@@ -1,4 +1,5 @@
-"""Consistency checks of deploy/compose.yaml and deploy/k8s/*.yaml that schemas cannot express.
+"""Consistency checks of deploy/compose.yaml, deploy/stack.yaml and deploy/k8s/*.yaml that
+schemas cannot express.
 
 Usage: python3 deploy/check_manifests.py   (exit 1 and a list of problems on failure)
 """
@@ -87,10 +88,37 @@ def check_compose(compose, problems):
         problems.append("compose replay: ipc must be shareable")
 
 
+def check_stack(stack, compose, problems):
+    """The Swarm stack runs the compose commands over gRPC, each service with a healthcheck,
+    the token secret and a restart policy."""
+    for name in SERVICES:
+        svc = stack["services"].get(name)
+        if svc is None:
+            problems.append(f"stack: no service {name}")
+            continue
+
+        def same(args):
+            return [a for a in args if not a.startswith("--transport")]
+        want, have = same(compose["services"][name]["command"]), same(svc["command"])
+        if want != have:
+            problems.append(f"stack {name}: command {have} differs from compose.yaml's {want}")
+        if "--transport=grpc" not in svc["command"]:
+            problems.append(f"stack {name}: Swarm services share no IPC namespace: --transport=grpc")
+        if "healthcheck" not in svc:
+            problems.append(f"stack {name}: no healthcheck")
+        if "lg_token" not in svc.get("secrets", []):
+            problems.append(f"stack {name}: the lg_token secret is not mounted")
+        if svc.get("deploy", {}).get("restart_policy", {}).get("condition") != "any":
+            problems.append(f"stack {name}: restart_policy.condition must be any")
+    if "LG_ACTOR_ID" not in stack["services"]["actor"].get("environment", {}):
+        problems.append("stack actor: LG_ACTOR_ID must come from the task slot")
+
+
 def main():
     problems = []
     compose = yaml.safe_load((DEPLOY / "compose.yaml").read_text())
     check_compose(compose, problems)
+    check_stack(yaml.safe_load((DEPLOY / "stack.yaml").read_text()), compose, problems)
     check_k8s(*load_k8s(), compose, problems)
     for p in problems:
         print(f"check_manifests: {p}", file=sys.stderr)

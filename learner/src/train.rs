@@ -5,6 +5,7 @@
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use anyhow::{Context, Result};
@@ -113,7 +114,7 @@ fn connect(
     cfg: &TrainConfig,
     transport: TransportKind,
     endpoint: &str,
-    stop: &AtomicBool,
+    stop: &Arc<AtomicBool>,
 ) -> Result<Option<Endpoints>> {
     common::auth::set_client_defaults(common::auth::ClientOptions::load(&cfg.replay.auth)?);
     let mut admin = GrpcReplayAdmin::connect(endpoint)?;
@@ -124,7 +125,8 @@ fn connect(
         return Ok(None);
     }
     let opts = ShmOptions::new(&cfg.run.run_id, cfg.replay.max_actors);
-    let (source, publisher): (Box<dyn BatchSource>, Box<dyn WeightsPublisher>) = match transport {
+    let (mut source, publisher): (Box<dyn BatchSource>, Box<dyn WeightsPublisher>) = match transport
+    {
         TransportKind::Grpc => (
             Box::new(GrpcBatchSource::connect(endpoint)?),
             Box::new(GrpcWeightsPublisher::connect(endpoint)?),
@@ -138,6 +140,7 @@ fn connect(
             ])),
         ),
     };
+    source.set_stop(stop.clone());
     Ok(Some(Endpoints {
         source,
         publisher,
@@ -400,7 +403,7 @@ pub fn train(
     device: Device,
     resume: bool,
     await_evaluation: Duration,
-    stop: &AtomicBool,
+    stop: &Arc<AtomicBool>,
 ) -> Result<()> {
     let mut agent = if resume && paths.checkpoint.join(checkpoint::MANIFEST_FILE).exists() {
         let (agent, manifest) = checkpoint::load(&paths.checkpoint, device)?;
@@ -470,10 +473,17 @@ pub fn train(
             last_log_step = stats.total_inserted;
         }
     }
-    while !stop.load(Ordering::Relaxed) && stats.total_inserted < cfg.learner.total_timesteps {
+    'training: while !stop.load(Ordering::Relaxed)
+        && stats.total_inserted < cfg.learner.total_timesteps
+    {
         let started = Instant::now();
         while started.elapsed() < ROUND {
-            let step = agent.train(ends.source.as_mut(), 1, stats.total_inserted)?;
+            let step = match agent.train(ends.source.as_mut(), 1, stats.total_inserted) {
+                Ok(step) => step,
+                // SIGTERM while waiting for a batch: stop here and write the checkpoint.
+                Err(e) if e.is::<common::transport::Stopped>() => break 'training,
+                Err(e) => return Err(e),
+            };
             window.add(&step);
             latest = step;
             if agent.n_updates % weights_every == 0 {

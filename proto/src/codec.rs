@@ -41,6 +41,12 @@ where
 #[derive(Debug)]
 pub struct StrictDecoder<U>(PhantomData<U>);
 
+impl<U> Default for StrictDecoder<U> {
+    fn default() -> Self {
+        Self(PhantomData)
+    }
+}
+
 impl<U: Message + Default> Decoder for StrictDecoder<U> {
     type Item = U;
     type Error = Status;

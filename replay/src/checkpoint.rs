@@ -22,6 +22,34 @@ const ITEMS_MAGIC: &[u8; 8] = b"LGITEMS1";
 pub const NAME: &str = "replay-checkpoint";
 static WRITING: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
+/// Where a client's `Checkpoint(dir)` writes: `root` for an empty name, else `root/name` for a
+/// relative name of plain components that leads through no symbolic link; anything else (an
+/// absolute path, `..`, a link out of the root) is refused with the reason. The service writes
+/// nowhere but below its checkpoint root, whatever a client names.
+pub fn confined_dir(root: &Path, name: &str) -> Result<PathBuf, String> {
+    use std::path::Component;
+    let refuse = |why: &str| Err(format!("checkpoint dir {name:?}: {why}"));
+    if name.is_empty() {
+        return Ok(root.to_path_buf());
+    }
+    let relative = Path::new(name);
+    let mut dir = root.to_path_buf();
+    for c in relative.components() {
+        match c {
+            Component::Normal(part) => dir.push(part),
+            Component::CurDir => {}
+            Component::ParentDir => return refuse("`..` is not allowed"),
+            Component::RootDir | Component::Prefix(_) => {
+                return refuse("must be a relative name below the checkpoint root")
+            }
+        }
+        if std::fs::symlink_metadata(&dir).is_ok_and(|m| m.file_type().is_symlink()) {
+            return refuse("leads through a symbolic link");
+        }
+    }
+    Ok(dir)
+}
+
 #[derive(Debug, Serialize, Deserialize)]
 pub struct Meta {
     pub format: u32,
@@ -367,4 +395,34 @@ pub fn restore(core: &Core, dir: &Path) -> Result<Option<(u64, f64)>> {
     inner.total_rejected = meta.total_rejected;
     inner.last_checkpoint = path.display().to_string();
     Ok(Some((n, start.elapsed().as_secs_f64())))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::confined_dir;
+
+    #[test]
+    fn client_named_dirs_stay_below_the_root() {
+        let root = std::env::temp_dir().join(format!("lg_confined_{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        std::fs::create_dir_all(root.join("runs")).unwrap();
+        assert_eq!(confined_dir(&root, "").unwrap(), root);
+        assert_eq!(confined_dir(&root, "runs/a").unwrap(), root.join("runs/a"));
+        assert_eq!(confined_dir(&root, "./b").unwrap(), root.join("b"));
+        for (name, why) in [
+            ("/tmp/x", "relative name"),
+            ("../../../../tmp/y", "`..`"),
+            ("runs/../../y", "`..`"),
+        ] {
+            let e = confined_dir(&root, name).unwrap_err();
+            assert!(e.contains(why) && e.contains(name), "{name}: {e}");
+        }
+        #[cfg(unix)]
+        {
+            std::os::unix::fs::symlink(std::env::temp_dir(), root.join("out")).unwrap();
+            let e = confined_dir(&root, "out/z").unwrap_err();
+            assert!(e.contains("symbolic link"), "{e}");
+        }
+        std::fs::remove_dir_all(&root).unwrap();
+    }
 }

@@ -127,8 +127,12 @@ pub struct Cut {
 
 impl Cut {
     pub fn to_proto(&self) -> pb::Batch {
-        let mut batch = wire::encode_batch(&self.items);
-        batch.rate_limiter = Some(self.rate_limiter);
+        Self::to_batch(&self.items, self.rate_limiter)
+    }
+
+    pub fn to_batch(items: &[Transition], rate_limiter: pb::RateLimiterState) -> pb::Batch {
+        let mut batch = wire::encode_batch(items);
+        batch.rate_limiter = Some(rate_limiter);
         batch
     }
 }

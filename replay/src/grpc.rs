@@ -24,7 +24,7 @@ pub struct ReplayService {
     pub checkpoint_dir: Option<PathBuf>,
 }
 
-fn sample_status(e: SampleError) -> Status {
+pub(crate) fn sample_status(e: SampleError) -> Status {
     match e {
         SampleError::Timeout(..) => Status::deadline_exceeded(e.to_string()),
         SampleError::BadSize(..) => Status::invalid_argument(e.to_string()),
@@ -153,45 +153,20 @@ impl pb::replay_server::Replay for ReplayService {
 
     type SampleStreamStream = BoxStream<pb::SampleResponse>;
 
+    /// Served by [`crate::sample_stream::SampleStreamRoute`] (no `pb::Frame` copies); this
+    /// prost path answers the same bytes where the route is not in front.
     async fn sample_stream(
         &self,
         request: Request<pb::SampleRequest>,
     ) -> Result<Response<Self::SampleStreamStream>, Status> {
-        let r = request.into_inner();
-        if r.batch_size == 0 || r.batch_size as usize > crate::core::MAX_BATCH {
-            return Err(Status::invalid_argument(format!(
-                "batch_size {} must be in [1, {}]",
-                r.batch_size,
-                crate::core::MAX_BATCH
-            )));
-        }
-        let core = self.core.clone();
-        // A small channel: the client's HTTP/2 window and its own queue add the rest.
-        let (tx, rx) = mpsc::channel(2);
-        std::thread::Builder::new()
-            .name("sample-stream".into())
-            .spawn(move || loop {
-                match core.take_batch(r.batch_size as usize, Some(Duration::from_millis(200))) {
-                    Ok(b) => {
-                        let resp = pb::SampleResponse {
-                            request_id: r.request_id,
-                            batch: Some(b),
-                            error: String::new(),
-                        };
-                        if tx.blocking_send(Ok(resp)).is_err() {
-                            return;
-                        }
-                    }
-                    Err(SampleError::Timeout(..)) if !tx.is_closed() => continue,
-                    Err(SampleError::Timeout(..)) => return,
-                    Err(e) => {
-                        let _ = tx.blocking_send(Err(sample_status(e)));
-                        return;
-                    }
-                }
+        let replies = crate::sample_stream::spawn(self.core.clone(), request.into_inner())?;
+        Ok(Response::new(Box::pin(replies.map(|r| {
+            r.map(|b| pb::SampleResponse {
+                request_id: b.request_id,
+                batch: Some(crate::core::Cut::to_batch(&b.items, b.rate_limiter)),
+                error: String::new(),
             })
-            .map_err(|e| Status::internal(e.to_string()))?;
-        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+        }))))
     }
 
     async fn info(&self, _: Request<pb::InfoRequest>) -> Result<Response<pb::ReplayStats>, Status> {
@@ -206,14 +181,14 @@ impl pb::replay_server::Replay for ReplayService {
         &self,
         request: Request<pb::CheckpointRequest>,
     ) -> Result<Response<pb::CheckpointResponse>, Status> {
-        let dir = request.into_inner().dir;
-        let dir = if dir.is_empty() {
-            self.checkpoint_dir.clone().ok_or_else(|| {
-                Status::failed_precondition("no --checkpoint-dir configured and no dir given")
-            })?
-        } else {
-            PathBuf::from(dir)
-        };
+        let name = request.into_inner().dir;
+        let root = self.checkpoint_dir.as_ref().ok_or_else(|| {
+            Status::failed_precondition("no --checkpoint-dir configured: checkpoints are off")
+        })?;
+        let dir = crate::checkpoint::confined_dir(root, &name).map_err(|e| {
+            tracing::warn!("refused Checkpoint: {e}");
+            Status::invalid_argument(e)
+        })?;
         let core = self.core.clone();
         let w = tokio::task::spawn_blocking(move || crate::checkpoint::write(&core, &dir))
             .await
@@ -407,7 +382,7 @@ pub async fn router(
     checkpoint_dir: Option<PathBuf>,
     security: Security,
 ) -> anyhow::Result<Served> {
-    use common::transport::grpc::{CONNECTION_WINDOW, STREAM_WINDOW};
+    use common::transport::grpc::{CONNECTION_WINDOW, MAX_FRAME_BYTES, STREAM_WINDOW};
     use tonic::service::interceptor::InterceptedService;
     let max = core.config.max_message_mib << 20;
     if security.token.is_none() {
@@ -415,11 +390,12 @@ pub async fn router(
     }
     let auth = ServerAuth::counting(security.token, core.auth_refused.clone());
     let replay = pb::replay_server::ReplayServer::new(ReplayService {
-        core,
+        core: core.clone(),
         checkpoint_dir,
     })
     .max_decoding_message_size(max)
     .max_encoding_message_size(max);
+    let replay = crate::sample_stream::SampleStreamRoute::new(replay, core, max);
     let weights = pb::weights_server::WeightsServer::new(WeightsService::default())
         .max_decoding_message_size(max)
         .max_encoding_message_size(max);
@@ -430,6 +406,7 @@ pub async fn router(
     let mut builder = tonic::transport::Server::builder()
         .initial_stream_window_size(STREAM_WINDOW)
         .initial_connection_window_size(CONNECTION_WINDOW)
+        .max_frame_size(MAX_FRAME_BYTES)
         .tcp_nodelay(true)
         // A peer cut off the network (no FIN) is found by ping within ~10 s, ending its streams.
         .http2_keepalive_interval(Some(KEEPALIVE))

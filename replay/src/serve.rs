@@ -181,3 +181,169 @@ impl Running {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::time::Instant;
+
+    use common::transport::grpc::GrpcBatchSource;
+    use common::transport::shm::{ShmBatchSource, ShmOptions};
+    use common::transport::{BatchSource, Stopped};
+
+    use super::*;
+
+    /// A service that never has enough transitions to sample from: `sample` waits.
+    fn empty_service(transport: TransportKind) -> (Running, ReplayConfig) {
+        let config = empty_service_config(transport);
+        (start(config.clone(), None).unwrap(), config)
+    }
+
+    fn empty_service_config(transport: TransportKind) -> ReplayConfig {
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .and_then(|l| l.local_addr())
+            .map(|a| a.port())
+            .unwrap();
+        ReplayConfig {
+            min_size_to_sample: 1_000,
+            listen: format!("127.0.0.1:{port}"),
+            endpoint: format!("http://127.0.0.1:{port}"),
+            transport,
+            run_id: format!("stop-test-{}-{port}", std::process::id()),
+            ..Default::default()
+        }
+    }
+
+    /// `sample` returns [`Stopped`] soon after the flag is set, though no batch ever comes.
+    fn gives_up_on_stop(mut source: Box<dyn BatchSource>) {
+        let stop = Arc::new(AtomicBool::new(false));
+        source.set_stop(stop.clone());
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            let result = source.sample(8).map(|b| b.len());
+            let _ = tx.send((result, Instant::now()));
+        });
+        std::thread::sleep(Duration::from_millis(300));
+        let set_at = Instant::now();
+        stop.store(true, Ordering::Relaxed);
+        let (result, returned_at) = rx
+            .recv_timeout(Duration::from_secs(5))
+            .expect("sample still waiting 5 s after the stop flag was set");
+        let err = result.expect_err("no batch can be sampled");
+        assert!(err.is::<Stopped>(), "{err:#}");
+        assert!(returned_at >= set_at, "returned before the flag was set");
+        assert!(
+            returned_at - set_at < Duration::from_secs(1),
+            "{:?}",
+            returned_at - set_at
+        );
+    }
+
+    /// Both gRPC ends of `SampleStream` agree with prost: the route's replies decode with the
+    /// generated client, and the learner's source decodes them into the stored transitions.
+    #[test]
+    fn sample_stream_batches_are_the_stored_transitions_for_every_client() {
+        use common::transport::synthetic::SyntheticActor;
+        use common::wire::{decode_batch, TransitionEncoder};
+        let (running, config) = empty_service(TransportKind::Grpc);
+        let mut actor = SyntheticActor::new(0, 3, 120, 50);
+        let mut enc = TransitionEncoder::new();
+        let mut stored = std::collections::HashMap::new();
+        for seq in 0..config.min_size_to_sample {
+            let t = actor.next_transition();
+            let req = proto::v1::InsertRequest {
+                seq,
+                transitions: vec![enc.encode(&t)],
+            };
+            assert!(running
+                .core
+                .insert_request(&req, false)
+                .rejections
+                .is_empty());
+            stored.insert((t.episode_id, t.step), t);
+        }
+        let check = |batch: &[common::obs::Transition]| {
+            assert_eq!(batch.len(), 8);
+            for t in batch {
+                assert_eq!(Some(t), stored.get(&(t.episode_id, t.step)));
+            }
+        };
+        let rt = tokio::runtime::Runtime::new().unwrap();
+        let prost_batch = rt.block_on(async {
+            let mut client =
+                proto::v1::replay_client::ReplayClient::connect(config.endpoint.clone())
+                    .await
+                    .unwrap()
+                    .max_decoding_message_size(64 << 20);
+            let req = proto::v1::SampleRequest {
+                batch_size: 8,
+                ..Default::default()
+            };
+            let mut stream = client.sample_stream(req).await.unwrap().into_inner();
+            let reply = stream.message().await.unwrap().unwrap();
+            assert!(reply.batch.as_ref().unwrap().rate_limiter.is_some());
+            decode_batch(&reply.batch.unwrap()).unwrap()
+        });
+        check(&prost_batch);
+        let mut source = GrpcBatchSource::connect(&config.endpoint).unwrap();
+        for _ in 0..3 {
+            check(&source.sample(8).unwrap());
+        }
+        drop(source);
+        running.shutdown().unwrap();
+    }
+
+    /// `Checkpoint(dir)` over gRPC writes below the checkpoint root only.
+    #[test]
+    fn checkpoints_named_by_clients_stay_in_the_checkpoint_root() {
+        use common::transport::grpc::GrpcReplayAdmin;
+        let root = std::env::temp_dir().join(format!("lg_ckpt_root_{}", std::process::id()));
+        let outside = std::env::temp_dir().join(format!("lg_ckpt_out_{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let _ = std::fs::remove_dir_all(&outside);
+        let config = empty_service_config(TransportKind::Grpc);
+        let running = start(config.clone(), Some(root.clone())).unwrap();
+        let mut admin = GrpcReplayAdmin::connect(&config.endpoint).unwrap();
+        let escape = format!("../{}", outside.file_name().unwrap().to_string_lossy());
+        for name in [outside.to_string_lossy().to_string(), escape] {
+            let e = admin.checkpoint(&name).expect_err(&name);
+            let status = e.downcast_ref::<tonic::Status>().expect("a gRPC status");
+            assert_eq!(
+                status.code(),
+                tonic::Code::InvalidArgument,
+                "{name}: {status}"
+            );
+            assert!(!outside.exists(), "{name} created {}", outside.display());
+        }
+        let w = admin.checkpoint("named").unwrap();
+        assert!(
+            std::path::Path::new(&w.path).starts_with(root.join("named")),
+            "{}",
+            w.path
+        );
+        assert!(admin
+            .checkpoint("")
+            .unwrap()
+            .path
+            .starts_with(&*root.to_string_lossy()));
+        running.shutdown().unwrap();
+        std::fs::remove_dir_all(&root).unwrap();
+    }
+
+    #[test]
+    fn a_waiting_grpc_sample_gives_up_on_the_stop_flag() {
+        let (running, config) = empty_service(TransportKind::Grpc);
+        gives_up_on_stop(Box::new(
+            GrpcBatchSource::connect(&config.endpoint).unwrap(),
+        ));
+        running.shutdown().unwrap();
+    }
+
+    #[test]
+    fn a_waiting_iceoryx2_sample_gives_up_on_the_stop_flag() {
+        let (running, config) = empty_service(TransportKind::Iceoryx2);
+        let opts = ShmOptions::new(&config.run_id, config.max_actors);
+        gives_up_on_stop(Box::new(ShmBatchSource::connect(&opts, 2).unwrap()));
+        running.shutdown().unwrap();
+    }
+}

@@ -22,6 +22,7 @@ use crate::auth::{ClientAuth, ClientOptions};
 use crate::obs::Transition;
 use crate::wire::{self, RejectReason, TransitionEncoder};
 
+pub mod batch_codec;
 mod sink;
 pub use sink::GrpcTransitionSink;
 
@@ -30,6 +31,8 @@ pub const MAX_MESSAGE_BYTES: usize = 64 << 20;
 /// HTTP/2 windows for bulk streams (the 64 KiB default throttles 20 KB items).
 pub const STREAM_WINDOW: u32 = 8 << 20;
 pub const CONNECTION_WINDOW: u32 = 32 << 20;
+/// Largest HTTP/2 frame either side accepts (16 KiB by default: a 1 MiB batch took 64 frames).
+pub const MAX_FRAME_BYTES: u32 = 1 << 20;
 /// Transition requests in flight per insert stream before `send` blocks.
 pub const INSERT_WINDOW: usize = 256;
 /// Most transitions coalesced into one insert request.
@@ -57,6 +60,7 @@ fn endpoint_of(endpoint: &str, tls_ca: Option<&[u8]>) -> Result<Endpoint> {
         .with_context(|| format!("bad endpoint {endpoint}"))?
         .initial_stream_window_size(STREAM_WINDOW)
         .initial_connection_window_size(CONNECTION_WINDOW)
+        .max_frame_size(MAX_FRAME_BYTES)
         .tcp_nodelay(true)
         .connect_timeout(Duration::from_secs(5))
         // A dead connection (peer gone, network cut) is found within ~20 s, then redialled.
@@ -136,6 +140,7 @@ pub struct GrpcBatchSource {
     stream: Option<BatchStream>,
     /// Batches decoded ahead on this side.
     pub depth: usize,
+    stop: Option<Arc<AtomicBool>>,
 }
 
 struct BatchStream {
@@ -160,6 +165,7 @@ impl GrpcBatchSource {
             ch,
             stream: None,
             depth: 4,
+            stop: None,
         })
     }
 
@@ -182,7 +188,7 @@ impl BatchSource for GrpcBatchSource {
             let (tx, rx) = mpsc::unbounded_channel();
             let ahead = Ahead::default();
             self.rt.spawn(drive_batches(
-                replay_client(self.ch.clone()),
+                self.ch.clone(),
                 batch_size,
                 BatchQueue {
                     tx,
@@ -197,13 +203,25 @@ impl BatchSource for GrpcBatchSource {
             });
         }
         let stream = self.stream.as_mut().expect("stream set");
-        let next = stream.rx.blocking_recv();
+        let next = loop {
+            let wait = async { tokio::time::timeout(super::STOP_POLL, stream.rx.recv()).await };
+            if let Ok(next) = self.rt.block_on(wait) {
+                break next;
+            }
+            if super::stopping(&self.stop) {
+                return Err(super::Stopped.into());
+            }
+        };
         stream.ahead.taken();
         match next {
             Some(Ok(batch)) => Ok(batch),
             Some(Err(e)) => anyhow::bail!("sample: {e}"),
             None => anyhow::bail!("sample stream task ended"),
         }
+    }
+
+    fn set_stop(&mut self, stop: Arc<AtomicBool>) {
+        self.stop = Some(stop);
     }
 }
 
@@ -236,11 +254,30 @@ impl BatchQueue {
     }
 }
 
-async fn drive_batches(
-    mut client: pb::replay_client::ReplayClient<AuthChannel>,
-    batch_size: usize,
-    tx: BatchQueue,
-) {
+/// `SampleStream` through [`batch_codec::DecodedReplyCodec`]: each reply decoded straight
+/// from tonic's buffer into frames.
+async fn sample_stream(
+    ch: &AuthChannel,
+    req: pb::SampleRequest,
+) -> Result<tonic::Streaming<wire::DecodedReply>, tonic::Status> {
+    let mut grpc =
+        tonic::client::Grpc::new(ch.clone()).max_decoding_message_size(MAX_MESSAGE_BYTES);
+    grpc.ready()
+        .await
+        .map_err(|e| tonic::Status::unavailable(format!("replay not ready: {e}")))?;
+    let path =
+        tonic::codegen::http::uri::PathAndQuery::from_static(batch_codec::SAMPLE_STREAM_PATH);
+    let resp = grpc
+        .server_streaming(
+            tonic::Request::new(req),
+            path,
+            batch_codec::DecodedReplyCodec,
+        )
+        .await?;
+    Ok(resp.into_inner())
+}
+
+async fn drive_batches(ch: AuthChannel, batch_size: usize, tx: BatchQueue) {
     let mut backoff = Backoff::new();
     loop {
         let req = pb::SampleRequest {
@@ -248,34 +285,29 @@ async fn drive_batches(
             timeout_ms: 0,
             request_id: 0,
         };
-        match client.sample_stream(req).await {
-            Ok(resp) => {
-                let mut stream = resp.into_inner();
-                loop {
-                    if !tx.room().await {
-                        return;
-                    }
-                    match stream.message().await {
-                        Ok(Some(r)) => {
-                            backoff = Backoff::new();
-                            let batch = wire::decode_batch(&r.batch.unwrap_or_default())
-                                .map_err(|e| e.to_string());
-                            if !tx.send(batch) {
-                                return;
-                            }
-                        }
-                        Ok(None) => break,
-                        Err(s) if s.code() == tonic::Code::InvalidArgument || fatal(&s) => {
-                            tx.send(Err(s.to_string()));
+        match sample_stream(&ch, req).await {
+            Ok(mut stream) => loop {
+                if !tx.room().await {
+                    return;
+                }
+                match stream.message().await {
+                    Ok(Some((_, batch))) => {
+                        backoff = Backoff::new();
+                        if !tx.send(batch) {
                             return;
                         }
-                        Err(s) => {
-                            tracing::debug!("sample stream: {s}");
-                            break;
-                        }
+                    }
+                    Ok(None) => break,
+                    Err(s) if s.code() == tonic::Code::InvalidArgument || fatal(&s) => {
+                        tx.send(Err(s.to_string()));
+                        return;
+                    }
+                    Err(s) => {
+                        tracing::debug!("sample stream: {s}");
+                        break;
                     }
                 }
-            }
+            },
             Err(s) if s.code() == tonic::Code::InvalidArgument || fatal(&s) => {
                 if fatal(&s) {
                     tracing::error!("sample stream refused: {}", s.message());

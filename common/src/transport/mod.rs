@@ -66,6 +66,24 @@ impl Ahead {
 pub trait BatchSource: Send {
     /// Blocks until the rate limiter allows a batch of `batch_size` uniformly sampled transitions.
     fn sample(&mut self, batch_size: usize) -> anyhow::Result<Vec<Transition>>;
+    /// A flag that, once set (SIGTERM), makes a waiting `sample` give up with [`Stopped`]
+    /// within [`STOP_POLL`]: a stopping learner never hangs on the rate limiter or on a
+    /// replay service that is gone.
+    fn set_stop(&mut self, _stop: std::sync::Arc<std::sync::atomic::AtomicBool>) {}
+}
+
+/// How often a waiting [`BatchSource::sample`] checks its stop flag.
+pub const STOP_POLL: std::time::Duration = std::time::Duration::from_millis(50);
+
+/// The error of a `sample` that gave up because its stop flag was set.
+#[derive(Debug, thiserror::Error)]
+#[error("stopped while waiting for a batch")]
+pub struct Stopped;
+
+/// Whether the stop flag, if any, is set.
+pub(crate) fn stopping(stop: &Option<std::sync::Arc<std::sync::atomic::AtomicBool>>) -> bool {
+    stop.as_ref()
+        .is_some_and(|s| s.load(std::sync::atomic::Ordering::Relaxed))
 }
 
 /// The learner publishes weights; actors subscribe.

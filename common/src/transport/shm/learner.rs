@@ -14,6 +14,8 @@ pub struct ShmBatchSource {
     batch_size: Arc<AtomicUsize>,
     stop: Arc<AtomicBool>,
     thread: Option<std::thread::JoinHandle<()>>,
+    /// The learner's stop flag ([`BatchSource::set_stop`]).
+    learner_stop: Option<Arc<AtomicBool>>,
 }
 
 impl ShmBatchSource {
@@ -54,6 +56,7 @@ impl ShmBatchSource {
             batch_size,
             stop,
             thread: Some(thread),
+            learner_stop: None,
         })
     }
 }
@@ -146,16 +149,28 @@ impl BatchSource for ShmBatchSource {
     fn sample(&mut self, batch_size: usize) -> Result<Vec<Transition>> {
         self.batch_size.store(batch_size, Ordering::Release);
         loop {
-            let batch = self
-                .rx
-                .recv()
-                .map_err(|_| anyhow!("iceoryx2 batch thread ended"))?;
+            let batch = match self.rx.recv_timeout(crate::transport::STOP_POLL) {
+                Ok(batch) => batch,
+                Err(std_mpsc::RecvTimeoutError::Timeout) => {
+                    if crate::transport::stopping(&self.learner_stop) {
+                        return Err(crate::transport::Stopped.into());
+                    }
+                    continue;
+                }
+                Err(std_mpsc::RecvTimeoutError::Disconnected) => {
+                    anyhow::bail!("iceoryx2 batch thread ended")
+                }
+            };
             self.ahead.taken();
             let batch = batch.map_err(|e| anyhow!(e))?;
             if batch.len() == batch_size {
                 return Ok(batch);
             }
         }
+    }
+
+    fn set_stop(&mut self, stop: Arc<AtomicBool>) {
+        self.learner_stop = Some(stop);
     }
 }
 

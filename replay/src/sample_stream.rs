@@ -1,0 +1,122 @@
+//! `Replay.SampleStream`, the learner's bulk path over gRPC: a thread per stream cuts batches
+//! as the rate limiter allows; [`SampleStreamRoute`] serves them through
+//! [`ReplyCodec`], which encodes each reply from the stored frames straight into tonic's
+//! buffer (no `pb::Frame` copies, the bytes prost would write). The generated server
+//! handles every other method of the service.
+
+use std::convert::Infallible;
+use std::sync::Arc;
+use std::task::{Context, Poll};
+use std::time::Duration;
+
+use common::transport::grpc::batch_codec::{BatchReply, ReplyCodec, SAMPLE_STREAM_PATH};
+use proto::v1 as pb;
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::codegen::{http, Body, BoxFuture, Service, StdError};
+use tonic::server::{NamedService, ServerStreamingService};
+use tonic::{Request, Response, Status};
+
+use crate::core::{Core, SampleError, MAX_BATCH};
+
+/// How long the stream's thread waits for a batch before checking that its peer is still there.
+const CUT_WAIT: Duration = Duration::from_millis(200);
+
+/// Starts the thread that feeds one stream: batches of `r.batch_size` until the peer goes
+/// or the service shuts down (then the stream ends with the error).
+pub fn spawn(
+    core: Arc<Core>,
+    r: pb::SampleRequest,
+) -> Result<ReceiverStream<Result<BatchReply, Status>>, Status> {
+    let n = r.batch_size as usize;
+    if n == 0 || n > MAX_BATCH {
+        return Err(Status::invalid_argument(format!(
+            "batch_size {n} must be in [1, {MAX_BATCH}]"
+        )));
+    }
+    // A small channel: the client's HTTP/2 window and its own queue add the rest.
+    let (tx, rx) = mpsc::channel(2);
+    std::thread::Builder::new()
+        .name("sample-stream".into())
+        .spawn(move || loop {
+            let reply = match core.take_cut(n, Some(CUT_WAIT)) {
+                Ok(cut) => Ok(BatchReply {
+                    request_id: r.request_id,
+                    items: cut.items,
+                    rate_limiter: cut.rate_limiter,
+                }),
+                Err(SampleError::Timeout(..)) if !tx.is_closed() => continue,
+                Err(SampleError::Timeout(..)) => return,
+                Err(e) => Err(crate::grpc::sample_status(e)),
+            };
+            let failed = reply.is_err();
+            if tx.blocking_send(reply).is_err() || failed {
+                return;
+            }
+        })
+        .map_err(|e| Status::internal(e.to_string()))?;
+    Ok(ReceiverStream::new(rx))
+}
+
+/// The replay service with `SampleStream` served through [`ReplyCodec`].
+#[derive(Clone)]
+pub struct SampleStreamRoute<S> {
+    inner: S,
+    core: Arc<Core>,
+    max_message_bytes: usize,
+}
+
+impl<S> SampleStreamRoute<S> {
+    pub fn new(inner: S, core: Arc<Core>, max_message_bytes: usize) -> Self {
+        Self {
+            inner,
+            core,
+            max_message_bytes,
+        }
+    }
+}
+
+impl<S: NamedService> NamedService for SampleStreamRoute<S> {
+    const NAME: &'static str = S::NAME;
+}
+
+struct Batches(Arc<Core>);
+
+impl ServerStreamingService<pb::SampleRequest> for Batches {
+    type Response = BatchReply;
+    type ResponseStream = ReceiverStream<Result<BatchReply, Status>>;
+    type Future = BoxFuture<Response<Self::ResponseStream>, Status>;
+
+    fn call(&mut self, request: Request<pb::SampleRequest>) -> Self::Future {
+        let stream = spawn(self.0.clone(), request.into_inner()).map(Response::new);
+        Box::pin(async move { stream })
+    }
+}
+
+impl<S, B> Service<http::Request<B>> for SampleStreamRoute<S>
+where
+    S: Service<http::Request<B>, Response = http::Response<tonic::body::Body>, Error = Infallible>,
+    S::Future: Send + 'static,
+    B: Body + Send + 'static,
+    B::Error: Into<StdError> + Send + 'static,
+{
+    type Response = http::Response<tonic::body::Body>;
+    type Error = Infallible;
+    type Future = BoxFuture<Self::Response, Infallible>;
+
+    fn poll_ready(&mut self, cx: &mut Context<'_>) -> Poll<Result<(), Infallible>> {
+        self.inner.poll_ready(cx)
+    }
+
+    fn call(&mut self, req: http::Request<B>) -> Self::Future {
+        if req.uri().path() != SAMPLE_STREAM_PATH {
+            return Box::pin(self.inner.call(req));
+        }
+        let (core, max) = (self.core.clone(), self.max_message_bytes);
+        Box::pin(async move {
+            let mut grpc = tonic::server::Grpc::new(ReplyCodec)
+                .apply_max_message_size_config(Some(max), Some(max));
+            Ok(grpc.server_streaming(Batches(core), req).await)
+        })
+    }
+}
