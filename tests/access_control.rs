@@ -118,7 +118,7 @@ fn all_work(ep: &str, opts: &ClientOptions) {
     let w = PolicyWeights {
         version: 1,
         num_timesteps: 7,
-        safetensors: vec![3; 64],
+        safetensors: common::transport::synthetic::policy_export(64, 3),
         curriculum: None,
     };
     publisher.publish(&w).unwrap();
@@ -305,4 +305,72 @@ fn open_bind_without_token_and_bad_token_files_fail_at_start() {
     ]);
     assert!(err.contains("at least 16 characters"), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `Weights.Publish` takes only a policy export with the run's tensors and a newer version;
+/// anything else is INVALID_ARGUMENT naming the problem, and subscribers never see it.
+#[test]
+fn weights_that_are_not_the_runs_policy_are_refused_and_never_reach_actors() {
+    use common::transport::synthetic::{export_stamp, policy_export};
+    let service = ReplayProcess::start("weights_integrity", 64);
+    let ep = service.endpoint();
+    let opts = ClientOptions::default();
+    let mut publisher = GrpcWeightsPublisher::connect_with(&ep, &opts).unwrap();
+    let weights = |version, safetensors| PolicyWeights {
+        version,
+        num_timesteps: version * 10,
+        safetensors,
+        curriculum: None,
+    };
+    publisher
+        .publish(&weights(5, policy_export(256, 5)))
+        .unwrap();
+    let refused = [
+        (
+            weights(999_999, b"not a safetensors file".to_vec()),
+            "not a safetensors file",
+        ),
+        (weights(6, policy_export(512, 6)), "the run's policy has"),
+        (
+            weights(5, policy_export(256, 55)),
+            "not newer than the last published, 5",
+        ),
+        (weights(4, policy_export(256, 4)), "not newer"),
+    ];
+    for (w, why) in &refused {
+        let e = publisher.publish(w).expect_err(why);
+        let status = e
+            .chain()
+            .find_map(|c| c.downcast_ref::<tonic::Status>())
+            .unwrap();
+        assert_eq!(
+            status.code(),
+            tonic::Code::InvalidArgument,
+            "{why}: {status}"
+        );
+        assert!(
+            status.message().contains(why),
+            "{why}: {}",
+            status.message()
+        );
+    }
+    publisher
+        .publish(&weights(7, policy_export(256, 7)))
+        .unwrap();
+    // A late subscriber gets the newest good version; nothing refused ever came in between.
+    let mut sub = GrpcWeightsSubscriber::connect_with(&ep, &opts).unwrap();
+    let start = Instant::now();
+    let got = loop {
+        if let Some(w) = sub.poll_latest().unwrap() {
+            break w;
+        }
+        assert!(start.elapsed() < Duration::from_secs(10), "no weights");
+        std::thread::sleep(Duration::from_millis(10));
+    };
+    assert_eq!((got.version, export_stamp(&got.safetensors)), (7, Some(7)));
+    assert!(
+        service.log().contains("refused Publish"),
+        "refusals are logged: {}",
+        service.log()
+    );
 }

@@ -194,7 +194,7 @@ fn garbage_and_truncated_grpc_messages_get_error_status() {
         let valid_weights = pb::PolicyWeights {
             version: 1,
             num_timesteps: 2,
-            safetensors: vec![1u8; 64].into(),
+            safetensors: common::transport::synthetic::policy_export(64, 1).into(),
             curriculum: None,
         }
         .encode_to_vec();

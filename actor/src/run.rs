@@ -197,7 +197,15 @@ pub fn run(
     'episodes: while !stop.load(std::sync::atomic::Ordering::Relaxed) {
         match weights.poll_latest() {
             Ok(Some(w)) => {
-                policy.load(&w).context("loading published weights")?;
+                if let Err(e) = policy.load(&w) {
+                    // A broken export never replaces a working policy.
+                    tracing::warn!(
+                        version = w.version,
+                        kept = policy.version,
+                        "published weights cannot be loaded, keeping the current policy: {e:#}"
+                    );
+                    continue 'episodes;
+                }
                 // The run's curriculum state: the penalty schedule follows its environment
                 // steps, the dynamic lift height its success rate (a restarted actor resumes it).
                 env.set_training_step(w.num_timesteps);
@@ -336,7 +344,14 @@ pub fn evaluate_loop(
             EvalProtocol::Periodic
         };
         let mut policy = ActingPolicy::new(0, 0.0);
-        policy.load(w)?;
+        if let Err(e) = policy.load(w) {
+            tracing::warn!(
+                version = w.version,
+                "published weights cannot be loaded, not evaluated: {e:#}"
+            );
+            latest = None;
+            continue;
+        }
         let started = Instant::now();
         let report = crate::evaluate::evaluate(
             &mut env,

@@ -8,6 +8,7 @@ pub mod logging;
 pub mod nn;
 pub mod obs;
 pub mod octree;
+pub mod policy_export;
 pub mod stats;
 pub mod transport;
 pub mod wire;

@@ -30,6 +30,8 @@ pub struct BenchArgs {
     pub port: u16,
     /// Simulated gradient-step time of the learner while sample latency is measured.
     pub learner_step_ms: f64,
+    /// Transitions per second each actor sends; 0: as fast as it can.
+    pub actor_rate: f64,
 }
 
 #[derive(Debug, Serialize)]
@@ -51,6 +53,8 @@ pub struct BenchReport {
     /// Latency of `sample` while the learner spends `learner_step_ms` per gradient step
     /// (batches come from the prefetch queues).
     pub learner_step_ms: f64,
+    /// Each actor's send rate (0: unpaced).
+    pub actor_rate: f64,
     pub sample_p50_ms: f64,
     pub sample_p99_ms: f64,
     pub replay_size: u64,
@@ -100,12 +104,13 @@ pub fn run(args: &BenchArgs) -> Result<BenchReport> {
 
     let mut actors = Vec::new();
     for a in 0..args.actors {
-        let (stop, transport, endpoint, opts, leaves) = (
+        let (stop, transport, endpoint, opts, leaves, rate) = (
             stop.clone(),
             args.transport,
             config.endpoint.clone(),
             shm_opts.clone(),
             args.leaves,
+            args.actor_rate,
         );
         actors.push(std::thread::spawn(move || -> Result<u64> {
             let transitions = pool(a as u32, leaves, ep_len);
@@ -115,12 +120,17 @@ pub fn run(args: &BenchArgs) -> Result<BenchReport> {
             };
             let mut sent = 0u64;
             let mut cycle = 0u64;
+            let started = Instant::now();
             while !stop.load(Ordering::Relaxed) {
                 for t in &transitions {
                     let mut t = t.clone();
                     t.episode_id += cycle * 2;
                     sink.send(&t)?;
                     sent += 1;
+                    if rate > 0.0 {
+                        let due = started + Duration::from_secs_f64(sent as f64 / rate);
+                        std::thread::sleep(due.saturating_duration_since(Instant::now()));
+                    }
                 }
                 cycle += 1;
             }
@@ -203,6 +213,7 @@ pub fn run(args: &BenchArgs) -> Result<BenchReport> {
         batches_per_sec: batches as f64 / learn_time.as_secs_f64(),
         batch_size: args.batch_size,
         learner_step_ms: args.learner_step_ms,
+        actor_rate: args.actor_rate,
         sample_p50_ms: percentile(&lat, 0.5),
         sample_p99_ms: percentile(&lat, 0.99),
         replay_size,

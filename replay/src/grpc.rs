@@ -14,6 +14,7 @@ use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status, Streaming};
 
 use common::auth::{AuthConfig, ServerAuth, Token};
+use common::policy_export::PolicyLayout;
 
 use crate::core::{Core, SampleError};
 
@@ -211,15 +212,46 @@ impl pb::replay_server::Replay for ReplayService {
     }
 }
 
-/// Latest weights; subscribers watch it.
+/// Latest weights; subscribers watch it. Only a policy export with the tensors of the run's
+/// policy (fixed by the first one accepted) and a newer version is published.
 pub struct WeightsService {
     latest: watch::Sender<Option<Arc<pb::PolicyWeights>>>,
+    layout: Mutex<Option<PolicyLayout>>,
+    /// Publishes refused as invalid.
+    pub refused: Arc<std::sync::atomic::AtomicU64>,
 }
 
 impl Default for WeightsService {
     fn default() -> Self {
         Self {
             latest: watch::channel(None).0,
+            layout: Mutex::new(None),
+            refused: Arc::default(),
+        }
+    }
+}
+
+impl WeightsService {
+    /// Why `w` must not reach the actors, if it must not.
+    fn refusal(&self, w: &pb::PolicyWeights) -> Option<String> {
+        let current = self.latest.borrow().as_ref().map_or(0, |w| w.version);
+        if w.version <= current {
+            return Some(format!(
+                "weights version {} is not newer than the last published, {current}",
+                w.version
+            ));
+        }
+        let layout = match PolicyLayout::of_export(&w.safetensors) {
+            Ok(l) => l,
+            Err(e) => return Some(format!("weights version {}: {e}", w.version)),
+        };
+        let mut run = self.layout.lock().unwrap_or_else(|p| p.into_inner());
+        match run.as_ref().and_then(|r| r.mismatch(&layout)) {
+            Some(e) => Some(format!("weights version {}: {e}", w.version)),
+            None => {
+                run.get_or_insert(layout);
+                None
+            }
         }
     }
 }
@@ -230,13 +262,12 @@ impl pb::weights_server::Weights for WeightsService {
         &self,
         request: Request<pb::PolicyWeights>,
     ) -> Result<Response<pb::PublishResponse>, Status> {
+        let peer = request.remote_addr();
         let w = request.into_inner();
-        let current = self.latest.borrow().as_ref().map_or(0, |w| w.version);
-        if w.version <= current {
-            return Err(Status::failed_precondition(format!(
-                "version {} is not newer than {current}",
-                w.version
-            )));
+        if let Some(why) = self.refusal(&w) {
+            self.refused.fetch_add(1, Ordering::Relaxed);
+            tracing::warn!(?peer, "refused Publish: {why}");
+            return Err(Status::invalid_argument(why));
         }
         let version = w.version;
         self.latest.send_replace(Some(Arc::new(w)));

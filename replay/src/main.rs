@@ -111,6 +111,9 @@ enum Command {
         /// Learner's simulated gradient-step time while sample latency is measured.
         #[arg(long, default_value_t = 3.0)]
         learner_step_ms: f64,
+        /// Transitions per second each actor thread sends (0: as fast as it can).
+        #[arg(long, default_value_t = 0.0)]
+        actor_rate: f64,
         #[arg(long)]
         json: bool,
     },
@@ -221,6 +224,7 @@ fn main() -> Result<()> {
             batch_size,
             port,
             learner_step_ms,
+            actor_rate,
             json,
         } => {
             let args = replay::bench::BenchArgs {
@@ -232,6 +236,7 @@ fn main() -> Result<()> {
                 batch_size,
                 port,
                 learner_step_ms,
+                actor_rate,
             };
             let r = replay::bench::run(&args)?;
             if json {

@@ -22,7 +22,7 @@ pub const LOG_STD_MAX: f64 = 2.0;
 pub const SQUASH_EPS: f64 = 1e-6;
 /// Version of the export format this code writes and reads.
 pub const EXPORT_FORMAT: u32 = 1;
-const META_KEY: &str = "policy";
+use crate::policy_export::META_KEY;
 
 /// Which feature extractor, with its configuration (as the extractor's own serde form).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -426,6 +426,22 @@ mod tests {
         assert!(policy.act(&obs, Some(&noise)).equal(&a));
         assert!(a.abs().max().double_value(&[]) <= 1.0);
         assert!(Policy::from_safetensors(&bytes[..bytes.len() - 4], Device::Cpu).is_err());
+        // What the replay service checks before any actor sees an export: one layout per run.
+        let layout = crate::policy_export::PolicyLayout::of_export(&bytes).unwrap();
+        let retrained = export_policy(loaded.var_store(), &loaded.meta).unwrap();
+        let again = crate::policy_export::PolicyLayout::of_export(&retrained).unwrap();
+        assert_eq!(layout.mismatch(&again), None);
+        let other = Policy::new(
+            PolicyMeta {
+                net_arch: vec![8],
+                ..meta(ActorKind::SquashedGaussian)
+            },
+            Device::Cpu,
+        )
+        .unwrap();
+        let other = export_policy(other.var_store(), &other.meta).unwrap();
+        let other = crate::policy_export::PolicyLayout::of_export(&other).unwrap();
+        assert!(layout.mismatch(&other).is_some());
     }
 
     /// A policy over chosen columns acts the same whatever the other columns hold (NaN

@@ -94,3 +94,41 @@ impl SyntheticActor {
         t
     }
 }
+
+/// A policy export of about `bytes` bytes (one f32 tensor `w`) that carries `stamp` in its
+/// policy metadata: what benchmarks and tests publish in place of a trained policy. Exports of
+/// one size have one layout, so the replay service accepts them like a run's versions.
+pub fn policy_export(bytes: usize, stamp: u64) -> Vec<u8> {
+    use crate::policy_export::META_KEY;
+    let n = (bytes / 4).max(1);
+    let data: Vec<u8> = (0..n)
+        .flat_map(|i| ((i % 251) as f32 / 251.0).to_le_bytes())
+        .collect();
+    let view = safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![n], &data)
+        .expect("shape matches the data");
+    let meta = serde_json::json!({"synthetic": true, "stamp": stamp}).to_string();
+    let metadata = std::collections::HashMap::from([(META_KEY.to_string(), meta)]);
+    safetensors::serialize([("w", view)], Some(metadata)).expect("serialise a synthetic export")
+}
+
+/// The stamp of a [`policy_export`].
+pub fn export_stamp(bytes: &[u8]) -> Option<u64> {
+    let (_, header) = safetensors::SafeTensors::read_metadata(bytes).ok()?;
+    let meta = header
+        .metadata()
+        .as_ref()?
+        .get(crate::policy_export::META_KEY)?;
+    serde_json::from_str::<serde_json::Value>(meta).ok()?["stamp"].as_u64()
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn synthetic_exports_are_policy_exports_with_their_stamp() {
+        let bytes = super::policy_export(1000, 42);
+        let layout = crate::policy_export::PolicyLayout::of_export(&bytes).unwrap();
+        let again = crate::policy_export::PolicyLayout::of_export(&super::policy_export(1000, 7));
+        assert_eq!(layout.mismatch(&again.unwrap()), None);
+        assert_eq!(super::export_stamp(&bytes), Some(42));
+    }
+}

@@ -113,15 +113,14 @@ fn wait_until(until: Instant, stop: &AtomicBool, mut tick: impl FnMut()) -> bool
 }
 
 /// Records newly received weights: their version and the latency from the publish stamp
-/// (the first 8 bytes of the blob, unix µs, written by the learner in this process).
+/// (the export's stamp, unix µs, written by the learner in this process).
 fn take_weights(w: &mut dyn WeightsSubscriber, me: &ActorState, shared: &Shared) {
     let Ok(Some(w)) = w.poll_latest() else { return };
     // A reconnected subscriber gets the latest version again: count each version once.
     if me.weights_version.fetch_max(w.version, Ordering::Relaxed) >= w.version {
         return;
     }
-    if let Some(stamp) = w.safetensors.get(..8) {
-        let sent = u64::from_le_bytes(stamp.try_into().unwrap_or_default());
+    if let Some(sent) = common::transport::synthetic::export_stamp(&w.safetensors) {
         let ms = unix_us().saturating_sub(sent) as f64 / 1e3;
         shared
             .weights_latency_ms
@@ -212,9 +211,6 @@ pub fn spawn_learner(
 fn learn(c: &ClientConfig, shared: &Shared) -> Result<()> {
     let mut source = GrpcBatchSource::connect(&c.endpoint)?;
     let mut publisher = GrpcWeightsPublisher::connect(&c.endpoint)?;
-    let mut blob: Vec<u8> = (0..c.weights_bytes.max(8))
-        .map(|i| (i * 31 % 251) as u8)
-        .collect();
     let mut last_publish = Instant::now();
     while !shared.stop_learner.load(Ordering::Relaxed) {
         let batch = source.sample(c.batch_size)?;
@@ -232,11 +228,13 @@ fn learn(c: &ClientConfig, shared: &Shared) -> Result<()> {
         if !c.weights_interval.is_zero() && last_publish.elapsed() >= c.weights_interval {
             last_publish = Instant::now();
             let version = shared.weights_published.load(Ordering::Relaxed) + 1;
-            blob[..8].copy_from_slice(&unix_us().to_le_bytes());
             publisher.publish(&PolicyWeights {
                 version,
                 num_timesteps: n * c.batch_size as u64,
-                safetensors: blob.clone(),
+                safetensors: common::transport::synthetic::policy_export(
+                    c.weights_bytes,
+                    unix_us(),
+                ),
                 curriculum: None,
             })?;
             shared.weights_published.store(version, Ordering::Relaxed);
