@@ -190,20 +190,8 @@ print(int(get(s, sys.argv[2])), int(get(s, sys.argv[3])), actors if isinstance(a
 ' "$json" "$LG_STATUS_ENV_STEPS" "$LG_STATUS_GRAD_STEPS" "$LG_STATUS_ACTORS"
 }
 
-# Waits until status reports $1 actors and env and gradient steps beyond ($2, $3); prints the numbers.
-wait_progress() {
-  local want=$1 env0=$2 grad0=$3 deadline=$((SECONDS + STACK_TIMEOUT)) env grad actors
-  while :; do
-    if read -r env grad actors < <(status_numbers 2>/dev/null); then
-      if ((actors == want && env > env0 && grad > grad0)); then
-        echo "$env $grad"
-        return 0
-      fi
-    fi
-    ((SECONDS < deadline)) || fail "within $STACK_TIMEOUT s: wanted $want actors and env/gradient steps past $env0/$grad0; last status: ${actors:-?} actors, env ${env:-?}, grad ${grad:-?}"
-    sleep 2
-  done
-}
+# shellcheck source=deploy/test-lib.sh
+source "$ROOT/deploy/test-lib.sh" # wait_progress
 
 # Every subcommand and --flag that compose.yaml passes must appear in that subcommand's --help.
 cli_contract_gaps() {

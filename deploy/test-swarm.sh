@@ -84,20 +84,8 @@ s = json.loads(sys.argv[1])
 print(int(s["global_env_steps"]), int(s["gradient_steps"]), int(s["live_actors"]))' "$json"
 }
 
-# Waits until status reports $1 live actors and env and gradient steps beyond ($2, $3).
-wait_progress() {
-  local want=$1 env0=$2 grad0=$3 deadline=$((SECONDS + STACK_TIMEOUT)) env grad actors
-  while :; do
-    if read -r env grad actors < <(status_numbers 2>/dev/null); then
-      if ((actors == want && env > env0 && grad > grad0)); then
-        echo "$env $grad"
-        return 0
-      fi
-    fi
-    ((SECONDS < deadline)) || fail "within $STACK_TIMEOUT s: wanted $want actors and env/gradient steps past $env0/$grad0; last status: ${actors:-?} actors, env ${env:-?}, grad ${grad:-?}"
-    sleep 2
-  done
-}
+# shellcheck source=deploy/test-lib.sh
+source "$ROOT/deploy/test-lib.sh" # wait_progress
 
 # Waits until service $1 runs $2 tasks.
 wait_replicas() {

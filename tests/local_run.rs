@@ -106,19 +106,18 @@ fn local_run_trains_evaluates_checkpoints_and_resumes() {
     let first = wait_for("env steps", Duration::from_secs(60), || {
         status.get().ok().filter(|s| s.global_env_steps > 0)
     });
+    // The first answer may already show a trained run: wait for the env steps to advance too.
     let trained = wait_for(
-        "gradient steps and two actors",
+        "gradient steps, two actors and env steps advancing",
         Duration::from_secs(180),
         || {
-            status
-                .get()
-                .ok()
-                .filter(|s| s.gradient_steps > 0 && s.actors.len() == 2 && s.policy_version > 0)
+            status.get().ok().filter(|s| {
+                s.gradient_steps > 0
+                    && s.actors.len() == 2
+                    && s.policy_version > 0
+                    && s.global_env_steps > first.global_env_steps
+            })
         },
-    );
-    assert!(
-        trained.global_env_steps > first.global_env_steps,
-        "env steps did not advance"
     );
     assert!(trained.episodes > 0);
 

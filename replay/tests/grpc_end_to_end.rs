@@ -112,6 +112,7 @@ fn actors_learner_checkpoint_and_restart_over_grpc() {
 
 #[test]
 fn weights_reach_late_joiners_and_status_round_trips() {
+    use common::transport::synthetic::{export_stamp, policy_export};
     let server = Server::start("grpc", &unique("w"), free_port(), &[]);
     let mut publisher = GrpcWeightsPublisher::connect(&server.endpoint).unwrap();
     for v in 1..=2u64 {
@@ -119,7 +120,7 @@ fn weights_reach_late_joiners_and_status_round_trips() {
             .publish(&PolicyWeights {
                 version: v,
                 num_timesteps: v * 100,
-                safetensors: vec![v as u8; 3 << 20],
+                safetensors: policy_export(3 << 20, v),
                 curriculum: None,
             })
             .unwrap();
@@ -137,15 +138,15 @@ fn weights_reach_late_joiners_and_status_round_trips() {
         std::thread::sleep(Duration::from_millis(10));
     };
     assert_eq!(
-        (w.version, w.num_timesteps, w.safetensors.len()),
-        (2, 200, 3 << 20)
+        (w.version, w.num_timesteps, export_stamp(&w.safetensors)),
+        (2, 200, Some(2))
     );
     assert!(late.poll_latest().unwrap().is_none());
     publisher
         .publish(&PolicyWeights {
             version: 3,
             num_timesteps: 300,
-            safetensors: vec![1, 2, 3],
+            safetensors: policy_export(3 << 20, 3),
             curriculum: None,
         })
         .unwrap();
@@ -163,7 +164,7 @@ fn weights_reach_late_joiners_and_status_round_trips() {
         .publish(&PolicyWeights {
             version: 2,
             num_timesteps: 0,
-            safetensors: vec![],
+            safetensors: policy_export(3 << 20, 0),
             curriculum: None,
         })
         .is_err());

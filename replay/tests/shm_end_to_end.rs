@@ -175,7 +175,8 @@ fn weights_from_a_shm_learner_reach_grpc_and_shm_actors() {
     let w = PolicyWeights {
         version: 3,
         num_timesteps: 30,
-        safetensors: vec![3; 50_000],
+        // A policy export: the replay service refuses anything else on its gRPC stream.
+        safetensors: common::transport::synthetic::policy_export(50_000, 3),
         curriculum: None,
     };
     learner.publish(&w).unwrap();
