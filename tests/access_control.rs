@@ -374,3 +374,66 @@ fn weights_that_are_not_the_runs_policy_are_refused_and_never_reach_actors() {
         service.log()
     );
 }
+
+/// A rotated token file is taken without a restart (on SIGHUP at once, else within the poll);
+/// the previous token keeps working for `rotation_overlap_s`, then is refused.
+#[test]
+fn tokens_rotate_without_a_restart_with_an_overlap() {
+    let dir = temp_dir("rotation");
+    let file = write_token(&dir, SECRET);
+    let mut server = ReplayProcess::start_with(
+        "auth_rotation",
+        16,
+        &format!("[auth]\ntoken_file = {file:?}\nrotation_overlap_s = 4\n"),
+    );
+    let ep = server.endpoint();
+    let info = |secret: &str| {
+        let opts = ClientOptions::with_token(Token::new(secret).unwrap());
+        GrpcReplayAdmin::connect_with(&ep, &opts).unwrap().info()
+    };
+    let wait_accepted = |secret: &str, within: Duration| {
+        let start = Instant::now();
+        while info(secret).is_err() {
+            assert!(
+                start.elapsed() < within,
+                "{secret} not accepted within {within:?}"
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        start.elapsed()
+    };
+    info(SECRET).unwrap();
+    let second = "rotated-secret-0123456789abcdef";
+    assert_refused(info(second), "Info with a token not rotated in yet");
+    // SIGHUP: taken at once (the file poll is 2 s).
+    std::fs::write(&file, format!("{second}\n")).unwrap();
+    let hup = Command::new("kill")
+        .args(["-HUP", &server.pid().to_string()])
+        .status()
+        .unwrap();
+    assert!(hup.success());
+    let took = wait_accepted(second, Duration::from_millis(1500));
+    assert!(
+        took < Duration::from_millis(1000),
+        "SIGHUP rotation took {took:?}"
+    );
+    info(SECRET).expect("the previous token is accepted during the overlap");
+    // A changed file without a signal: taken by the poll.
+    let third = "third-secret-0123456789abcdefgh";
+    std::fs::write(&file, format!("{third}\n")).unwrap();
+    wait_accepted(third, Duration::from_secs(5));
+    info(second).expect("the previous token is accepted during the overlap");
+    // A file without a valid token changes nothing.
+    std::fs::write(&file, "short\n").unwrap();
+    std::thread::sleep(Duration::from_millis(2500));
+    info(third).expect("a bad token file keeps the current token");
+    // After the overlap only the current token works.
+    std::thread::sleep(Duration::from_secs(3));
+    assert_refused(info(second), "Info with a token rotated out");
+    assert_refused(info(SECRET), "Info with the first token");
+    info(third).unwrap();
+    let log = server.log(); // warnings only (RUST_LOG=warn)
+    assert!(log.contains("auth token not rotated"), "{log}");
+    server.assert_alive();
+    let _ = std::fs::remove_dir_all(dir);
+}

@@ -28,16 +28,32 @@ pub const TLS_CA_ENV: &str = "LUNAR_GRASP_TLS_CA";
 /// `$LUNAR_GRASP_TOKEN_FILE` or `$LUNAR_GRASP_TOKEN` is read; with none, authentication is off
 /// (only allowed on loopback: see [`check_bind`]). TLS is on when the server has `tls_cert` and `tls_key`; clients verify
 /// it with `tls_ca` and an `https://` endpoint.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct AuthConfig {
     pub token_file: Option<PathBuf>,
+    /// When the token file changes (or on SIGHUP) the service takes the new token and keeps
+    /// accepting the previous one for this many seconds, so clients can be restarted with the
+    /// new one without a gap.
+    pub rotation_overlap_s: u64,
     /// Server certificate chain (PEM).
     pub tls_cert: Option<PathBuf>,
     /// Server private key (PEM).
     pub tls_key: Option<PathBuf>,
     /// CA certificate (PEM) clients trust for the server's certificate.
     pub tls_ca: Option<PathBuf>,
+}
+
+impl Default for AuthConfig {
+    fn default() -> Self {
+        Self {
+            token_file: None,
+            rotation_overlap_s: 300,
+            tls_cert: None,
+            tls_key: None,
+            tls_ca: None,
+        }
+    }
 }
 
 impl Validate for AuthConfig {
@@ -58,7 +74,14 @@ impl Validate for AuthConfig {
                 "must be set together with tls_key",
             )),
             _ => Ok(()),
-        }
+        }?;
+        crate::config::check_range(
+            prefix,
+            "rotation_overlap_s",
+            self.rotation_overlap_s,
+            0,
+            86_400,
+        )
     }
 }
 
@@ -101,6 +124,16 @@ impl Token {
                 .map_err(|e| e.context(format!("${TOKEN_ENV}"))),
             _ => Ok(None),
         }
+    }
+
+    /// The file [`Token::load`] reads (`cfg.token_file`, else `$LUNAR_GRASP_TOKEN_FILE`), if
+    /// the token comes from one: the file a running service watches for a rotated token.
+    pub fn source(cfg: &AuthConfig) -> Option<PathBuf> {
+        cfg.token_file.clone().or_else(|| {
+            std::env::var_os(TOKEN_FILE_ENV)
+                .filter(|p| !p.is_empty())
+                .map(PathBuf::from)
+        })
     }
 
     /// A token file (surrounding whitespace ignored).
@@ -152,10 +185,29 @@ fn same(a: &[u8], b: &[u8]) -> bool {
     a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
 
+/// The tokens a server accepts: the current one and, during a rotation's overlap, the one
+/// before it until its deadline.
+#[derive(Default)]
+struct Accepted {
+    current: Option<Token>,
+    previous: Option<(Token, std::time::Instant)>,
+}
+
+impl Accepted {
+    fn accepts(&self, header: &[u8]) -> bool {
+        let matches = |t: &Token| same(header, t.header().as_bytes());
+        self.current.as_ref().is_some_and(matches)
+            || self
+                .previous
+                .as_ref()
+                .is_some_and(|(t, until)| std::time::Instant::now() < *until && matches(t))
+    }
+}
+
 /// Server side: rejects requests without the right `authorization: Bearer <token>`.
 #[derive(Clone)]
 pub struct ServerAuth {
-    token: Option<Token>,
+    accepted: Arc<RwLock<Accepted>>,
     refused: Arc<AtomicU64>,
 }
 
@@ -166,12 +218,41 @@ impl ServerAuth {
 
     /// Counts refusals in `refused` (e.g. the replay service's stats counter).
     pub fn counting(token: Option<Token>, refused: Arc<AtomicU64>) -> Self {
-        Self { token, refused }
+        let accepted = Accepted {
+            current: token,
+            previous: None,
+        };
+        Self {
+            accepted: Arc::new(RwLock::new(accepted)),
+            refused,
+        }
     }
 
     /// Whether requests are checked at all.
     pub fn enabled(&self) -> bool {
-        self.token.is_some()
+        self.read().current.is_some()
+    }
+
+    /// Makes `token` the one to accept, the current one still accepted for `overlap`; false
+    /// (nothing changes) when `token` is already the current one or authentication is off.
+    pub fn rotate(&self, token: Token, overlap: std::time::Duration) -> bool {
+        let mut a = self.accepted.write().unwrap_or_else(|p| p.into_inner());
+        match a.current.take() {
+            Some(old) if same(old.0.as_bytes(), token.0.as_bytes()) => {
+                a.current = Some(old);
+                false
+            }
+            Some(old) => {
+                a.previous = Some((old, std::time::Instant::now() + overlap));
+                a.current = Some(token);
+                true
+            }
+            None => false,
+        }
+    }
+
+    fn read(&self) -> std::sync::RwLockReadGuard<'_, Accepted> {
+        self.accepted.read().unwrap_or_else(|p| p.into_inner())
     }
 
     /// Requests refused so far.
@@ -182,15 +263,15 @@ impl ServerAuth {
 
 impl tonic::service::Interceptor for ServerAuth {
     fn call(&mut self, request: Request<()>) -> Result<Request<()>, Status> {
-        let Some(token) = &self.token else {
+        let accepted = self.read();
+        if accepted.current.is_none() {
             return Ok(request);
-        };
-        let expected = token.header();
+        }
         let ok = request
             .metadata()
             .get("authorization")
-            .map(|v| same(v.as_bytes(), expected.as_bytes()))
-            .unwrap_or(false);
+            .is_some_and(|v| accepted.accepts(v.as_bytes()));
+        drop(accepted);
         if ok {
             Ok(request)
         } else {

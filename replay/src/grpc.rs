@@ -363,14 +363,20 @@ impl pb::training_status_service_server::TrainingStatusService for StatusService
 #[derive(Clone, Default)]
 pub struct Security {
     pub token: Option<Token>,
+    /// The token's file, watched for rotation ([`crate::rotation`]).
+    pub token_file: Option<PathBuf>,
+    pub rotation_overlap: Duration,
     pub tls: Option<tonic::transport::ServerTlsConfig>,
 }
 
 impl Security {
     /// From `[replay.auth]` (and the token environment variables); fails naming the field.
     pub fn load(cfg: &AuthConfig) -> anyhow::Result<Self> {
+        let token = Token::load(cfg)?;
         Ok(Self {
-            token: Token::load(cfg)?,
+            token_file: token.as_ref().and_then(|_| Token::source(cfg)),
+            token,
+            rotation_overlap: Duration::from_secs(cfg.rotation_overlap_s),
             tls: common::auth::tls::server_config(cfg)?,
         })
     }
@@ -420,6 +426,9 @@ pub async fn router(
         tracing::info!("no auth token configured: every client is accepted (loopback only)");
     }
     let auth = ServerAuth::counting(security.token, core.auth_refused.clone());
+    if let Some(file) = security.token_file {
+        crate::rotation::watch(auth.clone(), file, security.rotation_overlap, core.clone())?;
+    }
     let replay = pb::replay_server::ReplayServer::new(ReplayService {
         core: core.clone(),
         checkpoint_dir,

@@ -12,6 +12,7 @@ pub mod metrics;
 pub mod periodic;
 pub mod procfs;
 pub mod recent;
+pub mod rotation;
 pub mod sample_stream;
 pub mod serve;
 pub mod shm;

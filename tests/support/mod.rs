@@ -120,6 +120,11 @@ impl ReplayProcess {
     }
 
     /// The service's log so far.
+    /// The service's process id (to signal it).
+    pub fn pid(&self) -> u32 {
+        self.child.id()
+    }
+
     pub fn log(&self) -> String {
         std::fs::read_to_string(&self.log).unwrap_or_default()
     }

@@ -1,0 +1,60 @@
+//! Token rotation without a restart: the service re-reads its token file when the file
+//! changes (checked every [`POLL`]) or at once on SIGHUP, takes a new valid token and keeps
+//! accepting the previous one for `replay.auth.rotation_overlap_s`, so clients can be
+//! restarted with the new token without a gap. A file that holds no valid token is reported
+//! and ignored: the current token stays.
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use common::auth::{ServerAuth, Token};
+
+use crate::core::Core;
+
+/// How often the token file is read again.
+pub const POLL: Duration = Duration::from_secs(2);
+
+/// Starts the watcher of `path`; it ends with the service.
+pub fn watch(
+    auth: ServerAuth,
+    path: PathBuf,
+    overlap: Duration,
+    core: Arc<Core>,
+) -> anyhow::Result<std::thread::JoinHandle<()>> {
+    let hangup = Arc::new(AtomicBool::new(false));
+    signal_hook::flag::register(signal_hook::consts::SIGHUP, hangup.clone())?;
+    tracing::info!(file = %path.display(), ?overlap, "auth token rotation: on SIGHUP or when the file changes");
+    Ok(std::thread::Builder::new()
+        .name("token-rotation".into())
+        .spawn(move || {
+            let (mut last_read, mut last_error) = (Instant::now(), String::new());
+            while !core.is_shutdown() {
+                std::thread::sleep(Duration::from_millis(50));
+                let signalled = hangup.swap(false, Ordering::Relaxed);
+                if !signalled && last_read.elapsed() < POLL {
+                    continue;
+                }
+                last_read = Instant::now();
+                match Token::read(&path) {
+                    Ok(token) => {
+                        last_error.clear();
+                        if auth.rotate(token, overlap) {
+                            tracing::info!(
+                                file = %path.display(),
+                                "auth token rotated; the previous one is accepted for {overlap:?}"
+                            );
+                        }
+                    }
+                    Err(e) => {
+                        let e = format!("{e:#}");
+                        if e != last_error {
+                            tracing::warn!("auth token not rotated, the current one stays: {e}");
+                            last_error = e;
+                        }
+                    }
+                }
+            }
+        })?)
+}
