@@ -112,11 +112,12 @@ impl Token {
     /// The token from `cfg.token_file`, else the file named by `$LUNAR_GRASP_TOKEN_FILE`, else
     /// `$LUNAR_GRASP_TOKEN`, else none.
     pub fn load(cfg: &AuthConfig) -> anyhow::Result<Option<Self>> {
-        if let Some(path) = &cfg.token_file {
-            return Self::read(path).map(Some);
-        }
-        if let Some(path) = std::env::var_os(TOKEN_FILE_ENV).filter(|p| !p.is_empty()) {
-            return Self::read_named(Path::new(&path), &format!("${TOKEN_FILE_ENV}")).map(Some);
+        if let Some(path) = Self::source(cfg) {
+            let field = match cfg.token_file {
+                Some(_) => "replay.auth.token_file".to_string(),
+                None => format!("${TOKEN_FILE_ENV}"),
+            };
+            return Self::read_named(&path, &field).map(Some);
         }
         match std::env::var(TOKEN_ENV) {
             Ok(s) if !s.trim().is_empty() => Self::new(&s)

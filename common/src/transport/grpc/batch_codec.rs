@@ -3,8 +3,6 @@
 //! tonic's buffer ([`wire::SampleReply`]), the learner decodes it straight into frames
 //! ([`wire::decode_sample_response`]). The bytes are prost's, so any gRPC client reads them.
 
-use std::marker::PhantomData;
-
 use bytes::Buf;
 use proto::v1 as pb;
 use tonic::codec::{BufferSettings, Codec, DecodeBuf, Decoder, EncodeBuf, Encoder};
@@ -83,12 +81,12 @@ impl Codec for DecodedReplyCodec {
     }
 
     fn decoder(&mut self) -> ReplyDecoder {
-        ReplyDecoder(PhantomData)
+        ReplyDecoder
     }
 }
 
 #[derive(Debug)]
-pub struct ReplyDecoder(PhantomData<()>);
+pub struct ReplyDecoder;
 
 impl Decoder for ReplyDecoder {
     type Item = DecodedReply;
