@@ -23,7 +23,8 @@ for transport in grpc iceoryx2; do
 done
 docker-compose -f deploy/compose.yaml -f deploy/test/plumbing.yaml config -q
 log "docker-compose config (grpc, iceoryx2, plumbing): ok"
-LG_TOKEN_FILE=/dev/null docker stack config -c deploy/stack.yaml >/dev/null
+LG_ACTOR_TOKEN_FILE=/dev/null LG_LEARNER_TOKEN_FILE=/dev/null LG_OPERATOR_TOKEN_FILE=/dev/null \
+  docker stack config -c deploy/stack.yaml >/dev/null
 log "docker stack config (Swarm): ok"
 
 k8s_files=()

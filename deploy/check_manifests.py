@@ -11,6 +11,14 @@ import yaml
 
 DEPLOY = pathlib.Path(__file__).resolve().parent
 SERVICES = ("replay", "learner", "actor")
+# The roles whose tokens each service holds: replay accepts them all, the others hold their own.
+ROLE_TOKENS = {"replay": ("actor", "learner", "operator"), "learner": ("learner",), "actor": ("actor",)}
+
+
+def role_token_vars(names, suffix=""):
+    """The LUNAR_GRASP_<ROLE>_TOKEN<suffix> variables among `names`, as sorted role names."""
+    roles = ("actor", "evaluator", "learner", "operator")
+    return sorted(r for r in roles if f"LUNAR_GRASP_{r.upper()}_TOKEN{suffix}" in names)
 
 
 def load_k8s():
@@ -52,6 +60,13 @@ def check_k8s(kustomization, docs, compose, problems):
                 problems.append(f"{name}: args {have} differ from compose.yaml's {want}")
             if "--transport=grpc" not in c["args"]:
                 problems.append(f"{name}: must use --transport=grpc across hosts")
+            env = {e["name"]: e for e in c.get("env", [])}
+            if role_token_vars(env) != sorted(ROLE_TOKENS[name]):
+                problems.append(f"{name}: role tokens {role_token_vars(env)} must be {sorted(ROLE_TOKENS[name])}")
+            for r in role_token_vars(env):
+                ref = env[f"LUNAR_GRASP_{r.upper()}_TOKEN"].get("valueFrom", {}).get("secretKeyRef", {})
+                if ref.get("name") != f"lunar-grasp-{r}-token":
+                    problems.append(f"{name}: the {r} token must come from the secret lunar-grasp-{r}-token")
     for name, svc in by_kind.get("Service", {}).items():
         pods = [w for w in workloads.values()
                 if all(w["spec"]["template"]["metadata"]["labels"].get(k) == v
@@ -81,6 +96,9 @@ def check_compose(compose, problems):
         for p in svc.get("ports", []):
             if not str(p).startswith("127.0.0.1:"):
                 problems.append(f"compose {name}: port {p} is not bound to loopback")
+        env = svc.get("environment", {})
+        if role_token_vars(env) != sorted(ROLE_TOKENS[name]):
+            problems.append(f"compose {name}: role tokens {role_token_vars(env)} must be {sorted(ROLE_TOKENS[name])}")
     actor = compose["services"]["actor"]
     if "container_name" in actor or actor.get("ports"):
         problems.append("compose actor: container_name or host ports prevent --scale")
@@ -90,7 +108,7 @@ def check_compose(compose, problems):
 
 def check_stack(stack, compose, problems):
     """The Swarm stack runs the compose commands over gRPC, each service with a healthcheck,
-    the token secret and a restart policy."""
+    its role's token secret (only replay holds them all) and a restart policy."""
     for name in SERVICES:
         svc = stack["services"].get(name)
         if svc is None:
@@ -106,8 +124,12 @@ def check_stack(stack, compose, problems):
             problems.append(f"stack {name}: Swarm services share no IPC namespace: --transport=grpc")
         if "healthcheck" not in svc:
             problems.append(f"stack {name}: no healthcheck")
-        if "lg_token" not in svc.get("secrets", []):
-            problems.append(f"stack {name}: the lg_token secret is not mounted")
+        want = sorted(f"lg_{r}_token" for r in ROLE_TOKENS[name])
+        if sorted(svc.get("secrets", [])) != want:
+            problems.append(f"stack {name}: secrets {svc.get('secrets')} must be exactly {want}")
+        env = svc.get("environment", {})
+        if role_token_vars(env, "_FILE") != sorted(ROLE_TOKENS[name]):
+            problems.append(f"stack {name}: role token files {role_token_vars(env, '_FILE')} must be {sorted(ROLE_TOKENS[name])}")
         if svc.get("deploy", {}).get("restart_policy", {}).get("condition") != "any":
             problems.append(f"stack {name}: restart_policy.condition must be any")
     if "LG_ACTOR_ID" not in stack["services"]["actor"].get("environment", {}):

@@ -18,8 +18,10 @@ x-env: &env
   LG_RUN_ID: ${LG_RUN_ID:-default}
   NO_COLOR: "1" # plain log lines in docker logs
   LG_TRANSPORT: ${LG_TRANSPORT:-grpc}
-  # Bearer token of every gRPC call (>= 16 printable characters). Required: replay listens on
-  # 0.0.0.0 inside the network and refuses to start without one.
+  # Bearer tokens (>= 16 printable characters each): one per role, LG_ACTOR_TOKEN,
+  # LG_LEARNER_TOKEN and LG_OPERATOR_TOKEN, each given only to the services of its role; or
+  # LG_TOKEN alone, shared by every service (it holds every role). Replay listens on 0.0.0.0
+  # inside the network and refuses to start without any.
   LUNAR_GRASP_TOKEN: ${LG_TOKEN:-}
 
 services:
@@ -35,6 +37,11 @@ services:
       - --metrics-listen=0.0.0.0:9464
     environment:
       <<: *env
+      # Replay accepts each role's token for that role's calls only.
+      LUNAR_GRASP_ACTOR_TOKEN: ${LG_ACTOR_TOKEN:-}
+      LUNAR_GRASP_LEARNER_TOKEN: ${LG_LEARNER_TOKEN:-}
+      # The operator's: `lunar-grasp status` in this container uses it.
+      LUNAR_GRASP_OPERATOR_TOKEN: ${LG_OPERATOR_TOKEN:-}
     # Prometheus scrapes replay:9464/metrics from inside the network (no host port).
     expose: ["9464"]
     # Owner of the shared IPC namespace and /dev/shm (Docker's default 64 MB is too small).
@@ -72,6 +79,7 @@ services:
       # Healthy while the replay service is reachable (the learner serves no port of its own:
       # it publishes weights and training status through replay).
       LG_HEALTH_ADDR: replay:50051
+      LUNAR_GRASP_LEARNER_TOKEN: ${LG_LEARNER_TOKEN:-}
     ipc: service:replay
     depends_on:
       replay: {condition: service_healthy}
@@ -102,6 +110,7 @@ services:
       <<: *env
       # Healthy while the replay service is reachable.
       LG_HEALTH_ADDR: replay:50051
+      LUNAR_GRASP_ACTOR_TOKEN: ${LG_ACTOR_TOKEN:-}
     ipc: service:replay
     depends_on:
       replay: {condition: service_healthy}

@@ -2,21 +2,21 @@
 # cannot share an IPC namespace, so iceoryx2 is for compose.yaml on one host). One node or many:
 #   docker swarm init --advertise-addr <manager ip>     # once; other hosts `docker swarm join`
 #   bash deploy/build-images.sh                         # on every node (no registry here)
-#   printf '%s' "$TOKEN" >/root/lg_token                # >= 16 printable characters
-#   LG_TOKEN_FILE=/root/lg_token LG_CONFIG=$PWD/configs/quick.toml \
+#   for r in actor learner operator; do                 # a token per role, >= 16 characters
+#     head -c 32 /dev/urandom | od -An -tx1 | tr -d ' \n' >/root/lg_$r.token; done
+#   LG_ACTOR_TOKEN_FILE=/root/lg_actor.token LG_LEARNER_TOKEN_FILE=/root/lg_learner.token \
+#   LG_OPERATOR_TOKEN_FILE=/root/lg_operator.token LG_CONFIG=$PWD/configs/quick.toml \
 #     docker stack deploy --resolve-image never -c deploy/stack.yaml lg
 #   docker service scale lg_actor=8
 #   docker exec "$(docker ps -q -f name=lg_replay)" lunar-grasp status --endpoint=http://127.0.0.1:50051
 #   docker stack rm lg
-# Placement (LG_*_CONSTRAINT) and the token as a Swarm secret across hosts: deploy/README.md.
+# Placement (LG_*_CONSTRAINT) and the tokens as Swarm secrets across hosts: deploy/README.md.
 version: "3.8"
 
 x-env: &env
   RUST_LOG: ${RUST_LOG:-info}
   LG_RUN_ID: ${LG_RUN_ID:-default}
   NO_COLOR: "1" # plain log lines in docker service logs
-  # The bearer token of every gRPC call, from the Swarm secret (a tmpfs file in each task).
-  LUNAR_GRASP_TOKEN_FILE: /run/secrets/lg_token
 
 x-logging: &logging
   driver: json-file
@@ -32,8 +32,14 @@ services:
       - --checkpoint-dir=/var/lib/lunar-grasp/checkpoints/replay
       - --config=/etc/lunar-grasp/run.toml
       - --metrics-listen=0.0.0.0:9464
-    environment: *env
-    secrets: [lg_token]
+    environment:
+      <<: *env
+      # Each role's token (Swarm secrets: tmpfs files in the task), accepted for that role's
+      # calls only; the operator's is also what `lunar-grasp status` in this task uses.
+      LUNAR_GRASP_ACTOR_TOKEN_FILE: /run/secrets/lg_actor_token
+      LUNAR_GRASP_LEARNER_TOKEN_FILE: /run/secrets/lg_learner_token
+      LUNAR_GRASP_OPERATOR_TOKEN_FILE: /run/secrets/lg_operator_token
+    secrets: [lg_actor_token, lg_learner_token, lg_operator_token]
     configs:
       - {source: run_toml, target: /etc/lunar-grasp/run.toml}
     volumes:
@@ -74,7 +80,8 @@ services:
       <<: *env
       # Healthy while the replay service is reachable (the learner serves no port of its own).
       LG_HEALTH_ADDR: replay:50051
-    secrets: [lg_token]
+      LUNAR_GRASP_LEARNER_TOKEN_FILE: /run/secrets/lg_learner_token
+    secrets: [lg_learner_token]
     configs:
       - {source: run_toml, target: /etc/lunar-grasp/run.toml}
     volumes:
@@ -107,7 +114,8 @@ services:
       # The replica's slot (1..N, kept when Swarm replaces a failed task) is its actor id.
       LG_ACTOR_ID: "{{.Task.Slot}}"
       LG_HEALTH_ADDR: replay:50051
-    secrets: [lg_token]
+      LUNAR_GRASP_ACTOR_TOKEN_FILE: /run/secrets/lg_actor_token
+    secrets: [lg_actor_token]
     configs:
       - {source: run_toml, target: /etc/lunar-grasp/run.toml}
     networks: [training]
@@ -138,8 +146,12 @@ volumes:
   logs:
 
 secrets:
-  lg_token:
-    file: ${LG_TOKEN_FILE:?set LG_TOKEN_FILE to a file holding the token}
+  lg_actor_token:
+    file: ${LG_ACTOR_TOKEN_FILE:?set LG_ACTOR_TOKEN_FILE to a file holding the actors' token}
+  lg_learner_token:
+    file: ${LG_LEARNER_TOKEN_FILE:?set LG_LEARNER_TOKEN_FILE to a file holding the learner's token}
+  lg_operator_token:
+    file: ${LG_OPERATOR_TOKEN_FILE:?set LG_OPERATOR_TOKEN_FILE to a file holding the operators' token}
 
 configs:
   run_toml:

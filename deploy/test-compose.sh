@@ -21,7 +21,11 @@ export COMPOSE_PROJECT_NAME=${COMPOSE_PROJECT_NAME:-lgtest$$}
 export LG_REPLAY_PORT='' # an ephemeral loopback port: never collides with a local run
 export LG_RESTART=no                    # a crash must fail the test, not loop
 export LG_TRANSPORT=${LG_TEST_TRANSPORT:-grpc} # the stack phase in either mode
-export LG_TOKEN=${LG_TOKEN:-lgtest-token-$(date +%s%N)} # replay refuses 0.0.0.0 without one
+# A token per role (replay refuses 0.0.0.0 without any): least privilege, as deploy/README.md
+# recommends; the stack phase checks that the actors' token cannot read the status.
+stamp=$(date +%s%N)
+export LG_ACTOR_TOKEN=lgtest-actor-$stamp LG_LEARNER_TOKEN=lgtest-learner-$stamp LG_OPERATOR_TOKEN=lgtest-operator-$stamp
+unset LG_TOKEN
 STACK_TIMEOUT=${STACK_TIMEOUT:-240}      # seconds for the stack to become healthy / make progress
 # The quick preset with frequent learner checkpoints (the fault phase resumes from one) and no
 # end of training within the test.
@@ -230,6 +234,12 @@ phase_stack() {
   local env grad
   read -r env grad < <(wait_progress 3 0 0) || exit 1
   log "3 actors report; env steps $env, gradient steps $grad"
+  # Roles: the actors' token may insert and read weights, not read the status.
+  local denied
+  denied=$(dc exec -T -e LUNAR_GRASP_OPERATOR_TOKEN= -e LUNAR_GRASP_TOKEN="$LG_ACTOR_TOKEN" replay \
+    lunar-grasp status --endpoint=http://127.0.0.1:50051 --json 2>&1) && fail "the actor token read the status: $denied"
+  grep -q "PermissionDenied\|may not call" <<<"$denied" || fail "the actor token's status call: $denied"
+  log "the actor token is refused the operator's status call (PERMISSION_DENIED)"
   read -r env grad < <(wait_progress 3 "$env" "$grad") || exit 1
   log "progress: env steps $env, gradient steps $grad"
   dc up -d --no-recreate --scale actor=5 2>&1 | grep -v -E '^(Creating|Starting) ' >&2 || true

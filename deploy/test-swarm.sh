@@ -2,7 +2,8 @@
 # Docker Swarm test of deploy/stack.yaml (run by .ci/run after deploy/test-compose.sh, whose
 # images it reuses; SKIP_BUILD=0 builds them first). On a one-node swarm of this machine:
 #   1. docker swarm init (unless the engine is already in a swarm), docker stack deploy,
-#      3 actor replicas: env and gradient steps advance and `lunar-grasp status` reports 3 actors
+#      3 actor replicas, a token per role (Swarm secrets): env and gradient steps advance and
+#      `lunar-grasp status` (the operator's token) reports 3 actors; the actors' token is refused
 #   2. docker service scale actor=5: 5 report
 #   3. one actor container killed (SIGKILL): Swarm starts a new task in its slot, 5 report again
 #   4. replay restarted (docker service update --force): the new task restores every transition
@@ -21,8 +22,11 @@ TEST_DIR=$(mktemp -d)
 sed -e 's/^checkpoint_every = .*/checkpoint_every = 100/' -e 's/^total_timesteps = .*/total_timesteps = 1000000/' \
   "$ROOT/configs/quick.toml" >"$TEST_DIR/run.toml"
 export LG_CONFIG=$TEST_DIR/run.toml
-printf 'lgswarm-token-%s' "$(date +%s%N)" >"$TEST_DIR/token"
-export LG_TOKEN_FILE=$TEST_DIR/token
+for role in actor learner operator; do
+  printf 'lgswarm-%s-token-%s' "$role" "$(date +%s%N)" >"$TEST_DIR/$role.token"
+done
+export LG_ACTOR_TOKEN_FILE=$TEST_DIR/actor.token LG_LEARNER_TOKEN_FILE=$TEST_DIR/learner.token
+export LG_OPERATOR_TOKEN_FILE=$TEST_DIR/operator.token
 export LG_ACTORS=3
 
 log() { echo "[test-swarm $(date +%T)] $*" >&2; }
@@ -106,6 +110,10 @@ read -r env grad < <(wait_progress 3 0 0) || exit 1
 log "stack deployed: 3 actors report; env steps $env, gradient steps $grad"
 read -r env grad < <(wait_progress 3 "$env" "$grad") || exit 1
 log "training advances: env steps $env, gradient steps $grad"
+denied=$(docker exec "$(container_of replay)" lunar-grasp status --endpoint=http://127.0.0.1:50051 --json \
+  --token-file=/run/secrets/lg_actor_token 2>&1) && fail "the actors' token read the status: $denied"
+grep -q "PermissionDenied\|may not call" <<<"$denied" || fail "the actors' token's status call: $denied"
+log "the actors' token is refused the operators' status call (PERMISSION_DENIED)"
 phase_done deploy
 
 docker service scale -d "${STACK}_actor=5" >/dev/null

@@ -212,7 +212,8 @@ pub fn train(mut cfg: TrainConfig, opts: &LaunchOptions) -> Result<RunEnd> {
         false => bar.println(line),
     };
     say(&header);
-    let client = common::auth::ClientOptions::load(&cfg.replay.auth)?;
+    let client =
+        common::auth::ClientOptions::load(&cfg.replay.auth, Some(common::auth::Role::Operator))?;
     let mut status = GrpcStatusClient::connect_with(&format!("http://127.0.0.1:{port}"), &client)?;
     let mut last_poll = Instant::now() - Duration::from_secs(5);
     // Without a terminal (a pipe, nohup, CI) the bar is hidden: a progress line every 10 s.

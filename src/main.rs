@@ -116,8 +116,9 @@ enum Command {
         /// Refresh every second.
         #[arg(long)]
         watch: bool,
-        /// File holding the replay service's bearer token (else $LUNAR_GRASP_TOKEN_FILE or
-        /// $LUNAR_GRASP_TOKEN).
+        /// File holding the replay service's bearer token (else the operator's,
+        /// $LUNAR_GRASP_OPERATOR_TOKEN_FILE or $LUNAR_GRASP_OPERATOR_TOKEN, else the shared
+        /// $LUNAR_GRASP_TOKEN_FILE or $LUNAR_GRASP_TOKEN).
         #[arg(long)]
         token_file: Option<PathBuf>,
         /// CA certificate (PEM) of an `https://` endpoint (else $LUNAR_GRASP_TLS_CA).
@@ -202,17 +203,30 @@ fn main() -> Result<()> {
                 tls_ca,
                 ..Default::default()
             };
-            let opts = ClientOptions::load(&auth)?;
+            // An explicit --token-file wins over the operator's own token.
+            let role = auth
+                .token_file
+                .is_none()
+                .then_some(common::auth::Role::Operator);
+            let opts = ClientOptions::load(&auth, role)?;
             let mut client = GrpcStatusClient::connect_with(&endpoint, &opts)?;
             let mut replay = GrpcReplayAdmin::connect_with(&endpoint, &opts)?;
             loop {
                 let s = client.get()?;
-                // The replay service's own counter (not part of the learner's status).
-                let refused = replay.info().ok().map(|r| r.auth_refused);
+                // The replay service's own counters (not part of the learner's status).
+                let refused = replay.info().ok().map(|r| {
+                    let mut denied: Vec<_> = r.permission_denied.into_iter().collect();
+                    denied.sort();
+                    (r.auth_refused, denied)
+                });
                 if json {
                     let mut v = status::to_json(&s);
-                    if let Some(n) = refused {
+                    if let Some((n, denied)) = refused {
                         v["auth_refused"] = n.into();
+                        v["permission_denied"] =
+                            serde_json::json!(denied
+                                .into_iter()
+                                .collect::<std::collections::BTreeMap<_, _>>());
                     }
                     println!("{v}");
                 } else {
@@ -220,8 +234,13 @@ fn main() -> Result<()> {
                         print!("\x1b[2J\x1b[H");
                     }
                     print!("{}", status::to_table(&s));
-                    if let Some(n) = refused {
+                    if let Some((n, denied)) = refused {
                         println!("  {:<22} {n}", "auth refused");
+                        let denied: Vec<_> = denied
+                            .iter()
+                            .map(|(role, n)| format!("{role} {n}"))
+                            .collect();
+                        println!("  {:<22} {}", "permission denied", denied.join(", "));
                     }
                 }
                 if !watch {

@@ -1,7 +1,9 @@
 //! Access control of a `replay serve` child process: requests without the bearer token or with
 //! a wrong one are refused (Unauthenticated), counted and logged while good clients keep
 //! working; TLS with a test-time self-signed certificate carries the same traffic; a service
-//! that would listen openly without a token, or with a bad token file, refuses to start.
+//! that would listen openly without a token, or with a bad token file, refuses to start; each
+//! role's token calls its own methods only; weights that are not the run's policy, and checkpoints
+//! outside the checkpoint directory, are refused.
 //!
 //! Needs the `replay` binary: `cargo build --release -p replay` (or `cargo test --release`
 //! of the workspace) first.
@@ -436,4 +438,299 @@ fn tokens_rotate_without_a_restart_with_an_overlap() {
     assert!(log.contains("auth token not rotated"), "{log}");
     server.assert_alive();
     let _ = std::fs::remove_dir_all(dir);
+}
+
+/// What one call came to.
+#[derive(Debug, PartialEq)]
+enum Outcome {
+    Served,
+    Denied,
+}
+
+fn outcome<T>(r: anyhow::Result<T>, role: &str, method: &str) -> Outcome {
+    let Err(e) = r else {
+        return Outcome::Served;
+    };
+    let text = format!("{e:#}");
+    assert_ne!(
+        code(&e),
+        Some(tonic::Code::Unauthenticated),
+        "{role} {method}: {text}"
+    );
+    // Streams report the status in their error's text.
+    if code(&e) == Some(tonic::Code::PermissionDenied) || text.contains("may not call") {
+        assert!(
+            text.contains(&format!("the {role} credential")),
+            "{role} {method}: {text}"
+        );
+        return Outcome::Denied;
+    }
+    // Allowed, and failed for another reason (no checkpoint directory configured).
+    assert!(
+        method == "Checkpoint" && code(&e) == Some(tonic::Code::FailedPrecondition),
+        "{role} {method}: {text}"
+    );
+    Outcome::Served
+}
+
+/// One call of `method` with `opts`.
+fn call(ep: &str, opts: &ClientOptions, method: &str, version: u64) -> anyhow::Result<()> {
+    match method {
+        "Insert" => {
+            let mut sink = GrpcTransitionSink::connect_with(ep, opts)?;
+            let mut a = SyntheticActor::new(3, 5, 20, 6);
+            for _ in 0..4 {
+                sink.send(&a.next_transition())?;
+            }
+            sink.flush(Duration::from_secs(10)).map(drop)
+        }
+        "Sample" => GrpcBatchSource::connect_with(ep, opts)?
+            .sample_once(2, Duration::from_secs(5))
+            .map(drop),
+        "SampleStream" => GrpcBatchSource::connect_with(ep, opts)?.sample(2).map(drop),
+        "Info" => GrpcReplayAdmin::connect_with(ep, opts)?.info().map(drop),
+        "Checkpoint" => GrpcReplayAdmin::connect_with(ep, opts)?
+            .checkpoint("")
+            .map(drop),
+        "Publish" => GrpcWeightsPublisher::connect_with(ep, opts)?.publish(&PolicyWeights {
+            version,
+            num_timesteps: 7,
+            safetensors: common::transport::synthetic::policy_export(64, 3),
+            curriculum: None,
+        }),
+        "Subscribe" => {
+            let mut sub = GrpcWeightsSubscriber::connect_with(ep, opts)?;
+            let start = Instant::now();
+            loop {
+                if sub.poll_latest()?.is_some() {
+                    return Ok(());
+                }
+                anyhow::ensure!(start.elapsed() < Duration::from_secs(10), "no weights");
+                std::thread::sleep(Duration::from_millis(10));
+            }
+        }
+        "Get" => GrpcStatusClient::connect_with(ep, opts)?.get().map(drop),
+        "Update" => GrpcStatusClient::connect_with(ep, opts)?.update(pb::TrainingStatus {
+            run_id: "roles".into(),
+            ..Default::default()
+        }),
+        "ReportEvaluation" => {
+            GrpcStatusClient::connect_with(ep, opts)?.report_evaluation(pb::Evaluation {
+                at_timesteps: version,
+                episodes: 4,
+                success_rate: 0.5,
+                ..Default::default()
+            })
+        }
+        _ => unreachable!("{method}"),
+    }
+}
+
+/// Each role's credential against every method of the API (the table, written out
+/// here rather than read from the service's): its own calls are served, every other one is
+/// PERMISSION_DENIED naming the role, counted by role and logged with the peer and method;
+/// the shared token still does everything, and the service serves on throughout.
+#[test]
+fn each_role_calls_its_own_methods_and_nothing_else() {
+    let dir = temp_dir("roles");
+    let roles = ["actor", "evaluator", "learner", "operator"];
+    let mut table = String::from("[auth]\n");
+    table += &format!(
+        "token_file = {:?}\n[auth.roles]\n",
+        write_token(&dir, SECRET)
+    );
+    for role in roles {
+        let file = dir.join(role);
+        std::fs::write(&file, format!("{role}-secret-0123456789abcdef\n")).unwrap();
+        table += &format!("{role} = {file:?}\n");
+    }
+    let mut server = ReplayProcess::start_with("auth_roles", 16, &table);
+    let ep = server.endpoint();
+    let opts = |role: &str| {
+        ClientOptions::with_token(Token::new(&format!("{role}-secret-0123456789abcdef")).unwrap())
+    };
+    // In an order where each allowed call finds what it needs (transitions, weights).
+    let allowed: [(&str, &[&str]); 10] = [
+        ("Insert", &["actor"]),
+        ("Publish", &["learner"]),
+        ("Sample", &["learner"]),
+        ("SampleStream", &["learner"]),
+        ("Info", &["learner", "operator"]),
+        ("Checkpoint", &["learner", "operator"]),
+        ("Subscribe", &["actor", "evaluator"]),
+        ("Get", &["learner", "operator"]),
+        ("Update", &["learner"]),
+        ("ReportEvaluation", &["evaluator", "learner"]),
+    ];
+    let mut version = 0;
+    let mut denied = std::collections::HashMap::<&str, u64>::new();
+    for (method, who) in allowed {
+        for role in roles {
+            version += 1;
+            let got = outcome(call(&ep, &opts(role), method, version), role, method);
+            let expected = match who.contains(&role) {
+                true => Outcome::Served,
+                false => Outcome::Denied,
+            };
+            assert_eq!(got, expected, "{role} calling {method}");
+            if got == Outcome::Denied {
+                *denied.entry(role).or_default() += 1;
+            }
+        }
+    }
+    server.assert_alive();
+    let shared = ClientOptions::with_token(Token::new(SECRET).unwrap());
+    for (method, _) in allowed {
+        version += 1;
+        let got = outcome(call(&ep, &shared, method, version), "shared", method);
+        assert_eq!(got, Outcome::Served, "the shared token calling {method}");
+    }
+    let stats = GrpcReplayAdmin::connect_with(&ep, &opts("operator"))
+        .unwrap()
+        .info()
+        .unwrap();
+    for role in roles {
+        assert_eq!(
+            stats.permission_denied.get(role).copied().unwrap_or(0),
+            denied.get(role).copied().unwrap_or(0),
+            "{role}'s refusals in ReplayStats.permission_denied: {:?}",
+            stats.permission_denied
+        );
+    }
+    assert_eq!(stats.auth_refused, 0, "no request was unauthenticated");
+    let log = server.log();
+    let logged = |role: &str| {
+        log.lines()
+            .filter(|l| {
+                l.contains("permission denied")
+                    && l.contains("127.0.0.1")
+                    && l.contains(&format!("role=\"{role}\""))
+                    && l.contains("method=")
+            })
+            .count() as u64
+    };
+    for role in roles {
+        assert_eq!(
+            logged(role),
+            denied.get(role).copied().unwrap_or(0),
+            "{role}'s refusals logged with peer and method:\n{log}"
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A role's token file that is missing, malformed or another role's fails start-up naming the
+/// field; a rotated role token is taken without a restart and keeps its role.
+#[test]
+fn role_tokens_fail_at_start_when_bad_and_rotate_like_the_shared_one() {
+    let dir = temp_dir("role_files");
+    let actor = dir.join("actor");
+    std::fs::write(&actor, "actor-secret-0123456789abcdef\n").unwrap();
+    let short = dir.join("short");
+    std::fs::write(&short, "short\n").unwrap();
+    let config = |roles: &str| {
+        let path = dir.join("replay.toml");
+        std::fs::write(
+            &path,
+            format!("listen = \"127.0.0.1:0\"\ntransport = \"grpc\"\n[auth.roles]\n{roles}"),
+        )
+        .unwrap();
+        path
+    };
+    for (roles, field) in [
+        (
+            format!("learner = {:?}\n", dir.join("nope")),
+            "replay.auth.roles.learner",
+        ),
+        (
+            format!("operator = {short:?}\n"),
+            "replay.auth.roles.operator",
+        ),
+        (
+            format!("actor = {actor:?}\nlearner = {actor:?}\n"),
+            "replay.auth.roles.learner",
+        ),
+        ("admin = \"x\"\n".to_string(), "admin"),
+    ] {
+        let path = config(&roles);
+        let e = serve_fails(&["--config", path.to_str().unwrap()]);
+        assert!(e.contains(field), "{roles}: {e}");
+    }
+
+    let mut server = ReplayProcess::start_with(
+        "auth_role_rotation",
+        16,
+        &format!("[auth]\nrotation_overlap_s = 30\n[auth.roles]\nactor = {actor:?}\n"),
+    );
+    let ep = server.endpoint();
+    let opts = |s: &str| ClientOptions::with_token(Token::new(s).unwrap());
+    let second = "actor-secret-rotated-0123456789";
+    std::fs::write(&actor, format!("{second}\n")).unwrap();
+    let start = Instant::now();
+    while call(&ep, &opts(second), "Insert", 0).is_err() {
+        assert!(
+            start.elapsed() < Duration::from_secs(6),
+            "rotated actor token not taken"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    call(&ep, &opts("actor-secret-0123456789abcdef"), "Insert", 0)
+        .expect("the previous actor token works during the overlap");
+    let e = call(&ep, &opts(second), "Info", 0).unwrap_err();
+    assert_eq!(outcome::<()>(Err(e), "actor", "Info"), Outcome::Denied);
+    server.assert_alive();
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `Checkpoint` writes only below the service's `--checkpoint-dir`: a relative name is created
+/// there; `..`, an absolute path or a symbolic link out is INVALID_ARGUMENT and writes nothing.
+#[test]
+fn checkpoints_stay_inside_the_checkpoint_directory() {
+    let dir = temp_dir("confined");
+    let (root, outside) = (dir.join("root"), dir.join("outside"));
+    std::fs::create_dir_all(&root).unwrap();
+    std::fs::create_dir_all(&outside).unwrap();
+    std::os::unix::fs::symlink(&outside, root.join("out")).unwrap();
+    let server = ReplayProcess::start_with_args(
+        "auth_confined",
+        16,
+        "",
+        &["--checkpoint-dir".as_ref(), root.as_os_str()],
+    );
+    let ep = server.endpoint();
+    let opts = ClientOptions::default();
+    inserts(
+        &mut GrpcTransitionSink::connect_with(&ep, &opts).unwrap(),
+        1,
+        5,
+    );
+    let mut admin = GrpcReplayAdmin::connect_with(&ep, &opts).unwrap();
+    let written = admin.checkpoint("runs/a").unwrap();
+    assert_eq!(written.items, 5);
+    assert!(
+        Path::new(&written.path).starts_with(root.join("runs/a")),
+        "{}",
+        written.path
+    );
+    let absolute = dir.join("absolute");
+    for name in [
+        "../outside/x",
+        "runs/../../outside/y",
+        absolute.to_str().unwrap(),
+        "out/z",
+    ] {
+        let e = admin.checkpoint(name).unwrap_err();
+        assert_eq!(
+            code(&e),
+            Some(tonic::Code::InvalidArgument),
+            "{name}: {e:#}"
+        );
+    }
+    assert_eq!(
+        std::fs::read_dir(&outside).unwrap().count(),
+        0,
+        "nothing written outside"
+    );
+    assert!(!absolute.exists(), "no absolute path created");
+    let _ = std::fs::remove_dir_all(&dir);
 }

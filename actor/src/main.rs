@@ -69,8 +69,10 @@ enum Command {
         /// `run.eval_every` steps; results to the training status), streaming nothing.
         #[arg(long)]
         evaluator: bool,
-        /// File holding the replay service's bearer token (overrides `replay.auth.token_file`;
-        /// else $LUNAR_GRASP_TOKEN_FILE or $LUNAR_GRASP_TOKEN).
+        /// File holding the replay service's bearer token (overrides the config; else the
+        /// role's own, `replay.auth.roles.actor` / `.evaluator` or
+        /// $LUNAR_GRASP_ACTOR_TOKEN[_FILE] / $LUNAR_GRASP_EVALUATOR_TOKEN[_FILE], else the
+        /// shared `replay.auth.token_file`, $LUNAR_GRASP_TOKEN_FILE or $LUNAR_GRASP_TOKEN).
         #[arg(long)]
         token_file: Option<PathBuf>,
     },
@@ -208,11 +210,18 @@ fn main() -> anyhow::Result<()> {
             evaluator,
             token_file,
         } => {
+            use common::auth::Role;
             let mut auth = train_cfg.replay.auth.clone();
+            // An explicit --token-file wins over the role's own token.
+            let role = match (&token_file, evaluator) {
+                (Some(_), _) => None,
+                (None, true) => Some(Role::Evaluator),
+                (None, false) => Some(Role::Actor),
+            };
             if token_file.is_some() {
                 auth.token_file = token_file;
             }
-            common::auth::set_client_defaults(common::auth::ClientOptions::load(&auth)?);
+            common::auth::set_client_defaults(common::auth::ClientOptions::load(&auth, role)?);
             let conn = actor::run::Connection {
                 transport: transport.unwrap_or(train_cfg.replay.transport),
                 endpoint: endpoint.unwrap_or_else(|| train_cfg.replay.endpoint.clone()),

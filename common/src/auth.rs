@@ -1,12 +1,11 @@
-//! Access control for every gRPC endpoint: a shared bearer token, read from a file or an
-//! environment variable, checked in constant time by a server interceptor and attached by a
-//! client interceptor; refusals are counted and logged with the peer address. Optional TLS
-//! (rustls) lives in [`tls`]. iceoryx2 needs neither: shared memory never leaves the host, and
-//! its files are protected by the file system.
+//! Access control for every gRPC endpoint: bearer tokens, read from files or environment
+//! variables, each holding [`roles`] (the shared token of a local run holds all of them);
+//! the service checks them in constant time and by method ([`server`]), clients attach theirs
+//! ([`ClientAuth`]). Optional TLS (rustls) lives in [`tls`]. iceoryx2 needs neither: shared
+//! memory never leaves the host, and its files are protected by the file system.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, RwLock};
 
 use serde::{Deserialize, Serialize};
@@ -15,7 +14,12 @@ use tonic::{Request, Status};
 
 use crate::config::{join, ConfigError, Validate};
 
+pub mod roles;
+pub mod server;
 pub mod tls;
+
+pub use roles::{Role, RoleTokens, Roles};
+pub use server::{Credential, ServerAuth};
 
 /// Default environment variable holding the token.
 pub const TOKEN_ENV: &str = "LUNAR_GRASP_TOKEN";
@@ -24,14 +28,18 @@ pub const TOKEN_FILE_ENV: &str = "LUNAR_GRASP_TOKEN_FILE";
 /// Environment variable naming the CA certificate clients trust (when `tls_ca` is unset).
 pub const TLS_CA_ENV: &str = "LUNAR_GRASP_TLS_CA";
 
-/// `[replay.auth]`: where the shared secret comes from, and TLS. Without a token file,
-/// `$LUNAR_GRASP_TOKEN_FILE` or `$LUNAR_GRASP_TOKEN` is read; with none, authentication is off
-/// (only allowed on loopback: see [`check_bind`]). TLS is on when the server has `tls_cert` and `tls_key`; clients verify
+/// `[replay.auth]`: where the tokens come from, and TLS. The shared token (every role): the
+/// token file, else `$LUNAR_GRASP_TOKEN_FILE`, else `$LUNAR_GRASP_TOKEN`; a token per role:
+/// [`RoleTokens`]. With none at all, authentication is off (only allowed on loopback: see
+/// [`check_bind`]). TLS is on when the server has `tls_cert` and `tls_key`; clients verify
 /// it with `tls_ca` and an `https://` endpoint.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct AuthConfig {
+    /// The shared token: every role (a local run, or a deployment without roles).
     pub token_file: Option<PathBuf>,
+    /// A token per role (`[replay.auth.roles]`).
+    pub roles: RoleTokens,
     /// When the token file changes (or on SIGHUP) the service takes the new token and keeps
     /// accepting the previous one for this many seconds, so clients can be restarted with the
     /// new one without a gap.
@@ -48,6 +56,7 @@ impl Default for AuthConfig {
     fn default() -> Self {
         Self {
             token_file: None,
+            roles: RoleTokens::default(),
             rotation_overlap_s: 300,
             tls_cert: None,
             tls_key: None,
@@ -109,44 +118,40 @@ impl Token {
         Ok(Self(secret.into()))
     }
 
-    /// The token from `cfg.token_file`, else the file named by `$LUNAR_GRASP_TOKEN_FILE`, else
-    /// `$LUNAR_GRASP_TOKEN`, else none.
+    /// The shared token: from `cfg.token_file`, else the file named by
+    /// `$LUNAR_GRASP_TOKEN_FILE`, else `$LUNAR_GRASP_TOKEN`, else none.
     pub fn load(cfg: &AuthConfig) -> anyhow::Result<Option<Self>> {
-        if let Some(path) = Self::source(cfg) {
-            let field = match cfg.token_file {
-                Some(_) => "replay.auth.token_file".to_string(),
-                None => format!("${TOKEN_FILE_ENV}"),
-            };
-            return Self::read_named(&path, &field).map(Some);
-        }
-        match std::env::var(TOKEN_ENV) {
-            Ok(s) if !s.trim().is_empty() => Self::new(&s)
-                .map(Some)
-                .map_err(|e| e.context(format!("${TOKEN_ENV}"))),
-            _ => Ok(None),
-        }
+        Lookup::shared(cfg).load()
     }
 
-    /// The file [`Token::load`] reads (`cfg.token_file`, else `$LUNAR_GRASP_TOKEN_FILE`), if
-    /// the token comes from one: the file a running service watches for a rotated token.
+    /// `role`'s own token: from `[replay.auth.roles] <role>`, else the file named by
+    /// `$LUNAR_GRASP_<ROLE>_TOKEN_FILE`, else `$LUNAR_GRASP_<ROLE>_TOKEN`, else none.
+    pub fn load_role(cfg: &AuthConfig, role: Role) -> anyhow::Result<Option<Self>> {
+        Lookup::role(cfg, role).load()
+    }
+
+    /// The file [`Token::load`] reads, if the shared token comes from one: the file a running
+    /// service watches for a rotated token.
     pub fn source(cfg: &AuthConfig) -> Option<PathBuf> {
-        cfg.token_file.clone().or_else(|| {
-            std::env::var_os(TOKEN_FILE_ENV)
-                .filter(|p| !p.is_empty())
-                .map(PathBuf::from)
-        })
+        Lookup::shared(cfg).file().map(|(path, _)| path)
     }
 
-    /// A token file (surrounding whitespace ignored).
-    pub fn read(path: &Path) -> anyhow::Result<Self> {
-        Self::read_named(path, "replay.auth.token_file")
+    /// The file [`Token::load_role`] reads, if `role`'s token comes from one.
+    pub fn role_source(cfg: &AuthConfig, role: Role) -> Option<PathBuf> {
+        Lookup::role(cfg, role).file().map(|(path, _)| path)
     }
 
-    /// A token file; errors name `field`, where the path came from.
-    fn read_named(path: &Path, field: &str) -> anyhow::Result<Self> {
+    /// A token file (surrounding whitespace ignored); errors name `field`, where the path
+    /// came from.
+    pub fn read(path: &Path, field: &str) -> anyhow::Result<Self> {
         let text = std::fs::read_to_string(path)
             .map_err(|e| anyhow::anyhow!("{field} {}: {e}", path.display()))?;
         Self::new(&text).map_err(|e| e.context(format!("{field} {}", path.display())))
+    }
+
+    /// Whether `self` and `other` are the same secret (constant time).
+    pub fn same(&self, other: &Token) -> bool {
+        same(self.0.as_bytes(), other.0.as_bytes())
     }
 
     /// A fresh random token: 32 bytes from the operating system's generator, hex-encoded.
@@ -174,7 +179,7 @@ impl Token {
         Ok(())
     }
 
-    fn header(&self) -> MetadataValue<tonic::metadata::Ascii> {
+    pub(crate) fn header(&self) -> MetadataValue<tonic::metadata::Ascii> {
         format!("Bearer {}", self.0)
             .parse()
             .expect("token is printable ASCII")
@@ -182,107 +187,58 @@ impl Token {
 }
 
 /// Constant-time comparison (no early exit on the first differing byte).
-fn same(a: &[u8], b: &[u8]) -> bool {
+pub(crate) fn same(a: &[u8], b: &[u8]) -> bool {
     a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
 
-/// The tokens a server accepts: the current one and, during a rotation's overlap, the one
-/// before it until its deadline.
-#[derive(Default)]
-struct Accepted {
-    current: Option<Token>,
-    previous: Option<(Token, std::time::Instant)>,
+/// Where one credential comes from: a configured file, else an environment variable naming a
+/// file, else one holding the token itself.
+struct Lookup {
+    configured: Option<PathBuf>,
+    field: String,
+    file_env: String,
+    value_env: String,
 }
 
-impl Accepted {
-    fn accepts(&self, header: &[u8]) -> bool {
-        let matches = |t: &Token| same(header, t.header().as_bytes());
-        self.current.as_ref().is_some_and(matches)
-            || self
-                .previous
-                .as_ref()
-                .is_some_and(|(t, until)| std::time::Instant::now() < *until && matches(t))
-    }
-}
-
-/// Server side: rejects requests without the right `authorization: Bearer <token>`.
-#[derive(Clone)]
-pub struct ServerAuth {
-    accepted: Arc<RwLock<Accepted>>,
-    refused: Arc<AtomicU64>,
-}
-
-impl ServerAuth {
-    pub fn new(token: Option<Token>) -> Self {
-        Self::counting(token, Arc::new(AtomicU64::new(0)))
-    }
-
-    /// Counts refusals in `refused` (e.g. the replay service's stats counter).
-    pub fn counting(token: Option<Token>, refused: Arc<AtomicU64>) -> Self {
-        let accepted = Accepted {
-            current: token,
-            previous: None,
-        };
+impl Lookup {
+    fn shared(cfg: &AuthConfig) -> Self {
         Self {
-            accepted: Arc::new(RwLock::new(accepted)),
-            refused,
+            configured: cfg.token_file.clone(),
+            field: "replay.auth.token_file".into(),
+            file_env: TOKEN_FILE_ENV.into(),
+            value_env: TOKEN_ENV.into(),
         }
     }
 
-    /// Whether requests are checked at all.
-    pub fn enabled(&self) -> bool {
-        self.read().current.is_some()
-    }
-
-    /// Makes `token` the one to accept, the current one still accepted for `overlap`; false
-    /// (nothing changes) when `token` is already the current one or authentication is off.
-    pub fn rotate(&self, token: Token, overlap: std::time::Duration) -> bool {
-        let mut a = self.accepted.write().unwrap_or_else(|p| p.into_inner());
-        match a.current.take() {
-            Some(old) if same(old.0.as_bytes(), token.0.as_bytes()) => {
-                a.current = Some(old);
-                false
-            }
-            Some(old) => {
-                a.previous = Some((old, std::time::Instant::now() + overlap));
-                a.current = Some(token);
-                true
-            }
-            None => false,
+    fn role(cfg: &AuthConfig, role: Role) -> Self {
+        let (file_env, value_env) = role.env();
+        Self {
+            configured: cfg.roles.file(role).cloned(),
+            field: format!("replay.auth.roles.{}", role.name()),
+            file_env,
+            value_env,
         }
     }
 
-    fn read(&self) -> std::sync::RwLockReadGuard<'_, Accepted> {
-        self.accepted.read().unwrap_or_else(|p| p.into_inner())
-    }
-
-    /// Requests refused so far.
-    pub fn refused(&self) -> u64 {
-        self.refused.load(Ordering::Relaxed)
-    }
-}
-
-impl tonic::service::Interceptor for ServerAuth {
-    fn call(&mut self, request: Request<()>) -> Result<Request<()>, Status> {
-        let accepted = self.read();
-        if accepted.current.is_none() {
-            return Ok(request);
+    /// The file and the name of where its path came from.
+    fn file(&self) -> Option<(PathBuf, String)> {
+        if let Some(p) = &self.configured {
+            return Some((p.clone(), self.field.clone()));
         }
-        let ok = request
-            .metadata()
-            .get("authorization")
-            .is_some_and(|v| accepted.accepts(v.as_bytes()));
-        drop(accepted);
-        if ok {
-            Ok(request)
-        } else {
-            let n = self.refused.fetch_add(1, Ordering::Relaxed) + 1;
-            let peer = request
-                .remote_addr()
-                .map(|a| a.to_string())
-                .unwrap_or_else(|| "unknown".into());
-            tracing::warn!(%peer, refused_total = n, "refused request: missing or wrong bearer token");
-            Err(Status::unauthenticated("missing or wrong bearer token"))
+        std::env::var_os(&self.file_env)
+            .filter(|p| !p.is_empty())
+            .map(|p| (PathBuf::from(p), format!("${}", self.file_env)))
+    }
+
+    fn load(&self) -> anyhow::Result<Option<Token>> {
+        if let Some((path, field)) = self.file() {
+            return Token::read(&path, &field).map(Some);
+        }
+        match std::env::var(&self.value_env) {
+            Ok(s) if !s.trim().is_empty() => Token::new(&s)
+                .map(Some)
+                .map_err(|e| e.context(format!("${}", self.value_env))),
+            _ => Ok(None),
         }
     }
 }
@@ -319,10 +275,18 @@ pub struct ClientOptions {
 }
 
 impl ClientOptions {
-    /// From `[replay.auth]` and the environment (see [`Token::load`]; the CA from `tls_ca`,
-    /// else `$LUNAR_GRASP_TLS_CA`).
-    pub fn load(cfg: &AuthConfig) -> anyhow::Result<Self> {
-        let token = Token::load(cfg)?;
+    /// From `[replay.auth]` and the environment: the token of `role` where it has one
+    /// ([`Token::load_role`]), else the shared one ([`Token::load`]); the CA from `tls_ca`,
+    /// else `$LUNAR_GRASP_TLS_CA`.
+    pub fn load(cfg: &AuthConfig, role: Option<Role>) -> anyhow::Result<Self> {
+        let own = match role {
+            Some(role) => Token::load_role(cfg, role)?,
+            None => None,
+        };
+        let token = match own {
+            Some(t) => Some(t),
+            None => Token::load(cfg)?,
+        };
         let (ca, field) = match &cfg.tls_ca {
             Some(p) => (Some(p.clone()), "replay.auth.tls_ca".to_string()),
             None => (
@@ -368,15 +332,16 @@ pub fn client_defaults() -> anyhow::Result<ClientOptions> {
     {
         return Ok(o.clone());
     }
-    ClientOptions::load(&AuthConfig::default())
+    ClientOptions::load(&AuthConfig::default(), None)
 }
 
-/// Refuses to serve without a token on a non-loopback address.
-pub fn check_bind(addr: &std::net::SocketAddr, token: &Option<Token>) -> anyhow::Result<()> {
-    if token.is_none() && !addr.ip().is_loopback() {
+/// Refuses to serve without credentials on a non-loopback address.
+pub fn check_bind(addr: &std::net::SocketAddr, credentials: &[Credential]) -> anyhow::Result<()> {
+    if credentials.is_empty() && !addr.ip().is_loopback() {
         anyhow::bail!(
             "refusing to listen on {addr} without an auth token: set replay.auth.token_file \
-             (--token-file, ${TOKEN_FILE_ENV}) or ${TOKEN_ENV}, or listen on 127.0.0.1"
+             (--token-file, ${TOKEN_FILE_ENV}) or ${TOKEN_ENV}, or tokens per role \
+             ([replay.auth.roles], $LUNAR_GRASP_<ROLE>_TOKEN_FILE), or listen on 127.0.0.1"
         );
     }
     Ok(())
@@ -388,27 +353,21 @@ mod tests {
     use tonic::service::Interceptor;
 
     const SECRET: &str = "0123456789abcdef-secret";
+    const INSERT: &str = "/lunar_grasp.v1.Replay/Insert";
 
-    fn with_header(v: Option<&str>) -> Request<()> {
-        let mut r = Request::new(());
-        if let Some(v) = v {
-            r.metadata_mut().insert("authorization", v.parse().unwrap());
-        }
-        r
+    fn shared(token: Token) -> ServerAuth {
+        let c = Credential {
+            role: None,
+            token,
+            file: None,
+        };
+        ServerAuth::new(vec![c], Arc::default())
     }
 
-    #[test]
-    fn right_token_passes_wrong_or_missing_is_refused_and_counted() {
-        let mut server = ServerAuth::new(Some(Token::new(SECRET).unwrap()));
-        assert!(server
-            .call(with_header(Some(&format!("Bearer {SECRET}"))))
-            .is_ok());
-        let e = server
-            .call(with_header(Some("Bearer 0123456789abcdef-wrong!")))
-            .unwrap_err();
-        assert_eq!(e.code(), tonic::Code::Unauthenticated);
-        assert!(server.call(with_header(None)).is_err());
-        assert_eq!(server.refused(), 2);
+    /// What the server sees of a client's request.
+    fn accepted(server: &ServerAuth, req: Request<()>) -> bool {
+        let h = req.metadata().get("authorization").map(|v| v.as_bytes());
+        server.check(INSERT, h, None).is_ok()
     }
 
     #[test]
@@ -416,7 +375,7 @@ mod tests {
         let token = Token::new(SECRET).unwrap();
         let mut client = ClientAuth::new(Some(token.clone()));
         let req = client.call(Request::new(())).unwrap();
-        assert!(ServerAuth::new(Some(token)).call(req).is_ok());
+        assert!(accepted(&shared(token), req));
     }
 
     #[test]
@@ -424,9 +383,14 @@ mod tests {
         assert!(Token::new("short").is_err());
         let open: std::net::SocketAddr = "0.0.0.0:50051".parse().unwrap();
         let local: std::net::SocketAddr = "127.0.0.1:50051".parse().unwrap();
-        assert!(check_bind(&open, &None).is_err());
-        assert!(check_bind(&local, &None).is_ok());
-        assert!(check_bind(&open, &Some(Token::new(SECRET).unwrap())).is_ok());
+        assert!(check_bind(&open, &[]).is_err());
+        assert!(check_bind(&local, &[]).is_ok());
+        let c = Credential {
+            role: None,
+            token: Token::new(SECRET).unwrap(),
+            file: None,
+        };
+        assert!(check_bind(&open, &[c]).is_ok());
     }
 
     #[test]
@@ -445,11 +409,12 @@ mod tests {
             token_file: Some(path.clone()),
             ..Default::default()
         };
-        let loaded = ClientOptions::load(&cfg).unwrap().token.unwrap();
+        let loaded = ClientOptions::load(&cfg, None).unwrap().token.unwrap();
         let mut client = ClientAuth::new(Some(loaded));
-        assert!(ServerAuth::new(Some(token))
-            .call(client.call(Request::new(())).unwrap())
-            .is_ok());
+        assert!(accepted(
+            &shared(token),
+            client.call(Request::new(())).unwrap()
+        ));
 
         let missing = AuthConfig {
             token_file: Some(dir.join("nope")),
@@ -468,8 +433,47 @@ mod tests {
             ..cfg
         };
         std::fs::write(&path, format!("{SECRET}\n")).unwrap();
-        let e = format!("{:#}", ClientOptions::load(&no_ca).unwrap_err());
+        let e = format!("{:#}", ClientOptions::load(&no_ca, None).unwrap_err());
         assert!(e.contains("replay.auth.tls_ca"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn a_role_client_prefers_its_own_token_and_twins_fail_at_start() {
+        let dir = std::env::temp_dir().join(format!("lg_auth_roles_{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let (shared_file, actor_file) = (dir.join("shared"), dir.join("actor"));
+        std::fs::write(&shared_file, "0123456789abcdef-shared\n").unwrap();
+        std::fs::write(&actor_file, "0123456789abcdef-actor\n").unwrap();
+        let mut cfg = AuthConfig {
+            token_file: Some(shared_file),
+            roles: RoleTokens {
+                actor: Some(actor_file.clone()),
+                ..Default::default()
+            },
+            ..Default::default()
+        };
+        let token = |role| ClientOptions::load(&cfg, role).unwrap().token.unwrap();
+        assert!(token(Some(Role::Actor)).same(&Token::new("0123456789abcdef-actor").unwrap()));
+        assert!(token(Some(Role::Learner)).same(&Token::new("0123456789abcdef-shared").unwrap()));
+        let names: Vec<_> = Credential::load_all(&cfg)
+            .unwrap()
+            .iter()
+            .map(|c| c.name())
+            .collect();
+        assert!(
+            names.contains(&"shared") && names.contains(&"actor"),
+            "{names:?}"
+        );
+        cfg.roles.learner = Some(actor_file);
+        let e = format!("{:#}", Credential::load_all(&cfg).unwrap_err());
+        assert!(
+            e.contains("replay.auth.roles.learner") && e.contains("actor"),
+            "{e}"
+        );
+        cfg.roles.learner = Some(dir.join("missing"));
+        let e = format!("{:#}", Credential::load_all(&cfg).unwrap_err());
+        assert!(e.contains("replay.auth.roles.learner"), "{e}");
         let _ = std::fs::remove_dir_all(&dir);
     }
 

@@ -48,8 +48,8 @@ spec:
             - {name: LG_HEALTH_ADDR, value: "replay:50051"}
             - name: LG_ACTOR_ID
               valueFrom: {fieldRef: {fieldPath: metadata.name}}
-            - name: LUNAR_GRASP_TOKEN
-              valueFrom: {secretKeyRef: {name: lunar-grasp-token, key: token, optional: true}}
+            - name: LUNAR_GRASP_ACTOR_TOKEN
+              valueFrom: {secretKeyRef: {name: lunar-grasp-actor-token, key: token, optional: true}}
           readinessProbe:
             exec: {command: [lg-healthcheck]}
             periodSeconds: 10

@@ -41,8 +41,8 @@ spec:
             - {name: LG_RUN_ID, value: k8s}
             - {name: LG_TRANSPORT, value: grpc}
             - {name: LG_HEALTH_ADDR, value: "replay:50051"}
-            - name: LUNAR_GRASP_TOKEN
-              valueFrom: {secretKeyRef: {name: lunar-grasp-token, key: token, optional: true}}
+            - name: LUNAR_GRASP_LEARNER_TOKEN
+              valueFrom: {secretKeyRef: {name: lunar-grasp-learner-token, key: token, optional: true}}
           readinessProbe:
             exec: {command: [lg-healthcheck]}
             periodSeconds: 5

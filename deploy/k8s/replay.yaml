@@ -42,8 +42,13 @@ spec:
             - {name: RUST_LOG, value: info}
             - {name: LG_RUN_ID, value: k8s}
             - {name: LG_TRANSPORT, value: grpc}
-            - name: LUNAR_GRASP_TOKEN
-              valueFrom: {secretKeyRef: {name: lunar-grasp-token, key: token, optional: true}}
+            # Each role's token, accepted for that role's calls only (deploy/README.md).
+            - name: LUNAR_GRASP_ACTOR_TOKEN
+              valueFrom: {secretKeyRef: {name: lunar-grasp-actor-token, key: token, optional: true}}
+            - name: LUNAR_GRASP_LEARNER_TOKEN
+              valueFrom: {secretKeyRef: {name: lunar-grasp-learner-token, key: token, optional: true}}
+            - name: LUNAR_GRASP_OPERATOR_TOKEN
+              valueFrom: {secretKeyRef: {name: lunar-grasp-operator-token, key: token, optional: true}}
           ports:
             - {name: grpc, containerPort: 50051}
             - {name: metrics, containerPort: 9464}

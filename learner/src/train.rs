@@ -116,7 +116,10 @@ fn connect(
     endpoint: &str,
     stop: &Arc<AtomicBool>,
 ) -> Result<Option<Endpoints>> {
-    common::auth::set_client_defaults(common::auth::ClientOptions::load(&cfg.replay.auth)?);
+    common::auth::set_client_defaults(common::auth::ClientOptions::load(
+        &cfg.replay.auth,
+        Some(common::auth::Role::Learner),
+    )?);
     let mut admin = GrpcReplayAdmin::connect(endpoint)?;
     let ready = admin
         .wait_ready_unless(Duration::from_secs(120), &|| stop.load(Ordering::Relaxed))

@@ -3,7 +3,7 @@
 
 use crate::episodes::Episodes;
 use std::collections::{BTreeMap, HashMap, VecDeque};
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
@@ -145,8 +145,8 @@ pub struct Core {
     prefetched: Mutex<VecDeque<Cut>>,
     prefetch_changed: Condvar,
     shutdown: AtomicBool,
-    /// gRPC requests refused for a missing or wrong token (counted by the interceptor).
-    pub auth_refused: Arc<AtomicU64>,
+    /// Requests the access control refused (counted by `common::auth::ServerAuth`).
+    pub auth_refusals: Arc<common::auth::server::Refusals>,
 }
 
 pub const MAX_BATCH: usize = 65_536;
@@ -177,7 +177,7 @@ impl Core {
             prefetched: Mutex::new(VecDeque::new()),
             prefetch_changed: Condvar::new(),
             shutdown: AtomicBool::new(false),
-            auth_refused: Arc::new(AtomicU64::new(0)),
+            auth_refusals: Arc::default(),
         })
     }
 
@@ -560,7 +560,11 @@ impl Core {
             prefetched_batches: prefetched,
             last_checkpoint: inner.last_checkpoint.clone(),
             episodes: Some(inner.episodes.summary()),
-            auth_refused: self.auth_refused.load(Ordering::Relaxed),
+            auth_refused: self.auth_refusals.unauthenticated.load(Ordering::Relaxed),
+            permission_denied: common::auth::Role::ALL
+                .iter()
+                .map(|r| (r.name().to_string(), self.auth_refusals.denied(*r)))
+                .collect(),
             duplicates: inner.duplicates,
             curriculum: Some(inner.episodes.success_rate.to_proto()),
         }

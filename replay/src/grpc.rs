@@ -13,7 +13,7 @@ use tokio_stream::wrappers::ReceiverStream;
 use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status, Streaming};
 
-use common::auth::{AuthConfig, ServerAuth, Token};
+use common::auth::{AuthConfig, Credential, ServerAuth};
 use common::policy_export::PolicyLayout;
 
 use crate::core::{Core, SampleError};
@@ -359,12 +359,11 @@ impl pb::training_status_service_server::TrainingStatusService for StatusService
     }
 }
 
-/// Access control of the servers: the token every request must carry and optional TLS.
+/// Access control of the servers: the credentials requests must carry and optional TLS.
 #[derive(Clone, Default)]
 pub struct Security {
-    pub token: Option<Token>,
-    /// The token's file, watched for rotation ([`crate::rotation`]).
-    pub token_file: Option<PathBuf>,
+    /// The shared token and each role's (none: every client is accepted, loopback only).
+    pub credentials: Vec<Credential>,
     pub rotation_overlap: Duration,
     pub tls: Option<tonic::transport::ServerTlsConfig>,
 }
@@ -372,10 +371,8 @@ pub struct Security {
 impl Security {
     /// From `[replay.auth]` (and the token environment variables); fails naming the field.
     pub fn load(cfg: &AuthConfig) -> anyhow::Result<Self> {
-        let token = Token::load(cfg)?;
         Ok(Self {
-            token_file: token.as_ref().and_then(|_| Token::source(cfg)),
-            token,
+            credentials: Credential::load_all(cfg)?,
             rotation_overlap: Duration::from_secs(cfg.rotation_overlap_s),
             tls: common::auth::tls::server_config(cfg)?,
         })
@@ -393,14 +390,18 @@ pub async fn serve(
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
     let security = Security::load(&core.config.auth)?;
-    common::auth::check_bind(&listener.local_addr()?, &security.token)?;
+    common::auth::check_bind(&listener.local_addr()?, &security.credentials)?;
     let served = router(core, checkpoint_dir, security).await?;
     serve_router(served.router, listener, shutdown).await
 }
 
+/// The gRPC server: every service behind the access control.
+pub type Router =
+    tonic::transport::server::Router<tower_layer::Stack<ServerAuth, tower_layer::Identity>>;
+
 /// The gRPC server and the handles the process keeps.
 pub struct Served {
-    pub router: tonic::transport::server::Router,
+    pub router: Router,
     /// Sets the `grpc.health.v1` status.
     pub health: tonic_health::server::HealthReporter,
     /// The learner's latest training status.
@@ -410,24 +411,28 @@ pub struct Served {
 /// The gRPC health service's name of the replay service (`grpc.health.v1`).
 pub const HEALTH_SERVICE: &str = "lunar_grasp.v1.Replay";
 
-/// The three services behind the token check (and TLS when configured), the standard health
-/// service (`grpc.health.v1`, open: Kubernetes' gRPC probes send no token; SERVING for the
-/// server "" and [`HEALTH_SERVICE`]) and server reflection (behind the token). Fails on a bad
-/// certificate or key, before anything listens.
+/// The three services behind the access control ([`ServerAuth`]: each method for its roles)
+/// and TLS when configured, the standard health service (`grpc.health.v1`, open: Kubernetes'
+/// gRPC probes send no token; SERVING for the server "" and [`HEALTH_SERVICE`]) and server
+/// reflection (any credential). Fails on a bad certificate or key, before anything listens.
 pub async fn router(
     core: Arc<Core>,
     checkpoint_dir: Option<PathBuf>,
     security: Security,
 ) -> anyhow::Result<Served> {
     use common::transport::grpc::{CONNECTION_WINDOW, MAX_FRAME_BYTES, STREAM_WINDOW};
-    use tonic::service::interceptor::InterceptedService;
     let max = core.config.max_message_mib << 20;
-    if security.token.is_none() {
+    if security.credentials.is_empty() {
         tracing::info!("no auth token configured: every client is accepted (loopback only)");
     }
-    let auth = ServerAuth::counting(security.token, core.auth_refused.clone());
-    if let Some(file) = security.token_file {
-        crate::rotation::watch(auth.clone(), file, security.rotation_overlap, core.clone())?;
+    let files: Vec<_> = security
+        .credentials
+        .iter()
+        .filter_map(|c| Some((c.name(), c.file.clone()?)))
+        .collect();
+    let auth = ServerAuth::new(security.credentials, core.auth_refusals.clone());
+    if !files.is_empty() {
+        crate::rotation::watch(auth.clone(), files, security.rotation_overlap, core.clone())?;
     }
     let replay = pb::replay_server::ReplayServer::new(ReplayService {
         core: core.clone(),
@@ -443,7 +448,7 @@ pub async fn router(
     let training = status_service.status.clone();
     let status =
         pb::training_status_service_server::TrainingStatusServiceServer::new(status_service);
-    let mut builder = tonic::transport::Server::builder()
+    let builder = tonic::transport::Server::builder()
         .initial_stream_window_size(STREAM_WINDOW)
         .initial_connection_window_size(CONNECTION_WINDOW)
         .max_frame_size(MAX_FRAME_BYTES)
@@ -451,11 +456,13 @@ pub async fn router(
         // A peer cut off the network (no FIN) is found by ping within ~10 s, ending its streams.
         .http2_keepalive_interval(Some(KEEPALIVE))
         .http2_keepalive_timeout(Some(KEEPALIVE));
-    if let Some(tls) = security.tls {
-        builder = builder
+    let mut builder = match security.tls {
+        Some(tls) => builder
             .tls_config(tls)
-            .map_err(|e| anyhow::anyhow!("replay.auth.tls_cert / tls_key: {e}"))?;
+            .map_err(|e| anyhow::anyhow!("replay.auth.tls_cert / tls_key: {e}"))?,
+        None => builder,
     }
+    .layer(auth);
     let (health, health_service) = tonic_health::server::health_reporter();
     health
         .set_service_status(HEALTH_SERVICE, tonic_health::ServingStatus::Serving)
@@ -466,10 +473,10 @@ pub async fn router(
         .build_v1()?;
     let router = builder
         .add_service(health_service)
-        .add_service(InterceptedService::new(reflection, auth.clone()))
-        .add_service(InterceptedService::new(replay, auth.clone()))
-        .add_service(InterceptedService::new(weights, auth.clone()))
-        .add_service(InterceptedService::new(status, auth));
+        .add_service(reflection)
+        .add_service(replay)
+        .add_service(weights)
+        .add_service(status);
     Ok(Served {
         router,
         health,
@@ -479,7 +486,7 @@ pub async fn router(
 
 /// Runs `server` on `listener` until `shutdown` resolves.
 pub async fn serve_router(
-    server: tonic::transport::server::Router,
+    server: Router,
     listener: tokio::net::TcpListener,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {

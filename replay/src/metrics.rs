@@ -4,6 +4,7 @@
 //! learner serves no port of its own: everything goes through replay). `deploy/README.md`
 //! describes each metric for dashboards.
 
+use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 
 use axum::extract::State;
@@ -177,18 +178,28 @@ pub fn render(stats: &pb::ReplayStats, training: &pb::TrainingStatus) -> String 
         "Gradient steps of the run.",
         training.gradient_steps,
     );
-    let rejected = Family::<Vec<(String, String)>, Counter>::default();
-    let mut reasons: Vec<_> = stats.rejected_by_reason.iter().collect();
-    reasons.sort();
-    for (reason, n) in reasons {
-        rejected
-            .get_or_create(&vec![("reason".to_string(), reason.clone())])
-            .inc_by(*n);
-    }
-    reg.register(
+    let mut by = |name: &str, help: &str, label: &str, counts: &HashMap<String, u64>| {
+        let family = Family::<Vec<(String, String)>, Counter>::default();
+        let mut counts: Vec<_> = counts.iter().collect();
+        counts.sort();
+        for (value, n) in counts {
+            family
+                .get_or_create(&vec![(label.to_string(), value.clone())])
+                .inc_by(*n);
+        }
+        reg.register(name, help, family);
+    };
+    by(
         "replay_rejected",
         "Transitions rejected, by reason.",
-        rejected,
+        "reason",
+        &stats.rejected_by_reason,
+    );
+    by(
+        "replay_permission_denied",
+        "Requests refused as outside their credential's role, by role.",
+        "role",
+        &stats.permission_denied,
     );
     let mut out = String::new();
     encode(&mut out, &reg).expect("writing to a String cannot fail");
@@ -205,6 +216,7 @@ mod tests {
             size: 7,
             total_inserted: 9,
             rejected_by_reason: [("BAD_SHAPE".to_string(), 2u64)].into_iter().collect(),
+            permission_denied: [("actor".to_string(), 4u64)].into_iter().collect(),
             ..Default::default()
         };
         let training = pb::TrainingStatus {
@@ -219,6 +231,7 @@ mod tests {
             "# TYPE lunar_grasp_replay_inserted counter",
             "lunar_grasp_replay_inserted_total 9",
             "lunar_grasp_replay_rejected_total{reason=\"BAD_SHAPE\"} 2",
+            "lunar_grasp_replay_permission_denied_total{role=\"actor\"} 4",
             "lunar_grasp_training_gradient_steps_total 40",
             "lunar_grasp_training_policy_version 3.0",
             "# EOF",

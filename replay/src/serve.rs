@@ -51,7 +51,7 @@ pub fn start(config: ReplayConfig, checkpoint_dir: Option<PathBuf>) -> Result<Ru
     let addr: std::net::SocketAddr = config.listen.parse().context("listen address")?;
     // Access control first: a bad token file, certificate or open bind fails start-up.
     let security = crate::grpc::Security::load(&config.auth)?;
-    common::auth::check_bind(&addr, &security.token)?;
+    common::auth::check_bind(&addr, &security.credentials)?;
     let core = Core::new(config.clone());
     if let Some(dir) = &checkpoint_dir {
         match crate::checkpoint::restore(&core, dir)? {
@@ -83,7 +83,7 @@ pub fn start(config: ReplayConfig, checkpoint_dir: Option<PathBuf>) -> Result<Ru
         .block_on(tokio::net::TcpListener::bind(addr))
         .with_context(|| format!("bind {addr}"))?;
     tracing::info!(
-        token = security.token.is_some(),
+        credentials = ?security.credentials.iter().map(|c| c.name()).collect::<Vec<_>>(),
         tls = security.tls.is_some(),
         "access control"
     );

@@ -56,6 +56,16 @@ impl ReplayProcess {
 
     /// [`ReplayProcess::start`] with more TOML appended to the config (e.g. an `[auth]` table).
     pub fn start_with(name: &str, max_message_mib: usize, extra_toml: &str) -> Self {
+        Self::start_with_args(name, max_message_mib, extra_toml, &[])
+    }
+
+    /// [`ReplayProcess::start_with`] and more arguments of `replay serve`.
+    pub fn start_with_args(
+        name: &str,
+        max_message_mib: usize,
+        extra_toml: &str,
+        args: &[&std::ffi::OsStr],
+    ) -> Self {
         let bin = replay_binary();
         let tmp = std::env::temp_dir();
         let tag = format!("lunar_grasp_{name}_{}", std::process::id());
@@ -69,11 +79,17 @@ impl ReplayProcess {
                  run_id = \"{tag}\"\nseed = 7\n{extra_toml}"
             );
             std::fs::write(&config, toml).unwrap();
-            let child = Command::new(&bin)
+            let mut command = Command::new(&bin);
+            command
                 .args(["serve", "--config"])
                 .arg(&config)
+                .args(args)
                 .env_remove(common::auth::TOKEN_ENV)
-                .env_remove(common::auth::TOKEN_FILE_ENV)
+                .env_remove(common::auth::TOKEN_FILE_ENV);
+            for (file, value) in common::auth::Role::ALL.map(common::auth::Role::env) {
+                command.env_remove(file).env_remove(value);
+            }
+            let child = command
                 .env("RUST_LOG", "warn")
                 .stdout(Stdio::null())
                 .stderr(std::fs::File::create(&log).unwrap())
@@ -119,12 +135,12 @@ impl ReplayProcess {
         format!("http://{}", self.addr)
     }
 
-    /// The service's log so far.
     /// The service's process id (to signal it).
     pub fn pid(&self) -> u32 {
         self.child.id()
     }
 
+    /// The service's log so far.
     pub fn log(&self) -> String {
         std::fs::read_to_string(&self.log).unwrap_or_default()
     }
