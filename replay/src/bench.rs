@@ -139,12 +139,13 @@ pub fn run(args: &BenchArgs) -> Result<BenchReport> {
     }
     let learner = {
         let core = server.core.clone();
-        let (stop, transport, endpoint, opts, n) = (
+        let (stop, transport, endpoint, opts, n, min_size) = (
             stop.clone(),
             args.transport,
             config.endpoint.clone(),
             shm_opts.clone(),
             args.batch_size,
+            config.min_size_to_sample,
         );
         let (half, step) = (
             Duration::from_secs_f64(args.seconds / 2.0),
@@ -155,8 +156,16 @@ pub fn run(args: &BenchArgs) -> Result<BenchReport> {
                 TransportKind::Grpc => Box::new(GrpcBatchSource::connect(&endpoint)?),
                 _ => Box::new(ShmBatchSource::connect(&opts, 4)?),
             };
+            // Leaves its waits when the run ends (actors stopped before the table filled).
+            source.set_stop(stop.clone());
             // The first batch waits for min_size_to_sample; time from then on.
-            source.sample(n)?;
+            source.sample(n).map_err(|e| match e.is::<common::transport::Stopped>() {
+                true => anyhow::anyhow!(
+                    "the table never held the {min_size} transitions sampling needs within \
+                     the run: raise --seconds or --actor-rate"
+                ),
+                false => e,
+            })?;
             // Phase 1: as fast as possible (throughput).
             let start = Instant::now();
             let mut batches = 0u64;

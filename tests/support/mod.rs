@@ -15,16 +15,22 @@ use proto::v1 as pb;
 
 /// The `replay` binary of this build: `target/release/deps/<test>` → `target/release/replay`.
 pub fn replay_binary() -> PathBuf {
+    binary("replay")
+}
+
+/// A binary of this workspace's build (`replay`, `learner`, `actor`), beside the test's
+/// `deps` directory.
+pub fn binary(name: &str) -> PathBuf {
     let exe = std::env::current_exe().expect("test executable path");
     let dir = exe
         .parent()
         .and_then(|d| d.parent())
         .expect("target/<profile>/deps");
-    let bin = dir.join("replay");
+    let bin = dir.join(name);
     if !bin.exists() {
         panic!(
-            "replay binary not found at {}: build it first with `cargo build --release -p replay` \
-             (`cargo test --release --workspace` builds it)",
+            "{name} binary not found at {}: build it first with `cargo build --release \
+             --workspace`",
             bin.display()
         );
     }
