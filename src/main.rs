@@ -100,6 +100,20 @@ enum Command {
         #[arg(long, default_value = "cpu")]
         device: String,
     },
+    /// Fresh bearer tokens, one file per role (`<role>.token`, mode 0600, 64 hex characters
+    /// from the operating system's generator), and the variables that hand them to the
+    /// service and to each role's clients.
+    Tokens {
+        /// Directory to write into (created).
+        #[arg(long, default_value = "secrets")]
+        dir: PathBuf,
+        /// Roles, comma-separated: actor, evaluator, learner, operator.
+        #[arg(long, value_delimiter = ',', default_value = "actor,learner,operator")]
+        roles: Vec<String>,
+        /// Replace existing token files (the service takes a rotated file without a restart).
+        #[arg(long)]
+        force: bool,
+    },
     /// The training status of a run, as a table or JSON.
     Status {
         #[arg(
@@ -184,6 +198,7 @@ fn main() -> Result<()> {
             transport,
             device,
         })?,
+        Command::Tokens { dir, roles, force } => write_tokens(&dir, &roles, force)?,
         Command::Status {
             endpoint,
             run,
@@ -250,5 +265,40 @@ fn main() -> Result<()> {
             }
         }
     }
+    Ok(())
+}
+
+/// `lunar-grasp tokens`: a token file per role; refuses to overwrite one without `force`.
+fn write_tokens(dir: &std::path::Path, roles: &[String], force: bool) -> Result<()> {
+    use common::auth::{Role, Token};
+    let roles: Vec<Role> = roles
+        .iter()
+        .map(|name| {
+            Role::ALL
+                .into_iter()
+                .find(|r| r.name() == name.trim())
+                .ok_or_else(|| {
+                    anyhow::anyhow!(
+                        "--roles: unknown role `{name}` (actor, evaluator, learner, operator)"
+                    )
+                })
+        })
+        .collect::<Result<_>>()?;
+    std::fs::create_dir_all(dir).map_err(|e| anyhow::anyhow!("--dir {}: {e}", dir.display()))?;
+    for role in &roles {
+        let file = dir.join(format!("{}.token", role.name()));
+        anyhow::ensure!(
+            force || !file.exists(),
+            "{} exists (--force replaces it)",
+            file.display()
+        );
+        Token::generate()?.write(&file)?;
+    }
+    println!("# the service (replay serve) accepts each token for its role only:");
+    for role in &roles {
+        let file = std::fs::canonicalize(dir.join(format!("{}.token", role.name())))?;
+        println!("export {}={}", role.env().0, file.display());
+    }
+    println!("# each client reads its own role's variable (or --token-file FILE)");
     Ok(())
 }

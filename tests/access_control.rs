@@ -734,3 +734,59 @@ fn checkpoints_stay_inside_the_checkpoint_directory() {
     assert!(!absolute.exists(), "no absolute path created");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `lunar-grasp tokens` writes a token per role; the service takes them from the variables it
+/// prints (`$LUNAR_GRASP_<ROLE>_TOKEN_FILE`) and holds each to its role.
+#[test]
+fn generated_role_tokens_work_through_the_environment() {
+    let dir = temp_dir("generated");
+    let tokens = || {
+        Command::new(env!("CARGO_BIN_EXE_lunar-grasp"))
+            .args(["tokens", "--dir"])
+            .arg(&dir)
+            .output()
+            .unwrap()
+    };
+    let out = tokens();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let envs: Vec<(String, String)> = String::from_utf8(out.stdout)
+        .unwrap()
+        .lines()
+        .filter_map(|l| l.strip_prefix("export ")?.split_once('='))
+        .map(|(k, v)| (k.to_string(), v.to_string()))
+        .collect();
+    assert_eq!(envs.len(), 3, "{envs:?}");
+    let server = ReplayProcess::start_full("auth_generated", 16, "", &[], &envs);
+    let ep = server.endpoint();
+    let token = |role: &str| {
+        let text = std::fs::read_to_string(dir.join(format!("{role}.token"))).unwrap();
+        ClientOptions::with_token(Token::new(&text).unwrap())
+    };
+    assert_eq!(
+        outcome(call(&ep, &token("actor"), "Insert", 1), "actor", "Insert"),
+        Outcome::Served
+    );
+    assert_eq!(
+        outcome(call(&ep, &token("actor"), "Publish", 1), "actor", "Publish"),
+        Outcome::Denied
+    );
+    assert_eq!(
+        outcome(call(&ep, &token("operator"), "Info", 1), "operator", "Info"),
+        Outcome::Served
+    );
+    assert_refused(
+        GrpcReplayAdmin::connect_with(&ep, &ClientOptions::default())
+            .unwrap()
+            .info(),
+        "Info without a token",
+    );
+    assert!(
+        !tokens().status.success(),
+        "existing token files are not overwritten"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}

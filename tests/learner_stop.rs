@@ -43,14 +43,22 @@ fn a_learner_waiting_on_a_gone_replay_service_stops_on_sigterm_with_a_checkpoint
         .stderr(std::fs::File::create(&log).unwrap())
         .spawn()
         .expect("learner runs");
-    let logged = |what: &str| std::fs::read_to_string(&log).unwrap_or_default().contains(what);
-    wait_for("the learner to wait for warm-up", Duration::from_secs(60), || {
-        logged("waiting for learning_starts")
-    });
+    let logged = |what: &str| {
+        std::fs::read_to_string(&log)
+            .unwrap_or_default()
+            .contains(what)
+    };
+    wait_for(
+        "the learner to wait for warm-up",
+        Duration::from_secs(60),
+        || logged("waiting for learning_starts"),
+    );
     drop(replay); // killed
-    wait_for("the learner to miss the replay service", Duration::from_secs(10), || {
-        logged("replay service unreachable")
-    });
+    wait_for(
+        "the learner to miss the replay service",
+        Duration::from_secs(10),
+        || logged("replay service unreachable"),
+    );
     let signalled = Instant::now();
     unsafe { libc::kill(learner.id() as i32, libc::SIGTERM) };
     let status = loop {

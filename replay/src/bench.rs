@@ -159,13 +159,15 @@ pub fn run(args: &BenchArgs) -> Result<BenchReport> {
             // Leaves its waits when the run ends (actors stopped before the table filled).
             source.set_stop(stop.clone());
             // The first batch waits for min_size_to_sample; time from then on.
-            source.sample(n).map_err(|e| match e.is::<common::transport::Stopped>() {
-                true => anyhow::anyhow!(
-                    "the table never held the {min_size} transitions sampling needs within \
+            source
+                .sample(n)
+                .map_err(|e| match e.is::<common::transport::Stopped>() {
+                    true => anyhow::anyhow!(
+                        "the table never held the {min_size} transitions sampling needs within \
                      the run: raise --seconds or --actor-rate"
-                ),
-                false => e,
-            })?;
+                    ),
+                    false => e,
+                })?;
             // Phase 1: as fast as possible (throughput).
             let start = Instant::now();
             let mut batches = 0u64;

@@ -72,6 +72,18 @@ impl ReplayProcess {
         extra_toml: &str,
         args: &[&std::ffi::OsStr],
     ) -> Self {
+        Self::start_full(name, max_message_mib, extra_toml, args, &[])
+    }
+
+    /// [`ReplayProcess::start_with_args`] with environment variables set (after the token
+    /// variables of the test's own environment are removed).
+    pub fn start_full(
+        name: &str,
+        max_message_mib: usize,
+        extra_toml: &str,
+        args: &[&std::ffi::OsStr],
+        envs: &[(String, String)],
+    ) -> Self {
         let bin = replay_binary();
         let tmp = std::env::temp_dir();
         let tag = format!("lunar_grasp_{name}_{}", std::process::id());
@@ -95,6 +107,7 @@ impl ReplayProcess {
             for (file, value) in common::auth::Role::ALL.map(common::auth::Role::env) {
                 command.env_remove(file).env_remove(value);
             }
+            command.envs(envs.iter().cloned());
             let child = command
                 .env("RUST_LOG", "warn")
                 .stdout(Stdio::null())
