@@ -100,6 +100,7 @@ async fn good_round(client: &mut Client, data: &[Transition]) -> Duration {
             batch_size: 32,
             timeout_ms: 5_000,
             request_id: i,
+            ..Default::default()
         };
         let batch = client
             .sample(r)
@@ -183,6 +184,7 @@ fn garbage_and_truncated_grpc_messages_get_error_status() {
             batch_size: 4,
             timeout_ms: 1000,
             request_id: 1,
+            ..Default::default()
         }
         .encode_to_vec();
         let valid_status = pb::TrainingStatus {
@@ -420,6 +422,7 @@ fn bad_transitions_are_rejected_by_name_and_nothing_stored_is_lost() {
                 batch_size: 64,
                 timeout_ms: 5_000,
                 request_id: i,
+                ..Default::default()
             };
             let batch = client.sample(r).await.unwrap().into_inner().batch.unwrap();
             for t in wire::decode_batch(&batch).unwrap() {

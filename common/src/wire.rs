@@ -24,14 +24,18 @@ mod batch;
 mod dedup;
 mod frame;
 mod reply;
+mod stream_frames;
 
-pub use batch::{decode_batch, encode_batch, weights_from_proto, weights_to_proto};
+pub use batch::{
+    decode_batch, decode_batch_with, encode_batch, weights_from_proto, weights_to_proto,
+};
 pub use dedup::{
     encode_transition, missing_frames, share_frames, TransitionDecoder, TransitionEncoder,
 };
 use frame::{check_finite, encode_frame, frame_from_parts, frame_len, nested_len, VisualBytes};
 pub use frame::{frame_from_proto, frame_to_proto};
-pub use reply::{decode_sample_response, DecodedReply, SampleReply};
+pub use reply::{decode_sample_response, decode_sample_response_with, DecodedReply, SampleReply};
+pub use stream_frames::{ReceivedFrames, SentFrames};
 
 /// Most occupied leaves an octree can have (every depth-4 voxel).
 pub const MAX_LEAVES: usize = RESOLUTION * RESOLUTION * RESOLUTION;

@@ -131,7 +131,11 @@ fn connect(
     let (mut source, publisher): (Box<dyn BatchSource>, Box<dyn WeightsPublisher>) = match transport
     {
         TransportKind::Grpc => (
-            Box::new(GrpcBatchSource::connect(endpoint)?),
+            Box::new({
+                let mut s = GrpcBatchSource::connect(endpoint)?;
+                s.frame_cache_mib = cfg.replay.sample_frame_cache_mib;
+                s
+            }),
             Box::new(GrpcWeightsPublisher::connect(endpoint)?),
         ),
         // Weights also go to replay's gRPC stream, for actors that run on gRPC.

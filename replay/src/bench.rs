@@ -32,6 +32,8 @@ pub struct BenchArgs {
     pub learner_step_ms: f64,
     /// Transitions per second each actor sends; 0: as fast as it can.
     pub actor_rate: f64,
+    /// gRPC: the learner's sample-stream frame cache, MiB (0: none).
+    pub frame_cache_mib: u32,
 }
 
 #[derive(Debug, Serialize)]
@@ -55,6 +57,7 @@ pub struct BenchReport {
     pub learner_step_ms: f64,
     /// Each actor's send rate (0: unpaced).
     pub actor_rate: f64,
+    pub frame_cache_mib: u32,
     pub sample_p50_ms: f64,
     pub sample_p99_ms: f64,
     pub replay_size: u64,
@@ -147,13 +150,18 @@ pub fn run(args: &BenchArgs) -> Result<BenchReport> {
             args.batch_size,
             config.min_size_to_sample,
         );
+        let frame_cache_mib = args.frame_cache_mib;
         let (half, step) = (
             Duration::from_secs_f64(args.seconds / 2.0),
             Duration::from_secs_f64(args.learner_step_ms / 1e3),
         );
         std::thread::spawn(move || -> Result<(u64, Vec<f64>, Duration, f64)> {
             let mut source: Box<dyn BatchSource> = match transport {
-                TransportKind::Grpc => Box::new(GrpcBatchSource::connect(&endpoint)?),
+                TransportKind::Grpc => {
+                    let mut s = GrpcBatchSource::connect(&endpoint)?;
+                    s.frame_cache_mib = frame_cache_mib;
+                    Box::new(s)
+                }
                 _ => Box::new(ShmBatchSource::connect(&opts, 4)?),
             };
             // Leaves its waits when the run ends (actors stopped before the table filled).
@@ -225,6 +233,7 @@ pub fn run(args: &BenchArgs) -> Result<BenchReport> {
         batch_size: args.batch_size,
         learner_step_ms: args.learner_step_ms,
         actor_rate: args.actor_rate,
+        frame_cache_mib: args.frame_cache_mib,
         sample_p50_ms: percentile(&lat, 0.5),
         sample_p99_ms: percentile(&lat, 0.99),
         replay_size,

@@ -114,6 +114,10 @@ enum Command {
         /// Transitions per second each actor thread sends (0: as fast as it can).
         #[arg(long, default_value_t = 0.0)]
         actor_rate: f64,
+        /// gRPC: the learner's frame cache of its sample stream, MiB (0: none; as
+        /// `replay.sample_frame_cache_mib`, whose default this is).
+        #[arg(long, default_value_t = 256)]
+        frame_cache_mib: u32,
         #[arg(long)]
         json: bool,
     },
@@ -225,6 +229,7 @@ fn main() -> Result<()> {
             port,
             learner_step_ms,
             actor_rate,
+            frame_cache_mib,
             json,
         } => {
             let args = replay::bench::BenchArgs {
@@ -237,6 +242,7 @@ fn main() -> Result<()> {
                 port,
                 learner_step_ms,
                 actor_rate,
+                frame_cache_mib,
             };
             let r = replay::bench::run(&args)?;
             if json {

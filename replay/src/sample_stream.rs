@@ -29,6 +29,7 @@ pub fn spawn(
     r: pb::SampleRequest,
 ) -> Result<ReceiverStream<Result<BatchReply, Status>>, Status> {
     let n = r.batch_size as usize;
+    let frame_cache_bytes = common::transport::grpc::batch_codec::frame_cache_bytes(&r);
     if n == 0 || n > MAX_BATCH {
         return Err(Status::invalid_argument(format!(
             "batch_size {n} must be in [1, {MAX_BATCH}]"
@@ -44,6 +45,7 @@ pub fn spawn(
                     request_id: r.request_id,
                     items: cut.items,
                     rate_limiter: cut.rate_limiter,
+                    frame_cache_bytes,
                 }),
                 Err(SampleError::Timeout(..)) if !tx.is_closed() => continue,
                 Err(SampleError::Timeout(..)) => return,

@@ -339,6 +339,59 @@ mod tests {
         running.shutdown().unwrap();
     }
 
+    /// An actor's gRPC `send` held back by the rate limiter (no learner samples, so inserts
+    /// stop being acknowledged and the window fills) returns [`Stopped`] soon after the flag
+    /// is set, instead of blocking until the actor is killed.
+    #[test]
+    fn a_grpc_send_held_by_the_rate_limiter_gives_up_on_the_stop_flag() {
+        use common::transport::grpc::GrpcTransitionSink;
+        use common::transport::synthetic::SyntheticActor;
+        use common::transport::TransitionSink;
+        let config = ReplayConfig {
+            min_size_to_sample: 10,
+            samples_per_insert: 1.0,
+            error_buffer: 5.0,
+            ..empty_service_config(TransportKind::Grpc)
+        };
+        let running = start(config.clone(), None).unwrap();
+        let mut sink = GrpcTransitionSink::connect(&config.endpoint).unwrap();
+        let stop = Arc::new(AtomicBool::new(false));
+        sink.set_stop(stop.clone());
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            let mut actor = SyntheticActor::new(1, 2, 4, 10);
+            let mut sent = 0u64;
+            let err = loop {
+                match sink.send(&actor.next_transition()) {
+                    Ok(_) => sent += 1,
+                    Err(e) => break e,
+                }
+            };
+            let _ = tx.send((sent, err, Instant::now()));
+        });
+        std::thread::sleep(Duration::from_millis(1500));
+        let set_at = Instant::now();
+        stop.store(true, Ordering::Relaxed);
+        let (sent, err, returned_at) = rx
+            .recv_timeout(Duration::from_secs(5))
+            .expect("send still blocked 5 s after the stop flag was set");
+        assert!(err.is::<Stopped>(), "{err:#}");
+        assert!(
+            returned_at >= set_at,
+            "gave up before the flag was set ({sent} sent)"
+        );
+        assert!(
+            returned_at - set_at < Duration::from_secs(1),
+            "{:?}",
+            returned_at - set_at
+        );
+        assert!(
+            running.core.lock().table.len() < 100,
+            "the limiter held inserts back"
+        );
+        running.shutdown().unwrap();
+    }
+
     #[test]
     fn a_waiting_iceoryx2_sample_gives_up_on_the_stop_flag() {
         let (running, config) = empty_service(TransportKind::Iceoryx2);

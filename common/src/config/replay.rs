@@ -42,6 +42,10 @@ pub struct ReplayConfig {
     /// Batches kept ready ahead of the learner (0: no prefetch, every sample is cut on
     /// request). Prefetched batches count as sampled for the rate limiter.
     pub prefetch_depth: usize,
+    /// gRPC: the learner keeps up to this many MiB of the frames its sample stream delivered,
+    /// and the service sends each frame it holds once, then by number (0: every frame in full
+    /// in every batch). iceoryx2 needs none.
+    pub sample_frame_cache_mib: u32,
     /// gRPC listen address of `replay serve`.
     pub listen: String,
     /// Where `replay serve` answers Prometheus scrapes (`GET /metrics`, no token), e.g.
@@ -85,6 +89,7 @@ impl Default for ReplayConfig {
             error_buffer: 6_400.0,
             prefetch_batch_size: 64,
             prefetch_depth: 8,
+            sample_frame_cache_mib: 256,
             listen: "127.0.0.1:50051".into(),
             metrics_listen: String::new(),
             endpoint: "http://127.0.0.1:50051".into(),
@@ -129,6 +134,13 @@ impl Validate for ReplayConfig {
         )?;
         check_range(prefix, "error_buffer", self.error_buffer, 0.0, 1e12)?;
         check_range(prefix, "success_rate_ema", self.success_rate_ema, 0.0, 1.0)?;
+        check_range(
+            prefix,
+            "sample_frame_cache_mib",
+            self.sample_frame_cache_mib,
+            0,
+            1 << 20,
+        )?;
         // Reverb: the buffer must at least admit one insert (or one episode) between samples.
         let (name, earned) = match self.samples_per_episode > 0.0 {
             true => ("samples_per_episode", self.samples_per_episode),

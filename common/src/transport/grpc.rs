@@ -140,6 +140,8 @@ pub struct GrpcBatchSource {
     stream: Option<BatchStream>,
     /// Batches decoded ahead on this side.
     pub depth: usize,
+    /// `SampleRequest.frame_cache_mib` of the stream (0: every frame in full every time).
+    pub frame_cache_mib: u32,
     stop: Option<Arc<AtomicBool>>,
 }
 
@@ -165,6 +167,7 @@ impl GrpcBatchSource {
             ch,
             stream: None,
             depth: 4,
+            frame_cache_mib: 0,
             stop: None,
         })
     }
@@ -176,6 +179,7 @@ impl GrpcBatchSource {
             batch_size: batch_size as u32,
             timeout_ms: timeout.as_millis() as u32,
             request_id: 0,
+            frame_cache_mib: 0,
         };
         let resp = self.rt.block_on(client.sample(req))?.into_inner();
         Ok(wire::decode_batch(&resp.batch.unwrap_or_default())?)
@@ -190,6 +194,7 @@ impl BatchSource for GrpcBatchSource {
             self.rt.spawn(drive_batches(
                 self.ch.clone(),
                 batch_size,
+                self.frame_cache_mib,
                 BatchQueue {
                     tx,
                     ahead: ahead.clone(),
@@ -260,6 +265,9 @@ async fn sample_stream(
     ch: &AuthChannel,
     req: pb::SampleRequest,
 ) -> Result<tonic::Streaming<wire::DecodedReply>, tonic::Status> {
+    let codec = batch_codec::DecodedReplyCodec {
+        frame_cache_bytes: batch_codec::frame_cache_bytes(&req),
+    };
     let mut grpc =
         tonic::client::Grpc::new(ch.clone()).max_decoding_message_size(MAX_MESSAGE_BYTES);
     grpc.ready()
@@ -268,22 +276,19 @@ async fn sample_stream(
     let path =
         tonic::codegen::http::uri::PathAndQuery::from_static(batch_codec::SAMPLE_STREAM_PATH);
     let resp = grpc
-        .server_streaming(
-            tonic::Request::new(req),
-            path,
-            batch_codec::DecodedReplyCodec,
-        )
+        .server_streaming(tonic::Request::new(req), path, codec)
         .await?;
     Ok(resp.into_inner())
 }
 
-async fn drive_batches(ch: AuthChannel, batch_size: usize, tx: BatchQueue) {
+async fn drive_batches(ch: AuthChannel, batch_size: usize, frame_cache_mib: u32, tx: BatchQueue) {
     let mut backoff = Backoff::new();
     loop {
         let req = pb::SampleRequest {
             batch_size: batch_size as u32,
             timeout_ms: 0,
             request_id: 0,
+            frame_cache_mib,
         };
         match sample_stream(&ch, req).await {
             Ok(mut stream) => loop {

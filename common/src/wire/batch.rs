@@ -6,9 +6,9 @@ use super::*;
 /// referring to them by index.
 pub(crate) fn index_frames<'a>(
     transitions: &'a [Transition],
-) -> (Vec<&'a Frame>, Vec<pb::SampledTransition>) {
+) -> (Vec<&'a Arc<Frame>>, Vec<pb::SampledTransition>) {
     let mut index: HashMap<*const Frame, u32> = HashMap::new();
-    let mut frames: Vec<&'a Frame> = Vec::new();
+    let mut frames: Vec<&'a Arc<Frame>> = Vec::new();
     let mut refer = |f: &'a Arc<Frame>| -> u32 {
         *index.entry(Arc::as_ptr(f)).or_insert_with(|| {
             frames.push(f);
@@ -38,27 +38,62 @@ pub(crate) fn index_frames<'a>(
 pub fn encode_batch(transitions: &[Transition]) -> pb::Batch {
     let (frames, transitions) = index_frames(transitions);
     pb::Batch {
-        frames: frames.into_iter().map(frame_to_proto).collect(),
+        frames: frames.into_iter().map(|f| frame_to_proto(f)).collect(),
         transitions,
         rate_limiter: None,
+        cached_frames: Vec::new(),
     }
 }
 
 /// Decodes a batch; transitions sharing a frame share its `Arc`.
 pub fn decode_batch(batch: &pb::Batch) -> Result<Vec<Transition>, WireError> {
-    let frames = batch.frames.iter().map(frame_from_proto);
-    sampled_transitions(frames, &batch.transitions)
+    decode_batch_with(batch, None)
 }
 
-/// The transitions of a batch from its decoded `frames` (each a `frame_from_proto` result).
+/// [`decode_batch`] of a stream's reply with the stream's frame cache (see
+/// [`ReceivedFrames`](super::ReceivedFrames)).
+pub fn decode_batch_with(
+    batch: &pb::Batch,
+    cache: Option<&mut super::ReceivedFrames>,
+) -> Result<Vec<Transition>, WireError> {
+    let frames = batch.frames.iter().map(frame_from_proto);
+    sampled_transitions(frames, &batch.cached_frames, cache, &batch.transitions)
+}
+
+/// The transitions of a batch from its decoded `frames` (each a `frame_from_proto` result)
+/// and, with a frame cache, the held frames it refers to by number (`cached`); the new frames
+/// are then admitted to the cache.
 pub(crate) fn sampled_transitions(
     frames: impl Iterator<Item = Result<Frame, WireError>>,
+    cached: &[u64],
+    cache: Option<&mut super::ReceivedFrames>,
     transitions: &[pb::SampledTransition],
 ) -> Result<Vec<Transition>, WireError> {
-    let frames: Vec<Arc<Frame>> = frames
+    let mut frames: Vec<Arc<Frame>> = frames
         .enumerate()
         .map(|(i, f)| f.map(Arc::new).map_err(|e| e.at(&format!("frames[{i}]"))))
         .collect::<Result<_, _>>()?;
+    match cache {
+        None if !cached.is_empty() => {
+            return Err(WireError::shape(
+                "cached_frames: references to held frames, but this reader keeps no frame cache"
+                    .to_string(),
+            ))
+        }
+        None => {}
+        Some(cache) => {
+            let new = frames.len();
+            for (j, &n) in cached.iter().enumerate() {
+                let f = cache.get(n).ok_or_else(|| {
+                    WireError::shape(format!("cached_frames[{j}]: frame {n} is not held"))
+                })?;
+                frames.push(f);
+            }
+            for f in &frames[..new] {
+                cache.admit(f.clone());
+            }
+        }
+    }
     let stack = |field: &str, idx: &[u32]| -> Result<Observation, WireError> {
         let frames = idx
             .iter()

@@ -27,12 +27,54 @@ impl<'a> SampleReply<'a> {
         transitions: &'a [Transition],
         rate_limiter: Option<pb::RateLimiterState>,
     ) -> Self {
-        let (frames, transitions) = index_frames(transitions);
-        let frames: Vec<_> = frames.into_iter().map(|f| (f, frame_len(f))).collect();
+        Self::batch_with(request_id, transitions, rate_limiter, None)
+    }
+
+    /// [`SampleReply::batch`] on a stream with a frame cache: frames the learner holds go as
+    /// their numbers (`Batch.cached_frames`, indexed after the reply's new frames), and the
+    /// new frames are then noted as sent.
+    pub fn batch_with(
+        request_id: u64,
+        transitions: &'a [Transition],
+        rate_limiter: Option<pb::RateLimiterState>,
+        cache: Option<&mut SentFrames>,
+    ) -> Self {
+        let (mut frames, mut transitions) = index_frames(transitions);
+        let mut cached_frames = Vec::new();
+        if let Some(cache) = cache {
+            let held: Vec<Option<u64>> = frames.iter().map(|f| cache.number_of(f)).collect();
+            let fresh = held.iter().filter(|h| h.is_none()).count() as u32;
+            let mut new = Vec::with_capacity(fresh as usize);
+            let index: Vec<u32> = frames
+                .iter()
+                .zip(&held)
+                .map(|(f, h)| match h {
+                    None => {
+                        new.push(*f);
+                        new.len() as u32 - 1
+                    }
+                    Some(n) => {
+                        cached_frames.push(*n);
+                        fresh + cached_frames.len() as u32 - 1
+                    }
+                })
+                .collect();
+            for t in &mut transitions {
+                for i in t.obs.iter_mut().chain(t.next_obs.iter_mut()) {
+                    *i = index[*i as usize];
+                }
+            }
+            for f in &new {
+                cache.admit(f);
+            }
+            frames = new;
+        }
+        let frames: Vec<_> = frames.into_iter().map(|f| (&**f, frame_len(f))).collect();
         let batch = pb::Batch {
             frames: Vec::new(),
             transitions,
             rate_limiter,
+            cached_frames,
         };
         let batch_len =
             batch.encoded_len() + frames.iter().map(|&(_, n)| nested_len(1, n)).sum::<usize>();
@@ -100,12 +142,20 @@ pub type DecodedReply = (u64, Result<Vec<Transition>, String>);
 /// (each field once, packed floats: what prost and [`SampleReply`] write) are read straight
 /// from `buf`; anything else goes through prost, so the result is always prost's.
 pub fn decode_sample_response(buf: &[u8]) -> Result<DecodedReply, prost::DecodeError> {
-    if let Some(reply) = direct_response(buf) {
+    decode_sample_response_with(buf, None)
+}
+
+/// [`decode_sample_response`] of a stream's reply with the stream's frame cache.
+pub fn decode_sample_response_with(
+    buf: &[u8],
+    mut cache: Option<&mut ReceivedFrames>,
+) -> Result<DecodedReply, prost::DecodeError> {
+    if let Some(reply) = direct_response(buf, cache.as_deref_mut()) {
         return Ok(reply);
     }
     let resp = pb::SampleResponse::decode(buf)?;
     let batch = if resp.error.is_empty() {
-        decode_batch(&resp.batch.unwrap_or_default()).map_err(|e| e.to_string())
+        super::decode_batch_with(&resp.batch.unwrap_or_default(), cache).map_err(|e| e.to_string())
     } else {
         Err(resp.error)
     };
@@ -147,7 +197,7 @@ fn once<T>(slot: &mut Option<T>, value: T) -> Option<()> {
     slot.replace(value).is_none().then_some(())
 }
 
-fn direct_response(buf: &[u8]) -> Option<DecodedReply> {
+fn direct_response(buf: &[u8], cache: Option<&mut ReceivedFrames>) -> Option<DecodedReply> {
     use WireType::{LengthDelimited as Len, Varint};
     let (mut id, mut batch, mut error) = (None, None, None);
     let mut r = Fields(buf);
@@ -167,22 +217,26 @@ fn direct_response(buf: &[u8]) -> Option<DecodedReply> {
         Some(e) => Some((id, Err(e.to_string()))),
         None => Some((
             id,
-            direct_batch(batch.unwrap_or_default())?.map_err(|e| e.to_string()),
+            direct_batch(batch.unwrap_or_default(), cache)?.map_err(|e| e.to_string()),
         )),
     }
 }
 
-fn direct_batch(buf: &[u8]) -> Option<Result<Vec<Transition>, WireError>> {
+fn direct_batch(
+    buf: &[u8],
+    cache: Option<&mut ReceivedFrames>,
+) -> Option<Result<Vec<Transition>, WireError>> {
     use WireType::LengthDelimited as Len;
     let (mut frames, mut transitions) = (Vec::new(), Vec::new());
-    let mut limiter = None;
+    let (mut limiter, mut cached) = (None, None);
     let mut r = Fields(buf);
     while let Some((tag, wt)) = r.next()? {
         match (tag, wt) {
             (1, Len) => frames.push(r.bytes()?),
             (2, Len) => transitions.push(pb::SampledTransition::decode(r.bytes()?).ok()?),
             (3, Len) => once(&mut limiter, pb::RateLimiterState::decode(r.bytes()?).ok()?)?,
-            (1..=3, _) => return None,
+            (4, Len) => once(&mut cached, packed_varints(r.bytes()?)?)?,
+            (1..=4, _) => return None,
             _ => r.skip(tag, wt)?,
         }
     }
@@ -191,7 +245,22 @@ fn direct_batch(buf: &[u8]) -> Option<Result<Vec<Transition>, WireError>> {
         .into_iter()
         .map(direct_frame)
         .collect::<Option<_>>()?;
-    Some(sampled_transitions(parsed.into_iter(), &transitions))
+    let cached = cached.unwrap_or_default();
+    Some(sampled_transitions(
+        parsed.into_iter(),
+        &cached,
+        cache,
+        &transitions,
+    ))
+}
+
+/// A packed repeated varint field's values.
+fn packed_varints(mut buf: &[u8]) -> Option<Vec<u64>> {
+    let mut out = Vec::new();
+    while !buf.is_empty() {
+        out.push(decode_varint(&mut buf).ok()?);
+    }
+    Some(out)
 }
 
 /// A frame's fields, ready for [`frame_from_parts`].

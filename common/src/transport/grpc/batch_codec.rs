@@ -2,6 +2,9 @@
 //! path: the service encodes each `SampleResponse` from the stored frames straight into
 //! tonic's buffer ([`wire::SampleReply`]), the learner decodes it straight into frames
 //! ([`wire::decode_sample_response`]). The bytes are prost's, so any gRPC client reads them.
+//! A learner that asks for a frame cache (`SampleRequest.frame_cache_mib`) gets each frame
+//! once while it holds it: both codecs keep the stream's ledger ([`wire::SentFrames`],
+//! [`wire::ReceivedFrames`]).
 
 use bytes::Buf;
 use proto::v1 as pb;
@@ -9,7 +12,7 @@ use tonic::codec::{BufferSettings, Codec, DecodeBuf, Decoder, EncodeBuf, Encoder
 use tonic::Status;
 
 use crate::obs::Transition;
-use crate::wire::{self, DecodedReply, SampleReply};
+use crate::wire::{self, DecodedReply, ReceivedFrames, SampleReply, SentFrames};
 
 /// The path of the method both ends serve with these codecs.
 pub const SAMPLE_STREAM_PATH: &str = "/lunar_grasp.v1.Replay/SampleStream";
@@ -23,6 +26,13 @@ pub struct BatchReply {
     pub request_id: u64,
     pub items: Vec<Transition>,
     pub rate_limiter: pb::RateLimiterState,
+    /// The stream's frame cache budget (`SampleRequest.frame_cache_mib` in bytes; 0: none).
+    pub frame_cache_bytes: usize,
+}
+
+/// `SampleRequest.frame_cache_mib` in bytes.
+pub fn frame_cache_bytes(r: &pb::SampleRequest) -> usize {
+    (r.frame_cache_mib as usize) << 20
 }
 
 /// The service's codec: [`BatchReply`]s out, `SampleRequest`s in (strict: a message that
@@ -37,7 +47,7 @@ impl Codec for ReplyCodec {
     type Decoder = proto::codec::StrictDecoder<pb::SampleRequest>;
 
     fn encoder(&mut self) -> ReplyEncoder {
-        ReplyEncoder
+        ReplyEncoder::default()
     }
 
     fn decoder(&mut self) -> Self::Decoder {
@@ -45,15 +55,26 @@ impl Codec for ReplyCodec {
     }
 }
 
-#[derive(Debug)]
-pub struct ReplyEncoder;
+/// One stream's encoder; it keeps the stream's ledger of sent frames (from its first reply).
+#[derive(Debug, Default)]
+pub struct ReplyEncoder {
+    sent: Option<SentFrames>,
+}
 
 impl Encoder for ReplyEncoder {
     type Item = BatchReply;
     type Error = Status;
 
     fn encode(&mut self, item: BatchReply, dst: &mut EncodeBuf<'_>) -> Result<(), Status> {
-        let reply = SampleReply::batch(item.request_id, &item.items, Some(item.rate_limiter));
+        if self.sent.is_none() && item.frame_cache_bytes > 0 {
+            self.sent = Some(SentFrames::new(item.frame_cache_bytes));
+        }
+        let reply = SampleReply::batch_with(
+            item.request_id,
+            &item.items,
+            Some(item.rate_limiter),
+            self.sent.as_mut(),
+        );
         dst.reserve(reply.encoded_len());
         reply.encode(dst);
         Ok(())
@@ -66,9 +87,12 @@ impl Encoder for ReplyEncoder {
 
 type RequestCodec = proto::codec::StrictCodec<pb::SampleRequest, pb::SampleResponse>;
 
-/// The learner's codec: `SampleRequest`s out (prost), decoded replies in.
+/// The learner's codec: `SampleRequest`s out (prost), decoded replies in, with a frame cache
+/// of this many bytes (0: none; it must match the request's `frame_cache_mib`).
 #[derive(Debug, Default, Clone)]
-pub struct DecodedReplyCodec;
+pub struct DecodedReplyCodec {
+    pub frame_cache_bytes: usize,
+}
 
 impl Codec for DecodedReplyCodec {
     type Encode = pb::SampleRequest;
@@ -81,12 +105,18 @@ impl Codec for DecodedReplyCodec {
     }
 
     fn decoder(&mut self) -> ReplyDecoder {
-        ReplyDecoder
+        ReplyDecoder {
+            received: (self.frame_cache_bytes > 0)
+                .then(|| ReceivedFrames::new(self.frame_cache_bytes)),
+        }
     }
 }
 
+/// One stream's decoder, with the stream's frame cache.
 #[derive(Debug)]
-pub struct ReplyDecoder;
+pub struct ReplyDecoder {
+    received: Option<ReceivedFrames>,
+}
 
 impl Decoder for ReplyDecoder {
     type Item = DecodedReply;
@@ -95,13 +125,20 @@ impl Decoder for ReplyDecoder {
     fn decode(&mut self, src: &mut DecodeBuf<'_>) -> Result<Option<DecodedReply>, Status> {
         let len = src.remaining();
         // tonic hands over a whole message; it is contiguous unless tonic changes that.
+        let cache = self.received.as_mut();
         let reply = if src.chunk().len() == len {
-            wire::decode_sample_response(src.chunk())
+            wire::decode_sample_response_with(src.chunk(), cache)
         } else {
-            wire::decode_sample_response(&src.copy_to_bytes(len))
+            wire::decode_sample_response_with(&src.copy_to_bytes(len), cache)
         }
         .map_err(|e| Status::invalid_argument(format!("malformed SampleResponse: {e}")))?;
         src.advance(src.remaining());
+        if let (Some(_), (_, Err(e))) = (&self.received, &reply) {
+            // The two ledgers may differ now: end the stream (a new one starts empty).
+            return Err(Status::data_loss(format!(
+                "sample stream with a frame cache: {e}"
+            )));
+        }
         Ok(Some(reply))
     }
 

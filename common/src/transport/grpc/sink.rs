@@ -1,6 +1,7 @@
 //! The actor's insert stream: batching, acknowledgements, resend on MISSING_FRAMES or reconnect.
 
 use super::*;
+use crate::transport::{stopping, Stopped, STOP_POLL};
 
 #[derive(Default)]
 struct SinkShared {
@@ -20,6 +21,7 @@ pub struct GrpcTransitionSink {
     encoder: TransitionEncoder,
     shared: Arc<SinkShared>,
     task: Option<tokio::task::JoinHandle<()>>,
+    stop: Option<Arc<AtomicBool>>,
 }
 
 impl GrpcTransitionSink {
@@ -42,6 +44,7 @@ impl GrpcTransitionSink {
             encoder: TransitionEncoder::new(),
             shared,
             task,
+            stop: None,
         })
     }
 
@@ -99,18 +102,59 @@ impl GrpcTransitionSink {
 impl TransitionSink for GrpcTransitionSink {
     fn send(&mut self, transition: &Transition) -> Result<InsertAck> {
         let msg = self.encoder.encode(transition);
-        self.shared.pending.fetch_add(1, Ordering::AcqRel);
         let tx = self.tx.as_ref().context("sink closed")?;
-        if tx.blocking_send((transition.clone(), msg)).is_err() {
-            anyhow::bail!("{}", self.stream_ended());
+        // Counted before the background task can acknowledge it.
+        self.shared.pending.fetch_add(1, Ordering::AcqRel);
+        let unsent = |sink: &Self| sink.shared.pending.fetch_sub(1, Ordering::AcqRel);
+        let item = match tx.try_send((transition.clone(), msg)) {
+            Ok(()) => None,
+            Err(mpsc::error::TrySendError::Full(item)) => Some(item),
+            Err(mpsc::error::TrySendError::Closed(_)) => {
+                unsent(self);
+                anyhow::bail!("{}", self.stream_ended())
+            }
+        };
+        // A full window (the rate limiter holds acknowledgements back): wait for room, and
+        // give up within STOP_POLL once the stop flag is set.
+        if let Some(item) = item {
+            loop {
+                let room = self
+                    .rt
+                    .block_on(async { tokio::time::timeout(STOP_POLL, tx.reserve()).await });
+                match room {
+                    Ok(Ok(permit)) => {
+                        permit.send(item);
+                        break;
+                    }
+                    Ok(Err(_)) => {
+                        unsent(self);
+                        anyhow::bail!("{}", self.stream_ended())
+                    }
+                    Err(_) if stopping(&self.stop) => {
+                        unsent(self);
+                        return Err(anyhow::Error::new(Stopped)
+                            .context("stopping: the transition was not sent"));
+                    }
+                    Err(_) => {}
+                }
+            }
         }
         Ok(self.ack())
+    }
+
+    fn set_stop(&mut self, stop: Arc<AtomicBool>) {
+        self.stop = Some(stop);
     }
 }
 
 impl Drop for GrpcTransitionSink {
     fn drop(&mut self) {
-        let _ = self.flush(Duration::from_secs(5));
+        // Stopping: acknowledgements the rate limiter holds back are not waited for long.
+        let wait = match stopping(&self.stop) {
+            true => Duration::from_millis(500),
+            false => Duration::from_secs(5),
+        };
+        let _ = self.flush(wait);
         // Closing the queue ends the stream cleanly once everything is acknowledged.
         self.tx = None;
         if let Some(task) = self.task.take() {

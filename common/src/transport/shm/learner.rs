@@ -112,6 +112,7 @@ fn batch_loop(
                     batch_size: current as u32,
                     timeout_ms: 0,
                     request_id: id,
+                    frame_cache_mib: 0,
                 },
                 o.timeout,
             )?;
