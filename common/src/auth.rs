@@ -151,7 +151,12 @@ impl Token {
 
     /// Whether `self` and `other` are the same secret (constant time).
     pub fn same(&self, other: &Token) -> bool {
-        same(self.0.as_bytes(), other.0.as_bytes())
+        self.matches(other.0.as_bytes())
+    }
+
+    /// Whether `secret` is this token (constant time).
+    pub fn matches(&self, secret: &[u8]) -> bool {
+        same(self.0.as_bytes(), secret)
     }
 
     /// A fresh random token: 32 bytes from the operating system's generator, hex-encoded.
@@ -179,7 +184,7 @@ impl Token {
         Ok(())
     }
 
-    pub(crate) fn header(&self) -> MetadataValue<tonic::metadata::Ascii> {
+    fn header(&self) -> MetadataValue<tonic::metadata::Ascii> {
         format!("Bearer {}", self.0)
             .parse()
             .expect("token is printable ASCII")
@@ -187,7 +192,7 @@ impl Token {
 }
 
 /// Constant-time comparison (no early exit on the first differing byte).
-pub(crate) fn same(a: &[u8], b: &[u8]) -> bool {
+fn same(a: &[u8], b: &[u8]) -> bool {
     a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
 

@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 use tonic::codegen::{http, BoxFuture, Service};
 use tonic::Status;
 
-use super::{roles, same, AuthConfig, Role, Roles, Token};
+use super::{roles, AuthConfig, Role, Roles, Token};
 
 /// One accepted token: the shared one (every role) or a role's own.
 #[derive(Clone, Debug)]
@@ -95,13 +95,12 @@ struct Slot {
 }
 
 impl Slot {
-    fn accepts(&self, header: &[u8]) -> bool {
-        let matches = |t: &Token| same(header, t.header().as_bytes());
-        matches(&self.credential.token)
+    fn accepts(&self, secret: &[u8]) -> bool {
+        self.credential.token.matches(secret)
             || self
                 .previous
                 .as_ref()
-                .is_some_and(|(t, until)| Instant::now() < *until && matches(t))
+                .is_some_and(|(t, until)| Instant::now() < *until && t.matches(secret))
     }
 }
 
@@ -178,11 +177,13 @@ impl ServerAuth {
             return Ok(());
         }
         let credential = authorization
-            .and_then(|h| slots.iter().find(|s| s.accepts(h)))
+            .and_then(|h| h.strip_prefix(b"Bearer "))
+            .and_then(|secret| slots.iter().find(|s| s.accepts(secret)))
             .map(|s| (s.credential.role, s.credential.roles()));
         drop(slots);
-        let peer = peer.map_or_else(|| "unknown".into(), |a| a.to_string());
+        let peer = || peer.map_or_else(|| "unknown".into(), |a| a.to_string());
         let Some((role, held)) = credential else {
+            let peer = peer();
             let n = self
                 .refusals
                 .unauthenticated
@@ -199,6 +200,7 @@ impl ServerAuth {
                     role.name(),
                     allowed.names()
                 );
+                let peer = peer();
                 tracing::warn!(%peer, role = role.name(), method = path, denied_total = n, "permission denied: {why}");
                 Err(Status::permission_denied(why))
             }
