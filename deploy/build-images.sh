@@ -6,7 +6,9 @@
 # inside each image that every shared library resolves and that replay carries no libtorch.
 #
 # Env: SKIP_CARGO=1 (use the binaries already in target/release; replay's must be built without
-#      actor/learner in the same cargo invocation, see below), IMAGE_PREFIX (lunar-grasp),
+#      actor/learner in the same cargo invocation, see below), TORCH_BINS_BUILT=1 (learner and
+#      actor in target/release are current, e.g. from `cargo build --release --workspace`: build
+#      only the torch-free replay and launcher; CI does this), IMAGE_PREFIX (lunar-grasp),
 #      STRIP=0 (keep debug info and libtorch's symbol tables),
 #      TORCH_CLOSURE_EXTRA="ELF ..." (more roots for the libtorch closure, e.g. for testing).
 set -euo pipefail
@@ -36,9 +38,8 @@ if [[ ${SKIP_CARGO:-0} != 1 ]]; then
   # common's `nn` (libtorch); built on their own, replay and the launcher link no libtorch.
   # The launcher's `experiment` command (default feature) needs the learner crate: the images'
   # launcher is built without it.
-  cargo build --release --locked -p learner -p actor --bins
-  cargo build --release --locked -p replay --bins
-  cargo build --release --locked -p lunar-grasp --no-default-features --bins
+  if [[ ${TORCH_BINS_BUILT:-0} != 1 ]]; then cargo build --release --locked -p learner -p actor --bins; fi
+  cargo build --release --locked -p replay -p lunar-grasp --no-default-features --bins
   phase "cargo build --release"
 fi
 

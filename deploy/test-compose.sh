@@ -34,17 +34,20 @@ sed -e 's/^checkpoint_every = .*/checkpoint_every = 100/' -e 's/^total_timesteps
   "$ROOT/configs/quick.toml" >"$TEST_DIR/run.toml"
 export LG_CONFIG=${LG_CONFIG:-$TEST_DIR/run.toml}
 # Without a learner, replay's rate limiter holds inserts back once learning_starts (plus one
-# round of samples) are stored: two quick actors can fill that before a third has started.
-# The actors phase therefore lets replay take a whole buffer before it waits for sampling.
+# round of samples) are stored: two quick actors fill the quick preset's 20k in about 30 s, and
+# a third that started later (a slow container start) would then wait before its first episode
+# ends. The actors phase therefore runs with a buffer (and learning_starts) of a million, more
+# than 3 actors insert within the phase's time, so the limiter never holds anyone back there.
 ACTORS_CONFIG=$TEST_DIR/actors.toml
-buffer_size=$(sed -n 's/^buffer_size = \([0-9]*\).*/\1/p' "$LG_CONFIG")
-sed -e "s/^learning_starts = .*/learning_starts = ${buffer_size:-20000}/" "$LG_CONFIG" >"$ACTORS_CONFIG"
+sed -e "s/^learning_starts = .*/learning_starts = 1000000/" -e "s/^buffer_size = .*/buffer_size = 1000000/" \
+  "$LG_CONFIG" >"$ACTORS_CONFIG"
 SERVICES=(replay learner actor)
 PY=python3
 /usr/bin/python3 -c 'import yaml' 2>/dev/null && PY=/usr/bin/python3 # docker-compose's own python
 
 log() { echo "[test-compose $(date +%T)] $*" >&2; }
-fail() { log "FAIL: $*"; exit 1; }
+# The reason is kept in a file (fail may run in a subshell) and repeated after the logs on exit.
+fail() { log "FAIL: $*"; echo "$*" >>"$TEST_DIR/failure"; exit 1; }
 t_phase=$SECONDS
 phase_done() { log "phase $1: done in $((SECONDS - t_phase)) s"; t_phase=$SECONDS; }
 
@@ -55,6 +58,7 @@ teardown() {
   if [[ $rc != 0 ]]; then
     log "logs of the failed run:"
     dc logs --no-color --tail=40 >&2 2>/dev/null || true
+    [[ -s $TEST_DIR/failure ]] && log "FAIL (repeated after the logs): $(cat "$TEST_DIR/failure")"
   fi
   dc down -v --remove-orphans --timeout 10 >/dev/null 2>&1 || true
   rm -rf "$TEST_DIR"
@@ -254,6 +258,14 @@ phase_stack() {
 # time, i.e. it steps its environment while connected to replay. Runs when replay `serve` and
 # actor `run` accept compose.yaml's flags (the learner may still lack `train`).
 LG_ACTOR_PROGRESS=${LG_ACTOR_PROGRESS:-episode=[0-9]+ ep_rew=}
+show_silent_actors() { # the state and last log lines of each actor without a finished episode
+  local id
+  for id in $(dc ps -q actor); do
+    docker logs "$id" 2>&1 | grep -qE "$LG_ACTOR_PROGRESS" && continue
+    log "actor ${id:0:12} ($(docker inspect -f '{{.State.Status}} exit={{.State.ExitCode}}' "$id")) logged:"
+    docker logs --tail 30 "$id" >&2 2>&1 || true
+  done
+}
 phase_actors() {
   local gaps transport id deadline missing
   gaps=$(cli_contract_gaps | grep -E '^(replay|actor)' || true)
@@ -272,7 +284,14 @@ phase_actors() {
         docker logs "$id" 2>&1 | grep -qE "$LG_ACTOR_PROGRESS" || missing=$((missing + 1))
       done
       ((missing == 0)) && break
-      ((SECONDS < deadline)) || fail "$transport: $missing of 3 actors logged no finished episode in $STACK_TIMEOUT s"
+      if [[ $(count_running actor) != 3 ]]; then
+        show_silent_actors
+        fail "$transport: an actor exited before every actor finished an episode"
+      fi
+      if ((SECONDS >= deadline)); then
+        show_silent_actors
+        fail "$transport: $missing of 3 actors logged no finished episode in $STACK_TIMEOUT s"
+      fi
       sleep 2
     done
     [[ $(count_running actor) == 3 ]] || fail "$transport: an actor died"
