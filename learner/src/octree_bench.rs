@@ -239,7 +239,10 @@ pub fn octree_steps_per_sec(device: Device, steps: usize) -> anyhow::Result<f64>
     use common::nn::policy::ExtractorSpec;
     use common::obs::{Stages, Transition, ACTION_DIM};
 
-    let frames: Vec<Arc<Frame>> = (0..32)
+    // One frame per environment step, as actors send them: a transition's obs holds frames
+    // (t, t-1) and its next_obs (t+1, t), so a batch of 64 has about 192 distinct frames.
+    const TRANSITIONS: usize = 512;
+    let frames: Vec<Arc<Frame>> = (0..TRANSITIONS as u64 + 2)
         .map(|i| {
             Arc::new(Frame {
                 visual: Visual::Octree(surface_octree(i)),
@@ -248,22 +251,22 @@ pub fn octree_steps_per_sec(device: Device, steps: usize) -> anyhow::Result<f64>
         })
         .collect();
     let mut buffer = ReplayBuffer::new(1024, 0);
-    for i in 0..512usize {
-        let f = |k: usize| frames[k % frames.len()].clone();
+    for i in 0..TRANSITIONS {
+        let f = |k: usize| frames[k].clone();
         buffer.push(Transition {
             actor_id: 0,
             episode_id: 0,
             step: i as u32,
             policy_version: 0,
             obs: Observation {
-                frames: vec![f(i), f(i + 1)],
+                frames: vec![f(i + 1), f(i)],
             },
             action: [0.1; ACTION_DIM],
             reward: -0.1,
             terminated: false,
             truncated: false,
             next_obs: Observation {
-                frames: vec![f(i + 2), f(i)],
+                frames: vec![f(i + 2), f(i + 1)],
             },
             stages: Stages::default(),
         });

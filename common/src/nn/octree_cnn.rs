@@ -89,14 +89,14 @@ fn gather_rows(rows: &Tensor, index: &Tensor, sentinel: i64) -> Tensor {
     Tensor::embedding(rows, index, sentinel, false, false)
 }
 
-/// Max over the 8 children of each octet: `[octets, C, 2, 2, 2]` -> `[octets, C]`.
+/// Max over the 8 children of each octet: `[octets, C, 2, 2, 2]` -> `[octets, C]`. One
+/// vectorised pooling kernel over the conv's channels-last output (a permute, copy and
+/// `max_dim` over 8 took a fifth of the forward).
 pub fn pool_children(children: &Tensor) -> Tensor {
-    let s = children.size();
+    let octets = children.size()[0];
     children
-        .permute([0, 2, 3, 4, 1])
-        .reshape([s[0], 8, s[1]])
-        .max_dim(1, false)
-        .0
+        .max_pool3d([2, 2, 2], [2, 2, 2], [0, 0, 0], [1, 1, 1], false)
+        .view([octets, -1])
 }
 
 /// The octree feature extractor's visual branch: a batch of octrees -> `[octrees, out_dim]`.
