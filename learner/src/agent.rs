@@ -253,6 +253,31 @@ impl Agent {
     /// Policy sample at the batch's observations: `(features, actions, log_prob [B, 1])`.
     pub(crate) fn sample_policy(&mut self, obs: &ObsBatch) -> (Tensor, Tensor, Tensor) {
         let features = self.actor.features(obs);
+        self.sample_at(features)
+    }
+
+    /// [`Self::sample_policy`] and the actor's encoded distinct frames of `obs`, for
+    /// [`Self::sample_policy_following`] on the next observations.
+    pub(crate) fn sample_policy_keeping(
+        &mut self,
+        obs: &ObsBatch,
+    ) -> ((Tensor, Tensor, Tensor), Option<Tensor>) {
+        let (features, encoded) = self.actor.features_keeping(obs);
+        (self.sample_at(features), encoded)
+    }
+
+    /// [`Self::sample_policy`] on a batch built by `ObsBatch::following` the one whose frames
+    /// `earlier` holds, encoding only the frames that batch lacked (same actor weights).
+    pub(crate) fn sample_policy_following(
+        &mut self,
+        obs: &ObsBatch,
+        earlier: Option<&Tensor>,
+    ) -> (Tensor, Tensor, Tensor) {
+        let features = self.actor.features_following(obs, earlier);
+        self.sample_at(features)
+    }
+
+    fn sample_at(&mut self, features: Tensor) -> (Tensor, Tensor, Tensor) {
         let b = features.size()[0];
         let noise = self.noise.normal([b, self.action_dim()], self.device);
         let (actions, log_prob) = self.actor.sample(&features, &noise);

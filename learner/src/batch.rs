@@ -57,8 +57,16 @@ pub fn collate(transitions: &[Transition], action_dim: usize, device: Device) ->
         rewards: col(rewards),
         terminated: col(terminated),
         demo: col(demo),
-        next_obs: obs_batch(transitions.iter().map(|t| &t.next_obs), device)?,
+        next_obs: next_obs_batch(transitions, device)?,
     })
+}
+
+/// The next observations, built to follow the observations: a network that has encoded the
+/// frames of s encodes only the new frame of each s' (`ObsBatch::following`).
+fn next_obs_batch(transitions: &[Transition], device: Device) -> Result<ObsBatch> {
+    let obs: Vec<&Observation> = transitions.iter().map(|t| &t.obs).collect();
+    let next: Vec<&Observation> = transitions.iter().map(|t| &t.next_obs).collect();
+    Ok(ObsBatch::following(&next, &obs, device)?)
 }
 
 /// Stacks observations through the extractors' own collation (`ObsBatch::from_observations`).

@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use anyhow::Result;
 use common::config::learner::{Algo, LearnerConfig, LrSchedule, TrainFreqUnit};
-use common::nn::extractor::{ObsBatch, VisualBatch};
+use common::nn::extractor::ObsBatch;
 use common::nn::policy::ExtractorSpec;
 use common::obs::{Frame, Observation, Transition, Visual, ACTION_DIM};
 use rand::{Rng, SeedableRng};
@@ -170,10 +170,7 @@ fn obs_of(o: [f32; 3]) -> Observation {
 }
 
 fn single(o: &[f32; 3], device: Device) -> ObsBatch {
-    ObsBatch {
-        vector: Tensor::from_slice(o).view([1, 3]).to_device(device),
-        visual: VisualBatch::None,
-    }
+    ObsBatch::flat(Tensor::from_slice(o).view([1, 3]).to_device(device))
 }
 
 /// Trains like SB3's `learn()` (uniform random actions before `learning_starts`, then policy

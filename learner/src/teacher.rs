@@ -8,7 +8,7 @@
 use std::path::Path;
 
 use anyhow::{ensure, Context, Result};
-use common::nn::extractor::{ObsBatch, VisualBatch};
+use common::nn::extractor::ObsBatch;
 use common::nn::policy::{Actor, Policy};
 use tch::{Device, Kind, Tensor};
 
@@ -43,10 +43,7 @@ impl Teacher {
 
     /// The teacher's deterministic actions at the batch's states: [B, A].
     pub fn actions(&self, obs: &ObsBatch) -> Tensor {
-        let view = ObsBatch {
-            vector: obs.vector.index_select(1, &self.columns),
-            visual: VisualBatch::None,
-        };
+        let view = ObsBatch::flat(obs.vector.index_select(1, &self.columns));
         self.policy.act(&view, None)
     }
 }
@@ -90,22 +87,11 @@ mod tests {
     fn teacher_labels_come_from_its_columns() {
         tch::manual_seed(1);
         let own = policy(2);
-        let direct = |v: &Tensor| {
-            own.act(
-                &ObsBatch {
-                    vector: v.shallow_clone(),
-                    visual: VisualBatch::None,
-                },
-                None,
-            )
-        };
+        let direct = |v: &Tensor| own.act(&ObsBatch::flat(v.shallow_clone()), None);
         let x = Tensor::randn([3, 4], (Kind::Float, Device::Cpu));
         let expected = direct(&x.index_select(1, &Tensor::from_slice(&[0i64, 3])));
         let teacher = Teacher::new(own, &[0, 3], 2).unwrap();
-        let obs = ObsBatch {
-            vector: x.copy(),
-            visual: VisualBatch::None,
-        };
+        let obs = ObsBatch::flat(x.copy());
         assert!(teacher.actions(&obs).equal(&expected));
         let _ = obs.vector.narrow(1, 1, 2).fill_(7.0);
         assert!(teacher.actions(&obs).equal(&expected));

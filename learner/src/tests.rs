@@ -158,7 +158,7 @@ fn separate_critic_extractor_is_wired() {
 /// only the first 4; training runs and a checkpoint brings the same agent back.
 #[test]
 fn asymmetric_critic_reads_what_the_actor_does_not() {
-    use common::nn::extractor::{ObsBatch, VisualBatch};
+    use common::nn::extractor::ObsBatch;
     let cfg = LearnerConfig {
         share_features_extractor: false,
         net_arch: vec![16],
@@ -182,10 +182,7 @@ fn asymmetric_critic_reads_what_the_actor_does_not() {
     let clean = Tensor::randn([3, OBS as i64], (tch::Kind::Float, Device::Cpu));
     let changed = clean.copy();
     let _ = changed.narrow(1, 4, 2).fill_(9.0);
-    let obs = |v: &Tensor| ObsBatch {
-        vector: v.shallow_clone(),
-        visual: VisualBatch::None,
-    };
+    let obs = |v: &Tensor| ObsBatch::flat(v.shallow_clone());
     let (pc, pd) = (
         a.actor.features(&obs(&clean)),
         a.actor.features(&obs(&changed)),
@@ -373,4 +370,79 @@ fn td3_updates_the_actor_every_second_step() {
     a.train(&mut buffer(), 1, 0).unwrap();
     assert!(!actor(&a).equal(&actor0) && !target(&a).equal(&target0));
     assert!(a.ent_coef_opt.is_none());
+}
+
+/// TQC with the octree extractor: the update that encodes only the new frame of each next
+/// observation (`ObsBatch::following`) moves every weight as the plain update does.
+#[test]
+fn octree_update_reusing_the_obs_frames_matches_the_plain_update() {
+    use common::config::extractor::ExtractorConfig;
+    use common::nn::synthetic::surface_octree;
+    use common::obs::{Frame, Observation, Transition, Visual, ACTION_DIM, PROPRIO_DIM, STACK};
+    use std::sync::Arc;
+
+    let frames: Vec<Arc<Frame>> = (0..6u64)
+        .map(|t| {
+            Arc::new(Frame {
+                visual: Visual::Octree(surface_octree(t)),
+                vector: vec![0.1 * t as f32; PROPRIO_DIM],
+            })
+        })
+        .collect();
+    let stack = |t: usize| Observation {
+        frames: vec![frames[t + 1].clone(), frames[t].clone()],
+    };
+    let transitions: Vec<Transition> = (0..4)
+        .map(|t| Transition {
+            actor_id: 0,
+            episode_id: 0,
+            step: t as u32,
+            policy_version: 0,
+            obs: stack(t),
+            action: [0.1 * t as f32; ACTION_DIM],
+            reward: -0.1,
+            terminated: t == 3,
+            truncated: false,
+            next_obs: stack(t + 1),
+            stages: Default::default(),
+        })
+        .collect();
+    let agent = || {
+        let cfg = LearnerConfig {
+            seed: 3,
+            net_arch: vec![16, 16],
+            batch_size: 4,
+            ..Default::default()
+        };
+        let spec =
+            ExtractorSpec::configured(&ExtractorConfig::default(), (STACK * PROPRIO_DIM) as i64);
+        Agent::new(cfg, spec, ACTION_DIM as i64, Device::Cpu).unwrap()
+    };
+    let (mut reusing, mut plain) = (agent(), agent());
+    let batch = crate::batch::collate(&transitions, ACTION_DIM, Device::Cpu).unwrap();
+    assert!(batch.next_obs.after.is_some());
+    let mut alone = crate::batch::collate(&transitions, ACTION_DIM, Device::Cpu).unwrap();
+    alone.next_obs.after = None;
+    let start = state(&plain);
+    for step in 0..2 {
+        let (r, p) = (reusing.update(&batch), plain.update(&alone));
+        let (r, p) = (
+            r.critic_loss.double_value(&[]),
+            p.critic_loss.double_value(&[]),
+        );
+        assert!(
+            (r - p).abs() <= 1e-5 * p.abs(),
+            "step {step}: critic loss {r} vs {p}"
+        );
+    }
+    // Each weight's change over the two updates, not only its value, agrees.
+    let (after_r, after_p) = (state(&reusing), state(&plain));
+    for (((name, r), (_, p)), (_, s)) in after_r.iter().zip(&after_p).zip(&start) {
+        let moved = (p - s).abs().max().double_value(&[]);
+        let diff = (r - p).abs().max().double_value(&[]);
+        assert!(
+            diff <= 1e-3 * moved + 1e-7,
+            "`{name}`: {diff} apart, moved {moved}"
+        );
+    }
 }

@@ -13,15 +13,18 @@ pub fn update(agent: &mut Agent, batch: &Batch) -> StepStats {
     let n_quantiles = agent.cfg.tqc.n_quantiles;
     let n_target = n_critics * (n_quantiles - agent.cfg.tqc.top_quantiles_to_drop_per_net);
 
-    // 1. Actions and log-probs of the current policy at s (kept for the actor loss).
-    let (features, actions_pi, log_prob) = agent.sample_policy(&batch.obs);
+    // 1. Actions and log-probs of the current policy at s (kept for the actor loss), and the
+    //    actor's encoding of the frames of s, which s' shares.
+    let ((features, actions_pi, log_prob), encoded) = agent.sample_policy_keeping(&batch.obs);
 
     // 2. Entropy coefficient, read before its update.
     let (ent_coef, ent_coef_loss) = agent.entropy_step(&log_prob);
 
     // 3. Targets from the target critics at (s', a' ~ pi(s')).
     let target = tch::no_grad(|| {
-        let (_, next_actions, next_log_prob) = agent.sample_policy(&batch.next_obs);
+        let encoded = encoded.as_ref().map(Tensor::detach);
+        let (_, next_actions, next_log_prob) =
+            agent.sample_policy_following(&batch.next_obs, encoded.as_ref());
         let next_features = agent
             .critic_target
             .features(&batch.next_obs, &Tensor::new());
@@ -311,18 +314,18 @@ mod tests {
     fn q_filtered_bc_on_hand_computed_values() {
         let t = |v: &[f32], cols: i64| Tensor::from_slice(v).view([-1, cols]);
         let batch = Batch {
-            obs: common::nn::extractor::ObsBatch {
-                vector: Tensor::zeros([3, 1], (Kind::Float, Device::Cpu)),
-                visual: common::nn::extractor::VisualBatch::None,
-            },
+            obs: common::nn::extractor::ObsBatch::flat(Tensor::zeros(
+                [3, 1],
+                (Kind::Float, Device::Cpu),
+            )),
             actions: t(&[1.0, 0.0, 0.0, 1.0, 0.5, 0.5], 2),
             rewards: t(&[0.0; 3], 1),
             terminated: t(&[0.0; 3], 1),
             demo: t(&[1.0, 1.0, 0.0], 1),
-            next_obs: common::nn::extractor::ObsBatch {
-                vector: Tensor::zeros([3, 1], (Kind::Float, Device::Cpu)),
-                visual: common::nn::extractor::VisualBatch::None,
-            },
+            next_obs: common::nn::extractor::ObsBatch::flat(Tensor::zeros(
+                [3, 1],
+                (Kind::Float, Device::Cpu),
+            )),
         };
         let mean_action = t(&[0.0, 0.0, 0.0, 0.0, 0.0, 0.0], 2);
         // Demo 0: Q 2 > 1, kept, ||(0,0)-(1,0)||^2 = 1; demo 1: Q 0 < 1, filtered; row 2: no demo.

@@ -4,6 +4,9 @@
 //! `[visual(t), visual(t-1), aux(t), aux(t-1)]` (thesis Table 4.1: 2 x 248 + 2 x 8 = 512).
 //! Visual data of a batch is stored frame-major: entry `f * B + i` is frame `f` of sample `i`.
 
+use std::collections::HashMap;
+use std::sync::Arc;
+
 use tch::{nn, Device, Tensor};
 use thiserror::Error;
 
@@ -13,7 +16,7 @@ use super::octree_cnn::{OctreeBatch, OctreeCnn};
 use super::octree_index::{OctreeIndex, OctreeIndexError};
 use super::pointnet::{PointNetApproach, PointNetExtractor};
 use crate::config::extractor::{ExtractorConfig, ExtractorKind};
-use crate::obs::{Observation, Visual, PROPRIO_DIM};
+use crate::obs::{Frame, Observation, Visual, PROPRIO_DIM};
 use crate::octree::Octree;
 
 /// A batch of observations in the form the extractors consume.
@@ -21,7 +24,60 @@ pub struct ObsBatch {
     /// Proprioception of the stacked frames, newest first, concatenated: [B, STACK * PROPRIO_DIM];
     /// or the flat state for tasks without vision: [B, D].
     pub vector: Tensor,
+    /// The batch's distinct frames (one entry per `Arc<Frame>`, however many slots hold it),
+    /// in the order they first occur frame-major.
     pub visual: VisualBatch,
+    /// `[frames * B]` (int64): the entry of `visual` at each frame-major slot; `None` when
+    /// every slot holds its own frame.
+    pub visual_rows: Option<Tensor>,
+    /// Set by [`ObsBatch::following`]: what a network that has just encoded an earlier batch's
+    /// frames still has to encode for this one.
+    pub after: Option<Following>,
+}
+
+/// A batch's frames relative to an earlier batch (`next_obs` after `obs`: of each stack of
+/// two, one frame is new), so a network encodes each distinct frame once per update.
+pub struct Following {
+    /// The distinct frames the earlier batch does not hold (`VisualBatch::None` if none).
+    pub visual: VisualBatch,
+    /// `[frames * B]` (int64): each slot's row in `cat(earlier's encoded frames, encoded
+    /// visual)`.
+    pub rows: Tensor,
+}
+
+/// Distinct frames of `obs` in frame-major order of first occurrence, with the observation
+/// each was first seen in, and each frame-major slot's index among them.
+fn distinct_frames<'a>(
+    obs: &[&'a Observation],
+    known: &HashMap<*const Frame, usize>,
+) -> (Vec<(usize, &'a Visual)>, Vec<i64>) {
+    let frames = obs.first().map_or(0, |o| o.frames.len());
+    let mut index: HashMap<*const Frame, usize> = known.clone();
+    let mut distinct = Vec::new();
+    let mut rows = Vec::with_capacity(frames * obs.len());
+    for f in 0..frames {
+        for (i, o) in obs.iter().enumerate() {
+            let frame = &o.frames[f];
+            let row = *index.entry(Arc::as_ptr(frame)).or_insert_with(|| {
+                distinct.push((i, &frame.visual));
+                known.len() + distinct.len() - 1
+            });
+            rows.push(row as i64);
+        }
+    }
+    (distinct, rows)
+}
+
+fn frame_index(obs: &[&Observation]) -> HashMap<*const Frame, usize> {
+    let mut index = HashMap::new();
+    let frames = obs.first().map_or(0, |o| o.frames.len());
+    for f in 0..frames {
+        for o in obs {
+            let n = index.len();
+            index.entry(Arc::as_ptr(&o.frames[f])).or_insert(n);
+        }
+    }
+    index
 }
 
 /// Visual part of an [`ObsBatch`], all stacked frames of all samples, frame-major.
@@ -52,8 +108,42 @@ pub enum ObsBatchError {
 }
 
 impl ObsBatch {
+    /// A batch of flat observations (no visual data): `[B, D]`.
+    pub fn flat(vector: Tensor) -> Self {
+        Self {
+            vector,
+            visual: VisualBatch::None,
+            visual_rows: None,
+            after: None,
+        }
+    }
+
+    /// [`ObsBatch::from_observations`] plus what a network must still encode after it has
+    /// encoded the distinct frames of `earlier` ([`FeatureExtractor::forward_following`]).
+    pub fn following(
+        obs: &[&Observation],
+        earlier: &[&Observation],
+        device: Device,
+    ) -> Result<Self, ObsBatchError> {
+        let mut batch = Self::from_observations(obs, device)?;
+        if matches!(batch.visual, VisualBatch::None) {
+            return Ok(batch);
+        }
+        let (new, rows) = distinct_frames(obs, &frame_index(earlier));
+        batch.after = Some(Following {
+            visual: if new.is_empty() {
+                VisualBatch::None
+            } else {
+                visual_batch(&new, device)?
+            },
+            rows: Tensor::from_slice(&rows).to_device(device),
+        });
+        Ok(batch)
+    }
+
     /// Builds a batch from observations: vectors concatenated newest first, visual data
-    /// frame-major (octree indices built here, on the CPU, then uploaded to `device`).
+    /// frame-major, each distinct frame once (octree indices built here, on the CPU, then
+    /// uploaded to `device`).
     pub fn from_observations(obs: &[&Observation], device: Device) -> Result<Self, ObsBatchError> {
         let first = obs.first().ok_or(ObsBatchError::Empty)?;
         let frames = first.frames.len();
@@ -83,37 +173,49 @@ impl ObsBatch {
         let vector = Tensor::from_slice(&vector)
             .view([obs.len() as i64, (frames * dim) as i64])
             .to_device(device);
-        let visuals: Vec<(usize, &Visual)> = (0..frames)
-            .flat_map(|f| {
-                obs.iter()
-                    .enumerate()
-                    .map(move |(i, o)| (i, &o.frames[f].visual))
-            })
-            .collect();
-        let visual = match &first.frames[0].visual {
-            Visual::None => {
-                if let Some((i, _)) = visuals.iter().find(|(_, v)| !matches!(v, Visual::None)) {
-                    return Err(ObsBatchError::Inconsistent(
-                        *i,
-                        "visual data in a batch without".into(),
-                    ));
-                }
-                VisualBatch::None
-            }
-            Visual::Octree(_) => {
-                let mut trees: Vec<&Octree> = Vec::with_capacity(visuals.len());
-                for (i, v) in &visuals {
-                    match v {
-                        Visual::Octree(t) => trees.push(t),
-                        _ => return Err(ObsBatchError::Inconsistent(*i, "not an octree".into())),
-                    }
-                }
-                VisualBatch::Octree(OctreeBatch::new(&OctreeIndex::build(&trees)?, device))
-            }
-            Visual::Points(_) => points_batch(&visuals, device)?,
-        };
-        Ok(Self { vector, visual })
+        let (visuals, rows) = distinct_frames(obs, &HashMap::new());
+        let visual = visual_batch(&visuals, device)?;
+        let repeats = visuals.len() < rows.len();
+        Ok(Self {
+            vector,
+            visual_rows: (repeats && !matches!(visual, VisualBatch::None))
+                .then(|| Tensor::from_slice(&rows).to_device(device)),
+            visual,
+            after: None,
+        })
     }
+}
+
+/// The visual batch of `visuals` (observation index, frame), of the kind the first one is.
+fn visual_batch(
+    visuals: &[(usize, &Visual)],
+    device: Device,
+) -> Result<VisualBatch, ObsBatchError> {
+    let Some((_, first)) = visuals.first() else {
+        return Ok(VisualBatch::None);
+    };
+    Ok(match first {
+        Visual::None => {
+            if let Some((i, _)) = visuals.iter().find(|(_, v)| !matches!(v, Visual::None)) {
+                return Err(ObsBatchError::Inconsistent(
+                    *i,
+                    "visual data in a batch without".into(),
+                ));
+            }
+            VisualBatch::None
+        }
+        Visual::Octree(_) => {
+            let mut trees: Vec<&Octree> = Vec::with_capacity(visuals.len());
+            for (i, v) in visuals {
+                match v {
+                    Visual::Octree(t) => trees.push(t),
+                    _ => return Err(ObsBatchError::Inconsistent(*i, "not an octree".into())),
+                }
+            }
+            VisualBatch::Octree(OctreeBatch::new(&OctreeIndex::build(&trees)?, device))
+        }
+        Visual::Points(_) => points_batch(visuals, device)?,
+    })
 }
 
 fn points_batch(
@@ -176,6 +278,20 @@ fn points_batch(
 pub trait FeatureExtractor: Send {
     fn features_dim(&self) -> i64;
     fn forward(&self, obs: &ObsBatch) -> Tensor;
+
+    /// [`Self::forward`] and, for a visual extractor, the batch's encoded distinct frames
+    /// (`[distinct, out]`) for a following batch to reuse.
+    fn forward_keeping(&self, obs: &ObsBatch) -> (Tensor, Option<Tensor>) {
+        (self.forward(obs), None)
+    }
+
+    /// The features of a batch built by [`ObsBatch::following`], encoding only the frames the
+    /// earlier batch lacked: `earlier` is that batch's [`Self::forward_keeping`] output, from
+    /// these same weights. As [`Self::forward`] without either.
+    fn forward_following(&self, obs: &ObsBatch, earlier: Option<&Tensor>) -> Tensor {
+        let _ = earlier;
+        self.forward(obs)
+    }
 }
 
 /// A network from the visual part of a batch to `[frames * B, out_dim]` features.
@@ -234,14 +350,40 @@ impl FeatureExtractor for StackedExtractor {
     }
 
     fn forward(&self, obs: &ObsBatch) -> Tensor {
+        self.forward_keeping(obs).0
+    }
+
+    fn forward_keeping(&self, obs: &ObsBatch) -> (Tensor, Option<Tensor>) {
+        let encoded = self.visual.encode(&obs.visual);
+        let slots = match &obs.visual_rows {
+            Some(rows) => encoded.index_select(0, rows),
+            None => encoded.shallow_clone(),
+        };
+        (self.assemble(obs, &slots), Some(encoded))
+    }
+
+    fn forward_following(&self, obs: &ObsBatch, earlier: Option<&Tensor>) -> Tensor {
+        let (Some(after), Some(earlier)) = (&obs.after, earlier) else {
+            return self.forward(obs);
+        };
+        let known = match &after.visual {
+            VisualBatch::None => earlier.shallow_clone(),
+            new => Tensor::cat(&[earlier, &self.visual.encode(new)], 0),
+        };
+        self.assemble(obs, &known.index_select(0, &after.rows))
+    }
+}
+
+impl StackedExtractor {
+    /// `[visual(t), visual(t-1), aux(t), aux(t-1)]` from the encoded frame-major slots.
+    fn assemble(&self, obs: &ObsBatch, slots: &Tensor) -> Tensor {
         let b = obs.vector.size()[0];
         let aux = self
             .aux
             .forward(&obs.vector.view([b, self.frames, PROPRIO_DIM as i64]))
             .relu()
             .view([b, -1]);
-        let v = self.visual.encode(&obs.visual);
-        let v = v
+        let v = slots
             .view([self.frames, b, -1])
             .permute([1, 0, 2])
             .reshape([b, -1]);

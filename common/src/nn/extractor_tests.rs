@@ -280,3 +280,117 @@ fn the_shipped_pointnet_weights_load_frozen_into_the_thesis_configs() {
         }
     }
 }
+
+/// Transitions of one episode as actors send them: obs (t, t-1) and next_obs (t+1, t) share
+/// frames by `Arc`; `deep` copies the same observations with no frame shared.
+fn episode(steps: usize, kind: ExtractorKind) -> (Vec<Observation>, Vec<Observation>) {
+    let frames: Vec<Arc<Frame>> = (0..steps + 2)
+        .map(|t| {
+            Arc::new(Frame {
+                visual: match kind {
+                    ExtractorKind::Octree => Visual::Octree(surface_octree(t as u64)),
+                    _ => Visual::Points(surface_cloud(t as u64, 30 + t, false)),
+                },
+                vector: (0..PROPRIO_DIM)
+                    .map(|k| t as f32 + 0.1 * k as f32)
+                    .collect(),
+            })
+        })
+        .collect();
+    let stack = |t: usize| Observation {
+        frames: vec![frames[t + 1].clone(), frames[t].clone()],
+    };
+    (
+        (0..steps).map(stack).collect(),
+        (1..=steps).map(stack).collect(),
+    )
+}
+
+fn deep(obs: &[Observation]) -> Vec<Observation> {
+    obs.iter()
+        .map(|o| Observation {
+            frames: o.frames.iter().map(|f| Arc::new((**f).clone())).collect(),
+        })
+        .collect()
+}
+
+#[test]
+fn shared_frames_are_encoded_once_with_the_plain_paths_features() {
+    for kind in [ExtractorKind::Octree, ExtractorKind::Pointnet1] {
+        let (_vs, e) = build(kind, false);
+        // Consecutive steps: step t's obs holds frame t, which step t-1's obs also holds.
+        let (obs, next) = episode(6, kind);
+        let shared = batch(&obs);
+        let plain = batch(&deep(&obs));
+        assert!(plain.visual_rows.is_none());
+        let rows = shared.visual_rows.as_ref().expect("repeated frames");
+        assert_eq!(rows.size(), vec![12]);
+        assert_eq!(
+            rows.max().int64_value(&[]),
+            6,
+            "7 distinct frames of 12 slots"
+        );
+        let diff = (e.forward(&shared) - e.forward(&plain))
+            .abs()
+            .max()
+            .double_value(&[]);
+        assert!(diff < 1e-5, "{kind:?}: {diff}");
+
+        // next_obs after obs: only the newest frame is new; the features equal the plain path.
+        let (next_refs, obs_refs): (Vec<_>, Vec<_>) = (next.iter().collect(), obs.iter().collect());
+        let following = ObsBatch::following(&next_refs, &obs_refs, Device::Cpu).unwrap();
+        let after = following.after.as_ref().expect("visual batch");
+        let new = match (&after.visual, kind) {
+            (VisualBatch::Octree(b), _) => b.num_octrees,
+            (VisualBatch::Points { xyz, .. }, _) => xyz.size()[0],
+            (VisualBatch::None, _) => 0,
+        };
+        assert_eq!(
+            new, 1,
+            "{kind:?}: of next's 7 distinct frames only frame 7 is new"
+        );
+        let (_, encoded) = e.forward_keeping(&shared);
+        let reused = e.forward_following(&following, encoded.as_ref());
+        let alone = e.forward(&batch(&deep(&next)));
+        let diff = (reused - &alone).abs().max().double_value(&[]);
+        assert!(diff < 1e-5, "{kind:?}: {diff}");
+        // Without the earlier encoding the batch stands alone.
+        let diff = (e.forward_following(&following, None) - alone)
+            .abs()
+            .max()
+            .double_value(&[]);
+        assert!(diff < 1e-5, "{kind:?}: {diff}");
+    }
+}
+
+#[test]
+fn gradients_through_shared_frames_equal_the_plain_paths() {
+    let (vs, e) = build(ExtractorKind::Octree, false);
+    let (obs, _) = episode(4, ExtractorKind::Octree);
+    let grads = |b: &ObsBatch| {
+        vs.variables().values().for_each(|v| {
+            let mut g = v.grad();
+            if g.defined() {
+                let _ = g.zero_();
+            }
+        });
+        // A loss that weighs the two frames of each stack differently.
+        let f = e.forward(b);
+        let w = Tensor::arange(f.size()[1], (Kind::Float, Device::Cpu)) / 100.0;
+        (f * w).sum(Kind::Float).backward();
+        let mut named: Vec<(String, Tensor)> = vs
+            .variables()
+            .into_iter()
+            .map(|(n, v)| (n, v.grad().copy()))
+            .collect();
+        named.sort_by(|a, b| a.0.cmp(&b.0));
+        named
+    };
+    let shared = grads(&batch(&obs));
+    let plain = grads(&batch(&deep(&obs)));
+    for ((name, a), (_, b)) in shared.iter().zip(&plain) {
+        let scale = b.abs().max().double_value(&[]).max(1e-6);
+        let diff = (a - b).abs().max().double_value(&[]) / scale;
+        assert!(diff < 1e-4, "{name}: relative difference {diff}");
+    }
+}

@@ -153,6 +153,17 @@ impl Actor {
         self.extractor.forward(obs)
     }
 
+    /// [`Self::features`] and the encoded distinct frames ([`FeatureExtractor::forward_keeping`]).
+    pub fn features_keeping(&self, obs: &ObsBatch) -> (Tensor, Option<Tensor>) {
+        self.extractor.forward_keeping(obs)
+    }
+
+    /// The features of a batch that follows one whose frames these weights encoded
+    /// ([`FeatureExtractor::forward_following`]).
+    pub fn features_following(&self, obs: &ObsBatch, earlier: Option<&Tensor>) -> Tensor {
+        self.extractor.forward_following(obs, earlier)
+    }
+
     /// Mean and clamped log-std (`None` for the deterministic head) of the pre-squash Gaussian.
     pub fn mean_log_std(&self, features: &Tensor) -> (Tensor, Option<Tensor>) {
         let latent = self.latent.forward(features);
@@ -372,7 +383,6 @@ impl View for CpuView {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::nn::extractor::VisualBatch;
 
     fn meta(kind: ActorKind) -> PolicyMeta {
         PolicyMeta {
@@ -416,10 +426,7 @@ mod tests {
         tch::manual_seed(4);
         let loaded = Policy::from_safetensors(&bytes, Device::Cpu).unwrap();
         assert_eq!(loaded.meta, policy.meta);
-        let obs = ObsBatch {
-            vector: Tensor::randn([4, 3], (Kind::Float, Device::Cpu)),
-            visual: VisualBatch::None,
-        };
+        let obs = ObsBatch::flat(Tensor::randn([4, 3], (Kind::Float, Device::Cpu)));
         let noise = Tensor::randn([4, 2], (Kind::Float, Device::Cpu));
         assert!(policy.act(&obs, None).equal(&loaded.act(&obs, None)));
         let a = loaded.act(&obs, Some(&noise));
@@ -463,10 +470,7 @@ mod tests {
         let hidden = clean.copy();
         let _ = hidden.narrow(1, 1, 1).fill_(f64::NAN);
         let _ = hidden.narrow(1, 4, 1).fill_(f64::NAN);
-        let obs = |v: &Tensor| ObsBatch {
-            vector: v.shallow_clone(),
-            visual: VisualBatch::None,
-        };
+        let obs = |v: &Tensor| ObsBatch::flat(v.shallow_clone());
         let a = policy.act(&obs(&clean), None);
         assert!(a.isfinite().all().int64_value(&[]) == 1);
         assert!(a.equal(&policy.act(&obs(&hidden), None)));
