@@ -22,6 +22,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .bytes(".")
         // Malformed messages are INVALID_ARGUMENT (proto/src/codec.rs).
         .codec_path("crate::codec::StrictCodec")
+        // The messages alone need no tonic: the services are behind the `grpc` feature.
+        .server_mod_attribute(".", "#[cfg(feature = \"grpc\")]")
+        .client_mod_attribute(".", "#[cfg(feature = \"grpc\")]")
         .compile_fds(fds)?;
     Ok(())
 }

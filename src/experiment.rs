@@ -10,10 +10,10 @@ use std::sync::Mutex;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use common::config::train::TrainConfig;
 use learner::plot::read_column;
 use learner::stats;
 use serde::Serialize;
+use types::config::train::TrainConfig;
 
 use crate::launch::{self, LaunchOptions};
 
@@ -163,7 +163,7 @@ pub fn plan(
                 bail!("two configs map to run id `{}`: rename one", cfg.run.run_id);
             }
             cfg.derive();
-            common::config::Validate::validate(&cfg, "")
+            types::config::Validate::validate(&cfg, "")
                 .map_err(|e| anyhow::anyhow!("config {name}: {e}"))?;
             let dir = cfg.run_dir();
             runs.push(PlannedRun {

@@ -7,9 +7,9 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
-use common::config::train::TrainConfig;
-use common::transport::grpc::GrpcStatusClient;
 use indicatif::{ProgressBar, ProgressStyle};
+use transport::grpc::GrpcStatusClient;
+use types::config::train::TrainConfig;
 
 use crate::interrupt::Interrupt;
 use crate::run_summary;
@@ -165,7 +165,7 @@ pub fn train(mut cfg: TrainConfig, opts: &LaunchOptions) -> Result<RunEnd> {
         (cfg.run.seed, cfg.learner.seed) = (seed, seed);
     }
     cfg.derive();
-    common::config::Validate::validate(&cfg, "").map_err(|e| anyhow::anyhow!("{e}"))?;
+    types::config::Validate::validate(&cfg, "").map_err(|e| anyhow::anyhow!("{e}"))?;
     let run_dir = cfg.run_dir();
     let checkpoints = run_dir.join("checkpoints");
     if !opts.resume && checkpoints.exists() {
@@ -212,8 +212,10 @@ pub fn train(mut cfg: TrainConfig, opts: &LaunchOptions) -> Result<RunEnd> {
         false => bar.println(line),
     };
     say(&header);
-    let client =
-        common::auth::ClientOptions::load(&cfg.replay.auth, Some(common::auth::Role::Operator))?;
+    let client = transport::auth::ClientOptions::load(
+        &cfg.replay.auth,
+        Some(types::config::auth::Role::Operator),
+    )?;
     let mut status = GrpcStatusClient::connect_with(&format!("http://127.0.0.1:{port}"), &client)?;
     let mut last_poll = Instant::now() - Duration::from_secs(5);
     // Without a terminal (a pipe, nohup, CI) the bar is hidden: a progress line every 10 s.

@@ -13,9 +13,10 @@ use std::time::Duration;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
-use common::auth::{AuthConfig, ClientOptions};
-use common::config::train::TrainConfig;
-use common::transport::grpc::{GrpcReplayAdmin, GrpcStatusClient};
+use transport::auth::ClientOptions;
+use transport::grpc::{GrpcReplayAdmin, GrpcStatusClient};
+use types::config::auth::AuthConfig;
+use types::config::train::TrainConfig;
 
 /// The quick preset: a whole run in about 8 minutes on a 2-core machine.
 const QUICK: &str = include_str!("../configs/quick.toml");
@@ -142,7 +143,7 @@ enum Command {
 }
 
 fn main() -> Result<()> {
-    common::logging::init("warn");
+    types::logging::init("warn");
     match Cli::parse().command {
         Command::Train {
             config,
@@ -222,7 +223,7 @@ fn main() -> Result<()> {
             let role = auth
                 .token_file
                 .is_none()
-                .then_some(common::auth::Role::Operator);
+                .then_some(types::config::auth::Role::Operator);
             let opts = ClientOptions::load(&auth, role)?;
             let mut client = GrpcStatusClient::connect_with(&endpoint, &opts)?;
             let mut replay = GrpcReplayAdmin::connect_with(&endpoint, &opts)?;
@@ -270,7 +271,8 @@ fn main() -> Result<()> {
 
 /// `lunar-grasp tokens`: a token file per role; refuses to overwrite one without `force`.
 fn write_tokens(dir: &std::path::Path, roles: &[String], force: bool) -> Result<()> {
-    use common::auth::{Role, Token};
+    use transport::auth::Token;
+    use types::config::auth::Role;
     let roles: Vec<Role> = roles
         .iter()
         .map(|name| {

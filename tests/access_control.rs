@@ -14,17 +14,16 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use common::auth::{ClientOptions, Token};
-use common::transport::grpc::{
+use proto::v1 as pb;
+use support::ReplayProcess;
+use transport::auth::{ClientOptions, Token};
+use transport::grpc::{
     GrpcBatchSource, GrpcReplayAdmin, GrpcStatusClient, GrpcTransitionSink, GrpcWeightsPublisher,
     GrpcWeightsSubscriber,
 };
-use common::transport::synthetic::SyntheticActor;
-use common::transport::{
-    BatchSource, PolicyWeights, TransitionSink, WeightsPublisher, WeightsSubscriber,
-};
-use proto::v1 as pb;
-use support::ReplayProcess;
+use transport::{BatchSource, TransitionSink, WeightsPublisher, WeightsSubscriber};
+use types::policy_export::PolicyWeights;
+use types::synthetic::SyntheticActor;
 
 const SECRET: &str = "test-secret-0123456789abcdef";
 
@@ -120,7 +119,7 @@ fn all_work(ep: &str, opts: &ClientOptions) {
     let w = PolicyWeights {
         version: 1,
         num_timesteps: 7,
-        safetensors: common::transport::synthetic::policy_export(64, 3),
+        safetensors: types::synthetic::policy_export(64, 3),
         curriculum: None,
     };
     publisher.publish(&w).unwrap();
@@ -251,8 +250,8 @@ fn serve_fails(args: &[&str]) -> String {
     let mut child = Command::new(support::replay_binary())
         .arg("serve")
         .args(args)
-        .env_remove(common::auth::TOKEN_ENV)
-        .env_remove(common::auth::TOKEN_FILE_ENV)
+        .env_remove(transport::auth::TOKEN_ENV)
+        .env_remove(transport::auth::TOKEN_FILE_ENV)
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
         .spawn()
@@ -313,7 +312,7 @@ fn open_bind_without_token_and_bad_token_files_fail_at_start() {
 /// anything else is INVALID_ARGUMENT naming the problem, and subscribers never see it.
 #[test]
 fn weights_that_are_not_the_runs_policy_are_refused_and_never_reach_actors() {
-    use common::transport::synthetic::{export_stamp, policy_export};
+    use types::synthetic::{export_stamp, policy_export};
     let service = ReplayProcess::start("weights_integrity", 64);
     let ep = service.endpoint();
     let opts = ClientOptions::default();
@@ -495,7 +494,7 @@ fn call(ep: &str, opts: &ClientOptions, method: &str, version: u64) -> anyhow::R
         "Publish" => GrpcWeightsPublisher::connect_with(ep, opts)?.publish(&PolicyWeights {
             version,
             num_timesteps: 7,
-            safetensors: common::transport::synthetic::policy_export(64, 3),
+            safetensors: types::synthetic::policy_export(64, 3),
             curriculum: None,
         }),
         "Subscribe" => {

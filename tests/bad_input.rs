@@ -8,14 +8,14 @@ mod support;
 
 use std::time::{Duration, Instant};
 
-use common::obs::Transition;
-use common::transport::synthetic::SyntheticActor;
-use common::wire::{self, RejectReason};
 use prost::Message;
 use proto::v1 as pb;
 use support::cases::bad_cases;
 use support::{grpc_frame, replay_client, run_bounded, RawConnection, ReplayProcess, Rng};
 use tonic::transport::Channel;
+use types::obs::Transition;
+use types::synthetic::SyntheticActor;
+use types::wire::{self, RejectReason};
 
 const INSERT: &str = "/lunar_grasp.v1.Replay/Insert";
 const SAMPLE: &str = "/lunar_grasp.v1.Replay/Sample";
@@ -196,7 +196,7 @@ fn garbage_and_truncated_grpc_messages_get_error_status() {
         let valid_weights = pb::PolicyWeights {
             version: 1,
             num_timesteps: 2,
-            safetensors: common::transport::synthetic::policy_export(64, 1).into(),
+            safetensors: types::synthetic::policy_export(64, 1).into(),
             curriculum: None,
         }
         .encode_to_vec();
@@ -356,7 +356,11 @@ fn bad_transitions_are_rejected_by_name_and_nothing_stored_is_lost() {
             };
             assert_eq!(r.index, 0, "{name}");
             assert_eq!(r.reason, *reason as i32, "{name}: {}", r.message);
-            assert_eq!(r.code, wire::reason_code(*reason) as i32, "{name}");
+            assert_eq!(
+                r.code,
+                transport::grpc::reason_code(*reason) as i32,
+                "{name}"
+            );
             assert!(
                 r.message.contains(fragment),
                 "{name}: message {:?} does not name {fragment:?}",

@@ -5,16 +5,16 @@
 
 use std::sync::Arc;
 
-use common::config::train::TrainConfig;
-use common::obs::{
-    Frame, Observation, PointCloud, Stages, Transition, Visual, ACTION_DIM, PROPRIO_DIM, STACK,
-};
-use common::octree::{Octree, Precision, CHANNELS, LEAF_COUNT};
-use common::wire::{self, TransitionDecoder, TransitionEncoder};
 use proptest::prelude::*;
 use proptest::strategy::ValueTree;
 use prost::Message;
 use proto::v1 as pb;
+use types::config::train::TrainConfig;
+use types::obs::{
+    Frame, Observation, PointCloud, Stages, Transition, Visual, ACTION_DIM, PROPRIO_DIM, STACK,
+};
+use types::octree::{Octree, Precision, CHANNELS, LEAF_COUNT};
+use types::wire::{self, TransitionDecoder, TransitionEncoder};
 
 fn config() -> ProptestConfig {
     ProptestConfig {

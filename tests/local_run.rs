@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command};
 use std::time::{Duration, Instant};
 
-use common::transport::grpc::GrpcStatusClient;
+use transport::grpc::GrpcStatusClient;
 
 const CONFIG: &str = r#"
 [run]

@@ -9,11 +9,11 @@ mod support;
 use std::collections::HashMap;
 use std::time::Duration;
 
-use common::auth::ClientOptions;
-use common::transport::grpc::{GrpcBatchSource, GrpcTransitionSink};
-use common::transport::synthetic::SyntheticActor;
-use common::transport::{BatchSource, TransitionSink};
 use support::ReplayProcess;
+use transport::auth::ClientOptions;
+use transport::grpc::{GrpcBatchSource, GrpcTransitionSink};
+use transport::{BatchSource, TransitionSink};
+use types::synthetic::SyntheticActor;
 
 #[test]
 fn batches_through_a_small_frame_cache_are_the_stored_transitions() {

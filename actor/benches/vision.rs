@@ -4,10 +4,10 @@
 use std::time::Duration;
 
 use actor::vision::{synthetic::demo_scene, VisionPipeline};
-use common::config::vision::{Acquisition, ObservationKind, VisionConfig};
 use criterion::{criterion_group, criterion_main, Criterion};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
+use types::config::vision::{Acquisition, ObservationKind, VisionConfig};
 
 fn bench(c: &mut Criterion) {
     let scene = demo_scene(1, 128);

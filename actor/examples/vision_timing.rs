@@ -3,9 +3,9 @@
 //! `cargo run --release -p actor --example vision_timing -- [ITERATIONS]`.
 
 use actor::vision::{synthetic::demo_scene, VisionPipeline};
-use common::config::vision::{Acquisition, NormalMethod, ObservationKind, VisionConfig};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
+use types::config::vision::{Acquisition, NormalMethod, ObservationKind, VisionConfig};
 
 #[repr(C)]
 struct Timespec {
@@ -105,7 +105,7 @@ fn main() {
         let scene = demo_scene(seed, 128);
         for m in 0..9 {
             let cam = pipe.camera_at(m);
-            if let (common::obs::Visual::Octree(t), _) = pipe.observe(&scene, &cam, &mut rng) {
+            if let (types::obs::Visual::Octree(t), _) = pipe.observe(&scene, &cam, &mut rng) {
                 leaves.push(t.len());
                 points.push(pipe.cloud().len());
             }

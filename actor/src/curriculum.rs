@@ -5,10 +5,10 @@
 //! an optional dense reach reward (off in the thesis). In evaluation it judges episodes under
 //! an [`EvalProtocol`].
 
-pub use common::config::env::EvalProtocol;
-use common::config::env::{CurriculumConfig, LiftMode, PersistentSchedule, StageName};
-pub use common::curriculum::SuccessRate;
-use common::obs::Stages;
+pub use types::config::env::EvalProtocol;
+use types::config::env::{CurriculumConfig, LiftMode, PersistentSchedule, StageName};
+pub use types::curriculum::SuccessRate;
+use types::obs::Stages;
 
 /// What the curriculum needs to know about one object after a step.
 #[derive(Clone, Copy, Debug, Default)]

@@ -1,5 +1,5 @@
 //! `actor dataset`: frames labelled with the privileged object state, for pre-training the
-//! perception network ([`common::nn::perception`]). The behaviour mixes the scripted oracle
+//! perception network ([`nets::perception`]). The behaviour mixes the scripted oracle
 //! with action noise of a per-episode scale (approach, descent, grasp and lift states, near
 //! and far from the rocks) and uniform random actions, so the labels cover what a learning
 //! policy visits. With a perception network configured (`observation = "estimated_state"`), a
@@ -9,13 +9,13 @@
 //! the same seed gives the same file.
 
 use anyhow::{bail, Result};
-use common::config::env::EnvConfig;
-use common::config::vision::ObservationKind;
-use common::nn::perception::PerceptionDataset;
-use common::obs::{Visual, ACTION_DIM, PROPRIO_DIM};
+use nets::perception::PerceptionDataset;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
+use types::config::env::EnvConfig;
+use types::config::vision::ObservationKind;
+use types::obs::{Visual, ACTION_DIM, PROPRIO_DIM};
 
 use crate::env::GraspEnv;
 use crate::scripted::ScriptedPolicy;

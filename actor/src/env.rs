@@ -6,19 +6,19 @@
 use std::sync::Arc;
 use std::time::Instant;
 
-use common::config::env::EnvConfig;
-use common::config::vision::ObservationKind;
-use common::config::{ConfigError, Validate};
-use common::nn::perception::ObjectEstimator;
-use common::obs::{
-    Frame, Observation, Stages, Visual, ACTION_DIM, OBJECT_STATE_DIM, OBJECT_STATE_RANGE,
-    PROPRIO_DIM, STACK,
-};
-use common::octree::Octree;
 use nalgebra::Vector3;
+use nets::perception::ObjectEstimator;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
+use types::config::env::EnvConfig;
+use types::config::vision::ObservationKind;
+use types::config::{ConfigError, Validate};
+use types::obs::{
+    Frame, Observation, Stages, Visual, ACTION_DIM, OBJECT_STATE_DIM, OBJECT_STATE_RANGE,
+    PROPRIO_DIM, STACK,
+};
+use types::octree::Octree;
 
 use crate::curriculum::{Curriculum, EvalProtocol, ObjectState};
 use crate::robot::kinematics::{Joints, DOF};

@@ -3,10 +3,10 @@
 //! `observation = "estimated_state"` the perception's errors against the true object state
 //! per stage of the episode, distance to the rock and rock count.
 
-use common::config::vision::ObservationKind;
-use common::obs::{Stages, ACTION_DIM, OBJECT_STATE_DIM, PROPRIO_DIM};
-use common::stats::percentile;
 use serde::Serialize;
+use types::config::vision::ObservationKind;
+use types::obs::{Stages, ACTION_DIM, OBJECT_STATE_DIM, PROPRIO_DIM};
+use types::stats::percentile;
 
 use crate::curriculum::EvalProtocol;
 use crate::env::GraspEnv;
@@ -269,7 +269,7 @@ mod tests {
 
     #[test]
     fn report_names_protocol_and_lift_height() {
-        let mut cfg = common::config::env::EnvConfig::default();
+        let mut cfg = types::config::env::EnvConfig::default();
         cfg.physics.max_episode_steps = 2;
         let mut env = GraspEnv::new(cfg, 0).unwrap();
         let idle = |_: &GraspEnv, _| [0.0; ACTION_DIM];
@@ -296,8 +296,8 @@ mod tests {
     /// and each step's) and are absent with the true state as observation.
     #[test]
     fn perception_errors_cover_every_frame_of_estimated_state_episodes() {
-        use common::config::vision::ObservationKind;
-        let mut cfg = common::config::env::EnvConfig::default();
+        use types::config::vision::ObservationKind;
+        let mut cfg = types::config::env::EnvConfig::default();
         cfg.physics.max_episode_steps = 3;
         cfg.vision.observation = ObservationKind::State;
         let idle = |_: &GraspEnv, _| [0.0; ACTION_DIM];

@@ -8,11 +8,11 @@ use actor::env::GraspEnv;
 use actor::scripted;
 use anyhow::Context;
 use clap::{Parser, Subcommand};
-use common::config::env::{EnvConfig, EvalProtocol};
-use common::config::replay::TransportKind;
-use common::config::train::TrainConfig;
-use common::obs::ACTION_DIM;
 use rand::{Rng, SeedableRng};
+use types::config::env::{EnvConfig, EvalProtocol};
+use types::config::replay::TransportKind;
+use types::config::train::TrainConfig;
+use types::obs::ACTION_DIM;
 
 #[derive(Parser)]
 #[command(version, about = "Headless lunar grasping simulator")]
@@ -197,7 +197,7 @@ fn bench(cfg: EnvConfig, steps: u64, seed: u64, json: bool) -> anyhow::Result<se
 }
 
 fn main() -> anyhow::Result<()> {
-    common::logging::init("info");
+    types::logging::init("info");
     let cli = Cli::parse();
     let train_cfg = load_config(cli.config.as_deref())?;
     let cfg = train_cfg.env.clone();
@@ -210,7 +210,7 @@ fn main() -> anyhow::Result<()> {
             evaluator,
             token_file,
         } => {
-            use common::auth::Role;
+            use types::config::auth::Role;
             let mut auth = train_cfg.replay.auth.clone();
             // An explicit --token-file wins over the role's own token.
             let role = match (&token_file, evaluator) {
@@ -221,7 +221,9 @@ fn main() -> anyhow::Result<()> {
             if token_file.is_some() {
                 auth.token_file = token_file;
             }
-            common::auth::set_client_defaults(common::auth::ClientOptions::load(&auth, role)?);
+            transport::auth::set_client_defaults(transport::auth::ClientOptions::load(
+                &auth, role,
+            )?);
             let conn = actor::run::Connection {
                 transport: transport.unwrap_or(train_cfg.replay.transport),
                 endpoint: endpoint.unwrap_or_else(|| train_cfg.replay.endpoint.clone()),
@@ -249,7 +251,7 @@ fn main() -> anyhow::Result<()> {
             tch::set_num_threads(1);
             let mut acting = match checkpoint.filter(|_| !random) {
                 Some(c) => actor::run::ActingPolicy::from_policy(
-                    common::nn::policy::Policy::load(&c, tch::Device::Cpu)?,
+                    nets::policy::Policy::load(&c, tch::Device::Cpu)?,
                     seed,
                 ),
                 None => actor::run::ActingPolicy::new(seed, 0.0),
@@ -276,7 +278,7 @@ fn main() -> anyhow::Result<()> {
             json,
         } => {
             if perceived
-                && cfg.vision.observation != common::config::vision::ObservationKind::EstimatedState
+                && cfg.vision.observation != types::config::vision::ObservationKind::EstimatedState
             {
                 anyhow::bail!("--perceived needs env.vision.observation = \"estimated_state\"");
             }

@@ -7,18 +7,19 @@
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
-use common::config::replay::TransportKind;
-use common::config::train::TrainConfig;
-use common::nn::extractor::ObsBatch;
-use common::nn::policy::Policy;
-use common::obs::{Observation, Transition, ACTION_DIM, DEMO_POLICY_VERSION};
-use common::transport::grpc::{GrpcTransitionSink, GrpcWeightsSubscriber};
-use common::transport::shm::{ShmOptions, ShmTransitionSink, ShmWeightsSubscriber};
-use common::transport::{PolicyWeights, TransitionSink, WeightsSubscriber};
+use nets::extractor::ObsBatch;
+use nets::policy::Policy;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal, StandardNormal};
 use tch::{Device, Tensor};
+use transport::grpc::{GrpcTransitionSink, GrpcWeightsSubscriber};
+use transport::shm::{ShmOptions, ShmTransitionSink, ShmWeightsSubscriber};
+use transport::{TransitionSink, WeightsSubscriber};
+use types::config::replay::TransportKind;
+use types::config::train::TrainConfig;
+use types::obs::{Observation, Transition, ACTION_DIM, DEMO_POLICY_VERSION};
+use types::policy_export::PolicyWeights;
 
 use crate::curriculum::EvalProtocol;
 use crate::env::GraspEnv;
@@ -308,8 +309,8 @@ pub fn evaluate_loop(
     conn: &Connection,
     stop: &std::sync::atomic::AtomicBool,
 ) -> Result<()> {
-    use common::transport::grpc::GrpcStatusClient;
     use proto::v1 as pb;
+    use transport::grpc::GrpcStatusClient;
     tch::set_num_threads(1);
     let id = u32::MAX;
     let mut env =

@@ -1,8 +1,8 @@
 //! A scripted grasping policy with privileged state (true rock and TCP positions): above the
 //! nearest rock, descend, close, lift. It proves that grasping and lifting work in the physics.
 
-use common::obs::{ACTION_DIM, PROPRIO_DIM};
 use nalgebra::Vector3;
+use types::obs::{ACTION_DIM, PROPRIO_DIM};
 
 use crate::curriculum::EvalProtocol;
 use crate::env::GraspEnv;

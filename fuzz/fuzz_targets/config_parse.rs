@@ -2,7 +2,7 @@
 //! serialises to TOML that parses back to the same config.
 #![no_main]
 
-use common::config::train::TrainConfig;
+use types::config::train::TrainConfig;
 use libfuzzer_sys::fuzz_target;
 
 fuzz_target!(|text: &str| {

@@ -2,7 +2,7 @@
 //! tree that re-encodes to exactly the same bytes.
 #![no_main]
 
-use common::octree::{Octree, Precision};
+use types::octree::{Octree, Precision};
 use libfuzzer_sys::fuzz_target;
 
 fuzz_target!(|data: &[u8]| {

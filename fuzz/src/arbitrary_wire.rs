@@ -3,8 +3,8 @@
 
 use arbitrary::{Result, Unstructured};
 use bytes::Bytes;
-use common::obs::{ACTION_DIM, PROPRIO_DIM, STACK};
-use common::octree::{CHANNELS, LEAF_COUNT};
+use types::obs::{ACTION_DIM, PROPRIO_DIM, STACK};
+use types::octree::{CHANNELS, LEAF_COUNT};
 use proto::v1 as pb;
 
 /// Up to 6 transitions of up to 3 actors; often a continuation of the previous one

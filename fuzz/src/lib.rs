@@ -4,8 +4,8 @@
 pub mod arbitrary_wire;
 
 
-use common::obs::STACK;
-use common::wire::{self, RejectReason, TransitionDecoder};
+use types::obs::STACK;
+use types::wire::{self, RejectReason, TransitionDecoder};
 use prost::Message;
 use proto::v1 as pb;
 
@@ -53,7 +53,7 @@ pub fn check_transitions(transitions: &[pb::Transition]) {
 
 /// An accepted transition has full stacks of finite values and round-trips through the
 /// full encoding, the de-duplicating encoder and a sampled batch.
-fn check_accepted(t: &common::obs::Transition) {
+fn check_accepted(t: &types::obs::Transition) {
     assert_eq!(t.obs.frames.len(), STACK);
     assert_eq!(t.next_obs.frames.len(), STACK);
     assert!(t.action.iter().all(|v| v.is_finite()) && t.reward.is_finite());

@@ -2,14 +2,14 @@
 //! counters) and the training round that feeds batches to the algorithm's update.
 
 use anyhow::{Context, Result};
-use common::config::learner::{Algo, LearnerConfig};
-use common::nn::extractor::ObsBatch;
-use common::nn::policy::{
+use nets::extractor::ObsBatch;
+use nets::policy::{
     export_policy, Actor, ActorKind, ExtractorSpec, Policy, PolicyMeta, EXPORT_FORMAT,
 };
-use common::transport::BatchSource;
 use serde::Serialize;
 use tch::{nn, Device, Kind, Tensor};
+use transport::BatchSource;
+use types::config::learner::{Algo, LearnerConfig};
 
 use crate::adam::Adam;
 use crate::batch::{collate, scalar, Batch, NoiseRng};
@@ -94,7 +94,7 @@ impl Agent {
         action_dim: i64,
         device: Device,
     ) -> Result<Self> {
-        use common::config::Validate;
+        use types::config::Validate;
         cfg.validate("learner")?;
         anyhow::ensure!(
             critic_extractor.is_none() || !cfg.share_features_extractor,

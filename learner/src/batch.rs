@@ -1,13 +1,13 @@
 //! Sampled transitions as tensors, and the seeded noise generator of the updates.
 
 use anyhow::{bail, Result};
-use common::nn::extractor::ObsBatch;
-use common::obs::{Observation, Transition, DEMO_POLICY_VERSION};
+use nets::extractor::ObsBatch;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 use tch::{Device, Tensor};
+use types::obs::{Observation, Transition, DEMO_POLICY_VERSION};
 
 /// A training batch: `actions` [B, A], `rewards`, `terminated` and `demo` [B, 1] (float 0/1;
 /// `demo`: the scripted oracle chose the action).
@@ -132,8 +132,8 @@ pub fn scalar(t: &Tensor) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use common::obs::{Frame, Visual};
     use std::sync::Arc;
+    use types::obs::{Frame, Visual};
 
     fn transition(v: f32, terminated: bool) -> Transition {
         let f = |x: f32| {

@@ -5,13 +5,13 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::Result;
-use common::config::learner::{LearnerConfig, LrSchedule};
-use common::nn::policy::ExtractorSpec;
-use common::obs::{Frame, Observation, Transition, Visual, ACTION_DIM};
+use nets::policy::ExtractorSpec;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 use tch::Device;
+use types::config::learner::{LearnerConfig, LrSchedule};
+use types::obs::{Frame, Observation, Transition, Visual, ACTION_DIM};
 
 use crate::agent::Agent;
 use crate::buffer::ReplayBuffer;

@@ -2,10 +2,10 @@
 //! (SB3's `ReplayBuffer`). Serves Pendulum, the benchmark and tests through [`BatchSource`].
 
 use anyhow::{bail, Result};
-use common::obs::Transition;
-use common::transport::BatchSource;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use transport::BatchSource;
+use types::obs::Transition;
 
 #[derive(Clone, Debug)]
 pub struct ReplayBuffer {
@@ -61,8 +61,8 @@ impl BatchSource for ReplayBuffer {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use common::obs::{Frame, Observation, Visual};
     use std::sync::Arc;
+    use types::obs::{Frame, Observation, Visual};
 
     fn t(reward: f32) -> Transition {
         let obs = Observation::after_reset(

@@ -6,10 +6,10 @@ use std::collections::HashMap;
 use std::path::Path;
 
 use anyhow::{bail, Context, Result};
-use common::config::learner::LearnerConfig;
-use common::nn::policy::{read_tensors, write_tensors, ExtractorSpec, PolicyMeta};
+use nets::policy::{read_tensors, write_tensors, ExtractorSpec, PolicyMeta};
 use serde::{Deserialize, Serialize};
 use tch::{nn, Device, Tensor};
+use types::config::learner::LearnerConfig;
 
 use crate::agent::Agent;
 use crate::batch::{NoiseRng, RngState};

@@ -1,8 +1,8 @@
 //! Pieces every algorithm shares: the critic ensemble and the Polyak update.
 
 use anyhow::Result;
-use common::nn::extractor::{FeatureExtractor, ObsBatch};
-use common::nn::policy::{build_extractor, ExtractorSpec};
+use nets::extractor::{FeatureExtractor, ObsBatch};
+use nets::policy::{build_extractor, ExtractorSpec};
 use tch::nn;
 use tch::Tensor;
 

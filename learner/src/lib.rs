@@ -17,6 +17,7 @@ mod omp;
 pub mod pendulum;
 pub mod perception;
 pub mod plot;
+pub mod pointnet_pretrain;
 pub mod sac;
 mod simd;
 pub mod stats;

@@ -4,11 +4,11 @@ use anyhow::{bail, Result};
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 
-use common::config::learner::Algo;
-use common::config::replay::TransportKind;
-use common::config::train::TrainConfig;
 use learner::{bench, pendulum};
 use tch::Device;
+use types::config::learner::Algo;
+use types::config::replay::TransportKind;
+use types::config::train::TrainConfig;
 
 #[derive(Parser)]
 #[command(about = "TQC / SAC / TD3 learner on libtorch")]
@@ -162,7 +162,7 @@ fn parse_device(s: &str) -> Result<Device> {
 
 fn main() -> Result<()> {
     learner::malloc::keep_freed_memory();
-    common::logging::init("info");
+    types::logging::init("info");
     let cli = Cli::parse();
     let device = parse_device(&cli.device)?;
     tch::set_num_threads(cli.threads);
@@ -233,7 +233,7 @@ fn main() -> Result<()> {
             seed,
             json,
         } => {
-            use common::nn::pointnet_pretrain::{pretrain_pointnet, PretrainConfig};
+            use learner::pointnet_pretrain::{pretrain_pointnet, PretrainConfig};
             let cfg = PretrainConfig {
                 colour,
                 steps,
@@ -247,7 +247,7 @@ fn main() -> Result<()> {
             let report = serde_json::json!({
                 "out": out.display().to_string(), "steps": steps, "seed": seed, "colour": colour,
                 "initial_loss": r.initial_loss, "final_loss": r.final_loss,
-                "test_accuracy": r.test_accuracy, "chance": 1.0 / common::nn::pointnet_pretrain::SHAPE_CLASSES as f64,
+                "test_accuracy": r.test_accuracy, "chance": 1.0 / learner::pointnet_pretrain::SHAPE_CLASSES as f64,
                 "wall_seconds": t.elapsed().as_secs_f64(),
             });
             if json {
@@ -259,7 +259,7 @@ fn main() -> Result<()> {
                     r.initial_loss,
                     r.final_loss,
                     r.test_accuracy,
-                    1.0 / common::nn::pointnet_pretrain::SHAPE_CLASSES as f64,
+                    1.0 / learner::pointnet_pretrain::SHAPE_CLASSES as f64,
                     t.elapsed().as_secs_f64()
                 );
             }
@@ -273,7 +273,7 @@ fn main() -> Result<()> {
             seed,
         } => {
             let t = std::time::Instant::now();
-            let frames = common::nn::perception::PerceptionDataset::load(&data)?;
+            let frames = nets::perception::PerceptionDataset::load(&data)?;
             let cfg = learner::perception::PerceptionTraining {
                 steps,
                 batch,
@@ -289,7 +289,7 @@ fn main() -> Result<()> {
             println!("{v}");
         }
         Command::EvalPerception { weights, data } => {
-            let frames = common::nn::perception::PerceptionDataset::load(&data)?;
+            let frames = nets::perception::PerceptionDataset::load(&data)?;
             let report = learner::perception::evaluate_weights(&weights, &frames)?;
             println!("{}", serde_json::to_value(&report)?);
         }

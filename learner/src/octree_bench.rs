@@ -10,14 +10,14 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::Context;
-use common::config::extractor::ExtractorConfig;
-use common::nn::extractor::{build_extractor, ObsBatch, VisualBatch};
-use common::nn::octree_index::OctreeIndex;
-use common::nn::synthetic::surface_octree;
-use common::obs::{Frame, Observation, Visual, PROPRIO_DIM, STACK};
-use common::octree::{Octree, DEPTH, FEATURES, FULL_DEPTH};
+use nets::extractor::{build_extractor, ObsBatch, VisualBatch};
+use nets::octree_index::OctreeIndex;
+use nets::synthetic::surface_octree;
 use serde_json::json;
 use tch::{nn, Device, Kind};
+use types::config::extractor::ExtractorConfig;
+use types::obs::{Frame, Observation, Visual, PROPRIO_DIM, STACK};
+use types::octree::{Octree, DEPTH, FEATURES, FULL_DEPTH};
 
 /// Observations in a training batch (thesis Table 5.1).
 pub const BATCH: usize = 64;
@@ -235,9 +235,9 @@ pub fn run_with(device: Device, size: BenchSize) -> anyhow::Result<serde_json::V
 pub fn octree_steps_per_sec(device: Device, steps: usize) -> anyhow::Result<f64> {
     use crate::agent::Agent;
     use crate::buffer::ReplayBuffer;
-    use common::config::learner::LearnerConfig;
-    use common::nn::policy::ExtractorSpec;
-    use common::obs::{Stages, Transition, ACTION_DIM};
+    use nets::policy::ExtractorSpec;
+    use types::config::learner::LearnerConfig;
+    use types::obs::{Stages, Transition, ACTION_DIM};
 
     // One frame per environment step, as actors send them: a transition's obs holds frames
     // (t, t-1) and its next_obs (t+1, t), so a batch of 64 has about 192 distinct frames.

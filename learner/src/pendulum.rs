@@ -6,15 +6,15 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::Result;
-use common::config::learner::{Algo, LearnerConfig, LrSchedule, TrainFreqUnit};
-use common::nn::extractor::ObsBatch;
-use common::nn::policy::ExtractorSpec;
-use common::obs::{Frame, Observation, Transition, Visual, ACTION_DIM};
+use nets::extractor::ObsBatch;
+use nets::policy::ExtractorSpec;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 use tch::{Device, Tensor};
 use tracing::info;
+use types::config::learner::{Algo, LearnerConfig, LrSchedule, TrainFreqUnit};
+use types::obs::{Frame, Observation, Transition, Visual, ACTION_DIM};
 
 use crate::agent::{Agent, TrainStats};
 use crate::batch::NoiseRng;
@@ -127,7 +127,7 @@ pub fn zoo_config(algo: Algo, seed: u64, total_timesteps: u64) -> LearnerConfig 
     };
     match algo {
         Algo::Tqc => LearnerConfig {
-            tqc: common::config::learner::TqcConfig {
+            tqc: types::config::learner::TqcConfig {
                 n_quantiles: 25,
                 top_quantiles_to_drop_per_net: 2,
             },

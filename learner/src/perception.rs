@@ -6,14 +6,14 @@
 use std::path::Path;
 
 use anyhow::{ensure, Result};
-use common::nn::perception::{ObjectEstimator, PerceptionBatch, PerceptionDataset};
-use common::obs::{OBJECT_STATE_DIM, PROPRIO_DIM};
+use nets::perception::{ObjectEstimator, PerceptionBatch, PerceptionDataset};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 use tch::nn::OptimizerConfig;
 use tch::{Device, Kind, Reduction, Tensor};
+use types::obs::{OBJECT_STATE_DIM, PROPRIO_DIM};
 
 #[derive(Clone, Debug)]
 pub struct PerceptionTraining {
@@ -185,7 +185,7 @@ fn evaluate(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use common::octree::Octree;
+    use types::octree::Octree;
 
     /// A single-voxel "rock" at key `k` on a fixed floor; the label is a function of `k`,
     /// so a working loop must fit it far better than the mean.
@@ -203,7 +203,7 @@ mod tests {
                 .iter()
                 .map(|_| [unit, unit, unit, 0.0, 0.5, 0.5, 0.5])
                 .collect();
-            let c = common::nn::perception::voxel_centre(k);
+            let c = nets::perception::voxel_centre(k);
             d.push(
                 Octree { keys, features },
                 &[0.0; PROPRIO_DIM],

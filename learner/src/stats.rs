@@ -25,7 +25,7 @@ pub fn sample_std(x: &[f64]) -> f64 {
     sample_variance(x).sqrt()
 }
 
-pub use common::stats::percentile;
+pub use types::stats::percentile;
 
 /// 95% confidence interval of the mean from Student's t: mean ± t(0.975, n − 1) · s / √n.
 /// NaN bounds for fewer than 2 values.

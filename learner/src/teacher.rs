@@ -8,8 +8,8 @@
 use std::path::Path;
 
 use anyhow::{ensure, Context, Result};
-use common::nn::extractor::ObsBatch;
-use common::nn::policy::{Actor, Policy};
+use nets::extractor::ObsBatch;
+use nets::policy::{Actor, Policy};
 use tch::{Device, Kind, Tensor};
 
 /// A frozen policy export and the columns of the observation vector it reads.
@@ -64,7 +64,7 @@ pub fn imitation_loss(student: &Actor, features: &Tensor, teacher_actions: &Tens
 #[cfg(test)]
 mod tests {
     use super::*;
-    use common::nn::policy::{ActorKind, ExtractorSpec, PolicyMeta, EXPORT_FORMAT};
+    use nets::policy::{ActorKind, ExtractorSpec, PolicyMeta, EXPORT_FORMAT};
 
     fn policy(inputs: i64) -> Policy {
         Policy::new(

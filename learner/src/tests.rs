@@ -1,8 +1,8 @@
 //! Cross-module tests: seeded determinism and exact checkpoint resumption.
 
-use common::config::learner::{Algo, LearnerConfig};
-use common::nn::policy::ExtractorSpec;
+use nets::policy::ExtractorSpec;
 use tch::{nn, Device, Tensor};
+use types::config::learner::{Algo, LearnerConfig};
 
 use crate::agent::Agent;
 use crate::bench::random_transitions;
@@ -158,7 +158,7 @@ fn separate_critic_extractor_is_wired() {
 /// only the first 4; training runs and a checkpoint brings the same agent back.
 #[test]
 fn asymmetric_critic_reads_what_the_actor_does_not() {
-    use common::nn::extractor::ObsBatch;
+    use nets::extractor::ObsBatch;
     let cfg = LearnerConfig {
         share_features_extractor: false,
         net_arch: vec![16],
@@ -223,7 +223,7 @@ fn asymmetric_critic_reads_what_the_actor_does_not() {
 /// extractor reads other columns; during `critic_warmup_steps` only the critics move.
 #[test]
 fn warm_start_copies_the_policy_and_critic_warmup_holds_it() {
-    use common::nn::policy::Policy;
+    use nets::policy::Policy;
     let cfg = LearnerConfig {
         share_features_extractor: false,
         net_arch: vec![16],
@@ -284,7 +284,7 @@ fn warm_start_copies_the_policy_and_critic_warmup_holds_it() {
 #[test]
 fn teacher_labels_are_fitted_by_dagger_and_filtered_by_kickstarting() {
     use crate::teacher::Teacher;
-    use common::nn::policy::{ActorKind, Policy, PolicyMeta, EXPORT_FORMAT};
+    use nets::policy::{ActorKind, Policy, PolicyMeta, EXPORT_FORMAT};
     let teacher = || {
         tch::manual_seed(5);
         let meta = PolicyMeta {
@@ -376,10 +376,10 @@ fn td3_updates_the_actor_every_second_step() {
 /// observation (`ObsBatch::following`) moves every weight as the plain update does.
 #[test]
 fn octree_update_reusing_the_obs_frames_matches_the_plain_update() {
-    use common::config::extractor::ExtractorConfig;
-    use common::nn::synthetic::surface_octree;
-    use common::obs::{Frame, Observation, Transition, Visual, ACTION_DIM, PROPRIO_DIM, STACK};
+    use nets::synthetic::surface_octree;
     use std::sync::Arc;
+    use types::config::extractor::ExtractorConfig;
+    use types::obs::{Frame, Observation, Transition, Visual, ACTION_DIM, PROPRIO_DIM, STACK};
 
     let frames: Vec<Arc<Frame>> = (0..6u64)
         .map(|t| {

@@ -314,15 +314,12 @@ mod tests {
     fn q_filtered_bc_on_hand_computed_values() {
         let t = |v: &[f32], cols: i64| Tensor::from_slice(v).view([-1, cols]);
         let batch = Batch {
-            obs: common::nn::extractor::ObsBatch::flat(Tensor::zeros(
-                [3, 1],
-                (Kind::Float, Device::Cpu),
-            )),
+            obs: nets::extractor::ObsBatch::flat(Tensor::zeros([3, 1], (Kind::Float, Device::Cpu))),
             actions: t(&[1.0, 0.0, 0.0, 1.0, 0.5, 0.5], 2),
             rewards: t(&[0.0; 3], 1),
             terminated: t(&[0.0; 3], 1),
             demo: t(&[1.0, 1.0, 0.0], 1),
-            next_obs: common::nn::extractor::ObsBatch::flat(Tensor::zeros(
+            next_obs: nets::extractor::ObsBatch::flat(Tensor::zeros(
                 [3, 1],
                 (Kind::Float, Device::Cpu),
             )),

@@ -9,17 +9,16 @@ use std::sync::Arc;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use anyhow::{Context, Result};
-use common::config::replay::TransportKind;
-use common::config::train::TrainConfig;
-use common::nn::policy::{ExtractorSpec, Policy};
-use common::obs::{ACTION_DIM, PROPRIO_DIM, STACK};
-use common::transport::grpc::{
-    GrpcBatchSource, GrpcReplayAdmin, GrpcStatusClient, GrpcWeightsPublisher,
-};
-use common::transport::shm::{ShmBatchSource, ShmOptions, ShmWeightsPublisher};
-use common::transport::{BatchSource, FanoutPublisher, PolicyWeights, WeightsPublisher};
+use nets::policy::{ExtractorSpec, Policy};
 use proto::v1 as pb;
 use tch::Device;
+use transport::grpc::{GrpcBatchSource, GrpcReplayAdmin, GrpcStatusClient, GrpcWeightsPublisher};
+use transport::shm::{ShmBatchSource, ShmOptions, ShmWeightsPublisher};
+use transport::{BatchSource, FanoutPublisher, WeightsPublisher};
+use types::config::replay::TransportKind;
+use types::config::train::TrainConfig;
+use types::obs::{ACTION_DIM, PROPRIO_DIM, STACK};
+use types::policy_export::PolicyWeights;
 
 use crate::agent::{Agent, TrainStats};
 use crate::checkpoint::{self, Progress};
@@ -55,7 +54,7 @@ fn unix_ms() -> u64 {
 /// The extractor the run's config names. With `env.vision.privileged_critic`, the policy's
 /// flat extractor selects each frame's vector without its privileged tail.
 pub fn extractor_spec(cfg: &TrainConfig) -> Result<ExtractorSpec> {
-    use common::config::extractor::ExtractorKind;
+    use types::config::extractor::ExtractorKind;
     let vision = &cfg.env.vision;
     let frame = vision.frame_vector_dim() as i64;
     let vector_dim = STACK as i64 * frame;
@@ -116,9 +115,9 @@ fn connect(
     endpoint: &str,
     stop: &Arc<AtomicBool>,
 ) -> Result<Option<Endpoints>> {
-    common::auth::set_client_defaults(common::auth::ClientOptions::load(
+    transport::auth::set_client_defaults(transport::auth::ClientOptions::load(
         &cfg.replay.auth,
-        Some(common::auth::Role::Learner),
+        Some(types::config::auth::Role::Learner),
     )?);
     let mut admin = GrpcReplayAdmin::connect(endpoint)?;
     let ready = admin
@@ -389,7 +388,7 @@ fn publish_weights(
         curriculum: stats
             .curriculum
             .as_ref()
-            .map(common::curriculum::SuccessRate::from_proto),
+            .map(types::curriculum::SuccessRate::from_proto),
     };
     match publisher.publish(&w) {
         Ok(()) => tracing::debug!(version, "published weights"),
@@ -488,7 +487,7 @@ pub fn train(
             let step = match agent.train(ends.source.as_mut(), 1, stats.total_inserted) {
                 Ok(step) => step,
                 // SIGTERM while waiting for a batch: stop here and write the checkpoint.
-                Err(e) if e.is::<common::transport::Stopped>() => break 'training,
+                Err(e) if e.is::<transport::Stopped>() => break 'training,
                 Err(e) => return Err(e),
             };
             window.add(&step);

@@ -7,15 +7,15 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::Result;
-use common::config::replay::{ReplayConfig, TransportKind};
-use common::obs::Transition;
-use common::transport::grpc::{GrpcBatchSource, GrpcTransitionSink};
-use common::transport::shm::{ShmBatchSource, ShmOptions, ShmTransitionSink};
-use common::transport::synthetic::SyntheticActor;
-use common::transport::{BatchSource, TransitionSink};
-use common::wire::{encode_transition, TransitionEncoder};
 use prost::Message;
 use serde::Serialize;
+use transport::grpc::{GrpcBatchSource, GrpcTransitionSink};
+use transport::shm::{ShmBatchSource, ShmOptions, ShmTransitionSink};
+use transport::{BatchSource, TransitionSink};
+use types::config::replay::{ReplayConfig, TransportKind};
+use types::obs::Transition;
+use types::synthetic::SyntheticActor;
+use types::wire::{encode_transition, TransitionEncoder};
 
 use crate::procfs::rss_mb;
 
@@ -169,7 +169,7 @@ pub fn run(args: &BenchArgs) -> Result<BenchReport> {
             // The first batch waits for min_size_to_sample; time from then on.
             source
                 .sample(n)
-                .map_err(|e| match e.is::<common::transport::Stopped>() {
+                .map_err(|e| match e.is::<transport::Stopped>() {
                     true => anyhow::anyhow!(
                         "the table never held the {min_size} transitions sampling needs within \
                      the run: raise --seconds or --actor-rate"

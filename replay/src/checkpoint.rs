@@ -10,9 +10,9 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use common::obs::{Frame, Observation, PointCloud, Stages, Transition, Visual, ACTION_DIM};
-use common::octree::{Octree, CHANNELS};
 use serde::{Deserialize, Serialize};
+use types::obs::{Frame, Observation, PointCloud, Stages, Transition, Visual, ACTION_DIM};
+use types::octree::{Octree, CHANNELS};
 
 use crate::core::Core;
 
@@ -387,7 +387,7 @@ pub fn restore(core: &Core, dir: &Path) -> Result<Option<(u64, f64)>> {
     inner
         .limiter
         .restore(meta.inserts, meta.deletes, meta.samples, meta.episodes);
-    inner.episodes.success_rate = common::curriculum::SuccessRate {
+    inner.episodes.success_rate = types::curriculum::SuccessRate {
         episodes: meta.success_episodes,
         value: meta.success_rate,
     };

@@ -7,10 +7,10 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
-use common::config::replay::ReplayConfig;
-use common::obs::Transition;
-use common::wire::{self, RejectReason, WireError};
 use proto::v1 as pb;
+use types::config::replay::ReplayConfig;
+use types::obs::Transition;
+use types::wire::{self, RejectReason, WireError};
 
 use crate::limiter::RateLimiter;
 use crate::recent::RecentKeys;
@@ -145,8 +145,8 @@ pub struct Core {
     prefetched: Mutex<VecDeque<Cut>>,
     prefetch_changed: Condvar,
     shutdown: AtomicBool,
-    /// Requests the access control refused (counted by `common::auth::ServerAuth`).
-    pub auth_refusals: Arc<common::auth::server::Refusals>,
+    /// Requests the access control refused (counted by `transport::auth::ServerAuth`).
+    pub auth_refusals: Arc<transport::auth::server::Refusals>,
 }
 
 pub const MAX_BATCH: usize = 65_536;
@@ -338,7 +338,7 @@ impl Core {
                         // Stored on receipt (iceoryx2, tests); gRPC streams note arrivals themselves.
                         a.last_seen_unix_ms = now_ms;
                     }
-                    if header.policy_version != common::obs::DEMO_POLICY_VERSION {
+                    if header.policy_version != types::obs::DEMO_POLICY_VERSION {
                         a.last_policy_version = header.policy_version;
                     }
                     if a.host.is_empty() && !host.is_empty() {
@@ -561,7 +561,7 @@ impl Core {
             last_checkpoint: inner.last_checkpoint.clone(),
             episodes: Some(inner.episodes.summary()),
             auth_refused: self.auth_refusals.unauthenticated.load(Ordering::Relaxed),
-            permission_denied: common::auth::Role::ALL
+            permission_denied: types::config::auth::Role::ALL
                 .iter()
                 .map(|r| (r.name().to_string(), self.auth_refusals.denied(*r)))
                 .collect(),
@@ -575,7 +575,7 @@ fn rejection(index: usize, e: &WireError) -> pb::Rejection {
     pb::Rejection {
         index: index as u32,
         reason: e.reason as i32,
-        code: e.code() as i32,
+        code: transport::grpc::reason_code(e.reason) as i32,
         message: e.message.clone(),
     }
 }

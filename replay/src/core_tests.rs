@@ -1,6 +1,6 @@
 use super::*;
-use common::transport::synthetic::SyntheticActor;
-use common::wire::TransitionEncoder;
+use types::synthetic::SyntheticActor;
+use types::wire::TransitionEncoder;
 
 fn config(min: u64, spi: f64, eb: f64) -> ReplayConfig {
     ReplayConfig {
@@ -176,7 +176,7 @@ fn resent_transitions_are_acknowledged_once_stored_even_across_a_restore() {
     let core = Core::new(config(1, 0.0, 0.0));
     let mut actor = SyntheticActor::new(3, 5, 8, 6);
     let sent: Vec<_> = (0..10).map(|_| actor.next_transition()).collect();
-    let full = |ts: &[common::obs::Transition], seq| pb::InsertRequest {
+    let full = |ts: &[types::obs::Transition], seq| pb::InsertRequest {
         seq,
         transitions: ts
             .iter()

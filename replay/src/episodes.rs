@@ -4,10 +4,10 @@
 
 use std::collections::{HashMap, VecDeque};
 
-use common::curriculum::SuccessRate;
-use common::obs::Stages;
-use common::wire::TransitionHeader;
 use proto::v1 as pb;
+use types::curriculum::SuccessRate;
+use types::obs::Stages;
+use types::wire::TransitionHeader;
 
 /// Finished episodes averaged over (SB3's `stats_window_size`).
 pub const WINDOW: usize = 100;

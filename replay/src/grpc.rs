@@ -13,8 +13,9 @@ use tokio_stream::wrappers::ReceiverStream;
 use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status, Streaming};
 
-use common::auth::{AuthConfig, Credential, ServerAuth};
-use common::policy_export::PolicyLayout;
+use transport::auth::{Credential, ServerAuth};
+use types::config::auth::AuthConfig;
+use types::policy_export::PolicyLayout;
 
 use crate::core::{Core, SampleError};
 
@@ -39,7 +40,7 @@ fn timeout_of(ms: u32) -> Option<Duration> {
 
 /// Requests a stream holds received and not stored yet (our clients keep at most
 /// `INSERT_WINDOW` transitions, so at most as many requests, unacknowledged).
-const MAX_QUEUED_REQUESTS: usize = common::transport::grpc::INSERT_WINDOW;
+const MAX_QUEUED_REQUESTS: usize = transport::grpc::INSERT_WINDOW;
 
 /// One insert stream. The reader keeps polling the connection while requests wait for the rate
 /// limiter, so a peer that goes away, or is found cut off by keepalive, closes its stream (and
@@ -374,7 +375,7 @@ impl Security {
         Ok(Self {
             credentials: Credential::load_all(cfg)?,
             rotation_overlap: Duration::from_secs(cfg.rotation_overlap_s),
-            tls: common::auth::tls::server_config(cfg)?,
+            tls: transport::auth::tls::server_config(cfg)?,
         })
     }
 }
@@ -390,7 +391,7 @@ pub async fn serve(
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
     let security = Security::load(&core.config.auth)?;
-    common::auth::check_bind(&listener.local_addr()?, &security.credentials)?;
+    transport::auth::check_bind(&listener.local_addr()?, &security.credentials)?;
     let served = router(core, checkpoint_dir, security).await?;
     serve_router(served.router, listener, shutdown).await
 }
@@ -420,7 +421,7 @@ pub async fn router(
     checkpoint_dir: Option<PathBuf>,
     security: Security,
 ) -> anyhow::Result<Served> {
-    use common::transport::grpc::{CONNECTION_WINDOW, MAX_FRAME_BYTES, STREAM_WINDOW};
+    use transport::grpc::{CONNECTION_WINDOW, MAX_FRAME_BYTES, STREAM_WINDOW};
     let max = core.config.max_message_mib << 20;
     if security.credentials.is_empty() {
         tracing::info!("no auth token configured: every client is accepted (loopback only)");

@@ -14,7 +14,7 @@ pub fn check(endpoint: &str, service: &str, timeout: Duration) -> Result<()> {
         .enable_all()
         .build()?;
     rt.block_on(async {
-        let mut client = HealthClient::new(common::transport::grpc::channel(endpoint)?);
+        let mut client = HealthClient::new(transport::grpc::channel(endpoint)?);
         let request = HealthCheckRequest {
             service: service.to_string(),
         };

@@ -81,7 +81,7 @@ impl RateLimiter {
 
     /// From the config: `samples_per_episode > 0` selects the episode ratio, else
     /// `samples_per_insert > 0` the insert ratio, else `MinSize`.
-    pub fn from_config(c: &common::config::replay::ReplayConfig) -> Self {
+    pub fn from_config(c: &types::config::replay::ReplayConfig) -> Self {
         if c.samples_per_episode > 0.0 {
             Self::sample_to_episode_ratio(
                 c.samples_per_episode,

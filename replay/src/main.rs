@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand, ValueEnum};
-use common::config::replay::TransportKind;
+use types::config::replay::TransportKind;
 
 #[derive(Parser)]
 #[command(
@@ -149,7 +149,7 @@ enum Command {
 }
 
 fn main() -> Result<()> {
-    common::logging::init("info");
+    types::logging::init("info");
     match Cli::parse().command {
         Command::Serve {
             config,

@@ -9,7 +9,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use common::auth::{ServerAuth, Token};
+use transport::auth::{ServerAuth, Token};
 
 use crate::core::Core;
 

@@ -9,13 +9,13 @@ use std::sync::Arc;
 use std::task::{Context, Poll};
 use std::time::Duration;
 
-use common::transport::grpc::batch_codec::{BatchReply, ReplyCodec, SAMPLE_STREAM_PATH};
 use proto::v1 as pb;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::codegen::{http, Body, BoxFuture, Service, StdError};
 use tonic::server::{NamedService, ServerStreamingService};
 use tonic::{Request, Response, Status};
+use transport::grpc::batch_codec::{BatchReply, ReplyCodec, SAMPLE_STREAM_PATH};
 
 use crate::core::{Core, SampleError, MAX_BATCH};
 
@@ -29,7 +29,7 @@ pub fn spawn(
     r: pb::SampleRequest,
 ) -> Result<ReceiverStream<Result<BatchReply, Status>>, Status> {
     let n = r.batch_size as usize;
-    let frame_cache_bytes = common::transport::grpc::batch_codec::frame_cache_bytes(&r);
+    let frame_cache_bytes = transport::grpc::batch_codec::frame_cache_bytes(&r);
     if n == 0 || n > MAX_BATCH {
         return Err(Status::invalid_argument(format!(
             "batch_size {n} must be in [1, {MAX_BATCH}]"

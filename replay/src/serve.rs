@@ -6,8 +6,8 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::{Context, Result};
-use common::config::replay::{ReplayConfig, TransportKind};
-use common::config::{ConfigError, Validate};
+use types::config::replay::{ReplayConfig, TransportKind};
+use types::config::{ConfigError, Validate};
 
 use crate::core::Core;
 
@@ -22,7 +22,7 @@ pub fn load_config(path: Option<&std::path::Path>) -> Result<ReplayConfig> {
     // A run config (with [learner] etc.): its [replay] table with the values derived from
     // the learner's (capacity, rate limiter), as every process of the run sees them.
     if table.contains_key("learner") || table.contains_key("run") || table.contains_key("env") {
-        return Ok(common::config::train::TrainConfig::parse(&text)?.replay);
+        return Ok(types::config::train::TrainConfig::parse(&text)?.replay);
     }
     let section = match table.get("replay") {
         Some(toml::Value::Table(t)) => t.clone(),
@@ -51,7 +51,7 @@ pub fn start(config: ReplayConfig, checkpoint_dir: Option<PathBuf>) -> Result<Ru
     let addr: std::net::SocketAddr = config.listen.parse().context("listen address")?;
     // Access control first: a bad token file, certificate or open bind fails start-up.
     let security = crate::grpc::Security::load(&config.auth)?;
-    common::auth::check_bind(&addr, &security.credentials)?;
+    transport::auth::check_bind(&addr, &security.credentials)?;
     let core = Core::new(config.clone());
     if let Some(dir) = &checkpoint_dir {
         match crate::checkpoint::restore(&core, dir)? {
@@ -187,9 +187,9 @@ mod tests {
     use std::sync::atomic::{AtomicBool, Ordering};
     use std::time::Instant;
 
-    use common::transport::grpc::GrpcBatchSource;
-    use common::transport::shm::{ShmBatchSource, ShmOptions};
-    use common::transport::{BatchSource, Stopped};
+    use transport::grpc::GrpcBatchSource;
+    use transport::shm::{ShmBatchSource, ShmOptions};
+    use transport::{BatchSource, Stopped};
 
     use super::*;
 
@@ -243,8 +243,8 @@ mod tests {
     /// generated client, and the learner's source decodes them into the stored transitions.
     #[test]
     fn sample_stream_batches_are_the_stored_transitions_for_every_client() {
-        use common::transport::synthetic::SyntheticActor;
-        use common::wire::{decode_batch, TransitionEncoder};
+        use types::synthetic::SyntheticActor;
+        use types::wire::{decode_batch, TransitionEncoder};
         let (running, config) = empty_service(TransportKind::Grpc);
         let mut actor = SyntheticActor::new(0, 3, 120, 50);
         let mut enc = TransitionEncoder::new();
@@ -262,7 +262,7 @@ mod tests {
                 .is_empty());
             stored.insert((t.episode_id, t.step), t);
         }
-        let check = |batch: &[common::obs::Transition]| {
+        let check = |batch: &[types::obs::Transition]| {
             assert_eq!(batch.len(), 8);
             for t in batch {
                 assert_eq!(Some(t), stored.get(&(t.episode_id, t.step)));
@@ -296,7 +296,7 @@ mod tests {
     /// `Checkpoint(dir)` over gRPC writes below the checkpoint root only.
     #[test]
     fn checkpoints_named_by_clients_stay_in_the_checkpoint_root() {
-        use common::transport::grpc::GrpcReplayAdmin;
+        use transport::grpc::GrpcReplayAdmin;
         let root = std::env::temp_dir().join(format!("lg_ckpt_root_{}", std::process::id()));
         let outside = std::env::temp_dir().join(format!("lg_ckpt_out_{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&root);
@@ -344,9 +344,9 @@ mod tests {
     /// is set, instead of blocking until the actor is killed.
     #[test]
     fn a_grpc_send_held_by_the_rate_limiter_gives_up_on_the_stop_flag() {
-        use common::transport::grpc::GrpcTransitionSink;
-        use common::transport::synthetic::SyntheticActor;
-        use common::transport::TransitionSink;
+        use transport::grpc::GrpcTransitionSink;
+        use transport::TransitionSink;
+        use types::synthetic::SyntheticActor;
         let config = ReplayConfig {
             min_size_to_sample: 10,
             samples_per_insert: 1.0,

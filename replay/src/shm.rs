@@ -9,10 +9,10 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::Result;
-use common::transport::shm::{self, Topic};
-use common::wire::{SampleReply, WireError};
 use prost::Message;
 use proto::v1 as pb;
+use transport::shm::{self, Topic};
+use types::wire::{SampleReply, WireError};
 
 use crate::core::{self, Core};
 
@@ -147,7 +147,7 @@ fn ingest(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>>) -> R
                     core,
                     0,
                     &WireError::new(
-                        common::wire::RejectReason::Oversized,
+                        types::wire::RejectReason::Oversized,
                         format!("{} bytes > {max_bytes}", bytes.len()),
                     ),
                 );
@@ -222,7 +222,7 @@ fn serve_batches(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>
             Ok(c) => SampleReply::batch(req.request_id, &c.items, Some(c.rate_limiter)),
             Err(e) => SampleReply::error(req.request_id, e.clone()),
         };
-        shm::publish_delivered(&batches, &resp, BATCH_DELIVERY).unwrap_or_else(|e| {
+        shm::publish_delivered(&batches, &shm::Direct(&resp), BATCH_DELIVERY).unwrap_or_else(|e| {
             tracing::debug!("iceoryx2: batch for request {}: {e}", req.request_id)
         });
         pending.pop_front();

@@ -5,10 +5,10 @@
 use std::collections::{HashMap, HashSet, VecDeque};
 use std::sync::Arc;
 
-use common::obs::{Frame, FrameSchema, Observation, Transition, Visual};
-use common::wire::{self, NextFrames, ObsFrames, RejectReason, WireError, WireTransition};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use types::obs::{Frame, FrameSchema, Observation, Transition, Visual};
+use types::wire::{self, NextFrames, ObsFrames, RejectReason, WireError, WireTransition};
 
 /// Per-actor state for resolving `obs_from_previous`: the last stored `next_obs`.
 #[derive(Clone, Debug)]
@@ -188,8 +188,8 @@ impl Table {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use common::transport::synthetic::SyntheticActor;
-    use common::wire::{transition_from_proto, TransitionEncoder};
+    use types::synthetic::SyntheticActor;
+    use types::wire::{transition_from_proto, TransitionEncoder};
 
     fn feed(
         table: &mut Table,
@@ -249,7 +249,7 @@ mod tests {
         let _ = enc.encode(&actor.next_transition());
         let w = transition_from_proto(&enc.encode(&actor.next_transition())).unwrap();
         let e = table.insert(w).unwrap_err();
-        assert_eq!(e.reason, common::wire::RejectReason::MissingFrames);
+        assert_eq!(e.reason, types::wire::RejectReason::MissingFrames);
         assert!(table.is_empty());
     }
 
@@ -286,7 +286,7 @@ mod tests {
         ] {
             let w = transition_from_proto(&TransitionEncoder::new().encode(&t)).unwrap();
             let e = table.insert(w).unwrap_err();
-            assert_eq!(e.reason, common::wire::RejectReason::SchemaMismatch);
+            assert_eq!(e.reason, types::wire::RejectReason::SchemaMismatch);
             assert!(
                 e.message.contains(got) && e.message.contains(&want.to_string()),
                 "{e}"

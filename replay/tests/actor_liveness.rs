@@ -6,11 +6,11 @@ mod support;
 
 use std::time::{Duration, Instant};
 
-use common::transport::grpc::{GrpcReplayAdmin, GrpcTransitionSink};
-use common::transport::shm::{ShmOptions, ShmTransitionSink};
-use common::transport::TransitionSink;
 use proto::v1 as pb;
 use support::*;
+use transport::grpc::{GrpcReplayAdmin, GrpcTransitionSink};
+use transport::shm::{ShmOptions, ShmTransitionSink};
+use transport::TransitionSink;
 
 const ACTOR: u32 = 5;
 const SENT: usize = 12;

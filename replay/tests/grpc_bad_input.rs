@@ -5,12 +5,12 @@ mod support;
 
 use std::time::Duration;
 
-use common::transport::grpc::{GrpcReplayAdmin, GrpcTransitionSink};
-use common::transport::TransitionSink;
-use common::wire::{encode_transition, RejectReason};
 use proto::v1 as pb;
 use support::*;
 use tokio_stream::StreamExt;
+use transport::grpc::{GrpcReplayAdmin, GrpcTransitionSink};
+use transport::TransitionSink;
+use types::wire::{encode_transition, RejectReason};
 
 fn server_with_small_messages() -> Server {
     server_with(&[])
@@ -76,7 +76,7 @@ fn each_bad_transition_is_rejected_with_its_reason_and_code() {
     let mut nan = good.clone();
     nan.reward = f32::NAN;
     let mut oversized = good.clone();
-    oversized.obs[0].vector = vec![0.0; common::wire::MAX_VECTOR + 1];
+    oversized.obs[0].vector = vec![0.0; types::wire::MAX_VECTOR + 1];
     // Step 2 refers to step 1, which the service never received.
     let missing = encode_transition(&ts[2], true);
     let req = pb::InsertRequest {
@@ -194,7 +194,7 @@ fn sink_resends_in_full_after_a_rejected_predecessor() {
     assert_eq!(stats.size, 7);
     assert_eq!(stats.rejected_by_reason["NON_FINITE"], 1);
     assert!(stats.rejected_by_reason["MISSING_FRAMES"] >= 1);
-    let mut learner = common::transport::grpc::GrpcBatchSource::connect(&server.endpoint).unwrap();
+    let mut learner = transport::grpc::GrpcBatchSource::connect(&server.endpoint).unwrap();
     for t in learner.sample_once(30, Duration::from_secs(5)).unwrap() {
         assert_ne!(t.step, 3);
         assert_eq!(&t, &ts[t.step as usize]);

@@ -4,14 +4,13 @@ mod support;
 
 use std::time::Duration;
 
-use common::transport::grpc::{
+use support::*;
+use transport::grpc::{
     GrpcBatchSource, GrpcReplayAdmin, GrpcStatusClient, GrpcTransitionSink, GrpcWeightsPublisher,
     GrpcWeightsSubscriber,
 };
-use common::transport::{
-    BatchSource, PolicyWeights, TransitionSink, WeightsPublisher, WeightsSubscriber,
-};
-use support::*;
+use transport::{BatchSource, TransitionSink, WeightsPublisher, WeightsSubscriber};
+use types::policy_export::PolicyWeights;
 
 const ACTORS: u32 = 3;
 const PER_ACTOR: usize = 60;
@@ -112,7 +111,7 @@ fn actors_learner_checkpoint_and_restart_over_grpc() {
 
 #[test]
 fn weights_reach_late_joiners_and_status_round_trips() {
-    use common::transport::synthetic::{export_stamp, policy_export};
+    use types::synthetic::{export_stamp, policy_export};
     let server = Server::start("grpc", &unique("w"), free_port(), &[]);
     let mut publisher = GrpcWeightsPublisher::connect(&server.endpoint).unwrap();
     for v in 1..=2u64 {

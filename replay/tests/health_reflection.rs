@@ -49,7 +49,7 @@ fn health_answers_serving_and_reflection_lists_the_services() {
     );
     let endpoint = server.endpoint.clone();
     runtime().block_on(async {
-        let channel = common::transport::grpc::channel(&endpoint).unwrap();
+        let channel = transport::grpc::channel(&endpoint).unwrap();
         let mut health = HealthClient::new(channel.clone());
         for service in ["", "lunar_grasp.v1.Replay"] {
             let status = health

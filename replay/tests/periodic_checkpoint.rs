@@ -6,9 +6,9 @@ mod support;
 
 use std::time::{Duration, Instant};
 
-use common::transport::grpc::{GrpcBatchSource, GrpcReplayAdmin, GrpcTransitionSink};
-use common::transport::{BatchSource, TransitionSink};
 use support::*;
+use transport::grpc::{GrpcBatchSource, GrpcReplayAdmin, GrpcTransitionSink};
+use transport::{BatchSource, TransitionSink};
 
 #[test]
 fn kill_9_loses_at_most_one_period() {

@@ -4,17 +4,16 @@ mod support;
 
 use std::time::{Duration, Instant};
 
-use common::transport::grpc::GrpcReplayAdmin;
-use common::transport::shm::{
+use proto::v1 as pb;
+use support::*;
+use transport::grpc::GrpcReplayAdmin;
+use transport::shm::{
     self, ShmBatchSource, ShmOptions, ShmTransitionSink, ShmWeightsPublisher, ShmWeightsSubscriber,
     Topic,
 };
-use common::transport::{
-    BatchSource, PolicyWeights, TransitionSink, WeightsPublisher, WeightsSubscriber,
-};
-use common::wire::encode_transition;
-use proto::v1 as pb;
-use support::*;
+use transport::{BatchSource, TransitionSink, WeightsPublisher, WeightsSubscriber};
+use types::policy_export::PolicyWeights;
+use types::wire::encode_transition;
 
 const ACTORS: u32 = 4;
 const PER_ACTOR: usize = 50;
@@ -163,8 +162,8 @@ fn weights_over_iceoryx2_reach_late_joiners() {
 
 #[test]
 fn weights_from_a_shm_learner_reach_grpc_and_shm_actors() {
-    use common::transport::grpc::{GrpcWeightsPublisher, GrpcWeightsSubscriber};
-    use common::transport::FanoutPublisher;
+    use transport::grpc::{GrpcWeightsPublisher, GrpcWeightsSubscriber};
+    use transport::FanoutPublisher;
     let run_id = unique("swb");
     let server = Server::start("both", &run_id, free_port(), &[]);
     let opts = ShmOptions::new(&run_id, MAX_ACTORS);
@@ -176,7 +175,7 @@ fn weights_from_a_shm_learner_reach_grpc_and_shm_actors() {
         version: 3,
         num_timesteps: 30,
         // A policy export: the replay service refuses anything else on its gRPC stream.
-        safetensors: common::transport::synthetic::policy_export(50_000, 3),
+        safetensors: types::synthetic::policy_export(50_000, 3),
         curriculum: None,
     };
     learner.publish(&w).unwrap();

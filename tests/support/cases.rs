@@ -1,8 +1,8 @@
 //! The invalid transitions of `tests/bad_input.rs`: each mutates a valid wire transition
 //! and names the rejection reason and a fragment the service's message must contain.
 
-use common::wire::RejectReason;
 use proto::v1 as pb;
+use types::wire::RejectReason;
 
 /// Mutates a valid wire transition into one bad case.
 pub type Mutation = fn(&mut pb::Transition);

@@ -102,9 +102,10 @@ impl ReplayProcess {
                 .args(["serve", "--config"])
                 .arg(&config)
                 .args(args)
-                .env_remove(common::auth::TOKEN_ENV)
-                .env_remove(common::auth::TOKEN_FILE_ENV);
-            for (file, value) in common::auth::Role::ALL.map(common::auth::Role::env) {
+                .env_remove(transport::auth::TOKEN_ENV)
+                .env_remove(transport::auth::TOKEN_FILE_ENV);
+            for (file, value) in types::config::auth::Role::ALL.map(types::config::auth::Role::env)
+            {
                 command.env_remove(file).env_remove(value);
             }
             command.envs(envs.iter().cloned());

@@ -1,6 +1,6 @@
 use super::*;
 use crate::scripted;
-use common::config::env::RandomizeConfig;
+use types::config::env::RandomizeConfig;
 
 fn env(seed: u64) -> GraspEnv {
     GraspEnv::new(EnvConfig::default(), seed).unwrap()
@@ -124,7 +124,7 @@ fn scripted_policy_grasps_and_lifts() {
 fn grasped_rock_is_held_by_the_fingers_while_moving() {
     let mut cfg = EnvConfig::default();
     // Unreachable success height: the episode goes on after the lift.
-    cfg.curriculum.lift_mode = common::config::env::LiftMode::Incremental;
+    cfg.curriculum.lift_mode = types::config::env::LiftMode::Incremental;
     cfg.curriculum.lift_height_max = 1.0;
     let mut e = GraspEnv::new(cfg, 21).unwrap();
     let mut policy = scripted::ScriptedPolicy::default();
@@ -184,7 +184,7 @@ fn bad_config_is_rejected() {
 #[test]
 fn randomisation_switches_off_piece_by_piece() {
     let mut cfg = EnvConfig {
-        randomize: common::config::env::RandomizeConfig::none(),
+        randomize: types::config::env::RandomizeConfig::none(),
         ..Default::default()
     };
     let mut e = GraspEnv::new(cfg.clone(), 0).unwrap();
@@ -330,8 +330,8 @@ fn rock_count_is_drawn_from_one_to_the_most() {
 /// training, and with NaN in evaluation (a policy that read it would fail visibly).
 #[test]
 fn privileged_tail_is_the_true_state_in_training_and_nan_in_evaluation() {
-    use common::config::vision::ObservationKind;
-    use common::obs::OBJECT_STATE_DIM;
+    use types::config::vision::ObservationKind;
+    use types::obs::OBJECT_STATE_DIM;
     let mut cfg = EnvConfig::default();
     cfg.vision.observation = ObservationKind::EstimatedState;
     cfg.vision.perception = Some(crate::env::shipped_perception());

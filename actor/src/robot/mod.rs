@@ -9,9 +9,9 @@ pub mod kinematics;
 
 use std::sync::Arc;
 
-use common::config::env::RobotConfig;
 use nalgebra::{Isometry3, Vector3};
 use rapier3d::prelude::*;
+use types::config::env::RobotConfig;
 
 use crate::sim::mesh;
 use crate::vision::scene::{Mesh, ObjectId, SceneObject};

@@ -8,11 +8,11 @@ pub mod terrain;
 
 use std::sync::Arc;
 
-use common::config::env::EnvConfig;
 use nalgebra::{Isometry3, UnitQuaternion, Vector3};
 use rand::Rng;
 use rand_distr::{Distribution, Normal};
 use rapier3d::prelude::*;
+use types::config::env::EnvConfig;
 
 use crate::robot::kinematics::Joints;
 use crate::robot::{to_pose, Robot, GROUP_ARM, GROUP_FINGER, GROUP_ROCK, GROUP_TERRAIN};

@@ -3,10 +3,10 @@
 
 use std::sync::Arc;
 
-use common::config::env::RockConfig;
 use nalgebra::{Point3, UnitQuaternion, Vector3};
 use rand::Rng;
 use rapier3d::math::Vector;
+use types::config::env::RockConfig;
 
 use crate::vision::scene::Mesh;
 

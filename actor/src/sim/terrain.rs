@@ -3,9 +3,9 @@
 
 use std::sync::Arc;
 
-use common::config::env::WorldConfig;
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 use rand::Rng;
+use types::config::env::WorldConfig;
 
 use crate::vision::scene::Mesh;
 

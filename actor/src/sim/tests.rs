@@ -1,6 +1,6 @@
 use super::*;
-use common::config::env::EnvConfig;
 use rand::SeedableRng;
+use types::config::env::EnvConfig;
 
 const Q0: Joints = [0.0, 2.356, 0.0, 4.712, 0.0, 2.356, 0.0];
 

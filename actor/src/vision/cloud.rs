@@ -1,8 +1,8 @@
 //! Depth image -> point cloud in the arm base frame, cropped to the observation cube
 //! (thesis 2.1.2: P_cam = D(u, v) ((u - cx)/fx, (v - cy)/fy, 1), P_base = T_cam^base P_cam).
 
-use common::octree::Volume;
 use nalgebra::Point3;
+use types::octree::Volume;
 
 use super::Camera;
 

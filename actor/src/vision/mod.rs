@@ -19,12 +19,12 @@ pub mod synthetic;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use common::config::vision::{Acquisition, NormalMethod, ObservationKind, VisionConfig};
-use common::obs::{PointCloud, Visual};
-use common::octree::{Octree, OctreeBuilder, Volume};
 use nalgebra::{Isometry3, Point3};
 use rand::Rng;
 use rand_distr::StandardNormal;
+use types::config::vision::{Acquisition, NormalMethod, ObservationKind, VisionConfig};
+use types::obs::{PointCloud, Visual};
+use types::octree::{Octree, OctreeBuilder, Volume};
 
 use cloud::Cloud;
 use noise::NoiseRng;
@@ -68,7 +68,7 @@ pub struct VisionPipeline {
 
 impl VisionPipeline {
     /// A pipeline for `cfg` (assumed validated: see `VisionConfig::validate`).
-    pub fn new(cfg: &common::config::vision::VisionConfig) -> Self {
+    pub fn new(cfg: &types::config::vision::VisionConfig) -> Self {
         Self {
             volume: Volume {
                 min: cfg.volume_min,

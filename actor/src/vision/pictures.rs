@@ -5,10 +5,10 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use anyhow::Context;
-use common::obs::PointCloud;
-use common::octree::{Octree, Volume};
 use nalgebra::{Isometry3, Point3, Vector3};
 use rand::Rng;
+use types::obs::PointCloud;
+use types::octree::{Octree, Volume};
 
 use super::noise::NoiseRng;
 use super::raster::Rasterizer;

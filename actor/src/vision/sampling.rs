@@ -1,9 +1,9 @@
 //! Point-cloud acquisition: uniform random subsets, farthest point sampling, and
 //! area-weighted sampling of the scene's surfaces (thesis 2.1.2).
 
-use common::octree::Volume;
 use nalgebra::{Point3, Vector3};
 use rand::Rng;
+use types::octree::Volume;
 
 use super::raster::lambert;
 use super::scene::Scene;

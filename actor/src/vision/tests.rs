@@ -1,10 +1,10 @@
 use std::sync::Arc;
 
-use common::config::vision::{Acquisition, ObservationKind, VisionConfig};
-use common::obs::Visual;
 use nalgebra::{Isometry3, Point3, Vector3};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
+use types::config::vision::{Acquisition, ObservationKind, VisionConfig};
+use types::obs::Visual;
 
 use super::raster::Rasterizer;
 use super::scene::{Mesh, ObjectId, Scene, SceneObject, Sun};
@@ -247,7 +247,7 @@ fn octree_observation_of_the_demo_scene() {
     for (p, n) in cloud.points.iter().zip(&cloud.normals) {
         assert!(vol.contains(*p));
         assert!(tree
-            .find(common::octree::morton_encode(vol.leaf_of(*p).unwrap()))
+            .find(types::octree::morton_encode(vol.leaf_of(*p).unwrap()))
             .is_some());
         let to_eye = eye - Point3::from(*p);
         if Vector3::from(*n).dot(&to_eye) > 0.0 {

@@ -9,13 +9,12 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use anyhow::Result;
-use common::transport::grpc::{
+use transport::grpc::{
     GrpcBatchSource, GrpcTransitionSink, GrpcWeightsPublisher, GrpcWeightsSubscriber,
 };
-use common::transport::synthetic::SyntheticActor;
-use common::transport::{
-    BatchSource, PolicyWeights, TransitionSink, WeightsPublisher, WeightsSubscriber,
-};
+use transport::{BatchSource, TransitionSink, WeightsPublisher, WeightsSubscriber};
+use types::policy_export::PolicyWeights;
+use types::synthetic::SyntheticActor;
 
 /// What every client needs to connect and what it sends.
 #[derive(Clone, Debug)]
@@ -120,7 +119,7 @@ fn take_weights(w: &mut dyn WeightsSubscriber, me: &ActorState, shared: &Shared)
     if me.weights_version.fetch_max(w.version, Ordering::Relaxed) >= w.version {
         return;
     }
-    if let Some(sent) = common::transport::synthetic::export_stamp(&w.safetensors) {
+    if let Some(sent) = types::synthetic::export_stamp(&w.safetensors) {
         let ms = unix_us().saturating_sub(sent) as f64 / 1e3;
         shared
             .weights_latency_ms
@@ -231,10 +230,7 @@ fn learn(c: &ClientConfig, shared: &Shared) -> Result<()> {
             publisher.publish(&PolicyWeights {
                 version,
                 num_timesteps: n * c.batch_size as u64,
-                safetensors: common::transport::synthetic::policy_export(
-                    c.weights_bytes,
-                    unix_us(),
-                ),
+                safetensors: types::synthetic::policy_export(c.weights_bytes, unix_us()),
                 curriculum: None,
             })?;
             shared.weights_published.store(version, Ordering::Relaxed);

@@ -6,8 +6,8 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
-use common::transport::grpc::GrpcReplayAdmin;
 use proto::v1 as pb;
+use transport::grpc::GrpcReplayAdmin;
 
 /// How to start the service.
 #[derive(Clone, Debug)]

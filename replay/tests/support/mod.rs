@@ -8,8 +8,8 @@ use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use common::obs::Transition;
-use common::transport::synthetic::SyntheticActor;
+use types::obs::Transition;
+use types::synthetic::SyntheticActor;
 
 pub const LEAVES: usize = 40;
 pub const EPISODE_LEN: u32 = 9;
@@ -79,7 +79,7 @@ impl Server {
             .spawn()
             .expect("start replay serve");
         let endpoint = format!("http://127.0.0.1:{port}");
-        let mut admin = common::transport::grpc::GrpcReplayAdmin::connect(&endpoint).unwrap();
+        let mut admin = transport::grpc::GrpcReplayAdmin::connect(&endpoint).unwrap();
         admin
             .wait_ready(Duration::from_secs(20))
             .expect("replay serve did not come up");

@@ -1,7 +1,7 @@
-use common::config::vision::VisionConfig;
 use nalgebra::{Point3, Vector3};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
+use types::config::vision::VisionConfig;
 
 use super::super::scene::{ObjectId, Scene, SceneObject, Sun};
 use super::super::synthetic::{demo_scene, heightfield};

@@ -1,0 +1,13 @@
+//! The networks that actor inference and learner training share: feature extractors (octree
+//! CNN, PointNet, DP3, flat), the policy and its export, the perception network.
+
+pub mod dp3;
+pub mod extractor;
+pub mod layers;
+pub mod mlp;
+pub mod octree_cnn;
+pub mod octree_index;
+pub mod perception;
+pub mod pointnet;
+pub mod policy;
+pub mod synthetic;

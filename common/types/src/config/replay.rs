@@ -1,0 +1,322 @@
+//! Replay-service and transport settings (`[replay]` in the run's TOML).
+
+use serde::{Deserialize, Serialize};
+
+use super::{check_range, join, ConfigError, Validate};
+use crate::config::auth::AuthConfig;
+
+/// Which transport a process uses.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TransportKind {
+    /// iceoryx2 shared memory (same host).
+    #[default]
+    Iceoryx2,
+    /// gRPC over HTTP/2 (across hosts).
+    Grpc,
+    /// The replay service serves both at once.
+    Both,
+}
+
+/// The replay service: table, rate limiter, prefetch, checkpoints, transports.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ReplayConfig {
+    /// Table capacity in transitions (FIFO eviction beyond it).
+    pub capacity: usize,
+    /// Seed of the uniform sampler.
+    pub seed: u64,
+    /// Rate limiter: sampling starts at this size (the learner's `learning_starts`).
+    pub min_size_to_sample: u64,
+    /// Rate limiter: sampled transitions per inserted transition (batch_size * gradient
+    /// steps / train_freq for SB3-style training). 0 disables the ratio (MinSize limiter).
+    pub samples_per_insert: f64,
+    /// Rate limiter: sampled transitions per episode that ends once sampling is open,
+    /// whatever its length (batch_size * gradient_steps / train_freq for SB3's
+    /// `train_freq = (n, "episode")`); > 0 replaces `samples_per_insert`.
+    pub samples_per_episode: f64,
+    /// Rate limiter: tolerated deviation, in samples, from the configured ratio.
+    pub error_buffer: f64,
+    /// Batch size assembled by the prefetcher (requests of other sizes are cut on demand).
+    pub prefetch_batch_size: usize,
+    /// Batches kept ready ahead of the learner (0: no prefetch, every sample is cut on
+    /// request). Prefetched batches count as sampled for the rate limiter.
+    pub prefetch_depth: usize,
+    /// gRPC: the learner keeps up to this many MiB of the frames its sample stream delivered,
+    /// and the service sends each frame it holds once, then by number (0: every frame in full
+    /// in every batch). iceoryx2 needs none.
+    pub sample_frame_cache_mib: u32,
+    /// gRPC listen address of `replay serve`.
+    pub listen: String,
+    /// Where `replay serve` answers Prometheus scrapes (`GET /metrics`, no token), e.g.
+    /// 0.0.0.0:9464; "" = off.
+    pub metrics_listen: String,
+    /// Address clients connect to (`http://host:port`).
+    pub endpoint: String,
+    pub transport: TransportKind,
+    /// iceoryx2 service names are `lunar_grasp/<run_id>/...`.
+    pub run_id: String,
+    /// Most actors (iceoryx2 publishers) a service accepts.
+    pub max_actors: usize,
+    /// Largest accepted gRPC / iceoryx2 message in MiB.
+    pub max_message_mib: usize,
+    /// Where `Checkpoint` and SIGTERM write, and where start-up restores from ("" = off).
+    pub checkpoint_dir: String,
+    /// Seconds between periodic checkpoints into `checkpoint_dir` (0 = only on request and at
+    /// shutdown): a crash loses at most this much of acknowledged transitions.
+    pub checkpoint_every_s: u64,
+    /// An actor without an open insert stream (gRPC) or live node (iceoryx2) counts as gone
+    /// once nothing came from it for this many seconds (`alive` in the stats and status).
+    pub actor_timeout_s: u64,
+    /// Learner: publish weights every this many gradient steps.
+    pub weights_every_gradient_steps: u64,
+    /// The run's curriculum success rate (kept here from every actor's episodes): episodes
+    /// averaged plainly, then the moving average's weight (`env.curriculum`'s values).
+    pub success_rate_warmup: u32,
+    pub success_rate_ema: f32,
+    /// `[replay.auth]`: bearer token and TLS of every gRPC endpoint.
+    pub auth: AuthConfig,
+}
+
+impl Default for ReplayConfig {
+    fn default() -> Self {
+        Self {
+            capacity: 50_000,
+            seed: 0,
+            min_size_to_sample: 1_000,
+            samples_per_insert: 64.0,
+            samples_per_episode: 0.0,
+            error_buffer: 6_400.0,
+            prefetch_batch_size: 64,
+            prefetch_depth: 8,
+            sample_frame_cache_mib: 256,
+            listen: "127.0.0.1:50051".into(),
+            metrics_listen: String::new(),
+            endpoint: "http://127.0.0.1:50051".into(),
+            transport: TransportKind::Iceoryx2,
+            run_id: "default".into(),
+            max_actors: 64,
+            max_message_mib: 64,
+            checkpoint_dir: String::new(),
+            checkpoint_every_s: 60,
+            actor_timeout_s: 10,
+            weights_every_gradient_steps: 100,
+            success_rate_warmup: 100,
+            success_rate_ema: 0.01,
+            auth: AuthConfig::default(),
+        }
+    }
+}
+
+impl Validate for ReplayConfig {
+    fn validate(&self, prefix: &str) -> Result<(), ConfigError> {
+        check_range(prefix, "capacity", self.capacity, 1, 10_000_000)?;
+        check_range(
+            prefix,
+            "min_size_to_sample",
+            self.min_size_to_sample,
+            1,
+            self.capacity as u64,
+        )?;
+        check_range(
+            prefix,
+            "samples_per_insert",
+            self.samples_per_insert,
+            0.0,
+            1e6,
+        )?;
+        check_range(
+            prefix,
+            "samples_per_episode",
+            self.samples_per_episode,
+            0.0,
+            1e9,
+        )?;
+        check_range(prefix, "error_buffer", self.error_buffer, 0.0, 1e12)?;
+        check_range(prefix, "success_rate_ema", self.success_rate_ema, 0.0, 1.0)?;
+        check_range(
+            prefix,
+            "sample_frame_cache_mib",
+            self.sample_frame_cache_mib,
+            0,
+            1 << 20,
+        )?;
+        // Reverb: the buffer must at least admit one insert (or one episode) between samples.
+        let (name, earned) = match self.samples_per_episode > 0.0 {
+            true => ("samples_per_episode", self.samples_per_episode),
+            false => ("samples_per_insert", self.samples_per_insert),
+        };
+        if earned > 0.0 && self.error_buffer < earned.max(1.0) {
+            return Err(ConfigError::invalid(
+                join(prefix, "error_buffer"),
+                self.error_buffer,
+                format!("must be >= max(1, {name}) = {}", earned.max(1.0)),
+            ));
+        }
+        check_range(
+            prefix,
+            "prefetch_batch_size",
+            self.prefetch_batch_size,
+            1,
+            65_536,
+        )?;
+        check_range(prefix, "prefetch_depth", self.prefetch_depth, 0, 1024)?;
+        check_range(prefix, "max_actors", self.max_actors, 1, 1024)?;
+        check_range(prefix, "max_message_mib", self.max_message_mib, 1, 2047)?;
+        check_range(
+            prefix,
+            "checkpoint_every_s",
+            self.checkpoint_every_s,
+            0,
+            86_400,
+        )?;
+        check_range(prefix, "actor_timeout_s", self.actor_timeout_s, 1, 86_400)?;
+        self.auth.validate(&join(prefix, "auth"))?;
+        check_range(
+            prefix,
+            "weights_every_gradient_steps",
+            self.weights_every_gradient_steps,
+            1,
+            u64::MAX,
+        )?;
+        if self.listen.parse::<std::net::SocketAddr>().is_err() {
+            return Err(ConfigError::invalid(
+                join(prefix, "listen"),
+                &self.listen,
+                "must be host:port, e.g. 0.0.0.0:50051",
+            ));
+        }
+        if !self.metrics_listen.is_empty()
+            && self.metrics_listen.parse::<std::net::SocketAddr>().is_err()
+        {
+            return Err(ConfigError::invalid(
+                join(prefix, "metrics_listen"),
+                &self.metrics_listen,
+                "must be host:port, e.g. 0.0.0.0:9464, or empty (off)",
+            ));
+        }
+        if !(self.endpoint.starts_with("http://") || self.endpoint.starts_with("https://")) {
+            return Err(ConfigError::invalid(
+                join(prefix, "endpoint"),
+                &self.endpoint,
+                "must start with http:// or https://",
+            ));
+        }
+        let ok = !self.run_id.is_empty()
+            && self.run_id.len() <= 64
+            && self
+                .run_id
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
+        if !ok {
+            return Err(ConfigError::invalid(
+                join(prefix, "run_id"),
+                &self.run_id,
+                "1-64 characters of [A-Za-z0-9_-]",
+            ));
+        }
+        Ok(())
+    }
+}
+
+impl std::str::FromStr for TransportKind {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "iceoryx2" | "shm" => Ok(Self::Iceoryx2),
+            "grpc" => Ok(Self::Grpc),
+            "both" => Ok(Self::Both),
+            _ => Err(format!("unknown transport `{s}` (iceoryx2, grpc or both)")),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::from_toml;
+
+    #[test]
+    fn defaults_validate_and_parse() {
+        ReplayConfig::default().validate("replay").unwrap();
+        let c: ReplayConfig =
+            from_toml("capacity = 100\nmin_size_to_sample = 10\ntransport = \"grpc\"").unwrap();
+        assert_eq!((c.capacity, c.transport), (100, TransportKind::Grpc));
+        let c: ReplayConfig =
+            from_toml("checkpoint_every_s = 5\n[auth]\ntoken_file = \"/run/secrets/t\"").unwrap();
+        assert_eq!(c.checkpoint_every_s, 5);
+        assert_eq!(
+            c.auth.token_file.as_deref(),
+            Some(std::path::Path::new("/run/secrets/t"))
+        );
+        assert!(from_toml::<ReplayConfig>("[auth]\ntoken = \"x\"").is_err());
+    }
+
+    #[test]
+    fn serialized_configs_parse_back_with_and_without_auth() {
+        // The launcher writes the run's config with toml::to_string for its child processes.
+        let mut c = ReplayConfig::default();
+        let back: ReplayConfig = from_toml(&toml::to_string(&c).unwrap()).unwrap();
+        assert_eq!(back, c);
+        c.auth.token_file = Some("/run/secrets/t".into());
+        c.auth.tls_ca = Some("ca.pem".into());
+        let back: ReplayConfig = from_toml(&toml::to_string(&c).unwrap()).unwrap();
+        assert_eq!(back, c);
+    }
+
+    #[test]
+    fn bad_values_name_the_field() {
+        let c = ReplayConfig {
+            metrics_listen: "9464".into(),
+            ..Default::default()
+        };
+        assert!(c
+            .validate("replay")
+            .unwrap_err()
+            .to_string()
+            .contains("replay.metrics_listen"));
+        let c = ReplayConfig {
+            min_size_to_sample: 60_000,
+            ..Default::default()
+        };
+        assert!(c
+            .validate("replay")
+            .unwrap_err()
+            .to_string()
+            .contains("replay.min_size_to_sample"));
+        let c = ReplayConfig {
+            run_id: "a/b".into(),
+            ..Default::default()
+        };
+        assert!(c
+            .validate("replay")
+            .unwrap_err()
+            .to_string()
+            .contains("replay.run_id"));
+        let c = ReplayConfig {
+            checkpoint_every_s: 100_000,
+            ..Default::default()
+        };
+        assert!(c
+            .validate("replay")
+            .unwrap_err()
+            .to_string()
+            .contains("replay.checkpoint_every_s"));
+        let mut c = ReplayConfig::default();
+        c.auth.tls_cert = Some("cert.pem".into());
+        assert!(c
+            .validate("replay")
+            .unwrap_err()
+            .to_string()
+            .contains("replay.auth.tls_key"));
+        let c = ReplayConfig {
+            error_buffer: 1.0,
+            ..Default::default()
+        };
+        assert!(c
+            .validate("replay")
+            .unwrap_err()
+            .to_string()
+            .contains("replay.error_buffer"));
+    }
+}

@@ -1,0 +1,295 @@
+//! One file configures a whole training run: every process reads the same TOML and takes its
+//! sections (`[run]`, `[env.*]`, `[learner]`, `[extractor]`, `[replay]`).
+//!
+//! The replay table's parameters follow from `[learner]` (one source of truth): capacity =
+//! `buffer_size`, sampling starts at `learning_starts`, and the samples-per-insert ratio is
+//! SB3's update-to-data ratio, `batch_size * gradient_steps / env steps per training round`.
+
+use serde::{Deserialize, Serialize};
+
+use super::env::EnvConfig;
+use super::extractor::{ExtractorConfig, ExtractorKind};
+use super::learner::{LearnerConfig, TrainFreqUnit};
+use super::replay::ReplayConfig;
+use super::vision::ObservationKind;
+use super::{check_range, join, ConfigError, Validate};
+
+/// Settings of the run as a whole.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RunConfig {
+    /// Namespaces iceoryx2 services, ports and the run directory: runs never interfere.
+    pub run_id: String,
+    /// Where runs keep checkpoints, logs and metrics (`<dir>/<run_id>/`).
+    pub dir: String,
+    /// Actor processes of a local run.
+    pub actors: usize,
+    /// Seed of the run; actor `i` seeds its environment with `seed * 1000 + i`.
+    pub seed: u64,
+    /// Evaluate the policy every this many environment steps (0: never).
+    pub eval_every: u64,
+    pub eval_episodes: u32,
+    /// Evaluation episodes use the seeds `eval_seed, eval_seed + 1, ...` every time.
+    pub eval_seed: u64,
+    /// Learner checkpoint every this many gradient steps (and on SIGTERM).
+    pub checkpoint_every: u64,
+    /// Log `rollout/*` and `train/*` metrics every this many environment steps.
+    pub log_every: u64,
+    /// Demonstrations in replay (DDPGfD, Večerík et al. 2017; Nair et al. 2018): the fraction of
+    /// each actor's training episodes driven by the scripted grasping oracle, which uses the
+    /// simulator's privileged state (the policy never sees it). 0 (the thesis): none.
+    pub demo_fraction: f64,
+    /// Std of the Gaussian noise on the oracle's actions in demonstrations (action units).
+    pub demo_action_noise_std: f64,
+}
+
+impl Default for RunConfig {
+    fn default() -> Self {
+        Self {
+            run_id: "default".into(),
+            dir: "runs".into(),
+            actors: 2,
+            seed: 0,
+            eval_every: 25_000,
+            eval_episodes: 50,
+            eval_seed: 1_000_000,
+            checkpoint_every: 5_000,
+            log_every: 1_000,
+            demo_fraction: 0.0,
+            demo_action_noise_std: 0.03,
+        }
+    }
+}
+
+impl Validate for RunConfig {
+    fn validate(&self, prefix: &str) -> Result<(), ConfigError> {
+        let id_ok = !self.run_id.is_empty()
+            && self.run_id.len() <= 48
+            && self
+                .run_id
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
+        if !id_ok {
+            return Err(ConfigError::invalid(
+                join(prefix, "run_id"),
+                &self.run_id,
+                "1-48 characters of [A-Za-z0-9_-]",
+            ));
+        }
+        check_range(prefix, "actors", self.actors, 1, 256)?;
+        check_range(prefix, "eval_episodes", self.eval_episodes, 1, 100_000)?;
+        check_range(
+            prefix,
+            "checkpoint_every",
+            self.checkpoint_every,
+            1,
+            u64::MAX,
+        )?;
+        check_range(prefix, "demo_fraction", self.demo_fraction, 0.0, 1.0)?;
+        check_range(
+            prefix,
+            "demo_action_noise_std",
+            self.demo_action_noise_std,
+            0.0,
+            2.0,
+        )?;
+        check_range(prefix, "log_every", self.log_every, 1, u64::MAX)
+    }
+}
+
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    pub run: RunConfig,
+    pub env: EnvConfig,
+    pub learner: LearnerConfig,
+    pub extractor: ExtractorConfig,
+    pub replay: ReplayConfig,
+}
+
+impl TrainConfig {
+    /// Reads, derives the replay table from `[learner]`, and validates a run config file.
+    pub fn load(path: &std::path::Path) -> anyhow::Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| anyhow::anyhow!("reading {}: {e}", path.display()))?;
+        let mut cfg =
+            Self::parse(&text).map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))?;
+        // Relative weight files (`extractor.pretrained`, `env.vision.perception`,
+        // `learner.teacher`, `learner.init_policy`) are relative to the config file's directory; made absolute, so a
+        // copy of the config elsewhere (a run directory's config.toml) names the same files.
+        let dir = match path.parent() {
+            Some(d) if !d.as_os_str().is_empty() => d,
+            _ => std::path::Path::new("."),
+        };
+        let dir = std::fs::canonicalize(dir).unwrap_or_else(|_| dir.to_path_buf());
+        for file in [
+            &mut cfg.extractor.pretrained,
+            &mut cfg.env.vision.perception,
+            &mut cfg.learner.teacher,
+            &mut cfg.learner.init_policy,
+        ]
+        .into_iter()
+        .flatten()
+        {
+            if file.is_relative() {
+                *file = dir.join(&*file);
+            }
+        }
+        Ok(cfg)
+    }
+
+    pub fn parse(text: &str) -> Result<Self, ConfigError> {
+        let mut cfg: Self = toml::from_str(text).map_err(|e| ConfigError::Parse(e.to_string()))?;
+        cfg.derive();
+        cfg.validate("")?;
+        Ok(cfg)
+    }
+
+    /// Environment steps per training round of the learner.
+    pub fn steps_per_round(&self) -> u64 {
+        let unit = match self.learner.train_freq_unit {
+            TrainFreqUnit::Step => 1,
+            TrainFreqUnit::Episode => self.env.physics.max_episode_steps as u64,
+        };
+        self.learner.train_freq as u64 * unit
+    }
+
+    /// Sets what follows from other sections: the replay table from `[learner]`, the run id.
+    pub fn derive(&mut self) {
+        let l = &self.learner;
+        self.replay.capacity = l.buffer_size;
+        self.replay.min_size_to_sample = l.learning_starts.max(l.batch_size as u64);
+        let per_round = l.batch_size as f64 * l.gradient_steps as f64;
+        self.replay.samples_per_insert = per_round / self.steps_per_round() as f64;
+        // SB3's `train_freq = (n, "episode")`: every episode earns its share of a round,
+        // however many steps it took.
+        self.replay.samples_per_episode = match l.train_freq_unit {
+            TrainFreqUnit::Episode => per_round / l.train_freq as f64,
+            TrainFreqUnit::Step => 0.0,
+        };
+        // The learner may lag by at most one training round of samples (as in SB3's loop).
+        self.replay.error_buffer =
+            (l.batch_size as f64 * l.gradient_steps as f64).max(l.batch_size as f64 * 2.0);
+        self.replay.prefetch_batch_size = l.batch_size;
+        self.replay.run_id = self.run.run_id.clone();
+        let c = &self.env.curriculum;
+        (
+            self.replay.success_rate_warmup,
+            self.replay.success_rate_ema,
+        ) = (c.success_rate_warmup, c.success_rate_ema);
+        self.replay.seed = self.run.seed;
+    }
+
+    /// The directory of this run.
+    pub fn run_dir(&self) -> std::path::PathBuf {
+        std::path::Path::new(&self.run.dir).join(&self.run.run_id)
+    }
+}
+
+impl Validate for TrainConfig {
+    fn validate(&self, prefix: &str) -> Result<(), ConfigError> {
+        self.run.validate(&join(prefix, "run"))?;
+        self.env.validate(&join(prefix, "env"))?;
+        self.learner.validate(&join(prefix, "learner"))?;
+        self.extractor.validate(&join(prefix, "extractor"))?;
+        self.replay.validate(&join(prefix, "replay"))?;
+        let wants = match self.env.vision.observation {
+            ObservationKind::Octree => "octree",
+            ObservationKind::PointCloud => "pointnet1, pointnet2 or dp3",
+            ObservationKind::None | ObservationKind::State | ObservationKind::EstimatedState => {
+                "flat"
+            }
+        };
+        let fits = matches!(
+            (self.env.vision.observation, self.extractor.kind),
+            (ObservationKind::Octree, ExtractorKind::Octree)
+                | (
+                    ObservationKind::PointCloud,
+                    ExtractorKind::Pointnet1 | ExtractorKind::Pointnet2 | ExtractorKind::Dp3
+                )
+                | (
+                    ObservationKind::None
+                        | ObservationKind::State
+                        | ObservationKind::EstimatedState,
+                    ExtractorKind::Flat
+                )
+        );
+        if !fits {
+            return Err(ConfigError::invalid(
+                join(prefix, "extractor.kind"),
+                format!("{:?}", self.extractor.kind).to_lowercase(),
+                format!(
+                    "must be {wants} for env.vision.observation = {:?}",
+                    self.env.vision.observation
+                ),
+            ));
+        }
+        if self.extractor.kind.uses_points() && self.extractor.colour != self.env.vision.color {
+            return Err(ConfigError::invalid(
+                join(prefix, "extractor.colour"),
+                self.extractor.colour,
+                format!(
+                    "must equal env.vision.color = {} (the points' channels)",
+                    self.env.vision.color
+                ),
+            ));
+        }
+        if self.learner.teacher.is_some() && !self.env.vision.privileged_critic {
+            return Err(ConfigError::invalid(
+                join(prefix, "learner.teacher"),
+                "set",
+                "needs env.vision.privileged_critic = true (the teacher reads the true object state)",
+            ));
+        }
+        if self.env.vision.privileged_critic && self.learner.share_features_extractor {
+            return Err(ConfigError::invalid(
+                join(prefix, "learner.share_features_extractor"),
+                true,
+                "must be false with env.vision.privileged_critic (the critics read the privileged state through their own extractor)",
+            ));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_the_thesis_run_and_derive_the_replay_table() {
+        let cfg = TrainConfig::parse("").unwrap();
+        assert_eq!(cfg.replay.capacity, 50_000);
+        assert_eq!(cfg.replay.min_size_to_sample, 20_000);
+        // 100 gradient steps of batch 64 per 100-step episode: 64 samples per insert.
+        assert_eq!(cfg.replay.samples_per_insert, 64.0);
+    }
+
+    #[test]
+    fn mismatched_extractor_and_observation_names_the_field() {
+        let e = TrainConfig::parse("[extractor]\nkind = \"dp3\"\n").unwrap_err();
+        assert!(e.to_string().contains("extractor.kind"), "{e}");
+        let e = TrainConfig::parse("[run]\nrun_id = \"a b\"\n").unwrap_err();
+        assert!(e.to_string().contains("run.run_id"), "{e}");
+        let e = TrainConfig::parse("[learner]\nbogus = 1\n").unwrap_err();
+        assert!(e.to_string().contains("bogus"), "{e}");
+    }
+
+    #[test]
+    fn every_shipped_experiment_config_is_valid() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs");
+        let mut n = 0;
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().is_some_and(|e| e == "toml") {
+                TrainConfig::load(&path).unwrap_or_else(|e| panic!("{e:#}"));
+                n += 1;
+            }
+        }
+        assert!(
+            n >= 9,
+            "expected the thesis' experiment configs in {}",
+            dir.display()
+        );
+    }
+}

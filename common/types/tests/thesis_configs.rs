@@ -1,0 +1,189 @@
+//! Each shipped experiment config reproduces the curriculum the thesis used for it (§5.2–5.5).
+
+use types::config::env::{LiftMode, PersistentSchedule, StageName};
+use types::config::extractor::ExtractorKind;
+use types::config::train::TrainConfig;
+use types::config::vision::ObservationKind;
+
+fn load(name: &str) -> TrainConfig {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../configs")
+        .join(format!("{name}.toml"));
+    TrainConfig::load(&path).unwrap_or_else(|e| panic!("{name}: {e:#}"))
+}
+
+/// (lift mode, penalty schedule, single-object focus) of a config.
+fn curriculum(cfg: &TrainConfig) -> (LiftMode, PersistentSchedule, Option<StageName>) {
+    let c = &cfg.env.curriculum;
+    (c.lift_mode, c.persistent_schedule, c.single_object_after)
+}
+
+const REFERENCE: (LiftMode, PersistentSchedule, Option<StageName>) =
+    (LiftMode::Incremental, PersistentSchedule::Linear, None);
+
+#[test]
+fn baseline_is_the_reproduced_reference_run() {
+    let cfg = load("baseline");
+    let defaults = TrainConfig::parse("").unwrap();
+    assert_eq!(
+        (&cfg.env, &cfg.learner, &cfg.extractor),
+        (&defaults.env, &defaults.learner, &defaults.extractor),
+        "the baseline is the defaults"
+    );
+    assert_eq!(
+        curriculum(&cfg),
+        (LiftMode::Dynamic, PersistentSchedule::Constant, None)
+    );
+    let r = &cfg.env.randomize;
+    assert!(r.rock_count && r.joint_noise && r.camera_pose && r.terrain && r.base_pose);
+    assert_eq!(cfg.env.rocks.count, 4);
+    assert_eq!(cfg.env.vision.observation, ObservationKind::Octree);
+}
+
+#[test]
+fn lift_comparison_section_5_3_1() {
+    assert_eq!(
+        curriculum(&load("incremental_lift")),
+        (LiftMode::Incremental, PersistentSchedule::Constant, None)
+    );
+}
+
+#[test]
+fn penalty_comparison_section_5_3_2_uses_the_incremental_lift_in_all_three_runs() {
+    for (name, schedule) in [
+        ("constant_penalty", PersistentSchedule::Constant),
+        ("linear_penalty", PersistentSchedule::Linear),
+        ("exponential_penalty", PersistentSchedule::Exponential),
+    ] {
+        let cfg = load(name);
+        assert_eq!(
+            curriculum(&cfg),
+            (LiftMode::Incremental, schedule, None),
+            "{name}"
+        );
+        assert_eq!(cfg.env.curriculum.persistent_interval, 125_000, "{name}");
+        assert_eq!(cfg.env.curriculum.persistent_reward, -0.1, "{name}");
+    }
+}
+
+#[test]
+fn single_object_focus_section_5_3_3_on_the_linear_penalty_reference() {
+    assert_eq!(
+        curriculum(&load("single_object")),
+        (
+            LiftMode::Incremental,
+            PersistentSchedule::Linear,
+            Some(StageName::Touch)
+        )
+    );
+}
+
+#[test]
+fn point_cloud_runs_sections_5_4_and_5_5_use_the_linear_penalty_reference() {
+    for (name, kind, colour, pretrained) in [
+        ("pointnet_scratch", ExtractorKind::Pointnet1, true, None),
+        (
+            "pointnet1_xyz",
+            ExtractorKind::Pointnet1,
+            false,
+            Some("pointnet_encoder_xyz"),
+        ),
+        (
+            "pointnet1",
+            ExtractorKind::Pointnet1,
+            true,
+            Some("pointnet_encoder_xyzrgb"),
+        ),
+        (
+            "pointnet2",
+            ExtractorKind::Pointnet2,
+            true,
+            Some("pointnet_encoder_xyzrgb"),
+        ),
+        ("dp3", ExtractorKind::Dp3, true, None),
+    ] {
+        let cfg = load(name);
+        assert_eq!(curriculum(&cfg), REFERENCE, "{name}");
+        assert_eq!(
+            cfg.env.vision.observation,
+            ObservationKind::PointCloud,
+            "{name}"
+        );
+        assert_eq!(cfg.env.vision.points, 1024, "{name}");
+        let x = &cfg.extractor;
+        assert_eq!(
+            (x.kind, x.colour, cfg.env.vision.color),
+            (kind, colour, colour),
+            "{name}"
+        );
+        let file = x
+            .pretrained
+            .as_ref()
+            .map(|p| p.file_stem().unwrap().to_str().unwrap().to_string());
+        assert_eq!(file.as_deref(), pretrained, "{name}");
+        assert_eq!(x.freeze_encoder, pretrained.is_some(), "{name}");
+        if let Some(p) = &x.pretrained {
+            assert!(p.exists(), "{name}: {} is shipped", p.display());
+        }
+    }
+}
+
+#[test]
+fn state_and_vision_presets_keep_the_full_task() {
+    let defaults = TrainConfig::parse("").unwrap().env;
+    for (name, observation) in [
+        ("state", ObservationKind::State),
+        ("vision_fast", ObservationKind::EstimatedState),
+        ("vision_dagger", ObservationKind::EstimatedState),
+        ("vision_warm", ObservationKind::EstimatedState),
+        ("vision_plain", ObservationKind::EstimatedState),
+    ] {
+        let cfg = load(name);
+        let env = &cfg.env;
+        assert_eq!(env.vision.observation, observation, "{name}");
+        assert_eq!(
+            (
+                &env.randomize,
+                &env.rocks,
+                &env.robot,
+                &env.world,
+                &env.action
+            ),
+            (
+                &defaults.randomize,
+                &defaults.rocks,
+                &defaults.robot,
+                &defaults.world,
+                &defaults.action
+            ),
+            "{name}: the thesis' randomisation and rocks"
+        );
+        assert_eq!(cfg.extractor.kind, ExtractorKind::Flat, "{name}");
+    }
+    let vision = load("vision_fast");
+    let weights = vision.env.vision.perception.as_ref().unwrap();
+    assert!(
+        weights.is_absolute(),
+        "{}: resolved against the config's directory",
+        weights.display()
+    );
+    assert!(weights.exists(), "{} is shipped", weights.display());
+    assert!(
+        vision.env.vision.privileged_critic && !vision.learner.share_features_extractor,
+        "vision_fast: the asymmetric critic reads the true state through its own extractor"
+    );
+    assert!(!load("state").env.vision.privileged_critic);
+    assert!(!load("vision_plain").env.vision.privileged_critic);
+    let dagger = load("vision_dagger");
+    let teacher = dagger.learner.teacher.as_ref().unwrap();
+    assert!(
+        teacher.is_absolute() && teacher.exists(),
+        "{}",
+        teacher.display()
+    );
+    assert!(dagger.env.vision.privileged_critic);
+    let warm = load("vision_warm");
+    let init = warm.learner.init_policy.as_ref().unwrap();
+    assert!(init.is_absolute() && init.exists(), "{}", init.display());
+    assert!(warm.learner.critic_warmup_steps > 0);
+}
