@@ -18,6 +18,7 @@ pub mod pendulum;
 pub mod perception;
 pub mod plot;
 pub mod pointnet_pretrain;
+pub mod round;
 pub mod sac;
 mod simd;
 pub mod stats;

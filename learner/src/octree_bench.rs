@@ -10,9 +10,10 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::Context;
-use nets::extractor::{build_extractor, ObsBatch, VisualBatch};
+use nets::extractor::{build_extractor, ObsBatch};
 use nets::octree_index::OctreeIndex;
 use nets::synthetic::surface_octree;
+use nets::visual::VisualBatch;
 use serde_json::json;
 use tch::{nn, Device, Kind};
 use types::config::extractor::ExtractorConfig;

@@ -16,9 +16,10 @@ use tracing::info;
 use types::config::learner::{Algo, LearnerConfig, LrSchedule, TrainFreqUnit};
 use types::obs::{Frame, Observation, Transition, Visual, ACTION_DIM};
 
-use crate::agent::{Agent, TrainStats};
+use crate::agent::Agent;
 use crate::batch::NoiseRng;
 use crate::buffer::ReplayBuffer;
+use crate::round::TrainStats;
 
 pub const MAX_SPEED: f64 = 8.0;
 pub const MAX_TORQUE: f64 = 2.0;

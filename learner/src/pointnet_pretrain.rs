@@ -11,9 +11,9 @@ use rand_chacha::ChaCha8Rng;
 use tch::nn::{self, OptimizerConfig};
 use tch::{Device, Kind, Tensor};
 
-use nets::dp3::point_input;
 use nets::layers::{Linear, MlpBlock};
 use nets::pointnet::{PointNetEncoder, GLOBAL_DIM};
+use nets::visual::point_input;
 
 pub const SHAPE_CLASSES: usize = 6;
 

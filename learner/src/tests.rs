@@ -319,7 +319,7 @@ fn teacher_labels_are_fitted_by_dagger_and_filtered_by_kickstarting() {
         a.teacher = Some(teacher());
         a
     };
-    let value = |stats: &crate::agent::TrainStats, name: &str| {
+    let value = |stats: &crate::round::TrainStats, name: &str| {
         stats
             .diagnostics
             .iter()

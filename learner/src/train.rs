@@ -20,9 +20,10 @@ use types::config::train::TrainConfig;
 use types::obs::{ACTION_DIM, PROPRIO_DIM, STACK};
 use types::policy_export::PolicyWeights;
 
-use crate::agent::{Agent, TrainStats};
+use crate::agent::Agent;
 use crate::checkpoint::{self, Progress};
 use crate::metrics::MetricsLogger;
+use crate::round::TrainStats;
 use crate::teacher::Teacher;
 
 /// Longest time between two checks of the stop flag, statistics and status.

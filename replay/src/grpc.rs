@@ -17,21 +17,13 @@ use transport::auth::{Credential, ServerAuth};
 use types::config::auth::AuthConfig;
 use types::policy_export::PolicyLayout;
 
-use crate::core::{Core, SampleError};
+use crate::core::Core;
 
 type BoxStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send>>;
 
 pub struct ReplayService {
     pub core: Arc<Core>,
     pub checkpoint_dir: Option<PathBuf>,
-}
-
-pub(crate) fn sample_status(e: SampleError) -> Status {
-    match e {
-        SampleError::Timeout(..) => Status::deadline_exceeded(e.to_string()),
-        SampleError::BadSize(..) => Status::invalid_argument(e.to_string()),
-        SampleError::Shutdown => Status::unavailable(e.to_string()),
-    }
 }
 
 fn timeout_of(ms: u32) -> Option<Duration> {
@@ -145,7 +137,7 @@ impl pb::replay_server::Replay for ReplayService {
         })
         .await
         .map_err(|e| Status::internal(e.to_string()))?
-        .map_err(sample_status)?;
+        .map_err(crate::sample_stream::sample_status)?;
         Ok(Response::new(pb::SampleResponse {
             request_id: r.request_id,
             batch: Some(batch),

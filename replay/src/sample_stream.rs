@@ -49,7 +49,7 @@ pub fn spawn(
                 }),
                 Err(SampleError::Timeout(..)) if !tx.is_closed() => continue,
                 Err(SampleError::Timeout(..)) => return,
-                Err(e) => Err(crate::grpc::sample_status(e)),
+                Err(e) => Err(sample_status(e)),
             };
             let failed = reply.is_err();
             if tx.blocking_send(reply).is_err() || failed {
@@ -120,5 +120,14 @@ where
                 .apply_max_message_size_config(Some(max), Some(max));
             Ok(grpc.server_streaming(Batches(core), req).await)
         })
+    }
+}
+
+/// The gRPC status of a sample that could not be served.
+pub(crate) fn sample_status(e: SampleError) -> Status {
+    match e {
+        SampleError::Timeout(..) => Status::deadline_exceeded(e.to_string()),
+        SampleError::BadSize(..) => Status::invalid_argument(e.to_string()),
+        SampleError::Shutdown => Status::unavailable(e.to_string()),
     }
 }

@@ -1,12 +1,12 @@
 //! The 3D Diffusion Policy point encoder (Ze et al. 2024) in the thesis' variant (section 5.5,
 //! appendix figure 3): per point Linear + LayerNorm + ReLU blocks (64, 128, 256; with colour
 //! 64, 128, 256, 512), mixed max + average pooling over the points, Linear + LayerNorm.
-//! Coordinates enter normalised to the observation volume ([`OBS_CENTRE`], [`OBS_HALF_EXTENT`]).
+//! Coordinates enter normalised to the observation volume ([`super::visual::point_input`]).
 
 use tch::{nn, Tensor};
 
-use super::extractor::{VisualBatch, VisualEncoder};
 use super::layers::{mixed_pool, LayerNorm, Linear, MlpBlock};
+use super::visual::{point_input, VisualBatch, VisualEncoder};
 
 /// Point-wise channels without and with colour.
 pub const DP3_CHANNELS: [&[i64]; 2] = [&[64, 128, 256], &[64, 128, 256, 512]];
@@ -33,23 +33,6 @@ impl Dp3Encoder {
             out_norm: LayerNorm::new(&(path / "out_norm"), out_dim, true),
             colour,
         }
-    }
-}
-
-/// Centre of the observation volume in the arm-base frame (x 0.3..0.7, y -0.2..0.2,
-/// z -0.28..0.12 m) and its half edge: point coordinates are mapped to [-1, 1]^3.
-pub const OBS_CENTRE: [f32; 3] = [0.5, 0.0, -0.08];
-pub const OBS_HALF_EXTENT: f64 = 0.2;
-
-/// Normalised `[xyz]` or `[xyz, rgb]` on the channel axis; panics without colour when
-/// `colour` is asked for.
-pub fn point_input(xyz: &Tensor, rgb: Option<&Tensor>, colour: bool) -> Tensor {
-    let centre = Tensor::from_slice(&OBS_CENTRE).to_device(xyz.device());
-    let xyz = (xyz - centre) / OBS_HALF_EXTENT;
-    match (colour, rgb) {
-        (false, _) => xyz,
-        (true, Some(rgb)) => Tensor::cat(&[&xyz, rgb], -1),
-        (true, None) => panic!("this encoder was built for coloured point clouds"),
     }
 }
 

@@ -8,16 +8,14 @@ use std::collections::HashMap;
 use std::sync::Arc;
 
 use tch::{nn, Device, Tensor};
-use thiserror::Error;
 
 use super::dp3::Dp3Encoder;
 use super::layers::Linear;
-use super::octree_cnn::{OctreeBatch, OctreeCnn};
-use super::octree_index::{OctreeIndex, OctreeIndexError};
+use super::octree_cnn::OctreeCnn;
 use super::pointnet::{PointNetApproach, PointNetExtractor};
+use super::visual::{visual_batch, ObsBatchError, VisualBatch, VisualEncoder};
 use types::config::extractor::{ExtractorConfig, ExtractorKind};
 use types::obs::{Frame, Observation, Visual, PROPRIO_DIM};
-use types::octree::Octree;
 
 /// A batch of observations in the form the extractors consume.
 pub struct ObsBatch {
@@ -78,33 +76,6 @@ fn frame_index(obs: &[&Observation]) -> HashMap<*const Frame, usize> {
         }
     }
     index
-}
-
-/// Visual part of an [`ObsBatch`], all stacked frames of all samples, frame-major.
-pub enum VisualBatch {
-    None,
-    /// `frames * B` octrees with their network indices, uploaded once.
-    Octree(OctreeBatch),
-    /// `frames * B` clouds padded to the largest one by repeating its first point.
-    Points {
-        /// `[frames * B, N, 3]`.
-        xyz: Tensor,
-        /// `[frames * B, N, 3]` in [0, 1], when colour is on.
-        rgb: Option<Tensor>,
-        /// `[frames * B, N]`: 1 for real points, 0 for padding (for mean pooling).
-        weights: Tensor,
-    },
-}
-
-/// Observations that cannot form a batch.
-#[derive(Debug, Error, PartialEq)]
-pub enum ObsBatchError {
-    #[error("empty batch")]
-    Empty,
-    #[error("observation {0}: {1}")]
-    Inconsistent(usize, String),
-    #[error(transparent)]
-    Octree(#[from] OctreeIndexError),
 }
 
 impl ObsBatch {
@@ -186,94 +157,6 @@ impl ObsBatch {
     }
 }
 
-/// The visual batch of `visuals` (observation index, frame), of the kind the first one is.
-fn visual_batch(
-    visuals: &[(usize, &Visual)],
-    device: Device,
-) -> Result<VisualBatch, ObsBatchError> {
-    let Some((_, first)) = visuals.first() else {
-        return Ok(VisualBatch::None);
-    };
-    Ok(match first {
-        Visual::None => {
-            if let Some((i, _)) = visuals.iter().find(|(_, v)| !matches!(v, Visual::None)) {
-                return Err(ObsBatchError::Inconsistent(
-                    *i,
-                    "visual data in a batch without".into(),
-                ));
-            }
-            VisualBatch::None
-        }
-        Visual::Octree(_) => {
-            let mut trees: Vec<&Octree> = Vec::with_capacity(visuals.len());
-            for (i, v) in visuals {
-                match v {
-                    Visual::Octree(t) => trees.push(t),
-                    _ => return Err(ObsBatchError::Inconsistent(*i, "not an octree".into())),
-                }
-            }
-            VisualBatch::Octree(OctreeBatch::new(&OctreeIndex::build(&trees)?, device))
-        }
-        Visual::Points(_) => points_batch(visuals, device)?,
-    })
-}
-
-fn points_batch(
-    visuals: &[(usize, &Visual)],
-    device: Device,
-) -> Result<VisualBatch, ObsBatchError> {
-    let mut clouds = Vec::with_capacity(visuals.len());
-    for (i, v) in visuals {
-        match v {
-            Visual::Points(c) => clouds.push((*i, c)),
-            _ => return Err(ObsBatchError::Inconsistent(*i, "not a point cloud".into())),
-        }
-    }
-    let colour = !clouds[0].1.rgb.is_empty();
-    let n = clouds
-        .iter()
-        .map(|(_, c)| c.len())
-        .max()
-        .unwrap_or(0)
-        .max(1);
-    let (mut xyz, mut rgb, mut weights) = (Vec::new(), Vec::new(), Vec::new());
-    for (i, c) in &clouds {
-        if c.xyz.len() % 3 != 0
-            || (colour && c.rgb.len() != c.xyz.len())
-            || (!colour && !c.rgb.is_empty())
-        {
-            return Err(ObsBatchError::Inconsistent(
-                *i,
-                "xyz / rgb lengths do not match the batch".into(),
-            ));
-        }
-        for p in 0..n {
-            // Padding repeats the first point (an empty cloud is one point at the origin).
-            let src = if p < c.len() { p } else { 0 };
-            weights.push(if p < c.len() || (c.is_empty() && p == 0) {
-                1f32
-            } else {
-                0.0
-            });
-            for k in 0..3 {
-                xyz.push(c.xyz.get(3 * src + k).copied().unwrap_or(0.0));
-                if colour {
-                    rgb.push(c.rgb.get(3 * src + k).copied().unwrap_or(0.0));
-                }
-            }
-        }
-    }
-    let m = clouds.len() as i64;
-    let shape = [m, n as i64, 3];
-    Ok(VisualBatch::Points {
-        xyz: Tensor::from_slice(&xyz).view(shape).to_device(device),
-        rgb: colour.then(|| Tensor::from_slice(&rgb).view(shape).to_device(device)),
-        weights: Tensor::from_slice(&weights)
-            .view([m, n as i64])
-            .to_device(device),
-    })
-}
-
 /// Maps an observation batch to features for the actor and critic heads.
 pub trait FeatureExtractor: Send {
     fn features_dim(&self) -> i64;
@@ -292,14 +175,6 @@ pub trait FeatureExtractor: Send {
         let _ = earlier;
         self.forward(obs)
     }
-}
-
-/// A network from the visual part of a batch to `[frames * B, out_dim]` features.
-pub trait VisualEncoder: Send {
-    fn out_dim(&self) -> i64;
-    /// Panics when given a kind of visual data it was not built for (a programming error:
-    /// inputs are checked when the batch is built).
-    fn encode(&self, visual: &VisualBatch) -> Tensor;
 }
 
 /// The observation vector itself (tasks without vision), or the chosen columns of it (a
@@ -388,18 +263,6 @@ impl StackedExtractor {
             .permute([1, 0, 2])
             .reshape([b, -1]);
         Tensor::cat(&[v, aux], 1)
-    }
-}
-
-impl VisualEncoder for OctreeCnn {
-    fn out_dim(&self) -> i64 {
-        self.fc.ws.size()[0]
-    }
-    fn encode(&self, visual: &VisualBatch) -> Tensor {
-        match visual {
-            VisualBatch::Octree(batch) => self.forward(batch),
-            _ => panic!("the octree extractor needs octree observations"),
-        }
     }
 }
 

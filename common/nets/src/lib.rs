@@ -11,3 +11,4 @@ pub mod perception;
 pub mod pointnet;
 pub mod policy;
 pub mod synthetic;
+pub mod visual;

@@ -20,9 +20,8 @@ use std::path::Path;
 use anyhow::{bail, Context};
 use tch::{nn, Tensor};
 
-use super::dp3::point_input;
-use super::extractor::{VisualBatch, VisualEncoder};
 use super::layers::{max_pool, mixed_pool, LayerNorm, Linear, MlpBlock};
+use super::visual::{point_input, VisualBatch, VisualEncoder};
 use types::config::extractor::ExtractorConfig;
 
 /// Channels of the point-wise layers; the first `LOCAL_LAYERS` give the point-wise features.
