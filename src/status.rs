@@ -3,10 +3,7 @@
 use proto::v1 as pb;
 
 fn ago(unix_ms: u64) -> String {
-    let now = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_millis() as u64)
-        .unwrap_or(0);
+    let now = types::clock::unix_ms();
     if unix_ms == 0 {
         return "never".into();
     }

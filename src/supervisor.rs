@@ -9,6 +9,7 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
+use types::backoff::Backoff;
 
 /// What to start: a program with its arguments; `restart` for processes whose crash the run
 /// survives (actors).
@@ -24,6 +25,8 @@ struct Running {
     spec: ProcessSpec,
     child: Option<Child>,
     restarts: u32,
+    /// Waits before restarts: 1, 2, 4 .. 30 s.
+    backoff: Backoff,
     next_start: Option<Instant>,
 }
 
@@ -94,6 +97,7 @@ impl Supervisor {
             spec,
             child: Some(child),
             restarts: 0,
+            backoff: Backoff::new(Duration::from_secs(1), Duration::from_secs(30)),
             next_start: None,
         });
         Ok(())
@@ -112,7 +116,7 @@ impl Supervisor {
                             status,
                         });
                     }
-                    let backoff = Duration::from_secs((1u64 << p.restarts.min(5)).min(30));
+                    let backoff = p.backoff.next_wait();
                     tracing::warn!(name = %p.spec.name, %status, ?backoff, "process exited; restarting");
                     p.next_start = Some(Instant::now() + backoff);
                 }

@@ -16,6 +16,7 @@ use tch::{Device, Tensor};
 use transport::grpc::{GrpcTransitionSink, GrpcWeightsSubscriber};
 use transport::shm::{ShmOptions, ShmTransitionSink, ShmWeightsSubscriber};
 use transport::{TransitionSink, WeightsSubscriber};
+use types::backoff::Backoff;
 use types::config::replay::TransportKind;
 use types::config::train::TrainConfig;
 use types::obs::{Observation, Transition, ACTION_DIM, DEMO_POLICY_VERSION};
@@ -63,14 +64,14 @@ impl Connection {
         mut f: impl FnMut() -> Result<T>,
     ) -> Result<T> {
         let start = Instant::now();
-        let mut wait = Duration::from_millis(500);
+        let mut backoff = Backoff::new(Duration::from_millis(500), Duration::from_secs(10));
         loop {
+            let wait = backoff.next_wait();
             match f() {
                 Ok(v) => return Ok(v),
                 Err(e) if start.elapsed() + wait < deadline => {
                     tracing::warn!("connecting {what}: {e:#}; retrying in {wait:?}");
                     std::thread::sleep(wait);
-                    wait = (wait * 2).min(Duration::from_secs(10));
                 }
                 Err(e) => return Err(e.context(format!("connecting {what}"))),
             }
@@ -397,9 +398,7 @@ pub fn evaluate_loop(
             mean_reward: report.mean_reward.value,
             mean_ep_length: report.mean_ep_length,
             success_rate: report.success_rate.value,
-            unix_ms: std::time::SystemTime::now()
-                .duration_since(std::time::UNIX_EPOCH)
-                .map_or(0, |d| d.as_millis() as u64),
+            unix_ms: types::clock::unix_ms(),
             stage_rates: Some(pb::StageRates {
                 reach: s.reach.value,
                 touch: s.touch.value,

@@ -8,7 +8,6 @@ use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
-use std::time::{SystemTime, UNIX_EPOCH};
 
 use anyhow::Context;
 use prost::Message;
@@ -85,10 +84,7 @@ fn write_record(out: &mut impl Write, data: &[u8]) -> std::io::Result<()> {
 }
 
 fn now() -> f64 {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map(|d| d.as_secs_f64())
-        .unwrap_or(0.0)
+    types::clock::unix_time().as_secs_f64()
 }
 
 /// Writes scalars to `<dir>/events.out.tfevents.*` and `<dir>/progress.csv`.

@@ -1,31 +1,12 @@
-//! The statistics of `learner summary`, `learner plot` and `lunar-grasp experiment`, in one
-//! place: mean, sample standard deviation (n − 1), percentiles, 95% confidence intervals,
-//! Welch's t-test and a seeded bootstrap of the difference of two means.
+//! The inferential statistics of `learner summary`, `learner plot` and `lunar-grasp
+//! experiment`: 95% confidence intervals, Welch's t-test and a seeded bootstrap of the
+//! difference of two means, on the descriptive ones of `types::stats` (re-exported here).
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-/// Arithmetic mean; NaN for no values.
-pub fn mean(x: &[f64]) -> f64 {
-    x.iter().sum::<f64>() / x.len() as f64
-}
-
-/// Sample variance, with Bessel's correction: Σ(x − mean)² / (n − 1); 0 for fewer than 2 values.
-pub fn sample_variance(x: &[f64]) -> f64 {
-    if x.len() < 2 {
-        return 0.0;
-    }
-    let m = mean(x);
-    x.iter().map(|v| (v - m).powi(2)).sum::<f64>() / (x.len() - 1) as f64
-}
-
-/// Sample standard deviation (n − 1), the square root of [`sample_variance`]; 0 for one value.
-pub fn sample_std(x: &[f64]) -> f64 {
-    sample_variance(x).sqrt()
-}
-
-pub use types::stats::percentile;
+pub use types::stats::{mean, percentile, sample_std, sample_variance};
 
 /// 95% confidence interval of the mean from Student's t: mean ± t(0.975, n − 1) · s / √n.
 /// NaN bounds for fewer than 2 values.

@@ -6,7 +6,7 @@
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use nets::policy::{ExtractorSpec, Policy};
@@ -43,13 +43,6 @@ impl Paths {
             logs: dir.join("tb"),
         }
     }
-}
-
-fn unix_ms() -> u64 {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map(|d| d.as_millis() as u64)
-        .unwrap_or(0)
 }
 
 /// The extractor the run's config names. With `env.vision.privileged_critic`, the policy's
@@ -242,7 +235,7 @@ fn status_message(
             .collect(),
         live_actors: stats.actors.iter().filter(|a| a.alive).count() as u32,
         evaluations: Vec::new(),
-        updated_unix_ms: unix_ms(),
+        updated_unix_ms: types::clock::unix_ms(),
     }
 }
 

@@ -14,6 +14,7 @@ use transport::shm::{ShmBatchSource, ShmOptions, ShmTransitionSink};
 use transport::{BatchSource, TransitionSink};
 use types::config::replay::{ReplayConfig, TransportKind};
 use types::obs::Transition;
+use types::stats::percentile;
 use types::synthetic::SyntheticActor;
 use types::wire::{encode_transition, TransitionEncoder};
 
@@ -69,13 +70,6 @@ pub struct BenchReport {
 fn pool(actor: u32, leaves: usize, episode_len: u32) -> Vec<Transition> {
     let mut a = SyntheticActor::new(actor, 11, leaves, episode_len);
     (0..2 * episode_len).map(|_| a.next_transition()).collect()
-}
-
-fn percentile(sorted: &[f64], p: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    sorted[((sorted.len() - 1) as f64 * p).round() as usize]
 }
 
 pub fn run(args: &BenchArgs) -> Result<BenchReport> {
@@ -234,8 +228,8 @@ pub fn run(args: &BenchArgs) -> Result<BenchReport> {
         learner_step_ms: args.learner_step_ms,
         actor_rate: args.actor_rate,
         frame_cache_mib: args.frame_cache_mib,
-        sample_p50_ms: percentile(&lat, 0.5),
-        sample_p99_ms: percentile(&lat, 0.99),
+        sample_p50_ms: percentile(&lat, 50.0),
+        sample_p99_ms: percentile(&lat, 99.0),
         replay_size,
         rejected_by_reason,
         rss_mb: rss,

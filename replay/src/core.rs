@@ -5,7 +5,7 @@ use crate::episodes::Episodes;
 use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 
 use proto::v1 as pb;
 use types::config::replay::ReplayConfig;
@@ -15,12 +15,7 @@ use types::wire::{self, RejectReason, WireError};
 use crate::limiter::RateLimiter;
 use crate::recent::RecentKeys;
 use crate::table::Table;
-
-pub fn unix_ms() -> u64 {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map_or(0, |d| d.as_millis() as u64)
-}
+use types::clock::unix_ms;
 
 #[derive(Clone, Debug, Default)]
 pub struct ActorStats {

@@ -325,7 +325,7 @@ impl pb::training_status_service_server::TrainingStatusService for StatusService
     ) -> Result<Response<pb::UpdateStatusResponse>, Status> {
         let mut s = request.into_inner();
         if s.updated_unix_ms == 0 {
-            s.updated_unix_ms = crate::core::unix_ms();
+            s.updated_unix_ms = types::clock::unix_ms();
         }
         let mut stored = self.status.lock().unwrap_or_else(|p| p.into_inner());
         // Evaluations arrive separately (ReportEvaluation) and survive the learner's updates.

@@ -32,11 +32,11 @@ const IDLE_AFTER: Duration = Duration::from_millis(100);
 
 /// Sleeps between polls: briefly while messages arrive, longer once the topic has been quiet
 /// for [`IDLE_AFTER`], so an idle service does not wake 20,000 times a second per thread.
-struct Backoff {
+struct PollPacer {
     last_busy: Instant,
 }
 
-impl Backoff {
+impl PollPacer {
     fn new() -> Self {
         Self {
             last_busy: Instant::now(),
@@ -125,7 +125,7 @@ fn ingest(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>>) -> R
     // Each sink numbers its messages: a gap means iceoryx2 lost or reordered one.
     let mut last_seq: std::collections::HashMap<u32, u64> = std::collections::HashMap::new();
     let mut last_stats = Instant::now() - STATS_EVERY;
-    let mut backoff = Backoff::new();
+    let mut pacer = PollPacer::new();
     while !core.is_shutdown() {
         let mut busy = false;
         // Inserts: only while the limiter admits them; otherwise leave samples queued in
@@ -183,9 +183,9 @@ fn ingest(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>>) -> R
             last_stats = Instant::now();
         }
         if busy {
-            backoff.busy();
+            pacer.busy();
         } else {
-            backoff.idle();
+            pacer.idle();
         }
     }
     Ok(())
@@ -202,14 +202,14 @@ fn serve_batches(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>
     let batches = shm::publisher(&bf, 2 << 20, Duration::from_secs(5))?;
     let _ = ready.send(Ok(()));
     let mut pending: VecDeque<pb::SampleRequest> = VecDeque::new();
-    let mut backoff = Backoff::new();
+    let mut pacer = PollPacer::new();
     while !core.is_shutdown() {
         while let Some(req) = shm::receive::<pb::SampleRequest>(&requests)? {
             pending.push_back(req);
-            backoff.busy();
+            pacer.busy();
         }
         let Some(req) = pending.front() else {
-            backoff.idle();
+            pacer.idle();
             continue;
         };
         let cut = match core.take_cut(req.batch_size as usize, Some(BATCH_WAIT)) {
@@ -246,8 +246,8 @@ mod tests {
     use super::*;
 
     #[test]
-    fn backoff_polls_fast_while_busy_and_slowly_once_idle() {
-        let mut b = Backoff::new();
+    fn polls_fast_while_busy_and_slowly_once_idle() {
+        let mut b = PollPacer::new();
         assert_eq!(b.interval(), POLL_BUSY);
         b.last_busy = Instant::now() - IDLE_AFTER;
         assert_eq!(b.interval(), POLL_IDLE);

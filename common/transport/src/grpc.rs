@@ -19,6 +19,7 @@ use super::{
     WeightsSubscriber,
 };
 use crate::auth::{ClientAuth, ClientOptions};
+use types::backoff::Backoff;
 use types::obs::Transition;
 use types::wire::{self, RejectReason, TransitionEncoder};
 
@@ -113,16 +114,9 @@ fn replay_client(ch: AuthChannel) -> pb::replay_client::ReplayClient<AuthChannel
         .max_encoding_message_size(MAX_MESSAGE_BYTES)
 }
 
-/// Exponential backoff 50 ms .. 2 s.
-struct Backoff(Duration);
-impl Backoff {
-    fn new() -> Self {
-        Self(Duration::from_millis(50))
-    }
-    async fn wait(&mut self) {
-        tokio::time::sleep(self.0).await;
-        self.0 = (self.0 * 2).min(Duration::from_secs(2));
-    }
+/// A stream's reconnect waits: 50 ms doubling to 2 s.
+fn reconnect_backoff() -> Backoff {
+    Backoff::new(Duration::from_millis(50), Duration::from_secs(2))
 }
 
 type BatchResult = Result<Vec<Transition>, String>;
@@ -282,7 +276,7 @@ async fn sample_stream(
 }
 
 async fn drive_batches(ch: AuthChannel, batch_size: usize, frame_cache_mib: u32, tx: BatchQueue) {
-    let mut backoff = Backoff::new();
+    let mut backoff = reconnect_backoff();
     loop {
         let req = pb::SampleRequest {
             batch_size: batch_size as u32,
@@ -297,7 +291,7 @@ async fn drive_batches(ch: AuthChannel, batch_size: usize, frame_cache_mib: u32,
                 }
                 match stream.message().await {
                     Ok(Some((_, batch))) => {
-                        backoff = Backoff::new();
+                        backoff.reset();
                         if !tx.send(batch) {
                             return;
                         }
@@ -325,7 +319,7 @@ async fn drive_batches(ch: AuthChannel, batch_size: usize, frame_cache_mib: u32,
         if tx.closed() {
             return;
         }
-        backoff.wait().await;
+        tokio::time::sleep(backoff.next_wait()).await;
     }
 }
 
@@ -468,7 +462,7 @@ async fn drive_weights(
     latest: Arc<Mutex<Option<PolicyWeights>>>,
     refused: Arc<Mutex<Option<String>>>,
 ) {
-    let mut backoff = Backoff::new();
+    let mut backoff = reconnect_backoff();
     loop {
         let after = latest.lock().unwrap().as_ref().map_or(0, |w| w.version);
         match client
@@ -480,7 +474,7 @@ async fn drive_weights(
             Ok(resp) => {
                 let mut stream = resp.into_inner();
                 while let Ok(Some(w)) = stream.message().await {
-                    backoff = Backoff::new();
+                    backoff.reset();
                     *latest.lock().unwrap() = Some(wire::weights_from_proto(&w));
                 }
             }
@@ -491,7 +485,7 @@ async fn drive_weights(
             }
             Err(s) => tracing::debug!("weights stream: {s}"),
         }
-        backoff.wait().await;
+        tokio::time::sleep(backoff.next_wait()).await;
     }
 }
 

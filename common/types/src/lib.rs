@@ -3,6 +3,8 @@
 //! conversion to and from the v1 wire messages (prost and the direct sample-reply codec),
 //! what a policy export must look like, and descriptive statistics.
 
+pub mod backoff;
+pub mod clock;
 pub mod config;
 pub mod curriculum;
 pub mod logging;

@@ -6,7 +6,7 @@
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 
 use anyhow::Result;
 use transport::grpc::{
@@ -91,9 +91,7 @@ impl Shared {
 }
 
 fn unix_us() -> u64 {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map_or(0, |d| d.as_micros() as u64)
+    types::clock::unix_time().as_micros() as u64
 }
 
 /// Waits until `until`, calling `tick` at least every 5 ms; false when `stop` was set.

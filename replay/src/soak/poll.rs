@@ -7,7 +7,7 @@ use std::time::Instant;
 use anyhow::Result;
 
 use super::clients::Shared;
-use super::report::{self, Row};
+use super::report::Row;
 use super::service::Service;
 use crate::procfs;
 
@@ -83,8 +83,8 @@ pub fn poll(
         actors_active,
         weights_published: published,
         weights_lag: published.saturating_sub(stalest.unwrap_or(0)),
-        weights_latency_p50_ms: report::percentile(&lat, 0.5),
-        weights_latency_max_ms: report::percentile(&lat, 1.0),
+        weights_latency_p50_ms: types::stats::percentile(&lat, 50.0),
+        weights_latency_max_ms: types::stats::percentile(&lat, 100.0),
         errors: shared.actor_errors()
             + shared.learner_errors.load(Ordering::Relaxed)
             + stats.total_rejected,

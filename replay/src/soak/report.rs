@@ -2,6 +2,7 @@
 //! the table filled (RSS slope, throughput mean and spread, largest queues).
 
 use serde::Serialize;
+use types::stats::{self, percentile};
 
 /// One reporting interval. Rates are over the interval; queue figures are the value at the
 /// poll unless named `max_`.
@@ -92,13 +93,11 @@ pub fn mean_cv(xs: &[f64]) -> (f64, f64) {
     if xs.is_empty() {
         return (f64::NAN, f64::NAN);
     }
-    let n = xs.len() as f64;
-    let mean = xs.iter().sum::<f64>() / n;
+    let mean = stats::mean(xs);
     if xs.len() < 2 || mean == 0.0 {
         return (mean, f64::NAN);
     }
-    let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0);
-    (mean, var.sqrt() / mean)
+    (mean, stats::sample_std(xs) / mean)
 }
 
 /// Least-squares slope of `(x, y)` points (NaN for fewer than two distinct x).
@@ -113,16 +112,6 @@ pub fn slope(points: &[(f64, f64)]) -> f64 {
     } else {
         f64::NAN
     }
-}
-
-/// Nearest-rank percentile of unsorted values (NaN for none).
-pub fn percentile(xs: &[f64], p: f64) -> f64 {
-    let mut v: Vec<f64> = xs.iter().copied().filter(|x| x.is_finite()).collect();
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    v.sort_by(f64::total_cmp);
-    v[((v.len() - 1) as f64 * p.clamp(0.0, 1.0)).round() as usize]
 }
 
 /// Slope in MiB per minute of `y(row)` against the rows' times.
@@ -173,9 +162,9 @@ pub fn summarize(rows: &[Row], capacity: u64, latencies_ms: &[f64]) -> Summary {
         max_pending_acks_per_actor: max_u64(|r| r.max_pending_acks_per_actor),
         weights_published: max_u64(|r| r.weights_published),
         max_weights_lag: max_u64(|r| r.weights_lag),
-        weights_latency_p50_ms: percentile(latencies_ms, 0.5),
-        weights_latency_p99_ms: percentile(latencies_ms, 0.99),
-        weights_latency_max_ms: percentile(latencies_ms, 1.0),
+        weights_latency_p50_ms: percentile(latencies_ms, 50.0),
+        weights_latency_p99_ms: percentile(latencies_ms, 99.0),
+        weights_latency_max_ms: percentile(latencies_ms, 100.0),
         min_actors_active: post.iter().map(|r| r.actors_active).min().unwrap_or(0),
         errors: max_u64(|r| r.errors),
     }
@@ -196,9 +185,6 @@ mod tests {
         // Noise around a line: the least-squares fit, not the end points.
         assert!((slope(&[(0.0, 0.0), (1.0, 2.0), (2.0, 1.0), (3.0, 3.0)]) - 0.8).abs() < 1e-12);
         assert!(slope(&[(1.0, 1.0), (1.0, 2.0)]).is_nan() && slope(&[]).is_nan());
-        assert_eq!(percentile(&[3.0, 1.0, 2.0, f64::NAN], 0.5), 2.0);
-        assert_eq!(percentile(&[3.0, 1.0, 2.0], 1.0), 3.0);
-        assert!(percentile(&[], 0.5).is_nan());
     }
 
     /// Rows every 10 s; the table fills at t = 30 s; RSS grows 6 MiB per 10 s while filling,

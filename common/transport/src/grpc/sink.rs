@@ -173,7 +173,7 @@ async fn drive_inserts(ch: AuthChannel, mut rx: mpsc::Receiver<Queued>, shared: 
     let mut in_flight: BTreeMap<u64, Vec<Queued>> = BTreeMap::new();
     let mut resend: Vec<Queued> = Vec::new();
     let mut seq = 0u64;
-    let mut backoff = Backoff::new();
+    let mut backoff = reconnect_backoff();
     let mut closed = false;
     loop {
         // Everything unacknowledged travels again, in full, on the new stream.
@@ -198,7 +198,7 @@ async fn drive_inserts(ch: AuthChannel, mut rx: mpsc::Receiver<Queued>, shared: 
             Err(e) => {
                 *shared.last_error.lock().unwrap() = Some(e.to_string());
                 tracing::debug!("insert stream: {e}; retrying");
-                backoff.wait().await;
+                tokio::time::sleep(backoff.next_wait()).await;
                 continue;
             }
         };
@@ -237,7 +237,7 @@ async fn drive_inserts(ch: AuthChannel, mut rx: mpsc::Receiver<Queued>, shared: 
                 },
                 resp = responses.message() => match resp {
                     Ok(Some(r)) => {
-                        backoff = Backoff::new();
+                        backoff.reset();
                         shared.accepted.store(r.accepted, Ordering::Relaxed);
                         shared.rejected.store(r.rejected, Ordering::Relaxed);
                         shared.should_wait.store(r.should_wait, Ordering::Relaxed);
@@ -266,6 +266,6 @@ async fn drive_inserts(ch: AuthChannel, mut rx: mpsc::Receiver<Queued>, shared: 
                 },
             }
         }
-        backoff.wait().await;
+        tokio::time::sleep(backoff.next_wait()).await;
     }
 }

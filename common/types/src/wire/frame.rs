@@ -9,27 +9,15 @@ fn le_bytes<T: LeBytes>(values: &[T]) -> Bytes {
     Bytes::from(out)
 }
 
-/// Values any bytes are a valid instance of.
-///
-/// # Safety
-/// Only for plain numbers and arrays of them (no padding, no invalid bit patterns).
-unsafe trait AnyBits: Copy {}
-// SAFETY: every bit pattern is some f32, some u16.
-unsafe impl AnyBits for f32 {}
-// SAFETY: as above.
-unsafe impl AnyBits for u16 {}
-// SAFETY: arrays of f32 have no padding.
-unsafe impl<const K: usize> AnyBits for [f32; K] {}
-
 /// The values whose little-endian bytes `bytes` holds (a whole number of them), copied once
 /// (no zero-fill of the vector first).
 #[cfg(target_endian = "little")]
-fn copied<T: AnyBits>(bytes: &[u8]) -> Vec<T> {
+fn copied<T: bytemuck::Pod>(bytes: &[u8]) -> Vec<T> {
     let n = bytes.len() / std::mem::size_of::<T>();
     debug_assert_eq!(n * std::mem::size_of::<T>(), bytes.len());
     let mut out = Vec::<T>::with_capacity(n);
     // SAFETY: `out` has room for n values (n * size_of::<T>() bytes), all of which are written
-    // before `set_len`; any bytes are a valid T (`AnyBits`).
+    // before `set_len`; any bytes are a valid T (`Pod`).
     unsafe {
         std::ptr::copy_nonoverlapping(
             bytes.as_ptr(),
