@@ -213,16 +213,14 @@ fn main() -> Result<()> {
                 checkpoint: checkpoint_dir.unwrap_or(defaults.checkpoint),
                 logs: log_dir.unwrap_or(defaults.logs),
             };
-            learner::train::train(
-                &cfg,
-                &paths,
+            let opts = learner::train::Options {
                 transport,
-                &endpoint,
+                endpoint,
                 device,
                 resume,
-                std::time::Duration::from_secs(await_evaluation_s),
-                &stop,
-            )?;
+                await_evaluation: std::time::Duration::from_secs(await_evaluation_s),
+            };
+            learner::train::train(&cfg, &paths, &opts, &stop)?;
         }
         Command::PretrainPointnet {
             out,
