@@ -3,6 +3,9 @@
 //! gradient steps, reports the training status, logs SB3-named metrics, and checkpoints
 //! periodically and on SIGTERM; `--resume` continues from the last checkpoint.
 
+// `u64::is_multiple_of` needs Rust 1.87; the workspace supports 1.86.
+#![allow(clippy::manual_is_multiple_of)]
+
 use std::collections::BTreeSet;
 use std::ops::Add;
 use std::path::{Path, PathBuf};
