@@ -9,6 +9,9 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
+use nix::sys::prctl;
+use nix::sys::signal::{killpg, Signal};
+use nix::unistd::Pid;
 use types::backoff::Backoff;
 
 /// What to start: a program with its arguments; `restart` for processes whose crash the run
@@ -54,10 +57,7 @@ fn spawn(spec: &ProcessSpec, log_dir: &Path) -> anyhow::Result<Child> {
     // SAFETY: prctl(2) only, between fork and exec: a child gets SIGTERM (and writes its
     // checkpoint) if the launcher dies without stopping it.
     unsafe {
-        cmd.pre_exec(|| {
-            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
-            Ok(())
-        });
+        cmd.pre_exec(|| Ok(prctl::set_pdeathsig(Signal::SIGTERM)?));
     }
     cmd.args(&spec.args)
         .process_group(0)
@@ -68,16 +68,14 @@ fn spawn(spec: &ProcessSpec, log_dir: &Path) -> anyhow::Result<Child> {
         .with_context(|| format!("starting {} ({})", spec.name, spec.program.display()))
 }
 
-/// Signals the child's process group (it leads one: everything it started gets it too).
-fn signal(child: &Child, sig: i32) {
-    // SAFETY: kill(2) on a process group we created; at worst it fails with ESRCH.
-    unsafe {
-        libc::kill(-(child.id() as i32), sig);
-    }
+/// Signals the child's process group (it leads one: everything it started gets it too); a
+/// group already gone (ESRCH) is no error.
+fn signal(child: &Child, sig: Signal) {
+    let _ = killpg(Pid::from_raw(child.id() as i32), sig);
 }
 
 fn kill(child: &mut Child) {
-    signal(child, libc::SIGKILL);
+    signal(child, Signal::SIGKILL);
     let _ = child.wait();
 }
 
@@ -156,7 +154,7 @@ impl Supervisor {
                 .collect();
             for p in &group {
                 if let Some(c) = &p.child {
-                    signal(c, libc::SIGTERM);
+                    signal(c, Signal::SIGTERM);
                 }
             }
             let deadline = Instant::now() + grace;

@@ -60,7 +60,11 @@ fn a_learner_waiting_on_a_gone_replay_service_stops_on_sigterm_with_a_checkpoint
         || logged("replay service unreachable"),
     );
     let signalled = Instant::now();
-    unsafe { libc::kill(learner.id() as i32, libc::SIGTERM) };
+    nix::sys::signal::kill(
+        nix::unistd::Pid::from_raw(learner.id() as i32),
+        nix::sys::signal::Signal::SIGTERM,
+    )
+    .unwrap();
     let status = loop {
         if let Some(s) = learner.try_wait().unwrap() {
             break s;

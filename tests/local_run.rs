@@ -82,7 +82,11 @@ fn read_all(pipe: Option<impl std::io::Read>) -> String {
 }
 
 fn sigterm(child: &Child) {
-    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    nix::sys::signal::kill(
+        nix::unistd::Pid::from_raw(child.id() as i32),
+        nix::sys::signal::Signal::SIGTERM,
+    )
+    .unwrap();
 }
 
 #[test]
@@ -126,7 +130,7 @@ fn local_run_trains_evaluates_checkpoints_and_resumes() {
     let exit = child.wait().unwrap();
     assert_eq!(
         exit.code(),
-        Some(128 + libc::SIGTERM),
+        Some(128 + nix::sys::signal::Signal::SIGTERM as i32),
         "launcher exit {exit}"
     );
     let ckpt = dir.join("runs/e2e/checkpoints/learner/manifest.json");

@@ -134,17 +134,22 @@ fn load_config(path: Option<&Path>) -> anyhow::Result<TrainConfig> {
 /// CPU time this process has run (s), from the scheduler's ns counter: robust to other
 /// processes sharing the cores, unlike wall time.
 fn cpu_seconds() -> Option<f64> {
-    let s = std::fs::read_to_string("/proc/self/schedstat").ok()?;
-    let ns: f64 = s.split_whitespace().next()?.parse().ok()?;
-    Some(ns * 1e-9)
+    let ns = procfs::process::Process::myself()
+        .ok()?
+        .schedstat()
+        .ok()?
+        .sum_exec_runtime;
+    Some(ns as f64 * 1e-9)
 }
 
-/// Resident set size of this process (MB), from /proc.
+/// Resident set size of this process (MB).
 fn rss_mb() -> Option<f64> {
-    let status = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = status.lines().find(|l| l.starts_with("VmRSS:"))?;
-    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kb / 1024.0)
+    let kb = procfs::process::Process::myself()
+        .ok()?
+        .status()
+        .ok()?
+        .vmrss?;
+    Some(kb as f64 / 1024.0)
 }
 
 fn bench(cfg: EnvConfig, steps: u64, seed: u64, json: bool) -> anyhow::Result<serde_json::Value> {

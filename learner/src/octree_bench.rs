@@ -51,14 +51,10 @@ fn sync(device: Device) {
     }
 }
 
-/// CPU time (user + system) of this process in milliseconds, where Linux tells it.
+/// CPU time (user + system) of this process in milliseconds.
 fn process_cpu_ms() -> Option<f64> {
-    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
-    // Fields after the command name (which is in parentheses): utime and stime are 12 and 13.
-    let rest = stat.rsplit_once(')')?.1;
-    let f: Vec<&str> = rest.split_whitespace().collect();
-    let ticks: f64 = f.get(11)?.parse::<f64>().ok()? + f.get(12)?.parse::<f64>().ok()?;
-    Some(ticks * 10.0) // USER_HZ is 100 on Linux
+    let stat = procfs::process::Process::myself().ok()?.stat().ok()?;
+    Some((stat.utime + stat.stime) as f64 * 1e3 / procfs::ticks_per_second() as f64)
 }
 
 /// A timed operation: median wall time and mean CPU time per call (both ms).
