@@ -180,7 +180,7 @@ pub fn run(args: &BenchArgs) -> Result<BenchReport> {
             }
             let throughput_time = start.elapsed();
             // Phase 2: paced like a learner doing gradient steps (latency).
-            let (paced, inserted0) = (Instant::now(), core.lock().total_inserted);
+            let (paced, inserted0) = (Instant::now(), core.total_inserted());
             let mut lat = Vec::new();
             while !stop.load(Ordering::Relaxed) {
                 let t = Instant::now();
@@ -193,14 +193,14 @@ pub fn run(args: &BenchArgs) -> Result<BenchReport> {
                 }
             }
             let paced_rate =
-                (core.lock().total_inserted - inserted0) as f64 / paced.elapsed().as_secs_f64();
+                (core.total_inserted() - inserted0) as f64 / paced.elapsed().as_secs_f64();
             Ok((batches, lat, throughput_time, paced_rate))
         })
     };
     let start = Instant::now();
-    let inserted0 = server.core.lock().total_inserted;
+    let inserted0 = server.core.total_inserted();
     std::thread::sleep(Duration::from_secs_f64(args.seconds));
-    let inserted = server.core.lock().total_inserted - inserted0;
+    let inserted = server.core.total_inserted() - inserted0;
     let elapsed = start.elapsed().as_secs_f64();
     let rss = rss_mb();
     stop.store(true, Ordering::Relaxed);
@@ -211,8 +211,7 @@ pub fn run(args: &BenchArgs) -> Result<BenchReport> {
         .join()
         .map_err(|_| anyhow::anyhow!("learner panicked"))??;
     lat.sort_by(|a, b| a.total_cmp(b));
-    let replay_size = server.core.lock().table.len() as u64;
-    let rejected_by_reason = server.core.lock().rejected_by_reason.clone();
+    let end = server.core.stats(false);
     server.shutdown()?;
     Ok(BenchReport {
         transport: format!("{:?}", args.transport).to_lowercase(),
@@ -230,8 +229,8 @@ pub fn run(args: &BenchArgs) -> Result<BenchReport> {
         frame_cache_mib: args.frame_cache_mib,
         sample_p50_ms: percentile(&lat, 50.0),
         sample_p99_ms: percentile(&lat, 99.0),
-        replay_size,
-        rejected_by_reason,
+        replay_size: end.size,
+        rejected_by_reason: end.rejected_by_reason,
         rss_mb: rss,
     })
 }
@@ -272,7 +271,7 @@ pub fn memory(
             seq,
             transitions: vec![enc.encode(&actor.next_transition())],
         };
-        let resp = core.insert_request(&req, false);
+        let resp = core.insert(&req, crate::core::Wait::Never, "");
         anyhow::ensure!(
             resp.rejections.is_empty(),
             "rejected: {:?}",

@@ -1,25 +1,30 @@
-//! Buffer checkpoints: every distinct frame once, in one contiguous little-endian file
-//! (`frames.bin`), fixed-size item records referring to frames by index (`items.bin`), and
-//! the counters in `meta.json`. Written to a temporary directory and renamed into place, so a
-//! crash mid-write leaves the previous checkpoint intact. Restoring is two reads and a parse.
+//! Buffer checkpoints: the items as one `pb::Batch` in `buffer.pb`, the wire's sampled-batch
+//! message (every distinct frame once, as the wire encodes frames; the items referring to
+//! them by index), and the counters in `meta.json`. Written to a temporary directory and
+//! renamed into place, so a crash mid-write leaves the previous checkpoint intact. Restoring
+//! is a read, a decode and the wire's validation. Format 1 (its own frame encoding in
+//! `frames.bin` and `items.bin`) is still read, by [`format1`].
 
-use std::collections::HashMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
+use prost::Message;
+use proto::v1 as pb;
 use serde::{Deserialize, Serialize};
-use types::obs::{Frame, Observation, PointCloud, Stages, Transition, Visual, ACTION_DIM};
-use types::octree::{Octree, CHANNELS};
+use types::wire;
 
-use crate::core::Core;
+use crate::core::{Core, Counters, Snapshot};
 
-const FRAMES_MAGIC: &[u8; 8] = b"LGFRAME1";
-const ITEMS_MAGIC: &[u8; 8] = b"LGITEMS1";
+mod format1;
+
+/// The format [`write`] writes; [`restore`] reads it and format 1.
+pub const FORMAT: u32 = 2;
 /// The checkpoint directory name inside `--checkpoint-dir`.
 pub const NAME: &str = "replay-checkpoint";
+/// The buffer's file inside the checkpoint directory.
+pub const BUFFER: &str = "buffer.pb";
 static WRITING: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 /// Where a client's `Checkpoint(dir)` writes: `root` for an empty name, else `root/name` for a
@@ -55,19 +60,8 @@ pub struct Meta {
     pub format: u32,
     pub items: u64,
     pub frames: u64,
-    pub inserts: u64,
-    pub deletes: u64,
-    pub samples: u64,
-    /// Episodes the rate limiter credited (absent in checkpoints before the episode ratio).
-    #[serde(default)]
-    pub episodes: u64,
-    /// The run's curriculum success rate (absent before it was kept here).
-    #[serde(default)]
-    pub success_episodes: u64,
-    #[serde(default)]
-    pub success_rate: f32,
-    pub total_inserted: u64,
-    pub total_rejected: u64,
+    #[serde(flatten)]
+    pub counters: Counters,
 }
 
 #[derive(Debug)]
@@ -79,110 +73,26 @@ pub struct Written {
     pub seconds: f64,
 }
 
-fn put_f32s(out: &mut Vec<u8>, v: &[f32]) {
-    for x in v {
-        out.extend_from_slice(&x.to_le_bytes());
-    }
-}
-
-fn encode_frame(out: &mut Vec<u8>, f: &Frame) {
-    let vec_len = f.vector.len() as u32;
-    match &f.visual {
-        Visual::None => {
-            out.push(0);
-            out.extend_from_slice(&[0u8; 8]);
-        }
-        Visual::Octree(o) => {
-            out.push(1);
-            out.extend_from_slice(&(o.keys.len() as u32).to_le_bytes());
-            out.extend_from_slice(&0u32.to_le_bytes());
-        }
-        Visual::Points(p) => {
-            out.push(2);
-            out.extend_from_slice(&(p.len() as u32).to_le_bytes());
-            out.extend_from_slice(&((p.rgb.len() / 3) as u32).to_le_bytes());
-        }
-    }
-    out.extend_from_slice(&vec_len.to_le_bytes());
-    match &f.visual {
-        Visual::None => {}
-        Visual::Octree(o) => {
-            for k in &o.keys {
-                out.extend_from_slice(&k.to_le_bytes());
-            }
-            put_f32s(out, o.features.as_flattened());
-        }
-        Visual::Points(p) => {
-            put_f32s(out, &p.xyz);
-            put_f32s(out, &p.rgb);
-        }
-    }
-    put_f32s(out, &f.vector);
-}
-
 /// Writes the core's buffer under `dir/replay-checkpoint`. The table lock is held only while
 /// copying references; encoding and I/O happen outside it.
 pub fn write(core: &Core, dir: &Path) -> Result<Written> {
     // One writer at a time (Checkpoint RPC, the periodic writer, shutdown share the paths).
     let _writing = WRITING.lock().unwrap_or_else(|p| p.into_inner());
     let start = Instant::now();
-    let (items, meta): (Vec<Transition>, Meta) = {
-        let inner = core.lock();
-        let st = inner.limiter.state(0, 0, 0);
-        let items: Vec<Transition> = inner.table.iter().cloned().collect();
-        let meta = Meta {
-            format: 1,
-            items: items.len() as u64,
-            frames: 0,
-            inserts: st.inserts,
-            deletes: st.deletes,
-            samples: st.samples,
-            episodes: st.episodes,
-            success_episodes: inner.episodes.success_rate.episodes,
-            success_rate: inner.episodes.success_rate.value,
-            total_inserted: inner.total_inserted,
-            total_rejected: inner.total_rejected,
-        };
-        (items, meta)
-    };
-    let mut index: HashMap<*const Frame, u32> = HashMap::with_capacity(items.len() * 2);
-    let mut frames = Vec::with_capacity(64 << 20);
-    frames.extend_from_slice(FRAMES_MAGIC);
-    let mut records = Vec::with_capacity(items.len() * 64);
-    records.extend_from_slice(ITEMS_MAGIC);
-    for t in &items {
-        records.extend_from_slice(&t.actor_id.to_le_bytes());
-        records.extend_from_slice(&t.episode_id.to_le_bytes());
-        records.extend_from_slice(&t.step.to_le_bytes());
-        records.extend_from_slice(&t.policy_version.to_le_bytes());
-        put_f32s(&mut records, &t.action);
-        records.extend_from_slice(&t.reward.to_le_bytes());
-        records.push(t.terminated as u8 | (t.truncated as u8) << 1);
-        records.push(t.stages.0);
-        records.push(t.obs.frames.len() as u8);
-        records.push(t.next_obs.frames.len() as u8);
-        for f in t.obs.frames.iter().chain(&t.next_obs.frames) {
-            let next = index.len() as u32;
-            let i = *index.entry(Arc::as_ptr(f)).or_insert_with(|| {
-                encode_frame(&mut frames, f);
-                next
-            });
-            records.extend_from_slice(&i.to_le_bytes());
-        }
-    }
+    let Snapshot { items, counters } = core.snapshot();
+    let batch = wire::encode_batch(&items);
     let meta = Meta {
-        frames: index.len() as u64,
-        ..meta
+        format: FORMAT,
+        items: items.len() as u64,
+        frames: batch.frames.len() as u64,
+        counters,
     };
+    drop(items);
     let final_dir = dir.join(NAME);
     let tmp = dir.join(format!("{NAME}.tmp"));
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir_all(&tmp).with_context(|| format!("create {}", tmp.display()))?;
-    for (name, bytes) in [("frames.bin", &frames), ("items.bin", &records)] {
-        let mut f = std::fs::File::create(tmp.join(name))?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-    }
+    let bytes = write_batch(&tmp.join(BUFFER), batch)?;
     // meta.json last: a directory without it is never restored.
     let mut f = std::fs::File::create(tmp.join("meta.json"))?;
     f.write_all(&serde_json::to_vec_pretty(&meta)?)?;
@@ -200,15 +110,44 @@ pub fn write(core: &Core, dir: &Path) -> Result<Written> {
     std::fs::rename(&tmp, &final_dir)?;
     sync_dir(dir);
     let _ = std::fs::remove_dir_all(&old);
-    let w = Written {
+    core.set_last_checkpoint(&final_dir);
+    Ok(Written {
         path: final_dir,
         items: meta.items,
         frames: meta.frames,
-        bytes: (frames.len() + records.len()) as u64,
+        bytes,
         seconds: start.elapsed().as_secs_f64(),
-    };
-    core.lock().last_checkpoint = w.path.display().to_string();
-    Ok(w)
+    })
+}
+
+/// Writes `batch`'s encoding to `path` a field at a time (each frame's copy is freed once
+/// written, so the payload is never held a third time) and syncs it. Returns its size.
+fn write_batch(path: &Path, batch: pb::Batch) -> Result<u64> {
+    let file = std::fs::File::create(path).with_context(|| format!("create {}", path.display()))?;
+    let mut out = std::io::BufWriter::with_capacity(1 << 20, file);
+    let (mut buf, mut bytes) = (Vec::new(), 0);
+    // A message's repeated fields may come in any order: the frames (tag 1), the items (2).
+    for f in batch.frames {
+        bytes += put_field(&mut out, &mut buf, 1, &f)?;
+    }
+    for t in &batch.transitions {
+        bytes += put_field(&mut out, &mut buf, 2, t)?;
+    }
+    out.into_inner()?.sync_all()?;
+    Ok(bytes)
+}
+
+/// Writes `m` as field `tag` of the enclosing message (encoded in `buf`); returns its bytes.
+fn put_field(
+    out: &mut impl Write,
+    buf: &mut Vec<u8>,
+    tag: u32,
+    m: &impl Message,
+) -> std::io::Result<u64> {
+    buf.clear();
+    prost::encoding::message::encode(tag, m, buf);
+    out.write_all(buf)?;
+    Ok(buf.len() as u64)
 }
 
 /// Makes renames inside `dir` durable (best effort: not every file system supports it).
@@ -218,76 +157,8 @@ fn sync_dir(dir: &Path) {
     }
 }
 
-struct Reader<'a> {
-    buf: &'a [u8],
-    pos: usize,
-    file: &'static str,
-}
-
-impl<'a> Reader<'a> {
-    fn take(&mut self, n: usize) -> Result<&'a [u8]> {
-        if self.pos + n > self.buf.len() {
-            bail!("{}: truncated at byte {}", self.file, self.pos);
-        }
-        let s = &self.buf[self.pos..self.pos + n];
-        self.pos += n;
-        Ok(s)
-    }
-    fn u8(&mut self) -> Result<u8> {
-        Ok(self.take(1)?[0])
-    }
-    fn u32(&mut self) -> Result<u32> {
-        Ok(u32::from_le_bytes(self.take(4)?.try_into()?))
-    }
-    fn u64(&mut self) -> Result<u64> {
-        Ok(u64::from_le_bytes(self.take(8)?.try_into()?))
-    }
-    fn f32s(&mut self, n: usize) -> Result<Vec<f32>> {
-        Ok(self
-            .take(n * 4)?
-            .chunks_exact(4)
-            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-            .collect())
-    }
-    fn done(&self) -> bool {
-        self.pos == self.buf.len()
-    }
-}
-
-fn decode_frame(r: &mut Reader) -> Result<Frame> {
-    let kind = r.u8()?;
-    let (n, m, vec_len) = (r.u32()? as usize, r.u32()? as usize, r.u32()? as usize);
-    let visual = match kind {
-        0 => Visual::None,
-        1 => {
-            let keys = r
-                .take(n * 2)?
-                .chunks_exact(2)
-                .map(|c| u16::from_le_bytes([c[0], c[1]]))
-                .collect();
-            let flat = r.f32s(n * CHANNELS)?;
-            Visual::Octree(Octree {
-                keys,
-                features: flat
-                    .chunks_exact(CHANNELS)
-                    .map(|c| c.try_into().expect("7"))
-                    .collect(),
-            })
-        }
-        2 => Visual::Points(PointCloud {
-            xyz: r.f32s(n * 3)?,
-            rgb: r.f32s(m * 3)?,
-        }),
-        k => bail!("frames.bin: unknown frame kind {k} at byte {}", r.pos),
-    };
-    Ok(Frame {
-        visual,
-        vector: r.f32s(vec_len)?,
-    })
-}
-
 /// Restores `dir/replay-checkpoint` into `core` (which must be empty). Returns the number
-/// of items, or `None` when there is no checkpoint.
+/// of items and the seconds it took, or `None` when there is no checkpoint.
 pub fn restore(core: &Core, dir: &Path) -> Result<Option<(u64, f64)>> {
     let start = Instant::now();
     let mut path = dir.join(NAME);
@@ -314,86 +185,27 @@ pub fn restore(core: &Core, dir: &Path) -> Result<Option<(u64, f64)>> {
         &std::fs::read(path.join("meta.json")).with_context(|| ctx("meta.json"))?,
     )
     .with_context(|| ctx("meta.json"))?;
-    if meta.format != 1 {
-        bail!("{}: unknown format {}", ctx("meta.json"), meta.format);
-    }
-    let fbuf = std::fs::read(path.join("frames.bin")).with_context(|| ctx("frames.bin"))?;
-    let ibuf = std::fs::read(path.join("items.bin")).with_context(|| ctx("items.bin"))?;
-    let mut fr = Reader {
-        buf: &fbuf,
-        pos: 0,
-        file: "frames.bin",
+    let items = match meta.format {
+        FORMAT => {
+            let buf = std::fs::read(path.join(BUFFER)).with_context(|| ctx(BUFFER))?;
+            // Decoded from `Bytes`, the frames' byte fields are views of the file's buffer.
+            let batch = pb::Batch::decode(bytes::Bytes::from(buf)).with_context(|| ctx(BUFFER))?;
+            wire::decode_batch(&batch).with_context(|| ctx(BUFFER))?
+        }
+        1 => format1::read(&path, meta.frames as usize).with_context(|| ctx("format 1"))?,
+        f => bail!(
+            "{}: checkpoint format {f} is not one this build reads ({FORMAT} and 1)",
+            ctx("meta.json")
+        ),
     };
-    if fr.take(8)? != FRAMES_MAGIC {
-        bail!("{}: bad magic", ctx("frames.bin"));
-    }
-    let mut frames = Vec::with_capacity(meta.frames as usize);
-    while !fr.done() {
-        frames.push(Arc::new(
-            decode_frame(&mut fr).with_context(|| ctx("frames.bin"))?,
-        ));
-    }
-    let mut ir = Reader {
-        buf: &ibuf,
-        pos: 0,
-        file: "items.bin",
-    };
-    if ir.take(8)? != ITEMS_MAGIC {
-        bail!("{}: bad magic", ctx("items.bin"));
-    }
-    let mut inner = core.lock();
-    let mut n = 0u64;
-    while !ir.done() {
-        let actor_id = ir.u32()?;
-        let episode_id = ir.u64()?;
-        let step = ir.u32()?;
-        let policy_version = ir.u64()?;
-        let action: [f32; ACTION_DIM] = ir.f32s(ACTION_DIM)?.try_into().expect("ACTION_DIM");
-        let reward = ir.f32s(1)?[0];
-        let flags = ir.u8()?;
-        let stages = Stages(ir.u8()?);
-        let (no, nn) = (ir.u8()? as usize, ir.u8()? as usize);
-        let mut stack = |k: usize| -> Result<Observation> {
-            let frames = (0..k)
-                .map(|_| {
-                    let i = ir.u32()? as usize;
-                    frames
-                        .get(i)
-                        .cloned()
-                        .with_context(|| format!("items.bin: frame index {i} out of range"))
-                })
-                .collect::<Result<_>>()?;
-            Ok(Observation { frames })
-        };
-        let obs = stack(no)?;
-        let next_obs = stack(nn)?;
-        let t = Transition {
-            actor_id,
-            episode_id,
-            step,
-            policy_version,
-            obs,
-            action,
-            reward,
-            terminated: flags & 1 != 0,
-            truncated: flags & 2 != 0,
-            next_obs,
-            stages,
-        };
-        inner.recent.insert(actor_id, episode_id, step);
-        inner.table.push(t).map_err(|e| anyhow::anyhow!("{e}"))?;
-        n += 1;
-    }
-    inner
-        .limiter
-        .restore(meta.inserts, meta.deletes, meta.samples, meta.episodes);
-    inner.episodes.success_rate = types::curriculum::SuccessRate {
-        episodes: meta.success_episodes,
-        value: meta.success_rate,
-    };
-    inner.total_inserted = meta.total_inserted;
-    inner.total_rejected = meta.total_rejected;
-    inner.last_checkpoint = path.display().to_string();
+    let n = items.len() as u64;
+    core.restore(
+        Snapshot {
+            items,
+            counters: meta.counters,
+        },
+        &path,
+    );
     Ok(Some((n, start.elapsed().as_secs_f64())))
 }
 

@@ -1,21 +1,34 @@
-//! The replay service's state shared by both transports: table, rate limiter, per-actor
-//! counters, and the background prefetcher that cuts batches ahead of the learner.
+//! The replay service's state shared by both transports: the table, the rate limiter, the
+//! frame references of received transitions, per-actor counters, and the background
+//! prefetcher that cuts batches ahead of the learner. The state is private: transports insert
+//! ([`Core::insert`]) and sample ([`Core::sample`]), checkpoints take a [`Snapshot`] and
+//! restore one, and everything else reads [`Core::stats`] or a named counter.
 
-use crate::episodes::Episodes;
-use std::collections::{BTreeMap, HashMap, VecDeque};
+use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
+use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
 use proto::v1 as pb;
+use serde::{Deserialize, Serialize};
+use types::clock::unix_ms;
 use types::config::replay::ReplayConfig;
 use types::obs::Transition;
-use types::wire::{self, RejectReason, WireError};
+use types::wire::{self, RejectReason, TransitionHeader, WireError};
 
+use crate::episodes::Episodes;
+use crate::frame_refs::FrameRefs;
 use crate::limiter::RateLimiter;
 use crate::recent::RecentKeys;
 use crate::table::Table;
-use types::clock::unix_ms;
+
+/// How often a waiting insert re-checks the limiter, shutdown and its cancel flag.
+const INSERT_POLL: Duration = Duration::from_millis(50);
+/// How often a waiting sample re-checks the limiter (or the prefetch queue) and its deadline.
+const SAMPLE_POLL: Duration = Duration::from_millis(20);
+/// How often the prefetcher, with its queue full, re-checks for shutdown.
+const PREFETCH_POLL: Duration = Duration::from_millis(50);
 
 #[derive(Clone, Debug, Default)]
 pub struct ActorStats {
@@ -83,22 +96,112 @@ impl Rates {
     }
 }
 
-pub struct Inner {
-    pub table: Table,
-    pub limiter: RateLimiter,
-    pub actors: BTreeMap<u32, ActorStats>,
-    pub total_inserted: u64,
-    pub total_rejected: u64,
-    pub rejected_by_reason: HashMap<String, u64>,
-    pub sampled_batches: u64,
-    pub blocked_inserts: u32,
-    pub blocked_samples: u32,
-    pub last_checkpoint: String,
-    pub episodes: Episodes,
-    pub recent: RecentKeys,
-    pub duplicates: u64,
+struct Inner {
+    table: Table,
+    limiter: RateLimiter,
+    frames: FrameRefs,
+    recent: RecentKeys,
+    episodes: Episodes,
+    actors: BTreeMap<u32, ActorStats>,
+    total_inserted: u64,
+    total_rejected: u64,
+    rejected_by_reason: HashMap<String, u64>,
+    sampled_batches: u64,
+    blocked_inserts: u32,
+    blocked_samples: u32,
+    duplicates: u64,
+    last_checkpoint: String,
     census: Option<(Instant, (usize, usize))>,
     rates: Rates,
+}
+
+impl Inner {
+    /// Keeps a resolved transition: in the table, as its actor's last one for references, and
+    /// among the recent keys. Returns the number of items removed to make room.
+    fn keep(&mut self, t: Transition) -> usize {
+        self.frames.stored(&t);
+        self.recent.insert(t.actor_id, t.episode_id, t.step);
+        self.table.insert(t)
+    }
+
+    /// [`keep`](Self::keep) for a received transition, counted in the limiter, the totals,
+    /// its actor's stats (`seen_ms`: its arrival, when the transport does not note it) and
+    /// the episodes.
+    fn store(&mut self, h: &TransitionHeader, t: Transition, host: &str, seen_ms: Option<u64>) {
+        let removed = self.keep(t);
+        self.limiter
+            .record_insert(1, (h.terminated || h.truncated) as u64);
+        self.limiter.record_delete(removed as u64);
+        self.total_inserted += 1;
+        let a = self.actors.entry(h.actor_id).or_default();
+        a.inserted += 1;
+        if let Some(ms) = seen_ms {
+            a.last_seen_unix_ms = ms;
+        }
+        if h.policy_version != types::obs::DEMO_POLICY_VERSION {
+            a.last_policy_version = h.policy_version;
+        }
+        if a.host.is_empty() && !host.is_empty() {
+            a.host = host.to_string();
+        }
+        if h.step == 0 {
+            self.episodes.drop_open(h.actor_id, h.episode_id);
+        }
+        if self.episodes.record(h) {
+            self.actors.entry(h.actor_id).or_default().episodes += 1;
+        }
+    }
+
+    /// Counts a refused transition or message by reason and against its actor.
+    fn reject(&mut self, actor_id: u32, e: &WireError) -> &mut ActorStats {
+        self.total_rejected += 1;
+        *self
+            .rejected_by_reason
+            .entry(e.reason.as_str_name().to_string())
+            .or_default() += 1;
+        let a = self.actors.entry(actor_id).or_default();
+        a.rejected += 1;
+        a
+    }
+}
+
+/// How an insert meets a rate limiter that holds inserts back.
+#[derive(Clone, Copy)]
+pub enum Wait<'a> {
+    /// Store at once (the iceoryx2 drain takes a message only while the limiter admits
+    /// inserts; benchmarks and tests fill tables).
+    Never,
+    /// Wait until the limiter admits each transition, or shutdown.
+    UntilAdmitted,
+    /// Wait as [`UntilAdmitted`](Self::UntilAdmitted) for a stream that may die meanwhile:
+    /// once the flag is set the rest of the request is left unstored (its sender resends it,
+    /// unacknowledged, in full). The stream notes its actor's arrivals itself.
+    Cancellable(&'a AtomicBool),
+}
+
+/// What a checkpoint keeps: the items, oldest first, and the counters that go on across a
+/// restart.
+pub struct Snapshot {
+    pub items: Vec<Transition>,
+    pub counters: Counters,
+}
+
+/// The rate limiter's counts, the curriculum's success rate and the insert totals. Fields
+/// added after the first checkpoint format default to 0 when read from older ones.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Counters {
+    pub inserts: u64,
+    pub deletes: u64,
+    pub samples: u64,
+    /// Episodes the rate limiter credited.
+    #[serde(default)]
+    pub episodes: u64,
+    #[serde(default)]
+    pub success_episodes: u64,
+    #[serde(default)]
+    pub success_rate: f32,
+    pub total_inserted: u64,
+    pub total_rejected: u64,
 }
 
 /// Why a sample did not produce a batch.
@@ -113,8 +216,9 @@ pub enum SampleError {
 }
 
 /// A batch as cut from the table: the sampled items (sharing the stored frames) and the rate
-/// limiter's state then. It is encoded only when sent: as a `pb::Batch` over gRPC, straight
-/// into the shared-memory sample over iceoryx2 (`wire::SampleReply`).
+/// limiter's state then. It is encoded only when sent: as a `pb::Batch` over gRPC
+/// ([`to_proto`](Self::to_proto)), straight into the shared-memory sample over iceoryx2
+/// (`wire::SampleReply`) or the stream's reply (`batch_codec::BatchReply`).
 pub struct Cut {
     pub items: Vec<Transition>,
     pub rate_limiter: pb::RateLimiterState,
@@ -122,12 +226,8 @@ pub struct Cut {
 
 impl Cut {
     pub fn to_proto(&self) -> pb::Batch {
-        Self::to_batch(&self.items, self.rate_limiter)
-    }
-
-    pub fn to_batch(items: &[Transition], rate_limiter: pb::RateLimiterState) -> pb::Batch {
-        let mut batch = wire::encode_batch(items);
-        batch.rate_limiter = Some(rate_limiter);
+        let mut batch = wire::encode_batch(&self.items);
+        batch.rate_limiter = Some(self.rate_limiter);
         batch
     }
 }
@@ -146,11 +246,36 @@ pub struct Core {
 
 pub const MAX_BATCH: usize = 65_536;
 
+/// The one wait of the service: holds `guard`'s lock except while waiting on `cv`, until
+/// `blocked` no longer holds, re-checked on every notification and at least every `poll`
+/// (it may read what changes without one: a cancel flag, a deadline).
+fn wait_while<'a, T>(
+    mut guard: MutexGuard<'a, T>,
+    cv: &Condvar,
+    poll: Duration,
+    mut blocked: impl FnMut(&T) -> bool,
+) -> MutexGuard<'a, T> {
+    while blocked(&guard) {
+        guard = cv
+            .wait_timeout(guard, poll)
+            .unwrap_or_else(|p| p.into_inner())
+            .0;
+    }
+    guard
+}
+
+fn passed(deadline: Option<Instant>) -> bool {
+    deadline.is_some_and(|d| Instant::now() >= d)
+}
+
 impl Core {
     pub fn new(config: ReplayConfig) -> Arc<Self> {
         let inner = Inner {
-            table: Table::new(config.capacity, config.seed),
+            table: Table::uniform_fifo(config.capacity, config.seed),
             limiter: RateLimiter::from_config(&config),
+            frames: FrameRefs::default(),
+            recent: RecentKeys::default(),
+            episodes: Episodes::new(config.success_rate_warmup, config.success_rate_ema),
             actors: BTreeMap::new(),
             total_inserted: 0,
             total_rejected: 0,
@@ -158,10 +283,8 @@ impl Core {
             sampled_batches: 0,
             blocked_inserts: 0,
             blocked_samples: 0,
-            last_checkpoint: String::new(),
-            episodes: Episodes::new(config.success_rate_warmup, config.success_rate_ema),
-            recent: RecentKeys::default(),
             duplicates: 0,
+            last_checkpoint: String::new(),
             census: None,
             rates: Rates::default(),
         };
@@ -176,8 +299,12 @@ impl Core {
         })
     }
 
-    pub fn lock(&self) -> MutexGuard<'_, Inner> {
+    fn lock(&self) -> MutexGuard<'_, Inner> {
         self.inner.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    fn queue(&self) -> MutexGuard<'_, VecDeque<Cut>> {
+        self.prefetched.lock().unwrap_or_else(|p| p.into_inner())
     }
 
     pub fn shutdown(&self) {
@@ -187,6 +314,26 @@ impl Core {
     }
     pub fn is_shutdown(&self) -> bool {
         self.shutdown.load(Ordering::SeqCst)
+    }
+
+    /// Items held (Reverb's and SB3's size).
+    pub fn size(&self) -> usize {
+        self.lock().table.len()
+    }
+    /// Transitions stored since the buffer began (across restores).
+    pub fn total_inserted(&self) -> u64 {
+        self.lock().total_inserted
+    }
+    /// Where the last checkpoint was written or restored from; empty before any.
+    pub fn last_checkpoint(&self) -> String {
+        self.lock().last_checkpoint.clone()
+    }
+    pub fn set_last_checkpoint(&self, path: &Path) {
+        self.lock().last_checkpoint = path.display().to_string();
+    }
+    /// Whether the rate limiter admits an insert now (of a transition that ends an episode).
+    pub fn can_insert(&self) -> bool {
+        self.lock().limiter.can_insert(1, 1)
     }
 
     /// Counts an insert stream of `actor_id` as open until the guard drops.
@@ -203,7 +350,7 @@ impl Core {
     }
 
     /// Marks which actors' iceoryx2 nodes are alive (all others are not).
-    pub fn set_shm_nodes_alive(&self, alive: &std::collections::HashSet<u32>) {
+    pub fn set_shm_nodes_alive(&self, alive: &HashSet<u32>) {
         let mut inner = self.lock();
         for (id, a) in inner.actors.iter_mut() {
             let now = alive.contains(id);
@@ -212,44 +359,6 @@ impl Core {
             }
             a.shm_node_alive = now;
         }
-    }
-
-    fn count_rejection(inner: &mut Inner, actor_id: u32, e: &WireError) {
-        inner.total_rejected += 1;
-        *inner
-            .rejected_by_reason
-            .entry(e.reason.as_str_name().to_string())
-            .or_default() += 1;
-        let a = inner.actors.entry(actor_id).or_default();
-        a.rejected += 1;
-        a.last_seen_unix_ms = unix_ms();
-    }
-
-    /// Validates and stores the transitions of one request, waiting while the rate limiter
-    /// blocks inserts (`wait`) or until shutdown. Returns the response for the sender.
-    pub fn insert_request(&self, req: &pb::InsertRequest, wait: bool) -> pb::InsertResponse {
-        self.insert_from(req, wait, "")
-    }
-
-    /// [`insert_request`](Self::insert_request) from a known peer (shown in the per-actor stats).
-    pub fn insert_from(
-        &self,
-        req: &pb::InsertRequest,
-        wait: bool,
-        host: &str,
-    ) -> pb::InsertResponse {
-        self.insert_inner(req, wait, host, None)
-    }
-
-    /// A waiting insert from a stream that may die meanwhile: once `cancelled` is set, the
-    /// rest of the request is left unstored (its sender resends it, unacknowledged, in full).
-    pub fn insert_cancellable(
-        &self,
-        req: &pb::InsertRequest,
-        host: &str,
-        cancelled: &AtomicBool,
-    ) -> pb::InsertResponse {
-        self.insert_inner(req, true, host, Some(cancelled))
     }
 
     /// Notes that something arrived from `actor_id` now (liveness).
@@ -261,15 +370,24 @@ impl Core {
             .last_seen_unix_ms = unix_ms();
     }
 
-    fn insert_inner(
+    /// Counts a message that never became a request (it did not decode) against `actor_id`.
+    pub fn count_rejection(&self, actor_id: u32, e: &WireError) {
+        self.lock().reject(actor_id, e);
+    }
+
+    /// Validates and stores the transitions of one request from `host` (shown in the
+    /// per-actor stats; may be empty), meeting the rate limiter as `wait` says. A transition
+    /// already stored (a resend) is acknowledged without being stored twice. Returns the
+    /// response for the sender.
+    pub fn insert(
         &self,
         req: &pb::InsertRequest,
-        wait: bool,
+        wait: Wait<'_>,
         host: &str,
-        cancelled: Option<&AtomicBool>,
     ) -> pb::InsertResponse {
-        let is_cancelled = || cancelled.is_some_and(|c| c.load(Ordering::Acquire));
-        // Decode and validate outside the lock.
+        let cancelled = || matches!(wait, Wait::Cancellable(c) if c.load(Ordering::Acquire));
+        // Decoding and validation happen outside the lock; resolving frame references (they
+        // need the stored frames) under it.
         let decoded: Vec<_> = req
             .transitions
             .iter()
@@ -277,82 +395,45 @@ impl Core {
             .collect();
         let mut rejections = Vec::new();
         let now_ms = unix_ms();
+        let seen_ms = (!matches!(wait, Wait::Cancellable(_))).then_some(now_ms);
         let mut inner = self.lock();
         let mut actor_id = req.transitions.first().map_or(0, |t| t.actor_id);
         for (i, d) in decoded.into_iter().enumerate() {
             actor_id = req.transitions[i].actor_id;
-            let w = match d {
-                Ok(w) => w,
-                Err(e) => {
-                    tracing::debug!("rejected transition from actor {actor_id}: {e}");
-                    Self::count_rejection(&mut inner, actor_id, &e);
-                    rejections.push(rejection(i, &e));
-                    continue;
-                }
-            };
-            if inner
-                .recent
-                .contains(actor_id, w.header.episode_id, w.header.step)
-            {
-                inner.duplicates += 1;
-                continue;
-            }
-            let ends_episode = (w.header.terminated || w.header.truncated) as u64;
-            if wait {
-                let mut counted = false;
-                while !inner.limiter.can_insert(1, ends_episode)
-                    && !self.is_shutdown()
-                    && !is_cancelled()
-                {
-                    if !counted {
-                        inner.blocked_inserts += 1;
-                        counted = true;
+            let stored = match d {
+                Ok(w) => {
+                    let h = w.header;
+                    if inner.recent.contains(actor_id, h.episode_id, h.step) {
+                        inner.duplicates += 1;
+                        continue;
                     }
-                    inner = self
-                        .changed
-                        .wait_timeout(inner, Duration::from_millis(50))
-                        .unwrap_or_else(|p| p.into_inner())
-                        .0;
-                }
-                if counted {
-                    inner.blocked_inserts -= 1;
-                }
-                if is_cancelled() {
-                    break;
-                }
-            }
-            let header = w.header;
-            match inner.table.insert(w) {
-                Ok(evicted) => {
-                    inner.limiter.record_insert(1, ends_episode);
-                    inner.limiter.record_delete(evicted as u64);
-                    inner.total_inserted += 1;
-                    let a = inner.actors.entry(actor_id).or_default();
-                    a.inserted += 1;
-                    if cancelled.is_none() {
-                        // Stored on receipt (iceoryx2, tests); gRPC streams note arrivals themselves.
-                        a.last_seen_unix_ms = now_ms;
-                    }
-                    if header.policy_version != types::obs::DEMO_POLICY_VERSION {
-                        a.last_policy_version = header.policy_version;
-                    }
-                    if a.host.is_empty() && !host.is_empty() {
-                        a.host = host.to_string();
+                    if !matches!(wait, Wait::Never) {
+                        let ends = (h.terminated || h.truncated) as u64;
+                        inner = self.wait_counted(
+                            inner,
+                            INSERT_POLL,
+                            |i| &mut i.blocked_inserts,
+                            |i| {
+                                !i.limiter.can_insert(1, ends)
+                                    && !self.is_shutdown()
+                                    && !cancelled()
+                            },
+                        );
+                        if cancelled() {
+                            break;
+                        }
                     }
                     inner
-                        .recent
-                        .insert(actor_id, header.episode_id, header.step);
-                    if header.step == 0 {
-                        inner.episodes.drop_open(actor_id, header.episode_id);
-                    }
-                    if inner.episodes.record(&header) {
-                        inner.actors.entry(actor_id).or_default().episodes += 1;
-                    }
+                        .frames
+                        .resolve(w)
+                        .map(|t| inner.store(&h, t, host, seen_ms))
                 }
-                Err(e) => {
-                    Self::count_rejection(&mut inner, actor_id, &e);
-                    rejections.push(rejection(i, &e));
-                }
+                Err(e) => Err(e),
+            };
+            if let Err(e) = stored {
+                tracing::debug!("rejected transition from actor {actor_id}: {e}");
+                inner.reject(actor_id, &e).last_seen_unix_ms = now_ms;
+                rejections.push(rejection(i, &e));
             }
         }
         let a = inner.actors.get(&actor_id).cloned().unwrap_or_default();
@@ -369,103 +450,86 @@ impl Core {
         }
     }
 
-    /// Samples `n` transitions as soon as the rate limiter allows (or `timeout`).
-    pub fn sample_now(
+    /// [`wait_while`] on the state, counted in the stats' blocked inserts or samples
+    /// (`count`) while it waits.
+    fn wait_counted<'a>(
         &self,
-        n: usize,
-        timeout: Option<Duration>,
-    ) -> Result<pb::Batch, SampleError> {
-        self.cut_now(n, timeout).map(|c| c.to_proto())
+        mut inner: MutexGuard<'a, Inner>,
+        poll: Duration,
+        count: fn(&mut Inner) -> &mut u32,
+        mut blocked: impl FnMut(&Inner) -> bool,
+    ) -> MutexGuard<'a, Inner> {
+        if !blocked(&inner) {
+            return inner;
+        }
+        *count(&mut inner) += 1;
+        let mut inner = wait_while(inner, &self.changed, poll, blocked);
+        *count(&mut inner) -= 1;
+        inner
     }
 
-    /// [`sample_now`](Self::sample_now) without the encoding.
-    pub fn cut_now(&self, n: usize, timeout: Option<Duration>) -> Result<Cut, SampleError> {
+    /// A batch of `n` items as soon as the rate limiter allows, or an error after `timeout`:
+    /// from the prefetch queue when `n` is the prefetch size, else cut now. Over gRPC it
+    /// travels as [`Cut::to_proto`].
+    pub fn sample(&self, n: usize, timeout: Option<Duration>) -> Result<Cut, SampleError> {
+        if n != self.config.prefetch_batch_size || self.config.prefetch_depth == 0 {
+            return self.cut(n, timeout);
+        }
+        let deadline = timeout.map(|t| Instant::now() + t);
+        let mut q = wait_while(self.queue(), &self.prefetch_changed, SAMPLE_POLL, |q| {
+            q.is_empty() && !self.is_shutdown() && !passed(deadline)
+        });
+        if let Some(cut) = q.pop_front() {
+            drop(q);
+            self.prefetch_changed.notify_all();
+            return Ok(cut);
+        }
+        drop(q);
+        Err(self.unserved(timeout))
+    }
+
+    /// Why a sample that waited got nothing: shutdown, else its timeout.
+    fn unserved(&self, timeout: Option<Duration>) -> SampleError {
+        if self.is_shutdown() {
+            SampleError::Shutdown
+        } else {
+            SampleError::Timeout(timeout.unwrap_or_default(), self.size() as u64)
+        }
+    }
+
+    /// Cuts `n` items from the table as soon as the rate limiter allows (or `timeout`).
+    fn cut(&self, n: usize, timeout: Option<Duration>) -> Result<Cut, SampleError> {
         if n == 0 || n > MAX_BATCH {
             return Err(SampleError::BadSize(n, MAX_BATCH));
         }
-        let start = Instant::now();
-        let mut inner = self.lock();
-        let mut counted = false;
-        while !inner.limiter.can_sample(n as u64) {
-            if self.is_shutdown() {
-                return Err(SampleError::Shutdown);
-            }
-            if timeout.is_some_and(|t| start.elapsed() >= t) {
-                if counted {
-                    inner.blocked_samples -= 1;
-                }
-                return Err(SampleError::Timeout(
-                    timeout.unwrap_or_default(),
-                    inner.table.len() as u64,
-                ));
-            }
-            if !counted {
-                inner.blocked_samples += 1;
-                counted = true;
-            }
-            inner = self
-                .changed
-                .wait_timeout(inner, Duration::from_millis(20))
-                .unwrap_or_else(|p| p.into_inner())
-                .0;
-        }
-        if counted {
-            inner.blocked_samples -= 1;
+        let deadline = timeout.map(|t| Instant::now() + t);
+        let mut inner = self.wait_counted(
+            self.lock(),
+            SAMPLE_POLL,
+            |i| &mut i.blocked_samples,
+            |i| !i.limiter.can_sample(n as u64) && !self.is_shutdown() && !passed(deadline),
+        );
+        if !inner.limiter.can_sample(n as u64) {
+            drop(inner);
+            return Err(self.unserved(timeout));
         }
         let items = inner.table.sample(n);
         inner.limiter.record_sample(n as u64);
         inner.sampled_batches += 1;
-        let state = inner
-            .limiter
-            .state(n as u64, inner.blocked_inserts, inner.blocked_samples);
+        let rate_limiter =
+            inner
+                .limiter
+                .state(n as u64, inner.blocked_inserts, inner.blocked_samples);
         drop(inner);
         self.changed.notify_all();
         Ok(Cut {
             items,
-            rate_limiter: state,
+            rate_limiter,
         })
     }
 
-    /// A batch: from the prefetch queue when `n` is the prefetch size, else cut now.
-    pub fn take_batch(
-        &self,
-        n: usize,
-        timeout: Option<Duration>,
-    ) -> Result<pb::Batch, SampleError> {
-        self.take_cut(n, timeout).map(|c| c.to_proto())
-    }
-
-    /// [`take_batch`](Self::take_batch) without the encoding.
-    pub fn take_cut(&self, n: usize, timeout: Option<Duration>) -> Result<Cut, SampleError> {
-        if n != self.config.prefetch_batch_size || self.config.prefetch_depth == 0 {
-            return self.cut_now(n, timeout);
-        }
-        let start = Instant::now();
-        let mut q = self.prefetched.lock().unwrap_or_else(|p| p.into_inner());
-        loop {
-            if let Some(b) = q.pop_front() {
-                drop(q);
-                self.prefetch_changed.notify_all();
-                return Ok(b);
-            }
-            if self.is_shutdown() {
-                return Err(SampleError::Shutdown);
-            }
-            if let Some(t) = timeout {
-                if start.elapsed() >= t {
-                    return Err(SampleError::Timeout(t, self.lock().table.len() as u64));
-                }
-            }
-            q = self
-                .prefetch_changed
-                .wait_timeout(q, Duration::from_millis(20))
-                .unwrap_or_else(|p| p.into_inner())
-                .0;
-        }
-    }
-
     pub fn prefetched_len(&self) -> usize {
-        self.prefetched.lock().map_or(0, |q| q.len())
+        self.queue().len()
     }
 
     /// The prefetcher: keeps `prefetch_depth` batches of `prefetch_batch_size` ready.
@@ -476,22 +540,15 @@ impl Core {
             .spawn(move || {
                 let (n, depth) = (core.config.prefetch_batch_size, core.config.prefetch_depth);
                 while !core.is_shutdown() {
-                    {
-                        let mut q = core.prefetched.lock().unwrap_or_else(|p| p.into_inner());
-                        while q.len() >= depth && !core.is_shutdown() {
-                            q = core
-                                .prefetch_changed
-                                .wait_timeout(q, Duration::from_millis(50))
-                                .unwrap_or_else(|p| p.into_inner())
-                                .0;
-                        }
-                    }
-                    match core.cut_now(n, Some(Duration::from_millis(100))) {
-                        Ok(b) => {
-                            core.prefetched
-                                .lock()
-                                .unwrap_or_else(|p| p.into_inner())
-                                .push_back(b);
+                    drop(wait_while(
+                        core.queue(),
+                        &core.prefetch_changed,
+                        PREFETCH_POLL,
+                        |q| q.len() >= depth && !core.is_shutdown(),
+                    ));
+                    match core.cut(n, Some(Duration::from_millis(100))) {
+                        Ok(cut) => {
+                            core.queue().push_back(cut);
                             core.prefetch_changed.notify_all();
                         }
                         Err(SampleError::Timeout(..)) => {}
@@ -500,6 +557,45 @@ impl Core {
                 }
             })
             .expect("spawn prefetch thread")
+    }
+
+    /// The items and counters a checkpoint keeps (the lock is held only to copy references).
+    pub fn snapshot(&self) -> Snapshot {
+        let inner = self.lock();
+        let st = inner.limiter.state(0, 0, 0);
+        Snapshot {
+            items: inner.table.iter().cloned().collect(),
+            counters: Counters {
+                inserts: st.inserts,
+                deletes: st.deletes,
+                samples: st.samples,
+                episodes: st.episodes,
+                success_episodes: inner.episodes.success_rate.episodes,
+                success_rate: inner.episodes.success_rate.value,
+                total_inserted: inner.total_inserted,
+                total_rejected: inner.total_rejected,
+            },
+        }
+    }
+
+    /// Restores a snapshot read from the checkpoint at `from` into this (empty) core: the
+    /// items with their frame references and recent keys, and the counters.
+    pub fn restore(&self, snapshot: Snapshot, from: &Path) {
+        let mut inner = self.lock();
+        for t in snapshot.items {
+            inner.keep(t);
+        }
+        let c = snapshot.counters;
+        inner
+            .limiter
+            .restore(c.inserts, c.deletes, c.samples, c.episodes);
+        inner.episodes.success_rate = types::curriculum::SuccessRate {
+            episodes: c.success_episodes,
+            value: c.success_rate,
+        };
+        inner.total_inserted = c.total_inserted;
+        inner.total_rejected = c.total_rejected;
+        inner.last_checkpoint = from.display().to_string();
     }
 
     /// Stats. The frame census walks the table (a few ms at 50k items): `fresh_census`

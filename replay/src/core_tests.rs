@@ -28,37 +28,37 @@ fn insert_blocks_until_the_learner_samples() {
     let (mut actor, mut enc) = (SyntheticActor::new(0, 1, 4, 100), TransitionEncoder::new());
     for s in 0..6 {
         assert!(core
-            .insert_request(&request(&mut actor, &mut enc, s), true)
+            .insert(&request(&mut actor, &mut enc, s), Wait::UntilAdmitted, "")
             .rejections
             .is_empty());
     }
     let blocked = request(&mut actor, &mut enc, 6);
     let c = core.clone();
-    let waiter = std::thread::spawn(move || c.insert_request(&blocked, true));
+    let waiter = std::thread::spawn(move || c.insert(&blocked, Wait::UntilAdmitted, ""));
     std::thread::sleep(Duration::from_millis(100));
-    assert_eq!(core.lock().table.len(), 6);
+    assert_eq!(core.size(), 6);
     assert_eq!(core.stats(true).rate_limiter.unwrap().blocked_inserts, 1);
     assert!(core.stats(true).rate_limiter.is_some_and(|r| !r.can_insert));
-    core.sample_now(2, Some(Duration::from_secs(1))).unwrap();
+    core.sample(2, Some(Duration::from_secs(1))).unwrap();
     let resp = waiter.join().unwrap();
     assert_eq!(resp.accepted, 7);
-    assert_eq!(core.lock().table.len(), 7);
+    assert_eq!(core.size(), 7);
 }
 
 #[test]
 fn sample_waits_for_min_size_then_prefetch_serves() {
     let core = Core::new(config(3, 0.0, 0.0));
     assert!(matches!(
-        core.sample_now(2, Some(Duration::from_millis(30))),
+        core.sample(2, Some(Duration::from_millis(30))),
         Err(SampleError::Timeout(..))
     ));
     let prefetcher = core.spawn_prefetcher();
     let (mut actor, mut enc) = (SyntheticActor::new(0, 1, 4, 100), TransitionEncoder::new());
     for s in 0..3 {
-        core.insert_request(&request(&mut actor, &mut enc, s), true);
+        core.insert(&request(&mut actor, &mut enc, s), Wait::UntilAdmitted, "");
     }
-    let b = core.take_batch(4, Some(Duration::from_secs(5))).unwrap();
-    assert_eq!(b.transitions.len(), 4);
+    let b = core.sample(4, Some(Duration::from_secs(5))).unwrap();
+    assert_eq!(b.items.len(), 4);
     let start = Instant::now();
     while core.prefetched_len() < 2 {
         assert!(start.elapsed() < Duration::from_secs(5));
@@ -73,9 +73,9 @@ fn checkpoint_round_trip_restores_items_frames_and_counters() {
     let core = Core::new(config(1, 0.0, 0.0));
     let (mut actor, mut enc) = (SyntheticActor::new(4, 2, 12, 6), TransitionEncoder::new());
     for s in 0..130 {
-        core.insert_request(&request(&mut actor, &mut enc, s), true);
+        core.insert(&request(&mut actor, &mut enc, s), Wait::UntilAdmitted, "");
     }
-    core.sample_now(5, None).unwrap();
+    core.sample(5, None).unwrap();
     let dir = std::env::temp_dir().join(format!("replay-ckpt-unit-{}", std::process::id()));
     let w = crate::checkpoint::write(&core, &dir).unwrap();
     assert_eq!(w.items, 100);
@@ -103,10 +103,12 @@ fn checkpoint_round_trip_restores_items_frames_and_counters() {
             .obs,
         wire::ObsFrames::FromPrevious
     ));
-    let resp = restored.insert_request(&next, true);
+    let resp = restored.insert(&next, Wait::UntilAdmitted, "");
     assert!(resp.rejections.is_empty(), "{:?}", resp.rejections);
     // A truncated file is an error naming the file, not a panic.
-    let items = dir.join(crate::checkpoint::NAME).join("items.bin");
+    let items = dir
+        .join(crate::checkpoint::NAME)
+        .join(crate::checkpoint::BUFFER);
     let len = std::fs::metadata(&items).unwrap().len();
     std::fs::OpenOptions::new()
         .write(true)
@@ -115,7 +117,10 @@ fn checkpoint_round_trip_restores_items_frames_and_counters() {
         .set_len(len - 3)
         .unwrap();
     let e = crate::checkpoint::restore(&Core::new(config(1, 0.0, 0.0)), &dir).unwrap_err();
-    assert!(format!("{e:#}").contains("items.bin"), "{e:#}");
+    assert!(
+        format!("{e:#}").contains(crate::checkpoint::BUFFER),
+        "{e:#}"
+    );
     let _ = std::fs::remove_dir_all(dir);
 }
 
@@ -124,7 +129,7 @@ fn periodic_writer_leaves_a_restorable_checkpoint_and_a_crash_mid_write_keeps_th
     let core = Core::new(config(1, 0.0, 0.0));
     let (mut actor, mut enc) = (SyntheticActor::new(2, 3, 12, 6), TransitionEncoder::new());
     for s in 0..40 {
-        core.insert_request(&request(&mut actor, &mut enc, s), true);
+        core.insert(&request(&mut actor, &mut enc, s), Wait::UntilAdmitted, "");
     }
     let dir = std::env::temp_dir().join(format!("replay-periodic-unit-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
@@ -157,7 +162,8 @@ fn periodic_writer_leaves_a_restorable_checkpoint_and_a_crash_mid_write_keeps_th
     std::fs::rename(dir.join(name), dir.join(format!("{name}.old"))).unwrap();
     std::fs::create_dir_all(dir.join(format!("{name}.tmp"))).unwrap();
     std::fs::write(
-        dir.join(format!("{name}.tmp")).join("items.bin"),
+        dir.join(format!("{name}.tmp"))
+            .join(crate::checkpoint::BUFFER),
         b"partial",
     )
     .unwrap();
@@ -183,13 +189,13 @@ fn resent_transitions_are_acknowledged_once_stored_even_across_a_restore() {
             .map(|t| wire::encode_transition(t, false))
             .collect(),
     };
-    core.insert_request(&full(&sent[..6], 1), true);
+    core.insert(&full(&sent[..6], 1), Wait::UntilAdmitted, "");
     // The acknowledgement was lost: the client resends 4..6 with the new 6..10.
-    let resp = core.insert_request(&full(&sent[4..], 2), true);
+    let resp = core.insert(&full(&sent[4..], 2), Wait::UntilAdmitted, "");
     assert!(resp.rejections.is_empty(), "{:?}", resp.rejections);
     assert_eq!(resp.accepted, 10);
     assert_eq!(core.stats(true).duplicates, 2);
-    assert_eq!(core.lock().table.len(), 10);
+    assert_eq!(core.size(), 10);
     // After a restart from a checkpoint the stored keys are known again.
     let dir = std::env::temp_dir().join(format!("replay-dup-unit-{}", std::process::id()));
     crate::checkpoint::write(&core, &dir).unwrap();
@@ -197,9 +203,9 @@ fn resent_transitions_are_acknowledged_once_stored_even_across_a_restore() {
     crate::checkpoint::restore(&restored, &dir)
         .unwrap()
         .unwrap();
-    restored.insert_request(&full(&sent[7..], 3), true);
+    restored.insert(&full(&sent[7..], 3), Wait::UntilAdmitted, "");
     assert_eq!(restored.stats(true).duplicates, 3);
-    assert_eq!(restored.lock().table.len(), 10);
+    assert_eq!(restored.size(), 10);
     let _ = std::fs::remove_dir_all(dir);
 }
 
@@ -211,15 +217,15 @@ fn a_cancelled_waiting_insert_stores_nothing_more() {
     let mut reqs: Vec<_> = (0..7).map(|s| request(&mut actor, &mut enc, s)).collect();
     let waiting = reqs.pop().unwrap();
     for r in &reqs {
-        core.insert_request(r, true);
+        core.insert(r, Wait::UntilAdmitted, "");
     }
     let cancelled = Arc::new(AtomicBool::new(false));
     let (c, flag) = (core.clone(), cancelled.clone());
-    let waiter = std::thread::spawn(move || c.insert_cancellable(&waiting, "peer", &flag));
+    let waiter = std::thread::spawn(move || c.insert(&waiting, Wait::Cancellable(&flag), "peer"));
     std::thread::sleep(Duration::from_millis(100));
     assert_eq!(core.stats(true).rate_limiter.unwrap().blocked_inserts, 1);
     cancelled.store(true, Ordering::Release);
     waiter.join().unwrap();
-    assert_eq!(core.lock().table.len(), 6);
+    assert_eq!(core.size(), 6);
     assert_eq!(core.stats(true).rate_limiter.unwrap().blocked_inserts, 0);
 }

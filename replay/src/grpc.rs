@@ -17,7 +17,7 @@ use transport::auth::{Credential, ServerAuth};
 use types::config::auth::AuthConfig;
 use types::policy_export::PolicyLayout;
 
-use crate::core::Core;
+use crate::core::{Core, Cut, Wait};
 
 type BoxStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send>>;
 
@@ -52,9 +52,10 @@ async fn insert_stream(
             while let Some(req) = queue_rx.recv().await {
                 let (c, host, flag) = (core.clone(), host.clone(), broken.clone());
                 // Validation, storage and rate-limiter waits block: keep them off the reactor.
-                let stored =
-                    tokio::task::spawn_blocking(move || c.insert_cancellable(&req, &host, &flag))
-                        .await;
+                let stored = tokio::task::spawn_blocking(move || {
+                    c.insert(&req, Wait::Cancellable(&flag), &host)
+                })
+                .await;
                 if broken.load(Ordering::Acquire) {
                     break;
                 }
@@ -133,7 +134,8 @@ impl pb::replay_server::Replay for ReplayService {
         let r = request.into_inner();
         let core = self.core.clone();
         let batch = tokio::task::spawn_blocking(move || {
-            core.take_batch(r.batch_size as usize, timeout_of(r.timeout_ms))
+            core.sample(r.batch_size as usize, timeout_of(r.timeout_ms))
+                .map(|cut| cut.to_proto())
         })
         .await
         .map_err(|e| Status::internal(e.to_string()))?
@@ -157,7 +159,13 @@ impl pb::replay_server::Replay for ReplayService {
         Ok(Response::new(Box::pin(replies.map(|r| {
             r.map(|b| pb::SampleResponse {
                 request_id: b.request_id,
-                batch: Some(crate::core::Cut::to_batch(&b.items, b.rate_limiter)),
+                batch: Some(
+                    Cut {
+                        items: b.items,
+                        rate_limiter: b.rate_limiter,
+                    }
+                    .to_proto(),
+                ),
                 error: String::new(),
             })
         }))))

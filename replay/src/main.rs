@@ -167,36 +167,28 @@ fn main() -> Result<()> {
             token_file,
         } => {
             let mut c = replay::serve::load_config(config.as_deref())?;
-            if let Some(v) = listen {
-                c.listen = v;
+            // Each flag given replaces the config's field of its name.
+            macro_rules! set {
+                ($($field:ident),*) => {
+                    $(if let Some(v) = $field {
+                        c.$field = v.into();
+                    })*
+                };
             }
-            if let Some(v) = metrics_listen {
-                c.metrics_listen = v;
-            }
-            if let Some(v) = transport {
-                c.transport = v.into();
-            }
-            if let Some(v) = run_id {
-                c.run_id = v;
-            }
-            if let Some(v) = capacity {
-                c.capacity = v;
-            }
-            if let Some(v) = min_size_to_sample {
-                c.min_size_to_sample = v;
-            }
+            set!(
+                listen,
+                metrics_listen,
+                transport,
+                run_id,
+                capacity,
+                min_size_to_sample,
+                error_buffer,
+                checkpoint_every_s,
+                actor_timeout_s
+            );
             if let Some(v) = samples_per_insert {
                 // An explicit per-insert ratio replaces a run config's per-episode one.
                 (c.samples_per_insert, c.samples_per_episode) = (v, 0.0);
-            }
-            if let Some(v) = error_buffer {
-                c.error_buffer = v;
-            }
-            if let Some(v) = checkpoint_every_s {
-                c.checkpoint_every_s = v;
-            }
-            if let Some(v) = actor_timeout_s {
-                c.actor_timeout_s = v;
             }
             if let Some(v) = token_file {
                 c.auth.token_file = Some(v);

@@ -29,13 +29,10 @@ pub fn spawn(
 
 fn run(core: &Core, dir: &std::path::Path, every: Duration) {
     // What start-up restored is on disk already; an empty new buffer needs no file.
-    let mut written = {
-        let inner = core.lock();
-        if inner.last_checkpoint.is_empty() {
-            0
-        } else {
-            inner.total_inserted
-        }
+    let mut written = if core.last_checkpoint().is_empty() {
+        0
+    } else {
+        core.total_inserted()
     };
     let mut due = Instant::now() + every;
     while !core.is_shutdown() {
@@ -44,7 +41,7 @@ fn run(core: &Core, dir: &std::path::Path, every: Duration) {
             continue;
         }
         due = Instant::now() + every;
-        let inserted = core.lock().total_inserted;
+        let inserted = core.total_inserted();
         if inserted == written {
             continue;
         }

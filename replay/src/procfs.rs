@@ -1,5 +1,9 @@
-//! Resident memory, thread and descriptor counts and CPU time of a process, and the load
-//! average, from `/proc` (Linux). `None` where the process is gone or the file does not parse.
+//! Resident memory, thread and descriptor counts and CPU time of a process (the `procfs`
+//! crate), and the load average (`/proc/loadavg`, read as text: the crate's `f32` would not
+//! give the file's two decimals back exactly). Linux; `None` where the process is gone or a
+//! file does not parse.
+
+use ::procfs::process::Process;
 
 /// One reading of a process.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -14,38 +18,24 @@ pub struct ProcSample {
 
 /// `pid = None` reads this process.
 pub fn sample(pid: Option<u32>) -> Option<ProcSample> {
-    let dir = pid.map_or_else(|| "/proc/self".to_string(), |p| format!("/proc/{p}"));
-    let status = std::fs::read_to_string(format!("{dir}/status")).ok()?;
-    let field = |name: &str| {
-        status
-            .lines()
-            .find_map(|l| l.strip_prefix(name))
-            .and_then(|v| v.split_whitespace().next()?.parse::<u64>().ok())
-    };
-    let stat = std::fs::read_to_string(format!("{dir}/stat")).ok()?;
+    let process = match pid {
+        None => Process::myself(),
+        Some(p) => Process::new(i32::try_from(p).ok()?),
+    }
+    .ok()?;
+    let status = process.status().ok()?;
+    let stat = process.stat().ok()?;
     Some(ProcSample {
-        rss_mb: field("VmRSS:")? as f64 / 1024.0,
-        threads: field("Threads:")?,
-        fds: std::fs::read_dir(format!("{dir}/fd")).map_or(0, |d| d.count() as u64),
-        cpu_s: cpu_seconds(&stat)?,
+        rss_mb: status.vmrss? as f64 / 1024.0,
+        threads: status.threads,
+        fds: process.fd_count().map_or(0, |n| n as u64),
+        cpu_s: (stat.utime + stat.stime) as f64 / ::procfs::ticks_per_second() as f64,
     })
 }
 
 /// Resident memory of this process in MiB (0 when unreadable).
 pub fn rss_mb() -> f64 {
     sample(None).map_or(0.0, |s| s.rss_mb)
-}
-
-/// utime + stime of a `/proc/<pid>/stat` line. The command name (field 2) may hold spaces
-/// and parentheses, so fields are counted after its closing parenthesis.
-fn cpu_seconds(stat: &str) -> Option<f64> {
-    let rest = &stat[stat.rfind(')')? + 1..];
-    let f: Vec<&str> = rest.split_whitespace().collect();
-    // Fields 14 and 15 of the line are the 12th and 13th after the name.
-    let ticks = f.get(11)?.parse::<u64>().ok()? + f.get(12)?.parse::<u64>().ok()?;
-    // SAFETY: sysconf has no preconditions.
-    let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) };
-    Some(ticks as f64 / if hz > 0 { hz as f64 } else { 100.0 })
 }
 
 /// The 1-minute load average.
@@ -67,13 +57,6 @@ mod tests {
         let s = sample(None).expect("/proc/self");
         assert!(s.rss_mb > 1.0 && s.threads >= 1 && s.fds >= 1, "{s:?}");
         assert!(sample(Some(u32::MAX)).is_none());
-    }
-
-    #[test]
-    fn cpu_time_skips_the_command_name() {
-        let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) } as f64;
-        let line = "42 (a) b (c)) S 1 2 3 4 5 6 7 8 9 10 250 50 0 0 20 0 1 0";
-        assert_eq!(cpu_seconds(line), Some(300.0 / hz));
-        assert_eq!(cpu_seconds("garbage"), None);
+        assert!(load_avg_1m().is_some_and(|l| l >= 0.0));
     }
 }

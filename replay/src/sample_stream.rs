@@ -40,7 +40,7 @@ pub fn spawn(
     std::thread::Builder::new()
         .name("sample-stream".into())
         .spawn(move || loop {
-            let reply = match core.take_cut(n, Some(CUT_WAIT)) {
+            let reply = match core.sample(n, Some(CUT_WAIT)) {
                 Ok(cut) => Ok(BatchReply {
                     request_id: r.request_id,
                     items: cut.items,

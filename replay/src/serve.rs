@@ -257,7 +257,7 @@ mod tests {
             };
             assert!(running
                 .core
-                .insert_request(&req, false)
+                .insert(&req, crate::core::Wait::Never, "")
                 .rejections
                 .is_empty());
             stored.insert((t.episode_id, t.step), t);
@@ -385,10 +385,7 @@ mod tests {
             "{:?}",
             returned_at - set_at
         );
-        assert!(
-            running.core.lock().table.len() < 100,
-            "the limiter held inserts back"
-        );
+        assert!(running.core.size() < 100, "the limiter held inserts back");
         running.shutdown().unwrap();
     }
 

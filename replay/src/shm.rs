@@ -14,7 +14,7 @@ use proto::v1 as pb;
 use transport::shm::{self, Topic};
 use types::wire::{SampleReply, WireError};
 
-use crate::core::{self, Core};
+use crate::core::{self, Core, Wait};
 
 const STATS_EVERY: Duration = Duration::from_millis(20);
 /// How often the actors' iceoryx2 nodes are checked for liveness.
@@ -131,7 +131,7 @@ fn ingest(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>>) -> R
         // Inserts: only while the limiter admits them; otherwise leave samples queued in
         // shared memory so the actors' publishers wait.
         for _ in 0..DRAIN_PER_ROUND {
-            if !core.lock().limiter.can_insert(1, 1) {
+            if !core.can_insert() {
                 break;
             }
             let Some(sample) = transitions
@@ -166,7 +166,7 @@ fn ingest(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>>) -> R
                             );
                         }
                     }
-                    let resp = core.insert_from(&req, false, "shm");
+                    let resp = core.insert(&req, Wait::Never, "shm");
                     for r in &resp.rejections {
                         tracing::warn!(
                             "iceoryx2: rejected transition from actor {}: {}",
@@ -212,7 +212,7 @@ fn serve_batches(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>
             pacer.idle();
             continue;
         };
-        let cut = match core.take_cut(req.batch_size as usize, Some(BATCH_WAIT)) {
+        let cut = match core.sample(req.batch_size as usize, Some(BATCH_WAIT)) {
             Ok(cut) => Ok(cut),
             Err(core::SampleError::Timeout(..)) => continue,
             Err(e) => Err(e.to_string()),
@@ -232,13 +232,7 @@ fn serve_batches(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>
 
 fn count_bad(core: &Core, actor_id: u32, e: &WireError) {
     tracing::warn!("iceoryx2: rejected message: {e}");
-    let mut inner = core.lock();
-    inner.total_rejected += 1;
-    *inner
-        .rejected_by_reason
-        .entry(e.reason.as_str_name().to_string())
-        .or_default() += 1;
-    inner.actors.entry(actor_id).or_default().rejected += 1;
+    core.count_rejection(actor_id, e);
 }
 
 #[cfg(test)]

@@ -1,22 +1,16 @@
-//! The FIFO replay table. Each observation frame is stored once: items hold `Arc<Frame>`s,
-//! a stack and the next stack share their common frame, consecutive transitions share
-//! `next_obs`/`obs`, and evicting the last item that refers to a frame frees it.
+//! The replay table, shaped like DeepMind Reverb's: it holds the items and delegates which
+//! item a sample draws to a [`Selector`] and which item leaves a full table to a [`Remover`];
+//! the rate limiter beside it ([`crate::limiter`]) decides when either may happen. Each
+//! observation frame is stored once: items hold `Arc<Frame>`s (see [`crate::frame_refs`] for
+//! how received frames come to be shared), and removing the last item that refers to a frame
+//! frees it.
 
-use std::collections::{HashMap, HashSet, VecDeque};
+use std::collections::{HashSet, VecDeque};
 use std::sync::Arc;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use types::obs::{Frame, FrameSchema, Observation, Transition, Visual};
-use types::wire::{self, NextFrames, ObsFrames, RejectReason, WireError, WireTransition};
-
-/// Per-actor state for resolving `obs_from_previous`: the last stored `next_obs`.
-#[derive(Clone, Debug)]
-struct ActorTail {
-    episode_id: u64,
-    step: u32,
-    next_obs: Observation,
-}
+use types::obs::{Frame, Transition, Visual};
 
 /// Bytes of payload a frame holds (for stats and memory accounting).
 pub fn frame_bytes(f: &Frame) -> usize {
@@ -28,24 +22,66 @@ pub fn frame_bytes(f: &Frame) -> usize {
     visual + f.vector.len() * 4
 }
 
-pub struct Table {
+/// Which item a sample draws (Reverb's selector). `select(len)` is called once per sampled
+/// item, with `len >= 1` the number of items held, oldest first, and returns an index in
+/// `0..len`; items are drawn with replacement, and the table tells the selector nothing of
+/// inserts or removals, so it keeps no per-item state.
+pub trait Selector {
+    fn select(&mut self, len: usize) -> usize;
+}
+
+/// Which item leaves a full table (Reverb's remover). `remove(len)` is called before an
+/// insert while the table holds `len >= capacity` items, oldest first, and returns the index
+/// in `0..len` of the item to remove.
+pub trait Remover {
+    fn remove(&mut self, len: usize) -> usize;
+}
+
+/// Every held item equally likely, from a seeded generator (runs with one seed sample alike).
+pub struct Uniform(ChaCha8Rng);
+
+impl Uniform {
+    pub fn new(seed: u64) -> Self {
+        Self(ChaCha8Rng::seed_from_u64(seed))
+    }
+}
+
+impl Selector for Uniform {
+    fn select(&mut self, len: usize) -> usize {
+        self.0.random_range(0..len)
+    }
+}
+
+/// First in, first out: the oldest item leaves.
+pub struct Fifo;
+
+impl Remover for Fifo {
+    fn remove(&mut self, _len: usize) -> usize {
+        0
+    }
+}
+
+pub struct Table<S = Uniform, R = Fifo> {
     capacity: usize,
     items: VecDeque<Transition>,
-    tails: HashMap<u32, ActorTail>,
-    rng: ChaCha8Rng,
-    /// Fixed by the first stored transition: a frame of another shape is refused, so one
-    /// misconfigured actor cannot put frames in the buffer that the learner cannot batch.
-    schema: Option<FrameSchema>,
+    selector: S,
+    remover: R,
 }
 
 impl Table {
-    pub fn new(capacity: usize, seed: u64) -> Self {
+    /// SB3's and the service's buffer: uniform sampling, FIFO removal.
+    pub fn uniform_fifo(capacity: usize, seed: u64) -> Self {
+        Self::new(capacity, Uniform::new(seed), Fifo)
+    }
+}
+
+impl<S: Selector, R: Remover> Table<S, R> {
+    pub fn new(capacity: usize, selector: S, remover: R) -> Self {
         Self {
             capacity,
             items: VecDeque::with_capacity(capacity.min(1 << 20)),
-            tails: HashMap::new(),
-            rng: ChaCha8Rng::seed_from_u64(seed),
-            schema: None,
+            selector,
+            remover,
         }
     }
 
@@ -59,113 +95,30 @@ impl Table {
         self.capacity
     }
 
-    /// Resolves frame references and stores the transition, evicting the oldest item at
-    /// capacity. Returns the number of evicted items (0 or 1).
-    pub fn insert(&mut self, w: WireTransition) -> Result<usize, WireError> {
-        self.check_schema(&w)?;
-        let h = w.header;
-        let obs = match w.obs {
-            ObsFrames::Stack(frames) => Observation {
-                frames: wire::share_frames(frames, &[]),
-            },
-            ObsFrames::FromPrevious => match self.tails.get(&h.actor_id) {
-                Some(t)
-                    if t.episode_id == h.episode_id && h.step.checked_sub(1) == Some(t.step) =>
-                {
-                    t.next_obs.clone()
-                }
-                _ => return Err(wire::missing_frames(&h)),
-            },
-        };
-        let next_obs = match w.next {
-            NextFrames::Newest(f) => obs.push(Arc::new(f)),
-            NextFrames::Stack(frames) => Observation {
-                frames: wire::share_frames(frames, &obs.frames),
-            },
-        };
-        self.push(wire::transition_from_parts(&h, obs, next_obs))
-    }
-
-    /// The run's frame schema, once a transition is stored.
-    pub fn schema(&self) -> Option<FrameSchema> {
-        self.schema
-    }
-
-    /// Every frame the transition brings has the schema of the stored ones.
-    fn check_schema(&self, w: &WireTransition) -> Result<(), WireError> {
-        let obs = match &w.obs {
-            ObsFrames::Stack(frames) => frames.as_slice(),
-            ObsFrames::FromPrevious => &[],
-        };
-        let next = match &w.next {
-            NextFrames::Newest(f) => std::slice::from_ref(f),
-            NextFrames::Stack(frames) => frames.as_slice(),
-        };
-        let frames = obs
-            .iter()
-            .map(|f| ("obs", f))
-            .chain(next.iter().map(|f| ("next_obs", f)));
-        let mut expected = self.schema;
-        for (field, frame) in frames {
-            let got = frame.schema();
-            match expected {
-                Some(want) if want != got => {
-                    let source = if self.schema.is_some() {
-                        "the run's frames (fixed by the first stored transition)"
-                    } else {
-                        "this transition's other frames"
-                    };
-                    return Err(WireError::new(
-                        RejectReason::SchemaMismatch,
-                        format!("{field}: a frame of {got}, where {source} are {want}"),
-                    ));
-                }
-                _ => expected = Some(got),
-            }
-        }
-        Ok(())
-    }
-
-    /// Stores an already resolved transition (also at checkpoint restore, so the actors' next
-    /// transitions can still refer to the frames of their last stored one).
-    pub fn push(&mut self, t: Transition) -> Result<usize, WireError> {
-        if self.schema.is_none() {
-            self.schema = t.obs.frames.first().map(|f| f.schema());
-        }
-        // Keep the newest tail per actor (a resend of an older step must not replace it).
-        let newer = self
-            .tails
-            .get(&t.actor_id)
-            .is_none_or(|tail| (t.episode_id, t.step) >= (tail.episode_id, tail.step));
-        if newer {
-            self.tails.insert(
-                t.actor_id,
-                ActorTail {
-                    episode_id: t.episode_id,
-                    step: t.step,
-                    next_obs: t.next_obs.clone(),
-                },
-            );
-        }
-        let mut evicted = 0;
-        while self.items.len() >= self.capacity {
-            self.items.pop_front();
-            evicted += 1;
+    /// Stores a transition, first removing what the remover picks while the table is full.
+    /// Returns the number of removed items (0 or 1).
+    pub fn insert(&mut self, t: Transition) -> usize {
+        let mut removed = 0;
+        while !self.items.is_empty() && self.items.len() >= self.capacity {
+            let i = self.remover.remove(self.items.len());
+            self.items.remove(i);
+            removed += 1;
         }
         self.items.push_back(t);
-        Ok(evicted)
+        removed
     }
 
-    /// `n` items drawn uniformly with replacement (clones share the stored frames).
+    /// `n` items the selector picks (clones share the stored frames); none from an empty table.
     pub fn sample(&mut self, n: usize) -> Vec<Transition> {
         if self.items.is_empty() {
             return Vec::new();
         }
         (0..n)
-            .map(|_| self.items[self.rng.random_range(0..self.items.len())].clone())
+            .map(|_| self.items[self.selector.select(self.items.len())].clone())
             .collect()
     }
 
+    /// The items, oldest first.
     pub fn iter(&self) -> impl Iterator<Item = &Transition> {
         self.items.iter()
     }
@@ -188,11 +141,15 @@ impl Table {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::frame_refs::FrameRefs;
+    use std::collections::HashMap;
     use types::synthetic::SyntheticActor;
     use types::wire::{transition_from_proto, TransitionEncoder};
 
+    /// Sends `n` transitions of `actor` through the wire encoding into `table`.
     fn feed(
         table: &mut Table,
+        refs: &mut FrameRefs,
         actor: &mut SyntheticActor,
         enc: &mut TransitionEncoder,
         n: usize,
@@ -200,9 +157,11 @@ mod tests {
         (0..n)
             .map(|_| {
                 let t = actor.next_transition();
-                table
-                    .insert(transition_from_proto(&enc.encode(&t)).unwrap())
+                let stored = refs
+                    .resolve(transition_from_proto(&enc.encode(&t)).unwrap())
                     .unwrap();
+                refs.stored(&stored);
+                table.insert(stored);
                 t
             })
             .collect()
@@ -210,9 +169,16 @@ mod tests {
 
     #[test]
     fn fifo_evicts_oldest_and_frees_frames() {
-        let mut table = Table::new(10, 0);
+        let mut table = Table::uniform_fifo(10, 0);
         let mut actor = SyntheticActor::new(0, 1, 8, 1000);
-        let sent = feed(&mut table, &mut actor, &mut TransitionEncoder::new(), 25);
+        let mut refs = FrameRefs::default();
+        let sent = feed(
+            &mut table,
+            &mut refs,
+            &mut actor,
+            &mut TransitionEncoder::new(),
+            25,
+        );
         assert_eq!(table.len(), 10);
         let kept: Vec<_> = table.iter().map(|t| t.step).collect();
         assert_eq!(kept, (15..25).collect::<Vec<_>>());
@@ -225,12 +191,13 @@ mod tests {
 
     #[test]
     fn dedup_every_sample_equals_what_was_sent() {
-        let mut table = Table::new(1000, 3);
+        let mut table = Table::uniform_fifo(1000, 3);
+        let mut refs = FrameRefs::default();
         let mut sent = HashMap::new();
         let mut enc = TransitionEncoder::new();
         for a in 0..3 {
             let mut actor = SyntheticActor::new(a, 9, 16, 7);
-            for t in feed(&mut table, &mut actor, &mut enc, 40) {
+            for t in feed(&mut table, &mut refs, &mut actor, &mut enc, 40) {
                 sent.insert((t.actor_id, t.episode_id, t.step), t);
             }
         }
@@ -242,72 +209,12 @@ mod tests {
     }
 
     #[test]
-    fn reference_to_unknown_predecessor_is_rejected_and_nothing_stored() {
-        let mut table = Table::new(10, 0);
-        let mut actor = SyntheticActor::new(0, 1, 8, 100);
-        let mut enc = TransitionEncoder::new();
-        let _ = enc.encode(&actor.next_transition());
-        let w = transition_from_proto(&enc.encode(&actor.next_transition())).unwrap();
-        let e = table.insert(w).unwrap_err();
-        assert_eq!(e.reason, types::wire::RejectReason::MissingFrames);
-        assert!(table.is_empty());
-    }
-
-    /// The first stored transition fixes the frame schema; a frame of another vector length
-    /// or visual kind is refused, naming both, and nothing is stored.
-    #[test]
-    fn frames_of_another_schema_are_refused() {
-        let mut table = Table::new(10, 0);
-        let mut actor = SyntheticActor::new(0, 1, 8, 100);
-        let sent = feed(&mut table, &mut actor, &mut TransitionEncoder::new(), 2);
-        let want = sent[0].obs.frames[0].schema();
-        assert_eq!(table.schema(), Some(want));
-        let reshaped = |t: &Transition, f: &dyn Fn(&mut Frame)| {
-            let mut t = t.clone();
-            for o in [&mut t.obs, &mut t.next_obs] {
-                for frame in &mut o.frames {
-                    let mut copy = (**frame).clone();
-                    f(&mut copy);
-                    *frame = Arc::new(copy);
-                }
-            }
-            t.episode_id += 1;
-            t
-        };
-        for (t, got) in [
-            (
-                reshaped(&sent[1], &|f| f.vector.truncate(3)),
-                "octree + 3 values",
-            ),
-            (
-                reshaped(&sent[1], &|f| f.visual = Visual::None),
-                "no visual",
-            ),
-        ] {
-            let w = transition_from_proto(&TransitionEncoder::new().encode(&t)).unwrap();
-            let e = table.insert(w).unwrap_err();
-            assert_eq!(e.reason, types::wire::RejectReason::SchemaMismatch);
-            assert!(
-                e.message.contains(got) && e.message.contains(&want.to_string()),
-                "{e}"
-            );
-            assert_eq!(table.len(), 2);
-        }
-        // A fresh table takes whatever schema comes first.
-        let mut other = Table::new(10, 0);
-        let t = reshaped(&sent[1], &|f| f.vector.truncate(3));
-        other
-            .insert(transition_from_proto(&TransitionEncoder::new().encode(&t)).unwrap())
-            .unwrap();
-        assert_eq!(other.schema().unwrap().vector_len, 3);
-    }
-
-    #[test]
     fn sampling_is_seeded() {
         let mk = || {
-            let mut table = Table::new(100, 42);
+            let mut table = Table::uniform_fifo(100, 42);
             let mut actor = SyntheticActor::new(0, 1, 4, 10);
-            feed(&mut table, &mut actor, &mut TransitionEncoder::new(), 50);
+            let (mut refs, mut enc) = (FrameRefs::default(), TransitionEncoder::new());
+            feed(&mut table, &mut refs, &mut actor, &mut enc, 50);
             table
                 .sample(20)
                 .into_iter()
