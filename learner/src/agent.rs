@@ -381,3 +381,6 @@ fn pair_by_name<'a>(
         })
         .collect()
 }
+
+#[cfg(test)]
+mod tests;

@@ -29,6 +29,3 @@ pub mod td3;
 pub mod teacher;
 pub mod tqc;
 pub mod train;
-
-#[cfg(test)]
-mod tests;

@@ -680,5 +680,4 @@ pub fn undecodable(e: &prost::DecodeError) -> WireError {
 }
 
 #[cfg(test)]
-#[path = "core_tests.rs"]
 mod tests;

@@ -307,5 +307,4 @@ pub fn build_extractor(
 }
 
 #[cfg(test)]
-#[path = "extractor_tests.rs"]
 mod tests;

@@ -172,5 +172,4 @@ impl OctreeCnn {
 }
 
 #[cfg(test)]
-#[path = "octree_cnn_tests.rs"]
 mod tests;

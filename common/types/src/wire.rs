@@ -230,5 +230,6 @@ pub fn transition_from_parts(
 }
 
 #[cfg(test)]
-#[path = "wire_tests.rs"]
+mod properties;
+#[cfg(test)]
 mod tests;

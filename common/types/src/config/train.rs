@@ -253,43 +253,4 @@ impl Validate for TrainConfig {
 }
 
 #[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn defaults_are_the_thesis_run_and_derive_the_replay_table() {
-        let cfg = TrainConfig::parse("").unwrap();
-        assert_eq!(cfg.replay.capacity, 50_000);
-        assert_eq!(cfg.replay.min_size_to_sample, 20_000);
-        // 100 gradient steps of batch 64 per 100-step episode: 64 samples per insert.
-        assert_eq!(cfg.replay.samples_per_insert, 64.0);
-    }
-
-    #[test]
-    fn mismatched_extractor_and_observation_names_the_field() {
-        let e = TrainConfig::parse("[extractor]\nkind = \"dp3\"\n").unwrap_err();
-        assert!(e.to_string().contains("extractor.kind"), "{e}");
-        let e = TrainConfig::parse("[run]\nrun_id = \"a b\"\n").unwrap_err();
-        assert!(e.to_string().contains("run.run_id"), "{e}");
-        let e = TrainConfig::parse("[learner]\nbogus = 1\n").unwrap_err();
-        assert!(e.to_string().contains("bogus"), "{e}");
-    }
-
-    #[test]
-    fn every_shipped_experiment_config_is_valid() {
-        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs");
-        let mut n = 0;
-        for entry in std::fs::read_dir(&dir).unwrap() {
-            let path = entry.unwrap().path();
-            if path.extension().is_some_and(|e| e == "toml") {
-                TrainConfig::load(&path).unwrap_or_else(|e| panic!("{e:#}"));
-                n += 1;
-            }
-        }
-        assert!(
-            n >= 9,
-            "expected the thesis' experiment configs in {}",
-            dir.display()
-        );
-    }
-}
+mod tests;

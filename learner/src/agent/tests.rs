@@ -430,8 +430,10 @@ fn octree_update_reusing_the_obs_frames_matches_the_plain_update() {
             r.critic_loss.double_value(&[]),
             p.critic_loss.double_value(&[]),
         );
+        // Rounding only (summation order differs between the two paths, and libtorch's
+        // split of a reduction over threads with the load); wrong rows differ by far more.
         assert!(
-            (r - p).abs() <= 1e-5 * p.abs(),
+            (r - p).abs() <= 1e-4 * p.abs().max(1e-2),
             "step {step}: critic loss {r} vs {p}"
         );
     }

@@ -5,16 +5,16 @@
 
 use std::sync::Arc;
 
+use crate::config::train::TrainConfig;
+use crate::obs::{
+    Frame, Observation, PointCloud, Stages, Transition, Visual, ACTION_DIM, PROPRIO_DIM, STACK,
+};
+use crate::octree::{Octree, Precision, CHANNELS, LEAF_COUNT};
+use crate::wire::{self, TransitionDecoder, TransitionEncoder};
 use proptest::prelude::*;
 use proptest::strategy::ValueTree;
 use prost::Message;
 use proto::v1 as pb;
-use types::config::train::TrainConfig;
-use types::obs::{
-    Frame, Observation, PointCloud, Stages, Transition, Visual, ACTION_DIM, PROPRIO_DIM, STACK,
-};
-use types::octree::{Octree, Precision, CHANNELS, LEAF_COUNT};
-use types::wire::{self, TransitionDecoder, TransitionEncoder};
 
 fn config() -> ProptestConfig {
     ProptestConfig {
@@ -285,7 +285,7 @@ proptest! {
 #[ignore]
 fn write_fuzz_seeds() {
     use proptest::test_runner::TestRunner;
-    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz/seeds");
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fuzz/seeds");
     let write = |target: &str, name: String, bytes: &[u8]| {
         let dir = root.join(target);
         std::fs::create_dir_all(&dir).unwrap();
