@@ -34,10 +34,9 @@ phase "base image"
 
 if [[ ${SKIP_CARGO:-0} != 1 ]]; then
   bash scripts/setup.sh
-  # Two builds: cargo unifies features across the packages of one build, and actor/learner turn on
-  # common's `nn` (libtorch); built on their own, replay and the launcher link no libtorch.
-  # The launcher's `experiment` command (default feature) needs the learner crate: the images'
-  # launcher is built without it.
+  # actor and learner link libtorch (through the nets crate); replay never does. The launcher's
+  # `experiment` command (default feature) needs the learner crate: the images' launcher is
+  # built without it, so it links no libtorch either.
   if [[ ${TORCH_BINS_BUILT:-0} != 1 ]]; then cargo build --release --locked -p learner -p actor --bins; fi
   cargo build --release --locked -p replay -p lunar-grasp --no-default-features --bins
   phase "cargo build --release"

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 # pip install --no-deps ocnn==2.3.3 && pip install packaging   # keeps the installed torch
 """Baseline for `learner bench`'s `octree_forward_ms` / `octree_forward_backward_ms`: the same
-octree extractor (thesis Table 4.1, as common/src/nn/octree_cnn.rs and extractor.rs) in ocnn
+octree extractor (thesis Table 4.1, as common/nets/src/octree_cnn.rs and extractor.rs) in ocnn
 2.3.3, on exactly the bench's 128 octrees (batch 64 x 2 stacked frames), on the CPU.
 
     target/release/learner bench --dump-octrees /tmp/octrees.json
@@ -30,7 +30,7 @@ import ocnn
 
 
 def morton_decode(keys, depth):
-    """Our Morton keys (common/src/octree.rs: x in the lowest bit of each triple) -> [N, 3]."""
+    """Our Morton keys (common/types/src/octree.rs: x in the lowest bit of each triple) -> [N, 3]."""
     xyz = torch.zeros(keys.shape[0], 3, dtype=torch.long)
     for bit in range(depth):
         for axis in range(3):
