@@ -112,19 +112,10 @@ pub fn zoo_config(algo: Algo, seed: u64, total_timesteps: u64) -> LearnerConfig 
         tau: 0.005,
         target_update_interval: 1,
         net_arch: vec![256, 256],
-        n_critics: 2,
         action_noise_std: 0.0,
-        bc_coef: 0.0,
-        teacher: None,
-        init_policy: None,
-        critic_warmup_steps: 0,
-        ent_coef_auto: true,
-        ent_coef_init: 1.0,
-        target_entropy: None,
-        share_features_extractor: true,
-        adam_eps: 1e-8,
-        tqc: Default::default(),
-        td3: Default::default(),
+        // The rest (2 critics, automatic entropy coefficient from 1.0, Adam's eps) are SB3's
+        // defaults, which the run's defaults already are.
+        ..LearnerConfig::default()
     };
     match algo {
         Algo::Tqc => LearnerConfig {
