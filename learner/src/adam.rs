@@ -3,7 +3,7 @@
 
 use std::collections::HashMap;
 
-use anyhow::{bail, Context, Result};
+use anyhow::Result;
 use tch::{Device, Kind, Tensor};
 
 use crate::simd::Isa;
@@ -132,17 +132,7 @@ impl Adam {
                     ("exp_avg_sq", &mut self.exp_avg_sq[i]),
                 ] {
                     let key = format!("{prefix}.{kind}.{name}");
-                    let src = tensors
-                        .get(&key)
-                        .with_context(|| format!("checkpoint lacks `{key}`"))?;
-                    if src.size() != dst.size() {
-                        bail!(
-                            "`{key}`: shape {:?} in the checkpoint, {:?} here",
-                            src.size(),
-                            dst.size()
-                        );
-                    }
-                    dst.copy_(src);
+                    nets::policy::copy_checked(dst, &key, tensors.get(&key), "checkpoint")?;
                 }
             }
             Ok(())

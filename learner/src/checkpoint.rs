@@ -6,6 +6,7 @@ use std::collections::HashMap;
 use std::path::Path;
 
 use anyhow::{bail, Context, Result};
+use nets::policy::copy_checked;
 use nets::policy::{read_tensors, write_tensors, ExtractorSpec, PolicyMeta};
 use serde::{Deserialize, Serialize};
 use tch::{nn, Device, Tensor};
@@ -144,18 +145,7 @@ fn fill(vs: &nn::VarStore, prefix: &str, tensors: &HashMap<String, Tensor>) -> R
 }
 
 fn copy_into(dst: &mut Tensor, key: &str, tensors: &HashMap<String, Tensor>) -> Result<()> {
-    let src = tensors
-        .get(key)
-        .with_context(|| format!("checkpoint lacks `{key}`"))?;
-    if src.size() != dst.size() {
-        bail!(
-            "`{key}`: shape {:?} in the checkpoint, {:?} here",
-            src.size(),
-            dst.size()
-        );
-    }
-    tch::no_grad(|| dst.copy_(src));
-    Ok(())
+    copy_checked(dst, key, tensors.get(key), "checkpoint")
 }
 
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {

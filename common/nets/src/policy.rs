@@ -258,22 +258,15 @@ impl Policy {
     pub fn load_tensors(&mut self, tensors: &[(String, Tensor)]) -> Result<()> {
         let by_name: HashMap<&str, &Tensor> =
             tensors.iter().map(|(n, t)| (n.as_str(), t)).collect();
-        tch::no_grad(|| -> Result<()> {
-            for (name, mut var) in self.vs.variables() {
-                let src = by_name
-                    .get(name.as_str())
-                    .with_context(|| format!("export lacks `{name}`"))?;
-                if src.size() != var.size() {
-                    bail!(
-                        "`{name}`: export shape {:?}, network {:?}",
-                        src.size(),
-                        var.size()
-                    );
-                }
-                var.copy_(src);
-            }
-            Ok(())
-        })
+        for (name, mut var) in self.vs.variables() {
+            copy_checked(
+                &mut var,
+                &name,
+                by_name.get(name.as_str()).copied(),
+                "export",
+            )?;
+        }
+        Ok(())
     }
 
     /// Actions in [-1, 1] for a batch. `noise` (standard normal, [B, A]) samples the squashed
@@ -378,6 +371,21 @@ impl View for CpuView {
     fn data_len(&self) -> usize {
         self.tensor.numel() * self.tensor.kind().elt_size_in_bytes()
     }
+}
+
+/// Copies `src`, the tensor saved as `key` in `source` (an export, a checkpoint), into `dst`
+/// without recording gradients; an error names the key when it is missing or of another shape.
+pub fn copy_checked(dst: &mut Tensor, key: &str, src: Option<&Tensor>, source: &str) -> Result<()> {
+    let src = src.with_context(|| format!("{source} lacks `{key}`"))?;
+    if src.size() != dst.size() {
+        bail!(
+            "`{key}`: shape {:?} in the {source}, {:?} here",
+            src.size(),
+            dst.size()
+        );
+    }
+    tch::no_grad(|| dst.copy_(src));
+    Ok(())
 }
 
 #[cfg(test)]

@@ -418,7 +418,16 @@ fn octree_update_reusing_the_obs_frames_matches_the_plain_update() {
             ExtractorSpec::configured(&ExtractorConfig::default(), (STACK * PROPRIO_DIM) as i64);
         Agent::new(cfg, spec, ACTION_DIM as i64, Device::Cpu).unwrap()
     };
+    // The same weights in both, copied rather than drawn twice from the seed: torch's global
+    // generator is shared with the tests running beside this one.
     let (mut reusing, mut plain) = (agent(), agent());
+    for (dst, src) in [
+        (&mut reusing.actor_vs, &plain.actor_vs),
+        (&mut reusing.critic_vs, &plain.critic_vs),
+        (&mut reusing.critic_target_vs, &plain.critic_target_vs),
+    ] {
+        dst.copy(src).unwrap();
+    }
     let batch = crate::batch::collate(&transitions, ACTION_DIM, Device::Cpu).unwrap();
     assert!(batch.next_obs.after.is_some());
     let mut alone = crate::batch::collate(&transitions, ACTION_DIM, Device::Cpu).unwrap();
@@ -430,10 +439,8 @@ fn octree_update_reusing_the_obs_frames_matches_the_plain_update() {
             r.critic_loss.double_value(&[]),
             p.critic_loss.double_value(&[]),
         );
-        // Rounding only (summation order differs between the two paths, and libtorch's
-        // split of a reduction over threads with the load); wrong rows differ by far more.
         assert!(
-            (r - p).abs() <= 1e-4 * p.abs().max(1e-2),
+            (r - p).abs() <= 1e-5 * p.abs(),
             "step {step}: critic loss {r} vs {p}"
         );
     }
