@@ -140,13 +140,13 @@ phase_done reschedule
 old=$(container_of replay)
 docker service update -d --force "${STACK}_replay" >/dev/null
 deadline=$((SECONDS + STACK_TIMEOUT))
-while [[ -z $(container_of replay) || $(container_of replay) == "$old" ]]; do
+# One look per try: between two looks the old task may be gone and the new one not yet up.
+until new=$(container_of replay) && [[ -n $new && $new != "$old" ]]; do
   ((SECONDS < deadline)) || fail "replay was not restarted within $STACK_TIMEOUT s"
   sleep 1
 done
 saved=$(docker logs "$old" 2>&1 | sed -n 's/.*final checkpoint: \([0-9]*\) items.*/\1/p' | tail -1)
 [[ -n $saved && $saved -gt 0 ]] || fail "the stopped replay task wrote no final checkpoint"
-new=$(container_of replay)
 deadline=$((SECONDS + STACK_TIMEOUT))
 until restored=$(docker logs "$new" 2>&1 | sed -n 's/.*restored \([0-9]*\) transitions.*/\1/p' | tail -1) && [[ -n $restored ]]; do
   ((SECONDS < deadline)) || fail "the new replay task restored nothing"
