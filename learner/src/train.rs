@@ -134,13 +134,13 @@ struct Every<T, D> {
 
 impl<T: Copy + PartialOrd + Add<D, Output = T>, D: Copy> Every<T, D> {
     /// First due at `first`.
-    fn from(first: T, every: D) -> Self {
+    fn starting_at(first: T, every: D) -> Self {
         Self { every, next: first }
     }
 
     /// First due `every` after `now`.
     fn after(now: T, every: D) -> Self {
-        Self::from(now + every, every)
+        Self::starting_at(now + every, every)
     }
 
     fn due(&mut self, now: T) -> bool {
@@ -215,7 +215,7 @@ impl<'a> Run<'a> {
             rates: Rates::new(stats.total_inserted, agent.n_updates),
             logged_evals: BTreeSet::new(),
             metrics_every: Every::after(stats.total_inserted, cfg.run.log_every),
-            status_every: Every::from(Instant::now(), STATUS_EVERY),
+            status_every: Every::starting_at(Instant::now(), STATUS_EVERY),
             stats,
             ends,
         };
@@ -478,10 +478,10 @@ mod tests {
         let due: Vec<u64> = (100..=260).step_by(10).filter(|&n| every.due(n)).collect();
         assert_eq!(due, [150, 200, 250]);
         // A counter that jumps ahead: due once, next mark from where it landed.
-        let mut every = Every::from(0u64, 50);
+        let mut every = Every::starting_at(0u64, 50);
         assert!(every.due(0) && every.due(175) && !every.due(200) && every.due(225));
         let start = Instant::now();
-        let mut status = Every::from(start, Duration::from_secs(1));
+        let mut status = Every::starting_at(start, Duration::from_secs(1));
         assert!(status.due(start));
         assert!(!status.due(start + Duration::from_millis(999)));
         assert!(status.due(start + Duration::from_secs(1)));
