@@ -271,7 +271,7 @@ pub fn memory(
             seq,
             transitions: vec![enc.encode(&actor.next_transition())],
         };
-        let resp = core.insert(&req, crate::core::Wait::Never, "");
+        let resp = core.insert(&req, transport::backend::Wait::Never, "");
         anyhow::ensure!(
             resp.rejections.is_empty(),
             "rejected: {:?}",

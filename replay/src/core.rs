@@ -12,10 +12,11 @@ use std::time::{Duration, Instant};
 
 use proto::v1 as pb;
 use serde::{Deserialize, Serialize};
+use transport::backend::{Cut, SampleError, Wait, MAX_BATCH};
 use types::clock::unix_ms;
 use types::config::replay::ReplayConfig;
 use types::obs::Transition;
-use types::wire::{self, RejectReason, TransitionHeader, WireError};
+use types::wire::{self, TransitionHeader, WireError};
 
 use crate::episodes::Episodes;
 use crate::frame_refs::FrameRefs;
@@ -51,26 +52,6 @@ impl ActorStats {
             || self.shm_node_alive
             || (self.last_seen_unix_ms > 0
                 && now_ms.saturating_sub(self.last_seen_unix_ms) < timeout_ms)
-    }
-}
-
-/// An open insert stream; dropping it closes the stream in the per-actor counters.
-pub struct StreamGuard {
-    core: Arc<Core>,
-    actor_id: u32,
-}
-
-impl Drop for StreamGuard {
-    fn drop(&mut self) {
-        let mut inner = self.core.lock();
-        let a = inner.actors.entry(self.actor_id).or_default();
-        // `last_seen` stays at its last transition: a peer found dead by keepalive is gone at once.
-        a.open_streams = a.open_streams.saturating_sub(1);
-        tracing::info!(
-            actor_id = self.actor_id,
-            open_streams = a.open_streams,
-            "actor insert stream closed"
-        );
     }
 }
 
@@ -165,20 +146,6 @@ impl Inner {
     }
 }
 
-/// How an insert meets a rate limiter that holds inserts back.
-#[derive(Clone, Copy)]
-pub enum Wait<'a> {
-    /// Store at once (the iceoryx2 drain takes a message only while the limiter admits
-    /// inserts; benchmarks and tests fill tables).
-    Never,
-    /// Wait until the limiter admits each transition, or shutdown.
-    UntilAdmitted,
-    /// Wait as [`UntilAdmitted`](Self::UntilAdmitted) for a stream that may die meanwhile:
-    /// once the flag is set the rest of the request is left unstored (its sender resends it,
-    /// unacknowledged, in full). The stream notes its actor's arrivals itself.
-    Cancellable(&'a AtomicBool),
-}
-
 /// What a checkpoint keeps: the items, oldest first, and the counters that go on across a
 /// restart.
 pub struct Snapshot {
@@ -204,34 +171,6 @@ pub struct Counters {
     pub total_rejected: u64,
 }
 
-/// Why a sample did not produce a batch.
-#[derive(Debug, thiserror::Error)]
-pub enum SampleError {
-    #[error("rate limiter did not allow sampling within {0:?} (size {1}, see stats)")]
-    Timeout(Duration, u64),
-    #[error("batch_size {0} must be in [1, {1}]")]
-    BadSize(usize, usize),
-    #[error("replay service shutting down")]
-    Shutdown,
-}
-
-/// A batch as cut from the table: the sampled items (sharing the stored frames) and the rate
-/// limiter's state then. It is encoded only when sent: as a `pb::Batch` over gRPC
-/// ([`to_proto`](Self::to_proto)), straight into the shared-memory sample over iceoryx2
-/// (`wire::SampleReply`) or the stream's reply (`batch_codec::BatchReply`).
-pub struct Cut {
-    pub items: Vec<Transition>,
-    pub rate_limiter: pb::RateLimiterState,
-}
-
-impl Cut {
-    pub fn to_proto(&self) -> pb::Batch {
-        let mut batch = wire::encode_batch(&self.items);
-        batch.rate_limiter = Some(self.rate_limiter);
-        batch
-    }
-}
-
 pub struct Core {
     pub config: ReplayConfig,
     inner: Mutex<Inner>,
@@ -243,8 +182,6 @@ pub struct Core {
     /// Requests the access control refused (counted by `transport::auth::ServerAuth`).
     pub auth_refusals: Arc<transport::auth::server::Refusals>,
 }
-
-pub const MAX_BATCH: usize = 65_536;
 
 /// The one wait of the service: holds `guard`'s lock except while waiting on `cv`, until
 /// `blocked` no longer holds, re-checked on every notification and at least every `poll`
@@ -336,17 +273,26 @@ impl Core {
         self.lock().limiter.can_insert(1, 1)
     }
 
-    /// Counts an insert stream of `actor_id` as open until the guard drops.
-    pub fn open_stream(self: &Arc<Self>, actor_id: u32) -> StreamGuard {
+    /// Counts an insert stream of `actor_id` as open (and notes the arrival).
+    pub fn stream_opened(&self, actor_id: u32) {
         let mut inner = self.lock();
         let a = inner.actors.entry(actor_id).or_default();
         a.open_streams += 1;
         a.last_seen_unix_ms = unix_ms();
         tracing::info!(actor_id, open_streams = a.open_streams, "actor connected");
-        StreamGuard {
-            core: self.clone(),
+    }
+
+    /// Counts an insert stream of `actor_id` as closed; its `last_seen` stays at its last
+    /// transition, so a peer found dead by keepalive is gone at once.
+    pub fn stream_closed(&self, actor_id: u32) {
+        let mut inner = self.lock();
+        let a = inner.actors.entry(actor_id).or_default();
+        a.open_streams = a.open_streams.saturating_sub(1);
+        tracing::info!(
             actor_id,
-        }
+            open_streams = a.open_streams,
+            "actor insert stream closed"
+        );
     }
 
     /// Marks which actors' iceoryx2 nodes are alive (all others are not).
@@ -669,14 +615,6 @@ fn rejection(index: usize, e: &WireError) -> pb::Rejection {
         code: transport::grpc::reason_code(e.reason) as i32,
         message: e.message.clone(),
     }
-}
-
-/// The rejection for a message that did not even decode.
-pub fn undecodable(e: &prost::DecodeError) -> WireError {
-    WireError::new(
-        RejectReason::BadShape,
-        format!("message does not decode: {e}"),
-    )
 }
 
 #[cfg(test)]

@@ -86,7 +86,7 @@ enum Command {
         #[arg(long, default_value = "http://127.0.0.1:50051")]
         addr: String,
         /// The service asked about: "" is the whole server.
-        #[arg(long, default_value = replay::grpc::HEALTH_SERVICE)]
+        #[arg(long, default_value = transport::grpc::server::HEALTH_SERVICE)]
         service: String,
         #[arg(long, default_value_t = 3.0)]
         timeout_s: f64,
@@ -208,7 +208,7 @@ fn main() -> Result<()> {
         } => {
             let timeout = std::time::Duration::try_from_secs_f64(timeout_s)
                 .with_context(|| format!("--timeout-s {timeout_s}"))?;
-            replay::health::check(&addr, &service, timeout)?;
+            transport::grpc::health::check(&addr, &service, timeout)?;
             println!("{addr}: {service:?} SERVING");
         }
         Command::Bench {

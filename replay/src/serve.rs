@@ -50,7 +50,7 @@ pub fn start(config: ReplayConfig, checkpoint_dir: Option<PathBuf>) -> Result<Ru
     config.validate("replay")?;
     let addr: std::net::SocketAddr = config.listen.parse().context("listen address")?;
     // Access control first: a bad token file, certificate or open bind fails start-up.
-    let security = crate::grpc::Security::load(&config.auth)?;
+    let security = transport::grpc::server::Security::load(&config.auth)?;
     transport::auth::check_bind(&addr, &security.credentials)?;
     let core = Core::new(config.clone());
     if let Some(dir) = &checkpoint_dir {
@@ -62,6 +62,7 @@ pub fn start(config: ReplayConfig, checkpoint_dir: Option<PathBuf>) -> Result<Ru
             None => tracing::info!("no checkpoint in {}: starting empty", dir.display()),
         }
     }
+    let backend = crate::backend::Backend::new(core.clone(), checkpoint_dir.clone());
     let mut threads = Vec::new();
     if config.prefetch_depth > 0 {
         threads.push(core.spawn_prefetcher());
@@ -70,7 +71,7 @@ pub fn start(config: ReplayConfig, checkpoint_dir: Option<PathBuf>) -> Result<Ru
         config.transport,
         TransportKind::Iceoryx2 | TransportKind::Both
     ) {
-        threads.extend(crate::shm::spawn(core.clone())?);
+        threads.extend(transport::shm::server::spawn(backend.clone())?);
     }
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -87,11 +88,7 @@ pub fn start(config: ReplayConfig, checkpoint_dir: Option<PathBuf>) -> Result<Ru
         tls = security.tls.is_some(),
         "access control"
     );
-    let served = rt.block_on(crate::grpc::router(
-        core.clone(),
-        checkpoint_dir.clone(),
-        security,
-    ))?;
+    let served = rt.block_on(transport::grpc::server::router(backend, security))?;
     if !config.metrics_listen.is_empty() {
         let addr = &config.metrics_listen;
         let metrics = rt
@@ -108,9 +105,13 @@ pub fn start(config: ReplayConfig, checkpoint_dir: Option<PathBuf>) -> Result<Ru
         });
     }
     let health = served.health;
-    let grpc = rt.spawn(crate::grpc::serve_router(served.router, listener, async {
-        let _ = stop_rx.await;
-    }));
+    let grpc = rt.spawn(transport::grpc::server::serve_router(
+        served.router,
+        listener,
+        async {
+            let _ = stop_rx.await;
+        },
+    ));
     if let Some(dir) = &checkpoint_dir {
         if config.checkpoint_every_s > 0 {
             threads.push(crate::periodic::spawn(
@@ -148,7 +149,7 @@ impl Running {
     /// Stops the transports, then writes the final checkpoint (when configured).
     pub fn shutdown(mut self) -> Result<()> {
         self.rt.block_on(async {
-            for service in ["", crate::grpc::HEALTH_SERVICE] {
+            for service in ["", transport::grpc::server::HEALTH_SERVICE] {
                 self.health
                     .set_service_status(service, tonic_health::ServingStatus::NotServing)
                     .await;
@@ -257,7 +258,7 @@ mod tests {
             };
             assert!(running
                 .core
-                .insert(&req, crate::core::Wait::Never, "")
+                .insert(&req, transport::backend::Wait::Never, "")
                 .rejections
                 .is_empty());
             stored.insert((t.episode_id, t.step), t);

@@ -14,6 +14,7 @@ use tonic::{Request, Status};
 use types::config::auth::{AuthConfig, Role};
 
 pub mod roles;
+pub mod rotation;
 pub mod server;
 pub mod tls;
 

@@ -19,11 +19,14 @@ use super::{
     WeightsSubscriber,
 };
 use crate::auth::{ClientAuth, ClientOptions};
-use types::backoff::Backoff;
 use types::obs::Transition;
 use types::wire::{self, RejectReason, TransitionEncoder};
 
 pub mod batch_codec;
+mod reconnect;
+use reconnect::Ended;
+pub mod health;
+pub mod server;
 mod sink;
 pub use sink::GrpcTransitionSink;
 
@@ -114,11 +117,6 @@ fn replay_client(ch: AuthChannel) -> pb::replay_client::ReplayClient<AuthChannel
         .max_encoding_message_size(MAX_MESSAGE_BYTES)
 }
 
-/// A stream's reconnect waits: 50 ms doubling to 2 s.
-fn reconnect_backoff() -> Backoff {
-    Backoff::new(Duration::from_millis(50), Duration::from_secs(2))
-}
-
 type BatchResult = Result<Vec<Transition>, String>;
 
 /// How often the stream task checks whether the learner has taken a batch, while `depth`
@@ -185,16 +183,20 @@ impl BatchSource for GrpcBatchSource {
         if self.stream.as_ref().map(|s| s.batch_size) != Some(batch_size) {
             let (tx, rx) = mpsc::unbounded_channel();
             let ahead = Ahead::default();
-            self.rt.spawn(drive_batches(
-                self.ch.clone(),
-                batch_size,
-                self.frame_cache_mib,
-                BatchQueue {
+            self.rt.spawn(reconnect::keep_streaming(BatchSession {
+                ch: self.ch.clone(),
+                req: pb::SampleRequest {
+                    batch_size: batch_size as u32,
+                    timeout_ms: 0,
+                    request_id: 0,
+                    frame_cache_mib: self.frame_cache_mib,
+                },
+                queue: BatchQueue {
                     tx,
                     ahead: ahead.clone(),
                     depth: self.depth.max(1),
                 },
-            ));
+            }));
             self.stream = Some(BatchStream {
                 batch_size,
                 rx,
@@ -275,51 +277,69 @@ async fn sample_stream(
     Ok(resp.into_inner())
 }
 
-async fn drive_batches(ch: AuthChannel, batch_size: usize, frame_cache_mib: u32, tx: BatchQueue) {
-    let mut backoff = reconnect_backoff();
-    loop {
-        let req = pb::SampleRequest {
-            batch_size: batch_size as u32,
-            timeout_ms: 0,
-            request_id: 0,
-            frame_cache_mib,
-        };
-        match sample_stream(&ch, req).await {
-            Ok(mut stream) => loop {
-                if !tx.room().await {
-                    return;
-                }
-                match stream.message().await {
-                    Ok(Some((_, batch))) => {
-                        backoff.reset();
-                        if !tx.send(batch) {
-                            return;
-                        }
-                    }
-                    Ok(None) => break,
-                    Err(s) if s.code() == tonic::Code::InvalidArgument || fatal(&s) => {
-                        tx.send(Err(s.to_string()));
-                        return;
-                    }
-                    Err(s) => {
-                        tracing::debug!("sample stream: {s}");
-                        break;
-                    }
-                }
-            },
-            Err(s) if s.code() == tonic::Code::InvalidArgument || fatal(&s) => {
+/// The learner's batch stream: batches of one size into the queue to `sample`.
+struct BatchSession {
+    ch: AuthChannel,
+    req: pb::SampleRequest,
+    queue: BatchQueue,
+}
+
+/// A refusal that no reconnect can change: a bad request, or a wrong or missing token.
+fn refused_for_good(s: &tonic::Status) -> bool {
+    s.code() == tonic::Code::InvalidArgument || fatal(s)
+}
+
+impl reconnect::Session for BatchSession {
+    async fn run(&mut self) -> Ended {
+        let mut stream = match sample_stream(&self.ch, self.req).await {
+            Ok(stream) => stream,
+            Err(s) if refused_for_good(&s) => {
                 if fatal(&s) {
                     tracing::error!("sample stream refused: {}", s.message());
                 }
-                tx.send(Err(s.to_string()));
-                return;
+                self.queue.send(Err(s.to_string()));
+                return Ended::Finished;
             }
-            Err(s) => tracing::debug!("sample stream: {s}"),
+            Err(s) => {
+                tracing::debug!("sample stream: {s}");
+                return self.unless_closed(Ended::Failed);
+            }
+        };
+        let mut progressed = false;
+        loop {
+            if !self.queue.room().await {
+                return Ended::Finished;
+            }
+            match stream.message().await {
+                Ok(Some((_, batch))) => {
+                    progressed = true;
+                    if !self.queue.send(batch) {
+                        return Ended::Finished;
+                    }
+                }
+                Ok(None) => break,
+                Err(s) if refused_for_good(&s) => {
+                    self.queue.send(Err(s.to_string()));
+                    return Ended::Finished;
+                }
+                Err(s) => {
+                    tracing::debug!("sample stream: {s}");
+                    break;
+                }
+            }
         }
-        if tx.closed() {
-            return;
+        self.unless_closed(Ended::broke(progressed))
+    }
+}
+
+impl BatchSession {
+    /// `ended`, or finished when `sample`'s side is gone.
+    fn unless_closed(&self, ended: Ended) -> Ended {
+        if self.queue.closed() {
+            Ended::Finished
+        } else {
+            ended
         }
-        tokio::time::sleep(backoff.next_wait()).await;
     }
 }
 
@@ -447,7 +467,11 @@ impl GrpcWeightsSubscriber {
         };
         let latest = Arc::new(Mutex::new(None));
         let refused = Arc::new(Mutex::new(None));
-        rt.spawn(drive_weights(client, latest.clone(), refused.clone()));
+        rt.spawn(reconnect::keep_streaming(WeightsSession {
+            client,
+            latest: latest.clone(),
+            refused: refused.clone(),
+        }));
         Ok(Self {
             _rt: rt,
             latest,
@@ -457,35 +481,44 @@ impl GrpcWeightsSubscriber {
     }
 }
 
-async fn drive_weights(
-    mut client: pb::weights_client::WeightsClient<AuthChannel>,
+/// The actor's weights stream: keeps the newest version it received.
+struct WeightsSession {
+    client: pb::weights_client::WeightsClient<AuthChannel>,
     latest: Arc<Mutex<Option<PolicyWeights>>>,
     refused: Arc<Mutex<Option<String>>>,
-) {
-    let mut backoff = reconnect_backoff();
-    loop {
-        let after = latest.lock().unwrap().as_ref().map_or(0, |w| w.version);
-        match client
-            .subscribe(pb::SubscribeRequest {
-                after_version: after,
-            })
-            .await
-        {
+}
+
+impl reconnect::Session for WeightsSession {
+    async fn run(&mut self) -> Ended {
+        let after = self
+            .latest
+            .lock()
+            .unwrap()
+            .as_ref()
+            .map_or(0, |w| w.version);
+        let request = pb::SubscribeRequest {
+            after_version: after,
+        };
+        match self.client.subscribe(request).await {
             Ok(resp) => {
                 let mut stream = resp.into_inner();
+                let mut progressed = false;
                 while let Ok(Some(w)) = stream.message().await {
-                    backoff.reset();
-                    *latest.lock().unwrap() = Some(wire::weights_from_proto(&w));
+                    progressed = true;
+                    *self.latest.lock().unwrap() = Some(wire::weights_from_proto(&w));
                 }
+                Ended::broke(progressed)
             }
             Err(s) if fatal(&s) => {
                 tracing::error!("weights subscription refused: {}", s.message());
-                *refused.lock().unwrap() = Some(s.to_string());
-                return;
+                *self.refused.lock().unwrap() = Some(s.to_string());
+                Ended::Finished
             }
-            Err(s) => tracing::debug!("weights stream: {s}"),
+            Err(s) => {
+                tracing::debug!("weights stream: {s}");
+                Ended::Failed
+            }
         }
-        tokio::time::sleep(backoff.next_wait()).await;
     }
 }
 

@@ -1,6 +1,8 @@
 //! How actors, the replay service and the learner talk: the transport-independent traits
-//! (transitions in, batches out, weights back), both ends of gRPC ([`grpc`], across hosts) and
-//! of iceoryx2 shared memory ([`shm`], one host), and the API's access control ([`auth`]).
+//! (transitions in, batches out, weights back), both ends of gRPC ([`grpc`], across hosts;
+//! the service's in [`grpc::server`]) and of iceoryx2 shared memory ([`shm`], one host; the
+//! service's in [`shm::server`]), what those service ends need from the replay service
+//! ([`backend`]), and the API's access control ([`auth`]).
 //! All calls are blocking; the gRPC implementations drive their own tokio runtime, the
 //! iceoryx2 ones poll on a thread.
 
@@ -118,5 +120,6 @@ pub trait WeightsSubscriber: Send {
 }
 
 pub mod auth;
+pub mod backend;
 pub mod grpc;
 pub mod shm;

@@ -36,6 +36,7 @@ use types::obs::Transition;
 use types::wire::{self, TransitionEncoder};
 
 mod learner;
+pub mod server;
 pub use learner::{ShmBatchSource, ShmWeightsPublisher};
 
 /// The service type: thread-safe ports so sinks can move between threads.

@@ -59,6 +59,14 @@ impl WireError {
             message: message.into(),
         }
     }
+
+    /// The rejection of a message that did not even decode.
+    pub fn undecodable(e: &prost::DecodeError) -> Self {
+        Self::new(
+            RejectReason::BadShape,
+            format!("message does not decode: {e}"),
+        )
+    }
     fn shape(message: impl Into<String>) -> Self {
         Self::new(RejectReason::BadShape, message)
     }

@@ -151,7 +151,8 @@ mod tests {
     use types::wire::TransitionEncoder;
 
     use crate::checkpoint::{restore, Meta, NAME};
-    use crate::core::{Core, Snapshot, Wait};
+    use crate::core::{Core, Snapshot};
+    use transport::backend::Wait;
 
     /// Format 1's writer, as it was.
     fn write(snapshot: &Snapshot, dir: &Path) {

@@ -37,7 +37,11 @@ impl GrpcTransitionSink {
         };
         let (tx, rx) = mpsc::channel(INSERT_WINDOW);
         let shared = Arc::new(SinkShared::default());
-        let task = Some(rt.spawn(drive_inserts(ch, rx, shared.clone())));
+        let task = Some(rt.spawn(reconnect::keep_streaming(InsertSession::new(
+            ch,
+            rx,
+            shared.clone(),
+        ))));
         Ok(Self {
             rt,
             tx: Some(tx),
@@ -167,24 +171,68 @@ impl Drop for GrpcTransitionSink {
 
 type Queued = (Transition, pb::Transition);
 
-/// The insert stream: reconnects with backoff and resends unacknowledged transitions in full.
-async fn drive_inserts(ch: AuthChannel, mut rx: mpsc::Receiver<Queued>, shared: Arc<SinkShared>) {
-    let mut client = replay_client(ch);
-    let mut in_flight: BTreeMap<u64, Vec<Queued>> = BTreeMap::new();
-    let mut resend: Vec<Queued> = Vec::new();
-    let mut seq = 0u64;
-    let mut backoff = reconnect_backoff();
-    let mut closed = false;
-    loop {
+/// The insert stream's state across reconnects: what the actor queued, what travels
+/// unacknowledged (resent in full on the next connection) and what must go again.
+struct InsertSession {
+    client: pb::replay_client::ReplayClient<AuthChannel>,
+    rx: mpsc::Receiver<Queued>,
+    shared: Arc<SinkShared>,
+    in_flight: BTreeMap<u64, Vec<Queued>>,
+    resend: Vec<Queued>,
+    seq: u64,
+    /// The actor's side is gone: finish once everything is acknowledged.
+    closed: bool,
+}
+
+impl InsertSession {
+    fn new(ch: AuthChannel, rx: mpsc::Receiver<Queued>, shared: Arc<SinkShared>) -> Self {
+        Self {
+            client: replay_client(ch),
+            rx,
+            shared,
+            in_flight: BTreeMap::new(),
+            resend: Vec::new(),
+            seq: 0,
+            closed: false,
+        }
+    }
+}
+
+/// One request of `items`, numbered and kept in flight until acknowledged.
+fn request(
+    seq: &mut u64,
+    in_flight: &mut BTreeMap<u64, Vec<Queued>>,
+    items: Vec<Queued>,
+) -> pb::InsertRequest {
+    *seq += 1;
+    let req = pb::InsertRequest {
+        seq: *seq,
+        transitions: items.iter().map(|(_, m)| m.clone()).collect(),
+    };
+    in_flight.insert(*seq, items);
+    req
+}
+
+impl reconnect::Session for InsertSession {
+    async fn run(&mut self) -> Ended {
+        let Self {
+            client,
+            rx,
+            shared,
+            in_flight,
+            resend,
+            seq,
+            closed,
+        } = self;
         // Everything unacknowledged travels again, in full, on the new stream.
-        for (_, items) in std::mem::take(&mut in_flight) {
+        for (_, items) in std::mem::take(in_flight) {
             resend.extend(items.into_iter().map(|(t, _)| {
                 let full = wire::encode_transition(&t, false);
                 (t, full)
             }));
         }
-        if closed && resend.is_empty() {
-            return;
+        if *closed && resend.is_empty() {
+            return Ended::Finished;
         }
         let (req_tx, req_rx) = mpsc::channel::<pb::InsertRequest>(16);
         let mut responses = match client.insert(ReceiverStream::new(req_rx)).await {
@@ -193,51 +241,42 @@ async fn drive_inserts(ch: AuthChannel, mut rx: mpsc::Receiver<Queued>, shared: 
                 // A wrong or missing token: retrying cannot help.
                 tracing::error!("insert stream refused: {}", e.message());
                 *shared.last_error.lock().unwrap() = Some(e.to_string());
-                return;
+                return Ended::Finished;
             }
             Err(e) => {
                 *shared.last_error.lock().unwrap() = Some(e.to_string());
                 tracing::debug!("insert stream: {e}; retrying");
-                tokio::time::sleep(backoff.next_wait()).await;
-                continue;
+                return Ended::Failed;
             }
         };
         let mut window_items = 0usize;
+        let mut progressed = false;
         loop {
-            let want_more = !closed && window_items < INSERT_WINDOW;
+            let want_more = !*closed && window_items < INSERT_WINDOW;
             if !resend.is_empty() && window_items < INSERT_WINDOW {
                 let items: Vec<Queued> =
                     resend.drain(..resend.len().min(MAX_PER_REQUEST)).collect();
-                seq += 1;
                 window_items += items.len();
-                let req = pb::InsertRequest {
-                    seq,
-                    transitions: items.iter().map(|(_, m)| m.clone()).collect(),
-                };
-                in_flight.insert(seq, items);
-                if req_tx.send(req).await.is_err() {
+                if req_tx.send(request(seq, in_flight, items)).await.is_err() {
                     break;
                 }
                 continue;
             }
             tokio::select! {
                 item = rx.recv(), if want_more => match item {
-                    None => { closed = true; if in_flight.is_empty() { return; } }
+                    None => { *closed = true; if in_flight.is_empty() { return Ended::Finished; } }
                     Some(first) => {
                         let mut items = vec![first];
                         while items.len() < MAX_PER_REQUEST {
                             match rx.try_recv() { Ok(i) => items.push(i), Err(_) => break }
                         }
-                        seq += 1;
                         window_items += items.len();
-                        let req = pb::InsertRequest { seq, transitions: items.iter().map(|(_, m)| m.clone()).collect() };
-                        in_flight.insert(seq, items);
-                        if req_tx.send(req).await.is_err() { break; }
+                        if req_tx.send(request(seq, in_flight, items)).await.is_err() { break; }
                     }
                 },
                 resp = responses.message() => match resp {
                     Ok(Some(r)) => {
-                        backoff.reset();
+                        progressed = true;
                         shared.accepted.store(r.accepted, Ordering::Relaxed);
                         shared.rejected.store(r.rejected, Ordering::Relaxed);
                         shared.should_wait.store(r.should_wait, Ordering::Relaxed);
@@ -255,7 +294,7 @@ async fn drive_inserts(ch: AuthChannel, mut rx: mpsc::Receiver<Queued>, shared: 
                             }
                         }
                         shared.pending.fetch_sub(done, Ordering::AcqRel);
-                        if closed && in_flight.is_empty() && resend.is_empty() { return; }
+                        if *closed && in_flight.is_empty() && resend.is_empty() { return Ended::Finished; }
                     }
                     Ok(None) => break,
                     Err(status) => {
@@ -266,6 +305,6 @@ async fn drive_inserts(ch: AuthChannel, mut rx: mpsc::Receiver<Queued>, shared: 
                 },
             }
         }
-        tokio::time::sleep(backoff.next_wait()).await;
+        Ended::broke(progressed)
     }
 }

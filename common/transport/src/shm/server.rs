@@ -1,4 +1,4 @@
-//! The iceoryx2 side of the service, on two polling threads with their own nodes:
+//! The replay service's end of iceoryx2, on two polling threads with their own nodes:
 //! - ingest: drains the actors' transitions (pausing while the rate limiter blocks inserts,
 //!   which back-pressures the publishers) and publishes stats for the actors;
 //! - batches: answers the learner's sample requests from the prefetch queue, so a batch
@@ -11,10 +11,10 @@ use std::time::{Duration, Instant};
 use anyhow::Result;
 use prost::Message;
 use proto::v1 as pb;
-use transport::shm::{self, Topic};
 use types::wire::{SampleReply, WireError};
 
-use crate::core::{self, Core, Wait};
+use crate::backend::{ReplayBackend, SampleError, Wait};
+use crate::shm::{self, Topic};
 
 const STATS_EVERY: Duration = Duration::from_millis(20);
 /// How often the actors' iceoryx2 nodes are checked for liveness.
@@ -62,32 +62,33 @@ impl PollPacer {
 
 /// Marks which actors' iceoryx2 nodes are alive, every [`NODES_EVERY`] until shutdown (on its
 /// own thread: listing nodes reads the file system, which the polling thread must not wait on).
-fn watch_nodes(core: Arc<Core>) {
-    while !core.is_shutdown() {
-        match shm::alive_actor_nodes(&core.config.run_id) {
-            Ok(alive) => core.set_shm_nodes_alive(&alive),
+fn watch_nodes(backend: Arc<dyn ReplayBackend>) {
+    while !backend.is_shutdown() {
+        match shm::alive_actor_nodes(&backend.config().run_id) {
+            Ok(alive) => backend.set_shm_nodes_alive(&alive),
             Err(e) => tracing::debug!("{e:#}"),
         }
         std::thread::sleep(NODES_EVERY);
     }
 }
 
-pub fn spawn(core: Arc<Core>) -> Result<Vec<std::thread::JoinHandle<()>>> {
-    let watched = core.clone();
+/// Starts the two polling threads (and the node watcher) and waits until their ports are open.
+pub fn spawn(backend: Arc<dyn ReplayBackend>) -> Result<Vec<std::thread::JoinHandle<()>>> {
+    let watched = backend.clone();
     std::thread::Builder::new()
         .name("iceoryx2-nodes".into())
         .spawn(move || watch_nodes(watched))?;
-    let ingest = spawn_polling("iceoryx2", core.clone(), ingest)?;
-    let batches = spawn_polling("iceoryx2-batches", core, serve_batches)?;
+    let ingest = spawn_polling("iceoryx2", backend.clone(), ingest)?;
+    let batches = spawn_polling("iceoryx2-batches", backend, serve_batches)?;
     Ok(vec![ingest, batches])
 }
 
-type Polling = fn(&Core, &std::sync::mpsc::Sender<Result<(), String>>) -> Result<()>;
+type Polling = fn(&dyn ReplayBackend, &std::sync::mpsc::Sender<Result<(), String>>) -> Result<()>;
 
 /// Starts one polling thread and waits until its ports are open.
 fn spawn_polling(
     name: &str,
-    core: Arc<Core>,
+    backend: Arc<dyn ReplayBackend>,
     body: Polling,
 ) -> Result<std::thread::JoinHandle<()>> {
     let (ready_tx, ready_rx) = std::sync::mpsc::channel();
@@ -95,7 +96,7 @@ fn spawn_polling(
     let handle = std::thread::Builder::new()
         .name(thread.clone())
         .spawn(move || {
-            if let Err(e) = body(&core, &ready_tx) {
+            if let Err(e) = body(backend.as_ref(), &ready_tx) {
                 tracing::error!("{thread} transport stopped: {e:#}");
                 let _ = ready_tx.send(Err(format!("{e:#}")));
             }
@@ -107,8 +108,11 @@ fn spawn_polling(
     }
 }
 
-fn ingest(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>>) -> Result<()> {
-    let c = &core.config;
+fn ingest(
+    backend: &dyn ReplayBackend,
+    ready: &std::sync::mpsc::Sender<Result<(), String>>,
+) -> Result<()> {
+    let c = backend.config();
     let node = shm::node("replay")?;
     let give_up = Duration::from_secs(5);
     let tf = shm::open(&node, &c.run_id, Topic::Transitions, c.max_actors)?;
@@ -126,12 +130,12 @@ fn ingest(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>>) -> R
     let mut last_seq: std::collections::HashMap<u32, u64> = std::collections::HashMap::new();
     let mut last_stats = Instant::now() - STATS_EVERY;
     let mut pacer = PollPacer::new();
-    while !core.is_shutdown() {
+    while !backend.is_shutdown() {
         let mut busy = false;
         // Inserts: only while the limiter admits them; otherwise leave samples queued in
         // shared memory so the actors' publishers wait.
         for _ in 0..DRAIN_PER_ROUND {
-            if !core.can_insert() {
+            if !backend.can_insert() {
                 break;
             }
             let Some(sample) = transitions
@@ -144,7 +148,7 @@ fn ingest(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>>) -> R
             let bytes = sample.payload();
             if bytes.len() > max_bytes {
                 count_bad(
-                    core,
+                    backend,
                     0,
                     &WireError::new(
                         types::wire::RejectReason::Oversized,
@@ -166,7 +170,7 @@ fn ingest(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>>) -> R
                             );
                         }
                     }
-                    let resp = core.insert(&req, Wait::Never, "shm");
+                    let resp = backend.insert(&req, Wait::Never, "shm");
                     for r in &resp.rejections {
                         tracing::warn!(
                             "iceoryx2: rejected transition from actor {}: {}",
@@ -175,11 +179,11 @@ fn ingest(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>>) -> R
                         );
                     }
                 }
-                Err(e) => count_bad(core, 0, &core::undecodable(&e)),
+                Err(e) => count_bad(backend, 0, &WireError::undecodable(&e)),
             }
         }
         if last_stats.elapsed() >= STATS_EVERY {
-            let _ = shm::publish(&stats_pub, &core.stats(false))?;
+            let _ = shm::publish(&stats_pub, &backend.stats(false))?;
             last_stats = Instant::now();
         }
         if busy {
@@ -193,8 +197,11 @@ fn ingest(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>>) -> R
 
 /// Answers sample requests in arrival order, each from the prefetch queue as soon as a batch
 /// is ready there.
-fn serve_batches(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>>) -> Result<()> {
-    let c = &core.config;
+fn serve_batches(
+    backend: &dyn ReplayBackend,
+    ready: &std::sync::mpsc::Sender<Result<(), String>>,
+) -> Result<()> {
+    let c = backend.config();
     let node = shm::node("replay-batches")?;
     let rf = shm::open(&node, &c.run_id, Topic::SampleRequests, c.max_actors)?;
     let bf = shm::open(&node, &c.run_id, Topic::Batches, c.max_actors)?;
@@ -203,7 +210,7 @@ fn serve_batches(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>
     let _ = ready.send(Ok(()));
     let mut pending: VecDeque<pb::SampleRequest> = VecDeque::new();
     let mut pacer = PollPacer::new();
-    while !core.is_shutdown() {
+    while !backend.is_shutdown() {
         while let Some(req) = shm::receive::<pb::SampleRequest>(&requests)? {
             pending.push_back(req);
             pacer.busy();
@@ -212,9 +219,9 @@ fn serve_batches(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>
             pacer.idle();
             continue;
         };
-        let cut = match core.sample(req.batch_size as usize, Some(BATCH_WAIT)) {
+        let cut = match backend.sample(req.batch_size as usize, Some(BATCH_WAIT)) {
             Ok(cut) => Ok(cut),
-            Err(core::SampleError::Timeout(..)) => continue,
+            Err(SampleError::Timeout(..)) => continue,
             Err(e) => Err(e.to_string()),
         };
         // Encoded from the stored frames straight into the sample (one copy of each frame).
@@ -230,9 +237,9 @@ fn serve_batches(core: &Core, ready: &std::sync::mpsc::Sender<Result<(), String>
     Ok(())
 }
 
-fn count_bad(core: &Core, actor_id: u32, e: &WireError) {
+fn count_bad(backend: &dyn ReplayBackend, actor_id: u32, e: &WireError) {
     tracing::warn!("iceoryx2: rejected message: {e}");
-    core.count_rejection(actor_id, e);
+    backend.count_rejection(actor_id, e);
 }
 
 #[cfg(test)]

@@ -1,4 +1,4 @@
-//! `replay health`: the standard gRPC health check (`grpc.health.v1.Health/Check`) of a
+//! The client of the standard gRPC health check (`grpc.health.v1.Health/Check`) of a
 //! running replay service, for container and orchestrator probes.
 
 use std::time::Duration;
@@ -14,7 +14,7 @@ pub fn check(endpoint: &str, service: &str, timeout: Duration) -> Result<()> {
         .enable_all()
         .build()?;
     rt.block_on(async {
-        let mut client = HealthClient::new(transport::grpc::channel(endpoint)?);
+        let mut client = HealthClient::new(super::channel(endpoint)?);
         let request = HealthCheckRequest {
             service: service.to_string(),
         };

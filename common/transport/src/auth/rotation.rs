@@ -9,19 +9,17 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use transport::auth::{ServerAuth, Token};
-
-use crate::core::Core;
+use super::{ServerAuth, Token};
 
 /// How often the token files are read again.
 pub const POLL: Duration = Duration::from_secs(2);
 
-/// Starts the watcher of `files` (credential name, token file); it ends with the service.
+/// Starts the watcher of `files` (credential name, token file); it ends once `stopped`.
 pub fn watch(
     auth: ServerAuth,
     files: Vec<(&'static str, PathBuf)>,
     overlap: Duration,
-    core: Arc<Core>,
+    stopped: impl Fn() -> bool + Send + 'static,
 ) -> anyhow::Result<std::thread::JoinHandle<()>> {
     let hangup = Arc::new(AtomicBool::new(false));
     signal_hook::flag::register(signal_hook::consts::SIGHUP, hangup.clone())?;
@@ -33,7 +31,7 @@ pub fn watch(
         .spawn(move || {
             let mut last_read = Instant::now();
             let mut last_error = vec![String::new(); files.len()];
-            while !core.is_shutdown() {
+            while !stopped() {
                 std::thread::sleep(Duration::from_millis(50));
                 let signalled = hangup.swap(false, Ordering::Relaxed);
                 if !signalled && last_read.elapsed() < POLL {

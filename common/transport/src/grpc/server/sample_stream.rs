@@ -9,15 +9,15 @@ use std::sync::Arc;
 use std::task::{Context, Poll};
 use std::time::Duration;
 
+use crate::grpc::batch_codec::{BatchReply, ReplyCodec, SAMPLE_STREAM_PATH};
 use proto::v1 as pb;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::codegen::{http, Body, BoxFuture, Service, StdError};
 use tonic::server::{NamedService, ServerStreamingService};
 use tonic::{Request, Response, Status};
-use transport::grpc::batch_codec::{BatchReply, ReplyCodec, SAMPLE_STREAM_PATH};
 
-use crate::core::{Core, SampleError, MAX_BATCH};
+use crate::backend::{ReplayBackend, SampleError, MAX_BATCH};
 
 /// How long the stream's thread waits for a batch before checking that its peer is still there.
 const CUT_WAIT: Duration = Duration::from_millis(200);
@@ -25,11 +25,11 @@ const CUT_WAIT: Duration = Duration::from_millis(200);
 /// Starts the thread that feeds one stream: batches of `r.batch_size` until the peer goes
 /// or the service shuts down (then the stream ends with the error).
 pub fn spawn(
-    core: Arc<Core>,
+    backend: Arc<dyn ReplayBackend>,
     r: pb::SampleRequest,
 ) -> Result<ReceiverStream<Result<BatchReply, Status>>, Status> {
     let n = r.batch_size as usize;
-    let frame_cache_bytes = transport::grpc::batch_codec::frame_cache_bytes(&r);
+    let frame_cache_bytes = crate::grpc::batch_codec::frame_cache_bytes(&r);
     if n == 0 || n > MAX_BATCH {
         return Err(Status::invalid_argument(format!(
             "batch_size {n} must be in [1, {MAX_BATCH}]"
@@ -40,7 +40,7 @@ pub fn spawn(
     std::thread::Builder::new()
         .name("sample-stream".into())
         .spawn(move || loop {
-            let reply = match core.sample(n, Some(CUT_WAIT)) {
+            let reply = match backend.sample(n, Some(CUT_WAIT)) {
                 Ok(cut) => Ok(BatchReply {
                     request_id: r.request_id,
                     items: cut.items,
@@ -64,15 +64,15 @@ pub fn spawn(
 #[derive(Clone)]
 pub struct SampleStreamRoute<S> {
     inner: S,
-    core: Arc<Core>,
+    backend: Arc<dyn ReplayBackend>,
     max_message_bytes: usize,
 }
 
 impl<S> SampleStreamRoute<S> {
-    pub fn new(inner: S, core: Arc<Core>, max_message_bytes: usize) -> Self {
+    pub fn new(inner: S, backend: Arc<dyn ReplayBackend>, max_message_bytes: usize) -> Self {
         Self {
             inner,
-            core,
+            backend,
             max_message_bytes,
         }
     }
@@ -82,7 +82,7 @@ impl<S: NamedService> NamedService for SampleStreamRoute<S> {
     const NAME: &'static str = S::NAME;
 }
 
-struct Batches(Arc<Core>);
+struct Batches(Arc<dyn ReplayBackend>);
 
 impl ServerStreamingService<pb::SampleRequest> for Batches {
     type Response = BatchReply;
@@ -114,17 +114,17 @@ where
         if req.uri().path() != SAMPLE_STREAM_PATH {
             return Box::pin(self.inner.call(req));
         }
-        let (core, max) = (self.core.clone(), self.max_message_bytes);
+        let (backend, max) = (self.backend.clone(), self.max_message_bytes);
         Box::pin(async move {
             let mut grpc = tonic::server::Grpc::new(ReplyCodec)
                 .apply_max_message_size_config(Some(max), Some(max));
-            Ok(grpc.server_streaming(Batches(core), req).await)
+            Ok(grpc.server_streaming(Batches(backend), req).await)
         })
     }
 }
 
 /// The gRPC status of a sample that could not be served.
-pub(crate) fn sample_status(e: SampleError) -> Status {
+pub(super) fn sample_status(e: SampleError) -> Status {
     match e {
         SampleError::Timeout(..) => Status::deadline_exceeded(e.to_string()),
         SampleError::BadSize(..) => Status::invalid_argument(e.to_string()),

@@ -1,0 +1,127 @@
+//! What the service's ends of both transports ([`crate::grpc::server`], [`crate::shm::server`])
+//! need from the replay service, so a transport change touches this crate alone: insert a
+//! request (meeting the rate limiter as [`Wait`] says), cut a batch ([`Cut`]), read the stats,
+//! write a checkpoint, and note the actors' liveness. The replay crate's core implements it.
+
+use std::collections::HashSet;
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+use std::time::Duration;
+
+use proto::v1 as pb;
+use types::config::replay::ReplayConfig;
+use types::obs::Transition;
+use types::wire::{self, WireError};
+
+use crate::auth::server::Refusals;
+
+/// The largest batch a sample may ask for.
+pub const MAX_BATCH: usize = 65_536;
+
+/// The replay service as its transports see it. Every method may block (on the table's lock,
+/// the rate limiter or the disk): async servers call them off the reactor.
+pub trait ReplayBackend: Send + Sync + 'static {
+    /// The service's configuration (limits, run id, access control).
+    fn config(&self) -> &ReplayConfig;
+    /// Whether the service is stopping: polling threads end, waits give up.
+    fn is_shutdown(&self) -> bool;
+
+    /// Validates and stores the transitions of one request from `host` (shown in the
+    /// per-actor stats), meeting the rate limiter as `wait` says; a transition already stored
+    /// (a resend) is acknowledged without being stored twice.
+    fn insert(&self, req: &pb::InsertRequest, wait: Wait<'_>, host: &str) -> pb::InsertResponse;
+    /// Whether the rate limiter admits an insert now (of a transition that ends an episode).
+    fn can_insert(&self) -> bool;
+    /// Counts a message that never became a request (it did not decode) against `actor_id`.
+    fn count_rejection(&self, actor_id: u32, e: &WireError);
+
+    /// A batch of `n` items as soon as the rate limiter allows, or an error after `timeout`.
+    fn sample(&self, n: usize, timeout: Option<Duration>) -> Result<Cut, SampleError>;
+    /// The stats; `fresh_census` recounts the stored frames now (else at most once a second).
+    fn stats(&self, fresh_census: bool) -> pb::ReplayStats;
+    /// Writes a checkpoint into `dir`, a client's name below the checkpoint root.
+    fn checkpoint(&self, dir: &str) -> Result<pb::CheckpointResponse, CheckpointError>;
+
+    /// An insert stream of `actor_id` opened (an arrival too); see [`OpenStream`].
+    fn stream_opened(&self, actor_id: u32);
+    fn stream_closed(&self, actor_id: u32);
+    /// Something arrived from `actor_id` now.
+    fn heard_from(&self, actor_id: u32);
+    /// Which actors' iceoryx2 nodes are alive (all others are not).
+    fn set_shm_nodes_alive(&self, alive: &HashSet<u32>);
+    /// Where the access control counts the requests it refused (shown in the stats).
+    fn auth_refusals(&self) -> Arc<Refusals>;
+}
+
+/// An open insert stream, counted in its actor's stats until dropped.
+pub struct OpenStream {
+    backend: Arc<dyn ReplayBackend>,
+    actor_id: u32,
+}
+
+impl OpenStream {
+    pub fn new(backend: Arc<dyn ReplayBackend>, actor_id: u32) -> Self {
+        backend.stream_opened(actor_id);
+        Self { backend, actor_id }
+    }
+}
+
+impl Drop for OpenStream {
+    fn drop(&mut self) {
+        self.backend.stream_closed(self.actor_id);
+    }
+}
+
+/// How an insert meets a rate limiter that holds inserts back.
+#[derive(Clone, Copy)]
+pub enum Wait<'a> {
+    /// Store at once (the iceoryx2 drain takes a message only while the limiter admits
+    /// inserts; benchmarks and tests fill tables).
+    Never,
+    /// Wait until the limiter admits each transition, or shutdown.
+    UntilAdmitted,
+    /// Wait as [`UntilAdmitted`](Self::UntilAdmitted) for a stream that may die meanwhile:
+    /// once the flag is set the rest of the request is left unstored (its sender resends it,
+    /// unacknowledged, in full). The stream notes its actor's arrivals itself.
+    Cancellable(&'a AtomicBool),
+}
+
+/// Why a sample did not produce a batch.
+#[derive(Debug, thiserror::Error)]
+pub enum SampleError {
+    #[error("rate limiter did not allow sampling within {0:?} (size {1}, see stats)")]
+    Timeout(Duration, u64),
+    #[error("batch_size {0} must be in [1, {1}]")]
+    BadSize(usize, usize),
+    #[error("replay service shutting down")]
+    Shutdown,
+}
+
+/// Why a requested checkpoint was not written.
+#[derive(Debug, thiserror::Error)]
+pub enum CheckpointError {
+    #[error("no --checkpoint-dir configured: checkpoints are off")]
+    Off,
+    /// The name leaves the checkpoint root (absolute, `..`, a symbolic link).
+    #[error("{0}")]
+    Refused(String),
+    #[error("checkpoint failed: {0}")]
+    Failed(String),
+}
+
+/// A batch as cut from the table: the sampled items (sharing the stored frames) and the rate
+/// limiter's state then. It is encoded only when sent: as a `pb::Batch` over gRPC
+/// ([`to_proto`](Self::to_proto)), straight into the shared-memory sample over iceoryx2
+/// (`wire::SampleReply`) or the stream's reply (`batch_codec::BatchReply`).
+pub struct Cut {
+    pub items: Vec<Transition>,
+    pub rate_limiter: pb::RateLimiterState,
+}
+
+impl Cut {
+    pub fn to_proto(&self) -> pb::Batch {
+        let mut batch = wire::encode_batch(&self.items);
+        batch.rate_limiter = Some(self.rate_limiter);
+        batch
+    }
+}

@@ -1,0 +1,154 @@
+//! The replay process's gRPC server: the replay service ([`replay`]: insert stream, sampling,
+//! stats, checkpoints; its bulk `SampleStream` through [`sample_stream`]), the weights service
+//! ([`weights`]) and the training status ([`status`]), behind the access control, with the
+//! standard health and reflection services.
+
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use proto::v1 as pb;
+use types::config::auth::AuthConfig;
+
+use crate::auth::{Credential, ServerAuth};
+use crate::backend::ReplayBackend;
+
+pub mod replay;
+pub mod sample_stream;
+pub mod status;
+pub mod weights;
+
+/// Access control of the servers: the credentials requests must carry and optional TLS.
+#[derive(Clone, Default)]
+pub struct Security {
+    /// The shared token and each role's (none: every client is accepted, loopback only).
+    pub credentials: Vec<Credential>,
+    pub rotation_overlap: Duration,
+    pub tls: Option<tonic::transport::ServerTlsConfig>,
+}
+
+impl Security {
+    /// From `[replay.auth]` (and the token environment variables); fails naming the field.
+    pub fn load(cfg: &AuthConfig) -> anyhow::Result<Self> {
+        Ok(Self {
+            credentials: Credential::load_all(cfg)?,
+            rotation_overlap: Duration::from_secs(cfg.rotation_overlap_s),
+            tls: crate::auth::tls::server_config(cfg)?,
+        })
+    }
+}
+
+const KEEPALIVE: Duration = Duration::from_secs(5);
+
+/// Serves the three services on `listener` until `shutdown` resolves, with the security of
+/// the backend's `auth`.
+pub async fn serve(
+    backend: Arc<dyn ReplayBackend>,
+    listener: tokio::net::TcpListener,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<()> {
+    let security = Security::load(&backend.config().auth)?;
+    crate::auth::check_bind(&listener.local_addr()?, &security.credentials)?;
+    let served = router(backend, security).await?;
+    serve_router(served.router, listener, shutdown).await
+}
+
+/// The gRPC server: every service behind the access control.
+pub type Router =
+    tonic::transport::server::Router<tower_layer::Stack<ServerAuth, tower_layer::Identity>>;
+
+/// The gRPC server and the handles the process keeps.
+pub struct Served {
+    pub router: Router,
+    /// Sets the `grpc.health.v1` status.
+    pub health: tonic_health::server::HealthReporter,
+    /// The learner's latest training status.
+    pub training: Arc<Mutex<pb::TrainingStatus>>,
+}
+
+/// The gRPC health service's name of the replay service (`grpc.health.v1`).
+pub const HEALTH_SERVICE: &str = "lunar_grasp.v1.Replay";
+
+/// The three services behind the access control ([`ServerAuth`]: each method for its roles)
+/// and TLS when configured, the standard health service (`grpc.health.v1`, open: Kubernetes'
+/// gRPC probes send no token; SERVING for the server "" and [`HEALTH_SERVICE`]) and server
+/// reflection (any credential). Fails on a bad certificate or key, before anything listens.
+pub async fn router(backend: Arc<dyn ReplayBackend>, security: Security) -> anyhow::Result<Served> {
+    use super::{CONNECTION_WINDOW, MAX_FRAME_BYTES, STREAM_WINDOW};
+    let max = backend.config().max_message_mib << 20;
+    if security.credentials.is_empty() {
+        tracing::info!("no auth token configured: every client is accepted (loopback only)");
+    }
+    let files: Vec<_> = security
+        .credentials
+        .iter()
+        .filter_map(|c| Some((c.name(), c.file.clone()?)))
+        .collect();
+    let auth = ServerAuth::new(security.credentials, backend.auth_refusals());
+    if !files.is_empty() {
+        let watched = backend.clone();
+        crate::auth::rotation::watch(auth.clone(), files, security.rotation_overlap, move || {
+            watched.is_shutdown()
+        })?;
+    }
+    let replay = pb::replay_server::ReplayServer::new(replay::ReplayService {
+        backend: backend.clone(),
+    })
+    .max_decoding_message_size(max)
+    .max_encoding_message_size(max);
+    let replay = sample_stream::SampleStreamRoute::new(replay, backend, max);
+    let weights = pb::weights_server::WeightsServer::new(weights::WeightsService::default())
+        .max_decoding_message_size(max)
+        .max_encoding_message_size(max);
+    let status_service = status::StatusService::default();
+    let training = status_service.status();
+    let status =
+        pb::training_status_service_server::TrainingStatusServiceServer::new(status_service);
+    let builder = tonic::transport::Server::builder()
+        .initial_stream_window_size(STREAM_WINDOW)
+        .initial_connection_window_size(CONNECTION_WINDOW)
+        .max_frame_size(MAX_FRAME_BYTES)
+        .tcp_nodelay(true)
+        // A peer cut off the network (no FIN) is found by ping within ~10 s, ending its streams.
+        .http2_keepalive_interval(Some(KEEPALIVE))
+        .http2_keepalive_timeout(Some(KEEPALIVE));
+    let mut builder = match security.tls {
+        Some(tls) => builder
+            .tls_config(tls)
+            .map_err(|e| anyhow::anyhow!("replay.auth.tls_cert / tls_key: {e}"))?,
+        None => builder,
+    }
+    .layer(auth);
+    let (health, health_service) = tonic_health::server::health_reporter();
+    health
+        .set_service_status(HEALTH_SERVICE, tonic_health::ServingStatus::Serving)
+        .await;
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()?;
+    let router = builder
+        .add_service(health_service)
+        .add_service(reflection)
+        .add_service(replay)
+        .add_service(weights)
+        .add_service(status);
+    Ok(Served {
+        router,
+        health,
+        training,
+    })
+}
+
+/// Runs `server` on `listener` until `shutdown` resolves.
+pub async fn serve_router(
+    server: Router,
+    listener: tokio::net::TcpListener,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<()> {
+    tracing::info!("gRPC listening on {}", listener.local_addr()?);
+    let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
+    server
+        .serve_with_incoming_shutdown(incoming, shutdown)
+        .await?;
+    Ok(())
+}

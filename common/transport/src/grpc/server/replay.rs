@@ -1,0 +1,205 @@
+//! `Replay`: the actors' insert stream, sampling, stats and checkpoints, served from a
+//! [`ReplayBackend`] (the bulk `SampleStream` is answered by [`super::sample_stream`]).
+
+use std::pin::Pin;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+use proto::v1 as pb;
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tokio_stream::{Stream, StreamExt};
+use tonic::{Request, Response, Status, Streaming};
+
+use crate::backend::{CheckpointError, Cut, OpenStream, ReplayBackend, Wait};
+
+pub(super) type BoxStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send>>;
+
+pub struct ReplayService {
+    pub backend: Arc<dyn ReplayBackend>,
+}
+
+fn timeout_of(ms: u32) -> Option<Duration> {
+    (ms > 0).then(|| Duration::from_millis(ms as u64))
+}
+
+/// Requests a stream holds received and not stored yet (our clients keep at most
+/// `INSERT_WINDOW` transitions, so at most as many requests, unacknowledged).
+const MAX_QUEUED_REQUESTS: usize = crate::grpc::INSERT_WINDOW;
+
+/// One insert stream. The reader keeps polling the connection while requests wait for the rate
+/// limiter, so a peer that goes away, or is found cut off by keepalive, closes its stream (and
+/// counts as gone) at once; what it sent and was not stored yet is dropped: the client resends
+/// every unacknowledged transition on its next stream.
+async fn insert_stream(
+    backend: Arc<dyn ReplayBackend>,
+    mut incoming: Streaming<pb::InsertRequest>,
+    host: String,
+    tx: mpsc::Sender<Result<pb::InsertResponse, Status>>,
+) {
+    let (queue_tx, mut queue_rx) = mpsc::channel::<pb::InsertRequest>(MAX_QUEUED_REQUESTS);
+    let broken = Arc::new(AtomicBool::new(false));
+    let storer = {
+        let (backend, broken, tx) = (backend.clone(), broken.clone(), tx.clone());
+        tokio::spawn(async move {
+            while let Some(req) = queue_rx.recv().await {
+                let (c, host, flag) = (backend.clone(), host.clone(), broken.clone());
+                // Validation, storage and rate-limiter waits block: keep them off the reactor.
+                let stored = tokio::task::spawn_blocking(move || {
+                    c.insert(&req, Wait::Cancellable(&flag), &host)
+                })
+                .await;
+                if broken.load(Ordering::Acquire) {
+                    break;
+                }
+                let resp = stored.map_err(|e| Status::internal(format!("insert task: {e}")));
+                let failed = resp.is_err();
+                if tx.send(resp).await.is_err() || failed {
+                    break;
+                }
+            }
+        })
+    };
+    let mut open = None;
+    loop {
+        match incoming.next().await {
+            None => break,
+            Some(Ok(req)) => {
+                // Every request is stored and acknowledged, an empty one too (as before).
+                if let Some(actor_id) = req.transitions.first().map(|t| t.actor_id) {
+                    match open {
+                        None => open = Some(OpenStream::new(backend.clone(), actor_id)), // an arrival too
+                        Some(_) => backend.heard_from(actor_id),
+                    }
+                }
+                // Beyond the window (a client that ignores acknowledgements) HTTP/2 flow control
+                // holds it back; our clients never get here, so their streams stay watched.
+                if queue_tx.send(req).await.is_err() {
+                    break;
+                }
+            }
+            Some(Err(status)) => {
+                // Undecodable or oversized messages end the stream with that status; a client
+                // that went away shows up here as a transport error.
+                if matches!(status.code(), tonic::Code::Unknown | tonic::Code::Cancelled) {
+                    tracing::debug!("insert stream closed: {status}");
+                } else {
+                    tracing::warn!("insert stream: {status}");
+                }
+                broken.store(true, Ordering::Release);
+                let _ = tx.send(Err(status)).await;
+                break;
+            }
+        }
+    }
+    drop(open);
+    // A clean end of the client's side: its last requests are still stored and acknowledged.
+    drop(queue_tx);
+    let _ = storer.await;
+}
+
+#[tonic::async_trait]
+impl pb::replay_server::Replay for ReplayService {
+    type InsertStream = BoxStream<pb::InsertResponse>;
+
+    async fn insert(
+        &self,
+        request: Request<Streaming<pb::InsertRequest>>,
+    ) -> Result<Response<Self::InsertStream>, Status> {
+        let host = request
+            .remote_addr()
+            .map(|a| a.ip().to_string())
+            .unwrap_or_default();
+        let (tx, rx) = mpsc::channel(64);
+        tokio::spawn(insert_stream(
+            self.backend.clone(),
+            request.into_inner(),
+            host,
+            tx,
+        ));
+        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+    }
+
+    async fn sample(
+        &self,
+        request: Request<pb::SampleRequest>,
+    ) -> Result<Response<pb::SampleResponse>, Status> {
+        let r = request.into_inner();
+        let backend = self.backend.clone();
+        let batch = tokio::task::spawn_blocking(move || {
+            backend
+                .sample(r.batch_size as usize, timeout_of(r.timeout_ms))
+                .map(|cut| cut.to_proto())
+        })
+        .await
+        .map_err(|e| Status::internal(e.to_string()))?
+        .map_err(super::sample_stream::sample_status)?;
+        Ok(Response::new(pb::SampleResponse {
+            request_id: r.request_id,
+            batch: Some(batch),
+            error: String::new(),
+        }))
+    }
+
+    type SampleStreamStream = BoxStream<pb::SampleResponse>;
+
+    /// Served by [`super::sample_stream::SampleStreamRoute`] (no `pb::Frame` copies); this
+    /// prost path answers the same bytes where the route is not in front.
+    async fn sample_stream(
+        &self,
+        request: Request<pb::SampleRequest>,
+    ) -> Result<Response<Self::SampleStreamStream>, Status> {
+        let replies = super::sample_stream::spawn(self.backend.clone(), request.into_inner())?;
+        Ok(Response::new(Box::pin(replies.map(|r| {
+            r.map(|b| pb::SampleResponse {
+                request_id: b.request_id,
+                batch: Some(
+                    Cut {
+                        items: b.items,
+                        rate_limiter: b.rate_limiter,
+                    }
+                    .to_proto(),
+                ),
+                error: String::new(),
+            })
+        }))))
+    }
+
+    async fn info(&self, _: Request<pb::InfoRequest>) -> Result<Response<pb::ReplayStats>, Status> {
+        let backend = self.backend.clone();
+        let stats = tokio::task::spawn_blocking(move || backend.stats(true))
+            .await
+            .map_err(|e| Status::internal(e.to_string()))?;
+        Ok(Response::new(stats))
+    }
+
+    async fn checkpoint(
+        &self,
+        request: Request<pb::CheckpointRequest>,
+    ) -> Result<Response<pb::CheckpointResponse>, Status> {
+        let name = request.into_inner().dir;
+        let backend = self.backend.clone();
+        let written = tokio::task::spawn_blocking(move || backend.checkpoint(&name))
+            .await
+            .map_err(|e| Status::internal(e.to_string()))?;
+        match written {
+            Ok(w) => {
+                tracing::info!(
+                    "checkpoint: {} items, {} frames, {} MB in {:.2} s",
+                    w.items,
+                    w.frames,
+                    w.bytes >> 20,
+                    w.seconds
+                );
+                Ok(Response::new(w))
+            }
+            Err(e @ CheckpointError::Off) => Err(Status::failed_precondition(e.to_string())),
+            Err(e @ CheckpointError::Refused(_)) => {
+                tracing::warn!("refused Checkpoint: {e}");
+                Err(Status::invalid_argument(e.to_string()))
+            }
+            Err(e @ CheckpointError::Failed(_)) => Err(Status::internal(e.to_string())),
+        }
+    }
+}

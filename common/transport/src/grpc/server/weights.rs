@@ -1,0 +1,107 @@
+//! `Weights`: the learner publishes policy weights, actors subscribe (a late joiner gets the
+//! latest version at once).
+
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+
+use proto::v1 as pb;
+use tokio::sync::{mpsc, watch};
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::{Request, Response, Status};
+use types::policy_export::PolicyLayout;
+
+use super::replay::BoxStream;
+
+/// Latest weights; subscribers watch it. Only a policy export with the tensors of the run's
+/// policy (fixed by the first one accepted) and a newer version is published.
+pub struct WeightsService {
+    latest: watch::Sender<Option<Arc<pb::PolicyWeights>>>,
+    layout: Mutex<Option<PolicyLayout>>,
+    /// Publishes refused as invalid.
+    pub refused: Arc<AtomicU64>,
+}
+
+impl Default for WeightsService {
+    fn default() -> Self {
+        Self {
+            latest: watch::channel(None).0,
+            layout: Mutex::new(None),
+            refused: Arc::default(),
+        }
+    }
+}
+
+impl WeightsService {
+    /// Why `w` must not reach the actors, if it must not.
+    fn refusal(&self, w: &pb::PolicyWeights) -> Option<String> {
+        let current = self.latest.borrow().as_ref().map_or(0, |w| w.version);
+        if w.version <= current {
+            return Some(format!(
+                "weights version {} is not newer than the last published, {current}",
+                w.version
+            ));
+        }
+        let layout = match PolicyLayout::of_export(&w.safetensors) {
+            Ok(l) => l,
+            Err(e) => return Some(format!("weights version {}: {e}", w.version)),
+        };
+        let mut run = self.layout.lock().unwrap_or_else(|p| p.into_inner());
+        match run.as_ref().and_then(|r| r.mismatch(&layout)) {
+            Some(e) => Some(format!("weights version {}: {e}", w.version)),
+            None => {
+                run.get_or_insert(layout);
+                None
+            }
+        }
+    }
+}
+
+#[tonic::async_trait]
+impl pb::weights_server::Weights for WeightsService {
+    async fn publish(
+        &self,
+        request: Request<pb::PolicyWeights>,
+    ) -> Result<Response<pb::PublishResponse>, Status> {
+        let peer = request.remote_addr();
+        let w = request.into_inner();
+        if let Some(why) = self.refusal(&w) {
+            self.refused.fetch_add(1, Ordering::Relaxed);
+            tracing::warn!(?peer, "refused Publish: {why}");
+            return Err(Status::invalid_argument(why));
+        }
+        let version = w.version;
+        self.latest.send_replace(Some(Arc::new(w)));
+        Ok(Response::new(pb::PublishResponse {
+            version,
+            subscribers: self.latest.receiver_count() as u32,
+        }))
+    }
+
+    type SubscribeStream = BoxStream<pb::PolicyWeights>;
+
+    async fn subscribe(
+        &self,
+        request: Request<pb::SubscribeRequest>,
+    ) -> Result<Response<Self::SubscribeStream>, Status> {
+        let mut after = request.into_inner().after_version;
+        let mut rx = self.latest.subscribe();
+        let (tx, out) = mpsc::channel(1);
+        tokio::spawn(async move {
+            loop {
+                let current = rx.borrow_and_update().clone();
+                if let Some(w) = current {
+                    if w.version > after {
+                        after = w.version;
+                        if tx.send(Ok((*w).clone())).await.is_err() {
+                            return;
+                        }
+                    }
+                }
+                if rx.changed().await.is_err() {
+                    return;
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(ReceiverStream::new(out))))
+    }
+}
