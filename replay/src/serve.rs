@@ -40,7 +40,7 @@ pub struct Running {
     pub checkpoint_dir: Option<PathBuf>,
     rt: tokio::runtime::Runtime,
     /// The `grpc.health.v1` status: NOT_SERVING from the start of the shutdown.
-    health: tonic_health::server::HealthReporter,
+    health: transport::grpc::server::Health,
     grpc: Option<tokio::task::JoinHandle<Result<()>>>,
     stop_grpc: Option<tokio::sync::oneshot::Sender<()>>,
     threads: Vec<std::thread::JoinHandle<()>>,
@@ -148,13 +148,7 @@ impl Running {
 
     /// Stops the transports, then writes the final checkpoint (when configured).
     pub fn shutdown(mut self) -> Result<()> {
-        self.rt.block_on(async {
-            for service in ["", transport::grpc::server::HEALTH_SERVICE] {
-                self.health
-                    .set_service_status(service, tonic_health::ServingStatus::NotServing)
-                    .await;
-            }
-        });
+        self.rt.block_on(self.health.stopping());
         self.core.shutdown();
         if let Some(tx) = self.stop_grpc.take() {
             let _ = tx.send(());

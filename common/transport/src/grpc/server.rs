@@ -59,10 +59,24 @@ pub type Router =
 /// The gRPC server and the handles the process keeps.
 pub struct Served {
     pub router: Router,
-    /// Sets the `grpc.health.v1` status.
-    pub health: tonic_health::server::HealthReporter,
+    /// The `grpc.health.v1` status.
+    pub health: Health,
     /// The learner's latest training status.
     pub training: Arc<Mutex<pb::TrainingStatus>>,
+}
+
+/// The server's `grpc.health.v1` status: SERVING from the start.
+pub struct Health(tonic_health::server::HealthReporter);
+
+impl Health {
+    /// NOT_SERVING for the server and the replay service: probes see a stopping service.
+    pub async fn stopping(&self) {
+        for service in ["", HEALTH_SERVICE] {
+            self.0
+                .set_service_status(service, tonic_health::ServingStatus::NotServing)
+                .await;
+        }
+    }
 }
 
 /// The gRPC health service's name of the replay service (`grpc.health.v1`).
@@ -134,7 +148,7 @@ pub async fn router(backend: Arc<dyn ReplayBackend>, security: Security) -> anyh
         .add_service(status);
     Ok(Served {
         router,
-        health,
+        health: Health(health),
         training,
     })
 }
