@@ -114,7 +114,7 @@ for s in "${SERVICES[@]}"; do
   [[ -z $missing ]] || { log "$img: unresolved libraries:"$'\n'"$missing"; exit 1; }
 done
 if docker run --rm --network none --entrypoint bash "$IMAGE_PREFIX/replay:latest" -c \
-  'for f in /usr/local/bin/*; do ldd "$f" 2>/dev/null || true; done' | grep -qE 'libtorch|libc10'; then
+  'for f in /usr/local/bin/*; do ldd "$f" 2>/dev/null || true; done' | grep -cE 'libtorch|libc10' >/dev/null; then
   log "replay links libtorch; it must not"
   exit 1
 fi

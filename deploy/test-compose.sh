@@ -258,10 +258,14 @@ phase_stack() {
 # time, i.e. it steps its environment while connected to replay. Runs when replay `serve` and
 # actor `run` accept compose.yaml's flags (the learner may still lack `train`).
 LG_ACTOR_PROGRESS=${LG_ACTOR_PROGRESS:-episode=[0-9]+ ep_rew=}
+# Whether actor container $1 logged a finished episode. `grep -c` reads the whole log: `grep -q`
+# would exit at the first match and, under pipefail, the SIGPIPE of a long `docker logs` would
+# read as "no episode" once the log outgrew a pipe's buffer.
+logged_progress() { docker logs "$1" 2>&1 | grep -cE "$LG_ACTOR_PROGRESS" >/dev/null; }
 show_silent_actors() { # the state and last log lines of each actor without a finished episode
   local id
   for id in $(dc ps -q actor); do
-    docker logs "$id" 2>&1 | grep -qE "$LG_ACTOR_PROGRESS" && continue
+    logged_progress "$id" && continue
     log "actor ${id:0:12} ($(docker inspect -f '{{.State.Status}} exit={{.State.ExitCode}}' "$id")) logged:"
     docker logs --tail 30 "$id" >&2 2>&1 || true
   done
@@ -281,7 +285,7 @@ phase_actors() {
     while :; do
       missing=0
       for id in $(dc ps -q actor); do
-        docker logs "$id" 2>&1 | grep -qE "$LG_ACTOR_PROGRESS" || missing=$((missing + 1))
+        logged_progress "$id" || missing=$((missing + 1))
       done
       ((missing == 0)) && break
       if [[ $(count_running actor) != 3 ]]; then
