@@ -10,7 +10,6 @@ pub mod bench;
 pub mod buffer;
 pub mod checkpoint;
 pub mod critics;
-pub mod malloc;
 pub mod metrics;
 pub mod networks;
 pub mod octree_bench;

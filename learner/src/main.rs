@@ -161,7 +161,7 @@ fn parse_device(s: &str) -> Result<Device> {
 }
 
 fn main() -> Result<()> {
-    learner::malloc::keep_freed_memory();
+    types::malloc::keep_freed_memory();
     types::logging::init("info");
     let cli = Cli::parse();
     let device = parse_device(&cli.device)?;

@@ -149,6 +149,7 @@ enum Command {
 }
 
 fn main() -> Result<()> {
+    types::malloc::keep_freed_memory();
     types::logging::init("info");
     match Cli::parse().command {
         Command::Serve {

@@ -8,6 +8,7 @@ pub mod clock;
 pub mod config;
 pub mod curriculum;
 pub mod logging;
+pub mod malloc;
 pub mod obs;
 pub mod octree;
 pub mod policy_export;
