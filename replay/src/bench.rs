@@ -35,6 +35,8 @@ pub struct BenchArgs {
     pub actor_rate: f64,
     /// gRPC: the learner's sample-stream frame cache, MiB (0: none).
     pub frame_cache_mib: u32,
+    /// `replay.grpc_ingest_nice` of the service.
+    pub grpc_ingest_nice: i32,
 }
 
 #[derive(Debug, Serialize)]
@@ -59,6 +61,7 @@ pub struct BenchReport {
     /// Each actor's send rate (0: unpaced).
     pub actor_rate: f64,
     pub frame_cache_mib: u32,
+    pub grpc_ingest_nice: i32,
     pub sample_p50_ms: f64,
     pub sample_p99_ms: f64,
     pub replay_size: u64,
@@ -84,6 +87,7 @@ pub fn run(args: &BenchArgs) -> Result<BenchReport> {
         transport: args.transport,
         run_id: run_id.clone(),
         max_actors: args.actors.max(1),
+        grpc_ingest_nice: args.grpc_ingest_nice,
         ..Default::default()
     };
     let server = crate::serve::start(config.clone(), None)?;
@@ -227,6 +231,7 @@ pub fn run(args: &BenchArgs) -> Result<BenchReport> {
         learner_step_ms: args.learner_step_ms,
         actor_rate: args.actor_rate,
         frame_cache_mib: args.frame_cache_mib,
+        grpc_ingest_nice: args.grpc_ingest_nice,
         sample_p50_ms: percentile(&lat, 50.0),
         sample_p99_ms: percentile(&lat, 99.0),
         replay_size: end.size,

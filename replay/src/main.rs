@@ -118,6 +118,10 @@ enum Command {
         /// `replay.sample_frame_cache_mib`, whose default this is).
         #[arg(long, default_value_t = 256)]
         frame_cache_mib: u32,
+        /// gRPC: the service's insert-stream threads' nice (as `replay.grpc_ingest_nice`,
+        /// whose default this is).
+        #[arg(long, default_value_t = 10)]
+        grpc_ingest_nice: i32,
         #[arg(long)]
         json: bool,
     },
@@ -223,6 +227,7 @@ fn main() -> Result<()> {
             learner_step_ms,
             actor_rate,
             frame_cache_mib,
+            grpc_ingest_nice,
             json,
         } => {
             let args = replay::bench::BenchArgs {
@@ -236,6 +241,7 @@ fn main() -> Result<()> {
                 learner_step_ms,
                 actor_rate,
                 frame_cache_mib,
+                grpc_ingest_nice,
             };
             let r = replay::bench::run(&args)?;
             if json {

@@ -53,6 +53,30 @@ pub trait ReplayBackend: Send + Sync + 'static {
     fn auth_refusals(&self) -> Arc<Refusals>;
 }
 
+/// Lowers the calling thread's CPU priority to `nice` (`replay.grpc_ingest_nice`; 0, or a
+/// process already as nice: unchanged).
+/// A gRPC insert stream's thread calls it first, so the learner's batches win the CPU over inserts; a
+/// thread cannot raise its priority again, so only threads that do nothing else call it.
+pub fn lower_ingest_priority(nice: i32) {
+    if nice <= 0 {
+        return;
+    }
+    #[cfg(target_os = "linux")]
+    {
+        // SAFETY: gettid and setpriority only read and set the calling thread's scheduling
+        // priority (on Linux a `PRIO_PROCESS` of a thread id is that thread's).
+        let tid = unsafe { libc::gettid() } as libc::id_t;
+        // Already as nice (the whole process runs niced): nothing to lower.
+        if unsafe { libc::getpriority(libc::PRIO_PROCESS, tid) } >= nice {
+            return;
+        }
+        if unsafe { libc::setpriority(libc::PRIO_PROCESS, tid, nice) } != 0 {
+            let e = std::io::Error::last_os_error();
+            tracing::warn!("ingest thread keeps its priority (nice {nice}: {e})");
+        }
+    }
+}
+
 /// An open insert stream, counted in its actor's stats until dropped.
 pub struct OpenStream {
     backend: Arc<dyn ReplayBackend>,
@@ -123,5 +147,33 @@ impl Cut {
         let mut batch = wire::encode_batch(&self.items);
         batch.rate_limiter = Some(self.rate_limiter);
         batch
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[cfg(target_os = "linux")]
+    fn own_nice() -> i32 {
+        // SAFETY: reads the calling thread's priority.
+        unsafe { libc::getpriority(libc::PRIO_PROCESS, libc::gettid() as libc::id_t) }
+    }
+
+    #[cfg(target_os = "linux")]
+    #[test]
+    fn an_ingest_thread_runs_nicer_and_the_others_keep_their_priority() {
+        let before = own_nice();
+        let (ingest, other) = std::thread::scope(|s| {
+            let ingest = s.spawn(|| {
+                lower_ingest_priority((before + 5).min(19));
+                own_nice()
+            });
+            let other = s.spawn(own_nice);
+            (ingest.join().unwrap(), other.join().unwrap())
+        });
+        assert_eq!(ingest, (before + 5).min(19));
+        assert_eq!(other, before);
+        assert_eq!(own_nice(), before);
     }
 }

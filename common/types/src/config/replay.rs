@@ -60,6 +60,11 @@ pub struct ReplayConfig {
     pub max_actors: usize,
     /// Largest accepted gRPC / iceoryx2 message in MiB.
     pub max_message_mib: usize,
+    /// gRPC: each insert stream stores on its own thread at this `nice` (0–19; 0 = the
+    /// process's priority), so a learner waiting for a batch is served before actors that
+    /// send as fast as they can (their inserts wait in the stream's window meanwhile). The
+    /// iceoryx2 drain keeps the process's priority: its batches have their own thread.
+    pub grpc_ingest_nice: i32,
     /// Where `Checkpoint` and SIGTERM write, and where start-up restores from ("" = off).
     pub checkpoint_dir: String,
     /// Seconds between periodic checkpoints into `checkpoint_dir` (0 = only on request and at
@@ -97,6 +102,7 @@ impl Default for ReplayConfig {
             run_id: "default".into(),
             max_actors: 64,
             max_message_mib: 64,
+            grpc_ingest_nice: 10,
             checkpoint_dir: String::new(),
             checkpoint_every_s: 60,
             actor_timeout_s: 10,
@@ -163,6 +169,7 @@ impl Validate for ReplayConfig {
         check_range(prefix, "prefetch_depth", self.prefetch_depth, 0, 1024)?;
         check_range(prefix, "max_actors", self.max_actors, 1, 1024)?;
         check_range(prefix, "max_message_mib", self.max_message_mib, 1, 2047)?;
+        check_range(prefix, "grpc_ingest_nice", self.grpc_ingest_nice, 0, 19)?;
         check_range(
             prefix,
             "checkpoint_every_s",

@@ -12,7 +12,9 @@ use tokio_stream::wrappers::ReceiverStream;
 use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status, Streaming};
 
-use crate::backend::{CheckpointError, Cut, OpenStream, ReplayBackend, Wait};
+use crate::backend::{
+    lower_ingest_priority, CheckpointError, Cut, OpenStream, ReplayBackend, Wait,
+};
 
 pub(super) type BoxStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send>>;
 
@@ -40,27 +42,28 @@ async fn insert_stream(
 ) {
     let (queue_tx, mut queue_rx) = mpsc::channel::<pb::InsertRequest>(MAX_QUEUED_REQUESTS);
     let broken = Arc::new(AtomicBool::new(false));
+    // Validation, storage and rate-limiter waits block: on the stream's own thread, at the
+    // ingest priority, so the learner's batches are served first.
     let storer = {
         let (backend, broken, tx) = (backend.clone(), broken.clone(), tx.clone());
-        tokio::spawn(async move {
-            while let Some(req) = queue_rx.recv().await {
-                let (c, host, flag) = (backend.clone(), host.clone(), broken.clone());
-                // Validation, storage and rate-limiter waits block: keep them off the reactor.
-                let stored = tokio::task::spawn_blocking(move || {
-                    c.insert(&req, Wait::Cancellable(&flag), &host)
-                })
-                .await;
-                if broken.load(Ordering::Acquire) {
-                    break;
+        std::thread::Builder::new()
+            .name("ingest".into())
+            .spawn(move || {
+                lower_ingest_priority(backend.config().grpc_ingest_nice);
+                while let Some(req) = queue_rx.blocking_recv() {
+                    let resp = backend.insert(&req, Wait::Cancellable(&broken), &host);
+                    if broken.load(Ordering::Acquire) || tx.blocking_send(Ok(resp)).is_err() {
+                        break;
+                    }
                 }
-                let resp = stored.map_err(|e| Status::internal(format!("insert task: {e}")));
-                let failed = resp.is_err();
-                if tx.send(resp).await.is_err() || failed {
-                    break;
-                }
-            }
-        })
+            })
     };
+    if let Err(e) = storer {
+        let _ = tx
+            .send(Err(Status::internal(format!("insert thread: {e}"))))
+            .await;
+        return;
+    }
     let mut open = None;
     loop {
         match incoming.next().await {
@@ -94,9 +97,9 @@ async fn insert_stream(
         }
     }
     drop(open);
-    // A clean end of the client's side: its last requests are still stored and acknowledged.
+    // A clean end of the client's side: the storer still stores and acknowledges its last
+    // requests, and the response stream ends when it does.
     drop(queue_tx);
-    let _ = storer.await;
 }
 
 #[tonic::async_trait]

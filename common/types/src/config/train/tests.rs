@@ -23,6 +23,8 @@ fn mismatched_extractor_and_observation_names_the_field() {
     assert!(e.to_string().contains("run.run_id"), "{e}");
     let e = TrainConfig::parse("[learner]\nbogus = 1\n").unwrap_err();
     assert!(e.to_string().contains("bogus"), "{e}");
+    let e = TrainConfig::parse("[replay]\ngrpc_ingest_nice = 20\n").unwrap_err();
+    assert!(e.to_string().contains("replay.grpc_ingest_nice"), "{e}");
 }
 
 #[test]
