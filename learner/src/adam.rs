@@ -4,9 +4,10 @@
 use std::collections::HashMap;
 
 use anyhow::Result;
+use nets::deferred::DeferredGrads;
 use tch::{Device, Kind, Tensor};
 
-use crate::simd::Isa;
+use nets::simd::Isa;
 
 pub const BETA1: f64 = 0.9;
 pub const BETA2: f64 = 0.999;
@@ -20,6 +21,8 @@ pub struct Adam {
     pub step: u64,
     pub lr: f64,
     pub eps: f64,
+    /// Weight gradients a network of these parameters computes itself ([`nets::deferred`]).
+    deferred: Option<DeferredGrads>,
 }
 
 impl Adam {
@@ -37,6 +40,20 @@ impl Adam {
             step: 0,
             lr,
             eps,
+            deferred: None,
+        }
+    }
+
+    /// Also takes, at each step, the gradients `deferred`'s records compute.
+    pub fn deferring(mut self, deferred: Option<DeferredGrads>) -> Self {
+        self.deferred = deferred;
+        self
+    }
+
+    /// Drops the records of forward passes whose loss will not be minimised.
+    pub fn discard_deferred(&self) {
+        if let Some(d) = &self.deferred {
+            d.take();
         }
     }
 
@@ -49,10 +66,24 @@ impl Adam {
     /// what `zero_grad(set_to_none=True)` + `backward()` give in PyTorch, without zeroing and
     /// re-adding 1.6M gradient values per step.
     /// Frozen parameters (`requires_grad` off, e.g. a pre-trained encoder) are left alone.
+    /// The deferred records' boundaries are differentiated along with the parameters, and each
+    /// record turns its boundary's gradient into the gradients of its weights.
     pub fn minimise(&mut self, loss: &Tensor) {
+        let pending = self
+            .deferred
+            .as_ref()
+            .map(DeferredGrads::take)
+            .unwrap_or_default();
         let trained: Vec<&Tensor> = self.params.iter().filter(|p| p.requires_grad()).collect();
-        let mut fresh = Tensor::run_backward(&[loss], &trained, false, false).into_iter();
-        let grads: Vec<Tensor> = self
+        let inputs: Vec<&Tensor> = trained
+            .iter()
+            .copied()
+            .chain(pending.iter().map(|d| &d.boundary))
+            .collect();
+        let mut fresh = Tensor::run_backward(&[loss], &inputs, false, false);
+        let at_boundaries = fresh.split_off(trained.len());
+        let mut fresh = fresh.into_iter();
+        let mut grads: Vec<Tensor> = self
             .params
             .iter()
             .map(|p| match p.requires_grad() {
@@ -60,6 +91,21 @@ impl Adam {
                 false => Tensor::new(),
             })
             .collect();
+        for (record, grad) in pending.into_iter().zip(at_boundaries) {
+            if !grad.defined() {
+                continue; // a forward pass this loss does not depend on
+            }
+            for (param, g) in (record.finish)(&grad) {
+                let at = self
+                    .params
+                    .iter()
+                    .position(|p| p.data_ptr() == param.data_ptr());
+                let Some(i) = at.filter(|&i| self.params[i].requires_grad()) else {
+                    continue;
+                };
+                grads[i] = if grads[i].defined() { &grads[i] + g } else { g };
+            }
+        }
         self.step(&grads);
     }
 
@@ -187,9 +233,9 @@ fn run_fused(jobs: &[FusedJob], step_size: f32, bc2_sqrt: f32, eps: f32) {
     } else {
         tch::get_num_threads().max(1) as usize
     };
-    crate::omp::parallel(threads, |t, threads| {
+    nets::omp::parallel(threads, |t, threads| {
         for j in jobs {
-            let (lo, hi) = crate::omp::share(j.n, t, threads);
+            let (lo, hi) = nets::omp::share(j.n, t, threads);
             let len = hi - lo;
             // SAFETY: see `FusedJob`: `[lo, hi)` is this thread's own range of each buffer.
             unsafe {
@@ -208,8 +254,8 @@ fn run_fused(jobs: &[FusedJob], step_size: f32, bc2_sqrt: f32, eps: f32) {
     });
 }
 
-crate::simd::kernel! {
-    /// The element-wise update, compiled for each vector unit (see [`crate::simd`]): every lane
+nets::simd::kernel! {
+    /// The element-wise update, compiled for each vector unit (see [`nets::simd`]): every lane
     /// does the same IEEE operations in the same order, so the result is the same bit for bit
     /// on any of them.
     fn adam_kernel(
@@ -280,6 +326,48 @@ mod tests {
         }
         let strided = Tensor::zeros([4, 2], (Kind::Float, Device::Cpu)).select(1, 0);
         assert!(FusedJob::new(&strided, &g, &m, &v).is_none());
+    }
+
+    /// A deferred record's gradient takes the place of the one autograd cannot see, and a
+    /// record this loss does not depend on is dropped unrun.
+    #[test]
+    fn deferred_records_give_their_weights_gradients() {
+        use nets::deferred::{Deferred, DeferredGrads};
+        let start = [0.5f32, -1.0, 2.0];
+        let (p, q) = (
+            Tensor::from_slice(&start).set_requires_grad(true),
+            Tensor::from_slice(&start).set_requires_grad(true),
+        );
+        let deferred = DeferredGrads::default();
+        let mut opt = Adam::new(vec![("p".into(), p.shallow_clone())], 0.1, 1e-8)
+            .deferring(Some(deferred.clone()));
+        let mut reference = Adam::new(vec![("q".into(), q.shallow_clone())], 0.1, 1e-8);
+        let record = |scale: f64| {
+            // y = 2p computed outside autograd; d loss / d p = 2 d loss / d y.
+            let boundary = tch::no_grad(|| &p * 2.0).set_requires_grad(true);
+            let param = p.shallow_clone();
+            let ran = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+            let flag = ran.clone();
+            let finish = Box::new(move |g: &Tensor| {
+                flag.store(true, std::sync::atomic::Ordering::SeqCst);
+                vec![(param, g * 2.0 * scale)]
+            });
+            (Deferred { boundary, finish }, ran)
+        };
+        let (stale, stale_ran) = record(100.0);
+        deferred.push(stale);
+        let (live, _) = record(1.0);
+        let boundary = live.boundary.shallow_clone();
+        deferred.push(live);
+        opt.minimise(&(&boundary * Tensor::from_slice(&[1.0f32, -3.0, 0.5])).sum(Kind::Float));
+        reference.minimise(&(&q * Tensor::from_slice(&[2.0f32, -6.0, 1.0])).sum(Kind::Float));
+        assert!(!stale_ran.load(std::sync::atomic::Ordering::SeqCst));
+        assert!(deferred.is_empty());
+        assert_eq!(
+            Vec::<f32>::try_from(&p).unwrap(),
+            Vec::<f32>::try_from(&q).unwrap()
+        );
+        assert_ne!(Vec::<f32>::try_from(&p).unwrap(), start.to_vec());
     }
 
     #[test]

@@ -102,7 +102,7 @@ impl Agent {
             extractor: extractor.clone(),
         };
         let actor_vs = nn::VarStore::new(device);
-        let actor = Actor::new(&actor_vs.root(), &meta)?;
+        let mut actor = Actor::new(&actor_vs.root(), &meta)?;
         let features_dim = actor.extractor.features_dim();
         let out_dim = if cfg.algo == Algo::Tqc {
             cfg.tqc.n_quantiles
@@ -122,7 +122,7 @@ impl Agent {
             )
         };
         let critic_vs = nn::VarStore::new(device);
-        let critic = new_critics(&critic_vs, own)?;
+        let mut critic = new_critics(&critic_vs, own)?;
         let critic_target_vs = nn::VarStore::new(device);
         let critic_target = new_critics(&critic_target_vs, Some(&critic_spec))?;
 
@@ -156,8 +156,15 @@ impl Agent {
 
         let lr = cfg.learning_rate_at(0);
         let named = |vs: &nn::VarStore| vs.variables().into_iter().collect::<Vec<_>>();
-        let actor_opt = Adam::new(named(&actor_vs), lr, cfg.adam_eps);
-        let critic_opt = Adam::new(named(&critic_vs), lr, cfg.adam_eps);
+        // The octree CNN's own conv backward (`learner.pooled_conv_backward`): each optimiser
+        // takes the records of the extractor whose weights it holds.
+        let pooled = cfg.pooled_conv_backward;
+        let actor_deferred = pooled.then(|| actor.extractor.defer_gradients()).flatten();
+        let critic_deferred = pooled
+            .then(|| critic.extractor.as_mut().and_then(|e| e.defer_gradients()))
+            .flatten();
+        let actor_opt = Adam::new(named(&actor_vs), lr, cfg.adam_eps).deferring(actor_deferred);
+        let critic_opt = Adam::new(named(&critic_vs), lr, cfg.adam_eps).deferring(critic_deferred);
         let log_ent_coef = Tensor::from_slice(&[cfg.ent_coef_init.ln() as f32]).to_device(device);
         let learn_ent = cfg.ent_coef_auto && kind == ActorKind::SquashedGaussian;
         let log_ent_coef = log_ent_coef.set_requires_grad(learn_ent);
@@ -272,6 +279,8 @@ impl Agent {
         crate::critics::set_requires_grad(&self.critic_params, true);
         if self.n_updates >= self.cfg.critic_warmup_steps {
             self.actor_opt.minimise(&loss);
+        } else {
+            self.actor_opt.discard_deferred();
         }
         loss.detach()
     }

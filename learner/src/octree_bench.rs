@@ -10,12 +10,13 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::Context;
+use nets::deferred::DeferredGrads;
 use nets::extractor::{build_extractor, ObsBatch};
 use nets::octree_index::OctreeIndex;
 use nets::synthetic::surface_octree;
 use nets::visual::VisualBatch;
 use serde_json::json;
-use tch::{nn, Device, Kind};
+use tch::{nn, Device, Kind, Tensor};
 use types::config::extractor::ExtractorConfig;
 use types::obs::{Frame, Observation, Visual, PROPRIO_DIM, STACK};
 use types::octree::{Octree, DEPTH, FEATURES, FULL_DEPTH};
@@ -177,12 +178,20 @@ pub fn run_with(device: Device, size: BenchSize) -> anyhow::Result<serde_json::V
     let depth3_nodes = 8 * (octrees.level3.num_octets - 1);
 
     let vs = nn::VarStore::new(device);
-    let extractor = build_extractor(
+    let mut extractor = build_extractor(
         &vs.root(),
         &ExtractorConfig::default(),
         (STACK * PROPRIO_DIM) as i64,
     )?;
     let params = vs.trainable_variables();
+    // The plain autograd backward first, then the one training uses (deferred on the CPU).
+    let forward_backward_autograd = time_it(size, device, || {
+        let loss = extractor.forward(&batch).sum(Kind::Float);
+        let _ = Tensor::run_backward(&[loss], &params, false, false);
+        Ok(())
+    })
+    .context("forward + backward (autograd)")?;
+    let deferred = extractor.defer_gradients();
     let forward = time_it(size, device, || {
         let _ = extractor.forward(&batch);
         Ok(())
@@ -192,13 +201,22 @@ pub fn run_with(device: Device, size: BenchSize) -> anyhow::Result<serde_json::V
         Ok(())
     })?;
     let forward_backward = time_it(size, device, || {
-        for p in &params {
-            let mut g = p.grad();
-            if g.defined() {
-                let _ = g.zero_();
+        let loss = extractor.forward(&batch).sum(Kind::Float);
+        let pending = deferred
+            .as_ref()
+            .map(DeferredGrads::take)
+            .unwrap_or_default();
+        let inputs: Vec<&Tensor> = params
+            .iter()
+            .chain(pending.iter().map(|d| &d.boundary))
+            .collect();
+        let grads = Tensor::run_backward(&[loss], &inputs, false, false);
+        // (Records of the untimed forward passes above are not in this loss.)
+        for (record, grad) in pending.into_iter().zip(&grads[params.len()..]) {
+            if grad.defined() {
+                let _ = (record.finish)(grad);
             }
         }
-        extractor.forward(&batch).sum(Kind::Float).backward();
         Ok(())
     })
     .context("forward + backward")?;
@@ -216,6 +234,9 @@ pub fn run_with(device: Device, size: BenchSize) -> anyhow::Result<serde_json::V
         "octree_forward_ms": forward.wall_ms,
         "octree_forward_nograd_ms": forward_nograd.wall_ms,
         "octree_forward_backward_ms": forward_backward.wall_ms,
+        // libtorch's conv3d backward instead of `nets::octree_grad` (the GPU's path).
+        "octree_forward_backward_autograd_ms": forward_backward_autograd.wall_ms,
+        "deferred_conv_backward": deferred.is_some(),
         // CPU time per call: on a machine shared with other work, cpu / threads is closer to
         // what an idle machine's wall time would be than the wall time itself.
         "cpu_ms_per_call": {

@@ -173,7 +173,7 @@ fn quantile_huber_cpu(current: &Tensor, target: &Tensor) -> Option<(Tensor, Tens
     for bi in 0..b {
         let rows = bi * c * q..(bi + 1) * c * q;
         huber_row(
-            crate::simd::Isa::best(),
+            nets::simd::Isa::best(),
             &cur[rows.clone()],
             &tgt[bi * t..(bi + 1) * t],
             &tau,
@@ -192,10 +192,10 @@ fn quantile_huber_cpu(current: &Tensor, target: &Tensor) -> Option<(Tensor, Tens
     ))
 }
 
-crate::simd::kernel! {
+nets::simd::kernel! {
     /// One batch row: for each current atom `x[k]`, the sums over all targets of the weighted
     /// Huber loss and of its weighted clamped residual. The loop over atoms is innermost, so it runs
-    /// on vector lanes (compiled for each vector unit, see [`crate::simd`]) while each atom still sums its
+    /// on vector lanes (compiled for each vector unit, see [`nets::simd`]) while each atom still sums its
     /// targets in order: the same values bit for bit as a scalar loop.
     fn huber_row(x: &[f32], targets: &[f32], tau: &[f32], loss: &mut [f32], g: &mut [f32]) {
         loss.fill(0.0);
@@ -220,7 +220,7 @@ crate::simd::kernel! {
 mod tests {
     use super::*;
     use crate::approx::{assert_close, assert_tensors_close};
-    use crate::simd::Isa;
+    use nets::simd::Isa;
 
     #[test]
     fn truncation_keeps_the_lowest_pooled_atoms() {

@@ -9,6 +9,7 @@ use std::sync::Arc;
 
 use tch::{nn, Device, Tensor};
 
+use super::deferred::DeferredGrads;
 use super::dp3::Dp3Encoder;
 use super::layers::Linear;
 use super::octree_cnn::OctreeCnn;
@@ -175,6 +176,11 @@ pub trait FeatureExtractor: Send {
         let _ = earlier;
         self.forward(obs)
     }
+
+    /// See [`VisualEncoder::defer_gradients`]; `None` for extractors without one.
+    fn defer_gradients(&mut self) -> Option<DeferredGrads> {
+        None
+    }
 }
 
 /// The observation vector itself (tasks without vision), or the chosen columns of it (a
@@ -246,6 +252,10 @@ impl FeatureExtractor for StackedExtractor {
             new => Tensor::cat(&[earlier, &self.visual.encode(new)], 0),
         };
         self.assemble(obs, &known.index_select(0, &after.rows))
+    }
+
+    fn defer_gradients(&mut self) -> Option<DeferredGrads> {
+        self.visual.defer_gradients()
     }
 }
 

@@ -10,11 +10,17 @@
 //! padding turns each 4x4x4 block into its 2x2x2 children, and the max over those 8 children
 //! is the pooled parent. Because the children of an octet are contiguous, pooling needs no
 //! index; ReLU is applied after the max (`max(relu(x)) = relu(max(x))`, 8x fewer elements).
+//!
+//! Training on the CPU, the two convolution levels' backward pass can be the one of
+//! [`super::octree_grad`] (only the pooled child of each octet gets a gradient) instead of
+//! libtorch's conv3d backward: [`OctreeCnn::defer_gradients`], see [`super::deferred`].
 
 use tch::nn::{self, Init};
-use tch::{Device, Tensor};
+use tch::{Device, Kind, Tensor};
 
+use super::deferred::{Deferred, DeferredGrads};
 use super::layers::Linear;
+use super::octree_grad::{pooled_level_backward, PooledLevel};
 use super::octree_index::{LevelIndex, OctreeIndex, FULL_NODES};
 use types::octree::CHANNELS;
 
@@ -83,6 +89,26 @@ pub fn octree_conv(rows: &Tensor, level: &LevelTensors, weight: &Tensor) -> Tens
     blocks.conv3d(weight, None::<Tensor>, [1, 1, 1], [0, 0, 0], [1, 1, 1], 1)
 }
 
+/// [`octree_conv`] then [`pool_children`] on gathered `blocks` (`[octets * 64, Cin]`), also
+/// giving the child each pooled value came from: `([octets, Cout], [octets, Cout] int64)`.
+fn conv_pool_with_indices(
+    blocks: &Tensor,
+    level: &LevelTensors,
+    weight: &Tensor,
+) -> (Tensor, Tensor) {
+    let cin = blocks.size()[1];
+    let (pooled, argmax) = blocks
+        .view([level.num_octets, 4, 4, 4, cin])
+        .permute([0, 4, 1, 2, 3])
+        .conv3d(weight, None::<Tensor>, [1, 1, 1], [0, 0, 0], [1, 1, 1], 1)
+        .max_pool3d_with_indices([2, 2, 2], [2, 2, 2], [0, 0, 0], [1, 1, 1], false);
+    let shape = [level.num_octets, -1];
+    (
+        pooled.reshape(shape).contiguous(),
+        argmax.reshape(shape).contiguous(),
+    )
+}
+
 /// `rows[index]`, whose backward skips the references to the zero row `sentinel` (half of
 /// all block entries): that row is a ReLU output at zero, so no gradient flows through it.
 fn gather_rows(rows: &Tensor, index: &Tensor, sentinel: i64) -> Tensor {
@@ -106,6 +132,8 @@ pub struct OctreeCnn {
     pub conv3: Tensor,
     pub conv1x1: Linear,
     pub fc: Linear,
+    /// Set by [`Self::defer_gradients`]: where forward passes record their conv gradients.
+    deferred: Option<DeferredGrads>,
 }
 
 /// Xavier-uniform initialisation of a `[Cout, Cin, 3, 3, 3]` kernel (as torch computes fans).
@@ -135,7 +163,22 @@ impl OctreeCnn {
             conv3: xavier_conv(path, "conv_d3", c4, c3),
             conv1x1: Linear::new(&(path / "conv1x1_d2"), c3, c2, true),
             fc: Linear::new(&(path / "fc"), c2 * FULL_NODES as i64, out_dim, true),
+            deferred: None,
         }
+    }
+
+    /// From now on, forward passes that track gradients leave the two convolutions' weight
+    /// gradients to the returned records (computed by [`super::octree_grad`], for the
+    /// optimiser to run): autograd gives none for `conv4` and `conv3`. `None` off the CPU.
+    pub fn defer_gradients(&mut self) -> Option<DeferredGrads> {
+        if self.conv4.device() != Device::Cpu {
+            return None;
+        }
+        Some(
+            self.deferred
+                .get_or_insert_with(DeferredGrads::default)
+                .clone(),
+        )
     }
 
     /// The full depth-2 level after the 1x1 convolution: `[octrees, 64 nodes, 16]`.
@@ -145,14 +188,84 @@ impl OctreeCnn {
 
     /// [`Self::depth2`] with the leaf rows given (`[leaves + 1, in_channels]`, last row zero).
     fn depth2_rows(&self, leaf_rows: &Tensor, batch: &OctreeBatch) -> Tensor {
+        if let Some(deferred) = &self.deferred {
+            // A view of a weight tracks gradients only where autograd is on (not in `no_grad`).
+            let trained = self.conv4.view([-1]).requires_grad() && self.conv3.requires_grad();
+            if trained && !leaf_rows.requires_grad() && leaf_rows.kind() == Kind::Float {
+                return self.depth2_deferred(leaf_rows, batch, deferred);
+            }
+        }
         let d3 = pool_children(&octree_conv(leaf_rows, &batch.level4, &self.conv4)).relu();
         let d2 = pool_children(&octree_conv(&d3, &batch.level3, &self.conv3)).relu();
-        let full = gather_rows(&d2, &batch.full, batch.level3.num_octets - 1);
+        self.full_level(&d2, batch)
+    }
+
+    /// The depth-2 head on the pooled depth-3 output `d2` (`[level-3 octets, 64]`).
+    fn full_level(&self, d2: &Tensor, batch: &OctreeBatch) -> Tensor {
+        let full = gather_rows(d2, &batch.full, batch.level3.num_octets - 1);
         self.conv1x1.forward(&full).relu().view([
             batch.num_octrees,
             FULL_NODES as i64,
             CONV_CHANNELS[2],
         ])
+    }
+
+    /// [`Self::depth2_rows`] with both convolutions run without autograd: the head starts at
+    /// a detached copy of their output, and a forward that tracks gradients leaves a record
+    /// that computes the convolutions' weight gradients from that copy's gradient.
+    fn depth2_deferred(
+        &self,
+        leaf_rows: &Tensor,
+        batch: &OctreeBatch,
+        deferred: &DeferredGrads,
+    ) -> Tensor {
+        let (l4, l3) = (&batch.level4, &batch.level3);
+        let (blocks4, pooled4, argmax4, blocks3, pooled3, argmax3) = tch::no_grad(|| {
+            let blocks4 = gather_rows(leaf_rows, &l4.block, l4.num_rows);
+            let (pooled4, argmax4) = conv_pool_with_indices(&blocks4, l4, &self.conv4);
+            let blocks3 = gather_rows(&pooled4.relu(), &l3.block, l3.num_rows);
+            let (pooled3, argmax3) = conv_pool_with_indices(&blocks3, l3, &self.conv3);
+            (blocks4, pooled4, argmax4, blocks3, pooled3, argmax3)
+        });
+        let boundary = tch::no_grad(|| pooled3.relu()).set_requires_grad(true);
+        let out = self.full_level(&boundary, batch);
+        if !out.requires_grad() {
+            return out;
+        }
+        let (conv4, conv3) = (self.conv4.shallow_clone(), self.conv3.shallow_clone());
+        let (weight4, weight3) =
+            tch::no_grad(|| (input_innermost(&conv4), input_innermost(&conv3)));
+        let (block4, block3) = (l4.block.shallow_clone(), l3.block.shallow_clone());
+        let (rows4, rows3) = (l4.num_rows, l3.num_rows);
+        let finish = move |grad_d2: &Tensor| {
+            tch::no_grad(|| {
+                let threads = tch::get_num_threads().max(1) as usize;
+                let level3 = PooledGrads {
+                    weight: weight3,
+                    blocks: blocks3,
+                    block_rows: block3,
+                    sentinel: rows3,
+                    argmax: argmax3,
+                    grad: (grad_d2 * pooled3.gt(0.0)).contiguous(),
+                };
+                let (grad_conv3, grad_d3) = level3.backward(threads, true);
+                let level4 = PooledGrads {
+                    weight: weight4,
+                    blocks: blocks4,
+                    block_rows: block4,
+                    sentinel: rows4,
+                    argmax: argmax4,
+                    grad: (grad_d3.expect("rows asked for") * pooled4.gt(0.0)).contiguous(),
+                };
+                let (grad_conv4, _) = level4.backward(threads, false);
+                vec![(conv4, grad_conv4), (conv3, grad_conv3)]
+            })
+        };
+        deferred.push(Deferred {
+            boundary,
+            finish: Box::new(finish),
+        });
+        out
     }
 
     pub fn forward(&self, batch: &OctreeBatch) -> Tensor {
@@ -169,6 +282,73 @@ impl OctreeCnn {
             )
             .relu()
     }
+}
+
+/// What one level's forward pass keeps for [`pooled_level_backward`] (CPU tensors).
+struct PooledGrads {
+    /// The kernel as the forward pass used it, `[Cout, 3, 3, 3, Cin]` ([`input_innermost`]).
+    weight: Tensor,
+    /// `[octets * 64, Cin]`.
+    blocks: Tensor,
+    /// `[octets * 64]` int64.
+    block_rows: Tensor,
+    sentinel: i64,
+    /// `[octets, Cout]` int64.
+    argmax: Tensor,
+    /// `[octets, Cout]`: d loss / d pooled value, zero where the ReLU was off.
+    grad: Tensor,
+}
+
+impl PooledGrads {
+    /// The gradient of the kernel (`[Cout, Cin, 3, 3, 3]`) and, if `rows`, of the level's
+    /// input rows (`[sentinel + 1, Cin]`).
+    fn backward(&self, threads: usize, rows: bool) -> (Tensor, Option<Tensor>) {
+        let [cout, .., cin] = self.weight.size()[..] else {
+            unreachable!("a 3x3x3 kernel")
+        };
+        let octets = self.argmax.size()[0] as usize;
+        let level = PooledLevel {
+            octets,
+            cin: cin as usize,
+            cout: cout as usize,
+            blocks: floats(&self.blocks),
+            block_rows: int64s(&self.block_rows),
+            sentinel: self.sentinel,
+            argmax: int64s(&self.argmax),
+            grad: floats(&self.grad),
+            weight: floats(&self.weight),
+        };
+        let mut grad_weight = vec![0f32; (cout * 27 * cin) as usize];
+        let mut grad_rows = rows.then(|| vec![0f32; (self.sentinel as usize + 1) * cin as usize]);
+        pooled_level_backward(&level, threads, &mut grad_weight, grad_rows.as_deref_mut());
+        let grad_weight = Tensor::from_slice(&grad_weight)
+            .view([cout, 3, 3, 3, cin])
+            .permute([0, 4, 1, 2, 3])
+            .contiguous();
+        (
+            grad_weight,
+            grad_rows.map(|g| Tensor::from_slice(&g).view([-1, cin])),
+        )
+    }
+}
+
+/// A `[Cout, Cin, 3, 3, 3]` kernel as `[Cout, 3, 3, 3, Cin]`, contiguous.
+fn input_innermost(weight: &Tensor) -> Tensor {
+    weight.permute([0, 2, 3, 4, 1]).contiguous()
+}
+
+/// The values of a contiguous CPU float tensor.
+fn floats(t: &Tensor) -> &[f32] {
+    assert!(t.device() == Device::Cpu && t.kind() == Kind::Float && t.is_contiguous());
+    // SAFETY: a contiguous CPU tensor of `numel` f32 values, borrowed for as long as `t`.
+    unsafe { std::slice::from_raw_parts(t.data_ptr() as *const f32, t.numel()) }
+}
+
+/// The values of a contiguous CPU int64 tensor.
+fn int64s(t: &Tensor) -> &[i64] {
+    assert!(t.device() == Device::Cpu && t.kind() == Kind::Int64 && t.is_contiguous());
+    // SAFETY: as in `floats`.
+    unsafe { std::slice::from_raw_parts(t.data_ptr() as *const i64, t.numel()) }
 }
 
 #[cfg(test)]

@@ -5,6 +5,7 @@
 use tch::{Device, Tensor};
 use thiserror::Error;
 
+use super::deferred::DeferredGrads;
 use super::octree_cnn::{OctreeBatch, OctreeCnn};
 use super::octree_index::{OctreeIndex, OctreeIndexError};
 use types::obs::Visual;
@@ -43,6 +44,11 @@ pub trait VisualEncoder: Send {
     /// Panics when given a kind of visual data it was not built for (a programming error:
     /// inputs are checked when the batch is built).
     fn encode(&self, visual: &VisualBatch) -> Tensor;
+    /// Leave weight gradients to records its forward passes push (see [`super::deferred`]),
+    /// where the encoder has a faster backward of its own; `None` (the default): autograd.
+    fn defer_gradients(&mut self) -> Option<DeferredGrads> {
+        None
+    }
 }
 
 impl VisualEncoder for OctreeCnn {
@@ -54,6 +60,9 @@ impl VisualEncoder for OctreeCnn {
             VisualBatch::Octree(batch) => self.forward(batch),
             _ => panic!("the octree extractor needs octree observations"),
         }
+    }
+    fn defer_gradients(&mut self) -> Option<DeferredGrads> {
+        OctreeCnn::defer_gradients(self)
     }
 }
 

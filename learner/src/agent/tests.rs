@@ -455,3 +455,91 @@ fn octree_update_reusing_the_obs_frames_matches_the_plain_update() {
         );
     }
 }
+
+/// `learner.pooled_conv_backward` (the octree CNN's own conv backward, with the records the
+/// optimisers take) moves every weight as libtorch's autograd does, the convolutions included,
+/// with an actor and a critic extractor of their own.
+#[test]
+fn octree_update_with_the_pooled_conv_backward_matches_autograd() {
+    use nets::synthetic::surface_octree;
+    use std::sync::Arc;
+    use types::config::extractor::ExtractorConfig;
+    use types::obs::{Frame, Observation, Transition, Visual, ACTION_DIM, PROPRIO_DIM, STACK};
+
+    let frames: Vec<Arc<Frame>> = (0..6u64)
+        .map(|t| {
+            Arc::new(Frame {
+                visual: Visual::Octree(surface_octree(t + 10)),
+                vector: vec![0.1 * t as f32; PROPRIO_DIM],
+            })
+        })
+        .collect();
+    let stack = |t: usize| Observation {
+        frames: vec![frames[t + 1].clone(), frames[t].clone()],
+    };
+    let transitions: Vec<Transition> = (0..4)
+        .map(|t| Transition {
+            actor_id: 0,
+            episode_id: 0,
+            step: t as u32,
+            policy_version: 0,
+            obs: stack(t),
+            action: [0.2 - 0.1 * t as f32; ACTION_DIM],
+            reward: t as f32,
+            terminated: t == 3,
+            truncated: false,
+            next_obs: stack(t + 1),
+            stages: Default::default(),
+        })
+        .collect();
+    let agent = |pooled_conv_backward| {
+        let cfg = LearnerConfig {
+            seed: 4,
+            net_arch: vec![16, 16],
+            batch_size: 4,
+            share_features_extractor: false,
+            pooled_conv_backward,
+            ..Default::default()
+        };
+        let spec =
+            ExtractorSpec::configured(&ExtractorConfig::default(), (STACK * PROPRIO_DIM) as i64);
+        Agent::new(cfg, spec, ACTION_DIM as i64, Device::Cpu).unwrap()
+    };
+    let (mut pooled, mut autograd) = (agent(true), agent(false));
+    for (dst, src) in [
+        (&mut pooled.actor_vs, &autograd.actor_vs),
+        (&mut pooled.critic_vs, &autograd.critic_vs),
+        (&mut pooled.critic_target_vs, &autograd.critic_target_vs),
+    ] {
+        dst.copy(src).unwrap();
+    }
+    let batch = crate::batch::collate(&transitions, ACTION_DIM, Device::Cpu).unwrap();
+    let start = state(&autograd);
+    for step in 0..2 {
+        let (p, a) = (pooled.update(&batch), autograd.update(&batch));
+        let (p, a) = (
+            p.critic_loss.double_value(&[]),
+            a.critic_loss.double_value(&[]),
+        );
+        assert!(
+            (p - a).abs() <= 1e-5 * a.abs(),
+            "step {step}: critic loss {p} vs {a}"
+        );
+    }
+    let (after_p, after_a) = (state(&pooled), state(&autograd));
+    let mut convs = 0;
+    for (((name, p), (_, a)), (_, s)) in after_p.iter().zip(&after_a).zip(&start) {
+        let moved = (a - s).abs().max().double_value(&[]);
+        let diff = (p - a).abs().max().double_value(&[]);
+        if name.contains("conv_d") && !name.starts_with("target") {
+            assert!(moved > 0.0, "`{name}` must learn");
+            convs += 1;
+        }
+        assert!(
+            diff <= 1e-3 * moved + 1e-7,
+            "`{name}`: {diff} apart, moved {moved}"
+        );
+    }
+    // conv_d4 and conv_d3 of the actor's and the critics' extractors, and their Adam moments.
+    assert_eq!(convs, 12);
+}

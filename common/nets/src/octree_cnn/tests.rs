@@ -271,3 +271,71 @@ fn weight_gradients_match_the_dense_reference() {
         );
     }
 }
+
+/// With deferred gradients, the features are the plain path's, autograd gives the head's
+/// gradients and none for the convolutions, and the record gives the convolutions' own.
+#[test]
+fn deferred_gradients_match_the_plain_backward() {
+    tch::manual_seed(3);
+    let trees = trees_of_different_sizes();
+    let refs: Vec<&Octree> = trees.iter().collect();
+    let batch = OctreeBatch::new(&OctreeIndex::build(&refs).unwrap(), Device::Cpu);
+    let vs = nn::VarStore::new(Device::Cpu);
+    let mut net = OctreeCnn::new(&vs.root(), 248);
+    let weights = Tensor::randn([trees.len() as i64, 248], (Kind::Float, Device::Cpu));
+    let params = [&net.conv4, &net.conv3, &net.conv1x1.ws, &net.fc.ws].map(|p| p.shallow_clone());
+    let plain_out = net.forward(&batch);
+    let plain = Tensor::run_backward(
+        &[(&plain_out * &weights).sum(Kind::Float)],
+        &params,
+        false,
+        false,
+    );
+
+    let deferred = net.defer_gradients().expect("a CPU network defers");
+    let _ = tch::no_grad(|| net.forward(&batch));
+    assert!(
+        deferred.is_empty(),
+        "a forward pass without gradients records nothing"
+    );
+    let out = net.forward(&batch);
+    assert_eq!(max_abs_diff(&out, &plain_out), 0.0, "the same features");
+    let mut records = deferred.take();
+    assert_eq!(records.len(), 1);
+    let record = records.pop().unwrap();
+    let mut inputs: Vec<&Tensor> = params.iter().collect();
+    inputs.push(&record.boundary);
+    let got = Tensor::run_backward(&[(&out * &weights).sum(Kind::Float)], &inputs, false, false);
+    assert!(
+        !got[0].defined() && !got[1].defined(),
+        "autograd leaves the convolutions alone"
+    );
+    for i in 2..4 {
+        assert!(max_abs_diff(&got[i], &plain[i]) < 1e-6 * plain[i].abs().max().double_value(&[]));
+    }
+    let conv_grads = (record.finish)(&got[4]);
+    assert_eq!(conv_grads.len(), 2);
+    for ((param, grad), (expected_param, expected)) in
+        conv_grads.iter().zip(params.iter().zip(&plain))
+    {
+        assert_eq!(
+            param.data_ptr(),
+            expected_param.data_ptr(),
+            "the gradient's parameter"
+        );
+        let scale = expected.abs().max().double_value(&[]);
+        assert!(scale > 0.0);
+        assert!(
+            max_abs_diff(grad, expected) < 1e-5 * scale,
+            "{} vs {scale}",
+            max_abs_diff(grad, expected)
+        );
+    }
+
+    // Frozen convolutions take the plain path: nothing to defer.
+    for p in [&net.conv4, &net.conv3] {
+        let _ = p.shallow_clone().set_requires_grad(false);
+    }
+    let _ = net.forward(&batch);
+    assert!(deferred.is_empty());
+}

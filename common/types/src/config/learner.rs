@@ -154,6 +154,10 @@ pub struct LearnerConfig {
     /// One feature extractor owned by the actor, critics get detached features (the reference);
     /// `false`: the critics own a second extractor trained by the critic loss.
     pub share_features_extractor: bool,
+    /// On the CPU, the octree convolutions' backward pass sends each pooled value's gradient
+    /// to the one child it came from (`nets::octree_grad`, 8x less arithmetic than libtorch's
+    /// conv3d backward, same gradients); `false`: libtorch's autograd (always so on a GPU).
+    pub pooled_conv_backward: bool,
     pub adam_eps: f64,
     pub tqc: TqcConfig,
     pub td3: Td3Config,
@@ -187,6 +191,7 @@ impl Default for LearnerConfig {
             ent_coef_init: 1.0,
             target_entropy: None,
             share_features_extractor: true,
+            pooled_conv_backward: true,
             adam_eps: 1e-8,
             tqc: TqcConfig::default(),
             td3: Td3Config::default(),

@@ -1,4 +1,4 @@
-//! libtorch's OpenMP thread pool for the learner's own element-wise loops (the fused Adam step).
+//! libtorch's OpenMP thread pool for our own loops (the fused Adam step, the octree conv backward).
 //! Between operators libtorch's OpenMP workers spin, waiting for the next parallel region; a
 //! second pool of ours would compete with them for the same cores. So the loops enter the
 //! same pool, through `GOMP_parallel` (what `#pragma omp parallel` compiles to), looked up in

@@ -1,4 +1,4 @@
-//! The vector units the learner's element-wise kernels are compiled for, chosen at run time.
+//! The vector units the hand-written kernels (the fused Adam step, the octree conv backward) are compiled for, chosen at run time.
 //!
 //! [`kernel!`] compiles one body three times — plain x86-64 (SSE2), AVX2 and AVX-512F — and
 //! gives a function that takes the [`Isa`] to run as its first argument. Kernels call it with
@@ -54,6 +54,7 @@ impl Isa {
 
 /// `kernel! { fn name(a: A, b: B) { body } }` defines `fn name(isa: Isa, a: A, b: B)`, which runs
 /// `body` compiled for `isa`. Panics if the processor does not run `isa`.
+#[macro_export]
 macro_rules! kernel {
     ($(#[$meta:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
         $(#[$meta])*
@@ -79,7 +80,7 @@ macro_rules! kernel {
         }
     };
 }
-pub(crate) use kernel;
+pub use crate::kernel;
 
 #[cfg(test)]
 mod tests {
