@@ -11,16 +11,18 @@
 //! is the pooled parent. Because the children of an octet are contiguous, pooling needs no
 //! index; ReLU is applied after the max (`max(relu(x)) = relu(max(x))`, 8x fewer elements).
 //!
-//! Training on the CPU, the two convolution levels' backward pass can be the one of
-//! [`super::octree_grad`] (only the pooled child of each octet gets a gradient) instead of
-//! libtorch's conv3d backward: [`OctreeCnn::defer_gradients`], see [`super::deferred`].
+//! On the CPU, where no gradient is wanted (inference, target networks), depth 4 runs the
+//! written-out kernel of [`super::octree_grad`], which skips the blocks' empty entries; in
+//! training, the two levels' backward can be that module's too (only the pooled child of each
+//! octet gets a gradient) instead of libtorch's conv3d backward: [`OctreeCnn::defer_gradients`],
+//! see [`super::deferred`].
 
 use tch::nn::{self, Init};
 use tch::{Device, Kind, Tensor};
 
 use super::deferred::{Deferred, DeferredGrads};
 use super::layers::Linear;
-use super::octree_grad::{pooled_level_backward, PooledLevel};
+use super::octree_grad::{pooled_level_backward, pooled_level_forward, LevelInput, PooledLevel};
 use super::octree_index::{LevelIndex, OctreeIndex, FULL_NODES};
 use types::octree::CHANNELS;
 
@@ -188,12 +190,13 @@ impl OctreeCnn {
 
     /// [`Self::depth2`] with the leaf rows given (`[leaves + 1, in_channels]`, last row zero).
     fn depth2_rows(&self, leaf_rows: &Tensor, batch: &OctreeBatch) -> Tensor {
-        if let Some(deferred) = &self.deferred {
-            // A view of a weight tracks gradients only where autograd is on (not in `no_grad`).
-            let trained = self.conv4.view([-1]).requires_grad() && self.conv3.requires_grad();
-            if trained && !leaf_rows.requires_grad() && leaf_rows.kind() == Kind::Float {
-                return self.depth2_deferred(leaf_rows, batch, deferred);
-            }
+        let cpu = self.conv4.device() == Device::Cpu
+            && leaf_rows.kind() == Kind::Float
+            && !leaf_rows.requires_grad();
+        // Written-out kernels where no gradient is wanted (inference, targets) or where the
+        // kernels' gradients are deferred; libtorch's autograd otherwise.
+        if cpu && (self.deferred.is_some() || !self.trains_kernels()) {
+            return self.depth2_cpu(leaf_rows, batch);
         }
         let d3 = pool_children(&octree_conv(leaf_rows, &batch.level4, &self.conv4)).relu();
         let d2 = pool_children(&octree_conv(&d3, &batch.level3, &self.conv3)).relu();
@@ -210,50 +213,50 @@ impl OctreeCnn {
         ])
     }
 
-    /// [`Self::depth2_rows`] with both convolutions run without autograd: the head starts at
-    /// a detached copy of their output, and a forward that tracks gradients leaves a record
-    /// that computes the convolutions' weight gradients from that copy's gradient.
-    fn depth2_deferred(
-        &self,
-        leaf_rows: &Tensor,
-        batch: &OctreeBatch,
-        deferred: &DeferredGrads,
-    ) -> Tensor {
+    /// [`Self::depth2_rows`] with both convolutions run without autograd (depth 4 by
+    /// [`pooled_level_forward`], which skips the empty block entries; depth 3 by conv3d). Where
+    /// the kernels train (deferred gradients), the head starts at a detached copy of their
+    /// output, and the forward leaves a record that computes their gradients from that copy's
+    /// gradient.
+    fn depth2_cpu(&self, leaf_rows: &Tensor, batch: &OctreeBatch) -> Tensor {
         let (l4, l3) = (&batch.level4, &batch.level3);
-        let (blocks4, pooled4, argmax4, blocks3, pooled3, argmax3) = tch::no_grad(|| {
-            let blocks4 = gather_rows(leaf_rows, &l4.block, l4.num_rows);
-            let (pooled4, argmax4) = conv_pool_with_indices(&blocks4, l4, &self.conv4);
-            let blocks3 = gather_rows(&pooled4.relu(), &l3.block, l3.num_rows);
+        let leaf_rows = leaf_rows.contiguous();
+        let threads = tch::get_num_threads().max(1) as usize;
+        let (pooled4, argmax4, d3, pooled3, argmax3) = tch::no_grad(|| {
+            let (pooled4, argmax4) = pooled_forward(&leaf_rows, l4, &self.conv4, threads);
+            let d3 = pooled4.relu();
+            let blocks3 = gather_rows(&d3, &l3.block, l3.num_rows);
             let (pooled3, argmax3) = conv_pool_with_indices(&blocks3, l3, &self.conv3);
-            (blocks4, pooled4, argmax4, blocks3, pooled3, argmax3)
+            (pooled4, argmax4, d3, pooled3, argmax3)
         });
-        let boundary = tch::no_grad(|| pooled3.relu()).set_requires_grad(true);
+        let d2 = tch::no_grad(|| pooled3.relu());
+        let deferred = match &self.deferred {
+            Some(deferred) if self.trains_kernels() => deferred,
+            _ => return self.full_level(&d2, batch),
+        };
+        let boundary = d2.set_requires_grad(true);
         let out = self.full_level(&boundary, batch);
-        if !out.requires_grad() {
-            return out;
-        }
         let (conv4, conv3) = (self.conv4.shallow_clone(), self.conv3.shallow_clone());
         let (weight4, weight3) =
             tch::no_grad(|| (input_innermost(&conv4), input_innermost(&conv3)));
         let (block4, block3) = (l4.block.shallow_clone(), l3.block.shallow_clone());
-        let (rows4, rows3) = (l4.num_rows, l3.num_rows);
+        let (sentinel4, sentinel3) = (l4.num_rows, l3.num_rows);
         let finish = move |grad_d2: &Tensor| {
             tch::no_grad(|| {
-                let threads = tch::get_num_threads().max(1) as usize;
                 let level3 = PooledGrads {
                     weight: weight3,
-                    blocks: blocks3,
+                    rows: d3,
                     block_rows: block3,
-                    sentinel: rows3,
+                    sentinel: sentinel3,
                     argmax: argmax3,
                     grad: (grad_d2 * pooled3.gt(0.0)).contiguous(),
                 };
                 let (grad_conv3, grad_d3) = level3.backward(threads, true);
                 let level4 = PooledGrads {
                     weight: weight4,
-                    blocks: blocks4,
+                    rows: leaf_rows,
                     block_rows: block4,
-                    sentinel: rows4,
+                    sentinel: sentinel4,
                     argmax: argmax4,
                     grad: (grad_d3.expect("rows asked for") * pooled4.gt(0.0)).contiguous(),
                 };
@@ -266,6 +269,12 @@ impl OctreeCnn {
             finish: Box::new(finish),
         });
         out
+    }
+
+    /// Whether autograd is on and the two kernels train (an operation on a weight tracks
+    /// gradients only where autograd is on, not in `no_grad`; one value is enough to ask).
+    fn trains_kernels(&self) -> bool {
+        self.conv3.requires_grad() && (self.conv4.view([-1]).narrow(0, 0, 1) * 1.0).requires_grad()
     }
 
     pub fn forward(&self, batch: &OctreeBatch) -> Tensor {
@@ -288,8 +297,8 @@ impl OctreeCnn {
 struct PooledGrads {
     /// The kernel as the forward pass used it, `[Cout, 3, 3, 3, Cin]` ([`input_innermost`]).
     weight: Tensor,
-    /// `[octets * 64, Cin]`.
-    blocks: Tensor,
+    /// `[rows, Cin]`: the level's input rows, the `sentinel` row zero.
+    rows: Tensor,
     /// `[octets * 64]` int64.
     block_rows: Tensor,
     sentinel: i64,
@@ -301,25 +310,26 @@ struct PooledGrads {
 
 impl PooledGrads {
     /// The gradient of the kernel (`[Cout, Cin, 3, 3, 3]`) and, if `rows`, of the level's
-    /// input rows (`[sentinel + 1, Cin]`).
+    /// input rows (`[rows, Cin]`).
     fn backward(&self, threads: usize, rows: bool) -> (Tensor, Option<Tensor>) {
         let [cout, .., cin] = self.weight.size()[..] else {
             unreachable!("a 3x3x3 kernel")
         };
-        let octets = self.argmax.size()[0] as usize;
         let level = PooledLevel {
-            octets,
-            cin: cin as usize,
+            input: LevelInput {
+                octets: self.argmax.size()[0] as usize,
+                cin: cin as usize,
+                rows: floats(&self.rows),
+                block_rows: int64s(&self.block_rows),
+                sentinel: self.sentinel,
+            },
             cout: cout as usize,
-            blocks: floats(&self.blocks),
-            block_rows: int64s(&self.block_rows),
-            sentinel: self.sentinel,
             argmax: int64s(&self.argmax),
             grad: floats(&self.grad),
             weight: floats(&self.weight),
         };
         let mut grad_weight = vec![0f32; (cout * 27 * cin) as usize];
-        let mut grad_rows = rows.then(|| vec![0f32; (self.sentinel as usize + 1) * cin as usize]);
+        let mut grad_rows = rows.then(|| vec![0f32; self.rows.numel()]);
         pooled_level_backward(&level, threads, &mut grad_weight, grad_rows.as_deref_mut());
         let grad_weight = Tensor::from_slice(&grad_weight)
             .view([cout, 3, 3, 3, cin])
@@ -330,6 +340,43 @@ impl PooledGrads {
             grad_rows.map(|g| Tensor::from_slice(&g).view([-1, cin])),
         )
     }
+}
+
+/// [`pooled_level_forward`] of `rows` (`[rows, Cin]`, contiguous) through `level` and `weight`
+/// (`[Cout, Cin, 3, 3, 3]`): the pooled values `[octets, Cout]` and their children (int64).
+fn pooled_forward(
+    rows: &Tensor,
+    level: &LevelTensors,
+    weight: &Tensor,
+    threads: usize,
+) -> (Tensor, Tensor) {
+    let [cout, cin, ..] = weight.size()[..] else {
+        unreachable!("a 3x3x3 kernel")
+    };
+    let weight = weight.permute([2, 3, 4, 1, 0]).contiguous();
+    let octets = level.num_octets as usize;
+    let input = LevelInput {
+        octets,
+        cin: cin as usize,
+        rows: floats(rows),
+        block_rows: int64s(&level.block),
+        sentinel: level.num_rows,
+    };
+    let mut pooled = vec![0f32; octets * cout as usize];
+    let mut argmax = vec![0i64; octets * cout as usize];
+    pooled_level_forward(
+        &input,
+        floats(&weight),
+        cout as usize,
+        threads,
+        &mut pooled,
+        &mut argmax,
+    );
+    let shape = [level.num_octets, cout];
+    (
+        Tensor::from_slice(&pooled).view(shape),
+        Tensor::from_slice(&argmax).view(shape),
+    )
 }
 
 /// A `[Cout, Cin, 3, 3, 3]` kernel as `[Cout, 3, 3, 3, Cin]`, contiguous.

@@ -1,10 +1,15 @@
-//! The backward pass of an octree convolution level followed by its max-pool, written out (CPU).
+//! An octree convolution level followed by its max-pool, written out for the CPU.
 //!
-//! Pooling keeps one child of each octet per output channel, so of the 8 children's conv
-//! outputs only the arg-max one receives a gradient; libtorch's conv3d backward still computes
-//! all 8 (7/8 of its arithmetic on zeros). Here each (octet, channel) with a non-zero gradient
-//! adds its 3x3x3 input window to that channel's weight gradient and, when asked, the channel's
-//! weights to the window's input gradient: 8x less arithmetic, and sentinel rows are skipped.
+//! Forward ([`pooled_level_forward`]): the convolution at the 8 children of each octet reads
+//! only the block entries that are not the zero row (at depth 4 most of a block is empty, which
+//! a dense conv3d multiplies anyway), then keeps the max over the children and which child it was.
+//!
+//! Backward ([`pooled_level_backward`]): pooling keeps one child of each octet per output
+//! channel, so of the 8 children's conv outputs only that one receives a gradient; libtorch's
+//! conv3d backward still computes all 8 (7/8 of its arithmetic on zeros). Here each (octet,
+//! channel) with a non-zero gradient adds its 3x3x3 input window to that channel's weight
+//! gradient and, when asked, the channel's weights to the window's input gradient: 8x less
+//! arithmetic, and sentinel rows are skipped.
 
 use crate::omp;
 use crate::simd::{kernel, Isa};
@@ -32,16 +37,38 @@ const WINDOW: [[usize; TAPS]; 8] = {
     w
 };
 
-/// One pooled convolution level as its forward pass left it, all row-major.
-pub struct PooledLevel<'a> {
+/// The input of one convolution level: its rows and each octet's 4x4x4 block of row indices.
+pub struct LevelInput<'a> {
     pub octets: usize,
     pub cin: usize,
-    pub cout: usize,
-    /// `[octets, 64, cin]`: each octet's gathered block (sentinel entries hold zeros).
-    pub blocks: &'a [f32],
-    /// `[octets * 64]`: the input row of each block entry; `sentinel` is the zero row.
+    /// `[rows, cin]`, row-major; the `sentinel` row is zero.
+    pub rows: &'a [f32],
+    /// `[octets * 64]`: the input row of each block entry.
     pub block_rows: &'a [i64],
     pub sentinel: i64,
+}
+
+impl LevelInput<'_> {
+    fn row(&self, o: usize, b: usize) -> &[f32] {
+        let r = self.block_rows[o * BLOCK + b] as usize;
+        &self.rows[r * self.cin..(r + 1) * self.cin]
+    }
+
+    fn check(&self) {
+        assert_eq!(self.block_rows.len(), self.octets * BLOCK, "block_rows");
+        assert_eq!(self.rows.len() % self.cin.max(1), 0, "rows");
+        let n = (self.rows.len() / self.cin.max(1)) as i64;
+        assert!(
+            self.block_rows.iter().all(|&r| (0..n).contains(&r)) && self.sentinel < n,
+            "block rows within the {n} rows"
+        );
+    }
+}
+
+/// One pooled convolution level as its forward pass left it, all row-major.
+pub struct PooledLevel<'a> {
+    pub input: LevelInput<'a>,
+    pub cout: usize,
     /// `[octets, cout]`: the child (0..8) each pooled value came from.
     pub argmax: &'a [i64],
     /// `[octets, cout]`: d loss / d pooled value (before the ReLU's mask is applied: zero where
@@ -49,6 +76,114 @@ pub struct PooledLevel<'a> {
     pub grad: &'a [f32],
     /// `[cout, 27, cin]`: the kernel with the input channel innermost.
     pub weight: &'a [f32],
+}
+
+/// The forward pass of one level: the convolution at the 8 children of each octet and the max
+/// over them, `pooled` `[octets, cout]` and the child it came from, `argmax` (the first of
+/// equal values, as max_pool3d). `weight` is `[27, cin, cout]` (tap-major, output innermost).
+/// Only block entries off the sentinel are read: at depth 4 most of a block is empty.
+pub fn pooled_level_forward(
+    input: &LevelInput,
+    weight: &[f32],
+    cout: usize,
+    threads: usize,
+    pooled: &mut [f32],
+    argmax: &mut [i64],
+) {
+    input.check();
+    assert_eq!(weight.len(), TAPS * input.cin * cout, "weight");
+    assert_eq!(pooled.len(), input.octets * cout, "pooled");
+    assert_eq!(argmax.len(), input.octets * cout, "argmax");
+    if input.octets == 0 {
+        return;
+    }
+    // Part k holds octets k * per ..; thread t of n takes parts t, t + n, ...
+    let threads = threads.clamp(1, input.octets);
+    let per = input.octets.div_ceil(threads);
+    type Part<'a> = std::sync::Mutex<(usize, &'a mut [f32], &'a mut [i64])>;
+    let parts: Vec<Part> = pooled
+        .chunks_mut(per * cout)
+        .zip(argmax.chunks_mut(per * cout))
+        .enumerate()
+        .map(|(k, (p, a))| std::sync::Mutex::new((k * per, p, a)))
+        .collect();
+    omp::parallel(threads, |t, n| {
+        for part in parts.iter().skip(t).step_by(n.max(1)) {
+            let mut guard = part.lock().expect("own part");
+            let (lo, p, a) = &mut *guard;
+            let hi = *lo + p.len() / cout;
+            forward_octets(Isa::best(), input, weight, cout, *lo, hi, p, a);
+        }
+    });
+}
+
+kernel! {
+    /// Octets `lo..hi` of [`pooled_level_forward`] into `pooled` / `argmax` (their rows only).
+    fn forward_octets(
+        input: &LevelInput,
+        weight: &[f32],
+        cout: usize,
+        lo: usize,
+        hi: usize,
+        pooled: &mut [f32],
+        argmax: &mut [i64],
+    ) {
+        match (input.cin, cout) {
+            (7, 32) => forward_octets_n::<7, 32>(input, weight, lo, hi, pooled, argmax),
+            _ => forward_octets_n::<0, 0>(input, weight, lo, hi, pooled, argmax),
+        }
+    }
+}
+
+/// [`forward_octets`] for `CIN` inputs and `COUT` outputs (0: the level's own).
+#[inline(always)]
+fn forward_octets_n<const CIN: usize, const COUT: usize>(
+    input: &LevelInput,
+    weight: &[f32],
+    lo: usize,
+    hi: usize,
+    pooled: &mut [f32],
+    argmax: &mut [i64],
+) {
+    let cin = if CIN == 0 { input.cin } else { CIN };
+    let cout = if COUT == 0 {
+        pooled.len() / (hi - lo).max(1)
+    } else {
+        COUT
+    };
+    // The accumulator on the stack for a constant width (so it can live in registers).
+    let (mut fixed, mut sized) = ([0f32; COUT], vec![0f32; if COUT == 0 { cout } else { 0 }]);
+    let acc: &mut [f32] = if COUT == 0 { &mut sized } else { &mut fixed };
+    for o in lo..hi {
+        let out = &mut pooled[(o - lo) * cout..(o - lo + 1) * cout];
+        let arg = &mut argmax[(o - lo) * cout..(o - lo + 1) * cout];
+        for (c, window) in WINDOW.iter().enumerate() {
+            acc.fill(0.0);
+            for (tap, &b) in window.iter().enumerate() {
+                if input.block_rows[o * BLOCK + b] == input.sentinel {
+                    continue;
+                }
+                let x = &input.row(o, b)[..cin];
+                let w = &weight[tap * cin * cout..(tap + 1) * cin * cout];
+                for (ci, &xv) in x.iter().enumerate() {
+                    for (a, &wv) in acc.iter_mut().zip(&w[ci * cout..(ci + 1) * cout]) {
+                        *a += xv * wv;
+                    }
+                }
+            }
+            if c == 0 {
+                out.copy_from_slice(acc);
+                arg.fill(0);
+            } else {
+                for ((o, a), &v) in out.iter_mut().zip(arg.iter_mut()).zip(acc.iter()) {
+                    if v > *o {
+                        *o = v;
+                        *a = c as i64;
+                    }
+                }
+            }
+        }
+    }
 }
 
 /// Gradients of one level: `grad_weight` `[cout, 27, cin]` (overwritten) and, when given,
@@ -61,23 +196,23 @@ pub fn pooled_level_backward(
     grad_weight: &mut [f32],
     mut grad_rows: Option<&mut [f32]>,
 ) {
-    let (cin, cout) = (level.cin, level.cout);
+    let (cin, cout) = (level.input.cin, level.cout);
+    let octets = level.input.octets;
+    level.input.check();
     let wlen = cout * TAPS * cin;
     assert_eq!(grad_weight.len(), wlen, "grad_weight");
     assert_eq!(level.weight.len(), wlen, "weight");
-    assert_eq!(level.blocks.len(), level.octets * BLOCK * cin, "blocks");
-    assert_eq!(level.block_rows.len(), level.octets * BLOCK, "block_rows");
-    assert_eq!(level.argmax.len(), level.octets * cout, "argmax");
-    assert_eq!(level.grad.len(), level.octets * cout, "grad");
+    assert_eq!(level.argmax.len(), octets * cout, "argmax");
+    assert_eq!(level.grad.len(), octets * cout, "grad");
     let rows_len = grad_rows.as_ref().map_or(0, |g| g.len());
-    let threads = threads.clamp(1, level.octets.max(1));
+    let threads = threads.clamp(1, octets.max(1));
     // Each thread sums into its own buffers, added up in thread order afterwards.
     let partial: Vec<std::sync::Mutex<(Vec<f32>, Vec<f32>)>> = (0..threads)
         .map(|_| std::sync::Mutex::new((vec![0.0; wlen], vec![0.0; rows_len])))
         .collect();
     let with_rows = grad_rows.is_some();
     omp::parallel(threads, |t, n| {
-        let (lo, hi) = omp::share(level.octets, t, n.min(threads));
+        let (lo, hi) = omp::share(octets, t, n.min(threads));
         if t >= threads {
             return;
         }
@@ -141,7 +276,7 @@ kernel! {
         gr: Option<&mut Vec<f32>>,
     ) {
         // The thesis network's input widths get copies and loops of constant length.
-        match level.cin {
+        match level.input.cin {
             32 => octets_backward_cin::<32>(level, lo, hi, gw, gr),
             7 => octets_backward_cin::<7>(level, lo, hi, gw, gr),
             _ => octets_backward_cin::<0>(level, lo, hi, gw, gr),
@@ -149,7 +284,7 @@ kernel! {
     }
 }
 
-/// [`octets_backward`] for `CIN` input channels (0: `level.cin`).
+/// [`octets_backward`] for `CIN` input channels (0: the level's own).
 #[inline(always)]
 fn octets_backward_cin<const CIN: usize>(
     level: &PooledLevel,
@@ -159,7 +294,8 @@ fn octets_backward_cin<const CIN: usize>(
     gr: Option<&mut Vec<f32>>,
 ) {
     {
-        let (cin, cout) = (if CIN == 0 { level.cin } else { CIN }, level.cout);
+        let input = &level.input;
+        let (cin, cout) = (if CIN == 0 { input.cin } else { CIN }, level.cout);
         let win = TAPS * cin;
         // The 3x3x3 input window of each child of FUSED octets; one octet's input gradient,
         // per child window and per block entry.
@@ -171,7 +307,6 @@ fn octets_backward_cin<const CIN: usize>(
         while group < hi {
             let end = (group + FUSED).min(hi);
             for (i, o) in (group..end).enumerate() {
-                let block = &level.blocks[o * BLOCK * cin..(o + 1) * BLOCK * cin];
                 let mut used = [false; 8];
                 for &c in &level.argmax[o * cout..(o + 1) * cout] {
                     used[c as usize & 7] = true;
@@ -179,8 +314,7 @@ fn octets_backward_cin<const CIN: usize>(
                 for c in (0..8).filter(|&c| used[c]) {
                     let w = &mut windows[(i * 8 + c) * win..(i * 8 + c + 1) * win];
                     for (tap, &b) in WINDOW[c].iter().enumerate() {
-                        w[tap * cin..(tap + 1) * cin]
-                            .copy_from_slice(&block[b * cin..(b + 1) * cin]);
+                        w[tap * cin..(tap + 1) * cin].copy_from_slice(&input.row(o, b)[..cin]);
                     }
                 }
             }
@@ -242,9 +376,9 @@ fn octets_backward_cin<const CIN: usize>(
                         }
                     }
                 }
-                let block_rows = &level.block_rows[o * BLOCK..(o + 1) * BLOCK];
+                let block_rows = &input.block_rows[o * BLOCK..(o + 1) * BLOCK];
                 for (b, &r) in block_rows.iter().enumerate() {
-                    if r == level.sentinel {
+                    if r == input.sentinel {
                         continue;
                     }
                     let r = r as usize;

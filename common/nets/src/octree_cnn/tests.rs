@@ -272,7 +272,7 @@ fn weight_gradients_match_the_dense_reference() {
     }
 }
 
-/// With deferred gradients, the features are the plain path's, autograd gives the head's
+/// With deferred gradients, the features are the plain path's (rounding aside), autograd gives the head's
 /// gradients and none for the convolutions, and the record gives the convolutions' own.
 #[test]
 fn deferred_gradients_match_the_plain_backward() {
@@ -299,7 +299,12 @@ fn deferred_gradients_match_the_plain_backward() {
         "a forward pass without gradients records nothing"
     );
     let out = net.forward(&batch);
-    assert_eq!(max_abs_diff(&out, &plain_out), 0.0, "the same features");
+    // The same features up to the summation order of the depth-4 convolution.
+    let scale = plain_out.abs().max().double_value(&[]);
+    assert!(
+        max_abs_diff(&out, &plain_out) < 1e-5 * scale,
+        "the same features"
+    );
     let mut records = deferred.take();
     assert_eq!(records.len(), 1);
     let record = records.pop().unwrap();
@@ -338,4 +343,22 @@ fn deferred_gradients_match_the_plain_backward() {
     }
     let _ = net.forward(&batch);
     assert!(deferred.is_empty());
+}
+
+/// Without gradients (inference, target networks) the CPU kernels give the autograd path's
+/// features.
+#[test]
+fn inference_features_match_the_autograd_path() {
+    tch::manual_seed(4);
+    let trees = trees_of_different_sizes();
+    let refs: Vec<&Octree> = trees.iter().collect();
+    let batch = OctreeBatch::new(&OctreeIndex::build(&refs).unwrap(), Device::Cpu);
+    let vs = nn::VarStore::new(Device::Cpu);
+    let net = OctreeCnn::new(&vs.root(), 248);
+    let with_grad = net.forward(&batch);
+    assert!(with_grad.requires_grad(), "the autograd path");
+    let inference = tch::no_grad(|| net.forward(&batch));
+    let scale = with_grad.abs().max().double_value(&[]);
+    assert!(scale > 0.0);
+    assert!(max_abs_diff(&inference, &with_grad) < 1e-5 * scale);
 }

@@ -67,30 +67,29 @@ fn autograd(c: &Case) -> (Tensor, Tensor, Tensor) {
     )
 }
 
-fn ours(c: &Case, argmax: &Tensor, threads: usize, rows: bool) -> (Tensor, Option<Tensor>) {
-    let blocks = Tensor::embedding(
-        &c.input,
-        &Tensor::from_slice(&c.block_rows),
-        c.rows as i64,
-        false,
-        false,
-    );
-    let weight_t = c.weight.permute([0, 2, 3, 4, 1]).contiguous();
-    let (argmax, grad) = (
-        Vec::<i64>::try_from(argmax.view(-1)).unwrap(),
-        Vec::<f32>::try_from(c.grad.view(-1)).unwrap(),
-    );
-    let (blocks, weight_t) = (
-        Vec::<f32>::try_from(blocks.view(-1)).unwrap(),
-        Vec::<f32>::try_from(weight_t.view(-1)).unwrap(),
-    );
-    let level = PooledLevel {
+fn input<'a>(c: &Case, rows: &'a [f32], block_rows: &'a [i64]) -> LevelInput<'a> {
+    LevelInput {
         octets: c.octets,
         cin: c.cin,
-        cout: c.cout,
-        blocks: &blocks,
-        block_rows: &c.block_rows,
+        rows,
+        block_rows,
         sentinel: c.rows as i64,
+    }
+}
+
+fn floats(t: &Tensor) -> Vec<f32> {
+    Vec::<f32>::try_from(t.contiguous().view(-1)).unwrap()
+}
+
+fn ours(c: &Case, argmax: &Tensor, threads: usize, rows: bool) -> (Tensor, Option<Tensor>) {
+    let (argmax, grad) = (
+        Vec::<i64>::try_from(argmax.view(-1)).unwrap(),
+        floats(&c.grad),
+    );
+    let (input_rows, weight_t) = (floats(&c.input), floats(&c.weight.permute([0, 2, 3, 4, 1])));
+    let level = PooledLevel {
+        input: input(c, &input_rows, &c.block_rows),
+        cout: c.cout,
         argmax: &argmax,
         grad: &grad,
         weight: &weight_t,
@@ -111,6 +110,66 @@ fn ours(c: &Case, argmax: &Tensor, threads: usize, rows: bool) -> (Tensor, Optio
 fn relative_error(got: &Tensor, expected: &Tensor) -> f64 {
     let scale = expected.abs().max().double_value(&[]).max(1e-12);
     (got - expected).abs().max().double_value(&[]) / scale
+}
+
+/// The forward kernel gives conv3d + max_pool3d's values and children.
+#[test]
+fn forward_equals_conv3d_and_max_pool3d() {
+    for (octets, rows, cin, cout, seed) in
+        [(40, 90, 7, 32, 6), (25, 60, 32, 64, 7), (3, 5, 5, 3, 8)]
+    {
+        let c = case(octets, rows, cin, cout, seed);
+        let blocks = Tensor::embedding(
+            &c.input,
+            &Tensor::from_slice(&c.block_rows),
+            rows as i64,
+            false,
+            false,
+        )
+        .view([octets as i64, 4, 4, 4, cin as i64])
+        .permute([0, 4, 1, 2, 3]);
+        let (pooled, argmax) = blocks
+            .conv3d(
+                &c.weight,
+                None::<Tensor>,
+                [1, 1, 1],
+                [0, 0, 0],
+                [1, 1, 1],
+                1,
+            )
+            .max_pool3d_with_indices([2, 2, 2], [2, 2, 2], [0, 0, 0], [1, 1, 1], false);
+        let (pooled, argmax) = (
+            pooled.reshape([octets as i64, -1]),
+            argmax.reshape([octets as i64, -1]),
+        );
+        let (input_rows, weight) = (floats(&c.input), floats(&c.weight.permute([2, 3, 4, 1, 0])));
+        for threads in [1, 2, 3] {
+            let mut p = vec![f32::NAN; octets * cout];
+            let mut a = vec![-1i64; octets * cout];
+            pooled_level_forward(
+                &input(&c, &input_rows, &c.block_rows),
+                &weight,
+                cout,
+                threads,
+                &mut p,
+                &mut a,
+            );
+            let p = Tensor::from_slice(&p).view([octets as i64, cout as i64]);
+            assert!(
+                relative_error(&p, &pooled) < 1e-5,
+                "cin {cin}, {threads} threads"
+            );
+            // Children agree wherever the two best are not a rounding error apart.
+            let same = Tensor::from_slice(&a)
+                .view([octets as i64, cout as i64])
+                .eq_tensor(&argmax);
+            let agree = same
+                .to_kind(Kind::Float)
+                .mean(Kind::Float)
+                .double_value(&[]);
+            assert!(agree > 0.99, "cin {cin}: children agree on {agree}");
+        }
+    }
 }
 
 #[test]
@@ -162,43 +221,42 @@ fn gradients_equal_libtorchs_autograd_of_conv_and_pool() {
 
 #[test]
 fn every_supported_vector_unit_gives_the_plain_result() {
-    let c = case(30, 70, 32, 64, 4);
-    let (argmax, _, _) = autograd(&c);
-    let blocks = Vec::<f32>::try_from(
-        Tensor::embedding(
-            &c.input,
-            &Tensor::from_slice(&c.block_rows),
-            c.rows as i64,
-            false,
-            false,
-        )
-        .view(-1),
-    )
-    .unwrap();
-    let weight_t =
-        Vec::<f32>::try_from(c.weight.permute([0, 2, 3, 4, 1]).contiguous().view(-1)).unwrap();
-    let argmax = Vec::<i64>::try_from(argmax.view(-1)).unwrap();
-    let grad = Vec::<f32>::try_from(c.grad.view(-1)).unwrap();
-    let level = PooledLevel {
-        octets: c.octets,
-        cin: c.cin,
-        cout: c.cout,
-        blocks: &blocks,
-        block_rows: &c.block_rows,
-        sentinel: c.rows as i64,
-        argmax: &argmax,
-        grad: &grad,
-        weight: &weight_t,
-    };
-    let run = |isa| {
-        let mut gw = vec![0.0; c.cout * TAPS * c.cin];
-        let mut gr = vec![0.0; (c.rows + 1) * c.cin];
-        octets_backward(isa, &level, 0, c.octets, &mut gw, Some(&mut gr));
-        (gw, gr)
-    };
-    let plain = run(Isa::Baseline);
-    for isa in Isa::supported() {
-        assert_eq!(run(isa), plain, "{isa:?}");
+    for (cin, cout) in [(32, 64), (7, 32), (5, 3)] {
+        let c = case(30, 70, cin, cout, 4);
+        let (argmax, _, _) = autograd(&c);
+        let argmax = Vec::<i64>::try_from(argmax.view(-1)).unwrap();
+        let (input_rows, grad) = (floats(&c.input), floats(&c.grad));
+        let weight_t = floats(&c.weight.permute([0, 2, 3, 4, 1]));
+        let weight_f = floats(&c.weight.permute([2, 3, 4, 1, 0]));
+        let level = PooledLevel {
+            input: input(&c, &input_rows, &c.block_rows),
+            cout,
+            argmax: &argmax,
+            grad: &grad,
+            weight: &weight_t,
+        };
+        let run = |isa| {
+            let mut gw = vec![0.0; cout * TAPS * cin];
+            let mut gr = vec![0.0; (c.rows + 1) * cin];
+            octets_backward(isa, &level, 0, c.octets, &mut gw, Some(&mut gr));
+            let mut p = vec![0.0; c.octets * cout];
+            let mut a = vec![0; c.octets * cout];
+            forward_octets(
+                isa,
+                &level.input,
+                &weight_f,
+                cout,
+                0,
+                c.octets,
+                &mut p,
+                &mut a,
+            );
+            (gw, gr, p, a)
+        };
+        let plain = run(Isa::Baseline);
+        for isa in Isa::supported() {
+            assert!(run(isa) == plain, "{isa:?}, cin {cin}");
+        }
     }
 }
 
@@ -207,25 +265,13 @@ fn every_supported_vector_unit_gives_the_plain_result() {
 #[test]
 #[ignore]
 fn octree_grad_speed() {
-    for (octets, rows, cin, cout, with_rows) in [
-        (2760, 11200, 32, 64, true),
-        (11200, 40000, 7, 32, false),
-        (11200, 40000, 8, 32, false),
-    ] {
+    for (octets, rows, cin, cout, with_rows) in
+        [(2760, 11200, 32, 64, true), (11200, 40000, 7, 32, false)]
+    {
         let c = case(octets, rows, cin, cout, 5);
-        let blocks = Vec::<f32>::try_from(
-            Tensor::embedding(
-                &c.input,
-                &Tensor::from_slice(&c.block_rows),
-                rows as i64,
-                false,
-                false,
-            )
-            .view(-1),
-        )
-        .unwrap();
-        let weight_t =
-            Vec::<f32>::try_from(c.weight.permute([0, 2, 3, 4, 1]).contiguous().view(-1)).unwrap();
+        let input_rows = floats(&c.input);
+        let weight_t = floats(&c.weight.permute([0, 2, 3, 4, 1]));
+        let weight_f = floats(&c.weight.permute([2, 3, 4, 1, 0]));
         let argmax: Vec<i64> = (0..octets * cout)
             .map(|i| ((i * 7919) >> 3) as i64 % 8)
             .collect();
@@ -233,27 +279,36 @@ fn octree_grad_speed() {
             .map(|i| (i as f32 * 0.37).sin())
             .collect();
         let level = PooledLevel {
-            octets,
-            cin,
+            input: input(&c, &input_rows, &c.block_rows),
             cout,
-            blocks: &blocks,
-            block_rows: &c.block_rows,
-            sentinel: rows as i64,
             argmax: &argmax,
             grad: &grad,
             weight: &weight_t,
         };
         let mut gw = vec![0.0; cout * TAPS * cin];
         let mut gr = vec![0.0; (rows + 1) * cin];
+        let (mut p, mut a) = (vec![0.0; octets * cout], vec![0; octets * cout]);
         for threads in [1, 2] {
-            let mut times = Vec::new();
-            for _ in 0..9 {
-                let t = std::time::Instant::now();
-                pooled_level_backward(&level, threads, &mut gw, with_rows.then_some(&mut gr[..]));
-                times.push(t.elapsed().as_secs_f64() * 1e3);
-            }
-            times.sort_by(f64::total_cmp);
-            println!("cin {cin}: {threads} threads {:.1} ms", times[4]);
+            let median = |f: &mut dyn FnMut()| {
+                let mut times: Vec<f64> = (0..9)
+                    .map(|_| {
+                        let t = std::time::Instant::now();
+                        f();
+                        t.elapsed().as_secs_f64() * 1e3
+                    })
+                    .collect();
+                times.sort_by(f64::total_cmp);
+                times[4]
+            };
+            let backward = median(&mut || {
+                pooled_level_backward(&level, threads, &mut gw, with_rows.then_some(&mut gr[..]))
+            });
+            let forward = median(&mut || {
+                pooled_level_forward(&level.input, &weight_f, cout, threads, &mut p, &mut a)
+            });
+            println!(
+                "cin {cin}: {threads} threads: forward {forward:.1} ms, backward {backward:.1} ms"
+            );
         }
     }
 }
