@@ -234,7 +234,7 @@ pub fn run_with(device: Device, size: BenchSize) -> anyhow::Result<serde_json::V
         "octree_forward_ms": forward.wall_ms,
         "octree_forward_nograd_ms": forward_nograd.wall_ms,
         "octree_forward_backward_ms": forward_backward.wall_ms,
-        // libtorch's conv3d backward instead of `nets::octree_grad` (the GPU's path).
+        // libtorch's conv3d backward instead of `nets::octree_kernels` (the GPU's path).
         "octree_forward_backward_autograd_ms": forward_backward_autograd.wall_ms,
         "deferred_conv_backward": deferred.is_some(),
         // CPU time per call: on a machine shared with other work, cpu / threads is closer to

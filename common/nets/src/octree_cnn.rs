@@ -12,7 +12,7 @@
 //! index; ReLU is applied after the max (`max(relu(x)) = relu(max(x))`, 8x fewer elements).
 //!
 //! On the CPU, where no gradient is wanted (inference, target networks), depth 4 runs the
-//! written-out kernel of [`super::octree_grad`], which skips the blocks' empty entries; in
+//! written-out kernel of [`super::octree_kernels`], which skips the blocks' empty entries; in
 //! training, the two levels' backward can be that module's too (only the pooled child of each
 //! octet gets a gradient) instead of libtorch's conv3d backward: [`OctreeCnn::defer_gradients`],
 //! see [`super::deferred`].
@@ -22,8 +22,8 @@ use tch::{Device, Kind, Tensor};
 
 use super::deferred::{Deferred, DeferredGrads};
 use super::layers::Linear;
-use super::octree_grad::{pooled_level_backward, pooled_level_forward, LevelInput, PooledLevel};
 use super::octree_index::{LevelIndex, OctreeIndex, FULL_NODES};
+use super::octree_kernels::{pooled_level_backward, pooled_level_forward, LevelInput, PooledLevel};
 use types::octree::CHANNELS;
 
 /// Channels after the depth-4, depth-3 and depth-2 convolutions (thesis Table 4.1).
@@ -170,7 +170,7 @@ impl OctreeCnn {
     }
 
     /// From now on, forward passes that track gradients leave the two convolutions' weight
-    /// gradients to the returned records (computed by [`super::octree_grad`], for the
+    /// gradients to the returned records (computed by [`super::octree_kernels`], for the
     /// optimiser to run): autograd gives none for `conv4` and `conv3`. `None` off the CPU.
     pub fn defer_gradients(&mut self) -> Option<DeferredGrads> {
         if self.conv4.device() != Device::Cpu {

@@ -155,7 +155,7 @@ pub struct LearnerConfig {
     /// `false`: the critics own a second extractor trained by the critic loss.
     pub share_features_extractor: bool,
     /// On the CPU, the octree convolutions' backward pass sends each pooled value's gradient
-    /// to the one child it came from (`nets::octree_grad`, 8x less arithmetic than libtorch's
+    /// to the one child it came from (`nets::octree_kernels`, 8x less arithmetic than libtorch's
     /// conv3d backward, same gradients); `false`: libtorch's autograd (always so on a GPU).
     pub pooled_conv_backward: bool,
     pub adam_eps: f64,

@@ -261,10 +261,10 @@ fn every_supported_vector_unit_gives_the_plain_result() {
 }
 
 /// Speed at the bench's sizes (128 octrees):
-/// `cargo test --release -p nets octree_grad_speed -- --ignored --nocapture`.
+/// `cargo test --release -p nets octree_kernels_speed -- --ignored --nocapture`.
 #[test]
 #[ignore]
-fn octree_grad_speed() {
+fn octree_kernels_speed() {
     for (octets, rows, cin, cout, with_rows) in
         [(2760, 11200, 32, 64, true), (11200, 40000, 7, 32, false)]
     {
