@@ -11,7 +11,7 @@
 //! is the pooled parent. Because the children of an octet are contiguous, pooling needs no
 //! index; ReLU is applied after the max (`max(relu(x)) = relu(max(x))`, 8x fewer elements).
 //!
-//! On the CPU, where no gradient is wanted (inference, target networks), depth 4 runs the
+//! On the CPU, where no gradient is wanted (inference, target networks), both levels run the
 //! written-out kernel of [`super::octree_kernels`], which skips the blocks' empty entries; in
 //! training, the two levels' backward can be that module's too (only the pooled child of each
 //! octet gets a gradient) instead of libtorch's conv3d backward: [`OctreeCnn::defer_gradients`],
@@ -89,26 +89,6 @@ pub fn octree_conv(rows: &Tensor, level: &LevelTensors, weight: &Tensor) -> Tens
         .view([level.num_octets, 4, 4, 4, cin])
         .permute([0, 4, 1, 2, 3]);
     blocks.conv3d(weight, None::<Tensor>, [1, 1, 1], [0, 0, 0], [1, 1, 1], 1)
-}
-
-/// [`octree_conv`] then [`pool_children`] on gathered `blocks` (`[octets * 64, Cin]`), also
-/// giving the child each pooled value came from: `([octets, Cout], [octets, Cout] int64)`.
-fn conv_pool_with_indices(
-    blocks: &Tensor,
-    level: &LevelTensors,
-    weight: &Tensor,
-) -> (Tensor, Tensor) {
-    let cin = blocks.size()[1];
-    let (pooled, argmax) = blocks
-        .view([level.num_octets, 4, 4, 4, cin])
-        .permute([0, 4, 1, 2, 3])
-        .conv3d(weight, None::<Tensor>, [1, 1, 1], [0, 0, 0], [1, 1, 1], 1)
-        .max_pool3d_with_indices([2, 2, 2], [2, 2, 2], [0, 0, 0], [1, 1, 1], false);
-    let shape = [level.num_octets, -1];
-    (
-        pooled.reshape(shape).contiguous(),
-        argmax.reshape(shape).contiguous(),
-    )
 }
 
 /// `rows[index]`, whose backward skips the references to the zero row `sentinel` (half of
@@ -213,8 +193,8 @@ impl OctreeCnn {
         ])
     }
 
-    /// [`Self::depth2_rows`] with both convolutions run without autograd (depth 4 by
-    /// [`pooled_level_forward`], which skips the empty block entries; depth 3 by conv3d). Where
+    /// [`Self::depth2_rows`] with both convolutions run without autograd, by
+    /// [`pooled_level_forward`], which skips the blocks' empty entries. Where
     /// the kernels train (deferred gradients), the head starts at a detached copy of their
     /// output, and the forward leaves a record that computes their gradients from that copy's
     /// gradient.
@@ -225,8 +205,7 @@ impl OctreeCnn {
         let (pooled4, argmax4, d3, pooled3, argmax3) = tch::no_grad(|| {
             let (pooled4, argmax4) = pooled_forward(&leaf_rows, l4, &self.conv4, threads);
             let d3 = pooled4.relu();
-            let blocks3 = gather_rows(&d3, &l3.block, l3.num_rows);
-            let (pooled3, argmax3) = conv_pool_with_indices(&blocks3, l3, &self.conv3);
+            let (pooled3, argmax3) = pooled_forward(&d3, l3, &self.conv3, threads);
             (pooled4, argmax4, d3, pooled3, argmax3)
         });
         let d2 = tch::no_grad(|| pooled3.relu());

@@ -1,8 +1,8 @@
 //! An octree convolution level followed by its max-pool, written out for the CPU.
 //!
 //! Forward ([`pooled_level_forward`]): the convolution at the 8 children of each octet reads
-//! only the block entries that are not the zero row (at depth 4 most of a block is empty, which
-//! a dense conv3d multiplies anyway), then keeps the max over the children and which child it was.
+//! only the block entries that are not the zero row (about half of them here, which a dense
+//! conv3d multiplies anyway), then keeps the max over the children and which child it was.
 //!
 //! Backward ([`pooled_level_backward`]): pooling keeps one child of each octet per output
 //! channel, so of the 8 children's conv outputs only that one receives a gradient; libtorch's
@@ -57,10 +57,12 @@ impl LevelInput<'_> {
     fn check(&self) {
         assert_eq!(self.block_rows.len(), self.octets * BLOCK, "block_rows");
         assert_eq!(self.rows.len() % self.cin.max(1), 0, "rows");
+        // Block rows out of range stop at the slice bounds of `row`.
         let n = (self.rows.len() / self.cin.max(1)) as i64;
         assert!(
-            self.block_rows.iter().all(|&r| (0..n).contains(&r)) && self.sentinel < n,
-            "block rows within the {n} rows"
+            (0..n).contains(&self.sentinel),
+            "sentinel row {} of {n}",
+            self.sentinel
         );
     }
 }
@@ -81,7 +83,7 @@ pub struct PooledLevel<'a> {
 /// The forward pass of one level: the convolution at the 8 children of each octet and the max
 /// over them, `pooled` `[octets, cout]` and the child it came from, `argmax` (the first of
 /// equal values, as max_pool3d). `weight` is `[27, cin, cout]` (tap-major, output innermost).
-/// Only block entries off the sentinel are read: at depth 4 most of a block is empty.
+/// Only block entries off the sentinel are read (about half of a block is empty).
 pub fn pooled_level_forward(
     input: &LevelInput,
     weight: &[f32],
@@ -130,6 +132,7 @@ kernel! {
     ) {
         match (input.cin, cout) {
             (7, 32) => forward_octets_n::<7, 32>(input, weight, lo, hi, pooled, argmax),
+            (32, 64) => forward_octets_n::<32, 64>(input, weight, lo, hi, pooled, argmax),
             _ => forward_octets_n::<0, 0>(input, weight, lo, hi, pooled, argmax),
         }
     }
@@ -167,7 +170,7 @@ fn forward_octets_n<const CIN: usize, const COUT: usize>(
                 let w = &weight[tap * cin * cout..(tap + 1) * cin * cout];
                 for (ci, &xv) in x.iter().enumerate() {
                     for (a, &wv) in acc.iter_mut().zip(&w[ci * cout..(ci + 1) * cout]) {
-                        *a += xv * wv;
+                        *a = xv.mul_add(wv, *a);
                     }
                 }
             }

@@ -1,12 +1,14 @@
-//! The vector units the hand-written kernels (the fused Adam step, the octree conv backward) are compiled for, chosen at run time.
+//! The vector units the hand-written kernels (the fused Adam step, the octree CNN's CPU
+//! kernels) are compiled for, chosen at run time.
 //!
-//! [`kernel!`] compiles one body three times — plain x86-64 (SSE2), AVX2 and AVX-512F — and
-//! gives a function that takes the [`Isa`] to run as its first argument. Kernels call it with
-//! [`Isa::best`]; tests call it with every entry of [`Isa::supported`], so each path the
-//! processor can run is checked against the plain one on whatever machine runs the tests, not
-//! only the path it would pick. Rust never fuses or reorders floating-point operations, so a
-//! body whose lanes do the same IEEE operations in the same order gives the same bits on all
-//! three.
+//! [`kernel!`] compiles one body three times — plain x86-64 (SSE2), AVX2 with FMA, and
+//! AVX-512F — and gives a function that takes the [`Isa`] to run as its first argument. Kernels
+//! call it with [`Isa::best`]; tests call it with every entry of [`Isa::supported`], so each
+//! path the processor can run is checked against the plain one on whatever machine runs the
+//! tests, not only the path it would pick. Rust never fuses or reorders floating-point
+//! operations, so a body whose lanes do the same IEEE operations in the same order gives the
+//! same bits on all three; an explicit `mul_add` is one exactly rounded operation everywhere
+//! (an instruction with FMA, a library call on the plain path).
 
 use std::sync::OnceLock;
 
@@ -25,7 +27,10 @@ impl Isa {
         match self {
             Isa::Baseline => true,
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 => std::arch::is_x86_feature_detected!("avx2"),
+            Isa::Avx2 => {
+                std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+            }
             #[cfg(target_arch = "x86_64")]
             Isa::Avx512 => std::arch::is_x86_feature_detected!("avx512f"),
             #[cfg(not(target_arch = "x86_64"))]
@@ -63,7 +68,7 @@ macro_rules! kernel {
             #[inline(always)]
             fn body($($arg: $ty),*) $body
             #[cfg(target_arch = "x86_64")]
-            #[target_feature(enable = "avx2")]
+            #[target_feature(enable = "avx2,fma")]
             fn avx2($($arg: $ty),*) { body($($arg),*) }
             #[cfg(target_arch = "x86_64")]
             #[target_feature(enable = "avx512f")]
