@@ -132,6 +132,8 @@ kernel! {
     ) {
         match (input.cin, cout) {
             (7, 32) => forward_octets_n::<7, 32>(input, weight, lo, hi, pooled, argmax),
+            // The perception network's depth 4 (features and coordinates).
+            (10, 32) => forward_octets_n::<10, 32>(input, weight, lo, hi, pooled, argmax),
             (32, 64) => forward_octets_n::<32, 64>(input, weight, lo, hi, pooled, argmax),
             _ => forward_octets_n::<0, 0>(input, weight, lo, hi, pooled, argmax),
         }
