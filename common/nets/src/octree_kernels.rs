@@ -73,8 +73,8 @@ pub struct PooledLevel<'a> {
     pub cout: usize,
     /// `[octets, cout]`: the child (0..8) each pooled value came from.
     pub argmax: &'a [i64],
-    /// `[octets, cout]`: d loss / d pooled value (before the ReLU's mask is applied: zero where
-    /// the ReLU was off).
+    /// `[octets, cout]`: d loss / d pooled value, the ReLU's mask applied (zero where the
+    /// ReLU was off).
     pub grad: &'a [f32],
     /// `[cout, 27, cin]`: the kernel with the input channel innermost.
     pub weight: &'a [f32],
@@ -93,6 +93,7 @@ pub fn pooled_level_forward(
     argmax: &mut [i64],
 ) {
     input.check();
+    assert!(cout > 0, "output channels");
     assert_eq!(weight.len(), TAPS * input.cin * cout, "weight");
     assert_eq!(pooled.len(), input.octets * cout, "pooled");
     assert_eq!(argmax.len(), input.octets * cout, "argmax");
@@ -210,6 +211,9 @@ pub fn pooled_level_backward(
     assert_eq!(level.argmax.len(), octets * cout, "argmax");
     assert_eq!(level.grad.len(), octets * cout, "grad");
     let rows_len = grad_rows.as_ref().map_or(0, |g| g.len());
+    if grad_rows.is_some() {
+        assert_eq!(rows_len, level.input.rows.len(), "grad_rows");
+    }
     let threads = threads.clamp(1, octets.max(1));
     // Each thread sums into its own buffers, added up in thread order afterwards.
     let partial: Vec<std::sync::Mutex<(Vec<f32>, Vec<f32>)>> = (0..threads)
