@@ -10,6 +10,7 @@ pub mod bench;
 pub mod buffer;
 pub mod checkpoint;
 pub mod critics;
+pub mod device;
 pub mod metrics;
 pub mod networks;
 pub mod octree_bench;

@@ -1,11 +1,10 @@
 //! `learner train | pendulum | bench | plot | summary`.
 
-use anyhow::{bail, Result};
+use anyhow::Result;
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 
 use learner::{bench, pendulum};
-use tch::Device;
 use types::config::learner::Algo;
 use types::config::replay::TransportKind;
 use types::config::train::TrainConfig;
@@ -143,28 +142,11 @@ enum Command {
     },
 }
 
-fn parse_device(s: &str) -> Result<Device> {
-    match s {
-        "cpu" => Ok(Device::Cpu),
-        "cuda" => Ok(Device::cuda_if_available()).and_then(|d| {
-            if d == Device::Cpu {
-                bail!("--device cuda: no CUDA device available")
-            } else {
-                Ok(d)
-            }
-        }),
-        other => match other.strip_prefix("cuda:").and_then(|n| n.parse().ok()) {
-            Some(n) => Ok(Device::Cuda(n)),
-            None => bail!("unknown device `{other}` (cpu, cuda or cuda:N)"),
-        },
-    }
-}
-
 fn main() -> Result<()> {
     types::malloc::keep_freed_memory();
     types::logging::init("info");
     let cli = Cli::parse();
-    let device = parse_device(&cli.device)?;
+    let device = learner::device::parse(&cli.device)?;
     tch::set_num_threads(cli.threads);
     match cli.command {
         Command::Pendulum {

@@ -295,7 +295,9 @@ pub fn octree_steps_per_sec(device: Device, steps: usize) -> anyhow::Result<f64>
     };
     let spec = ExtractorSpec::configured(&ExtractorConfig::default(), (STACK * PROPRIO_DIM) as i64);
     let mut agent = Agent::new(cfg, spec, ACTION_DIM as i64, device)?;
-    agent.train(&mut buffer, 2, 0)?;
+    // Untimed steps first: the allocator's pools and, on CUDA, cuBLAS's handles and workspaces.
+    let warmup = if device.is_cuda() { 20 } else { 2 };
+    agent.train(&mut buffer, warmup, 0)?;
     sync(device);
     let start = Instant::now();
     agent.train(&mut buffer, steps, 0)?;
