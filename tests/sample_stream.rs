@@ -47,3 +47,49 @@ fn batches_through_a_small_frame_cache_are_the_stored_transitions() {
     }
     assert_eq!(seen, 60 * 32);
 }
+
+/// The stream cuts a batch only for a credit the learner's queue grants: however fast the
+/// service could cut, the rate limiter counts at most the batches taken, the queue's depth and
+/// the service's prefetch (before credits, HTTP/2's window let hundreds run ahead, and actors
+/// over gRPC trained at a fraction of the configured update-to-data ratio).
+#[test]
+fn the_stream_samples_no_more_than_the_learner_takes() {
+    let server = ReplayProcess::start("sample_stream_credits", 16);
+    let ep = server.endpoint();
+    let opts = ClientOptions::default();
+    let mut actor = SyntheticActor::new(3, 19, 20, 25);
+    let mut sink = GrpcTransitionSink::connect_with(&ep, &opts).unwrap();
+    for _ in 0..200 {
+        sink.send(&actor.next_transition()).unwrap();
+    }
+    assert_eq!(sink.flush(Duration::from_secs(20)).unwrap().accepted, 200);
+    let mut admin = transport::grpc::GrpcReplayAdmin::connect_with(&ep, &opts).unwrap();
+    let before = admin
+        .info()
+        .unwrap()
+        .rate_limiter
+        .unwrap_or_default()
+        .samples;
+    let mut source = GrpcBatchSource::connect_with(&ep, &opts).unwrap();
+    const BATCH: u64 = 8;
+    const TAKEN: u64 = 10;
+    for _ in 0..TAKEN {
+        assert_eq!(source.sample(BATCH as usize).unwrap().len(), BATCH as usize);
+    }
+    std::thread::sleep(Duration::from_millis(700));
+    let sampled = admin
+        .info()
+        .unwrap()
+        .rate_limiter
+        .unwrap_or_default()
+        .samples
+        - before;
+    let config = types::config::replay::ReplayConfig::default();
+    let bound = (TAKEN + source.depth as u64) * BATCH
+        + (config.prefetch_depth * config.prefetch_batch_size) as u64;
+    assert!(
+        sampled <= bound,
+        "{sampled} transitions sampled for {} taken (at most {bound} expected)",
+        TAKEN * BATCH
+    );
+}

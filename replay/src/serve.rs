@@ -272,9 +272,14 @@ mod tests {
                     .max_decoding_message_size(64 << 20);
             let req = proto::v1::SampleRequest {
                 batch_size: 8,
+                credits: 1,
                 ..Default::default()
             };
-            let mut stream = client.sample_stream(req).await.unwrap().into_inner();
+            let mut stream = client
+                .sample_stream(tokio_stream::once(req))
+                .await
+                .unwrap()
+                .into_inner();
             let reply = stream.message().await.unwrap().unwrap();
             assert!(reply.batch.as_ref().unwrap().rate_limiter.is_some());
             decode_batch(&reply.batch.unwrap()).unwrap()

@@ -130,7 +130,10 @@ pub struct GrpcBatchSource {
     rt: Runtime,
     ch: AuthChannel,
     stream: Option<BatchStream>,
-    /// Batches decoded ahead on this side.
+    /// Batches decoded ahead on this side, and the most the stream asks for beyond those
+    /// `sample` took (its credits). 16 hides the stream's latency on a loaded 2-core machine
+    /// (`replay bench --transport grpc --actors 4`: 268 batches/s at 4, 580 at 16, 598 at 32)
+    /// and is far inside the rate limiter's error buffer (one training round, 100 batches).
     pub depth: usize,
     /// `SampleRequest.frame_cache_mib` of the stream (0: every frame in full every time).
     pub frame_cache_mib: u32,
@@ -158,7 +161,7 @@ impl GrpcBatchSource {
             rt,
             ch,
             stream: None,
-            depth: 4,
+            depth: 16,
             frame_cache_mib: 0,
             stop: None,
         })
@@ -172,6 +175,7 @@ impl GrpcBatchSource {
             timeout_ms: timeout.as_millis() as u32,
             request_id: 0,
             frame_cache_mib: 0,
+            ..Default::default()
         };
         let resp = self.rt.block_on(client.sample(req))?.into_inner();
         Ok(wire::decode_batch(&resp.batch.unwrap_or_default())?)
@@ -190,6 +194,7 @@ impl BatchSource for GrpcBatchSource {
                     timeout_ms: 0,
                     request_id: 0,
                     frame_cache_mib: self.frame_cache_mib,
+                    ..Default::default()
                 },
                 queue: BatchQueue {
                     tx,
@@ -243,6 +248,11 @@ impl BatchQueue {
         self.tx.is_closed()
     }
 
+    /// Batches `sample` has room for beyond those waiting.
+    fn room_left(&self) -> usize {
+        self.depth.saturating_sub(self.ahead.count())
+    }
+
     /// Waits until fewer than `depth` batches wait; false once `sample`'s side is gone.
     async fn room(&self) -> bool {
         while self.ahead.count() >= self.depth {
@@ -256,10 +266,11 @@ impl BatchQueue {
 }
 
 /// `SampleStream` through [`batch_codec::DecodedReplyCodec`]: each reply decoded straight
-/// from tonic's buffer into frames.
+/// from tonic's buffer; `requests` carries the opening request, then the credits.
 async fn sample_stream(
     ch: &AuthChannel,
     req: pb::SampleRequest,
+    requests: mpsc::UnboundedReceiver<pb::SampleRequest>,
 ) -> Result<tonic::Streaming<wire::DecodedReply>, tonic::Status> {
     let codec = batch_codec::DecodedReplyCodec {
         frame_cache_bytes: batch_codec::frame_cache_bytes(&req),
@@ -271,8 +282,9 @@ async fn sample_stream(
         .map_err(|e| tonic::Status::unavailable(format!("replay not ready: {e}")))?;
     let path =
         tonic::codegen::http::uri::PathAndQuery::from_static(batch_codec::SAMPLE_STREAM_PATH);
+    let requests = tokio_stream::wrappers::UnboundedReceiverStream::new(requests);
     let resp = grpc
-        .server_streaming(tonic::Request::new(req), path, codec)
+        .streaming(tonic::Request::new(requests), path, codec)
         .await?;
     Ok(resp.into_inner())
 }
@@ -291,7 +303,16 @@ fn refused_for_good(s: &tonic::Status) -> bool {
 
 impl reconnect::Session for BatchSession {
     async fn run(&mut self) -> Ended {
-        let mut stream = match sample_stream(&self.ch, self.req).await {
+        // Credits keep (batches asked for and not yet received) + (batches waiting for
+        // `sample`) at `depth`: the service cuts no batch the learner has no room for.
+        let mut asked = (self.queue.room_left() as u32).max(1);
+        let (credits, requests) = mpsc::unbounded_channel();
+        let first = pb::SampleRequest {
+            credits: asked,
+            ..self.req
+        };
+        let _ = credits.send(first);
+        let mut stream = match sample_stream(&self.ch, first, requests).await {
             Ok(stream) => stream,
             Err(s) if refused_for_good(&s) => {
                 if fatal(&s) {
@@ -310,9 +331,22 @@ impl reconnect::Session for BatchSession {
             if !self.queue.room().await {
                 return Ended::Finished;
             }
-            match stream.message().await {
+            let more = (self.queue.room_left() as u32).saturating_sub(asked);
+            if more > 0 {
+                let _ = credits.send(pb::SampleRequest {
+                    credits: more,
+                    ..Default::default()
+                });
+                asked += more;
+            }
+            // Waits in steps of AHEAD_POLL, so credits follow the batches `sample` takes.
+            let Ok(next) = tokio::time::timeout(AHEAD_POLL, stream.message()).await else {
+                continue;
+            };
+            match next {
                 Ok(Some((_, batch))) => {
                     progressed = true;
+                    asked = asked.saturating_sub(1);
                     if !self.queue.send(batch) {
                         return Ended::Finished;
                     }

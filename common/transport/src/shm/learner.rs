@@ -113,6 +113,7 @@ fn batch_loop(
                     timeout_ms: 0,
                     request_id: id,
                     frame_cache_mib: 0,
+                    ..Default::default()
                 },
                 o.timeout,
             )?;

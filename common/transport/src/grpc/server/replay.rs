@@ -151,9 +151,10 @@ impl pb::replay_server::Replay for ReplayService {
     /// prost path answers the same bytes where the route is not in front.
     async fn sample_stream(
         &self,
-        request: Request<pb::SampleRequest>,
+        request: Request<Streaming<pb::SampleRequest>>,
     ) -> Result<Response<Self::SampleStreamStream>, Status> {
-        let replies = super::sample_stream::spawn(self.backend.clone(), request.into_inner())?;
+        let replies =
+            super::sample_stream::open(self.backend.clone(), request.into_inner()).await?;
         Ok(Response::new(Box::pin(replies.map(|r| {
             r.map(|b| pb::SampleResponse {
                 request_id: b.request_id,

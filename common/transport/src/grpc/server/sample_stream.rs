@@ -1,11 +1,12 @@
-//! `Replay.SampleStream`, the learner's bulk path over gRPC: a thread per stream cuts batches
-//! as the rate limiter allows; [`SampleStreamRoute`] serves them through
+//! `Replay.SampleStream`, the learner's bulk path over gRPC: a thread per stream cuts a batch
+//! for each credit the client grants (so batches waiting in HTTP/2 windows and queues never
+//! count as sampled by the rate limiter); [`SampleStreamRoute`] serves them through
 //! [`ReplyCodec`], which encodes each reply from the stored frames straight into tonic's
 //! buffer (no `pb::Frame` copies, the bytes prost would write). The generated server
 //! handles every other method of the service.
 
 use std::convert::Infallible;
-use std::sync::Arc;
+use std::sync::{Arc, Condvar, Mutex};
 use std::task::{Context, Poll};
 use std::time::Duration;
 
@@ -13,21 +14,77 @@ use crate::grpc::batch_codec::{BatchReply, ReplyCodec, SAMPLE_STREAM_PATH};
 use proto::v1 as pb;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
+use tokio_stream::{Stream, StreamExt};
 use tonic::codegen::{http, Body, BoxFuture, Service, StdError};
-use tonic::server::{NamedService, ServerStreamingService};
-use tonic::{Request, Response, Status};
+use tonic::server::{NamedService, StreamingService};
+use tonic::{Request, Response, Status, Streaming};
 
 use crate::backend::{ReplayBackend, SampleError, MAX_BATCH};
 
-/// How long the stream's thread waits for a batch before checking that its peer is still there.
+/// How long the stream's thread waits for a credit or a batch before checking that its peer is
+/// still there.
 const CUT_WAIT: Duration = Duration::from_millis(200);
 
-/// Starts the thread that feeds one stream: batches of `r.batch_size` until the peer goes
-/// or the service shuts down (then the stream ends with the error).
-pub fn spawn(
+/// The batches a client has asked for and not yet been sent; `open` is false once its request
+/// side has ended.
+#[derive(Default)]
+struct Credits {
+    state: Mutex<(u64, bool)>,
+    changed: Condvar,
+}
+
+enum Credit {
+    Taken,
+    Waiting,
+    Ended,
+}
+
+impl Credits {
+    fn new(first: u32) -> Self {
+        Self {
+            state: Mutex::new((u64::from(first.max(1)), true)),
+            changed: Condvar::new(),
+        }
+    }
+
+    fn update(&self, f: impl FnOnce(&mut (u64, bool))) {
+        f(&mut self.state.lock().expect("credits lock"));
+        self.changed.notify_all();
+    }
+
+    /// One credit, waiting up to `wait` for it.
+    fn take(&self, wait: Duration) -> Credit {
+        let state = self.state.lock().expect("credits lock");
+        let (mut state, _) = self
+            .changed
+            .wait_timeout_while(state, wait, |(n, open)| *n == 0 && *open)
+            .expect("credits lock");
+        match *state {
+            (0, true) => Credit::Waiting,
+            (0, false) => Credit::Ended,
+            (ref mut n, _) => {
+                *n -= 1;
+                Credit::Taken
+            }
+        }
+    }
+}
+
+/// Opens one stream: its first request names the batch size, the frame cache and the first
+/// credits; a task adds later requests' credits; a thread cuts batches of `batch_size` against
+/// them until the peer goes, its credits run out after its request side ended, or the service
+/// shuts down (then the stream ends with the error).
+pub async fn open<S>(
     backend: Arc<dyn ReplayBackend>,
-    r: pb::SampleRequest,
-) -> Result<ReceiverStream<Result<BatchReply, Status>>, Status> {
+    mut requests: S,
+) -> Result<ReceiverStream<Result<BatchReply, Status>>, Status>
+where
+    S: Stream<Item = Result<pb::SampleRequest, Status>> + Send + Unpin + 'static,
+{
+    let r = match requests.next().await {
+        Some(first) => first?,
+        None => return Err(Status::invalid_argument("SampleStream: no request")),
+    };
     let n = r.batch_size as usize;
     let frame_cache_bytes = crate::grpc::batch_codec::frame_cache_bytes(&r);
     if n == 0 || n > MAX_BATCH {
@@ -35,21 +92,38 @@ pub fn spawn(
             "batch_size {n} must be in [1, {MAX_BATCH}]"
         )));
     }
+    let credits = Arc::new(Credits::new(r.credits));
+    let granted = credits.clone();
+    tokio::spawn(async move {
+        while let Some(Ok(more)) = requests.next().await {
+            granted.update(|(n, _)| *n += u64::from(more.credits));
+        }
+        granted.update(|(_, open)| *open = false);
+    });
     // A small channel: the client's HTTP/2 window and its own queue add the rest.
     let (tx, rx) = mpsc::channel(2);
     std::thread::Builder::new()
         .name("sample-stream".into())
         .spawn(move || loop {
-            let reply = match backend.sample(n, Some(CUT_WAIT)) {
-                Ok(cut) => Ok(BatchReply {
-                    request_id: r.request_id,
-                    items: cut.items,
-                    rate_limiter: cut.rate_limiter,
-                    frame_cache_bytes,
-                }),
-                Err(SampleError::Timeout(..)) if !tx.is_closed() => continue,
-                Err(SampleError::Timeout(..)) => return,
-                Err(e) => Err(sample_status(e)),
+            match credits.take(CUT_WAIT) {
+                Credit::Taken => {}
+                Credit::Waiting if !tx.is_closed() => continue,
+                Credit::Waiting | Credit::Ended => return,
+            }
+            let reply = loop {
+                match backend.sample(n, Some(CUT_WAIT)) {
+                    Ok(cut) => {
+                        break Ok(BatchReply {
+                            request_id: r.request_id,
+                            items: cut.items,
+                            rate_limiter: cut.rate_limiter,
+                            frame_cache_bytes,
+                        })
+                    }
+                    Err(SampleError::Timeout(..)) if !tx.is_closed() => continue,
+                    Err(SampleError::Timeout(..)) => return,
+                    Err(e) => break Err(sample_status(e)),
+                }
             };
             let failed = reply.is_err();
             if tx.blocking_send(reply).is_err() || failed {
@@ -84,14 +158,14 @@ impl<S: NamedService> NamedService for SampleStreamRoute<S> {
 
 struct Batches(Arc<dyn ReplayBackend>);
 
-impl ServerStreamingService<pb::SampleRequest> for Batches {
+impl StreamingService<pb::SampleRequest> for Batches {
     type Response = BatchReply;
     type ResponseStream = ReceiverStream<Result<BatchReply, Status>>;
     type Future = BoxFuture<Response<Self::ResponseStream>, Status>;
 
-    fn call(&mut self, request: Request<pb::SampleRequest>) -> Self::Future {
-        let stream = spawn(self.0.clone(), request.into_inner()).map(Response::new);
-        Box::pin(async move { stream })
+    fn call(&mut self, request: Request<Streaming<pb::SampleRequest>>) -> Self::Future {
+        let backend = self.0.clone();
+        Box::pin(async move { open(backend, request.into_inner()).await.map(Response::new) })
     }
 }
 
@@ -118,7 +192,7 @@ where
         Box::pin(async move {
             let mut grpc = tonic::server::Grpc::new(ReplyCodec)
                 .apply_max_message_size_config(Some(max), Some(max));
-            Ok(grpc.server_streaming(Batches(backend), req).await)
+            Ok(grpc.streaming(Batches(backend), req).await)
         })
     }
 }
