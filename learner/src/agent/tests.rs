@@ -372,19 +372,21 @@ fn td3_updates_the_actor_every_second_step() {
     assert!(a.ent_coef_opt.is_none());
 }
 
-/// TQC with the octree extractor: the update that encodes only the new frame of each next
-/// observation (`ObsBatch::following`) moves every weight as the plain update does.
-#[test]
-fn octree_update_reusing_the_obs_frames_matches_the_plain_update() {
+/// Four transitions of one episode over six synthetic octree frames (seeds `first_octree`, …),
+/// each observation stacking frames t + 1 and t as actors send them.
+fn octree_episode(
+    first_octree: u64,
+    action: impl Fn(usize) -> f32,
+    reward: impl Fn(usize) -> f32,
+) -> Vec<types::obs::Transition> {
     use nets::synthetic::surface_octree;
     use std::sync::Arc;
-    use types::config::extractor::ExtractorConfig;
-    use types::obs::{Frame, Observation, Transition, Visual, ACTION_DIM, PROPRIO_DIM, STACK};
+    use types::obs::{Frame, Observation, Transition, Visual, ACTION_DIM, PROPRIO_DIM};
 
     let frames: Vec<Arc<Frame>> = (0..6u64)
         .map(|t| {
             Arc::new(Frame {
-                visual: Visual::Octree(surface_octree(t)),
+                visual: Visual::Octree(surface_octree(first_octree + t)),
                 vector: vec![0.1 * t as f32; PROPRIO_DIM],
             })
         })
@@ -392,21 +394,31 @@ fn octree_update_reusing_the_obs_frames_matches_the_plain_update() {
     let stack = |t: usize| Observation {
         frames: vec![frames[t + 1].clone(), frames[t].clone()],
     };
-    let transitions: Vec<Transition> = (0..4)
+    (0..4)
         .map(|t| Transition {
             actor_id: 0,
             episode_id: 0,
             step: t as u32,
             policy_version: 0,
             obs: stack(t),
-            action: [0.1 * t as f32; ACTION_DIM],
-            reward: -0.1,
+            action: [action(t); ACTION_DIM],
+            reward: reward(t),
             terminated: t == 3,
             truncated: false,
             next_obs: stack(t + 1),
             stages: Default::default(),
         })
-        .collect();
+        .collect()
+}
+
+/// TQC with the octree extractor: the update that encodes only the new frame of each next
+/// observation (`ObsBatch::following`) moves every weight as the plain update does.
+#[test]
+fn octree_update_reusing_the_obs_frames_matches_the_plain_update() {
+    use types::config::extractor::ExtractorConfig;
+    use types::obs::{ACTION_DIM, PROPRIO_DIM, STACK};
+
+    let transitions = octree_episode(0, |t| 0.1 * t as f32, |_| -0.1);
     let agent = || {
         let cfg = LearnerConfig {
             seed: 3,
@@ -461,37 +473,10 @@ fn octree_update_reusing_the_obs_frames_matches_the_plain_update() {
 /// with an actor and a critic extractor of their own.
 #[test]
 fn octree_update_with_the_pooled_conv_backward_matches_autograd() {
-    use nets::synthetic::surface_octree;
-    use std::sync::Arc;
     use types::config::extractor::ExtractorConfig;
-    use types::obs::{Frame, Observation, Transition, Visual, ACTION_DIM, PROPRIO_DIM, STACK};
+    use types::obs::{ACTION_DIM, PROPRIO_DIM, STACK};
 
-    let frames: Vec<Arc<Frame>> = (0..6u64)
-        .map(|t| {
-            Arc::new(Frame {
-                visual: Visual::Octree(surface_octree(t + 10)),
-                vector: vec![0.1 * t as f32; PROPRIO_DIM],
-            })
-        })
-        .collect();
-    let stack = |t: usize| Observation {
-        frames: vec![frames[t + 1].clone(), frames[t].clone()],
-    };
-    let transitions: Vec<Transition> = (0..4)
-        .map(|t| Transition {
-            actor_id: 0,
-            episode_id: 0,
-            step: t as u32,
-            policy_version: 0,
-            obs: stack(t),
-            action: [0.2 - 0.1 * t as f32; ACTION_DIM],
-            reward: t as f32,
-            terminated: t == 3,
-            truncated: false,
-            next_obs: stack(t + 1),
-            stages: Default::default(),
-        })
-        .collect();
+    let transitions = octree_episode(10, |t| 0.2 - 0.1 * t as f32, |t| t as f32);
     let agent = |pooled_conv_backward| {
         let cfg = LearnerConfig {
             seed: 4,
