@@ -27,7 +27,6 @@ const CUT_WAIT: Duration = Duration::from_millis(200);
 
 /// The batches a client has asked for and not yet been sent; `open` is false once its request
 /// side has ended.
-#[derive(Default)]
 struct Credits {
     state: Mutex<(u64, bool)>,
     changed: Condvar,
@@ -96,11 +95,11 @@ where
     let granted = credits.clone();
     tokio::spawn(async move {
         while let Some(Ok(more)) = requests.next().await {
-            granted.update(|(n, _)| *n += u64::from(more.credits));
+            granted.update(|(n, _)| *n = n.saturating_add(u64::from(more.credits)));
         }
         granted.update(|(_, open)| *open = false);
     });
-    // A small channel: the client's HTTP/2 window and its own queue add the rest.
+    // Credits bound what runs ahead; the channel only hands batches to tonic.
     let (tx, rx) = mpsc::channel(2);
     std::thread::Builder::new()
         .name("sample-stream".into())
