@@ -88,7 +88,9 @@ impl Agent {
         let critic_spec = critic_extractor
             .clone()
             .unwrap_or_else(|| extractor.clone());
-        tch::manual_seed(cfg.seed as i64);
+        // The networks' initial weights come from the seed alone (not from torch's process-wide
+        // generator, which other threads may draw from meanwhile).
+        let _init = nets::init::Seeded::new(cfg.seed);
         let kind = match cfg.algo {
             Algo::Td3 => ActorKind::Deterministic,
             Algo::Tqc | Algo::Sac => ActorKind::SquashedGaussian,

@@ -2,6 +2,7 @@
 
 use anyhow::Result;
 use nets::extractor::{FeatureExtractor, ObsBatch};
+use nets::init;
 use nets::policy::{build_extractor, ExtractorSpec};
 use tch::nn;
 use tch::Tensor;
@@ -39,14 +40,10 @@ impl Critics {
         for (k, &width) in net_arch.iter().chain([&out_dim]).enumerate() {
             // PyTorch's nn.Linear default: weights and biases uniform in ±1/sqrt(fan_in).
             let bound = 1.0 / (last as f64).sqrt();
-            let init = nn::Init::Uniform {
-                lo: -bound,
-                up: bound,
-            };
             let l = &q / k.to_string();
             layers.push((
-                l.var("weight", &[n_critics, last, width], init),
-                l.var("bias", &[n_critics, 1, width], init),
+                init::uniform_var(&l, "weight", &[n_critics, last, width], bound),
+                init::uniform_var(&l, "bias", &[n_critics, 1, width], bound),
             ));
             last = width;
         }

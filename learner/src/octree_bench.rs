@@ -156,7 +156,7 @@ pub fn dump_octrees(path: &Path) -> anyhow::Result<usize> {
 }
 
 pub fn run_with(device: Device, size: BenchSize) -> anyhow::Result<serde_json::Value> {
-    tch::manual_seed(0);
+    let _init = nets::init::Seeded::new(0);
     let obs = observations(size.batch);
     let refs: Vec<&Observation> = obs.iter().collect();
     let trees: Vec<&Octree> = frame_major(&obs).map(octree_of).collect();

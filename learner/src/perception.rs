@@ -82,7 +82,7 @@ pub fn pretrain(
         "{} frames: too few to train and test on",
         data.len()
     );
-    tch::manual_seed(cfg.seed as i64);
+    let _init = nets::init::Seeded::new(cfg.seed);
     let device = Device::Cpu;
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
     // The last tenth of the frames, whole episodes: frames of one episode are nearly alike,

@@ -155,7 +155,7 @@ pub fn shape_batch(
 /// Trains a fresh encoder plus a classification head on synthetic shapes and saves the
 /// encoder's weights to `out` (safetensors, loadable through `ExtractorConfig::pretrained`).
 pub fn pretrain_pointnet(cfg: &PretrainConfig, out: &Path) -> anyhow::Result<PretrainReport> {
-    tch::manual_seed(cfg.seed as i64);
+    let _init = nets::init::Seeded::new(cfg.seed);
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
     let vs = nn::VarStore::new(Device::Cpu);
     let encoder = PointNetEncoder::new(

@@ -2,8 +2,10 @@
 //! created frozen (stored in the var store, so they travel with checkpoints and exports, but
 //! outside the trainable set), and the mixed max + average pooling over points.
 
-use tch::nn::{self, Init};
+use tch::nn;
 use tch::{Kind, Tensor};
+
+use crate::init;
 
 /// `y = x W^T + b`, initialised like `torch.nn.Linear` (uniform in ±1/sqrt(fan_in)).
 #[derive(Debug)]
@@ -15,12 +17,8 @@ pub struct Linear {
 impl Linear {
     pub fn new(path: &nn::Path, in_dim: i64, out_dim: i64, trainable: bool) -> Self {
         let bound = 1.0 / (in_dim as f64).sqrt();
-        let init = Init::Uniform {
-            lo: -bound,
-            up: bound,
-        };
-        let ws = nn::init(init, &[out_dim, in_dim], path.device());
-        let bs = nn::init(init, &[out_dim], path.device());
+        let ws = init::uniform(&[out_dim, in_dim], bound, path.device());
+        let bs = init::uniform(&[out_dim], bound, path.device());
         Self {
             ws: path.add("weight", ws, trainable),
             bs: path.add("bias", bs, trainable),

@@ -4,6 +4,7 @@
 pub mod deferred;
 pub mod dp3;
 pub mod extractor;
+pub mod init;
 pub mod layers;
 pub mod mlp;
 pub mod octree_cnn;

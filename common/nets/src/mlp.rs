@@ -3,24 +3,16 @@
 use tch::nn::{self, Module};
 use tch::Tensor;
 
+use crate::init;
+
 /// `nn.Linear(in_dim, out_dim)` with PyTorch's default initialisation:
 /// weight and bias uniform in ±1/sqrt(in_dim) (kaiming_uniform with a = sqrt(5)).
 pub fn torch_linear(p: nn::Path, in_dim: i64, out_dim: i64) -> nn::Linear {
     let bound = 1.0 / (in_dim as f64).sqrt();
-    let init = nn::Init::Uniform {
-        lo: -bound,
-        up: bound,
-    };
-    nn::linear(
-        p,
-        in_dim,
-        out_dim,
-        nn::LinearConfig {
-            ws_init: init,
-            bs_init: Some(init),
-            bias: true,
-        },
-    )
+    nn::Linear {
+        ws: init::uniform_var(&p, "weight", &[out_dim, in_dim], bound),
+        bs: Some(init::uniform_var(&p, "bias", &[out_dim], bound)),
+    }
 }
 
 /// Linear layers with ReLU after each hidden layer (SB3's `create_mlp`). Layers are named

@@ -17,10 +17,11 @@
 //! octet gets a gradient) instead of libtorch's conv3d backward: [`OctreeCnn::defer_gradients`],
 //! see [`super::deferred`].
 
-use tch::nn::{self, Init};
+use tch::nn;
 use tch::{Device, Kind, Tensor};
 
 use super::deferred::{Deferred, DeferredGrads};
+use super::init;
 use super::layers::Linear;
 use super::octree_index::{LevelIndex, OctreeIndex, FULL_NODES};
 use super::octree_kernels::{pooled_level_backward, pooled_level_forward, LevelInput, PooledLevel};
@@ -121,14 +122,7 @@ pub struct OctreeCnn {
 /// Xavier-uniform initialisation of a `[Cout, Cin, 3, 3, 3]` kernel (as torch computes fans).
 fn xavier_conv(path: &nn::Path, name: &str, cin: i64, cout: i64) -> Tensor {
     let bound = (6.0 / (27 * (cin + cout)) as f64).sqrt();
-    path.var(
-        name,
-        &[cout, cin, 3, 3, 3],
-        Init::Uniform {
-            lo: -bound,
-            up: bound,
-        },
-    )
+    init::uniform_var(path, name, &[cout, cin, 3, 3, 3], bound)
 }
 
 impl OctreeCnn {
