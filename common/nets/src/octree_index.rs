@@ -88,7 +88,8 @@ pub fn morton_decode(key: usize, bits: u32) -> (usize, usize, usize) {
     })
 }
 
-/// Per-octree scratch: which global row each node of a level occupies.
+/// Per-octree scratch: which global row each node of a level occupies. One entry past the
+/// nodes stays -1: the key [`Neighbourhoods`] gives for a neighbour outside the grid.
 struct Lookup {
     rows: Vec<i64>,
     touched: Vec<usize>,
@@ -97,7 +98,7 @@ struct Lookup {
 impl Lookup {
     fn new(nodes: usize) -> Self {
         Self {
-            rows: vec![-1; nodes],
+            rows: vec![-1; nodes + 1],
             touched: Vec::new(),
         }
     }
@@ -113,28 +114,64 @@ impl Lookup {
     }
 }
 
-/// Appends the block rows of one octet at `parent` (level `bits - 1` key), reading
-/// rows of level `bits` from `lookup`; missing nodes get -1 (patched to the sentinel later).
-fn push_octet(level: &mut LevelIndex, lookup: &Lookup, parent: usize, bits: u32) {
-    let res = 1i64 << bits;
-    let (px, py, pz) = morton_decode(parent, bits - 1);
-    let mut block = [-1i64; 64];
-    for (b, slot) in block.iter_mut().enumerate() {
-        let (x, y, z) = (
-            2 * px as i64 - 1 + (b & 3) as i64,
-            2 * py as i64 - 1 + ((b >> 2) & 3) as i64,
-            2 * pz as i64 - 1 + (b >> 4) as i64,
-        );
-        if (0..res).contains(&x) && (0..res).contains(&y) && (0..res).contains(&z) {
-            *slot = lookup.rows[morton_encode(x as usize, y as usize, z as usize, bits)];
+/// For every parent of a level (key at `bits - 1` bits), the keys (at `bits` bits) of the
+/// 4x4x4 neighbourhood of its 8 children in block order, or `8^bits` (the [`Lookup`]'s
+/// always-missing entry) outside the grid: computed once, so a block is 64 table reads.
+struct Neighbourhoods {
+    keys: Vec<u16>,
+}
+
+impl Neighbourhoods {
+    fn new(bits: u32) -> Self {
+        let res = 1i64 << bits;
+        let outside = 1u16 << (3 * bits);
+        let mut keys = Vec::with_capacity((1 << (3 * (bits - 1))) * 64);
+        for parent in 0..1usize << (3 * (bits - 1)) {
+            let (px, py, pz) = morton_decode(parent, bits - 1);
+            keys.extend((0..64).map(|b: usize| {
+                let (x, y, z) = (
+                    2 * px as i64 - 1 + (b & 3) as i64,
+                    2 * py as i64 - 1 + ((b >> 2) & 3) as i64,
+                    2 * pz as i64 - 1 + (b >> 4) as i64,
+                );
+                let inside = [x, y, z].iter().all(|c| (0..res).contains(c));
+                if inside {
+                    morton_encode(x as usize, y as usize, z as usize, bits) as u16
+                } else {
+                    outside
+                }
+            }));
         }
+        Self { keys }
+    }
+
+    /// The tables of the two convolved levels (depth 4 and depth 3).
+    fn levels() -> &'static [Neighbourhoods; 2] {
+        static TABLES: std::sync::OnceLock<[Neighbourhoods; 2]> = std::sync::OnceLock::new();
+        TABLES.get_or_init(|| [Self::new(DEPTH), Self::new(DEPTH - 1)])
+    }
+
+    fn of(&self, parent: usize) -> &[u16] {
+        &self.keys[parent * 64..(parent + 1) * 64]
+    }
+}
+
+/// Appends the block rows of one octet at `parent`, reading the rows of its neighbours from
+/// `lookup`; missing nodes get -1 (patched to the sentinel later).
+fn push_octet(level: &mut LevelIndex, lookup: &Lookup, table: &Neighbourhoods, parent: usize) {
+    let mut block = [0i64; 64];
+    for (slot, &k) in block.iter_mut().zip(table.of(parent)) {
+        *slot = lookup.rows[k as usize];
     }
     level.block.extend_from_slice(&block);
 }
 
+/// Missing entries (-1) become `sentinel`; a select, not a branch (about half the entries
+/// are missing, in no pattern a branch predictor learns).
 fn patch_sentinel(v: &mut [i64], sentinel: usize) {
-    for r in v.iter_mut().filter(|r| **r < 0) {
-        *r = sentinel as i64;
+    let s = sentinel as i64;
+    for r in v.iter_mut() {
+        *r = if *r < 0 { s } else { *r };
     }
 }
 
@@ -151,6 +188,7 @@ impl OctreeIndex {
         let mut lut3 = Lookup::new((RESOLUTION / 2).pow(3));
         let mut parents3 = Vec::new();
         let mut parents2 = Vec::new();
+        let [table4, table3] = Neighbourhoods::levels();
         for (o, tree) in octrees.iter().enumerate() {
             validate(o, tree)?;
             // Level 4: rows are the leaves; octets are their distinct parents.
@@ -167,7 +205,7 @@ impl OctreeIndex {
             // Level 3: rows are those parents (the level-4 octets, in the same order).
             parents2.clear();
             for &p in &parents3 {
-                push_octet(&mut idx.level4, &lut4, p, DEPTH);
+                push_octet(&mut idx.level4, &lut4, table4, p);
                 lut3.set(p, idx.level4.num_octets as i64);
                 idx.level4.num_octets += 1;
                 idx.level3.num_rows += 1;
@@ -177,7 +215,7 @@ impl OctreeIndex {
             }
             let mut full = [-1i64; FULL_NODES];
             for &q in &parents2 {
-                push_octet(&mut idx.level3, &lut3, q, DEPTH - 1);
+                push_octet(&mut idx.level3, &lut3, table3, q);
                 full[q] = idx.level3.num_octets as i64;
                 idx.level3.num_octets += 1;
             }
@@ -290,6 +328,43 @@ mod tests {
         assert_eq!(idx.level4.block.len(), 4 * 64);
         assert!(idx.level4.block.iter().all(|&r| (0..=3).contains(&r)));
         assert!(idx.level3.block.iter().all(|&r| (0..=3).contains(&r)));
+    }
+
+    /// Every level-4 block entry is the row of the leaf at that neighbour's coordinates, found
+    /// by searching the keys (or the sentinel), on an octree with leaves at the grid's faces.
+    #[test]
+    fn blocks_hold_the_rows_of_the_neighbours() {
+        let keys: Vec<u16> = (0..4096u32)
+            .filter(|k| (k * 37 + 11) % 7 < 2)
+            .map(|k| k as u16)
+            .collect();
+        let idx = OctreeIndex::build(&[&tree(&keys)]).unwrap();
+        let mut parents: Vec<usize> = keys.iter().map(|&k| k as usize >> 3).collect();
+        parents.dedup();
+        assert_eq!(idx.level4.num_octets, parents.len());
+        let sentinel = keys.len() as i64;
+        for (o, &p) in parents.iter().enumerate() {
+            let (px, py, pz) = morton_decode(p, 3);
+            for b in 0..64 {
+                let c = [
+                    2 * px as i64 - 1 + (b & 3) as i64,
+                    2 * py as i64 - 1 + ((b >> 2) & 3) as i64,
+                    2 * pz as i64 - 1 + (b >> 4) as i64,
+                ];
+                let expected = if c.iter().all(|v| (0..16).contains(v)) {
+                    let key = morton_encode(c[0] as usize, c[1] as usize, c[2] as usize, 4);
+                    keys.binary_search(&(key as u16))
+                        .map_or(sentinel, |row| row as i64)
+                } else {
+                    sentinel
+                };
+                assert_eq!(
+                    idx.level4.block[o * 64 + b],
+                    expected,
+                    "octet {o}, entry {b}"
+                );
+            }
+        }
     }
 
     #[test]
