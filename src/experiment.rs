@@ -628,9 +628,9 @@ mod tests {
         let mut cfg = TrainConfig::parse(QUICK).unwrap();
         scale_steps(&mut cfg, 3000).unwrap();
         assert_eq!(cfg.learner.total_timesteps, 3000);
-        // 20k steps → 3k: a factor 0.15; two evaluations (every 10k of 20k) stay two.
+        // 20k steps → 3k: a factor 0.15; ten evaluations (every 2k of 20k) stay ten.
         assert_eq!(cfg.learner.learning_starts, 300);
-        assert_eq!(cfg.run.eval_every, 1500);
+        assert_eq!(cfg.run.eval_every, 300);
         assert_eq!(cfg.run.log_every, 150);
         assert_eq!(cfg.run.checkpoint_every, 300);
         assert_eq!(cfg.env.curriculum.persistent_interval, 18_750);
@@ -638,7 +638,7 @@ mod tests {
         let mut longer = TrainConfig::parse(QUICK).unwrap();
         scale_steps(&mut longer, 40_000).unwrap();
         assert_eq!(longer.learner.learning_starts, 2000);
-        assert_eq!(longer.run.eval_every, 10_000);
+        assert_eq!(longer.run.eval_every, 2000);
     }
 
     #[test]
@@ -657,7 +657,7 @@ mod tests {
         assert_eq!(runs[0].cfg.run.dir, out.display().to_string());
         assert!(runs
             .iter()
-            .all(|r| r.total_timesteps == 3000 && r.eval_every == 1500));
+            .all(|r| r.total_timesteps == 3000 && r.eval_every == 300));
 
         // quick-s0 finished with its final evaluation; quick-s1 stopped half-way;
         // other_v2-s10 trained to the end but its final evaluation is missing.

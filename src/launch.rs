@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use transport::grpc::GrpcStatusClient;
-use types::config::train::TrainConfig;
+use types::config::train::{TrainConfig, BEST_EVALUATION_FILE};
 
 use crate::interrupt::Interrupt;
 use crate::run_summary;
@@ -309,10 +309,15 @@ pub fn train(mut cfg: TrainConfig, opts: &LaunchOptions) -> Result<RunEnd> {
             run_dir.display()
         );
     } else if opts.summary {
-        let final_eval: Option<serde_json::Value> =
-            std::fs::read_to_string(run_dir.join("final_eval.json"))
-                .ok()
-                .and_then(|s| serde_json::from_str(&s).ok());
+        let read = |file: std::path::PathBuf| -> Option<serde_json::Value> {
+            serde_json::from_str(&std::fs::read_to_string(file).ok()?).ok()
+        };
+        let final_eval = read(run_dir.join("final_eval.json"));
+        let best = cfg
+            .run
+            .save_best
+            .then(|| read(cfg.best_policy_dir().join(BEST_EVALUATION_FILE)))
+            .flatten();
         let random = final_eval
             .as_ref()
             .and_then(|e| run_summary::random_baseline(&sibling("actor").ok()?, &cfg_file, e));
@@ -324,8 +329,11 @@ pub fn train(mut cfg: TrainConfig, opts: &LaunchOptions) -> Result<RunEnd> {
                 &cfg_file,
                 started.elapsed(),
                 counters,
-                final_eval.as_ref(),
-                random.as_ref(),
+                run_summary::Reports {
+                    final_eval: final_eval.as_ref(),
+                    random: random.as_ref(),
+                    best: best.as_ref(),
+                },
             )
         );
     }

@@ -69,16 +69,31 @@ pub fn random_baseline(actor: &Path, config: &Path, final_eval: &Value) -> Optio
         .flatten()
 }
 
-/// The summary block; `final_eval` is `<run>/final_eval.json` when the evaluator wrote it.
+/// The evaluations a summary shows, where the run has them.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Reports<'a> {
+    /// `<run>/final_eval.json`: the final weights.
+    pub final_eval: Option<&'a Value>,
+    /// The random policy on the final evaluation's seeds.
+    pub random: Option<&'a Value>,
+    /// `<run>/checkpoints/best/evaluation.json` (`run.save_best`).
+    pub best: Option<&'a Value>,
+}
+
+/// The summary block.
 pub fn render(
     run_dir: &Path,
     run_id: &str,
     config: &Path,
     wall: Duration,
     counters: Counters,
-    final_eval: Option<&Value>,
-    random: Option<&Value>,
+    reports: Reports,
 ) -> String {
+    let Reports {
+        final_eval,
+        random,
+        best,
+    } = reports;
     let mut s = String::new();
     let dir = run_dir.display();
     let _ = writeln!(
@@ -110,12 +125,23 @@ pub fn render(
             );
         }
     }
-    let ckpt = run_dir.join("checkpoints").join("learner");
+    let learner = run_dir.join("checkpoints").join("learner");
     let _ = writeln!(
         s,
         "policy export: {}",
-        ckpt.join("policy.safetensors").display()
+        learner.join("policy.safetensors").display()
     );
+    let mut ckpt = learner;
+    if let Some(b) = best {
+        ckpt = run_dir.join("checkpoints").join("best");
+        let _ = writeln!(
+            s,
+            "best policy:   {} (success {} on the evaluation seeds at {} env steps)",
+            ckpt.join("policy.safetensors").display(),
+            estimate(&b["success_rate"]).unwrap_or_else(|| "?".into()),
+            b["at_timesteps"]
+        );
+    }
     let _ = writeln!(
         s,
         "checkpoints:   {dir}/checkpoints (learner, replay); logs: {dir}/logs"
@@ -163,8 +189,11 @@ mod tests {
                 env_steps: 20000,
                 gradient_steps: 28000,
             },
-            Some(&e),
-            Some(&r),
+            Reports {
+                final_eval: Some(&e),
+                random: Some(&r),
+                best: None,
+            },
         );
         assert!(
             s.contains("finished in 4.5 min: 20000 env steps, 28000 gradient steps"),
@@ -179,14 +208,39 @@ mod tests {
             s.contains("runs/q/checkpoints/learner/policy.safetensors"),
             "{s}"
         );
+        assert!(
+            s.contains("eval --checkpoint runs/q/checkpoints/learner "),
+            "{s}"
+        );
+        let mut b = report(0.95);
+        b["at_timesteps"] = 16000.into();
+        let with_best = render(
+            Path::new("runs/q"),
+            "q",
+            Path::new("configs/quick.toml"),
+            Duration::from_secs(270),
+            Counters::default(),
+            Reports {
+                final_eval: Some(&e),
+                random: None,
+                best: Some(&b),
+            },
+        );
+        assert!(
+            with_best.contains("best policy:   runs/q/checkpoints/best/policy.safetensors (success 0.95 [0.85, 1.05] on the evaluation seeds at 16000 env steps)"),
+            "{with_best}"
+        );
+        assert!(
+            with_best.contains("eval --checkpoint runs/q/checkpoints/best "),
+            "{with_best}"
+        );
         let none = render(
             Path::new("r"),
             "r",
             Path::new("c.toml"),
             Duration::ZERO,
             Counters::default(),
-            None,
-            None,
+            Reports::default(),
         );
         assert!(none.contains("no final evaluation"), "{none}");
     }

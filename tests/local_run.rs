@@ -1,7 +1,7 @@
 //! The whole system on one host: `lunar-grasp train` starts replay, learner, two actors and
 //! the evaluator over iceoryx2; training status over gRPC must show env and gradient steps
-//! advancing and both actors; the run ends with checkpoints, metrics and an evaluation; a
-//! SIGTERM'd run resumes with the learner's counters intact.
+//! advancing and both actors; the run ends with checkpoints, metrics, an evaluation and the
+//! best evaluation's policy; a SIGTERM'd run resumes with the learner's counters intact.
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command};
@@ -14,6 +14,8 @@ const CONFIG: &str = r#"
 actors = 2
 eval_every = 300
 eval_episodes = 2
+eval_protocol = "final"
+save_best = true
 checkpoint_every = 20
 log_every = 100
 
@@ -166,6 +168,7 @@ fn local_run_trains_evaluates_checkpoints_and_resumes() {
         "policy ",
         "random ",
         "policy export:",
+        "best policy:   runs/e2e/checkpoints/best/policy.safetensors",
         "next:",
     ] {
         assert!(out.contains(want), "no `{want}` in the summary:\n{out}");
@@ -192,6 +195,29 @@ fn local_run_trains_evaluates_checkpoints_and_resumes() {
         l.split(',').nth(col).is_some_and(|v| !v.is_empty())
     });
     assert!(evals.count() >= 1, "no evaluation logged: {csv}");
+
+    // The best evaluation's weights (`run.save_best`) load in a plain `actor eval`.
+    let best: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(run.join("checkpoints/best/evaluation.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(best["protocol"], "final");
+    assert!(
+        best["at_timesteps"].as_u64().is_some_and(|at| at > 0),
+        "{best}"
+    );
+    let eval = Command::new(bin_dir.join("actor"))
+        .current_dir(&dir)
+        .args(["--config", "run.toml", "eval", "--checkpoint"])
+        .arg(run.join("checkpoints/best"))
+        .args(["--episodes", "1", "--json"])
+        .output()
+        .unwrap();
+    assert!(
+        eval.status.success(),
+        "{}",
+        String::from_utf8_lossy(&eval.stderr)
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
 

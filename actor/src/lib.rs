@@ -1,5 +1,6 @@
 //! The headless lunar grasping simulator and the acting loop.
 
+pub mod best;
 pub mod curriculum;
 pub mod dataset;
 pub mod env;

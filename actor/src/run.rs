@@ -22,6 +22,7 @@ use types::config::train::TrainConfig;
 use types::obs::{Observation, Transition, ACTION_DIM, DEMO_POLICY_VERSION};
 use types::policy_export::PolicyWeights;
 
+use crate::best::BestPolicy;
 use crate::curriculum::EvalProtocol;
 use crate::env::GraspEnv;
 
@@ -304,7 +305,9 @@ pub fn run(
 /// evaluator's own curriculum, which evaluations never advance: `lift_height_min`).
 /// The final weights (`learner.total_timesteps` reached, published at the end of the run) are
 /// evaluated once, under [`EvalProtocol::Final`] instead: that evaluation is the run's last
-/// `eval/` row and is also written to `<run dir>/final_eval.json`.
+/// `eval/` row and is also written to `<run dir>/final_eval.json`. With `run.eval_protocol =
+/// "final"` every evaluation is on the full task, and `run.save_best` keeps the best one's
+/// weights ([`BestPolicy`]).
 pub fn evaluate_loop(
     cfg: &TrainConfig,
     conn: &Connection,
@@ -323,6 +326,10 @@ pub fn evaluate_loop(
     let mut next = cfg.run.eval_every.max(1);
     let mut latest: Option<PolicyWeights> = None;
     let mut final_done = false;
+    let mut best = cfg
+        .run
+        .save_best
+        .then(|| BestPolicy::open(cfg.best_policy_dir()));
     let is_final = |w: &PolicyWeights| w.num_timesteps >= cfg.learner.total_timesteps;
     while !stop.load(std::sync::atomic::Ordering::Relaxed) {
         if let Some(w) = weights.poll_latest()? {
@@ -343,7 +350,7 @@ pub fn evaluate_loop(
             if let Some(rate) = w.curriculum {
                 env.curriculum_mut().set_run_success_rate(rate);
             }
-            EvalProtocol::Periodic
+            cfg.run.eval_protocol
         };
         let mut policy = ActingPolicy::new(0, 0.0);
         if let Err(e) = policy.load(w) {
@@ -384,7 +391,19 @@ pub fn evaluate_loop(
             secs = started.elapsed().as_secs_f64(),
             "evaluation"
         );
-        if protocol == EvalProtocol::Final {
+        if let Some(best) = best.as_mut().filter(|_| protocol == EvalProtocol::Final) {
+            match best.offer(&report, at, w) {
+                Ok(true) => tracing::info!(
+                    at,
+                    version = w.version,
+                    success_rate = report.success_rate.value,
+                    "new best policy"
+                ),
+                Ok(false) => {}
+                Err(e) => tracing::warn!("keeping the best policy: {e:#}"),
+            }
+        }
+        if protocol == EvalProtocol::Final && is_final(w) {
             let mut v = serde_json::to_value(&report)?;
             (v["at_timesteps"], v["policy_version"]) = (at.into(), w.version.into());
             let file = cfg.run_dir().join("final_eval.json");

@@ -7,12 +7,15 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::env::EnvConfig;
+use super::env::{EnvConfig, EvalProtocol};
 use super::extractor::{ExtractorConfig, ExtractorKind};
 use super::learner::{LearnerConfig, TrainFreqUnit};
 use super::replay::ReplayConfig;
 use super::vision::ObservationKind;
 use super::{check_range, join, ConfigError, Validate};
+
+/// The report of the best policy's evaluation, in [`TrainConfig::best_policy_dir`].
+pub const BEST_EVALUATION_FILE: &str = "evaluation.json";
 
 /// Settings of the run as a whole.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -31,6 +34,13 @@ pub struct RunConfig {
     pub eval_episodes: u32,
     /// Evaluation episodes use the seeds `eval_seed, eval_seed + 1, ...` every time.
     pub eval_seed: u64,
+    /// Conditions of the periodic evaluations: `periodic` (the thesis: the training
+    /// curriculum's lift height) or `final` (the full task, as the run's last evaluation).
+    pub eval_protocol: EvalProtocol,
+    /// Keep the export of the best evaluation (success rate, then mean reward) in
+    /// `<run dir>/checkpoints/best` (SB3's `EvalCallback(best_model_save_path=...)`).
+    /// Needs `eval_protocol = "final"`: a score on a lower lift height is not the task's.
+    pub save_best: bool,
     /// Learner checkpoint every this many gradient steps (and on SIGTERM).
     pub checkpoint_every: u64,
     /// Log `rollout/*` and `train/*` metrics every this many environment steps.
@@ -53,6 +63,8 @@ impl Default for RunConfig {
             eval_every: 25_000,
             eval_episodes: 50,
             eval_seed: 1_000_000,
+            eval_protocol: EvalProtocol::Periodic,
+            save_best: false,
             checkpoint_every: 5_000,
             log_every: 1_000,
             demo_fraction: 0.0,
@@ -93,6 +105,13 @@ impl Validate for RunConfig {
             0.0,
             2.0,
         )?;
+        if self.save_best && self.eval_protocol != EvalProtocol::Final {
+            return Err(ConfigError::invalid(
+                join(prefix, "save_best"),
+                true,
+                "needs run.eval_protocol = \"final\" (the best policy is chosen on the full task)",
+            ));
+        }
         check_range(prefix, "log_every", self.log_every, 1, u64::MAX)
     }
 }
@@ -183,6 +202,13 @@ impl TrainConfig {
     /// The directory of this run.
     pub fn run_dir(&self) -> std::path::PathBuf {
         std::path::Path::new(&self.run.dir).join(&self.run.run_id)
+    }
+
+    /// Where `run.save_best` keeps the best policy: its export `policy.safetensors` (so
+    /// `actor eval --checkpoint` reads the directory like a learner checkpoint) and its report
+    /// [`BEST_EVALUATION_FILE`].
+    pub fn best_policy_dir(&self) -> std::path::PathBuf {
+        self.run_dir().join("checkpoints").join("best")
     }
 }
 

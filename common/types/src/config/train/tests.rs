@@ -28,6 +28,18 @@ fn mismatched_extractor_and_observation_names_the_field() {
 }
 
 #[test]
+fn keeping_the_best_policy_needs_evaluations_on_the_full_task() {
+    assert_eq!(
+        TrainConfig::parse("").unwrap().run.eval_protocol,
+        EvalProtocol::Periodic
+    );
+    let e = TrainConfig::parse("[run]\nsave_best = true\n").unwrap_err();
+    assert!(e.to_string().contains("run.save_best"), "{e}");
+    let cfg = TrainConfig::parse("[run]\nsave_best = true\neval_protocol = \"final\"\n").unwrap();
+    assert!(cfg.run.save_best);
+}
+
+#[test]
 fn every_shipped_experiment_config_is_valid() {
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs");
     let mut n = 0;
