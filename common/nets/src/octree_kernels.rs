@@ -136,12 +136,17 @@ kernel! {
             // The perception network's depth 4 (features and coordinates).
             (10, 32) => forward_octets_n::<10, 32>(input, weight, lo, hi, pooled, argmax),
             (32, 64) => forward_octets_n::<32, 64>(input, weight, lo, hi, pooled, argmax),
-            _ => forward_octets_n::<0, 0>(input, weight, lo, hi, pooled, argmax),
+            _ => forward_octets_any(input, weight, lo, hi, pooled, argmax),
         }
     }
 }
 
-/// [`forward_octets`] for `CIN` inputs and `COUT` outputs (0: the level's own).
+/// [`forward_octets`] for `CIN` inputs and `COUT` outputs (a multiple of [`CHUNK`]). The
+/// children go in pairs and the outputs in chunks of [`CHUNK`]: each weight row loaded
+/// serves both children of a pair (half the weight traffic of one child at a time, which is
+/// what bounds this loop), and the pair's accumulators stay in vector registers. A tap where one
+/// child of the pair reads the sentinel runs for the other child alone. Each output sums its
+/// taps and input channels in the same order either way.
 #[inline(always)]
 fn forward_octets_n<const CIN: usize, const COUT: usize>(
     input: &LevelInput,
@@ -151,15 +156,91 @@ fn forward_octets_n<const CIN: usize, const COUT: usize>(
     pooled: &mut [f32],
     argmax: &mut [i64],
 ) {
-    let cin = if CIN == 0 { input.cin } else { CIN };
-    let cout = if COUT == 0 {
-        pooled.len() / (hi - lo).max(1)
+    const { assert!(COUT.is_multiple_of(CHUNK) && CIN > 0) };
+    let missing = |o: usize, b: usize| input.block_rows[o * BLOCK + b] == input.sentinel;
+    for o in lo..hi {
+        let out = &mut pooled[(o - lo) * COUT..(o - lo + 1) * COUT];
+        let arg = &mut argmax[(o - lo) * COUT..(o - lo + 1) * COUT];
+        for pair in 0..4 {
+            let (c0, c1) = (2 * pair, 2 * pair + 1);
+            for chunk in (0..COUT).step_by(CHUNK) {
+                let (mut acc0, mut acc1) = ([0f32; CHUNK], [0f32; CHUNK]);
+                for tap in 0..TAPS {
+                    let (b0, b1) = (WINDOW[c0][tap], WINDOW[c1][tap]);
+                    let w = &weight[tap * CIN * COUT + chunk..(tap + 1) * CIN * COUT];
+                    match (missing(o, b0), missing(o, b1)) {
+                        (true, true) => {}
+                        (false, true) => accumulate::<CIN, COUT>(input.row(o, b0), w, &mut acc0),
+                        (true, false) => accumulate::<CIN, COUT>(input.row(o, b1), w, &mut acc1),
+                        (false, false) => {
+                            let (x0, x1) = (&input.row(o, b0)[..CIN], &input.row(o, b1)[..CIN]);
+                            for ci in 0..CIN {
+                                let wr = &w[ci * COUT..ci * COUT + CHUNK];
+                                let (v0, v1) = (x0[ci], x1[ci]);
+                                for j in 0..CHUNK {
+                                    acc0[j] = v0.mul_add(wr[j], acc0[j]);
+                                    acc1[j] = v1.mul_add(wr[j], acc1[j]);
+                                }
+                            }
+                        }
+                    }
+                }
+                let (out, arg) = (
+                    &mut out[chunk..chunk + CHUNK],
+                    &mut arg[chunk..chunk + CHUNK],
+                );
+                pool(c0, &acc0, out, arg);
+                pool(c1, &acc1, out, arg);
+            }
+        }
+    }
+}
+
+/// Output channels per accumulator of [`forward_octets_n`]: 4 AVX2 registers per child.
+const CHUNK: usize = 32;
+
+/// `acc += x · w` over `CIN` input channels; `w` starts at the chunk's first output of the
+/// tap's `[CIN, COUT]` weights.
+#[inline(always)]
+fn accumulate<const CIN: usize, const COUT: usize>(x: &[f32], w: &[f32], acc: &mut [f32; CHUNK]) {
+    for (ci, &v) in x[..CIN].iter().enumerate() {
+        let wr = &w[ci * COUT..ci * COUT + CHUNK];
+        for j in 0..CHUNK {
+            acc[j] = v.mul_add(wr[j], acc[j]);
+        }
+    }
+}
+
+/// Max-pools child `c`'s convolution outputs into `out`, noting the child in `arg` where it
+/// is larger (children come in order, so equal values keep the first, as max_pool3d).
+#[inline(always)]
+fn pool(c: usize, acc: &[f32], out: &mut [f32], arg: &mut [i64]) {
+    if c == 0 {
+        out.copy_from_slice(acc);
+        arg.fill(0);
     } else {
-        COUT
-    };
-    // The accumulator on the stack for a constant width (so it can live in registers).
-    let (mut fixed, mut sized) = ([0f32; COUT], vec![0f32; if COUT == 0 { cout } else { 0 }]);
-    let acc: &mut [f32] = if COUT == 0 { &mut sized } else { &mut fixed };
+        for ((o, a), &v) in out.iter_mut().zip(arg.iter_mut()).zip(acc) {
+            if v > *o {
+                *o = v;
+                *a = c as i64;
+            }
+        }
+    }
+}
+
+/// [`forward_octets`] for any sizes, one child at a time.
+#[inline(always)]
+fn forward_octets_any(
+    input: &LevelInput,
+    weight: &[f32],
+    lo: usize,
+    hi: usize,
+    pooled: &mut [f32],
+    argmax: &mut [i64],
+) {
+    let cin = input.cin;
+    let cout = pooled.len() / (hi - lo).max(1);
+    let mut acc = vec![0f32; cout];
     for o in lo..hi {
         let out = &mut pooled[(o - lo) * cout..(o - lo + 1) * cout];
         let arg = &mut argmax[(o - lo) * cout..(o - lo + 1) * cout];
@@ -177,17 +258,7 @@ fn forward_octets_n<const CIN: usize, const COUT: usize>(
                     }
                 }
             }
-            if c == 0 {
-                out.copy_from_slice(acc);
-                arg.fill(0);
-            } else {
-                for ((o, a), &v) in out.iter_mut().zip(arg.iter_mut()).zip(acc.iter()) {
-                    if v > *o {
-                        *o = v;
-                        *a = c as i64;
-                    }
-                }
-            }
+            pool(c, &acc, out, arg);
         }
     }
 }

@@ -219,6 +219,43 @@ fn gradients_equal_libtorchs_autograd_of_conv_and_pool() {
     }
 }
 
+/// The paired path of the constant sizes sums each output in the order of the one-child path:
+/// the same bits, with sentinel entries mixed into the pairs (the cases' blocks hold both).
+#[test]
+fn children_in_pairs_give_the_bits_of_one_child_at_a_time() {
+    for (cin, cout) in [(7, 32), (10, 32), (32, 64)] {
+        let c = case(30, 70, cin, cout, 9);
+        let (rows, weight) = (floats(&c.input), floats(&c.weight.permute([2, 3, 4, 1, 0])));
+        let level = input(&c, &rows, &c.block_rows);
+        let sentinels = c
+            .block_rows
+            .iter()
+            .filter(|&&r| r == level.sentinel)
+            .count();
+        assert!(
+            sentinels > 0 && sentinels < c.block_rows.len(),
+            "{sentinels}"
+        );
+        let run = |paired: bool| {
+            let (mut p, mut a) = (vec![0.0; c.octets * cout], vec![0; c.octets * cout]);
+            match (paired, cin) {
+                (false, _) => forward_octets_any(&level, &weight, 0, c.octets, &mut p, &mut a),
+                (true, 7) => {
+                    forward_octets_n::<7, 32>(&level, &weight, 0, c.octets, &mut p, &mut a)
+                }
+                (true, 10) => {
+                    forward_octets_n::<10, 32>(&level, &weight, 0, c.octets, &mut p, &mut a)
+                }
+                (true, _) => {
+                    forward_octets_n::<32, 64>(&level, &weight, 0, c.octets, &mut p, &mut a)
+                }
+            }
+            (p, a)
+        };
+        assert!(run(true) == run(false), "cin {cin}, cout {cout}");
+    }
+}
+
 #[test]
 fn every_supported_vector_unit_gives_the_plain_result() {
     for (cin, cout) in [(32, 64), (7, 32), (5, 3)] {
