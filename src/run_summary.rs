@@ -133,7 +133,7 @@ pub fn render(
     );
     let mut ckpt = learner;
     if let Some(b) = best {
-        ckpt = run_dir.join("checkpoints").join("best");
+        ckpt = types::config::train::best_policy_dir(run_dir);
         let _ = writeln!(
             s,
             "best policy:   {} (success {} on the evaluation seeds at {} env steps)",

@@ -17,6 +17,11 @@ use super::{check_range, join, ConfigError, Validate};
 /// The report of the best policy's evaluation, in [`TrainConfig::best_policy_dir`].
 pub const BEST_EVALUATION_FILE: &str = "evaluation.json";
 
+/// [`TrainConfig::best_policy_dir`] of the run in `run_dir`.
+pub fn best_policy_dir(run_dir: &std::path::Path) -> std::path::PathBuf {
+    run_dir.join("checkpoints").join("best")
+}
+
 /// Settings of the run as a whole.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -208,7 +213,7 @@ impl TrainConfig {
     /// `actor eval --checkpoint` reads the directory like a learner checkpoint) and its report
     /// [`BEST_EVALUATION_FILE`].
     pub fn best_policy_dir(&self) -> std::path::PathBuf {
-        self.run_dir().join("checkpoints").join("best")
+        best_policy_dir(&self.run_dir())
     }
 }
 
