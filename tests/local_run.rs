@@ -206,18 +206,24 @@ fn local_run_trains_evaluates_checkpoints_and_resumes() {
         best["at_timesteps"].as_u64().is_some_and(|at| at > 0),
         "{best}"
     );
-    let eval = Command::new(bin_dir.join("actor"))
-        .current_dir(&dir)
-        .args(["--config", "run.toml", "eval", "--checkpoint"])
-        .arg(run.join("checkpoints/best"))
-        .args(["--episodes", "1", "--json"])
-        .output()
-        .unwrap();
-    assert!(
-        eval.status.success(),
-        "{}",
-        String::from_utf8_lossy(&eval.stderr)
-    );
+    let eval = |extra: &[&str]| {
+        let out = Command::new(bin_dir.join("actor"))
+            .current_dir(&dir)
+            .args(["--config", "run.toml", "eval", "--checkpoint"])
+            .arg(run.join("checkpoints/best"))
+            .args(["--episodes", "2", "--json"])
+            .args(extra)
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success(), "{stderr}");
+        serde_json::from_slice::<serde_json::Value>(&out.stdout).unwrap()
+    };
+    assert_eq!(eval(&[])["deterministic"], true);
+    // Sampled actions (`--stochastic`) are seeded: the same seed, the same episodes.
+    let (a, b) = (eval(&["--stochastic"]), eval(&["--stochastic"]));
+    assert_eq!(a["deterministic"], false);
+    assert_eq!(a["mean_reward"], b["mean_reward"]);
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -77,7 +77,7 @@ enum Command {
         token_file: Option<PathBuf>,
     },
     /// Evaluate a policy export (or a learner checkpoint directory) over seeded episodes with
-    /// deterministic actions and the initial persistent penalty.
+    /// deterministic actions (the policy's mean) and the initial persistent penalty.
     Eval {
         #[arg(long, required_unless_present = "random")]
         checkpoint: Option<PathBuf>,
@@ -94,6 +94,10 @@ enum Command {
         episodes: u32,
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Actions sampled from the policy's distribution (seeded by `--seed`, no further
+        /// noise) instead of its mean: SB3's `evaluate_policy(deterministic=False)`.
+        #[arg(long, conflicts_with = "random")]
+        stochastic: bool,
         #[arg(long)]
         json: bool,
     },
@@ -251,6 +255,7 @@ fn main() -> anyhow::Result<()> {
             protocol,
             episodes,
             seed,
+            stochastic,
             json,
         } => {
             tch::set_num_threads(1);
@@ -265,10 +270,11 @@ fn main() -> anyhow::Result<()> {
             let start = Instant::now();
             let report = actor::evaluate::evaluate(&mut env, protocol, episodes, seed, |env, _| {
                 acting
-                    .act(env.observation(), true)
+                    .act(env.observation(), !stochastic)
                     .unwrap_or_else(|e| panic!("policy inference: {e:#}"))
             });
             let mut v = serde_json::to_value(&report)?;
+            v["deterministic"] = (!stochastic).into();
             v["wall_s"] = start.elapsed().as_secs_f64().into();
             print_report(&v, json)?;
         }

@@ -32,6 +32,8 @@ pub struct Agent {
     pub critic_target: Critics,
     /// TD3 only.
     pub actor_target: Option<(nn::VarStore, Actor)>,
+    /// The Polyak average of the policy (`learner.policy_average_tau > 0`): what is exported.
+    pub policy_average: Option<nn::VarStore>,
     /// log of the entropy coefficient, [1] (SAC, TQC).
     pub log_ent_coef: Tensor,
     pub actor_opt: Adam,
@@ -46,6 +48,7 @@ pub struct Agent {
     critic_params: Vec<Tensor>,
     critic_polyak: Vec<(Tensor, Tensor)>,
     actor_polyak: Vec<(Tensor, Tensor)>,
+    average_polyak: Vec<(Tensor, Tensor)>,
 }
 
 /// One gradient step's losses (scalar tensors, read only when a round is summarised).
@@ -152,7 +155,21 @@ impl Agent {
             Some((vs, _)) => pair_by_name(vs, |name| actor_vars.get(name))?,
             None => Vec::new(),
         };
-        for (source, target) in critic_polyak.iter().chain(&actor_polyak) {
+        // Made last: the variables it creates take no draws from the seeded initialisation
+        // that the other networks' weights come from.
+        let policy_average = (cfg.policy_average_tau > 0.0)
+            .then(|| -> Result<_> {
+                let vs = nn::VarStore::new(device);
+                Actor::new(&vs.root(), &meta)?;
+                Ok(vs)
+            })
+            .transpose()?;
+        let average_polyak = match &policy_average {
+            Some(vs) => pair_by_name(vs, |name| actor_vars.get(name))?,
+            None => Vec::new(),
+        };
+        let all_polyak = critic_polyak.iter().chain(&actor_polyak);
+        for (source, target) in all_polyak.chain(&average_polyak) {
             tch::no_grad(|| target.shallow_clone().copy_(source));
         }
 
@@ -192,6 +209,7 @@ impl Agent {
             critic_target_vs,
             critic_target,
             actor_target,
+            policy_average,
             log_ent_coef,
             actor_opt,
             critic_opt,
@@ -200,6 +218,7 @@ impl Agent {
             critic_params,
             critic_polyak,
             actor_polyak,
+            average_polyak,
         })
     }
 
@@ -281,6 +300,7 @@ impl Agent {
         crate::critics::set_requires_grad(&self.critic_params, true);
         if self.n_updates >= self.cfg.critic_warmup_steps {
             self.actor_opt.minimise(&loss);
+            polyak_update(&mut self.average_polyak, self.cfg.policy_average_tau);
         } else {
             self.actor_opt.discard_deferred();
         }
@@ -322,6 +342,9 @@ impl Agent {
                 dst.copy_(&src.to_device(self.device));
             }
             if let Some((vs, _)) = &mut self.actor_target {
+                vs.copy(&self.actor_vs)?;
+            }
+            if let Some(vs) = &mut self.policy_average {
                 vs.copy(&self.actor_vs)?;
             }
             Ok(())
@@ -371,9 +394,13 @@ impl Agent {
         })
     }
 
-    /// The policy export (actor + extractor, with metadata) that actors load.
+    /// The policy export (actor + extractor, with metadata) that actors load: the Polyak
+    /// average of the policy where there is one.
     pub fn export_policy(&self) -> Result<Vec<u8>> {
-        export_policy(&self.actor_vs, &self.meta)
+        export_policy(
+            self.policy_average.as_ref().unwrap_or(&self.actor_vs),
+            &self.meta,
+        )
     }
 }
 

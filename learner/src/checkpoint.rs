@@ -60,6 +60,9 @@ pub fn save(agent: &Agent, progress: &Progress, dir: &Path) -> Result<()> {
     if let Some((vs, _)) = &agent.actor_target {
         add("actor_target", vs);
     }
+    if let Some(vs) = &agent.policy_average {
+        add("policy_average", vs);
+    }
     named.push(("log_ent_coef".into(), agent.log_ent_coef.detach()));
     named.extend(agent.actor_opt.state_tensors("opt.actor"));
     named.extend(agent.critic_opt.state_tensors("opt.critic"));
@@ -114,6 +117,9 @@ pub fn load(dir: &Path, device: Device) -> Result<(Agent, Manifest)> {
     fill(&agent.critic_target_vs, "critic_target", &tensors)?;
     if let Some((vs, _)) = &agent.actor_target {
         fill(vs, "actor_target", &tensors)?;
+    }
+    if let Some(vs) = &agent.policy_average {
+        fill(vs, "policy_average", &tensors)?;
     }
     copy_into(
         &mut agent.log_ent_coef.shallow_clone(),

@@ -12,12 +12,18 @@ use crate::checkpoint;
 const OBS: usize = 6;
 
 fn small(algo: Algo, seed: u64) -> Agent {
+    small_averaged(algo, seed, 0.0)
+}
+
+/// [`small`] exporting the Polyak average of its policy (`learner.policy_average_tau`).
+fn small_averaged(algo: Algo, seed: u64, policy_average_tau: f64) -> Agent {
     let cfg = LearnerConfig {
         algo,
         seed,
         net_arch: vec![32, 32],
         batch_size: 16,
         total_timesteps: 1000,
+        policy_average_tau,
         ..Default::default()
     };
     Agent::new(cfg, ExtractorSpec::flat(OBS as i64), 5, Device::Cpu).unwrap()
@@ -48,6 +54,9 @@ fn state(a: &Agent) -> Vec<(String, Tensor)> {
     add("target", &a.critic_target_vs);
     if let Some((vs, _)) = &a.actor_target {
         add("actor_target", vs);
+    }
+    if let Some(vs) = &a.policy_average {
+        add("policy_average", vs);
     }
     out.push(("log_ent_coef".into(), a.log_ent_coef.detach()));
     out.extend(a.actor_opt.state_tensors("actor_opt"));
@@ -110,13 +119,18 @@ fn updates_change_networks_and_targets_slowly() {
 
 #[test]
 fn checkpoint_resume_gives_identical_next_updates() {
-    for algo in [Algo::Tqc, Algo::Sac, Algo::Td3] {
+    for (algo, average) in [
+        (Algo::Tqc, 0.0),
+        (Algo::Sac, 0.0),
+        (Algo::Td3, 0.0),
+        (Algo::Tqc, 0.1),
+    ] {
         let dir = std::env::temp_dir().join(format!(
-            "learner-ckpt-test-{}-{}",
+            "learner-ckpt-test-{}-{}-{average}",
             std::process::id(),
             algo.name()
         ));
-        let mut a = small(algo, 3);
+        let mut a = small_averaged(algo, 3, average);
         let mut buf_a = buffer();
         a.train(&mut buf_a, 3, 10).unwrap();
         let progress = checkpoint::Progress {
@@ -135,6 +149,46 @@ fn checkpoint_resume_gives_identical_next_updates() {
         assert_same(&a, &b);
         std::fs::remove_dir_all(&dir).unwrap();
     }
+}
+
+/// `learner.policy_average_tau`: the export is the Polyak average of the actor's weights,
+/// moved once per actor step, while the actor itself learns as without it.
+#[test]
+fn the_export_is_the_polyak_average_of_the_policy() {
+    use nets::policy::Policy;
+    let sorted = |vs: &nn::VarStore| {
+        let mut v: Vec<_> = vs.variables().into_iter().collect();
+        v.sort_by(|x, y| x.0.cmp(&y.0));
+        v.into_iter()
+            .map(|(n, t)| (n, t.copy()))
+            .collect::<Vec<_>>()
+    };
+    let exported = |a: &Agent| {
+        let p = Policy::from_safetensors(&a.export_policy().unwrap(), Device::Cpu).unwrap();
+        sorted(p.var_store())
+    };
+    let (mut a, mut plain) = (small_averaged(Algo::Tqc, 4, 0.25), small(Algo::Tqc, 4));
+    let mut average = sorted(&a.actor_vs);
+    assert_eq!(
+        exported(&a),
+        average,
+        "the average starts at the actor's weights"
+    );
+    let (mut buf, mut plain_buf) = (buffer(), buffer());
+    for _ in 0..3 {
+        a.train(&mut buf, 1, 0).unwrap();
+        plain.train(&mut plain_buf, 1, 0).unwrap();
+        for ((_, avg), (_, now)) in average.iter_mut().zip(sorted(&a.actor_vs)) {
+            *avg = avg.lerp(&now, 0.25);
+        }
+    }
+    let export = exported(&a);
+    for ((name, got), (_, want)) in export.iter().zip(&average) {
+        assert!(got.allclose(want, 1e-6, 1e-7, false), "`{name}`");
+    }
+    assert_ne!(export, sorted(&a.actor_vs), "the actor moved on");
+    assert_eq!(sorted(&a.actor_vs), sorted(&plain.actor_vs));
+    assert_eq!(exported(&plain), sorted(&plain.actor_vs));
 }
 
 #[test]

@@ -151,6 +151,11 @@ pub struct LearnerConfig {
     /// the entropy coefficient keep their values, so a warm-started policy is not moved by
     /// untrained critics (nor the coefficient driven by a policy that cannot respond). 0: none.
     pub critic_warmup_steps: u64,
+    /// Polyak averaging of the policy (Polyak & Juditsky 1992): after every actor step the
+    /// averaged weights move this fraction of the way to the actor's, and the averaged policy
+    /// is the one exported (what the actors run, evaluations score and checkpoints keep); the
+    /// actor's own weights go on learning. 0: the actor's own weights are exported.
+    pub policy_average_tau: f64,
     /// One feature extractor owned by the actor, critics get detached features (the reference);
     /// `false`: the critics own a second extractor trained by the critic loss.
     pub share_features_extractor: bool,
@@ -187,6 +192,7 @@ impl Default for LearnerConfig {
             teacher: None,
             init_policy: None,
             critic_warmup_steps: 0,
+            policy_average_tau: 0.0,
             ent_coef_auto: true,
             ent_coef_init: 1.0,
             target_entropy: None,
@@ -287,6 +293,13 @@ impl Validate for LearnerConfig {
         }
         check_range(prefix, "action_noise_std", self.action_noise_std, 0.0, 10.0)?;
         check_range(prefix, "bc_coef", self.bc_coef, 0.0, 1e3)?;
+        check_range(
+            prefix,
+            "policy_average_tau",
+            self.policy_average_tau,
+            0.0,
+            1.0,
+        )?;
         check_range(prefix, "ent_coef_init", self.ent_coef_init, 1e-12, 1e6)?;
         if let Some(t) = self.target_entropy {
             check_range(prefix, "target_entropy", t, -1e6, 1e6)?;
@@ -347,6 +360,8 @@ mod tests {
         let e =
             from_toml::<LearnerConfig>("algo = \"sac\"\nteacher = \"t.safetensors\"").unwrap_err();
         assert!(e.to_string().contains("`teacher`"), "{e}");
+        let e = from_toml::<LearnerConfig>("policy_average_tau = 1.5").unwrap_err();
+        assert!(e.to_string().contains("`policy_average_tau` = 1.5"), "{e}");
         let e = LearnerConfig::default().validate("learner").map(|_| ());
         assert!(e.is_ok());
         let bad = LearnerConfig {
