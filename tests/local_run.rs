@@ -1,7 +1,7 @@
 //! The whole system on one host: `lunar-grasp train` starts replay, learner, two actors and
 //! the evaluator over iceoryx2; training status over gRPC must show env and gradient steps
 //! advancing and both actors; the run ends with checkpoints, metrics, an evaluation and the
-//! best evaluation's policy; a SIGTERM'd run resumes with the learner's counters intact.
+//! best evaluation's policy and every evaluated one; a SIGTERM'd run resumes with the learner's counters intact.
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command};
@@ -16,6 +16,7 @@ eval_every = 300
 eval_episodes = 2
 eval_protocol = "final"
 save_best = true
+save_evaluated = true
 checkpoint_every = 20
 log_every = 100
 
@@ -219,11 +220,31 @@ fn local_run_trains_evaluates_checkpoints_and_resumes() {
         assert!(out.status.success(), "{stderr}");
         serde_json::from_slice::<serde_json::Value>(&out.stdout).unwrap()
     };
-    assert_eq!(eval(&[])["deterministic"], true);
+    let deterministic = eval(&[]);
+    assert_eq!(deterministic["deterministic"], true);
+    let steps_by_stage = deterministic["actions_by_stage"].as_array().unwrap().iter();
+    let steps: u64 = steps_by_stage
+        .map(|s| s[1]["steps"].as_u64().unwrap())
+        .sum();
+    assert!(steps >= 2, "every step is summarised: {deterministic}");
     // Sampled actions (`--stochastic`) are seeded: the same seed, the same episodes.
     let (a, b) = (eval(&["--stochastic"]), eval(&["--stochastic"]));
     assert_eq!(a["deterministic"], false);
     assert_eq!(a["mean_reward"], b["mean_reward"]);
+    // Every evaluated export is kept (`run.save_evaluated`), the best one among them.
+    let evaluated: Vec<PathBuf> = std::fs::read_dir(run.join("checkpoints/evaluated"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    let at = |dir: &Path| {
+        let text = std::fs::read_to_string(dir.join("evaluation.json")).unwrap();
+        serde_json::from_str::<serde_json::Value>(&text).unwrap()["at_timesteps"].clone()
+    };
+    assert!(!evaluated.is_empty());
+    assert!(
+        evaluated.iter().any(|d| at(d) == best["at_timesteps"]),
+        "{evaluated:?}"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -5,6 +5,7 @@
 //! `evaluation.json` (its report, environment steps and policy version). The selection
 //! uses the evaluator's seeds (`run.eval_seed..`), so a test on other seeds (`actor eval --seed
 //! 7000000`) stays unbiased. A resumed run competes against the best kept so far.
+//! `run.save_evaluated` keeps every evaluated export the same way, one directory each.
 
 use std::path::PathBuf;
 
@@ -57,21 +58,32 @@ impl BestPolicy {
         if self.best.is_some_and(|b| score <= b) {
             return Ok(false);
         }
-        std::fs::create_dir_all(&self.dir)
-            .with_context(|| format!("creating {}", self.dir.display()))?;
-        let mut v = serde_json::to_value(report)?;
-        (v["at_timesteps"], v["policy_version"]) = (at.into(), weights.version.into());
-        self.write(POLICY_FILE, &weights.safetensors)?;
-        self.write(EVALUATION_FILE, format!("{v:#}\n").as_bytes())?;
+        write_evaluated(&self.dir, report, at, weights)?;
         self.best = Some(score);
         Ok(true)
     }
+}
 
-    fn write(&self, name: &str, bytes: &[u8]) -> Result<()> {
-        let (tmp, file) = (self.dir.join(format!("{name}.tmp")), self.dir.join(name));
+/// Writes `weights` and `report` (their evaluation at `at` environment steps) into `dir` as
+/// `actor eval --checkpoint DIR` reads it, each file written whole, then renamed into place.
+/// Also what `run.save_evaluated` keeps of every evaluation, in
+/// [`evaluated_policy_dir`](types::config::train::TrainConfig::evaluated_policy_dir).
+pub fn write_evaluated(
+    dir: &std::path::Path,
+    report: &EvalReport,
+    at: u64,
+    weights: &PolicyWeights,
+) -> Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let mut v = serde_json::to_value(report)?;
+    (v["at_timesteps"], v["policy_version"]) = (at.into(), weights.version.into());
+    let write = |name: &str, bytes: &[u8]| {
+        let (tmp, file) = (dir.join(format!("{name}.tmp")), dir.join(name));
         std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
         std::fs::rename(&tmp, &file).with_context(|| format!("renaming to {}", file.display()))
-    }
+    };
+    write(POLICY_FILE, &weights.safetensors)?;
+    write(EVALUATION_FILE, format!("{v:#}\n").as_bytes())
 }
 
 #[cfg(test)]

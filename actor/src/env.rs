@@ -368,15 +368,9 @@ impl GraspEnv {
         (p, (action[4] * a.yaw_scale) as f64)
     }
 
-    /// Applies an action in Box[-1, 1]^5 (values outside are clipped, NaN reads as 0).
+    /// Applies an action in Box[-1, 1]^5 ([`clip_action`]).
     pub fn step(&mut self, action: [f32; ACTION_DIM]) -> StepResult {
-        let action = action.map(|v| {
-            if v.is_finite() {
-                v.clamp(-1.0, 1.0)
-            } else {
-                0.0
-            }
-        });
+        let action = clip_action(action);
         if self.done {
             tracing::warn!("step after the episode ended; call reset");
             return StepResult {
@@ -496,6 +490,17 @@ impl GraspEnv {
             })
             .collect()
     }
+}
+
+/// An action as the environment applies it: clipped to [-1, 1], a non-finite value read as 0.
+pub fn clip_action(action: [f32; ACTION_DIM]) -> [f32; ACTION_DIM] {
+    action.map(|v| {
+        if v.is_finite() {
+            v.clamp(-1.0, 1.0)
+        } else {
+            0.0
+        }
+    })
 }
 
 /// The shipped perception network (`configs/weights`), for tests of `estimated_state`.

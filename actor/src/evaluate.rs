@@ -9,7 +9,7 @@ use types::obs::{Stages, ACTION_DIM, OBJECT_STATE_DIM, PROPRIO_DIM};
 use types::stats::percentile;
 
 use crate::curriculum::EvalProtocol;
-use crate::env::GraspEnv;
+use crate::env::{clip_action, GraspEnv};
 
 /// An estimate with its 95% confidence interval.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
@@ -74,9 +74,55 @@ pub struct EvalReport {
     pub mean_reward: Estimate,
     pub mean_ep_length: f64,
     pub stage_rates: StageEstimates,
+    /// What the policy did, by the stages its episode had reached when it acted.
+    pub actions_by_stage: Vec<(String, ActionSummary)>,
     /// The perception's errors (`observation = "estimated_state"` only).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub perception: Option<PerceptionErrors>,
+}
+
+/// The actions of a set of steps (after clipping to [-1, 1]; component 0 is the gripper,
+/// closing below 0, then the TCP translation x, y, z and the yaw turn).
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct ActionSummary {
+    pub steps: u64,
+    /// Mean of each component.
+    pub mean: [f64; ACTION_DIM],
+    /// Share of steps with each component beyond 0.99 in magnitude (at the tanh bound).
+    pub saturated: [f64; ACTION_DIM],
+    /// Share of steps commanding the gripper closed.
+    pub gripper_closed: f64,
+}
+
+impl ActionSummary {
+    /// The actions of the steps taken after reaching 0 (`none`) .. 4 (`lift`) stages in order.
+    fn by_stage(actions: &[(usize, [f32; ACTION_DIM])]) -> Vec<(String, Self)> {
+        let names = ["none", "reach", "touch", "grasp", "lift"];
+        let mut sums = vec![Self::default(); names.len()];
+        for &(stage, a) in actions {
+            let s = &mut sums[stage];
+            s.steps += 1;
+            for (k, &v) in a.iter().enumerate() {
+                s.mean[k] += v as f64;
+                s.saturated[k] += (v.abs() > 0.99) as u8 as f64;
+            }
+            s.gripper_closed += (a[0] < 0.0) as u8 as f64;
+        }
+        names
+            .iter()
+            .zip(sums)
+            .filter(|(_, s)| s.steps > 0)
+            .map(|(name, mut s)| {
+                let n = s.steps as f64;
+                s.mean
+                    .iter_mut()
+                    .chain(&mut s.saturated)
+                    .for_each(|v| *v /= n);
+                s.gripper_closed /= n;
+                (name.to_string(), s)
+            })
+            .collect()
+    }
 }
 
 /// Errors of the perception's estimate (the newest frame's) against the true state of the
@@ -204,15 +250,20 @@ pub fn evaluate(
     let (mut returns, mut lengths) = (Vec::new(), 0u64);
     let (mut stage_counts, mut successes) = ([0u32; 4], 0u32);
     let mut frame_errors = Vec::new();
+    let mut actions = Vec::new();
     for e in 0..episodes {
         env.reset(Some(seed + e as u64));
         let mut ret = 0.0;
         let mut first = true;
         let mut episode_errors: Vec<FrameError> =
             FrameError::of(env, Stages(0)).into_iter().collect();
+        let mut stages = Stages(0);
         loop {
-            let r = env.step(policy(env, first));
+            let action = clip_action(policy(env, first));
+            actions.push((stages.count(), action));
+            let r = env.step(action);
             first = false;
+            stages = r.info.stages;
             ret += r.reward as f64;
             episode_errors.extend(FrameError::of(env, r.info.stages));
             if r.terminated || r.truncated {
@@ -245,6 +296,7 @@ pub fn evaluate(
             grasp: rate(2),
             lift: rate(3),
         },
+        actions_by_stage: ActionSummary::by_stage(&actions),
         perception: PerceptionErrors::of(&frame_errors),
     }
 }
@@ -328,6 +380,30 @@ mod tests {
         assert_eq!(frames(&p.by_rocks), 8);
         // Idle episodes fail: every frame is a failed episode's.
         assert_eq!(frames(&p.failed_by_stage), 8);
+    }
+
+    #[test]
+    fn actions_are_summarised_by_the_stage_reached() {
+        let a = |g: f32, z: f32| [g, 0.0, 0.0, z, 0.0];
+        let steps = [
+            (0, a(1.0, -1.0)),
+            (0, a(0.5, 0.0)),
+            (2, a(-1.0, 0.995)),
+            (2, a(-0.2, 0.5)),
+        ];
+        let by = ActionSummary::by_stage(&steps);
+        let names: Vec<&str> = by.iter().map(|(n, _)| n.as_str()).collect();
+        assert_eq!(names, ["none", "touch"]);
+        let (none, touch) = (&by[0].1, &by[1].1);
+        assert_eq!((none.steps, none.mean[0], none.mean[3]), (2, 0.75, -0.5));
+        assert_eq!(
+            (none.saturated[0], none.saturated[3], none.gripper_closed),
+            (0.5, 0.5, 0.0)
+        );
+        assert_eq!(
+            (touch.gripper_closed, touch.saturated[0], touch.saturated[3]),
+            (1.0, 0.5, 0.5)
+        );
     }
 
     #[test]

@@ -172,6 +172,34 @@ impl Demonstrations {
     }
 }
 
+/// Mean-action episodes: a `run.mean_action_fraction` of the policy's episodes, drawn from a
+/// seeded stream, act with its mean action plus Gaussian noise (TD3's exploration), so replay
+/// holds the states the deterministic policy visits as well as those of the sampled one.
+struct MeanActionEpisodes {
+    fraction: f64,
+    rng: ChaCha8Rng,
+    noise: Normal<f32>,
+}
+
+impl MeanActionEpisodes {
+    fn new(cfg: &TrainConfig, seed: u64) -> Self {
+        Self {
+            fraction: cfg.run.mean_action_fraction,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            noise: Normal::new(0.0, cfg.run.mean_action_noise_std as f32).expect("validated std"),
+        }
+    }
+
+    /// Whether the policy episode starting now acts with the mean action.
+    fn start_episode(&mut self) -> bool {
+        self.fraction > 0.0 && self.rng.random_bool(self.fraction)
+    }
+
+    fn perturb(&mut self, mean_action: [f32; ACTION_DIM]) -> [f32; ACTION_DIM] {
+        mean_action.map(|a| (a + self.noise.sample(&mut self.rng)).clamp(-1.0, 1.0))
+    }
+}
+
 /// Runs actor `actor_id` until `stop` is set (SIGTERM) or `max_steps` env steps are done.
 pub fn run(
     cfg: &TrainConfig,
@@ -194,6 +222,7 @@ pub fn run(
         conn.with_backoff("the weights stream", deadline, || conn.weights(actor_id))?;
     let mut policy = ActingPolicy::new(seed ^ 0xac70, cfg.learner.action_noise_std);
     let mut demos = Demonstrations::new(cfg, seed ^ 0xde70);
+    let mut mean_episodes = MeanActionEpisodes::new(cfg, seed ^ 0x3ea7);
     let (mut steps, mut episode) = (0u64, 0u64);
     let started = Instant::now();
     let mut obs = env.reset(None);
@@ -231,10 +260,14 @@ pub fn run(
         let episode_id = ((actor_id as u64) << 40) | episode;
         let mut ret = 0.0f64;
         let demo = demos.start_episode();
+        let mean_action = !demo && mean_episodes.start_episode();
         for step in 0.. {
-            let action = match demo {
-                true => demos.act(&env),
-                false => policy.act(&obs, false)?,
+            let action = if demo {
+                demos.act(&env)
+            } else if mean_action {
+                mean_episodes.perturb(policy.act(&obs, true)?)
+            } else {
+                policy.act(&obs, false)?
             };
             let r = env.step(action);
             ret += r.reward as f64;
@@ -276,6 +309,7 @@ pub fn run(
                     success = r.info.success,
                     stages = r.info.stages.count(),
                     demo,
+                    mean_action,
                     fps = steps as f64 / started.elapsed().as_secs_f64(),
                     "episode"
                 );
@@ -307,7 +341,7 @@ pub fn run(
 /// evaluated once, under [`EvalProtocol::Final`] instead: that evaluation is the run's last
 /// `eval/` row and is also written to `<run dir>/final_eval.json`. With `run.eval_protocol =
 /// "final"` every evaluation is on the full task, and `run.save_best` keeps the best one's
-/// weights ([`BestPolicy`]).
+/// weights ([`BestPolicy`]); `run.save_evaluated` keeps every evaluated one.
 pub fn evaluate_loop(
     cfg: &TrainConfig,
     conn: &Connection,
@@ -403,6 +437,12 @@ pub fn evaluate_loop(
                 Err(e) => tracing::warn!("keeping the best policy: {e:#}"),
             }
         }
+        if cfg.run.save_evaluated {
+            let dir = cfg.evaluated_policy_dir(at);
+            if let Err(e) = crate::best::write_evaluated(&dir, &report, at, w) {
+                tracing::warn!("keeping the evaluated policy: {e:#}");
+            }
+        }
         if protocol == EvalProtocol::Final && is_final(w) {
             let mut v = serde_json::to_value(&report)?;
             (v["at_timesteps"], v["policy_version"]) = (at.into(), w.version.into());
@@ -437,4 +477,48 @@ pub fn evaluate_loop(
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn episodes(fraction: f64, noise_std: f64, seed: u64) -> MeanActionEpisodes {
+        let mut cfg = TrainConfig::default();
+        (cfg.run.mean_action_fraction, cfg.run.mean_action_noise_std) = (fraction, noise_std);
+        MeanActionEpisodes::new(&cfg, seed)
+    }
+
+    #[test]
+    fn mean_action_episodes_are_the_configured_seeded_fraction() {
+        let draws =
+            |e: &mut MeanActionEpisodes| (0..1000).map(|_| e.start_episode()).collect::<Vec<_>>();
+        assert!(
+            draws(&mut episodes(0.0, 0.1, 1)).iter().all(|m| !m),
+            "0: none"
+        );
+        let half = draws(&mut episodes(0.5, 0.1, 1));
+        let n = half.iter().filter(|m| **m).count();
+        assert!((430..570).contains(&n), "{n} of 1000");
+        assert_eq!(half, draws(&mut episodes(0.5, 0.1, 1)), "seeded");
+        assert_ne!(half, draws(&mut episodes(0.5, 0.1, 2)));
+    }
+
+    #[test]
+    fn the_mean_action_is_perturbed_within_the_action_box() {
+        let mean = [1.0, -1.0, 0.0, 0.5, -0.25];
+        assert_eq!(
+            episodes(1.0, 0.0, 3).perturb(mean),
+            mean,
+            "no noise: the mean"
+        );
+        let mut e = episodes(1.0, 0.1, 3);
+        let perturbed: Vec<_> = (0..200).map(|_| e.perturb(mean)).collect();
+        assert!(perturbed.iter().flatten().all(|a| (-1.0..=1.0).contains(a)));
+        let spread = perturbed.iter().map(|p| (p[2] as f64).powi(2)).sum::<f64>() / 200.0;
+        assert!(
+            (0.005..0.02).contains(&spread),
+            "variance {spread} of N(0, 0.1^2)"
+        );
+    }
 }

@@ -291,12 +291,20 @@ impl Agent {
     }
 
     /// One Adam step of the actor on `loss`; `critic_forward` builds the loss with the critics
-    /// frozen, so no critic weight gradients are computed.
+    /// frozen, so no critic weight gradients are computed. With the policy's `features` (SAC,
+    /// TQC), [`Self::policy_regularization`] is added to it.
     /// During the first `critic_warmup_steps` gradient steps the loss is only computed (and
     /// logged): the policy keeps its weights.
-    pub(crate) fn actor_step(&mut self, loss: impl FnOnce(&Self) -> Tensor) -> Tensor {
+    pub(crate) fn actor_step(
+        &mut self,
+        features: Option<&Tensor>,
+        loss: impl FnOnce(&Self) -> Tensor,
+    ) -> Tensor {
         crate::critics::set_requires_grad(&self.critic_params, false);
-        let loss = loss(self);
+        let mut loss = loss(self);
+        if let Some(penalty) = features.and_then(|f| self.policy_regularization(f)) {
+            loss += penalty;
+        }
         crate::critics::set_requires_grad(&self.critic_params, true);
         if self.n_updates >= self.cfg.critic_warmup_steps {
             self.actor_opt.minimise(&loss);
@@ -394,6 +402,39 @@ impl Agent {
         })
     }
 
+    /// The first SAC implementations' penalty on the policy's distribution at `features`
+    /// (`learner.policy_mean_reg * mean(mu^2) + learner.policy_std_reg * mean(log_std^2)`,
+    /// differentiable), for the actor loss; `None` when both weights are 0.
+    pub(crate) fn policy_regularization(&self, features: &Tensor) -> Option<Tensor> {
+        let (mean_reg, std_reg) = (self.cfg.policy_mean_reg, self.cfg.policy_std_reg);
+        if mean_reg == 0.0 && std_reg == 0.0 {
+            return None;
+        }
+        let (mean, log_std) = self.actor.mean_log_std(features);
+        let penalty = mean.square().mean(Kind::Float) * mean_reg;
+        Some(match log_std {
+            Some(log_std) => penalty + log_std.square().mean(Kind::Float) * std_reg,
+            None => penalty,
+        })
+    }
+
+    /// `train/*` diagnostics of the policy's distribution at a batch's `features`, given the
+    /// `actions` and `log_prob` sampled there ([`policy_diagnostics`]).
+    pub(crate) fn policy_diagnostics(
+        &self,
+        features: &Tensor,
+        actions: &Tensor,
+        log_prob: &Tensor,
+    ) -> Vec<(&'static str, Tensor)> {
+        tch::no_grad(|| {
+            let (mean, log_std) = self.actor.mean_log_std(&features.detach());
+            match log_std {
+                Some(log_std) => policy_diagnostics(&mean, &log_std, actions, log_prob),
+                None => Vec::new(),
+            }
+        })
+    }
+
     /// The policy export (actor + extractor, with metadata) that actors load: the Polyak
     /// average of the policy where there is one.
     pub fn export_policy(&self) -> Result<Vec<u8>> {
@@ -403,6 +444,29 @@ impl Agent {
         )
     }
 }
+
+/// Where a squashed-Gaussian policy stands: `train/std` (the mean of `exp(log_std)`, SB3's
+/// name), `train/entropy` (`-mean log_prob`, the estimate the entropy coefficient steers
+/// towards `-action_dim`), and the shares of action components within 0.01 of the tanh bounds,
+/// where the squashing's gradient has all but vanished: of the sampled actions
+/// (`train/action_saturation`) and of the mean action `tanh(mean)` (`train/mean_action_saturation`).
+pub fn policy_diagnostics(
+    mean: &Tensor,
+    log_std: &Tensor,
+    actions: &Tensor,
+    log_prob: &Tensor,
+) -> Vec<(&'static str, Tensor)> {
+    let at_bound = |a: &Tensor| a.abs().gt(SATURATED).to_kind(Kind::Float).mean(Kind::Float);
+    vec![
+        ("train/std", log_std.exp().mean(Kind::Float)),
+        ("train/entropy", -log_prob.mean(Kind::Float)),
+        ("train/action_saturation", at_bound(actions)),
+        ("train/mean_action_saturation", at_bound(&mean.tanh())),
+    ]
+}
+
+/// An action component beyond this magnitude counts as saturated (there tanh' < 0.02).
+const SATURATED: f64 = 0.99;
 
 /// For each variable of `target`, the source that `source_of` names: `(source, target)` pairs.
 fn pair_by_name<'a>(

@@ -8,6 +8,7 @@ use crate::batch::Batch;
 
 pub fn update(agent: &mut Agent, batch: &Batch) -> StepStats {
     let (features, actions_pi, log_prob) = agent.sample_policy(&batch.obs);
+    let diagnostics = agent.policy_diagnostics(&features, &actions_pi, &log_prob);
     let (ent_coef, ent_coef_loss) = agent.entropy_step(&log_prob);
 
     let target = tch::no_grad(|| {
@@ -33,7 +34,7 @@ pub fn update(agent: &mut Agent, batch: &Batch) -> StepStats {
     agent.critic_step(&critic_loss);
 
     let critic_features = tch::no_grad(|| agent.critic.features(&batch.obs, &features));
-    let actor_loss = agent.actor_step(|a| {
+    let actor_loss = agent.actor_step(Some(&features), |a| {
         let q_pi = a
             .critic
             .forward(&critic_features, &actions_pi)
@@ -42,7 +43,9 @@ pub fn update(agent: &mut Agent, batch: &Batch) -> StepStats {
         (&ent_coef * &log_prob - min_q_pi).mean(Kind::Float)
     });
 
-    agent.finish_entropy_step(critic_loss, actor_loss, ent_coef, ent_coef_loss)
+    let mut stats = agent.finish_entropy_step(critic_loss, actor_loss, ent_coef, ent_coef_loss);
+    stats.diagnostics = diagnostics;
+    stats
 }
 
 /// `sum_i mse(current[:, i], target)` for `current` [B, n_critics] and `target` [B, 1].

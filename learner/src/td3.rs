@@ -46,7 +46,7 @@ pub fn update(agent: &mut Agent, batch: &Batch) -> StepStats {
     let mut actor_loss = None;
     #[allow(clippy::manual_is_multiple_of)] // is_multiple_of needs Rust 1.87 (MSRV 1.86)
     if agent.n_updates % cfg.policy_delay as u64 == 0 {
-        let loss = agent.actor_step(|a| {
+        let loss = agent.actor_step(None, |a| {
             let features = a.actor.features(&batch.obs);
             let critic_features = tch::no_grad(|| a.critic.features(&batch.obs, &features));
             let actions = a.actor.deterministic(&features);

@@ -17,6 +17,8 @@ pub fn update(agent: &mut Agent, batch: &Batch) -> StepStats {
     //    actor's encoding of the frames of s, which s' shares.
     let ((features, actions_pi, log_prob), encoded) = agent.sample_policy_keeping(&batch.obs);
 
+    let mut diagnostics = agent.policy_diagnostics(&features, &actions_pi, &log_prob);
+
     // 2. Entropy coefficient, read before its update.
     let (ent_coef, ent_coef_loss) = agent.entropy_step(&log_prob);
 
@@ -43,11 +45,11 @@ pub fn update(agent: &mut Agent, batch: &Batch) -> StepStats {
     // 5. Actor step on the mean of all atoms of the updated critics (no truncation), plus
     //    the Q-filtered behaviour cloning of demonstrations when `bc_coef > 0`; with a
     //    teacher, the cloning of its actions on every state (kickstarting), or with
-    //    `bc_coef = 0` DAgger's imitation of them instead of the RL objective.
+    //    `bc_coef = 0` DAgger's imitation of them instead of the RL objective (and the
+    //    `policy_mean_reg` / `policy_std_reg` penalties where set, see `Agent::actor_step`).
     let critic_features = tch::no_grad(|| agent.critic.features(&batch.obs, &features));
     let bc_coef = agent.cfg.bc_coef;
-    let mut diagnostics: Vec<(&'static str, Tensor)> = Vec::new();
-    let actor_loss = agent.actor_step(|a| {
+    let actor_loss = agent.actor_step(Some(&features), |a| {
         let q = |actions: &Tensor| {
             a.critic
                 .forward(&critic_features, actions)

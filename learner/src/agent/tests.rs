@@ -582,3 +582,77 @@ fn octree_update_with_the_pooled_conv_backward_matches_autograd() {
     // conv_d4 and conv_d3 of the actor's and the critics' extractors, and their Adam moments.
     assert_eq!(convs, 12);
 }
+
+#[test]
+fn policy_diagnostics_on_hand_computed_values() {
+    let t = |v: &[f32]| Tensor::from_slice(v).view([2, 2]);
+    // Means 0, 3 (tanh 0.995: saturated), -0.5, 2.0 (tanh 0.964: not); stds e^-1, e^0, e^1, e^0.
+    let mean = t(&[0.0, 3.0, -0.5, 2.0]);
+    let log_std = t(&[-1.0, 0.0, 1.0, 0.0]);
+    let actions = t(&[0.995, -1.0, 0.2, 0.98]);
+    let log_prob = Tensor::from_slice(&[-1.5f32, 0.5]).view([2, 1]);
+    let got: Vec<(&str, f64)> =
+        crate::agent::policy_diagnostics(&mean, &log_std, &actions, &log_prob)
+            .into_iter()
+            .map(|(name, v)| (name, v.double_value(&[])))
+            .collect();
+    let std = ((-1f64).exp() + 1.0 + 1f64.exp() + 1.0) / 4.0;
+    let want = [
+        ("train/std", std),
+        ("train/entropy", 0.5),
+        ("train/action_saturation", 0.5),
+        ("train/mean_action_saturation", 0.25),
+    ];
+    assert_eq!(got.len(), want.len());
+    for ((name, v), (want_name, w)) in got.iter().zip(want) {
+        assert_eq!(*name, want_name);
+        assert!((v - w).abs() < 1e-6, "{name}: {v} != {w}");
+    }
+}
+
+#[test]
+fn tqc_and_sac_report_the_policy_diagnostics() {
+    for algo in [Algo::Tqc, Algo::Sac] {
+        let stats = small(algo, 3).train(&mut buffer(), 2, 100).unwrap();
+        let value = |name: &str| {
+            let found = stats.diagnostics.iter().find(|d| d.0 == name);
+            found.unwrap_or_else(|| panic!("{algo:?}: no {name}")).1
+        };
+        // A fresh policy: std near 1 (log-std head near 0), no mean at the bounds.
+        assert!((0.3..3.0).contains(&value("train/std")), "{algo:?}");
+        assert_eq!(value("train/mean_action_saturation"), 0.0, "{algo:?}");
+        assert!(
+            (0.0..1.0).contains(&value("train/action_saturation")),
+            "{algo:?}"
+        );
+        assert!(value("train/entropy").is_finite(), "{algo:?}");
+    }
+}
+
+/// The first SAC implementations' penalty on the policy's means and log-stds: with a large weight, a few
+/// updates pull both towards 0 further than the plain update does.
+#[test]
+fn the_policy_regularization_pulls_means_and_log_stds_to_zero() {
+    let obs = Tensor::randn([64, OBS as i64], (tch::Kind::Float, Device::Cpu)) * 3.0;
+    let spread = |reg: f64| {
+        let mut agent = small(Algo::Tqc, 4);
+        (agent.cfg.policy_mean_reg, agent.cfg.policy_std_reg) = (reg, reg);
+        agent.cfg.learning_rate = 3e-3;
+        agent.train(&mut buffer(), 200, 100).unwrap();
+        let features = agent
+            .actor
+            .features(&nets::extractor::ObsBatch::flat(obs.shallow_clone()));
+        let (mean, log_std) = agent.actor.mean_log_std(&features);
+        let rms = |t: &Tensor| t.square().mean(tch::Kind::Float).sqrt().double_value(&[]);
+        (rms(&mean), rms(&log_std.unwrap()))
+    };
+    let (plain, regularized) = (spread(0.0), spread(100.0));
+    assert!(
+        regularized.0 < 0.5 * plain.0,
+        "means: {regularized:?} vs {plain:?}"
+    );
+    assert!(
+        regularized.1 < 0.5 * plain.1,
+        "log-stds: {regularized:?} vs {plain:?}"
+    );
+}

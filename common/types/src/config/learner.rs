@@ -156,6 +156,13 @@ pub struct LearnerConfig {
     /// is the one exported (what the actors run, evaluations score and checkpoints keep); the
     /// actor's own weights go on learning. 0: the actor's own weights are exported.
     pub policy_average_tau: f64,
+    /// Weight of the penalty `mean(mu^2)` on the policy's pre-squash means in the actor loss
+    /// (the first SAC implementations': rlkit's `policy_mean_reg_weight` = 1e-3, Haarnoja et
+    /// al. 2018's code 0.5e-3): keeps the means off tanh's flat tails. 0: none (SB3).
+    pub policy_mean_reg: f64,
+    /// Weight of the penalty `mean(log_std^2)` on the policy's log-stds in the actor loss
+    /// (rlkit's `policy_std_reg_weight` = 1e-3). 0: none.
+    pub policy_std_reg: f64,
     /// One feature extractor owned by the actor, critics get detached features (the reference);
     /// `false`: the critics own a second extractor trained by the critic loss.
     pub share_features_extractor: bool,
@@ -193,6 +200,8 @@ impl Default for LearnerConfig {
             init_policy: None,
             critic_warmup_steps: 0,
             policy_average_tau: 0.0,
+            policy_mean_reg: 0.0,
+            policy_std_reg: 0.0,
             ent_coef_auto: true,
             ent_coef_init: 1.0,
             target_entropy: None,
@@ -300,6 +309,15 @@ impl Validate for LearnerConfig {
             0.0,
             1.0,
         )?;
+        check_range(prefix, "policy_mean_reg", self.policy_mean_reg, 0.0, 1e3)?;
+        check_range(prefix, "policy_std_reg", self.policy_std_reg, 0.0, 1e3)?;
+        if self.algo == Algo::Td3 && self.policy_mean_reg + self.policy_std_reg > 0.0 {
+            return Err(ConfigError::invalid(
+                join(prefix, "policy_mean_reg"),
+                self.policy_mean_reg,
+                "penalises the squashed-Gaussian policy of SAC and TQC only",
+            ));
+        }
         check_range(prefix, "ent_coef_init", self.ent_coef_init, 1e-12, 1e6)?;
         if let Some(t) = self.target_entropy {
             check_range(prefix, "target_entropy", t, -1e6, 1e6)?;
@@ -360,6 +378,10 @@ mod tests {
         let e =
             from_toml::<LearnerConfig>("algo = \"sac\"\nteacher = \"t.safetensors\"").unwrap_err();
         assert!(e.to_string().contains("`teacher`"), "{e}");
+        let e = from_toml::<LearnerConfig>("algo = \"td3\"\npolicy_mean_reg = 0.1").unwrap_err();
+        assert!(e.to_string().contains("`policy_mean_reg`"), "{e}");
+        let e = from_toml::<LearnerConfig>("policy_std_reg = -1").unwrap_err();
+        assert!(e.to_string().contains("`policy_std_reg`"), "{e}");
         let e = from_toml::<LearnerConfig>("policy_average_tau = 1.5").unwrap_err();
         assert!(e.to_string().contains("`policy_average_tau` = 1.5"), "{e}");
         let e = LearnerConfig::default().validate("learner").map(|_| ());

@@ -46,6 +46,10 @@ pub struct RunConfig {
     /// `<run dir>/checkpoints/best` (SB3's `EvalCallback(best_model_save_path=...)`).
     /// Needs `eval_protocol = "final"`: a score on a lower lift height is not the task's.
     pub save_best: bool,
+    /// Keep every evaluated export and its report in `<run dir>/checkpoints/evaluated/<env
+    /// steps>/` (SB3's `CheckpointCallback`, at the evaluations), so any evaluation's policy can
+    /// be loaded again (`actor eval --checkpoint`).
+    pub save_evaluated: bool,
     /// Learner checkpoint every this many gradient steps (and on SIGTERM).
     pub checkpoint_every: u64,
     /// Log `rollout/*` and `train/*` metrics every this many environment steps.
@@ -56,6 +60,13 @@ pub struct RunConfig {
     pub demo_fraction: f64,
     /// Std of the Gaussian noise on the oracle's actions in demonstrations (action units).
     pub demo_action_noise_std: f64,
+    /// The fraction of each actor's policy episodes (those not demonstrations) that act with
+    /// the policy's mean action plus Gaussian noise of `mean_action_noise_std` (TD3's
+    /// exploration) instead of sampling it, so replay holds the states the deterministic
+    /// policy, the one evaluated and deployed, visits. 0 (SB3): every episode samples.
+    pub mean_action_fraction: f64,
+    /// Std of that noise (action units; TD3's default 0.1).
+    pub mean_action_noise_std: f64,
 }
 
 impl Default for RunConfig {
@@ -70,10 +81,13 @@ impl Default for RunConfig {
             eval_seed: 1_000_000,
             eval_protocol: EvalProtocol::Periodic,
             save_best: false,
+            save_evaluated: false,
             checkpoint_every: 5_000,
             log_every: 1_000,
             demo_fraction: 0.0,
             demo_action_noise_std: 0.03,
+            mean_action_fraction: 0.0,
+            mean_action_noise_std: 0.1,
         }
     }
 }
@@ -107,6 +121,20 @@ impl Validate for RunConfig {
             prefix,
             "demo_action_noise_std",
             self.demo_action_noise_std,
+            0.0,
+            2.0,
+        )?;
+        check_range(
+            prefix,
+            "mean_action_fraction",
+            self.mean_action_fraction,
+            0.0,
+            1.0,
+        )?;
+        check_range(
+            prefix,
+            "mean_action_noise_std",
+            self.mean_action_noise_std,
             0.0,
             2.0,
         )?;
@@ -214,6 +242,13 @@ impl TrainConfig {
     /// [`BEST_EVALUATION_FILE`].
     pub fn best_policy_dir(&self) -> std::path::PathBuf {
         best_policy_dir(&self.run_dir())
+    }
+
+    /// Where `run.save_evaluated` keeps the export evaluated at `at` environment steps (laid out
+    /// as [`Self::best_policy_dir`]).
+    pub fn evaluated_policy_dir(&self, at: u64) -> std::path::PathBuf {
+        let dir = self.run_dir().join("checkpoints").join("evaluated");
+        dir.join(format!("{at:09}"))
     }
 }
 

@@ -25,6 +25,10 @@ fn mismatched_extractor_and_observation_names_the_field() {
     assert!(e.to_string().contains("bogus"), "{e}");
     let e = TrainConfig::parse("[replay]\ngrpc_ingest_nice = 20\n").unwrap_err();
     assert!(e.to_string().contains("replay.grpc_ingest_nice"), "{e}");
+    let e = TrainConfig::parse("[run]\nmean_action_fraction = 1.5\n").unwrap_err();
+    assert!(e.to_string().contains("run.mean_action_fraction"), "{e}");
+    let e = TrainConfig::parse("[run]\nmean_action_noise_std = -0.1\n").unwrap_err();
+    assert!(e.to_string().contains("run.mean_action_noise_std"), "{e}");
 }
 
 #[test]
