@@ -88,6 +88,9 @@ pub struct ActionSummary {
     pub steps: u64,
     /// Mean of each component.
     pub mean: [f64; ACTION_DIM],
+    /// Standard deviation of each component over the steps (with `--stochastic`, the
+    /// sampling's spread as well as the states').
+    pub std: [f64; ACTION_DIM],
     /// Share of steps with each component beyond 0.99 in magnitude (at the tanh bound).
     pub saturated: [f64; ACTION_DIM],
     /// Share of steps commanding the gripper closed.
@@ -104,6 +107,7 @@ impl ActionSummary {
             s.steps += 1;
             for (k, &v) in a.iter().enumerate() {
                 s.mean[k] += v as f64;
+                s.std[k] += (v as f64).powi(2);
                 s.saturated[k] += (v.abs() > 0.99) as u8 as f64;
             }
             s.gripper_closed += (a[0] < 0.0) as u8 as f64;
@@ -116,8 +120,12 @@ impl ActionSummary {
                 let n = s.steps as f64;
                 s.mean
                     .iter_mut()
+                    .chain(&mut s.std)
                     .chain(&mut s.saturated)
                     .for_each(|v| *v /= n);
+                for (sd, m) in s.std.iter_mut().zip(s.mean) {
+                    *sd = (*sd - m * m).max(0.0).sqrt();
+                }
                 s.gripper_closed /= n;
                 (name.to_string(), s)
             })
@@ -396,6 +404,7 @@ mod tests {
         assert_eq!(names, ["none", "touch"]);
         let (none, touch) = (&by[0].1, &by[1].1);
         assert_eq!((none.steps, none.mean[0], none.mean[3]), (2, 0.75, -0.5));
+        assert_eq!(none.std, [0.25, 0.0, 0.0, 0.5, 0.0]);
         assert_eq!(
             (none.saturated[0], none.saturated[3], none.gripper_closed),
             (0.5, 0.5, 0.0)
