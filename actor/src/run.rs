@@ -138,23 +138,48 @@ impl ActingPolicy {
     }
 }
 
+/// A seeded draw of which episodes are special, and the Gaussian noise on their actions (one
+/// stream for both, so a seed fixes the whole sequence).
+struct NoisyEpisodes {
+    fraction: f64,
+    rng: ChaCha8Rng,
+    noise: Normal<f32>,
+}
+
+impl NoisyEpisodes {
+    fn new(fraction: f64, noise_std: f64, seed: u64) -> Self {
+        Self {
+            fraction,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            noise: Normal::new(0.0, noise_std as f32).expect("validated std"),
+        }
+    }
+
+    /// Whether the episode starting now is one of the `fraction`.
+    fn start_episode(&mut self) -> bool {
+        self.fraction > 0.0 && self.rng.random_bool(self.fraction)
+    }
+
+    /// `action` plus the noise, clipped to the action box.
+    fn perturb(&mut self, action: [f32; ACTION_DIM]) -> [f32; ACTION_DIM] {
+        action.map(|a| (a + self.noise.sample(&mut self.rng)).clamp(-1.0, 1.0))
+    }
+}
+
 /// Demonstration episodes: a `run.demo_fraction` of the episodes, drawn from a seeded stream,
 /// are driven by the privileged scripted oracle with Gaussian action noise. Their transitions
 /// are ordinary ones (the policy's observation, the oracle's action), so the replay buffer
 /// holds successful grasps from the start (DDPGfD's demonstrations in replay).
 struct Demonstrations {
-    fraction: f64,
-    rng: ChaCha8Rng,
-    noise: Normal<f32>,
+    episodes: NoisyEpisodes,
     oracle: crate::scripted::ScriptedPolicy,
 }
 
 impl Demonstrations {
     fn new(cfg: &TrainConfig, seed: u64) -> Self {
+        let (fraction, std) = (cfg.run.demo_fraction, cfg.run.demo_action_noise_std);
         Self {
-            fraction: cfg.run.demo_fraction,
-            rng: ChaCha8Rng::seed_from_u64(seed),
-            noise: Normal::new(0.0, cfg.run.demo_action_noise_std as f32).expect("validated std"),
+            episodes: NoisyEpisodes::new(fraction, std, seed),
             oracle: Default::default(),
         }
     }
@@ -162,42 +187,20 @@ impl Demonstrations {
     /// Whether the episode starting now is a demonstration.
     fn start_episode(&mut self) -> bool {
         self.oracle.reset();
-        self.fraction > 0.0 && self.rng.random_bool(self.fraction)
+        self.episodes.start_episode()
     }
 
     fn act(&mut self, env: &GraspEnv) -> [f32; ACTION_DIM] {
-        self.oracle
-            .act(env)
-            .map(|a| (a + self.noise.sample(&mut self.rng)).clamp(-1.0, 1.0))
+        self.episodes.perturb(self.oracle.act(env))
     }
 }
 
 /// Mean-action episodes: a `run.mean_action_fraction` of the policy's episodes, drawn from a
 /// seeded stream, act with its mean action plus Gaussian noise (TD3's exploration), so replay
 /// holds the states the deterministic policy visits as well as those of the sampled one.
-struct MeanActionEpisodes {
-    fraction: f64,
-    rng: ChaCha8Rng,
-    noise: Normal<f32>,
-}
-
-impl MeanActionEpisodes {
-    fn new(cfg: &TrainConfig, seed: u64) -> Self {
-        Self {
-            fraction: cfg.run.mean_action_fraction,
-            rng: ChaCha8Rng::seed_from_u64(seed),
-            noise: Normal::new(0.0, cfg.run.mean_action_noise_std as f32).expect("validated std"),
-        }
-    }
-
-    /// Whether the policy episode starting now acts with the mean action.
-    fn start_episode(&mut self) -> bool {
-        self.fraction > 0.0 && self.rng.random_bool(self.fraction)
-    }
-
-    fn perturb(&mut self, mean_action: [f32; ACTION_DIM]) -> [f32; ACTION_DIM] {
-        mean_action.map(|a| (a + self.noise.sample(&mut self.rng)).clamp(-1.0, 1.0))
-    }
+fn mean_action_episodes(cfg: &TrainConfig, seed: u64) -> NoisyEpisodes {
+    let run = &cfg.run;
+    NoisyEpisodes::new(run.mean_action_fraction, run.mean_action_noise_std, seed)
 }
 
 /// Runs actor `actor_id` until `stop` is set (SIGTERM) or `max_steps` env steps are done.
@@ -222,7 +225,7 @@ pub fn run(
         conn.with_backoff("the weights stream", deadline, || conn.weights(actor_id))?;
     let mut policy = ActingPolicy::new(seed ^ 0xac70, cfg.learner.action_noise_std);
     let mut demos = Demonstrations::new(cfg, seed ^ 0xde70);
-    let mut mean_episodes = MeanActionEpisodes::new(cfg, seed ^ 0x3ea7);
+    let mut mean_episodes = mean_action_episodes(cfg, seed ^ 0x3ea7);
     let (mut steps, mut episode) = (0u64, 0u64);
     let started = Instant::now();
     let mut obs = env.reset(None);
@@ -483,16 +486,16 @@ pub fn evaluate_loop(
 mod tests {
     use super::*;
 
-    fn episodes(fraction: f64, noise_std: f64, seed: u64) -> MeanActionEpisodes {
+    fn episodes(fraction: f64, noise_std: f64, seed: u64) -> NoisyEpisodes {
         let mut cfg = TrainConfig::default();
         (cfg.run.mean_action_fraction, cfg.run.mean_action_noise_std) = (fraction, noise_std);
-        MeanActionEpisodes::new(&cfg, seed)
+        mean_action_episodes(&cfg, seed)
     }
 
     #[test]
     fn mean_action_episodes_are_the_configured_seeded_fraction() {
         let draws =
-            |e: &mut MeanActionEpisodes| (0..1000).map(|_| e.start_episode()).collect::<Vec<_>>();
+            |e: &mut NoisyEpisodes| (0..1000).map(|_| e.start_episode()).collect::<Vec<_>>();
         assert!(
             draws(&mut episodes(0.0, 0.1, 1)).iter().all(|m| !m),
             "0: none"
