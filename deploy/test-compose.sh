@@ -11,6 +11,8 @@
 #                subcommand and flag compose.yaml uses (checked from their --help); otherwise it is
 #                reported SKIPPED, or fails with LG_REQUIRE_STACK=1.
 #   5. faults    (LG_FAULT_TESTS=1) issue 6's container faults on the running stack
+# A skipped phase fails the test unless LG_ALLOW_SKIP names it (comma-separated, e.g.
+# LG_ALLOW_SKIP=stack,faults); the end lists the phases run and skipped.
 # Everything is torn down on exit (trap), whatever happened.
 set -euo pipefail
 
@@ -49,7 +51,9 @@ log() { echo "[test-compose $(date +%T)] $*" >&2; }
 # The reason is kept in a file (fail may run in a subshell) and repeated after the logs on exit.
 fail() { log "FAIL: $*"; echo "$*" >>"$TEST_DIR/failure"; exit 1; }
 t_phase=$SECONDS
-phase_done() { log "phase $1: done in $((SECONDS - t_phase)) s"; t_phase=$SECONDS; }
+ran=() skipped=()
+phase_done() { log "phase $1: done in $((SECONDS - t_phase)) s"; t_phase=$SECONDS; ran+=("$1"); }
+phase_skipped() { log "phase $1: SKIPPED ($2)"; t_phase=$SECONDS; skipped+=("$1"); }
 
 compose_files=(-f compose.yaml)
 dc() { docker-compose "${compose_files[@]}" "$@"; }
@@ -229,8 +233,7 @@ phase_stack() {
   if [[ -n $gaps ]]; then
     log "binaries lack what compose.yaml uses:"$'\n'"$gaps"
     [[ ${LG_REQUIRE_STACK:-0} == 1 ]] && fail "stack phase required (LG_REQUIRE_STACK=1)"
-    log "phase stack: SKIPPED"
-    stack_ran=0
+    phase_skipped stack "the binaries lack what compose.yaml uses"
     return 0
   fi
   dc up -d --scale actor=3 2>&1 | grep -v -E '^(Creating|Starting) ' >&2 || true
@@ -249,7 +252,6 @@ phase_stack() {
   dc up -d --no-recreate --scale actor=5 2>&1 | grep -v -E '^(Creating|Starting) ' >&2 || true
   read -r env grad < <(wait_progress 5 "$env" "$grad") || exit 1
   log "5 actors report after scaling; env steps $env, gradient steps $grad"
-  stack_ran=1
   phase_done stack
 }
 
@@ -274,8 +276,7 @@ phase_actors() {
   local gaps transport id deadline missing
   gaps=$(cli_contract_gaps | grep -E '^(replay|actor)' || true)
   if [[ -n $gaps ]]; then
-    log "phase actors: SKIPPED (replay/actor lack: $gaps)"
-    actors_ran=0
+    phase_skipped actors "replay/actor lack: $gaps"
     return 0
   fi
   for transport in grpc iceoryx2; do
@@ -302,7 +303,6 @@ phase_actors() {
     log "$transport: replay + 3 actors up, every actor finishing episodes"
     dc down -v --remove-orphans --timeout 10 >/dev/null 2>&1
   done
-  actors_ran=1
   phase_done actors
 }
 
@@ -357,19 +357,23 @@ phase_faults() {
   phase_done faults
 }
 
+# Phases run as plain commands: in `phase && ...` bash would ignore `set -e` inside the phase.
 t0=$SECONDS
-passed=0 skipped=0
-phase_images && passed=$((passed + 1))
-phase_plumbing && passed=$((passed + 1))
+phase_images
+phase_plumbing
 phase_actors
-if [[ $actors_ran == 1 ]]; then passed=$((passed + 1)); else skipped=$((skipped + 1)); fi
 phase_stack
-if [[ $stack_ran == 1 ]]; then passed=$((passed + 1)); else skipped=$((skipped + 1)); fi
-if [[ $stack_ran == 1 && ${LG_FAULT_TESTS:-0} == 1 ]]; then
-  phase_faults && passed=$((passed + 1))
+if [[ " ${ran[*]} " == *" stack "* && ${LG_FAULT_TESTS:-0} == 1 ]]; then
+  phase_faults
 else
-  log "phase faults: SKIPPED (needs the stack phase and LG_FAULT_TESTS=1)"
-  skipped=$((skipped + 1))
+  phase_skipped faults "needs the stack phase and LG_FAULT_TESTS=1"
 fi
-log "all phases passed in $((SECONDS - t0)) s"
-echo "compose: $passed passed, 0 failed, $skipped skipped"
+log "phases run: ${ran[*]:-none}; skipped: ${skipped[*]:-none}"
+not_allowed=()
+for p in ${skipped[@]+"${skipped[@]}"}; do
+  [[ ,${LG_ALLOW_SKIP:-}, == *,"$p",* ]] || not_allowed+=("$p")
+done
+((${#not_allowed[@]} == 0)) ||
+  fail "skipped phase(s) not in LG_ALLOW_SKIP='${LG_ALLOW_SKIP:-}': ${not_allowed[*]}"
+log "all phases run passed in $((SECONDS - t0)) s${skipped[*]:+ (skipped, allowed by LG_ALLOW_SKIP: ${skipped[*]})}"
+echo "compose: ${#ran[@]} passed, 0 failed, ${#skipped[@]} skipped"

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Runs each fuzz target (fuzz/fuzz_targets) for a set time and prints executions and crashes.
-# Not part of CI. See docs/fuzzing.md.
+# Not part of CI (CI runs scripts/ci_fuzz.sh: a build and a fixed number of runs). See docs/fuzzing.md.
 #
 #   scripts/fuzz.sh [SECONDS] [TARGET...]     default: 60 s for every target
 #

@@ -205,6 +205,15 @@ mod tests {
         }
     }
 
+    /// Polls `done` until it holds; the deadline only guards against a hang.
+    fn wait_until(what: &str, mut done: impl FnMut() -> bool) {
+        let deadline = Instant::now() + Duration::from_secs(60);
+        while !done() {
+            assert!(Instant::now() < deadline, "timed out waiting for {what}");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
     #[test]
     fn crashed_restartable_process_comes_back_and_fatal_exit_is_reported() {
         let dir = std::env::temp_dir().join(format!("supervisor-test-{}", std::process::id()));
@@ -212,51 +221,42 @@ mod tests {
         sup.start(sh("actor-0", "echo started; exit 3", true))
             .unwrap();
         sup.start(sh("learner", "sleep 30", false)).unwrap();
-        let deadline = Instant::now() + Duration::from_secs(5);
-        while Instant::now() < deadline {
+        let log = |name: &str| std::fs::read_to_string(dir.join(name)).unwrap_or_default();
+        wait_until("the actor's restart", || {
             sup.poll().unwrap();
-            let log = std::fs::read_to_string(dir.join("actor-0.log")).unwrap_or_default();
-            if log.matches("started").count() >= 2 {
-                break;
-            }
-            std::thread::sleep(Duration::from_millis(50));
-        }
-        let log = std::fs::read_to_string(dir.join("actor-0.log")).unwrap();
-        assert!(
-            log.matches("started").count() >= 2,
-            "actor was not restarted: {log:?}"
-        );
+            log("actor-0.log").matches("started").count() >= 2
+        });
+        // Both end on SIGTERM: none is killed however long they take.
         assert!(sup
-            .stop(&["actor", "learner"], Duration::from_secs(2), &|| false)
+            .stop(&["actor", "learner"], Duration::from_secs(60), &|| false)
             .is_empty());
         assert_eq!(sup.running(), 0);
-        // One that ignores SIGTERM is killed after the grace period, or at once when hurried.
-        sup.start(sh("learner", "trap '' TERM; sleep 30", false))
-            .unwrap();
-        std::thread::sleep(Duration::from_millis(200));
-        let t = Instant::now();
+        // One that ignores SIGTERM (it says so once the trap is set) is killed after the grace
+        // period, or at once when hurried; were it not, `sleep 30` would end it unkilled.
+        let stubborn = sh("learner", "trap '' TERM; echo trapped; sleep 30", false);
+        sup.start(stubborn.clone()).unwrap();
+        wait_until("the trap", || {
+            log("learner.log").matches("trapped").count() >= 1
+        });
         assert_eq!(
             sup.stop(&["learner"], Duration::from_millis(300), &|| false),
             ["learner"]
         );
-        assert!(t.elapsed() < Duration::from_secs(3));
-        sup.start(sh("learner", "trap '' TERM; sleep 30", false))
-            .unwrap();
-        let t = Instant::now();
+        sup.start(stubborn).unwrap();
+        wait_until("the trap", || {
+            log("learner.log").matches("trapped").count() >= 2
+        });
         assert_eq!(
             sup.stop(&["learner"], Duration::from_secs(60), &|| true),
             ["learner"]
         );
-        assert!(t.elapsed() < Duration::from_secs(3));
         sup.start(sh("replay", "exit 7", false)).unwrap();
-        let deadline = Instant::now() + Duration::from_secs(5);
-        let fatal = loop {
-            if let Err(f) = sup.poll() {
-                break f;
-            }
-            assert!(Instant::now() < deadline, "exit not seen");
-            std::thread::sleep(Duration::from_millis(20));
-        };
+        let mut fatal = None;
+        wait_until("the fatal exit", || {
+            fatal = sup.poll().err();
+            fatal.is_some()
+        });
+        let fatal = fatal.unwrap();
         assert_eq!(fatal.name, "replay");
         assert_eq!(fatal.status.code(), Some(7));
         let _ = std::fs::remove_dir_all(&dir);

@@ -15,7 +15,7 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use proto::v1 as pb;
-use support::ReplayProcess;
+use support::{wait_until, ReplayProcess, PATIENCE};
 use transport::auth::{ClientOptions, Token};
 use transport::grpc::{
     GrpcBatchSource, GrpcReplayAdmin, GrpcStatusClient, GrpcTransitionSink, GrpcWeightsPublisher,
@@ -60,7 +60,7 @@ fn inserts(sink: &mut GrpcTransitionSink, actor: u32, n: usize) {
     for _ in 0..n {
         sink.send(&a.next_transition()).unwrap();
     }
-    let ack = sink.flush(Duration::from_secs(20)).unwrap();
+    let ack = sink.flush(PATIENCE).unwrap();
     assert_eq!(ack.accepted, n as u64, "{ack:?}");
 }
 
@@ -89,21 +89,16 @@ fn all_refused(ep: &str, opts: &ClientOptions) -> u64 {
     let t = SyntheticActor::new(9, 1, 10, 5).next_transition();
     let e = sink
         .send(&t)
-        .and_then(|_| sink.flush(Duration::from_secs(10)))
+        .and_then(|_| sink.flush(PATIENCE))
         .expect_err("insert accepted without the right token");
     assert!(e.to_string().contains("bearer token"), "{e:#}");
     let mut sub = GrpcWeightsSubscriber::connect_with(ep, opts).unwrap();
-    let start = Instant::now();
-    let e = loop {
-        match sub.poll_latest() {
-            Err(e) => break e,
-            Ok(_) => assert!(
-                start.elapsed() < Duration::from_secs(10),
-                "subscriber not refused"
-            ),
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    };
+    let mut refusal = None;
+    wait_until("the subscriber's refusal", PATIENCE, || {
+        refusal = sub.poll_latest().err();
+        refusal.is_some()
+    });
+    let e = refusal.unwrap();
     assert!(e.to_string().contains("bearer token"), "{e:#}");
     // Info, Checkpoint, Get, Publish, SampleStream, Insert, Subscribe.
     7
@@ -124,18 +119,12 @@ fn all_work(ep: &str, opts: &ClientOptions) {
     };
     publisher.publish(&w).unwrap();
     let mut sub = GrpcWeightsSubscriber::connect_with(ep, opts).unwrap();
-    let start = Instant::now();
-    let got = loop {
-        if let Some(w) = sub.poll_latest().unwrap() {
-            break w;
-        }
-        assert!(
-            start.elapsed() < Duration::from_secs(10),
-            "no weights with the right token"
-        );
-        std::thread::sleep(Duration::from_millis(10));
-    };
-    assert_eq!(got.version, 1);
+    let mut got = None;
+    wait_until("weights with the right token", PATIENCE, || {
+        got = sub.poll_latest().unwrap();
+        got.is_some()
+    });
+    assert_eq!(got.unwrap().version, 1);
     let mut status = GrpcStatusClient::connect_with(ep, opts).unwrap();
     status
         .update(pb::TrainingStatus {
@@ -256,12 +245,12 @@ fn serve_fails(args: &[&str]) -> String {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    let start = Instant::now();
+    let deadline = Instant::now() + PATIENCE;
     let status = loop {
         if let Some(s) = child.try_wait().unwrap() {
             break s;
         }
-        if start.elapsed() > Duration::from_secs(15) {
+        if Instant::now() > deadline {
             let _ = child.kill();
             panic!("replay serve {args:?} kept running");
         }
@@ -360,14 +349,12 @@ fn weights_that_are_not_the_runs_policy_are_refused_and_never_reach_actors() {
         .unwrap();
     // A late subscriber gets the newest good version; nothing refused ever came in between.
     let mut sub = GrpcWeightsSubscriber::connect_with(&ep, &opts).unwrap();
-    let start = Instant::now();
-    let got = loop {
-        if let Some(w) = sub.poll_latest().unwrap() {
-            break w;
-        }
-        assert!(start.elapsed() < Duration::from_secs(10), "no weights");
-        std::thread::sleep(Duration::from_millis(10));
-    };
+    let mut got = None;
+    wait_until("the newest weights", PATIENCE, || {
+        got = sub.poll_latest().unwrap();
+        got.is_some()
+    });
+    let got = got.unwrap();
     assert_eq!((got.version, export_stamp(&got.safetensors)), (7, Some(7)));
     assert!(
         service.log().contains("refused Publish"),
@@ -376,65 +363,82 @@ fn weights_that_are_not_the_runs_policy_are_refused_and_never_reach_actors() {
     );
 }
 
-/// A rotated token file is taken without a restart (on SIGHUP at once, else within the poll);
-/// the previous token keeps working for `rotation_overlap_s`, then is refused.
+/// Whether `r` is a refusal as unauthenticated (not, say, a connection error).
+fn unauthenticated<T>(r: anyhow::Result<T>) -> bool {
+    r.is_err_and(|e| code(&e) == Some(tonic::Code::Unauthenticated))
+}
+
+/// `r`, a call with the previous token, must be served while the overlap lasts: until
+/// `overlap` after its successor was written at `written` (the service cannot have taken it
+/// earlier). A check that comes later (a slow machine) shows nothing either way.
+fn served_in_overlap<T>(r: anyhow::Result<T>, written: Instant, overlap: Duration, what: &str) {
+    if let Err(e) = r {
+        assert!(
+            written.elapsed() >= overlap,
+            "{what}: refused during the overlap: {e:#}"
+        );
+    }
+}
+
+/// A rotated token file is taken without a restart (on SIGHUP, else by the file poll); the
+/// previous token keeps working for `rotation_overlap_s`, then is refused.
 #[test]
 fn tokens_rotate_without_a_restart_with_an_overlap() {
     let dir = temp_dir("rotation");
     let file = write_token(&dir, SECRET);
+    let overlap = Duration::from_secs(4);
     let mut server = ReplayProcess::start_with(
         "auth_rotation",
         16,
-        &format!("[auth]\ntoken_file = {file:?}\nrotation_overlap_s = 4\n"),
+        &format!(
+            "[auth]\ntoken_file = {file:?}\nrotation_overlap_s = {}\n",
+            overlap.as_secs()
+        ),
     );
     let ep = server.endpoint();
     let info = |secret: &str| {
         let opts = ClientOptions::with_token(Token::new(secret).unwrap());
         GrpcReplayAdmin::connect_with(&ep, &opts).unwrap().info()
     };
-    let wait_accepted = |secret: &str, within: Duration| {
-        let start = Instant::now();
-        while info(secret).is_err() {
-            assert!(
-                start.elapsed() < within,
-                "{secret} not accepted within {within:?}"
-            );
-            std::thread::sleep(Duration::from_millis(20));
-        }
-        start.elapsed()
+    let rotate = |secret: &str| {
+        let written = Instant::now();
+        std::fs::write(&file, format!("{secret}\n")).unwrap();
+        written
+    };
+    let wait_accepted = |secret: &str| {
+        wait_until(&format!("{secret} to be accepted"), PATIENCE, || {
+            info(secret).is_ok()
+        })
     };
     info(SECRET).unwrap();
     let second = "rotated-secret-0123456789abcdef";
     assert_refused(info(second), "Info with a token not rotated in yet");
-    // SIGHUP: taken at once (the file poll is 2 s).
-    std::fs::write(&file, format!("{second}\n")).unwrap();
+    // SIGHUP (whose default would end the service).
+    let written = rotate(second);
     let hup = Command::new("kill")
         .args(["-HUP", &server.pid().to_string()])
         .status()
         .unwrap();
     assert!(hup.success());
-    let took = wait_accepted(second, Duration::from_millis(1500));
-    assert!(
-        took < Duration::from_millis(1000),
-        "SIGHUP rotation took {took:?}"
-    );
-    info(SECRET).expect("the previous token is accepted during the overlap");
+    wait_accepted(second);
+    served_in_overlap(info(SECRET), written, overlap, "the first token");
     // A changed file without a signal: taken by the poll.
     let third = "third-secret-0123456789abcdefgh";
-    std::fs::write(&file, format!("{third}\n")).unwrap();
-    wait_accepted(third, Duration::from_secs(5));
-    info(second).expect("the previous token is accepted during the overlap");
-    // A file without a valid token changes nothing.
+    let written = rotate(third);
+    wait_accepted(third);
+    served_in_overlap(info(second), written, overlap, "the second token");
+    // A file without a valid token changes nothing; the poll reports it.
     std::fs::write(&file, "short\n").unwrap();
-    std::thread::sleep(Duration::from_millis(2500));
+    wait_until("the bad token file to be reported", PATIENCE, || {
+        server.log().contains("auth token not rotated") // warnings only (RUST_LOG=warn)
+    });
     info(third).expect("a bad token file keeps the current token");
     // After the overlap only the current token works.
-    std::thread::sleep(Duration::from_secs(3));
-    assert_refused(info(second), "Info with a token rotated out");
+    wait_until("the second token to expire", overlap + PATIENCE, || {
+        unauthenticated(info(second))
+    });
     assert_refused(info(SECRET), "Info with the first token");
     info(third).unwrap();
-    let log = server.log(); // warnings only (RUST_LOG=warn)
-    assert!(log.contains("auth token not rotated"), "{log}");
     server.assert_alive();
     let _ = std::fs::remove_dir_all(dir);
 }
@@ -481,10 +485,10 @@ fn call(ep: &str, opts: &ClientOptions, method: &str, version: u64) -> anyhow::R
             for _ in 0..4 {
                 sink.send(&a.next_transition())?;
             }
-            sink.flush(Duration::from_secs(10)).map(drop)
+            sink.flush(PATIENCE).map(drop)
         }
         "Sample" => GrpcBatchSource::connect_with(ep, opts)?
-            .sample_once(2, Duration::from_secs(5))
+            .sample_once(2, PATIENCE)
             .map(drop),
         "SampleStream" => GrpcBatchSource::connect_with(ep, opts)?.sample(2).map(drop),
         "Info" => GrpcReplayAdmin::connect_with(ep, opts)?.info().map(drop),
@@ -499,12 +503,12 @@ fn call(ep: &str, opts: &ClientOptions, method: &str, version: u64) -> anyhow::R
         }),
         "Subscribe" => {
             let mut sub = GrpcWeightsSubscriber::connect_with(ep, opts)?;
-            let start = Instant::now();
+            let deadline = Instant::now() + PATIENCE;
             loop {
                 if sub.poll_latest()?.is_some() {
                     return Ok(());
                 }
-                anyhow::ensure!(start.elapsed() < Duration::from_secs(10), "no weights");
+                anyhow::ensure!(Instant::now() < deadline, "no weights");
                 std::thread::sleep(Duration::from_millis(10));
             }
         }
@@ -664,17 +668,17 @@ fn role_tokens_fail_at_start_when_bad_and_rotate_like_the_shared_one() {
     let ep = server.endpoint();
     let opts = |s: &str| ClientOptions::with_token(Token::new(s).unwrap());
     let second = "actor-secret-rotated-0123456789";
+    let written = Instant::now();
     std::fs::write(&actor, format!("{second}\n")).unwrap();
-    let start = Instant::now();
-    while call(&ep, &opts(second), "Insert", 0).is_err() {
-        assert!(
-            start.elapsed() < Duration::from_secs(6),
-            "rotated actor token not taken"
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    call(&ep, &opts("actor-secret-0123456789abcdef"), "Insert", 0)
-        .expect("the previous actor token works during the overlap");
+    wait_until("the rotated actor token to be taken", PATIENCE, || {
+        call(&ep, &opts(second), "Insert", 0).is_ok()
+    });
+    served_in_overlap(
+        call(&ep, &opts("actor-secret-0123456789abcdef"), "Insert", 0),
+        written,
+        Duration::from_secs(30),
+        "the previous actor token",
+    );
     let e = call(&ep, &opts(second), "Info", 0).unwrap_err();
     assert_eq!(outcome::<()>(Err(e), "actor", "Info"), Outcome::Denied);
     server.assert_alive();

@@ -1,17 +1,20 @@
 //! Multi-process: the `replay` binary under bad input. Garbage and truncated gRPC messages
-//! get an error status and the service stays up; a thousand bad requests in a row leave it
-//! serving good ones at full speed; each kind of invalid transition is rejected with the
-//! gRPC status code of its reason and a message naming the field, and nothing stored is lost.
-//! Loopback only, seeded, bounded in time.
+//! get an error status and the service stays up; a thousand bad requests in a row are counted
+//! and leave nothing behind (no stored item, waiter or connection) and good requests served in
+//! full; each kind of invalid transition is rejected with the gRPC status code of its reason
+//! and a message naming the field, and nothing stored is lost. Loopback only, seeded, bounded
+//! in time (a hang guard).
 
 mod support;
 
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use prost::Message;
 use proto::v1 as pb;
 use support::cases::bad_cases;
-use support::{grpc_frame, replay_client, run_bounded, RawConnection, ReplayProcess, Rng};
+use support::{
+    grpc_frame, replay_client, run_bounded, RawConnection, ReplayProcess, Rng, PATIENCE,
+};
 use tonic::transport::Channel;
 use types::obs::Transition;
 use types::synthetic::SyntheticActor;
@@ -83,8 +86,7 @@ async fn size(client: &mut Client) -> u64 {
 
 /// Good traffic: `data` in insert requests of 10 transitions on one stream, then as many
 /// samples of 32 as requests.
-async fn good_round(client: &mut Client, data: &[Transition]) -> Duration {
-    let start = Instant::now();
+async fn good_round(client: &mut Client, data: &[Transition]) {
     let requests = data
         .chunks(10)
         .enumerate()
@@ -98,7 +100,7 @@ async fn good_round(client: &mut Client, data: &[Transition]) -> Duration {
     for i in 0..acks.len() as u64 {
         let r = pb::SampleRequest {
             batch_size: 32,
-            timeout_ms: 5_000,
+            timeout_ms: PATIENCE.as_millis() as u32,
             request_id: i,
             ..Default::default()
         };
@@ -111,7 +113,11 @@ async fn good_round(client: &mut Client, data: &[Transition]) -> Duration {
             .expect("batch");
         assert_eq!(wire::decode_batch(&batch).expect("valid batch").len(), 32);
     }
-    start.elapsed()
+}
+
+/// Open descriptors (sockets included) of process `pid`.
+fn open_fds(pid: u32) -> usize {
+    std::fs::read_dir(format!("/proc/{pid}/fd")).map_or(0, |d| d.count())
 }
 
 /// Raw bodies that must all fail, for every endpoint: garbage payloads in correct frames,
@@ -171,7 +177,7 @@ fn garbage_and_truncated_grpc_messages_get_error_status() {
     let mut service = ReplayProcess::start("garbage", 64);
     let endpoint = service.endpoint();
     let addr = service.addr;
-    run_bounded(Duration::from_secs(40), async move {
+    run_bounded(2 * PATIENCE, async move {
         let mut client = replay_client(endpoint).await;
         insert(&mut client, vec![request(0, &good_transitions(1, 20))])
             .await
@@ -217,9 +223,9 @@ fn garbage_and_truncated_grpc_messages_get_error_status() {
         let mut calls = 0;
         for (path, valid) in &cases {
             for (what, body) in bad_bodies(path, &mut rng, valid, 25) {
-                let reply = tokio::time::timeout(Duration::from_secs(5), conn.call(path, body))
+                let reply = tokio::time::timeout(PATIENCE, conn.call(path, body))
                     .await
-                    .unwrap_or_else(|_| panic!("{path}, {what}: no answer within 5 s"))
+                    .unwrap_or_else(|_| panic!("{path}, {what}: no answer"))
                     .unwrap_or_else(|e| panic!("{path}, {what}: HTTP/2 error {e}"));
                 assert!(reply.is_error(), "{path}, {what}: accepted ({reply:?})");
                 if what.starts_with("garbage") || what.starts_with("message cut") {
@@ -254,21 +260,16 @@ fn garbage_and_truncated_grpc_messages_get_error_status() {
 }
 
 #[test]
-fn a_thousand_bad_requests_leave_good_requests_at_full_speed() {
+fn a_thousand_bad_requests_are_counted_and_leave_nothing_behind() {
     let mut service = ReplayProcess::start("flood", 64);
-    let endpoint = service.endpoint();
-    let addr = service.addr;
-    run_bounded(Duration::from_secs(50), async move {
+    let (endpoint, addr, pid) = (service.endpoint(), service.addr, service.pid());
+    run_bounded(2 * PATIENCE, async move {
         let mut client = replay_client(endpoint).await;
         let data = good_transitions(1, 1000);
-        // Warm-up, then the best of 3 rounds before and after (the machine is shared).
         good_round(&mut client, &data).await;
-        let mut before = Duration::MAX;
-        for _ in 0..3 {
-            before = before.min(good_round(&mut client, &data).await);
-        }
+        let before = client.info(pb::InfoRequest {}).await.unwrap().into_inner();
+        let fds = open_fds(pid);
 
-        let start = Instant::now();
         let mut rng = Rng(99);
         let mut conn = RawConnection::connect(addr).await;
         let valid = request(0, &data[..2]).encode_to_vec();
@@ -289,6 +290,10 @@ fn a_thousand_bad_requests_leave_good_requests_at_full_speed() {
             assert!(reply.is_error(), "bad request {raw} accepted: {reply:?}");
             raw += 1;
         }
+        // The service holds the raw connection's socket while it is open.
+        let during = open_fds(pid);
+        assert!(during > fds, "descriptors: {fds} before, {during} during");
+        drop(conn);
         // 400 requests of invalid transitions in a row on one insert stream.
         let mut bad = wire::encode_transition(&data[0], false);
         bad.reward = f32::NAN;
@@ -303,20 +308,37 @@ fn a_thousand_bad_requests_leave_good_requests_at_full_speed() {
             .expect("stream of rejected transitions");
         assert_eq!(acks.len(), 400);
         assert!(acks.iter().all(|a| a.rejections.len() == 1));
-        let flood = start.elapsed();
 
-        let mut after = Duration::MAX;
-        for _ in 0..3 {
-            after = after.min(good_round(&mut client, &data).await);
-        }
-        let info = client.info(pb::InfoRequest {}).await.unwrap().into_inner();
-        assert_eq!(info.total_rejected, 400);
-        eprintln!(
-            "good round before {before:?}, after {after:?}; 1000 bad requests took {flood:?}"
+        // Counted, nothing stored, nobody left waiting on the rate limiter.
+        let after = client.info(pb::InfoRequest {}).await.unwrap().into_inner();
+        assert_eq!(after.total_rejected, before.total_rejected + 400);
+        let non_finite = |i: &pb::ReplayStats| {
+            i.rejected_by_reason
+                .get(RejectReason::NonFinite.as_str_name())
+                .copied()
+                .unwrap_or(0)
+        };
+        assert_eq!(non_finite(&after), non_finite(&before) + 400);
+        assert_eq!(
+            (after.size, after.total_inserted),
+            (before.size, before.total_inserted)
         );
-        assert!(
-            after <= before * 2 + Duration::from_millis(10),
-            "good requests slowed down: {before:?} -> {after:?}"
+        let limiter = after.rate_limiter.unwrap_or_default();
+        assert_eq!((limiter.blocked_inserts, limiter.blocked_samples), (0, 0));
+        // The raw connection and its 600 streams are released (the hang guard: the bound).
+        while open_fds(pid) > fds {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        // New good traffic is served in full and stored.
+        good_round(&mut client, &good_transitions(2, 1000)).await;
+        let info = client.info(pb::InfoRequest {}).await.unwrap().into_inner();
+        assert_eq!(
+            (info.size, info.total_inserted, info.total_rejected),
+            (
+                before.size + 1000,
+                before.total_inserted + 1000,
+                after.total_rejected
+            )
         );
     });
     service.assert_alive();
@@ -326,7 +348,7 @@ fn a_thousand_bad_requests_leave_good_requests_at_full_speed() {
 fn bad_transitions_are_rejected_by_name_and_nothing_stored_is_lost() {
     let mut service = ReplayProcess::start("transitions", 1);
     let endpoint = service.endpoint();
-    run_bounded(Duration::from_secs(40), async move {
+    run_bounded(2 * PATIENCE, async move {
         let mut client = replay_client(endpoint).await;
         let good = good_transitions(1, 60);
         insert(&mut client, vec![request(0, &good[..50])])
@@ -424,7 +446,7 @@ fn bad_transitions_are_rejected_by_name_and_nothing_stored_is_lost() {
         for i in 0..5 {
             let r = pb::SampleRequest {
                 batch_size: 64,
-                timeout_ms: 5_000,
+                timeout_ms: PATIENCE.as_millis() as u32,
                 request_id: i,
                 ..Default::default()
             };

@@ -84,6 +84,36 @@ fn read_all(pipe: Option<impl std::io::Read>) -> String {
     text
 }
 
+/// The summary's final evaluation table has a complete `policy` and `random` row: a report
+/// that failed (the random baseline's `actor eval --random`, say) shows as `-` cells.
+fn final_table_is_complete(out: &str) {
+    let mut lines = out
+        .lines()
+        .skip_while(|l| !l.starts_with("final evaluation ("));
+    assert!(lines.next().is_some(), "no final evaluation table:\n{out}");
+    let header = lines.next().unwrap_or_default();
+    assert!(
+        header.contains("success"),
+        "table header `{header}`:\n{out}"
+    );
+    // success, mean reward, reach, touch, grasp, lift
+    let columns = 6;
+    let rows: Vec<&str> = lines.take_while(|l| l.starts_with("  ")).collect();
+    for label in ["policy", "random"] {
+        let row = rows
+            .iter()
+            .find(|r| r.split_whitespace().next() == Some(label))
+            .unwrap_or_else(|| panic!("final evaluation table has no `{label}` row:\n{out}"));
+        // Each cell is `value [lo, hi]`; a missing report or estimate is a lone `-`.
+        let cells: Vec<&str> = row.split_whitespace().skip(1).collect();
+        assert!(
+            !cells.contains(&"-") && cells.len() == 3 * columns,
+            "the `{label}` row of the final evaluation table is incomplete (`-` cells: its \
+             report is missing or lacks estimates): `{row}`\n{out}"
+        );
+    }
+}
+
 fn sigterm(child: &Child) {
     nix::sys::signal::kill(
         nix::unistd::Pid::from_raw(child.id() as i32),
@@ -175,6 +205,7 @@ fn local_run_trains_evaluates_checkpoints_and_resumes() {
         assert!(out.contains(want), "no `{want}` in the summary:\n{out}");
     }
     assert!(!err.contains("did not stop in time"), "{err}");
+    final_table_is_complete(&out);
 
     let run = dir.join("runs/e2e");
     assert!(run.join("checkpoints/learner/policy.safetensors").exists());
@@ -318,4 +349,32 @@ fn ctrl_c_in_a_terminal_stops_the_run_in_order_with_status_130() {
         String::from_utf8_lossy(&left.stdout)
     );
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The table check itself, on the summary's format: a complete table passes, a `-` row fails.
+#[test]
+fn final_table_check_rejects_a_row_with_dash_cells() {
+    let cell = "0.50 [0.10, 0.90]";
+    let row = |label: &str, c: &str| format!("  {label:<8} {}", [c; 6].join("  "));
+    let table = |random: String| {
+        format!(
+            "run e2e finished in 0.5 min: 700 env steps, 2000 gradient steps\n\
+             final evaluation (2 episodes, seeds 1000000.., protocol final, at 600 env steps; 95% CIs):\n\
+             \x20          success             mean reward\n{}\n{random}\npolicy export: x\n",
+            row("policy", "-1.00 [-2.00, -0.50]")
+        )
+    };
+    final_table_is_complete(&table(row("random", cell)));
+    let failed = std::panic::catch_unwind(|| final_table_is_complete(&table(row("random", "-"))));
+    let msg = *failed
+        .expect_err("a `-` row passed")
+        .downcast::<String>()
+        .unwrap();
+    assert!(msg.contains("the `random` row"), "{msg}");
+    let failed = std::panic::catch_unwind(|| final_table_is_complete(&table(String::new())));
+    let msg = *failed
+        .expect_err("a missing row passed")
+        .downcast::<String>()
+        .unwrap();
+    assert!(msg.contains("no `random` row"), "{msg}");
 }

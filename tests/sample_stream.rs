@@ -64,12 +64,16 @@ fn the_stream_samples_no_more_than_the_learner_takes() {
     }
     assert_eq!(sink.flush(Duration::from_secs(20)).unwrap().accepted, 200);
     let mut admin = transport::grpc::GrpcReplayAdmin::connect_with(&ep, &opts).unwrap();
-    let before = admin
-        .info()
-        .unwrap()
-        .rate_limiter
-        .unwrap_or_default()
-        .samples;
+    // A status without the rate limiter's state fails here (a default would read 0 samples).
+    let mut samples = || {
+        admin
+            .info()
+            .unwrap()
+            .rate_limiter
+            .expect("replay's Info has no `rate_limiter` field")
+            .samples
+    };
+    let before = samples();
     let mut source = GrpcBatchSource::connect_with(&ep, &opts).unwrap();
     const BATCH: u64 = 8;
     const TAKEN: u64 = 10;
@@ -77,16 +81,15 @@ fn the_stream_samples_no_more_than_the_learner_takes() {
         assert_eq!(source.sample(BATCH as usize).unwrap().len(), BATCH as usize);
     }
     std::thread::sleep(Duration::from_millis(700));
-    let sampled = admin
-        .info()
-        .unwrap()
-        .rate_limiter
-        .unwrap_or_default()
-        .samples
-        - before;
+    let sampled = samples() - before;
     let config = types::config::replay::ReplayConfig::default();
     let bound = (TAKEN + source.depth as u64) * BATCH
         + (config.prefetch_depth * config.prefetch_batch_size) as u64;
+    assert!(
+        sampled >= TAKEN * BATCH,
+        "the rate limiter counted {sampled} samples for {} taken",
+        TAKEN * BATCH
+    );
     assert!(
         sampled <= bound,
         "{sampled} transitions sampled for {} taken (at most {bound} expected)",

@@ -421,8 +421,9 @@ mod tests {
             [p, m, v].map(|x| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>())
         };
         let plain = run(Isa::Baseline);
-        for isa in Isa::supported() {
-            assert_eq!(run(isa), plain, "{isa:?}");
+        let units = Isa::coverage("adam kernel");
+        for &isa in &units.covered {
+            assert_eq!(run(isa), plain, "{isa:?} ({units})");
         }
     }
 }

@@ -305,8 +305,9 @@ mod tests {
             [loss, g].map(|x| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>())
         };
         let plain = run(Isa::Baseline);
-        for isa in Isa::supported() {
-            assert_eq!(run(isa), plain, "{isa:?}");
+        let units = Isa::coverage("tqc huber row");
+        for &isa in &units.covered {
+            assert_eq!(run(isa), plain, "{isa:?} ({units})");
         }
     }
 

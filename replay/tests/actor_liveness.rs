@@ -18,14 +18,13 @@ const TIMEOUT_S: &str = "1";
 
 /// Child role: sends a few transitions, then stays connected and silent until killed.
 #[test]
+#[ignore = "child role: run by its parent test (support::spawn_child)"]
 fn child_silent_actor() {
-    let Ok(transport) = std::env::var("LG_LIVENESS_TRANSPORT") else {
-        return;
-    };
+    let transport = child_env("LG_LIVENESS_TRANSPORT");
     let mut sink: Box<dyn TransitionSink> = if transport == "grpc" {
-        Box::new(GrpcTransitionSink::connect(&std::env::var("LG_ENDPOINT").unwrap()).unwrap())
+        Box::new(GrpcTransitionSink::connect(&child_env("LG_ENDPOINT")).unwrap())
     } else {
-        let run_id = std::env::var("LG_RUN_ID").unwrap();
+        let run_id = child_env("LG_RUN_ID");
         Box::new(ShmTransitionSink::connect(&ShmOptions::new(&run_id, 8), ACTOR).unwrap())
     };
     for t in actor_transitions(ACTOR, SENT) {

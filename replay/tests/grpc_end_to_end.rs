@@ -17,11 +17,10 @@ const PER_ACTOR: usize = 60;
 
 /// Child role: one actor process streaming its transitions.
 #[test]
+#[ignore = "child role: run by its parent test (support::spawn_child)"]
 fn child_grpc_actor() {
-    let Ok(endpoint) = std::env::var("LG_ENDPOINT") else {
-        return;
-    };
-    let id: u32 = std::env::var("LG_ACTOR").unwrap().parse().unwrap();
+    let endpoint = child_env("LG_ENDPOINT");
+    let id: u32 = child_env("LG_ACTOR").parse().unwrap();
     let mut sink = GrpcTransitionSink::connect(&endpoint).unwrap();
     for t in actor_transitions(id, PER_ACTOR) {
         sink.send(&t).unwrap();

@@ -21,11 +21,10 @@ const MAX_ACTORS: usize = 64;
 
 /// Child role: one actor process publishing over shared memory.
 #[test]
+#[ignore = "child role: run by its parent test (support::spawn_child)"]
 fn child_shm_actor() {
-    let Ok(run_id) = std::env::var("LG_RUN_ID") else {
-        return;
-    };
-    let id: u32 = std::env::var("LG_ACTOR").unwrap().parse().unwrap();
+    let run_id = child_env("LG_RUN_ID");
+    let id: u32 = child_env("LG_ACTOR").parse().unwrap();
     let mut sink = ShmTransitionSink::connect(&ShmOptions::new(&run_id, MAX_ACTORS), id).unwrap();
     for t in actor_transitions(id, PER_ACTOR) {
         sink.send(&t).unwrap();

@@ -309,3 +309,16 @@ pub fn run_bounded<F: std::future::Future<Output = ()>>(limit: Duration, body: F
             .expect("test exceeded its time bound");
     });
 }
+
+/// A generous bound for what tests wait on (a hang guard on a loaded machine).
+pub const PATIENCE: Duration = Duration::from_secs(60);
+
+/// Polls `done` every 20 ms until it holds, panicking naming `what` after `timeout`: a hang
+/// guard only (make it generous), never a check of speed.
+pub fn wait_until(what: &str, timeout: Duration, mut done: impl FnMut() -> bool) {
+    let deadline = Instant::now() + timeout;
+    while !done() {
+        assert!(Instant::now() < deadline, "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}

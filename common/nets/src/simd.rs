@@ -3,7 +3,8 @@
 //!
 //! [`kernel!`] compiles one body three times — plain x86-64 (SSE2), AVX2 with FMA, and
 //! AVX-512F — and gives a function that takes the [`Isa`] to run as its first argument. Kernels
-//! call it with [`Isa::best`]; tests call it with every entry of [`Isa::supported`], so each
+//! call it with [`Isa::best`]; tests call it with every entry of [`Isa::supported`] (through
+//! [`Isa::coverage`], which prints the units covered and those this processor lacks), so each
 //! path the processor can run is checked against the plain one on whatever machine runs the
 //! tests, not only the path it would pick. Rust never fuses or reorders floating-point
 //! operations, so a body whose lanes do the same IEEE operations in the same order gives the
@@ -38,12 +39,45 @@ impl Isa {
         }
     }
 
+    /// Every instruction set a kernel is compiled for, narrowest first.
+    pub const ALL: [Isa; 3] = [Isa::Baseline, Isa::Avx2, Isa::Avx512];
+
     /// Every instruction set this processor runs, narrowest first.
     pub fn supported() -> Vec<Isa> {
-        [Isa::Baseline, Isa::Avx2, Isa::Avx512]
-            .into_iter()
-            .filter(|i| i.is_supported())
-            .collect()
+        Isa::ALL.into_iter().filter(|i| i.is_supported()).collect()
+    }
+
+    /// For a test of a kernel against [`Isa::Baseline`]: what it covers on this processor. It
+    /// prints (visible with `--nocapture`) which instruction sets the test covers and which
+    /// this processor lacks, so a pass never hides the paths it could not run; show the
+    /// returned value in the test's assertion messages too. `LG_REQUIRE_ISA` (a
+    /// comma-separated list of `avx2`, `avx512`) makes a missing one fail the test instead.
+    pub fn coverage(test: &str) -> Coverage {
+        let (covered, missing): (Vec<Isa>, Vec<Isa>) =
+            Isa::ALL.into_iter().partition(|i| i.is_supported());
+        let c = Coverage { covered, missing };
+        eprintln!("{test}: {c}");
+        let required = std::env::var("LG_REQUIRE_ISA").unwrap_or_default();
+        for name in required.split(',').map(str::trim).filter(|n| !n.is_empty()) {
+            let isa = Isa::ALL
+                .into_iter()
+                .find(|i| i.name() == name)
+                .unwrap_or_else(|| panic!("LG_REQUIRE_ISA: unknown instruction set `{name}`"));
+            assert!(
+                isa.is_supported(),
+                "{test}: LG_REQUIRE_ISA names {name}, which this processor lacks ({c})"
+            );
+        }
+        c
+    }
+
+    /// Its lower-case name (`baseline`, `avx2`, `avx512`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Isa::Baseline => "baseline",
+            Isa::Avx2 => "avx2",
+            Isa::Avx512 => "avx512",
+        }
     }
 
     /// The widest one this processor runs: what the kernels use.
@@ -54,6 +88,30 @@ impl Isa {
                 .last()
                 .expect("baseline is always supported")
         })
+    }
+}
+
+/// The instruction sets a kernel test covers on this processor ([`Isa::coverage`]).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Coverage {
+    /// Run by this processor, [`Isa::Baseline`] first: the test compares each with it.
+    pub covered: Vec<Isa>,
+    /// Not run by this processor: untested here.
+    pub missing: Vec<Isa>,
+}
+
+impl std::fmt::Display for Coverage {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let names = |v: &[Isa]| match v {
+            [] => "none".to_string(),
+            v => v.iter().map(|i| i.name()).collect::<Vec<_>>().join(", "),
+        };
+        write!(
+            f,
+            "vector units covered: {}; not covered (this processor lacks them): {}",
+            names(&self.covered),
+            names(&self.missing)
+        )
     }
 }
 
@@ -104,12 +162,32 @@ mod tests {
         let x: Vec<f32> = (0..1001).map(|i| (i as f32 * 0.37).sin()).collect();
         let mut plain = vec![0.5f32; x.len()];
         axpy(Isa::Baseline, 1.7, &x, &mut plain);
-        for isa in Isa::supported() {
+        let units = Isa::coverage("simd axpy");
+        for &isa in &units.covered {
             let mut y = vec![0.5f32; x.len()];
             axpy(isa, 1.7, &x, &mut y);
-            assert_eq!(y, plain, "{isa:?}");
+            assert_eq!(y, plain, "{isa:?} ({units})");
         }
-        assert_eq!(Isa::supported()[0], Isa::Baseline);
+        assert_eq!(units.covered, Isa::supported());
+        assert_eq!(units.covered[0], Isa::Baseline);
+        assert_eq!(units.covered.len() + units.missing.len(), Isa::ALL.len());
         assert!(Isa::best().is_supported());
+    }
+
+    #[test]
+    fn coverage_names_the_units_covered_and_missing() {
+        let c = Coverage {
+            covered: vec![Isa::Baseline, Isa::Avx2],
+            missing: vec![Isa::Avx512],
+        };
+        assert_eq!(
+            c.to_string(),
+            "vector units covered: baseline, avx2; not covered (this processor lacks them): avx512"
+        );
+        let all = Coverage {
+            covered: Isa::ALL.to_vec(),
+            missing: vec![],
+        };
+        assert!(all.to_string().ends_with("lacks them): none"), "{all}");
     }
 }

@@ -14,6 +14,19 @@ fn config(min: u64, spi: f64, eb: f64) -> ReplayConfig {
     }
 }
 
+/// Waits until `done` holds; the deadline only guards against a hang.
+fn wait_until(what: &str, mut done: impl FnMut() -> bool) {
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while !done() {
+        assert!(Instant::now() < deadline, "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+fn blocked_inserts(core: &Core) -> u32 {
+    core.stats(false).rate_limiter.unwrap().blocked_inserts
+}
+
 fn request(actor: &mut SyntheticActor, enc: &mut TransitionEncoder, seq: u64) -> pb::InsertRequest {
     pb::InsertRequest {
         seq,
@@ -35,11 +48,10 @@ fn insert_blocks_until_the_learner_samples() {
     let blocked = request(&mut actor, &mut enc, 6);
     let c = core.clone();
     let waiter = std::thread::spawn(move || c.insert(&blocked, Wait::UntilAdmitted, ""));
-    std::thread::sleep(Duration::from_millis(100));
+    wait_until("the insert to block", || blocked_inserts(&core) == 1);
     assert_eq!(core.size(), 6);
-    assert_eq!(core.stats(true).rate_limiter.unwrap().blocked_inserts, 1);
     assert!(core.stats(true).rate_limiter.is_some_and(|r| !r.can_insert));
-    core.sample(2, Some(Duration::from_secs(1))).unwrap();
+    core.sample(2, Some(Duration::from_secs(60))).unwrap();
     let resp = waiter.join().unwrap();
     assert_eq!(resp.accepted, 7);
     assert_eq!(core.size(), 7);
@@ -57,13 +69,9 @@ fn sample_waits_for_min_size_then_prefetch_serves() {
     for s in 0..3 {
         core.insert(&request(&mut actor, &mut enc, s), Wait::UntilAdmitted, "");
     }
-    let b = core.sample(4, Some(Duration::from_secs(5))).unwrap();
+    let b = core.sample(4, Some(Duration::from_secs(60))).unwrap();
     assert_eq!(b.items.len(), 4);
-    let start = Instant::now();
-    while core.prefetched_len() < 2 {
-        assert!(start.elapsed() < Duration::from_secs(5));
-        std::thread::sleep(Duration::from_millis(5));
-    }
+    wait_until("a full prefetch queue", || core.prefetched_len() >= 2);
     core.shutdown();
     prefetcher.join().unwrap();
 }
@@ -136,14 +144,7 @@ fn periodic_writer_leaves_a_restorable_checkpoint_and_a_crash_mid_write_keeps_th
     let writer =
         crate::periodic::spawn(core.clone(), dir.clone(), Duration::from_millis(200)).unwrap();
     let meta = dir.join(crate::checkpoint::NAME).join("meta.json");
-    let start = Instant::now();
-    while !meta.exists() {
-        assert!(
-            start.elapsed() < Duration::from_secs(10),
-            "no periodic checkpoint"
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    wait_until("a periodic checkpoint", || meta.exists());
     // Nothing new inserted: the writer does not rewrite (the file stays the same).
     let first = std::fs::metadata(&meta).unwrap().modified().unwrap();
     std::thread::sleep(Duration::from_millis(600));
@@ -222,8 +223,7 @@ fn a_cancelled_waiting_insert_stores_nothing_more() {
     let cancelled = Arc::new(AtomicBool::new(false));
     let (c, flag) = (core.clone(), cancelled.clone());
     let waiter = std::thread::spawn(move || c.insert(&waiting, Wait::Cancellable(&flag), "peer"));
-    std::thread::sleep(Duration::from_millis(100));
-    assert_eq!(core.stats(true).rate_limiter.unwrap().blocked_inserts, 1);
+    wait_until("the insert to block", || blocked_inserts(&core) == 1);
     cancelled.store(true, Ordering::Release);
     waiter.join().unwrap();
     assert_eq!(core.size(), 6);

@@ -128,19 +128,47 @@ pub fn expected(actors: u32, n: usize) -> HashMap<(u32, u64, u32), Transition> {
         .collect()
 }
 
-/// Runs the test function `test_name` of this binary as a child process with `env`.
+/// Runs the test function `test_name` of this binary as a child process with `env`. Child
+/// roles are `#[ignore]`d (a normal run lists them as ignored, not as passing empty tests), so
+/// the child runs exactly that one with `--ignored --exact`.
 pub fn spawn_child(test_name: &str, env: &[(&str, String)]) -> Child {
     let mut cmd = Command::new(std::env::current_exe().unwrap());
-    cmd.args([test_name, "--exact", "--nocapture", "--test-threads", "1"]);
+    cmd.args([
+        test_name,
+        "--exact",
+        "--ignored",
+        "--nocapture",
+        "--test-threads",
+        "1",
+    ]);
     for (k, v) in env {
         cmd.env(k, v);
     }
-    cmd.stdout(Stdio::null())
+    cmd.stdout(Stdio::piped())
         .spawn()
         .expect("spawn child actor")
 }
 
-pub fn wait_ok(mut child: Child, what: &str) {
-    let status = child.wait().unwrap();
-    assert!(status.success(), "{what} failed: {status}");
+/// Waits for a child of [`spawn_child`]: it must succeed having run its one test (a name that
+/// matches no test would exit 0 having run nothing).
+pub fn wait_ok(child: Child, what: &str) {
+    let out = child.wait_with_output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{what} failed: {}\n{stdout}",
+        out.status
+    );
+    assert!(
+        stdout.contains("test result: ok. 1 passed"),
+        "{what} ran no test:\n{stdout}"
+    );
+}
+
+/// A child role's input from the environment [`spawn_child`] sets; a child role run any other
+/// way (`cargo test -- --ignored`) fails saying so.
+pub fn child_env(key: &str) -> String {
+    std::env::var(key).unwrap_or_else(|_| {
+        panic!("{key} is unset: this is a child role, run only by its parent test's spawn_child")
+    })
 }

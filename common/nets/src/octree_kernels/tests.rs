@@ -258,6 +258,7 @@ fn children_in_pairs_give_the_bits_of_one_child_at_a_time() {
 
 #[test]
 fn every_supported_vector_unit_gives_the_plain_result() {
+    let units = Isa::coverage("octree kernels");
     for (cin, cout) in [(32, 64), (7, 32), (5, 3)] {
         let c = case(30, 70, cin, cout, 4);
         let (argmax, _, _) = autograd(&c);
@@ -291,8 +292,8 @@ fn every_supported_vector_unit_gives_the_plain_result() {
             (gw, gr, p, a)
         };
         let plain = run(Isa::Baseline);
-        for isa in Isa::supported() {
-            assert!(run(isa) == plain, "{isa:?}, cin {cin}");
+        for &isa in &units.covered {
+            assert!(run(isa) == plain, "{isa:?}, cin {cin} ({units})");
         }
     }
 }
