@@ -34,7 +34,9 @@ services:
       - --transport=${LG_TRANSPORT:-grpc}
       - --checkpoint-dir=/var/lib/lunar-grasp/checkpoints/replay
       - --config=/etc/lunar-grasp/run.toml
+      # /metrics has no token: allowed beyond loopback, reachable inside the compose network only.
       - --metrics-listen=0.0.0.0:9464
+      - --metrics-allow-remote
     environment:
       <<: *env
       # Replay accepts each role's token for that role's calls only.

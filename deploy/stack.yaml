@@ -31,7 +31,9 @@ services:
       - --transport=grpc
       - --checkpoint-dir=/var/lib/lunar-grasp/checkpoints/replay
       - --config=/etc/lunar-grasp/run.toml
+      # /metrics has no token: allowed beyond loopback, reachable inside the overlay network only.
       - --metrics-listen=0.0.0.0:9464
+      - --metrics-allow-remote
     environment:
       <<: *env
       # Each role's token (Swarm secrets: tmpfs files in the task), accepted for that role's

@@ -85,7 +85,9 @@ enum Command {
         #[arg(long)]
         random: bool,
         /// `final`: the full lift height `lift_height_max` whatever the lift mode, no
-        /// single-object focus (the thesis' final figures, over 200 episodes). `periodic`: the
+        /// single-object focus, the thesis' arm-stuck rule (20 steps under pi/32 rad) whatever
+        /// the config relaxed (the thesis' final figures, over 200 episodes; the report's
+        /// `differs_from_thesis` names every other task rule the config changed). `periodic`: the
         /// training curriculum as configured; here a fresh one (zero success rate, so a dynamic
         /// lift requires `lift_height_min`).
         #[arg(long, default_value = "final")]
@@ -207,6 +209,8 @@ fn bench(cfg: EnvConfig, steps: u64, seed: u64, json: bool) -> anyhow::Result<se
 
 fn main() -> anyhow::Result<()> {
     types::logging::init("info");
+    // Before anything else: SIGHUP (nothing to reload here) must never end the process.
+    transport::auth::rotation::handle_sighup()?;
     let cli = Cli::parse();
     let train_cfg = load_config(cli.config.as_deref())?;
     let cfg = train_cfg.env.clone();

@@ -37,7 +37,9 @@ spec:
             - --checkpoint-dir=/var/lib/lunar-grasp/checkpoints/replay
             - --config=/etc/lunar-grasp/run.toml
             - --run-id=k8s
+            # /metrics has no token: allowed beyond loopback (the pod address; no Service port exposes it).
             - --metrics-listen=0.0.0.0:9464
+            - --metrics-allow-remote
           env:
             - {name: RUST_LOG, value: info}
             - {name: LG_RUN_ID, value: k8s}

@@ -145,6 +145,8 @@ enum Command {
 fn main() -> Result<()> {
     types::malloc::keep_freed_memory();
     types::logging::init("info");
+    // Before anything else: SIGHUP (nothing to reload here) must never end the process.
+    transport::auth::rotation::handle_sighup()?;
     let cli = Cli::parse();
     let device = learner::device::parse(&cli.device)?;
     tch::set_num_threads(cli.threads);

@@ -43,9 +43,13 @@ enum Command {
         /// gRPC listen address (overrides the config), e.g. 0.0.0.0:50051.
         #[arg(long)]
         listen: Option<String>,
-        /// Prometheus `/metrics` address (overrides the config), e.g. 0.0.0.0:9464.
+        /// Prometheus `/metrics` address (overrides the config), e.g. 127.0.0.1:9464.
         #[arg(long)]
         metrics_listen: Option<String>,
+        /// Allows a `--metrics-listen` beyond loopback, e.g. 0.0.0.0:9464 inside a container
+        /// network (`/metrics` has no token; sets `replay.metrics_allow_remote`).
+        #[arg(long)]
+        metrics_allow_remote: bool,
         /// Data path for actors and learner; gRPC always serves stats, checkpoints,
         /// weights and training status.
         #[arg(long, value_enum)]
@@ -155,11 +159,14 @@ enum Command {
 fn main() -> Result<()> {
     types::malloc::keep_freed_memory();
     types::logging::init("info");
+    // Before anything else: SIGHUP's default would end the service without a checkpoint.
+    transport::auth::rotation::handle_sighup()?;
     match Cli::parse().command {
         Command::Serve {
             config,
             listen,
             metrics_listen,
+            metrics_allow_remote,
             transport,
             checkpoint_dir,
             run_id,
@@ -198,6 +205,7 @@ fn main() -> Result<()> {
             if let Some(v) = token_file {
                 c.auth.token_file = Some(v);
             }
+            c.metrics_allow_remote |= metrics_allow_remote;
             let dir = checkpoint_dir.or_else(|| {
                 (!c.checkpoint_dir.is_empty()).then(|| PathBuf::from(&c.checkpoint_dir))
             });

@@ -5,6 +5,7 @@
 //! describes each metric for dashboards.
 
 use std::collections::HashMap;
+use std::sync::atomic::Ordering;
 use std::sync::{Arc, Mutex};
 
 use axum::extract::State;
@@ -16,6 +17,8 @@ use prometheus_client::metrics::family::Family;
 use prometheus_client::metrics::gauge::Gauge;
 use prometheus_client::registry::Registry;
 use proto::v1 as pb;
+use transport::auth::server::Refusals;
+use transport::grpc::server::Counters;
 
 use crate::core::Core;
 
@@ -27,6 +30,8 @@ pub struct Sources {
     pub core: Arc<Core>,
     /// The learner's latest `TrainingStatus` (the status service's copy).
     pub training: Arc<Mutex<pb::TrainingStatus>>,
+    /// What the weights and status services refused or dropped.
+    pub counters: Arc<Counters>,
 }
 
 /// Serves `/metrics` on `listener` until the runtime stops.
@@ -44,12 +49,17 @@ async fn scrape(State(s): State<Sources>) -> impl IntoResponse {
     let training = s.training.lock().unwrap_or_else(|p| p.into_inner()).clone();
     (
         [(header::CONTENT_TYPE, CONTENT_TYPE)],
-        render(&stats, &training),
+        render(&stats, &training, &s.counters, &s.core.auth_refusals),
     )
 }
 
 /// The exposition of one scrape.
-pub fn render(stats: &pb::ReplayStats, training: &pb::TrainingStatus) -> String {
+pub fn render(
+    stats: &pb::ReplayStats,
+    training: &pb::TrainingStatus,
+    counters: &Counters,
+    refusals: &Refusals,
+) -> String {
     let mut reg = Registry::with_prefix("lunar_grasp");
     let mut gauge = |name: &str, help: &str, value: f64| {
         let g = Gauge::<f64, std::sync::atomic::AtomicU64>::default();
@@ -169,6 +179,26 @@ pub fn render(stats: &pb::ReplayStats, training: &pb::TrainingStatus) -> String 
         stats.auth_refused,
     );
     counter(
+        "replay_unlisted_method_denied",
+        "Requests refused as calling a method in no role's table.",
+        refusals.unlisted.load(Ordering::Relaxed),
+    );
+    counter(
+        "weights_refused",
+        "Weights.Publish calls refused (not newer, version gap, not the run's policy).",
+        counters.weights_refused.load(Ordering::Relaxed),
+    );
+    counter(
+        "weights_version_gap_refused",
+        "Weights.Publish calls refused as more than replay.max_version_gap above the last.",
+        counters.weights_version_gap.load(Ordering::Relaxed),
+    );
+    counter(
+        "training_evaluations_dropped",
+        "Oldest evaluations dropped to keep replay.max_evaluations.",
+        counters.evaluations_dropped.load(Ordering::Relaxed),
+    );
+    counter(
         "training_env_steps",
         "Environment steps of the run.",
         training.global_env_steps,
@@ -224,7 +254,12 @@ mod tests {
             policy_version: 3,
             ..Default::default()
         };
-        let text = render(&stats, &training);
+        let counters = Counters::default();
+        counters.weights_version_gap.store(5, Ordering::Relaxed);
+        counters.evaluations_dropped.store(6, Ordering::Relaxed);
+        let refusals = Refusals::default();
+        refusals.unlisted.store(8, Ordering::Relaxed);
+        let text = render(&stats, &training, &counters, &refusals);
         for line in [
             "# TYPE lunar_grasp_replay_size gauge",
             "lunar_grasp_replay_size 7.0",
@@ -234,6 +269,9 @@ mod tests {
             "lunar_grasp_replay_permission_denied_total{role=\"actor\"} 4",
             "lunar_grasp_training_gradient_steps_total 40",
             "lunar_grasp_training_policy_version 3.0",
+            "lunar_grasp_weights_version_gap_refused_total 5",
+            "lunar_grasp_training_evaluations_dropped_total 6",
+            "lunar_grasp_replay_unlisted_method_denied_total 8",
             "# EOF",
         ] {
             assert!(text.lines().any(|l| l == line), "no `{line}` in:\n{text}");

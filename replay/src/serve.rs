@@ -97,6 +97,7 @@ pub fn start(config: ReplayConfig, checkpoint_dir: Option<PathBuf>) -> Result<Ru
         let sources = crate::metrics::Sources {
             core: core.clone(),
             training: served.training.clone(),
+            counters: served.counters.clone(),
         };
         rt.spawn(async move {
             if let Err(e) = crate::metrics::serve(metrics, sources).await {
@@ -328,6 +329,97 @@ mod tests {
             .starts_with(&*root.to_string_lossy()));
         running.shutdown().unwrap();
         std::fs::remove_dir_all(&root).unwrap();
+    }
+
+    /// Server reflection answers both versions (grpcurl asks v1, Python's grpcio-reflection
+    /// v1alpha) to any credential, here the actor's; health answers without a token.
+    #[test]
+    fn reflection_answers_v1_and_v1alpha_to_any_credential_and_health_to_anyone() {
+        use tonic_reflection::pb::{v1, v1alpha};
+        use transport::auth::{ClientOptions, Token};
+        const ACTOR: &str = "reflection-actor-0123456789abcdef";
+        let file = std::env::temp_dir().join(format!("lg_reflection_{}", std::process::id()));
+        std::fs::write(&file, format!("{ACTOR}\n")).unwrap();
+        let mut config = empty_service_config(TransportKind::Grpc);
+        config.auth.roles.actor = Some(file.clone());
+        let running = start(config.clone(), None).unwrap();
+        let opts = ClientOptions::with_token(Token::new(ACTOR).unwrap());
+        tokio::runtime::Runtime::new().unwrap().block_on(async {
+            let channel = transport::grpc::auth_channel(&config.endpoint, &opts).unwrap();
+            let list = String::new();
+            let request = v1::ServerReflectionRequest {
+                host: String::new(),
+                message_request: Some(v1::server_reflection_request::MessageRequest::ListServices(list.clone())),
+            };
+            let reply = v1::server_reflection_client::ServerReflectionClient::new(channel.clone())
+                .server_reflection_info(tokio_stream::iter([request]))
+                .await
+                .expect("v1 reflection")
+                .into_inner()
+                .message()
+                .await
+                .unwrap()
+                .unwrap();
+            let Some(v1::server_reflection_response::MessageResponse::ListServicesResponse(l)) =
+                reply.message_response
+            else {
+                panic!("v1: no service list");
+            };
+            assert!(l.service.iter().any(|s| s.name == "lunar_grasp.v1.Replay"), "{l:?}");
+            let request = v1alpha::ServerReflectionRequest {
+                host: String::new(),
+                message_request: Some(v1alpha::server_reflection_request::MessageRequest::ListServices(list)),
+            };
+            let reply = v1alpha::server_reflection_client::ServerReflectionClient::new(channel)
+                .server_reflection_info(tokio_stream::iter([request]))
+                .await
+                .expect("v1alpha reflection")
+                .into_inner()
+                .message()
+                .await
+                .unwrap()
+                .unwrap();
+            let Some(v1alpha::server_reflection_response::MessageResponse::ListServicesResponse(l)) =
+                reply.message_response
+            else {
+                panic!("v1alpha: no service list");
+            };
+            assert!(l.service.iter().any(|s| s.name == "lunar_grasp.v1.Weights"), "{l:?}");
+            let mut health = tonic_health::pb::health_client::HealthClient::new(
+                transport::grpc::channel(&config.endpoint).unwrap(),
+            );
+            let status = health
+                .check(tonic_health::pb::HealthCheckRequest {
+                    service: String::new(),
+                })
+                .await
+                .expect("health without a token")
+                .into_inner()
+                .status();
+            assert_eq!(status, tonic_health::pb::health_check_response::ServingStatus::Serving);
+        });
+        running.shutdown().unwrap();
+        let _ = std::fs::remove_file(file);
+    }
+
+    /// `/metrics` has no token: an address beyond loopback fails at start, naming the field.
+    #[test]
+    fn metrics_beyond_loopback_need_the_explicit_allowance() {
+        let config = ReplayConfig {
+            metrics_listen: "0.0.0.0:0".into(),
+            ..empty_service_config(TransportKind::Grpc)
+        };
+        let e = format!("{:#}", start(config.clone(), None).err().expect("started"));
+        assert!(e.contains("replay.metrics_allow_remote"), "{e}");
+        let allowed = start(
+            ReplayConfig {
+                metrics_allow_remote: true,
+                ..config
+            },
+            None,
+        )
+        .unwrap();
+        allowed.shutdown().unwrap();
     }
 
     #[test]

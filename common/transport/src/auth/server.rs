@@ -1,9 +1,9 @@
 //! The service's side of access control, a tower layer in front of every gRPC service but the
 //! standard health service (probes ask without a token): the request's bearer token names its
 //! credential, and the credential's role must be one that may call the method
-//! ([`roles::allowed`](super::roles::allowed)). A missing or wrong token answers
-//! UNAUTHENTICATED, a call outside the role PERMISSION_DENIED; both are counted (refusals by
-//! role) and logged with the peer, and nothing else changes for anyone.
+//! ([`roles::allowed`](super::roles::allowed)). A missing, wrong or revoked token answers
+//! UNAUTHENTICATED, a call outside the role (or to a method no role may call) PERMISSION_DENIED;
+//! each is counted and logged with the peer, and nothing else changes for anyone.
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -80,6 +80,8 @@ pub struct Refusals {
     pub unauthenticated: AtomicU64,
     /// A method outside the credential's role, by [`Role::index`].
     denied: [AtomicU64; 4],
+    /// A method in no role's table, whatever the credential.
+    pub unlisted: AtomicU64,
 }
 
 impl Refusals {
@@ -89,15 +91,16 @@ impl Refusals {
 }
 
 /// An accepted credential: its current token and, during a rotation's overlap, the one before
-/// it until its deadline.
+/// it until its deadline; a revoked one accepts nothing.
 struct Slot {
     credential: Credential,
     previous: Option<(Token, Instant)>,
+    revoked: bool,
 }
 
 impl Slot {
     fn accepts(&self, secret: &[u8]) -> bool {
-        self.credential.token.matches(secret)
+        !self.revoked && self.credential.token.matches(secret)
             || self
                 .previous
                 .as_ref()
@@ -120,6 +123,7 @@ impl ServerAuth {
             .map(|credential| Slot {
                 credential,
                 previous: None,
+                revoked: false,
             })
             .collect();
         Self {
@@ -138,13 +142,13 @@ impl ServerAuth {
     }
 
     /// Makes `token` the one of the credential `name` ([`Credential::name`]), its current one
-    /// still accepted for `overlap`: `Ok(false)` when nothing changes (the same token, or no
-    /// such credential), an error when another credential has that token.
+    /// still accepted for `overlap` (a revoked one is not): `Ok(false)` when nothing changes
+    /// (the same token, or no such credential), an error when another credential has that token.
     pub fn rotate(&self, name: &str, token: Token, overlap: Duration) -> Result<bool, String> {
         let mut slots = self.slots.write().unwrap_or_else(|p| p.into_inner());
         if let Some(twin) = slots
             .iter()
-            .find(|s| s.credential.name() != name && s.credential.token.same(&token))
+            .find(|s| s.credential.name() != name && !s.revoked && s.credential.token.same(&token))
         {
             return Err(format!(
                 "the same token as the {} credential; each role needs its own",
@@ -154,12 +158,30 @@ impl ServerAuth {
         let Some(slot) = slots.iter_mut().find(|s| s.credential.name() == name) else {
             return Ok(false);
         };
+        if std::mem::take(&mut slot.revoked) {
+            slot.credential.token = token;
+            return Ok(true);
+        }
         if slot.credential.token.same(&token) {
             return Ok(false);
         }
         let old = std::mem::replace(&mut slot.credential.token, token);
         slot.previous = Some((old, Instant::now() + overlap));
         Ok(true)
+    }
+
+    /// Refuses the credential `name`'s token, and the previous one of an overlap, from now
+    /// until [`rotate`](Self::rotate) gives it a new one: `false` when it already was revoked
+    /// (or there is no such credential).
+    pub fn revoke(&self, name: &str) -> bool {
+        let mut slots = self.slots.write().unwrap_or_else(|p| p.into_inner());
+        match slots.iter_mut().find(|s| s.credential.name() == name) {
+            Some(slot) if !slot.revoked => {
+                (slot.revoked, slot.previous) = (true, None);
+                true
+            }
+            _ => false,
+        }
     }
 
     fn read(&self) -> std::sync::RwLockReadGuard<'_, Vec<Slot>> {
@@ -190,11 +212,20 @@ impl ServerAuth {
                 .unauthenticated
                 .fetch_add(1, Ordering::Relaxed)
                 + 1;
-            tracing::warn!(%peer, method = path, refused_total = n, "refused request: missing or wrong bearer token");
-            return Err(Status::unauthenticated("missing or wrong bearer token"));
+            tracing::warn!(%peer, method = path, refused_total = n, "refused request: missing, wrong or revoked bearer token");
+            return Err(Status::unauthenticated(
+                "missing, wrong or revoked bearer token",
+            ));
         };
-        match (role, roles::allowed(path)) {
-            (Some(role), Some(allowed)) if !held.intersects(allowed) => {
+        let Some(allowed) = roles::allowed(path) else {
+            let n = self.refusals.unlisted.fetch_add(1, Ordering::Relaxed) + 1;
+            let why = format!("{path} is not a method any role may call");
+            let peer = peer();
+            tracing::warn!(%peer, method = path, denied_total = n, "permission denied: {why}");
+            return Err(Status::permission_denied(why));
+        };
+        match role {
+            Some(role) if !held.intersects(allowed) => {
                 let n = self.refusals.denied[role.index()].fetch_add(1, Ordering::Relaxed) + 1;
                 let why = format!(
                     "the {} credential may not call {path} (allowed: {})",
@@ -211,7 +242,7 @@ impl ServerAuth {
 }
 
 /// The standard health service answers everyone.
-const HEALTH_PREFIX: &str = "/grpc.health.v1.Health/";
+pub(crate) const HEALTH_PREFIX: &str = "/grpc.health.v1.Health/";
 
 impl<S> tower_layer::Layer<S> for ServerAuth {
     type Service = Checked<S>;
@@ -346,6 +377,50 @@ mod tests {
             .rotate("actor", twin, Duration::ZERO)
             .unwrap_err()
             .contains("shared"));
+    }
+
+    #[test]
+    fn a_revoked_token_is_refused_until_a_new_one_comes() {
+        let auth = auth();
+        let path = format!("/{}/Insert", pb::replay_server::SERVICE_NAME);
+        let next = "0123456789abcdef-actor-2";
+        let overlap = Duration::from_secs(60);
+        assert_eq!(
+            auth.rotate("actor", Token::new(next).unwrap(), overlap),
+            Ok(true)
+        );
+        assert!(auth.revoke("actor"));
+        assert!(!auth.revoke("actor"), "already revoked");
+        for t in [ACTOR, next] {
+            let e = auth.check(&path, Some(&header(t)), None).unwrap_err();
+            assert_eq!(e.code(), tonic::Code::Unauthenticated, "{t}");
+        }
+        assert!(auth.enabled(), "a revoked credential opens nothing");
+        assert!(auth.check(&path, Some(&header(SHARED)), None).is_ok());
+        // A revoked token is nobody's twin; the new one is taken without an overlap.
+        let third = "0123456789abcdef-actor-3";
+        assert_eq!(
+            auth.rotate("actor", Token::new(third).unwrap(), overlap),
+            Ok(true)
+        );
+        assert!(auth.check(&path, Some(&header(third)), None).is_ok());
+        assert!(auth.check(&path, Some(&header(next)), None).is_err());
+        assert!(auth.revoke("shared"));
+        assert!(auth.check(&path, Some(&header(SHARED)), None).is_err());
+    }
+
+    #[test]
+    fn a_method_in_no_roles_table_is_denied_to_every_credential() {
+        let auth = auth();
+        let path = format!("/{}/Drop", pb::replay_server::SERVICE_NAME);
+        for t in [SHARED, ACTOR] {
+            let e = auth.check(&path, Some(&header(t)), None).unwrap_err();
+            assert_eq!(e.code(), tonic::Code::PermissionDenied, "{t}");
+            assert!(e.message().contains(&path), "{}", e.message());
+        }
+        assert_eq!(auth.refusals().unlisted.load(Ordering::Relaxed), 2);
+        let e = auth.check(&path, None, None).unwrap_err();
+        assert_eq!(e.code(), tonic::Code::Unauthenticated);
     }
 
     #[test]

@@ -3,6 +3,7 @@
 //! ([`weights`]) and the training status ([`status`]), behind the access control, with the
 //! standard health and reflection services.
 
+use std::sync::atomic::AtomicU64;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -63,6 +64,19 @@ pub struct Served {
     pub health: Health,
     /// The learner's latest training status.
     pub training: Arc<Mutex<pb::TrainingStatus>>,
+    /// What the weights and status services refused or dropped.
+    pub counters: Arc<Counters>,
+}
+
+/// What the weights and status services refused or dropped since start (`/metrics`).
+#[derive(Debug, Default)]
+pub struct Counters {
+    /// `Weights.Publish` calls refused, whatever the reason.
+    pub weights_refused: AtomicU64,
+    /// Of those, versions more than `replay.max_version_gap` above the last published.
+    pub weights_version_gap: AtomicU64,
+    /// The oldest evaluations dropped to keep `replay.max_evaluations`.
+    pub evaluations_dropped: AtomicU64,
 }
 
 /// The server's `grpc.health.v1` status: SERVING from the start.
@@ -85,10 +99,15 @@ pub const HEALTH_SERVICE: &str = "lunar_grasp.v1.Replay";
 /// The three services behind the access control ([`ServerAuth`]: each method for its roles)
 /// and TLS when configured, the standard health service (`grpc.health.v1`, open: Kubernetes'
 /// gRPC probes send no token; SERVING for the server "" and [`HEALTH_SERVICE`]) and server
-/// reflection (any credential). Fails on a bad certificate or key, before anything listens.
+/// reflection, v1 and v1alpha (any credential). Fails on a bad certificate or key, before
+/// anything listens.
 pub async fn router(backend: Arc<dyn ReplayBackend>, security: Security) -> anyhow::Result<Served> {
     use super::{CONNECTION_WINDOW, MAX_FRAME_BYTES, STREAM_WINDOW};
-    let max = backend.config().max_message_mib << 20;
+    let config = backend.config();
+    let max = config.max_message_mib << 20;
+    let counters = Arc::new(Counters::default());
+    let weights = weights::WeightsService::new(config.max_version_gap, counters.clone());
+    let status_service = status::StatusService::new(config.max_evaluations, counters.clone());
     if security.credentials.is_empty() {
         tracing::info!("no auth token configured: every client is accepted (loopback only)");
     }
@@ -110,10 +129,9 @@ pub async fn router(backend: Arc<dyn ReplayBackend>, security: Security) -> anyh
     .max_decoding_message_size(max)
     .max_encoding_message_size(max);
     let replay = sample_stream::SampleStreamRoute::new(replay, backend, max);
-    let weights = pb::weights_server::WeightsServer::new(weights::WeightsService::default())
+    let weights = pb::weights_server::WeightsServer::new(weights)
         .max_decoding_message_size(max)
         .max_encoding_message_size(max);
-    let status_service = status::StatusService::default();
     let training = status_service.status();
     let status =
         pb::training_status_service_server::TrainingStatusServiceServer::new(status_service);
@@ -136,13 +154,16 @@ pub async fn router(backend: Arc<dyn ReplayBackend>, security: Security) -> anyh
     health
         .set_service_status(HEALTH_SERVICE, tonic_health::ServingStatus::Serving)
         .await;
-    let reflection = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-        .build_v1()?;
+    // Both versions: grpcurl asks v1, Python's grpcio-reflection v1alpha.
+    let reflection = || {
+        tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+    };
     let router = builder
         .add_service(health_service)
-        .add_service(reflection)
+        .add_service(reflection().build_v1()?)
+        .add_service(reflection().build_v1alpha()?)
         .add_service(replay)
         .add_service(weights)
         .add_service(status);
@@ -150,6 +171,7 @@ pub async fn router(backend: Arc<dyn ReplayBackend>, security: Security) -> anyh
         router,
         health: Health(health),
         training,
+        counters,
     })
 }
 

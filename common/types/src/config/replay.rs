@@ -49,8 +49,11 @@ pub struct ReplayConfig {
     /// gRPC listen address of `replay serve`.
     pub listen: String,
     /// Where `replay serve` answers Prometheus scrapes (`GET /metrics`, no token), e.g.
-    /// 0.0.0.0:9464; "" = off.
+    /// 127.0.0.1:9464; "" = off. Beyond loopback only with `metrics_allow_remote`.
     pub metrics_listen: String,
+    /// Lets `metrics_listen` be an address beyond loopback (0.0.0.0: a container's network),
+    /// where anyone who reaches it reads the metrics.
+    pub metrics_allow_remote: bool,
     /// Address clients connect to (`http://host:port`).
     pub endpoint: String,
     pub transport: TransportKind,
@@ -75,6 +78,11 @@ pub struct ReplayConfig {
     pub actor_timeout_s: u64,
     /// Learner: publish weights every this many gradient steps.
     pub weights_every_gradient_steps: u64,
+    /// `Weights.Publish` refuses a version more than this far above the last published (0 at
+    /// start): one wild version would otherwise block every later publish until a restart.
+    pub max_version_gap: u64,
+    /// Evaluations the training status keeps (`ReportEvaluation`); beyond it the oldest go.
+    pub max_evaluations: usize,
     /// The run's curriculum success rate (kept here from every actor's episodes): episodes
     /// averaged plainly, then the moving average's weight (`env.curriculum`'s values).
     pub success_rate_warmup: u32,
@@ -97,6 +105,7 @@ impl Default for ReplayConfig {
             sample_frame_cache_mib: 256,
             listen: "127.0.0.1:50051".into(),
             metrics_listen: String::new(),
+            metrics_allow_remote: false,
             endpoint: "http://127.0.0.1:50051".into(),
             transport: TransportKind::Iceoryx2,
             run_id: "default".into(),
@@ -107,6 +116,8 @@ impl Default for ReplayConfig {
             checkpoint_every_s: 60,
             actor_timeout_s: 10,
             weights_every_gradient_steps: 100,
+            max_version_gap: 1_000_000,
+            max_evaluations: 1_000,
             success_rate_warmup: 100,
             success_rate_ema: 0.01,
             auth: AuthConfig::default(),
@@ -193,14 +204,33 @@ impl Validate for ReplayConfig {
                 "must be host:port, e.g. 0.0.0.0:50051",
             ));
         }
-        if !self.metrics_listen.is_empty()
-            && self.metrics_listen.parse::<std::net::SocketAddr>().is_err()
-        {
-            return Err(ConfigError::invalid(
-                join(prefix, "metrics_listen"),
-                &self.metrics_listen,
-                "must be host:port, e.g. 0.0.0.0:9464, or empty (off)",
-            ));
+        check_range(
+            prefix,
+            "max_version_gap",
+            self.max_version_gap,
+            1,
+            1_000_000_000_000,
+        )?;
+        check_range(prefix, "max_evaluations", self.max_evaluations, 1, 100_000)?;
+        if !self.metrics_listen.is_empty() {
+            let Ok(addr) = self.metrics_listen.parse::<std::net::SocketAddr>() else {
+                return Err(ConfigError::invalid(
+                    join(prefix, "metrics_listen"),
+                    &self.metrics_listen,
+                    "must be host:port, e.g. 127.0.0.1:9464, or empty (off)",
+                ));
+            };
+            if !addr.ip().is_loopback() && !self.metrics_allow_remote {
+                return Err(ConfigError::invalid(
+                    join(prefix, "metrics_listen"),
+                    &self.metrics_listen,
+                    format!(
+                        "/metrics has no token: listen on loopback, or set {} = true \
+                         (--metrics-allow-remote) to serve it to everyone who reaches this address",
+                        join(prefix, "metrics_allow_remote")
+                    ),
+                ));
+            }
         }
         if !(self.endpoint.starts_with("http://") || self.endpoint.starts_with("https://")) {
             return Err(ConfigError::invalid(
@@ -282,6 +312,39 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("replay.metrics_listen"));
+        let mut c = ReplayConfig {
+            metrics_listen: "0.0.0.0:9464".into(),
+            ..Default::default()
+        };
+        let e = c.validate("replay").unwrap_err().to_string();
+        assert!(
+            e.contains("replay.metrics_listen") && e.contains("replay.metrics_allow_remote"),
+            "{e}"
+        );
+        c.metrics_allow_remote = true;
+        c.validate("replay").unwrap();
+        c.metrics_listen = "127.0.0.1:9464".into();
+        c.metrics_allow_remote = false;
+        c.validate("replay").unwrap();
+        for (c, field) in [
+            (
+                ReplayConfig {
+                    max_version_gap: 0,
+                    ..Default::default()
+                },
+                "replay.max_version_gap",
+            ),
+            (
+                ReplayConfig {
+                    max_evaluations: 0,
+                    ..Default::default()
+                },
+                "replay.max_evaluations",
+            ),
+        ] {
+            let e = c.validate("replay").unwrap_err().to_string();
+            assert!(e.contains(field), "{e}");
+        }
         let c = ReplayConfig {
             min_size_to_sample: 60_000,
             ..Default::default()

@@ -1,7 +1,7 @@
 //! `Weights`: the learner publishes policy weights, actors subscribe (a late joiner gets the
 //! latest version at once).
 
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::Ordering;
 use std::sync::{Arc, Mutex};
 
 use proto::v1 as pb;
@@ -11,27 +11,29 @@ use tonic::{Request, Response, Status};
 use types::policy_export::PolicyLayout;
 
 use super::replay::BoxStream;
+use super::Counters;
 
 /// Latest weights; subscribers watch it. Only a policy export with the tensors of the run's
-/// policy (fixed by the first one accepted) and a newer version is published.
+/// policy (fixed by the first one accepted) and a newer version, at most `max_gap` above the
+/// last (0 at start), is published.
 pub struct WeightsService {
     latest: watch::Sender<Option<Arc<pb::PolicyWeights>>>,
     layout: Mutex<Option<PolicyLayout>>,
-    /// Publishes refused as invalid.
-    pub refused: Arc<AtomicU64>,
-}
-
-impl Default for WeightsService {
-    fn default() -> Self {
-        Self {
-            latest: watch::channel(None).0,
-            layout: Mutex::new(None),
-            refused: Arc::default(),
-        }
-    }
+    max_gap: u64,
+    counters: Arc<Counters>,
 }
 
 impl WeightsService {
+    /// `max_gap`: `replay.max_version_gap`; refusals counted in `counters`.
+    pub fn new(max_gap: u64, counters: Arc<Counters>) -> Self {
+        Self {
+            latest: watch::channel(None).0,
+            layout: Mutex::new(None),
+            max_gap,
+            counters,
+        }
+    }
+
     /// Why `w` must not reach the actors, if it must not.
     fn refusal(&self, w: &pb::PolicyWeights) -> Option<String> {
         let current = self.latest.borrow().as_ref().map_or(0, |w| w.version);
@@ -39,6 +41,16 @@ impl WeightsService {
             return Some(format!(
                 "weights version {} is not newer than the last published, {current}",
                 w.version
+            ));
+        }
+        if w.version - current > self.max_gap {
+            self.counters
+                .weights_version_gap
+                .fetch_add(1, Ordering::Relaxed);
+            return Some(format!(
+                "weights version {} is more than replay.max_version_gap = {} above the last \
+                 published, {current}",
+                w.version, self.max_gap
             ));
         }
         let layout = match PolicyLayout::of_export(&w.safetensors) {
@@ -65,7 +77,9 @@ impl pb::weights_server::Weights for WeightsService {
         let peer = request.remote_addr();
         let w = request.into_inner();
         if let Some(why) = self.refusal(&w) {
-            self.refused.fetch_add(1, Ordering::Relaxed);
+            self.counters
+                .weights_refused
+                .fetch_add(1, Ordering::Relaxed);
             tracing::warn!(?peer, "refused Publish: {why}");
             return Err(Status::invalid_argument(why));
         }
@@ -103,5 +117,45 @@ impl pb::weights_server::Weights for WeightsService {
             }
         });
         Ok(Response::new(Box::pin(ReceiverStream::new(out))))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use pb::weights_server::Weights;
+
+    fn publish(s: &WeightsService, version: u64) -> Result<u64, Status> {
+        let w = pb::PolicyWeights {
+            version,
+            num_timesteps: 1,
+            safetensors: types::synthetic::policy_export(8, 1).into(),
+            curriculum: None,
+        };
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .build()
+            .unwrap();
+        rt.block_on(s.publish(Request::new(w)))
+            .map(|r| r.into_inner().version)
+    }
+
+    #[test]
+    fn a_version_far_above_the_last_is_refused_and_later_ones_still_go_out() {
+        let counters = Arc::new(Counters::default());
+        let s = WeightsService::new(1_000, counters.clone());
+        assert_eq!(publish(&s, 1).unwrap(), 1);
+        for wild in [u64::MAX, 1_002] {
+            let e = publish(&s, wild).unwrap_err();
+            assert_eq!(e.code(), tonic::Code::InvalidArgument);
+            assert!(
+                e.message().contains("replay.max_version_gap = 1000"),
+                "{}",
+                e.message()
+            );
+        }
+        assert_eq!(publish(&s, 1_001).unwrap(), 1_001);
+        assert!(publish(&s, 1_001).is_err(), "not newer");
+        assert_eq!(counters.weights_version_gap.load(Ordering::Relaxed), 2);
+        assert_eq!(counters.weights_refused.load(Ordering::Relaxed), 3);
     }
 }
