@@ -259,6 +259,13 @@ impl Spread {
             ci95: stats::ci95(x),
         }
     }
+
+    /// Of rates: the interval cut to [0, 1].
+    fn rate_of(x: &[f64]) -> Self {
+        let mut s = Self::of(x);
+        s.ci95 = s.ci95.map(|v| v.clamp(0.0, 1.0));
+        s
+    }
 }
 
 /// One config's figures, per seed, from its runs' final evaluations.
@@ -266,6 +273,8 @@ impl Spread {
 pub struct ConfigResult {
     pub config: String,
     pub seeds: Vec<u64>,
+    /// Episodes of each seed's final evaluation (`run.eval_episodes`).
+    pub episodes_per_seed: Vec<u32>,
     pub success_per_seed: Vec<f64>,
     pub reward_per_seed: Vec<f64>,
     /// Table 5.3: the across-seed sample variance at each evaluation point of the runs,
@@ -278,8 +287,39 @@ pub struct ConfigResult {
 pub struct ConfigRow {
     #[serde(flatten)]
     pub result: ConfigResult,
+    /// Across seeds; a rate, so its t-interval is cut to [0, 1].
     pub success_rate: Spread,
+    /// Every evaluation episode of every seed together.
+    pub success_pooled: Pooled,
     pub mean_reward: Spread,
+}
+
+/// Successes over all evaluation episodes of a config's seeds, with the Wilson score 95%
+/// interval: what the episodes say about this config's runs, beside the across-seed interval,
+/// which says what another seed would give.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Pooled {
+    pub successes: u64,
+    pub episodes: u64,
+    pub rate: f64,
+    pub wilson_ci95: [f64; 2],
+}
+
+impl Pooled {
+    fn of(success_per_seed: &[f64], episodes_per_seed: &[u32]) -> Self {
+        let (successes, episodes) = success_per_seed
+            .iter()
+            .zip(episodes_per_seed)
+            .fold((0u64, 0u64), |(k, n), (&rate, &eps)| {
+                (k + (rate * eps as f64).round() as u64, n + eps as u64)
+            });
+        Self {
+            successes,
+            episodes,
+            rate: successes as f64 / episodes.max(1) as f64,
+            wilson_ci95: types::stats::wilson_ci95(successes, episodes),
+        }
+    }
 }
 
 /// Config `a` against config `b` on per-seed final success rates.
@@ -324,7 +364,8 @@ pub fn table(results: Vec<ConfigResult>) -> Table {
     let configs = results
         .into_iter()
         .map(|r| ConfigRow {
-            success_rate: Spread::of(&r.success_per_seed),
+            success_rate: Spread::rate_of(&r.success_per_seed),
+            success_pooled: Pooled::of(&r.success_per_seed, &r.episodes_per_seed),
             mean_reward: Spread::of(&r.reward_per_seed),
             result: r,
         })
@@ -368,6 +409,7 @@ fn collect(runs: &[PlannedRun]) -> Result<Vec<ConfigResult>> {
             Ok(ConfigResult {
                 config: name.to_string(),
                 seeds: mine.iter().map(|r| r.seed).collect(),
+                episodes_per_seed: mine.iter().map(|r| r.cfg.run.eval_episodes).collect(),
                 success_per_seed: finals("eval/success_rate")?,
                 reward_per_seed: finals("eval/mean_reward")?,
                 curve_variance: [
@@ -397,23 +439,27 @@ pub fn render(t: &Table) -> String {
         .unwrap_or(6)
         .max(6);
     let mut out = format!(
-        "{:<w$}  {:>5}  {:>15}  {:>16}  {:>16}  {:>18}  {:>11}  {:>11}\n",
+        "{:<w$}  {:>5}  {:>8}  {:>15}  {:>16}  {:>16}  {:>16}  {:>18}  {:>11}  {:>11}\n",
         "config",
         "seeds",
+        "episodes",
         "success %",
-        "95% CI",
+        "95% CI episodes",
+        "95% CI seeds",
         "mean reward",
-        "95% CI",
+        "95% CI seeds",
         "var succ %²",
         "var reward"
     );
     for c in &t.configs {
-        let (s, r) = (&c.success_rate, &c.mean_reward);
+        let (s, p, r) = (&c.success_rate, &c.success_pooled, &c.mean_reward);
         out += &format!(
-            "{:<w$}  {:>5}  {:>15}  {:>16}  {:>16}  {:>18}  {:>11.2}  {:>11.2}\n",
+            "{:<w$}  {:>5}  {:>8}  {:>15}  {:>16}  {:>16}  {:>16}  {:>18}  {:>11.2}  {:>11.2}\n",
             c.result.config,
             c.result.seeds.len(),
+            p.episodes,
             format!("{:.2} ± {:.2}", s.mean * 100.0, s.std * 100.0),
+            interval(p.wilson_ci95, 100.0, 2),
             interval(s.ci95, 100.0, 2),
             format!("{:.2} ± {:.2}", r.mean, r.std),
             interval(r.ci95, 1.0, 2),
@@ -421,6 +467,7 @@ pub fn render(t: &Table) -> String {
             c.result.curve_variance[1],
         );
     }
+    out += "95% CI episodes: Wilson over every evaluation episode; seeds: Student's t across seeds (success cut to [0, 100]).\n";
     out += "per seed (success %, mean reward):\n";
     for c in &t.configs {
         let r = &c.result;
@@ -713,6 +760,7 @@ mod tests {
         let result = |name: &str, success: &[f64], reward: &[f64]| ConfigResult {
             config: name.into(),
             seeds: (0..success.len() as u64).collect(),
+            episodes_per_seed: vec![10; success.len()],
             success_per_seed: success.to_vec(),
             reward_per_seed: reward.to_vec(),
             curve_variance: [0.0, 0.0],
@@ -746,6 +794,20 @@ mod tests {
             .comparisons[0],
             *ab
         );
+        // Pooled: 6 of 30 episodes; Wilson by hand: centre (0.2 + z²/60) / (1 + z²/30),
+        // half z·√(0.16/30 + z²/3600) / (1 + z²/30) = [0.0951, 0.3731].
+        assert_eq!(
+            (a.success_pooled.successes, a.success_pooled.episodes),
+            (6, 30)
+        );
+        let [lo, hi] = a.success_pooled.wilson_ci95;
+        assert!(
+            (lo - 0.0951).abs() < 1e-4 && (hi - 0.3731).abs() < 1e-4,
+            "{lo} {hi}"
+        );
+        // Across three seeds the t-interval of a is 0.2 ± 0.248: cut at 0.
+        assert_eq!(a.success_rate.ci95[0], 0.0);
+        assert!((a.success_rate.ci95[1] - (0.2 + 4.302_653 * 0.1 / 3f64.sqrt())).abs() < 1e-4);
         // One seed: no t-test, no CI.
         assert!(t.comparisons[1].welch.is_none());
         assert!(t.configs[2].success_rate.ci95[0].is_nan());

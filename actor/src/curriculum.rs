@@ -103,9 +103,10 @@ impl Curriculum {
     }
 
     /// Evaluation under `protocol` (none: training): the persistent reward keeps its initial
-    /// value, episodes leave the success rate alone; `Final` also requires the full lift height
-    /// and drops the single-object focus, while `Periodic` keeps the curriculum's current
-    /// lift height (from `success_rate`) and focus.
+    /// value, episodes leave the success rate alone; `Final` also requires the full lift height,
+    /// drops the single-object focus and ends arm-stuck episodes by the thesis' rule whatever
+    /// training relaxed, while `Periodic` keeps the curriculum's current lift height (from
+    /// `success_rate`), focus and arm-stuck rule.
     pub fn set_evaluation(&mut self, protocol: Option<EvalProtocol>) {
         self.evaluation = protocol;
     }
@@ -171,6 +172,17 @@ impl Curriculum {
                 self.cfg.success_rate_ema,
             );
         }
+    }
+
+    /// Steps and joint-motion threshold of the arm-stuck failure: the thesis' (20 steps under
+    /// pi/32 rad, the defaults) in a final evaluation, else the configured ones.
+    pub fn arm_stuck_rule(&self) -> (usize, f32) {
+        let cfg = if self.evaluation == Some(EvalProtocol::Final) {
+            &CurriculumConfig::default()
+        } else {
+            &self.cfg
+        };
+        (cfg.arm_stuck_steps as usize, cfg.arm_stuck_threshold)
     }
 
     fn focus_object(&self, next_stage: usize) -> Option<u8> {
@@ -252,16 +264,13 @@ impl Curriculum {
         }
         // Arm stuck: too little motion in each of the last N steps.
         self.recent_motion.push(joint_motion);
-        let n = self.cfg.arm_stuck_steps as usize;
+        let (n, threshold) = self.arm_stuck_rule();
         if self.recent_motion.len() > n {
-            self.recent_motion.remove(0);
+            self.recent_motion.drain(..self.recent_motion.len() - n);
         }
         let arm_stuck = !success
             && self.recent_motion.len() == n
-            && self
-                .recent_motion
-                .iter()
-                .all(|&m| m < self.cfg.arm_stuck_threshold);
+            && self.recent_motion.iter().all(|&m| m < threshold);
         if arm_stuck {
             reward += self.cfg.arm_stuck_reward;
         }

@@ -23,14 +23,9 @@ pub fn wilson(k: u32, n: u32) -> Estimate {
     if n == 0 {
         return Estimate::default();
     }
-    let (k, n, z) = (k as f64, n as f64, 1.959_964);
-    let p = k / n;
-    let denom = 1.0 + z * z / n;
-    let centre = (p + z * z / (2.0 * n)) / denom;
-    let half = z * (p * (1.0 - p) / n + z * z / (4.0 * n * n)).sqrt() / denom;
     Estimate {
-        value: p,
-        ci95: [(centre - half).max(0.0), (centre + half).min(1.0)],
+        value: k as f64 / n as f64,
+        ci95: types::stats::wilson_ci95(k.into(), n.into()),
     }
 }
 
@@ -67,6 +62,12 @@ pub struct EvalReport {
     pub protocol: EvalProtocol,
     /// The lift height success required (m).
     pub lift_height: f32,
+    /// The arm-stuck failure applied: joints moving less than `threshold` rad in each of
+    /// `steps` steps (the final protocol: the thesis' 20 and pi/32, whatever training used).
+    pub arm_stuck: ArmStuckRule,
+    /// The task rules that differ from the thesis', `env.FIELD = VALUE (thesis VALUE)`
+    /// (`EnvConfig::differences_from_thesis`); empty: judged as the thesis judged.
+    pub differs_from_thesis: Vec<String>,
     pub episodes: u32,
     /// First episode seed; episode `i` used `seed + i`.
     pub seed: u64,
@@ -79,6 +80,12 @@ pub struct EvalReport {
     /// The perception's errors (`observation = "estimated_state"` only).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub perception: Option<PerceptionErrors>,
+}
+
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct ArmStuckRule {
+    pub steps: usize,
+    pub threshold: f32,
 }
 
 /// The actions of a set of steps (after clipping to [-1, 1]; component 0 is the gripper,
@@ -244,7 +251,7 @@ impl PerceptionErrors {
 
 /// Runs `episodes` episodes with seeds `seed, seed + 1, ...` in evaluation mode under
 /// `protocol` (the initial persistent penalty, the success-rate average untouched; `Final`:
-/// full lift height, no single-object focus), acting with `policy`.
+/// full lift height, no single-object focus, the thesis' arm-stuck rule), acting with `policy`.
 pub fn evaluate(
     env: &mut GraspEnv,
     protocol: EvalProtocol,
@@ -255,6 +262,8 @@ pub fn evaluate(
     env.set_evaluation(Some(protocol));
     // Fixed for the whole evaluation: its episodes leave the success rate alone.
     let lift_height = env.curriculum().required_lift_height();
+    let (steps, threshold) = env.curriculum().arm_stuck_rule();
+    let differs_from_thesis = env.config().differences_from_thesis(protocol);
     let (mut returns, mut lengths) = (Vec::new(), 0u64);
     let (mut stage_counts, mut successes) = ([0u32; 4], 0u32);
     let mut frame_errors = Vec::new();
@@ -293,6 +302,8 @@ pub fn evaluate(
     EvalReport {
         protocol,
         lift_height,
+        arm_stuck: ArmStuckRule { steps, threshold },
+        differs_from_thesis,
         episodes,
         seed,
         success_rate: wilson(successes, episodes),

@@ -307,6 +307,33 @@ mod tests {
         }
     }
 
+    /// TQC learns to swing the pendulum up: from the zoo config with small networks, 5,000
+    /// steps take the deterministic policy from about -1,300 (untrained) above -500 (-161
+    /// measured; solved is about -150). A sign error in the critic target, a stale next observation or a broken
+    /// actor loss leaves it near the untrained return.
+    #[test]
+    fn tqc_learns_pendulum() {
+        let mut cfg = zoo_config(Algo::Tqc, 0, 5_000);
+        cfg.net_arch = vec![64, 64];
+        cfg.batch_size = 64;
+        let untrained = {
+            let agent = Agent::new(cfg.clone(), ExtractorSpec::flat(3), 1, Device::Cpu).unwrap();
+            let r = evaluate(&agent, 1000, 10, Device::Cpu);
+            r.iter().sum::<f64>() / r.len() as f64
+        };
+        let report = train_and_evaluate(cfg, Device::Cpu).unwrap();
+        eprintln!(
+            "pendulum TQC: untrained {untrained:.0}, after 5,000 steps {:.0} ({:?})",
+            report.mean_return, report.eval_returns
+        );
+        assert!(untrained < -900.0, "untrained {untrained}");
+        assert!(
+            report.mean_return > -500.0,
+            "TQC did not learn Pendulum: mean return {:.0} after 5,000 steps (untrained {untrained:.0})",
+            report.mean_return
+        );
+    }
+
     /// A short training run of each algorithm completes, learns something finite, evaluates.
     #[test]
     fn smoke_run_each_algorithm() {

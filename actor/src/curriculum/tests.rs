@@ -294,6 +294,27 @@ fn arm_stuck_after_twenty_still_steps() {
     );
 }
 
+/// A run that relaxed the arm-stuck rule (the presets: 100k steps) is judged by the thesis'
+/// rule in a final evaluation, by its own in training and periodic evaluations.
+#[test]
+fn final_protocol_applies_the_thesis_arm_stuck_rule() {
+    let relaxed = CurriculumConfig {
+        arm_stuck_steps: 100_000,
+        arm_stuck_threshold: 0.01,
+        ..CurriculumConfig::default()
+    };
+    let still = 0.05; // under the thesis' pi/32, above the relaxed threshold
+    let stuck_at = |protocol: Option<EvalProtocol>| {
+        let mut c = Curriculum::new(relaxed.clone());
+        c.set_evaluation(protocol);
+        c.reset(&[far()]);
+        (1..=200).find(|_| c.step(&[far()], still).arm_stuck)
+    };
+    assert_eq!(stuck_at(Some(EvalProtocol::Final)), Some(20));
+    assert_eq!(stuck_at(Some(EvalProtocol::Periodic)), None);
+    assert_eq!(stuck_at(None), None);
+}
+
 #[test]
 fn dense_reach_reward_pays_the_approach_until_reach() {
     let at = |d: f32| ObjectState {

@@ -372,6 +372,75 @@ fn check_interval(
     check_range(prefix, &format!("{name}[1]"), v[1], v[0], hi)
 }
 
+/// Curriculum fields an evaluation under the protocol does not use (training-only schedules,
+/// the success-rate average) or replaces by the thesis' value (the final protocol's lift
+/// height, focus and arm-stuck rule).
+fn overridden_in_evaluation(protocol: EvalProtocol) -> &'static [&'static str] {
+    const TRAINING_ONLY: [&str; 5] = [
+        "persistent_schedule",
+        "persistent_interval",
+        "lift_success_rate_full",
+        "success_rate_warmup",
+        "success_rate_ema",
+    ];
+    const FINAL: [&str; 10] = [
+        "persistent_schedule",
+        "persistent_interval",
+        "lift_success_rate_full",
+        "success_rate_warmup",
+        "success_rate_ema",
+        "lift_mode",
+        "lift_height_min",
+        "single_object_after",
+        "arm_stuck_steps",
+        "arm_stuck_threshold",
+    ];
+    match protocol {
+        EvalProtocol::Periodic => &TRAINING_ONLY,
+        EvalProtocol::Final => &FINAL,
+    }
+}
+
+impl EnvConfig {
+    /// The task rules of an evaluation under `protocol` that differ from the thesis' (the
+    /// defaults), as `env.FIELD = VALUE (thesis VALUE)`, sorted by field; empty: the thesis'
+    /// task. The observation (`env.vision`) is the agent's, not the task's, and is left out.
+    pub fn differences_from_thesis(&self, protocol: EvalProtocol) -> Vec<String> {
+        fn leaves(
+            prefix: String,
+            v: serde_json::Value,
+            out: &mut Vec<(String, serde_json::Value)>,
+        ) {
+            match v {
+                serde_json::Value::Object(m) => {
+                    for (k, v) in m {
+                        leaves(join(&prefix, &k), v, out);
+                    }
+                }
+                v => out.push((prefix, v)),
+            }
+        }
+        let flat = |c: &EnvConfig| {
+            let mut out = Vec::new();
+            let mut v = serde_json::to_value(c).expect("the config serialises");
+            v.as_object_mut().expect("a table").remove("vision");
+            leaves("env".into(), v, &mut out);
+            out
+        };
+        let overridden = overridden_in_evaluation(protocol);
+        flat(self)
+            .into_iter()
+            .zip(flat(&EnvConfig::default()))
+            .filter(|((field, ours), (_, thesis))| {
+                let name = field.rsplit('.').next().unwrap_or(field);
+                ours != thesis
+                    && !(field.starts_with("env.curriculum.") && overridden.contains(&name))
+            })
+            .map(|((field, ours), (_, thesis))| format!("{field} = {ours} (thesis {thesis})"))
+            .collect()
+    }
+}
+
 impl Validate for EnvConfig {
     fn validate(&self, prefix: &str) -> Result<(), ConfigError> {
         self.physics.validate(&join(prefix, "physics"))?;
@@ -561,6 +630,27 @@ mod tests {
             [0.0, 2.356, 0.0, 4.712, 0.0, 2.356, 0.0]
         );
         assert_eq!(c.curriculum.stage_reward_multiplier, 8.0);
+    }
+
+    #[test]
+    fn differences_from_thesis_name_the_task_rules_an_evaluation_uses() {
+        let mut c = EnvConfig::default();
+        assert!(c.differences_from_thesis(EvalProtocol::Final).is_empty());
+        c.rocks.count = 1;
+        c.randomize.joint_noise = false;
+        c.curriculum.arm_stuck_steps = 100_000;
+        c.curriculum.reach_dense_reward = 5.0;
+        c.vision.observation = crate::config::vision::ObservationKind::State;
+        assert_eq!(
+            c.differences_from_thesis(EvalProtocol::Final),
+            [
+                "env.curriculum.reach_dense_reward = 5.0 (thesis 0.0)",
+                "env.randomize.joint_noise = false (thesis true)",
+                "env.rocks.count = 1 (thesis 4)",
+            ]
+        );
+        let periodic = c.differences_from_thesis(EvalProtocol::Periodic);
+        assert!(periodic.contains(&"env.curriculum.arm_stuck_steps = 100000 (thesis 20)".into()));
     }
 
     #[test]
