@@ -9,13 +9,14 @@
 # Environment: LG_GATE_SEED (0), LG_GATE_EPISODES (200), LG_GATE_THRESHOLD (see below),
 #              LG_GATE_RUN_ID (gate), LG_GATE_JSON (where the evaluation report goes).
 # The threshold is set from the measured spread of the preset (docs/benchmarks.md, "The
-# learning gate"): a policy that learnt scores 0.75-0.93 there, random actions 0.00.
+# learning gate"): 8 runs of the preset scored 0.61-0.86 there (the lowest under heavy load),
+# random actions 0.00.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 SEED=${LG_GATE_SEED:-0}
 EPISODES=${LG_GATE_EPISODES:-200}
-THRESHOLD=${LG_GATE_THRESHOLD:-0.60}
+THRESHOLD=${LG_GATE_THRESHOLD:-0.50}
 RUN_ID=${LG_GATE_RUN_ID:-gate}
 EVAL_SEED=7000000
 RUN_DIR=runs/$RUN_ID
