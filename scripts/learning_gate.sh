@@ -9,7 +9,7 @@
 # Environment: LG_GATE_SEED (0), LG_GATE_EPISODES (200), LG_GATE_THRESHOLD (see below),
 #              LG_GATE_RUN_ID (gate), LG_GATE_JSON (where the evaluation report goes).
 # The threshold is set from the measured spread of the preset (docs/benchmarks.md, "The
-# learning gate"): 8 runs of the preset scored 0.61-0.86 there (the lowest under heavy load),
+# learning gate"): 8 runs of the preset scored 0.61-0.905 there (the lowest under heavy load),
 # random actions 0.00.
 set -euo pipefail
 cd "$(dirname "$0")/.."
