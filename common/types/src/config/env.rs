@@ -372,10 +372,10 @@ fn check_interval(
     check_range(prefix, &format!("{name}[1]"), v[1], v[0], hi)
 }
 
-/// Curriculum fields an evaluation under the protocol does not use (training-only schedules,
-/// the success-rate average) or replaces by the thesis' value (the final protocol's lift
-/// height, focus and arm-stuck rule).
-fn overridden_in_evaluation(protocol: EvalProtocol) -> &'static [&'static str] {
+/// Whether an evaluation under `protocol` ignores the curriculum field `name`: it never uses
+/// the training-only schedules and the success-rate average, and the final protocol replaces
+/// the lift height, focus and arm-stuck rule by the thesis' values.
+fn overridden_in_evaluation(protocol: EvalProtocol, name: &str) -> bool {
     const TRAINING_ONLY: [&str; 5] = [
         "persistent_schedule",
         "persistent_interval",
@@ -383,22 +383,14 @@ fn overridden_in_evaluation(protocol: EvalProtocol) -> &'static [&'static str] {
         "success_rate_warmup",
         "success_rate_ema",
     ];
-    const FINAL: [&str; 10] = [
-        "persistent_schedule",
-        "persistent_interval",
-        "lift_success_rate_full",
-        "success_rate_warmup",
-        "success_rate_ema",
+    const FINAL_ONLY: [&str; 5] = [
         "lift_mode",
         "lift_height_min",
         "single_object_after",
         "arm_stuck_steps",
         "arm_stuck_threshold",
     ];
-    match protocol {
-        EvalProtocol::Periodic => &TRAINING_ONLY,
-        EvalProtocol::Final => &FINAL,
-    }
+    TRAINING_ONLY.contains(&name) || (protocol == EvalProtocol::Final && FINAL_ONLY.contains(&name))
 }
 
 impl EnvConfig {
@@ -427,14 +419,14 @@ impl EnvConfig {
             leaves("env".into(), v, &mut out);
             out
         };
-        let overridden = overridden_in_evaluation(protocol);
         flat(self)
             .into_iter()
             .zip(flat(&EnvConfig::default()))
             .filter(|((field, ours), (_, thesis))| {
                 let name = field.rsplit('.').next().unwrap_or(field);
                 ours != thesis
-                    && !(field.starts_with("env.curriculum.") && overridden.contains(&name))
+                    && !(field.starts_with("env.curriculum.")
+                        && overridden_in_evaluation(protocol, name))
             })
             .map(|((field, ours), (_, thesis))| format!("{field} = {ours} (thesis {thesis})"))
             .collect()
