@@ -3,6 +3,7 @@
 #   replay   runtime + the replay binary (no libtorch: it never links it)
 #   torch    runtime + libtorch's CPU run-time closure (found with ldd by deploy/build-images.sh)
 #   learner  torch + the learner binary     actor  torch + the actor binary
+# Every image carries configs/ (the presets and the weights they name, ~3 MB).
 # learner and actor share the torch layer, so the engine stores libtorch once.
 # The context is target/deploy/context, staged by deploy/build-images.sh (binaries built on the
 # host; no registry or network is needed here). Written for the classic builder (no BuildKit).
@@ -14,6 +15,9 @@ RUN echo 'lunar:x:10001:10001:lunar-grasp:/var/lib/lunar-grasp:/usr/sbin/nologin
  && mkdir -p /var/lib/lunar-grasp/checkpoints /var/lib/lunar-grasp/logs /tmp/iceoryx2 \
  && chown -R 10001:10001 /var/lib/lunar-grasp /tmp/iceoryx2
 COPY healthcheck.sh /usr/local/bin/lg-healthcheck
+# Every preset of configs/ with the files they name (configs/weights): the run's config is
+# mounted beside them as /etc/lunar-grasp/configs/run.toml, so its relative names resolve here.
+COPY configs/ /etc/lunar-grasp/configs/
 WORKDIR /var/lib/lunar-grasp
 USER 10001:10001
 ENV RUST_LOG=info

@@ -46,6 +46,9 @@ fi
 mkdir -p "$CTX/bin" "$CTX/torch-lib"
 cp deploy/healthcheck.sh "$CTX/healthcheck.sh"
 cp deploy/actor-entrypoint.sh "$CTX/actor-entrypoint.sh"
+# The presets and the files they name (weights), bundled at /etc/lunar-grasp/configs.
+rm -rf "$CTX/configs"
+cp -r configs "$CTX/configs"
 rm -f "$CTX/bin/lunar-grasp"
 bins=("${SERVICES[@]}")
 [[ -x target/release/lunar-grasp ]] && bins+=(lunar-grasp) # the launcher: status client in replay's image

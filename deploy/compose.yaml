@@ -5,6 +5,10 @@
 # Transport: gRPC over the private bridge network by default; iceoryx2 shared memory when
 # LG_TRANSPORT=iceoryx2 (every service joins replay's IPC namespace, so /dev/shm is one tmpfs,
 # and mounts the same iceoryx2 volume at /tmp/iceoryx2). See deploy/README.md.
+# The run's config: LG_CONFIG (default ../configs/quick.toml), mounted as
+# /etc/lunar-grasp/configs/run.toml beside the image's copy of configs/, so the files a preset
+# names relative to itself (vision_fast's weights/perception.safetensors) are found:
+#   LG_CONFIG=../configs/vision_fast.toml docker-compose -f deploy/compose.yaml up -d --scale actor=2
 
 x-service: &service
   restart: ${LG_RESTART:-unless-stopped}
@@ -33,7 +37,7 @@ services:
       - --listen=0.0.0.0:50051
       - --transport=${LG_TRANSPORT:-grpc}
       - --checkpoint-dir=/var/lib/lunar-grasp/checkpoints/replay
-      - --config=/etc/lunar-grasp/run.toml
+      - --config=/etc/lunar-grasp/configs/run.toml
       # /metrics has no token: allowed beyond loopback, reachable inside the compose network only.
       - --metrics-listen=0.0.0.0:9464
       - --metrics-allow-remote
@@ -55,7 +59,7 @@ services:
     volumes:
       - checkpoints:/var/lib/lunar-grasp/checkpoints
       - iceoryx2:/tmp/iceoryx2
-      - ${LG_CONFIG:-../configs/quick.toml}:/etc/lunar-grasp/run.toml:ro
+      - ${LG_CONFIG:-../configs/quick.toml}:/etc/lunar-grasp/configs/run.toml:ro
     healthcheck:
       # The standard gRPC health check (grpc.health.v1), answered SERVING once replay serves.
       test: [CMD, replay, health, --addr=http://127.0.0.1:50051]
@@ -70,7 +74,7 @@ services:
     image: ${IMAGE_PREFIX:-lunar-grasp}/learner:${LG_TAG:-latest}
     command:
       - train
-      - --config=/etc/lunar-grasp/run.toml
+      - --config=/etc/lunar-grasp/configs/run.toml
       - --endpoint=http://replay:50051
       - --transport=${LG_TRANSPORT:-grpc}
       - --checkpoint-dir=/var/lib/lunar-grasp/checkpoints/learner
@@ -89,7 +93,7 @@ services:
       - checkpoints:/var/lib/lunar-grasp/checkpoints
       - logs:/var/lib/lunar-grasp/logs
       - iceoryx2:/tmp/iceoryx2
-      - ${LG_CONFIG:-../configs/quick.toml}:/etc/lunar-grasp/run.toml:ro
+      - ${LG_CONFIG:-../configs/quick.toml}:/etc/lunar-grasp/configs/run.toml:ro
     healthcheck:
       test: [CMD, lg-healthcheck]
       interval: 5s
@@ -105,7 +109,7 @@ services:
     image: ${IMAGE_PREFIX:-lunar-grasp}/actor:${LG_TAG:-latest}
     command:
       - run
-      - --config=/etc/lunar-grasp/run.toml
+      - --config=/etc/lunar-grasp/configs/run.toml
       - --endpoint=http://replay:50051
       - --transport=${LG_TRANSPORT:-grpc}
     environment:
@@ -119,7 +123,7 @@ services:
     cpus: ${LG_ACTOR_CPUS:-1.0}
     volumes:
       - iceoryx2:/tmp/iceoryx2
-      - ${LG_CONFIG:-../configs/quick.toml}:/etc/lunar-grasp/run.toml:ro
+      - ${LG_CONFIG:-../configs/quick.toml}:/etc/lunar-grasp/configs/run.toml:ro
     healthcheck:
       test: [CMD, lg-healthcheck]
       interval: 10s

@@ -30,7 +30,7 @@ services:
       - --listen=0.0.0.0:50051
       - --transport=grpc
       - --checkpoint-dir=/var/lib/lunar-grasp/checkpoints/replay
-      - --config=/etc/lunar-grasp/run.toml
+      - --config=/etc/lunar-grasp/configs/run.toml
       # /metrics has no token: allowed beyond loopback, reachable inside the overlay network only.
       - --metrics-listen=0.0.0.0:9464
       - --metrics-allow-remote
@@ -43,7 +43,7 @@ services:
       LUNAR_GRASP_OPERATOR_TOKEN_FILE: /run/secrets/lg_operator_token
     secrets: [lg_actor_token, lg_learner_token, lg_operator_token]
     configs:
-      - {source: run_toml, target: /etc/lunar-grasp/run.toml}
+      - {source: run_toml, target: /etc/lunar-grasp/configs/run.toml}
     volumes:
       # A node-local volume: pin replay to one node (LG_REPLAY_CONSTRAINT) so a rescheduled task
       # finds its checkpoint.
@@ -72,7 +72,7 @@ services:
     image: ${IMAGE_PREFIX:-lunar-grasp}/learner:${LG_TAG:-latest}
     command:
       - train
-      - --config=/etc/lunar-grasp/run.toml
+      - --config=/etc/lunar-grasp/configs/run.toml
       - --endpoint=http://replay:50051
       - --transport=grpc
       - --checkpoint-dir=/var/lib/lunar-grasp/checkpoints/learner
@@ -85,7 +85,7 @@ services:
       LUNAR_GRASP_LEARNER_TOKEN_FILE: /run/secrets/lg_learner_token
     secrets: [lg_learner_token]
     configs:
-      - {source: run_toml, target: /etc/lunar-grasp/run.toml}
+      - {source: run_toml, target: /etc/lunar-grasp/configs/run.toml}
     volumes:
       - checkpoints:/var/lib/lunar-grasp/checkpoints
       - logs:/var/lib/lunar-grasp/logs
@@ -108,7 +108,7 @@ services:
     image: ${IMAGE_PREFIX:-lunar-grasp}/actor:${LG_TAG:-latest}
     command:
       - run
-      - --config=/etc/lunar-grasp/run.toml
+      - --config=/etc/lunar-grasp/configs/run.toml
       - --endpoint=http://replay:50051
       - --transport=grpc
     environment:
@@ -119,7 +119,7 @@ services:
       LUNAR_GRASP_ACTOR_TOKEN_FILE: /run/secrets/lg_actor_token
     secrets: [lg_actor_token]
     configs:
-      - {source: run_toml, target: /etc/lunar-grasp/run.toml}
+      - {source: run_toml, target: /etc/lunar-grasp/configs/run.toml}
     networks: [training]
     logging: *logging
     healthcheck:
@@ -156,5 +156,6 @@ secrets:
     file: ${LG_OPERATOR_TOKEN_FILE:?set LG_OPERATOR_TOKEN_FILE to a file holding the operators' token}
 
 configs:
+  # The run's config, placed beside the image's copy of configs/ (relative names resolve there).
   run_toml:
     file: ${LG_CONFIG:-../configs/quick.toml}

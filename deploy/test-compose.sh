@@ -357,6 +357,31 @@ phase_faults() {
   phase_done faults
 }
 
+# Every preset deploys (issue 36): vision_fast, whose config names its perception network
+# relative to itself (weights/perception.safetensors, bundled in the images beside the mounted
+# config), runs with 2 actors over gRPC until its actors insert and its learner steps; then a
+# config naming a missing file stops the actor at start with the field named.
+PRESET=${LG_TEST_PRESET:-vision_fast}
+phase_presets() {
+  local env grad cfg=$TEST_DIR/preset.toml out
+  sed -e 's/^learning_starts = .*/learning_starts = 300/' -e 's/^total_timesteps = .*/total_timesteps = 1000000/' \
+    -e 's/^eval_every = .*/eval_every = 0/' "$ROOT/configs/$PRESET.toml" >"$cfg"
+  LG_CONFIG=$cfg dc up -d --scale actor=2 2>&1 | grep -v -E '^(Creating|Starting) ' >&2 || true
+  wait_healthy "$STACK_TIMEOUT"
+  read -r env grad < <(LG_CONFIG=$cfg wait_progress 2 0 0) || exit 1
+  log "$PRESET: 2 actors insert, the learner steps (env steps $env, gradient steps $grad)"
+  read -r env grad < <(LG_CONFIG=$cfg wait_progress 2 "$env" "$grad") || exit 1
+  log "$PRESET: progress: env steps $env, gradient steps $grad"
+  LG_CONFIG=$cfg dc down -v --remove-orphans --timeout 10 >/dev/null 2>&1
+  sed -e 's#^perception = .*#perception = "weights/absent.safetensors"#' "$cfg" >"$TEST_DIR/absent.toml"
+  out=$(docker run --rm --network none -v "$TEST_DIR/absent.toml:/etc/lunar-grasp/configs/run.toml:ro" \
+    "$IMAGE_PREFIX/actor:latest" run --config=/etc/lunar-grasp/configs/run.toml --endpoint=http://replay:50051 2>&1) &&
+    fail "an actor started on a config naming a missing file"
+  grep -q "env.vision.perception" <<<"$out" || fail "a missing file's error does not name the field: $out"
+  log "a config naming a missing file: the actor stops at start naming env.vision.perception"
+  phase_done presets
+}
+
 # Phases run as plain commands: in `phase && ...` bash would ignore `set -e` inside the phase.
 t0=$SECONDS
 phase_images
@@ -367,6 +392,11 @@ if [[ " ${ran[*]} " == *" stack "* && ${LG_FAULT_TESTS:-0} == 1 ]]; then
   phase_faults
 else
   phase_skipped faults "needs the stack phase and LG_FAULT_TESTS=1"
+fi
+if [[ " ${ran[*]} " == *" stack "* ]]; then
+  phase_presets
+else
+  phase_skipped presets "needs the stack phase"
 fi
 log "phases run: ${ran[*]:-none}; skipped: ${skipped[*]:-none}"
 not_allowed=()

@@ -314,17 +314,17 @@ impl GraspEnv {
                 self.timings.perception_ms += start.elapsed().as_secs_f64() * 1e3;
                 self.perceived_octree = Some(tree);
                 vector.extend(estimate.map(|v| v.clamp(-OBJECT_STATE_RANGE, OBJECT_STATE_RANGE)));
-                if self.cfg.vision.privileged_critic {
-                    vector.extend(if self.hide_privileged {
-                        [f32::NAN; OBJECT_STATE_DIM]
-                    } else {
-                        self.object_state()
-                    });
-                }
                 Visual::None
             }
             (_, _, visual) => visual,
         };
+        if self.cfg.vision.privileged_critic {
+            vector.extend(if self.hide_privileged {
+                [f32::NAN; OBJECT_STATE_DIM]
+            } else {
+                self.object_state()
+            });
+        }
         Arc::new(Frame { visual, vector })
     }
 

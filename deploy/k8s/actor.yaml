@@ -38,7 +38,7 @@ spec:
           imagePullPolicy: IfNotPresent
           args:
             - run
-            - --config=/etc/lunar-grasp/run.toml
+            - --config=/etc/lunar-grasp/configs/run.toml
             - --endpoint=http://replay:50051
             - --transport=grpc
           env:
@@ -59,6 +59,6 @@ spec:
             requests: {cpu: "1", memory: 1Gi}
             limits: {cpu: "1", memory: 4Gi}
           volumeMounts:
-            - {name: run-config, mountPath: /etc/lunar-grasp, readOnly: true}
+            - {name: run-config, mountPath: /etc/lunar-grasp/configs/run.toml, subPath: run.toml, readOnly: true}
       volumes:
         - {name: run-config, configMap: {name: run-config}}

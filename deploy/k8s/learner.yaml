@@ -30,7 +30,7 @@ spec:
           imagePullPolicy: IfNotPresent
           args:
             - train
-            - --config=/etc/lunar-grasp/run.toml
+            - --config=/etc/lunar-grasp/configs/run.toml
             - --endpoint=http://replay:50051
             - --transport=grpc
             - --checkpoint-dir=/var/lib/lunar-grasp/checkpoints/learner
@@ -59,7 +59,7 @@ spec:
           volumeMounts:
             - {name: checkpoints, mountPath: /var/lib/lunar-grasp/checkpoints}
             - {name: logs, mountPath: /var/lib/lunar-grasp/logs}
-            - {name: run-config, mountPath: /etc/lunar-grasp, readOnly: true}
+            - {name: run-config, mountPath: /etc/lunar-grasp/configs/run.toml, subPath: run.toml, readOnly: true}
       volumes:
         - {name: run-config, configMap: {name: run-config}}
   volumeClaimTemplates:

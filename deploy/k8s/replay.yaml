@@ -35,7 +35,7 @@ spec:
             - --listen=0.0.0.0:50051
             - --transport=grpc
             - --checkpoint-dir=/var/lib/lunar-grasp/checkpoints/replay
-            - --config=/etc/lunar-grasp/run.toml
+            - --config=/etc/lunar-grasp/configs/run.toml
             - --run-id=k8s
             # /metrics has no token: allowed beyond loopback (the pod address; no Service port exposes it).
             - --metrics-listen=0.0.0.0:9464
@@ -70,7 +70,7 @@ spec:
             limits: {memory: 16Gi}
           volumeMounts:
             - {name: checkpoints, mountPath: /var/lib/lunar-grasp/checkpoints}
-            - {name: run-config, mountPath: /etc/lunar-grasp, readOnly: true}
+            - {name: run-config, mountPath: /etc/lunar-grasp/configs/run.toml, subPath: run.toml, readOnly: true}
       volumes:
         - {name: run-config, configMap: {name: run-config}}
   volumeClaimTemplates:

@@ -69,6 +69,13 @@ enum Command {
         /// Full octree TQC gradient steps to time (0: skip).
         #[arg(long, default_value_t = 20)]
         octree_steps: usize,
+        /// Also time `--config-steps` gradient steps of the agent this run config builds
+        /// (its extractors, asymmetric critic, teacher and batch size) on synthetic frames of
+        /// its observation's shape.
+        #[arg(long, value_name = "FILE")]
+        config: Option<PathBuf>,
+        #[arg(long, default_value_t = 50)]
+        config_steps: usize,
         #[arg(long)]
         json: bool,
         /// Only write the octree benchmark's 128 octrees (batch 64 x 2 frames, frame-major)
@@ -291,6 +298,8 @@ fn main() -> Result<()> {
         Command::Bench {
             steps,
             octree_steps,
+            config,
+            config_steps,
             json,
             dump_octrees,
         } => {
@@ -311,6 +320,12 @@ fn main() -> Result<()> {
             if octree_steps > 0 {
                 out["octree_steps_per_sec"] =
                     learner::octree_bench::octree_steps_per_sec(device, octree_steps)?.into();
+            }
+            if let Some(file) = config {
+                let cfg = TrainConfig::load(&file)?;
+                out["config"] = file.display().to_string().into();
+                out["config_steps_per_sec"] =
+                    learner::octree_bench::config_steps_per_sec(&cfg, device, config_steps)?.into();
             }
             if json {
                 println!("{out}");

@@ -1,6 +1,6 @@
-//! The networks a run's config asks for beyond the policy itself: the policy's extractor (a
-//! flat policy under `env.vision.privileged_critic` reads each frame without its privileged
-//! tail), the critics' extractor where it differs (an asymmetric critic), and the teacher.
+//! The networks a run's config asks for beyond the policy itself: the policy's extractor
+//! (under `env.vision.privileged_critic` it reads each frame without its privileged tail), the
+//! critics' extractor where it differs (an asymmetric critic), and the teacher.
 
 use anyhow::Result;
 use nets::policy::ExtractorSpec;
@@ -11,21 +11,18 @@ use types::obs::{ACTION_DIM, PROPRIO_DIM, STACK};
 use crate::teacher::Teacher;
 
 /// The extractor the run's config names. With `env.vision.privileged_critic`, the policy's
-/// flat extractor selects each frame's vector without its privileged tail.
+/// extractor reads each frame's vector without its privileged tail (a flat policy: the
+/// proprioception and the estimate; a visual one: the proprioception beside the visual part).
 pub fn extractor_spec(cfg: &TrainConfig) -> Result<ExtractorSpec> {
     use types::config::extractor::ExtractorKind;
     let vision = &cfg.env.vision;
     let frame = vision.frame_vector_dim() as i64;
     let vector_dim = STACK as i64 * frame;
+    let seen = stacked_columns(frame, 0..frame - vision.privileged_dim() as i64);
     Ok(match cfg.extractor.kind {
-        ExtractorKind::Flat if vision.privileged_critic => {
-            let seen = frame - vision.privileged_dim() as i64;
-            ExtractorSpec::flat_columns(&stacked_columns(frame, 0..seen))
-        }
+        ExtractorKind::Flat if vision.privileged_critic => ExtractorSpec::flat_columns(&seen),
         ExtractorKind::Flat => ExtractorSpec::flat(vector_dim),
-        _ if vision.privileged_critic => {
-            anyhow::bail!("env.vision.privileged_critic needs extractor.kind = \"flat\"")
-        }
+        _ if vision.privileged_critic => ExtractorSpec::configured_columns(&cfg.extractor, &seen),
         _ => ExtractorSpec::configured(&cfg.extractor, vector_dim),
     })
 }

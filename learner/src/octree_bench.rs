@@ -248,27 +248,79 @@ pub fn run_with(device: Device, size: BenchSize) -> anyhow::Result<serde_json::V
     }))
 }
 
-/// Full TQC gradient steps per second with the octree extractor (thesis Table 5.1 sizes:
-/// batch 64, [512, 512], 2 critics x 25 quantiles, drop 3) on synthetic terrain octrees.
+/// Full TQC gradient steps per second on octree observations (thesis Table 5.1 sizes, the
+/// octree CNN in actor and critics), each step sampling a batch of 64 from 512 transitions.
 pub fn octree_steps_per_sec(device: Device, steps: usize) -> anyhow::Result<f64> {
     use crate::agent::Agent;
-    use crate::buffer::ReplayBuffer;
     use nets::policy::ExtractorSpec;
     use types::config::learner::LearnerConfig;
-    use types::obs::{Stages, Transition, ACTION_DIM};
+    use types::obs::ACTION_DIM;
 
-    // One frame per environment step, as actors send them: a transition's obs holds frames
-    // (t, t-1) and its next_obs (t+1, t), so a batch of 64 has about 192 distinct frames.
+    let cfg = LearnerConfig {
+        learning_starts: 0,
+        ..LearnerConfig::default()
+    };
+    let spec = ExtractorSpec::configured(&ExtractorConfig::default(), (STACK * PROPRIO_DIM) as i64);
+    let mut agent = Agent::new(cfg, spec, ACTION_DIM as i64, device)?;
+    let mut buffer = chained_buffer(|i| Frame {
+        visual: Visual::Octree(surface_octree(i)),
+        vector: vec![0.1; PROPRIO_DIM],
+    });
+    time_steps(&mut agent, &mut buffer, device, steps)
+}
+
+/// Gradient steps per second of the agent a run's config builds (extractors, asymmetric
+/// critic, teacher, batch size), on synthetic frames of its observation's shape: realistic
+/// octrees or point clouds, and each frame's vector as long as the config's.
+pub fn config_steps_per_sec(
+    cfg: &types::config::train::TrainConfig,
+    device: Device,
+    steps: usize,
+) -> anyhow::Result<f64> {
+    use types::config::vision::ObservationKind;
+    let vision = &cfg.env.vision;
+    let vector_len = vision.frame_vector_dim();
+    let (observation, points, colour) = (vision.observation, vision.points, vision.color);
+    anyhow::ensure!(
+        observation != ObservationKind::EstimatedState,
+        "env.vision.observation = \"estimated_state\": the learner sees flat frames; bench its \
+         config with observation = \"state\""
+    );
+    let mut buffer = chained_buffer(|i| Frame {
+        visual: match observation {
+            ObservationKind::Octree => Visual::Octree(surface_octree(i)),
+            ObservationKind::PointCloud => {
+                Visual::Points(nets::synthetic::surface_cloud(i, points, colour))
+            }
+            _ => Visual::None,
+        },
+        vector: (0..vector_len)
+            .map(|k| (0.1 * (k as u64 + i) as f32).sin())
+            .collect(),
+    });
+    let mut learner = cfg.learner.clone();
+    learner.learning_starts = 0;
+    let mut agent = crate::agent::Agent::with_critic_extractor(
+        learner,
+        crate::networks::extractor_spec(cfg)?,
+        crate::networks::critic_extractor_spec(cfg),
+        types::obs::ACTION_DIM as i64,
+        device,
+    )?;
+    agent.teacher = crate::networks::teacher(cfg, device)?;
+    time_steps(&mut agent, &mut buffer, device, steps)
+}
+
+/// A replay buffer of 512 transitions chained one frame per environment step, as actors send
+/// them: a transition's obs holds frames (t, t-1) and its next_obs (t+1, t), so a batch of 64
+/// has about 192 distinct frames.
+fn chained_buffer(frame: impl Fn(u64) -> Frame) -> crate::buffer::ReplayBuffer {
+    use types::obs::{Stages, Transition, ACTION_DIM};
     const TRANSITIONS: usize = 512;
     let frames: Vec<Arc<Frame>> = (0..TRANSITIONS as u64 + 2)
-        .map(|i| {
-            Arc::new(Frame {
-                visual: Visual::Octree(surface_octree(i)),
-                vector: vec![0.1; PROPRIO_DIM],
-            })
-        })
+        .map(|i| Arc::new(frame(i)))
         .collect();
-    let mut buffer = ReplayBuffer::new(1024, 0);
+    let mut buffer = crate::buffer::ReplayBuffer::new(1024, 0);
     for i in 0..TRANSITIONS {
         let f = |k: usize| frames[k].clone();
         buffer.push(Transition {
@@ -289,18 +341,22 @@ pub fn octree_steps_per_sec(device: Device, steps: usize) -> anyhow::Result<f64>
             stages: Stages::default(),
         });
     }
-    let cfg = LearnerConfig {
-        learning_starts: 0,
-        ..LearnerConfig::default()
-    };
-    let spec = ExtractorSpec::configured(&ExtractorConfig::default(), (STACK * PROPRIO_DIM) as i64);
-    let mut agent = Agent::new(cfg, spec, ACTION_DIM as i64, device)?;
-    // Untimed steps first: the allocator's pools and, on CUDA, cuBLAS's handles and workspaces.
+    buffer
+}
+
+/// Steps per second of `steps` gradient steps, after untimed ones (the allocator's pools and,
+/// on CUDA, cuBLAS's handles and workspaces).
+fn time_steps(
+    agent: &mut crate::agent::Agent,
+    buffer: &mut crate::buffer::ReplayBuffer,
+    device: Device,
+    steps: usize,
+) -> anyhow::Result<f64> {
     let warmup = if device.is_cuda() { 20 } else { 2 };
-    agent.train(&mut buffer, warmup, 0)?;
+    agent.train(buffer, warmup, 0)?;
     sync(device);
     let start = Instant::now();
-    agent.train(&mut buffer, steps, 0)?;
+    agent.train(buffer, steps, 0)?;
     sync(device);
     Ok(steps as f64 / start.elapsed().as_secs_f64())
 }

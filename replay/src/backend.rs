@@ -77,6 +77,15 @@ impl ReplayBackend for Backend {
     fn heard_from(&self, actor_id: u32) {
         self.core.heard_from(actor_id)
     }
+    fn claim_actor(&self, actor_id: u32, stream: u64) -> Result<(), String> {
+        self.core.claim_actor(actor_id, stream)
+    }
+    fn holds_actor(&self, actor_id: u32, stream: u64) -> bool {
+        self.core.holds_actor(actor_id, stream)
+    }
+    fn release_actor(&self, actor_id: u32, stream: u64) {
+        self.core.release_actor(actor_id, stream)
+    }
     fn set_shm_nodes_alive(&self, alive: &HashSet<u32>) {
         self.core.set_shm_nodes_alive(alive)
     }

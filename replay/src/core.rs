@@ -84,6 +84,8 @@ struct Inner {
     recent: RecentKeys,
     episodes: Episodes,
     actors: BTreeMap<u32, ActorStats>,
+    /// Which insert stream holds each actor id (see [`Core::claim_actor`]).
+    leases: HashMap<u32, u64>,
     total_inserted: u64,
     total_rejected: u64,
     rejected_by_reason: HashMap<String, u64>,
@@ -214,6 +216,7 @@ impl Core {
             recent: RecentKeys::default(),
             episodes: Episodes::new(config.success_rate_warmup, config.success_rate_ema),
             actors: BTreeMap::new(),
+            leases: HashMap::new(),
             total_inserted: 0,
             total_rejected: 0,
             rejected_by_reason: HashMap::new(),
@@ -271,6 +274,48 @@ impl Core {
     /// Whether the rate limiter admits an insert now (of a transition that ends an episode).
     pub fn can_insert(&self) -> bool {
         self.lock().limiter.can_insert(1, 1)
+    }
+
+    /// Leases `actor_id` to insert stream `stream`. Refused while another stream holds it
+    /// and the actor was heard from within `actor_timeout_s` (two actors started with one
+    /// `--actor-id`, or one token holder claiming another's id); taken over from a stream
+    /// whose actor fell silent that long (a peer cut off and reconnecting before keepalive
+    /// found its old stream dead).
+    pub fn claim_actor(&self, actor_id: u32, stream: u64) -> Result<(), String> {
+        let mut inner = self.lock();
+        let timeout_ms = self.config.actor_timeout_s * 1000;
+        if let Some(&holder) = inner.leases.get(&actor_id) {
+            let silent_ms = inner
+                .actors
+                .get(&actor_id)
+                .map_or(u64::MAX, |a| unix_ms().saturating_sub(a.last_seen_unix_ms));
+            if holder != stream && silent_ms < timeout_ms {
+                return Err(format!(
+                    "actor id {actor_id} is held by another live insert stream (heard from \
+                     {silent_ms} ms ago): is a second actor running with --actor-id {actor_id}?"
+                ));
+            }
+            if holder != stream {
+                tracing::warn!(
+                    actor_id,
+                    silent_ms,
+                    "actor id taken over from a silent stream"
+                );
+            }
+        }
+        inner.leases.insert(actor_id, stream);
+        Ok(())
+    }
+
+    pub fn holds_actor(&self, actor_id: u32, stream: u64) -> bool {
+        self.lock().leases.get(&actor_id) == Some(&stream)
+    }
+
+    pub fn release_actor(&self, actor_id: u32, stream: u64) {
+        let mut inner = self.lock();
+        if inner.leases.get(&actor_id) == Some(&stream) {
+            inner.leases.remove(&actor_id);
+        }
     }
 
     /// Counts an insert stream of `actor_id` as open (and notes the arrival).
@@ -535,10 +580,12 @@ impl Core {
         inner
             .limiter
             .restore(c.inserts, c.deletes, c.samples, c.episodes);
-        inner.episodes.success_rate = types::curriculum::SuccessRate {
-            episodes: c.success_episodes,
-            value: c.success_rate,
-        };
+        inner
+            .episodes
+            .restore_success_rate(types::curriculum::SuccessRate {
+                episodes: c.success_episodes,
+                value: c.success_rate,
+            });
         inner.total_inserted = c.total_inserted;
         inner.total_rejected = c.total_rejected;
         inner.last_checkpoint = from.display().to_string();

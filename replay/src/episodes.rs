@@ -1,8 +1,9 @@
 //! Episode statistics from the transition stream: the replay service sees every transition,
 //! so it sums returns per actor episode and keeps the last 100 finished episodes (SB3's
-//! `ep_info_buffer`) for `rollout/ep_rew_mean`, `ep_len_mean`, `success_rate` and stage rates.
+//! `ep_info_buffer`) for `rollout/ep_rew_mean`, `ep_len_mean`, `success_rate` and stage rates;
+//! and the run's curriculum success rate, in which no actor weighs more than any other.
 
-use std::collections::{HashMap, VecDeque};
+use std::collections::{BTreeMap, HashMap, VecDeque};
 
 use proto::v1 as pb;
 use types::curriculum::SuccessRate;
@@ -11,6 +12,16 @@ use types::wire::TransitionHeader;
 
 /// Finished episodes averaged over (SB3's `stats_window_size`).
 pub const WINDOW: usize = 100;
+/// An actor's own success rate counts in the run's while it finished one of the run's last
+/// this many episodes (an actor that stopped does not hold the curriculum back).
+pub const ACTIVE_EPISODES: u64 = 200;
+
+/// One actor's curriculum success rate and the run's episode count at its last episode.
+#[derive(Clone, Copy, Debug, Default)]
+struct ActorRate {
+    rate: SuccessRate,
+    last_episode: u64,
+}
 
 #[derive(Clone, Copy, Debug, PartialEq)]
 struct Finished {
@@ -25,8 +36,15 @@ pub struct Episodes {
     open: HashMap<(u32, u64), (f64, u32)>,
     recent: VecDeque<Finished>,
     pub total: u64,
-    /// The run's curriculum success rate over every actor's episodes, in arrival order.
+    /// The run's curriculum success rate: the mean of the active actors' own rates (each
+    /// averaged plainly over its first `warmup` episodes, then with weight `alpha`), so one
+    /// actor, misbehaving or sending one-step episodes by the thousand, moves it by at most
+    /// 1/N of its range; `episodes` counts every actor's.
     pub success_rate: SuccessRate,
+    actors: BTreeMap<u32, ActorRate>,
+    /// Where a new actor's rate starts after a restart from a checkpoint (which keeps the
+    /// run's rate only): the restored rate, already past the plain-mean warm-up.
+    prior: Option<SuccessRate>,
     /// Its plain-mean episodes and moving-average weight.
     warmup: u32,
     alpha: f32,
@@ -60,10 +78,43 @@ impl Episodes {
         if self.recent.len() > WINDOW {
             self.recent.pop_front();
         }
-        self.success_rate
-            .record(h.stages.contains(Stages::LIFT), self.warmup, self.alpha);
+        self.record_success(h.actor_id, h.stages.contains(Stages::LIFT));
         self.total += 1;
         true
+    }
+
+    fn record_success(&mut self, actor_id: u32, success: bool) {
+        let episodes = self.success_rate.episodes + 1;
+        let start = self.prior.map(|p| ActorRate {
+            rate: SuccessRate {
+                episodes: self.warmup as u64,
+                value: p.value,
+            },
+            last_episode: 0,
+        });
+        let actor = self
+            .actors
+            .entry(actor_id)
+            .or_insert_with(|| start.unwrap_or_default());
+        actor.rate.record(success, self.warmup, self.alpha);
+        actor.last_episode = episodes;
+        let active: Vec<f32> = self
+            .actors
+            .values()
+            .filter(|a| a.last_episode + ACTIVE_EPISODES > episodes)
+            .map(|a| a.rate.value)
+            .collect();
+        self.success_rate = SuccessRate {
+            episodes,
+            value: active.iter().sum::<f32>() / active.len() as f32,
+        };
+    }
+
+    /// Restores the run's success rate from a checkpoint: actors' rates start from it.
+    pub fn restore_success_rate(&mut self, rate: SuccessRate) {
+        self.success_rate = rate;
+        self.prior = Some(rate);
+        self.actors.clear();
     }
 
     /// Forgets the episodes an actor left unfinished (it crashed or restarted).
@@ -157,7 +208,7 @@ mod tests {
         assert_eq!(s.success_rate, 1.0);
     }
 
-    /// The run's curriculum success rate follows every actor's finished episodes in order.
+    /// The run's curriculum success rate is the mean of every active actor's own rate.
     #[test]
     fn run_success_rate_over_all_actors() {
         let mut e = Episodes::new(2, 0.5);
@@ -166,6 +217,63 @@ mod tests {
         assert_eq!(e.success_rate.value, 0.5);
         e.record(&h(1, 2, 0, 0.0, false, Stages::LIFT));
         e.record(&h(2, 1, 0, 0.0, true, Stages::LIFT));
-        assert_eq!((e.success_rate.episodes, e.success_rate.value), (3, 0.75));
+        // Actors 0 and 2: 1.0 each; actor 1: 0.0 (its second episode is still open).
+        assert_eq!(e.success_rate.episodes, 3);
+        assert!((e.success_rate.value - 2.0 / 3.0).abs() < 1e-6);
+        // Actor 1's next episode, a success, moves its own plain mean to 0.5.
+        e.record(&h(1, 2, 1, 0.0, true, Stages::LIFT));
+        assert!((e.success_rate.value - 2.5 / 3.0).abs() < 1e-6);
+    }
+
+    /// One actor flooding one-step successful episodes moves the run's rate by at most 1/N:
+    /// 3 actors succeed in a quarter of their episodes, a fourth sends 5,000 fake successes.
+    /// (By arrival order, as before, the rate would be 0.99.)
+    #[test]
+    fn one_flooding_actor_moves_the_run_rate_by_at_most_its_share() {
+        let mut e = Episodes::new(100, 0.01);
+        for ep in 0..400u64 {
+            for actor in 0..3 {
+                let stages = if ep % 4 == 0 { Stages::LIFT } else { 0 };
+                e.record(&h(actor, ep, 99, -1.0, true, stages));
+            }
+            for k in 0..12 {
+                e.record(&h(3, ep * 12 + k, 0, 600.0, true, Stages::LIFT));
+            }
+        }
+        let honest = 0.25;
+        let bound = honest + (1.0 - honest) / 4.0;
+        assert!(
+            e.success_rate.value <= bound + 1e-3,
+            "{}",
+            e.success_rate.value
+        );
+        assert!(e.success_rate.value >= honest, "{}", e.success_rate.value);
+        // Once it stops, after ACTIVE_EPISODES more episodes of the others, it no longer counts.
+        for ep in 400..(400 + ACTIVE_EPISODES) {
+            for actor in 0..3 {
+                let stages = if ep % 4 == 0 { Stages::LIFT } else { 0 };
+                e.record(&h(actor, ep, 99, -1.0, true, stages));
+            }
+        }
+        assert!(
+            (e.success_rate.value - honest).abs() < 0.05,
+            "{}",
+            e.success_rate.value
+        );
+    }
+
+    /// After a restart the restored rate holds until actors report, and each actor's own rate
+    /// starts from it (past the warm-up), not from zero.
+    #[test]
+    fn a_restored_rate_is_every_actors_starting_point() {
+        let mut e = Episodes::new(100, 0.1);
+        e.restore_success_rate(SuccessRate {
+            episodes: 5_000,
+            value: 0.6,
+        });
+        assert_eq!(e.success_rate.value, 0.6);
+        e.record(&h(0, 1, 0, 0.0, true, 0));
+        assert!((e.success_rate.value - 0.54).abs() < 1e-6);
+        assert_eq!(e.success_rate.episodes, 5_001);
     }
 }

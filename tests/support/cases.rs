@@ -150,7 +150,7 @@ pub fn bad_cases() -> Vec<(&'static str, Mutation, RejectReason, &'static str)> 
         (
             "reference without predecessor",
             |t| {
-                t.actor_id = 77;
+                t.episode_id = 777_777;
                 t.step = 9;
                 t.obs.clear();
                 t.obs_from_previous = true;

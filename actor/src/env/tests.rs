@@ -350,4 +350,15 @@ fn privileged_tail_is_the_true_state_in_training_and_nan_in_evaluation() {
     let v = first_step(&mut e);
     assert!(v[..seen].iter().all(|x| x.is_finite()));
     assert!(v[seen..].iter().all(|x| x.is_nan()));
+
+    // Octree frames (the end-to-end agent's): proprioception, then the privileged tail.
+    let mut cfg = EnvConfig::default();
+    cfg.vision.privileged_critic = true;
+    let mut e = GraspEnv::new(cfg, 4).unwrap();
+    let v = first_step(&mut e);
+    assert_eq!(v.len(), PROPRIO_DIM + OBJECT_STATE_DIM);
+    assert_eq!(v[PROPRIO_DIM..], e.object_state()[..]);
+    assert!(matches!(e.observation().newest().visual, Visual::Octree(_)));
+    e.set_evaluation(Some(crate::curriculum::EvalProtocol::Final));
+    assert!(first_step(&mut e)[PROPRIO_DIM..].iter().all(|x| x.is_nan()));
 }

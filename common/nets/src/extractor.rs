@@ -223,6 +223,9 @@ pub struct StackedExtractor {
     pub visual: Box<dyn VisualEncoder>,
     pub aux: Linear,
     pub frames: i64,
+    /// The proprioception's columns of the observation vector where frames carry more (a
+    /// privileged tail the policy must not read); `None`: the whole vector.
+    pub columns: Option<Tensor>,
 }
 
 impl FeatureExtractor for StackedExtractor {
@@ -263,9 +266,13 @@ impl StackedExtractor {
     /// `[visual(t), visual(t-1), aux(t), aux(t-1)]` from the encoded frame-major slots.
     fn assemble(&self, obs: &ObsBatch, slots: &Tensor) -> Tensor {
         let b = obs.vector.size()[0];
+        let proprio = match &self.columns {
+            Some(c) => obs.vector.index_select(1, c),
+            None => obs.vector.shallow_clone(),
+        };
         let aux = self
             .aux
-            .forward(&obs.vector.view([b, self.frames, PROPRIO_DIM as i64]))
+            .forward(&proprio.view([b, self.frames, PROPRIO_DIM as i64]))
             .relu()
             .view([b, -1]);
         let v = slots
@@ -283,10 +290,31 @@ pub fn build_extractor(
     cfg: &ExtractorConfig,
     vector_dim: i64,
 ) -> anyhow::Result<Box<dyn FeatureExtractor>> {
+    build_extractor_reading(path, cfg, vector_dim, None)
+}
+
+/// [`build_extractor`] whose proprioception layer reads only `columns` of the observation
+/// vector (`vector_dim` of them, frame by frame), where frames carry more than proprioception.
+pub fn build_extractor_reading(
+    path: &nn::Path,
+    cfg: &ExtractorConfig,
+    vector_dim: i64,
+    columns: Option<&[i64]>,
+) -> anyhow::Result<Box<dyn FeatureExtractor>> {
     use types::config::Validate;
     cfg.validate("extractor")?;
+    if let Some(c) = columns {
+        anyhow::ensure!(
+            c.len() as i64 == vector_dim && c.iter().all(|&i| i >= 0),
+            "extractor: {vector_dim} non-negative `columns` expected, got {c:?}"
+        );
+    }
+    let columns = columns.map(|c| Tensor::from_slice(c).to_device(path.device()));
     if cfg.kind == ExtractorKind::Flat {
-        return Ok(Box::new(FlatExtractor::new(vector_dim)));
+        return Ok(Box::new(FlatExtractor {
+            dim: vector_dim,
+            columns,
+        }));
     }
     let p = PROPRIO_DIM as i64;
     anyhow::ensure!(
@@ -313,6 +341,7 @@ pub fn build_extractor(
         visual,
         aux,
         frames: vector_dim / p,
+        columns,
     }))
 }
 

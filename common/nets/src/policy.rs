@@ -42,6 +42,17 @@ impl ExtractorSpec {
         }
     }
 
+    /// [`ExtractorSpec::configured`] whose proprioception layer reads `columns` of the
+    /// observation vector, frame by frame (a policy kept off privileged values).
+    pub fn configured_columns(
+        cfg: &types::config::extractor::ExtractorConfig,
+        columns: &[i64],
+    ) -> Self {
+        let mut spec = Self::configured(cfg, columns.len() as i64);
+        spec.config["columns"] = serde_json::json!(columns);
+        spec
+    }
+
     /// The identity on `ObsBatch::vector` of width `dim`.
     pub fn flat(dim: i64) -> Self {
         Self {
@@ -90,7 +101,13 @@ pub fn build_extractor(p: &nn::Path, spec: &ExtractorSpec) -> Result<Box<dyn Fea
                 .get("vector_dim")
                 .and_then(|d| d.as_i64())
                 .context("extractor needs `vector_dim`")?;
-            crate::extractor::build_extractor(p, &cfg, vector_dim)
+            let columns: Option<Vec<i64>> = spec
+                .config
+                .get("columns")
+                .map(|c| serde_json::from_value(c.clone()))
+                .transpose()
+                .context("extractor: `columns` must be a list of indices")?;
+            crate::extractor::build_extractor_reading(p, &cfg, vector_dim, columns.as_deref())
         }
         other => bail!("unknown feature extractor `{other}`"),
     }

@@ -4,7 +4,7 @@
 //! write a checkpoint, and note the actors' liveness. The replay crate's core implements it.
 
 use std::collections::HashSet;
-use std::sync::atomic::AtomicBool;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -45,6 +45,14 @@ pub trait ReplayBackend: Send + Sync + 'static {
     /// An insert stream of `actor_id` opened (an arrival too); see [`OpenStream`].
     fn stream_opened(&self, actor_id: u32);
     fn stream_closed(&self, actor_id: u32);
+    /// Leases `actor_id` to insert stream `stream`: refused (the reason) while another stream
+    /// holds it and its actor was heard from within `replay.actor_timeout_s`; a lease whose
+    /// actor fell silent that long (a peer cut off, not yet found dead) is taken over.
+    fn claim_actor(&self, actor_id: u32, stream: u64) -> Result<(), String>;
+    /// Whether `stream` still holds `actor_id`'s lease (a takeover ends the old stream).
+    fn holds_actor(&self, actor_id: u32, stream: u64) -> bool;
+    /// Ends `stream`'s lease of `actor_id`, if it still holds it.
+    fn release_actor(&self, actor_id: u32, stream: u64);
     /// Something arrived from `actor_id` now.
     fn heard_from(&self, actor_id: u32);
     /// Which actors' iceoryx2 nodes are alive (all others are not).
@@ -77,21 +85,61 @@ pub fn lower_ingest_priority(nice: i32) {
     }
 }
 
-/// An open insert stream, counted in its actor's stats until dropped.
+/// An open insert stream holding its actor id's lease, counted in its actor's stats until
+/// dropped: every transition it carries must be that actor's.
 pub struct OpenStream {
     backend: Arc<dyn ReplayBackend>,
-    actor_id: u32,
+    pub actor_id: u32,
+    stream: u64,
 }
 
 impl OpenStream {
-    pub fn new(backend: Arc<dyn ReplayBackend>, actor_id: u32) -> Self {
+    /// Opens a stream for `actor_id` if its lease is free (see [`ReplayBackend::claim_actor`]).
+    pub fn claim(backend: Arc<dyn ReplayBackend>, actor_id: u32) -> Result<Self, String> {
+        static NEXT: AtomicU64 = AtomicU64::new(1);
+        let stream = NEXT.fetch_add(1, Ordering::Relaxed);
+        backend.claim_actor(actor_id, stream)?;
         backend.stream_opened(actor_id);
-        Self { backend, actor_id }
+        Ok(Self {
+            backend,
+            actor_id,
+            stream,
+        })
+    }
+
+    /// Why a request may not go on this stream: a transition of another actor, or the lease
+    /// taken over by a newer stream of this actor.
+    pub fn refusal(&self, req: &pb::InsertRequest) -> Option<WireError> {
+        use types::wire::RejectReason;
+        if let Some((i, t)) = req
+            .transitions
+            .iter()
+            .enumerate()
+            .find(|(_, t)| t.actor_id != self.actor_id)
+        {
+            return Some(WireError::new(
+                RejectReason::ForeignActor,
+                format!(
+                    "transition {i} claims actor id {}, but this insert stream holds actor id {}",
+                    t.actor_id, self.actor_id
+                ),
+            ));
+        }
+        (!self.backend.holds_actor(self.actor_id, self.stream)).then(|| {
+            WireError::new(
+                RejectReason::ActorIdHeld,
+                format!(
+                    "actor id {} was taken over by a newer insert stream after this one fell silent",
+                    self.actor_id
+                ),
+            )
+        })
     }
 }
 
 impl Drop for OpenStream {
     fn drop(&mut self) {
+        self.backend.release_actor(self.actor_id, self.stream);
         self.backend.stream_closed(self.actor_id);
     }
 }

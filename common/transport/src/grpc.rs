@@ -621,6 +621,8 @@ pub fn reason_code(reason: types::wire::RejectReason) -> tonic::Code {
         types::wire::RejectReason::UnknownVersion => tonic::Code::Unimplemented,
         types::wire::RejectReason::Oversized => tonic::Code::ResourceExhausted,
         types::wire::RejectReason::MissingFrames => tonic::Code::FailedPrecondition,
+        types::wire::RejectReason::ActorIdHeld => tonic::Code::AlreadyExists,
+        types::wire::RejectReason::ForeignActor => tonic::Code::PermissionDenied,
     }
 }
 
@@ -644,6 +646,14 @@ mod tests {
         assert_eq!(
             super::reason_code(RejectReason::Oversized),
             tonic::Code::ResourceExhausted
+        );
+        assert_eq!(
+            super::reason_code(RejectReason::ActorIdHeld),
+            tonic::Code::AlreadyExists
+        );
+        assert_eq!(
+            super::reason_code(RejectReason::ForeignActor),
+            tonic::Code::PermissionDenied
         );
     }
 

@@ -394,3 +394,52 @@ fn gradients_through_shared_frames_equal_the_plain_paths() {
         assert!(diff < 1e-4, "{name}: relative difference {diff}");
     }
 }
+
+/// Frames with a privileged tail (4 values after each frame's proprioception): an extractor
+/// reading only the proprioception's columns gives exactly the features of the same weights
+/// on frames without the tail, and a tail of NaN (evaluation) never reaches them.
+#[test]
+fn an_extractor_on_columns_never_reads_the_privileged_tail() {
+    let plain = octree_obs(3);
+    let with_tail = |tail: f32| -> Vec<Observation> {
+        plain
+            .iter()
+            .map(|o| Observation {
+                frames: o
+                    .frames
+                    .iter()
+                    .map(|f| {
+                        let mut vector = f.vector.clone();
+                        vector.extend([tail; 4]);
+                        Arc::new(Frame {
+                            visual: f.visual.clone(),
+                            vector,
+                        })
+                    })
+                    .collect(),
+            })
+            .collect()
+    };
+    let frame = (PROPRIO_DIM + 4) as i64;
+    let columns: Vec<i64> = (0..STACK as i64)
+        .flat_map(|f| (0..PROPRIO_DIM as i64).map(move |c| f * frame + c))
+        .collect();
+    let cfg = ExtractorConfig::default();
+    let (reference_vs, reference) = build(ExtractorKind::Octree, true);
+    let mut vs = nn::VarStore::new(Device::Cpu);
+    let e = build_extractor_reading(
+        &(vs.root() / "extractor"),
+        &cfg,
+        columns.len() as i64,
+        Some(&columns),
+    )
+    .unwrap();
+    vs.copy(&reference_vs).unwrap();
+    let expected = reference.forward(&batch(&plain));
+    for tail in [7.0, f32::NAN] {
+        let got = e.forward(&batch(&with_tail(tail)));
+        assert!(got.allclose(&expected, 1e-6, 1e-6, false), "tail {tail}");
+    }
+    let short = &columns[..3];
+    assert!(build_extractor_reading(&vs.root(), &cfg, 20, Some(short)).is_err());
+}

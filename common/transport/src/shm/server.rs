@@ -160,6 +160,20 @@ fn ingest(
             // One copy into `Bytes`: the frames' bytes fields become slices of it.
             match pb::InsertRequest::decode(bytes::Bytes::copy_from_slice(bytes)) {
                 Ok(req) => {
+                    // A message is one actor's (its sink's): one that mixes actor ids is refused.
+                    let first = req.transitions.first().map(|t| t.actor_id);
+                    if let Some(t) = req.transitions.iter().find(|t| Some(t.actor_id) != first) {
+                        let e = WireError::new(
+                            types::wire::RejectReason::ForeignActor,
+                            format!(
+                                "one message carries transitions of actors {} and {}",
+                                first.unwrap_or_default(),
+                                t.actor_id
+                            ),
+                        );
+                        count_bad(backend, first.unwrap_or_default(), &e);
+                        continue;
+                    }
                     if let Some(t) = req.transitions.first() {
                         let prev = last_seq.insert(t.actor_id, req.seq).unwrap_or(0);
                         if req.seq != prev + 1 {

@@ -111,10 +111,11 @@ pub struct VisionConfig {
     /// Perception network weights (`learner pretrain-perception`) for
     /// `observation = "estimated_state"`; never downloaded.
     pub perception: Option<std::path::PathBuf>,
-    /// With `observation = "estimated_state"`: each frame also carries the true object state
-    /// after the estimate, for an asymmetric actor-critic (Pinto et al. 2018): the learner's
-    /// critics read it, the policy never does (its extractor selects the proprioception and
-    /// the estimate), and evaluation episodes carry NaN in its place.
+    /// With a rendered observation (`octree`, `point_cloud`, `estimated_state`): each frame's
+    /// vector also carries the true object state at its end, for an asymmetric actor-critic
+    /// (Pinto et al. 2018) and a privileged teacher: the learner's critics and teacher read it,
+    /// the policy never does (its extractor selects the proprioception, and the estimate),
+    /// and evaluation episodes carry NaN in its place.
     pub privileged_critic: bool,
     /// With `observation = "state"`: Gaussian noise of this standard deviation (m) on each of
     /// the 4 object-state values, to measure how precisely a policy needs the rock's position
@@ -244,11 +245,11 @@ impl Validate for VisionConfig {
                 ))
             }
         }
-        if self.privileged_critic && self.observation != ObservationKind::EstimatedState {
+        if self.privileged_critic && !self.observation.renders() {
             return Err(ConfigError::invalid(
                 join(prefix, "privileged_critic"),
                 true,
-                "needs observation = \"estimated_state\" (with `state` the policy already sees it)",
+                "needs a rendered observation (octree, point_cloud or estimated_state; with `state` the policy already sees it)",
             ));
         }
         check_range(prefix, "state_noise_std", self.state_noise_std, 0.0, 1.0)?;
@@ -358,15 +359,22 @@ mod tests {
     }
 
     #[test]
-    fn privileged_critic_adds_the_true_state_to_estimated_state_frames_only() {
+    fn privileged_critic_adds_the_true_state_to_rendered_frames_only() {
         let c: VisionConfig = from_toml(
             "observation = \"estimated_state\"\nperception = \"p.safetensors\"\nprivileged_critic = true",
         )
         .unwrap();
         assert_eq!(c.frame_vector_dim(), 18);
         assert_eq!(c.privileged_dim(), 4);
-        let e = from_toml::<VisionConfig>("observation = \"state\"\nprivileged_critic = true")
-            .unwrap_err();
-        assert!(e.to_string().contains("`privileged_critic`"), "{e}");
+        let octree: VisionConfig = from_toml("privileged_critic = true").unwrap();
+        assert_eq!(
+            (octree.frame_vector_dim(), octree.privileged_dim()),
+            (14, 4)
+        );
+        for flat in ["state", "none"] {
+            let toml = format!("observation = \"{flat}\"\nprivileged_critic = true");
+            let e = from_toml::<VisionConfig>(&toml).unwrap_err();
+            assert!(e.to_string().contains("`privileged_critic`"), "{e}");
+        }
     }
 }

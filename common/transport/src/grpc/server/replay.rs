@@ -64,17 +64,35 @@ async fn insert_stream(
             .await;
         return;
     }
-    let mut open = None;
+    let mut open: Option<OpenStream> = None;
     loop {
         match incoming.next().await {
             None => break,
             Some(Ok(req)) => {
-                // Every request is stored and acknowledged, an empty one too (as before).
+                // Every request is stored and acknowledged, an empty one too (as before). The
+                // first transition leases its actor id to the stream (an arrival too); a stream
+                // that carries another actor's transition, or whose lease a newer stream took
+                // over, ends with the reason, counted, before anything of it is stored.
                 if let Some(actor_id) = req.transitions.first().map(|t| t.actor_id) {
-                    match open {
-                        None => open = Some(OpenStream::new(backend.clone(), actor_id)), // an arrival too
-                        Some(_) => backend.heard_from(actor_id),
+                    if open.is_none() {
+                        match OpenStream::claim(backend.clone(), actor_id) {
+                            Ok(stream) => open = Some(stream),
+                            Err(why) => {
+                                let e = types::wire::WireError::new(
+                                    types::wire::RejectReason::ActorIdHeld,
+                                    why,
+                                );
+                                refuse(&backend, actor_id, &e, &broken, &tx).await;
+                                break;
+                            }
+                        }
                     }
+                    let stream = open.as_ref().expect("claimed above");
+                    if let Some(e) = stream.refusal(&req) {
+                        refuse(&backend, stream.actor_id, &e, &broken, &tx).await;
+                        break;
+                    }
+                    backend.heard_from(actor_id);
                 }
                 // Beyond the window (a client that ignores acknowledgements) HTTP/2 flow control
                 // holds it back; our clients never get here, so their streams stay watched.
@@ -100,6 +118,21 @@ async fn insert_stream(
     // A clean end of the client's side: the storer still stores and acknowledges its last
     // requests, and the response stream ends when it does.
     drop(queue_tx);
+}
+
+/// Ends an insert stream with `e` as its status, counted against `actor_id`.
+async fn refuse(
+    backend: &Arc<dyn ReplayBackend>,
+    actor_id: u32,
+    e: &types::wire::WireError,
+    broken: &AtomicBool,
+    tx: &mpsc::Sender<Result<pb::InsertResponse, Status>>,
+) {
+    tracing::warn!("insert stream refused: {e}");
+    backend.count_rejection(actor_id, e);
+    broken.store(true, Ordering::Release);
+    let code = crate::grpc::reason_code(e.reason);
+    let _ = tx.send(Err(Status::new(code, e.to_string()))).await;
 }
 
 #[tonic::async_trait]

@@ -193,6 +193,7 @@ fn state_and_vision_presets_keep_the_full_task() {
         ("vision_dagger", ObservationKind::EstimatedState),
         ("vision_warm", ObservationKind::EstimatedState),
         ("vision_plain", ObservationKind::EstimatedState),
+        ("octree_e2e", ObservationKind::Octree),
     ] {
         let cfg = load(name);
         let env = &cfg.env;
@@ -214,8 +215,21 @@ fn state_and_vision_presets_keep_the_full_task() {
             ),
             "{name}: the thesis' randomisation and rocks"
         );
-        assert_eq!(cfg.extractor.kind, ExtractorKind::Flat, "{name}");
+        let extractor = match observation {
+            ObservationKind::Octree => ExtractorKind::Octree,
+            _ => ExtractorKind::Flat,
+        };
+        assert_eq!(cfg.extractor.kind, extractor, "{name}");
     }
+    // The end-to-end agent: the thesis' octree CNN (Table 4.1), trained (no pre-trained or
+    // frozen part), distilling the shipped teacher, with the true state for critics only.
+    let e2e = load("octree_e2e");
+    assert_eq!(
+        e2e.extractor,
+        crate::config::extractor::ExtractorConfig::default()
+    );
+    assert!(e2e.env.vision.perception.is_none() && e2e.env.vision.privileged_critic);
+    assert!(e2e.learner.teacher.as_ref().is_some_and(|t| t.exists()));
     let vision = load("vision_fast");
     let weights = vision.env.vision.perception.as_ref().unwrap();
     assert!(
