@@ -59,6 +59,9 @@ spec:
             requests: {cpu: "1", memory: 1Gi}
             limits: {cpu: "1", memory: 4Gi}
           volumeMounts:
-            - {name: run-config, mountPath: /etc/lunar-grasp/configs/run.toml, subPath: run.toml, readOnly: true}
+            - name: run-config
+              mountPath: /etc/lunar-grasp/configs/run.toml
+              subPath: run.toml
+              readOnly: true
       volumes:
         - {name: run-config, configMap: {name: run-config}}

@@ -59,7 +59,10 @@ spec:
           volumeMounts:
             - {name: checkpoints, mountPath: /var/lib/lunar-grasp/checkpoints}
             - {name: logs, mountPath: /var/lib/lunar-grasp/logs}
-            - {name: run-config, mountPath: /etc/lunar-grasp/configs/run.toml, subPath: run.toml, readOnly: true}
+            - name: run-config
+              mountPath: /etc/lunar-grasp/configs/run.toml
+              subPath: run.toml
+              readOnly: true
       volumes:
         - {name: run-config, configMap: {name: run-config}}
   volumeClaimTemplates:

@@ -70,7 +70,10 @@ spec:
             limits: {memory: 16Gi}
           volumeMounts:
             - {name: checkpoints, mountPath: /var/lib/lunar-grasp/checkpoints}
-            - {name: run-config, mountPath: /etc/lunar-grasp/configs/run.toml, subPath: run.toml, readOnly: true}
+            - name: run-config
+              mountPath: /etc/lunar-grasp/configs/run.toml
+              subPath: run.toml
+              readOnly: true
       volumes:
         - {name: run-config, configMap: {name: run-config}}
   volumeClaimTemplates:
