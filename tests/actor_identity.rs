@@ -7,30 +7,16 @@
 mod support;
 
 use proto::v1 as pb;
-use support::{replay_client, run_bounded, ReplayProcess, PATIENCE};
+use support::{
+    insert_request as request, replay_client, run_bounded, synthetic_transitions as transitions,
+    ReplayProcess, PATIENCE,
+};
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::transport::Channel;
-use types::obs::Transition;
-use types::synthetic::SyntheticActor;
 use types::wire;
 
 type Client = pb::replay_client::ReplayClient<Channel>;
-
-fn transitions(actor_id: u32, seed: u64, n: usize) -> Vec<Transition> {
-    let mut actor = SyntheticActor::new(actor_id, seed, 20, 25);
-    (0..n).map(|_| actor.next_transition()).collect()
-}
-
-fn request(seq: u64, ts: &[Transition]) -> pb::InsertRequest {
-    pb::InsertRequest {
-        seq,
-        transitions: ts
-            .iter()
-            .map(|t| wire::encode_transition(t, false))
-            .collect(),
-    }
-}
 
 /// An insert stream kept open: requests go in one at a time, each answered before the next.
 struct OpenInsert {

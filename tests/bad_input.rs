@@ -49,15 +49,7 @@ fn good_transitions(actor_id: u32, n: usize) -> Vec<Transition> {
     (0..n).map(|_| actor.next_transition()).collect()
 }
 
-fn request(seq: u64, ts: &[Transition]) -> pb::InsertRequest {
-    pb::InsertRequest {
-        seq,
-        transitions: ts
-            .iter()
-            .map(|t| wire::encode_transition(t, false))
-            .collect(),
-    }
-}
+use support::insert_request as request;
 
 /// Sends `requests` on one insert stream and returns the responses (or the stream's status).
 async fn insert(

@@ -296,6 +296,23 @@ pub async fn replay_client(
         .max_encoding_message_size(256 << 20)
 }
 
+/// `n` transitions of a synthetic actor (20 leaves per octree, episodes of 25 steps).
+pub fn synthetic_transitions(actor_id: u32, seed: u64, n: usize) -> Vec<types::obs::Transition> {
+    let mut actor = types::synthetic::SyntheticActor::new(actor_id, seed, 20, 25);
+    (0..n).map(|_| actor.next_transition()).collect()
+}
+
+/// An insert request carrying `ts` in full (no frame references).
+pub fn insert_request(seq: u64, ts: &[types::obs::Transition]) -> pb::InsertRequest {
+    pb::InsertRequest {
+        seq,
+        transitions: ts
+            .iter()
+            .map(|t| types::wire::encode_transition(t, false))
+            .collect(),
+    }
+}
+
 /// Runs an async test body on a small runtime, failing if it takes longer than `limit`.
 pub fn run_bounded<F: std::future::Future<Output = ()>>(limit: Duration, body: F) {
     let rt = tokio::runtime::Builder::new_multi_thread()
