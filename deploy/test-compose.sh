@@ -88,7 +88,7 @@ wait_healthy() {
 NETWORK=${COMPOSE_PROJECT_NAME}_training
 kill_actor() { # kill -9 one actor; prints its container id
   local id
-  id=$(dc ps -q actor | head -1)
+  id=$(dc ps -q actor | sed -n 1p)
   docker kill -s KILL "$id" >/dev/null
   docker wait "$id" >/dev/null || true
   echo "$id"
@@ -150,7 +150,7 @@ phase_plumbing() {
   log "scaled to 5 actors without recreating replay"
   local first_id first again sorted
   lg_actor_id() { docker exec -e LG_ACTOR_BIN=echo "$1" lg-actor run | sed -n 's/^run --actor-id=//p'; }
-  first_id=$(dc ps -q actor | head -1)
+  first_id=$(dc ps -q actor | sed -n 1p)
   first=$(lg_actor_id "$first_id")
   sorted=$(for id in $(dc ps -q actor | tail -n +2); do lg_actor_id "$id"; done | { cat; echo "$first"; } |
     sort -n | tr '\n' ' ')
@@ -163,7 +163,7 @@ phase_plumbing() {
   [[ $(count_running actor) == 4 ]] || fail "kill -9 of $id left $(count_running actor) actors running"
   dc up -d --no-recreate --scale actor=5 2>&1 | grep -v -E '^(Creating|Starting) ' >&2 || true
   [[ $(count_running actor) == 5 ]] || fail "the killed actor did not restart"
-  id=$(dc ps -q actor | head -1)
+  id=$(dc ps -q actor | sed -n 1p)
   docker network disconnect "$NETWORK" "$id"
   ! docker exec "$id" timeout 3 getent hosts replay >/dev/null || fail "$id still resolves replay when cut off"
   docker network connect "$NETWORK" "$id"
@@ -331,7 +331,7 @@ phase_faults() {
   dc up -d --no-recreate --scale actor=5 2>&1 | grep -v -E '^(Creating|Starting) ' >&2 || true
   read -r env grad < <(wait_progress 5 "$env" "$grad") || exit 1
   log "restarted actor rejoined: 5 actors (env $env, grad $grad)"
-  id=$(dc ps -q actor | head -1)
+  id=$(dc ps -q actor | sed -n 1p)
   docker network disconnect "$NETWORK" "$id"
   took=$(wait_live 4) || exit 1
   read -r env grad < <(wait_progress 4 "$env" "$grad") || exit 1

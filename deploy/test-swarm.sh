@@ -73,7 +73,7 @@ fi
 
 # The running container of one task of service $1 (the newest).
 container_of() {
-  docker ps -q -f "label=com.docker.swarm.service.name=${STACK}_$1" -f status=running | head -1
+  docker ps -q -f "label=com.docker.swarm.service.name=${STACK}_$1" -f status=running | sed -n 1p
 }
 
 # Prints "env_steps gradient_steps live_actors" from `lunar-grasp status` inside replay's task.
