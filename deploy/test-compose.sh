@@ -366,6 +366,7 @@ phase_presets() {
   local env grad cfg=$TEST_DIR/preset.toml out
   sed -e 's/^learning_starts = .*/learning_starts = 300/' -e 's/^total_timesteps = .*/total_timesteps = 1000000/' \
     -e 's/^eval_every = .*/eval_every = 0/' "$ROOT/configs/$PRESET.toml" >"$cfg"
+  dc down -v --remove-orphans --timeout 10 >/dev/null 2>&1 # a fresh run: no other preset's checkpoints
   LG_CONFIG=$cfg dc up -d --scale actor=2 2>&1 | grep -v -E '^(Creating|Starting) ' >&2 || true
   wait_healthy "$STACK_TIMEOUT"
   read -r env grad < <(LG_CONFIG=$cfg wait_progress 2 0 0) || exit 1
