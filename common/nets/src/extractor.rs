@@ -196,14 +196,6 @@ impl FlatExtractor {
     pub fn new(dim: i64) -> Self {
         Self { dim, columns: None }
     }
-
-    /// `columns` of the vector, in that order, on `device`.
-    pub fn select(columns: &[i64], device: Device) -> Self {
-        Self {
-            dim: columns.len() as i64,
-            columns: Some(Tensor::from_slice(columns).to_device(device)),
-        }
-    }
 }
 
 impl FeatureExtractor for FlatExtractor {

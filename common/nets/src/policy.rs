@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 use tch::nn::{self, Module};
 use tch::{Device, Kind, Tensor};
 
-use super::extractor::{FeatureExtractor, FlatExtractor, ObsBatch};
+use super::extractor::{FeatureExtractor, ObsBatch};
 use super::mlp::{torch_linear, Mlp};
 
 pub const LOG_STD_MIN: f64 = -20.0;
@@ -72,6 +72,21 @@ impl ExtractorSpec {
 
 /// Builds the extractor a spec names, with its variables under `p`.
 pub fn build_extractor(p: &nn::Path, spec: &ExtractorSpec) -> Result<Box<dyn FeatureExtractor>> {
+    use types::config::extractor::{ExtractorConfig, ExtractorKind};
+    let columns: Option<Vec<i64>> = spec
+        .config
+        .get("columns")
+        .map(|c| serde_json::from_value(c.clone()))
+        .transpose()
+        .with_context(|| {
+            format!(
+                "{} extractor: `columns` must be a list of indices",
+                spec.kind
+            )
+        })?;
+    let read = |cfg: &ExtractorConfig, dim: i64| {
+        crate::extractor::build_extractor_reading(p, cfg, dim, columns.as_deref())
+    };
     match spec.kind.as_str() {
         "flat" => {
             let dim = spec
@@ -82,18 +97,14 @@ pub fn build_extractor(p: &nn::Path, spec: &ExtractorSpec) -> Result<Box<dyn Fea
             if dim <= 0 {
                 bail!("flat extractor: dim must be positive, got {dim}");
             }
-            let Some(columns) = spec.config.get("columns") else {
-                return Ok(Box::new(FlatExtractor::new(dim)));
+            let flat = ExtractorConfig {
+                kind: ExtractorKind::Flat,
+                ..ExtractorConfig::default()
             };
-            let columns: Vec<i64> = serde_json::from_value(columns.clone())
-                .context("flat extractor: `columns` must be a list of indices")?;
-            if columns.len() as i64 != dim || columns.iter().any(|&c| c < 0) {
-                bail!("flat extractor: {dim} non-negative `columns` expected, got {columns:?}");
-            }
-            Ok(Box::new(FlatExtractor::select(&columns, p.device())))
+            read(&flat, dim)
         }
         "extractor" => {
-            let cfg: types::config::extractor::ExtractorConfig =
+            let cfg: ExtractorConfig =
                 serde_json::from_value(spec.config.get("extractor").cloned().unwrap_or_default())
                     .context("bad extractor config in the policy metadata")?;
             let vector_dim = spec
@@ -101,13 +112,7 @@ pub fn build_extractor(p: &nn::Path, spec: &ExtractorSpec) -> Result<Box<dyn Fea
                 .get("vector_dim")
                 .and_then(|d| d.as_i64())
                 .context("extractor needs `vector_dim`")?;
-            let columns: Option<Vec<i64>> = spec
-                .config
-                .get("columns")
-                .map(|c| serde_json::from_value(c.clone()))
-                .transpose()
-                .context("extractor: `columns` must be a list of indices")?;
-            crate::extractor::build_extractor_reading(p, &cfg, vector_dim, columns.as_deref())
+            read(&cfg, vector_dim)
         }
         other => bail!("unknown feature extractor `{other}`"),
     }
