@@ -1,7 +1,7 @@
 # Distributed training on one Docker host: replay + learner + N actors.
 #   bash deploy/build-images.sh                       # images (no registry: built here)
 #   docker-compose -f deploy/compose.yaml up -d --scale actor=4
-#   LG_TRANSPORT=iceoryx2 docker-compose -f deploy/compose.yaml up -d --scale actor=4
+#   LG_TRANSPORT=iceoryx2 LG_SHM_SECRET=<64 hex> docker-compose -f deploy/compose.yaml up -d --scale actor=4
 # Transport: gRPC over the private bridge network by default; iceoryx2 shared memory when
 # LG_TRANSPORT=iceoryx2 (every service joins replay's IPC namespace, so /dev/shm is one tmpfs,
 # and mounts the same iceoryx2 volume at /tmp/iceoryx2). See deploy/README.md.
@@ -27,6 +27,10 @@ x-env: &env
   # LG_TOKEN alone, shared by every service (it holds every role). Replay listens on 0.0.0.0
   # inside the network and refuses to start without any.
   LUNAR_GRASP_TOKEN: ${LG_TOKEN:-}
+  # LG_TRANSPORT=iceoryx2: the run's shared-memory secret (64 hex characters), given to every
+  # service; each iceoryx2 message is sealed with it and the services refuse to start without it:
+  #   export LG_SHM_SECRET=$(head -c 32 /dev/urandom | od -An -tx1 | tr -d ' \n')
+  LUNAR_GRASP_SHM_SECRET: ${LG_SHM_SECRET:-}
 
 services:
   replay:

@@ -28,6 +28,8 @@ export LG_TRANSPORT=${LG_TEST_TRANSPORT:-grpc} # the stack phase in either mode
 stamp=$(date +%s%N)
 export LG_ACTOR_TOKEN=lgtest-actor-$stamp LG_LEARNER_TOKEN=lgtest-learner-$stamp LG_OPERATOR_TOKEN=lgtest-operator-$stamp
 unset LG_TOKEN
+LG_SHM_SECRET=$(head -c 32 /dev/urandom | od -An -tx1 | tr -d ' \n')
+export LG_SHM_SECRET
 STACK_TIMEOUT=${STACK_TIMEOUT:-240}      # seconds for the stack to become healthy / make progress
 # The quick preset with frequent learner checkpoints (the fault phase resumes from one) and no
 # end of training within the test.

@@ -9,6 +9,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use transport::grpc::GrpcStatusClient;
+use types::config::auth::{Role, RoleTokens};
 use types::config::train::{TrainConfig, BEST_EVALUATION_FILE};
 
 use crate::interrupt::Interrupt;
@@ -47,11 +48,75 @@ fn free_port() -> Result<u16> {
     Ok(TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
 }
 
+/// A local run's credentials, made fresh by each launch in `<run>/secrets/` (mode 0700, each
+/// file 0600): a bearer token per role, so its gRPC endpoint serves its own processes (and
+/// `lunar-grasp status --run`) only, and the shared-memory secret that seals every iceoryx2
+/// message. A config that names tokens of its own (`[replay.auth]`) keeps them instead.
+pub struct RunCredentials {
+    dir: PathBuf,
+    own_tokens: bool,
+}
+
+/// The directory of a run's credentials.
+pub fn secrets_dir(run_dir: &Path) -> PathBuf {
+    run_dir.join("secrets")
+}
+
+impl RunCredentials {
+    fn create(run_dir: &Path, cfg: &TrainConfig) -> Result<Self> {
+        use std::os::unix::fs::PermissionsExt;
+        use transport::auth::Token;
+        let dir = secrets_dir(run_dir);
+        std::fs::create_dir_all(&dir)?;
+        std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o700))?;
+        let auth = &cfg.replay.auth;
+        let own_tokens = auth.token_file.is_none() && auth.roles == RoleTokens::default();
+        if own_tokens {
+            for role in Role::ALL {
+                Token::generate()?.write(&dir.join(format!("{}.token", role.name())))?;
+            }
+        }
+        transport::shm::RunSecret::generate()?.write(&dir.join("shm.secret"))?;
+        Ok(Self { dir, own_tokens })
+    }
+
+    /// The environment of a process in `role` (the replay service: `None`, holding every
+    /// role's token file).
+    fn env(&self, role: Option<Role>) -> Vec<(String, String)> {
+        let file = |name: &str| self.dir.join(name).display().to_string();
+        let roles = match role {
+            Some(r) => vec![r],
+            None => Role::ALL.to_vec(),
+        };
+        let mut env = vec![(
+            transport::shm::seal::SECRET_FILE_ENV.to_string(),
+            file("shm.secret"),
+        )];
+        if self.own_tokens {
+            for r in roles {
+                env.push((r.env().0, file(&format!("{}.token", r.name()))));
+            }
+        }
+        env
+    }
+
+    /// What the launcher's own status client presents: the operator's token.
+    fn operator(&self, cfg: &TrainConfig) -> Result<transport::auth::ClientOptions> {
+        match self.own_tokens {
+            true => Ok(transport::auth::ClientOptions::with_token(
+                transport::auth::Token::read(&self.dir.join("operator.token"), "operator token")?,
+            )),
+            false => transport::auth::ClientOptions::load(&cfg.replay.auth, Some(Role::Operator)),
+        }
+    }
+}
+
 fn specs(
     cfg_file: &Path,
     cfg: &TrainConfig,
     opts: &LaunchOptions,
     port: u16,
+    credentials: &RunCredentials,
 ) -> Result<Vec<ProcessSpec>> {
     let endpoint = format!("http://127.0.0.1:{port}");
     let config = cfg_file.display().to_string();
@@ -97,12 +162,14 @@ fn specs(
             name: "replay".into(),
             program: sibling("replay")?,
             args: replay_args,
+            env: credentials.env(None),
             restart: false,
         },
         ProcessSpec {
             name: "learner".into(),
             program: sibling("learner")?,
             args: learner_args,
+            env: credentials.env(Some(Role::Learner)),
             restart: false,
         },
     ];
@@ -121,6 +188,7 @@ fn specs(
                 "--endpoint".into(),
                 endpoint.clone(),
             ],
+            env: credentials.env(Some(Role::Actor)),
             restart: true,
         });
     }
@@ -138,6 +206,7 @@ fn specs(
                 "--endpoint".into(),
                 endpoint,
             ],
+            env: credentials.env(Some(Role::Evaluator)),
             restart: true,
         });
     }
@@ -178,6 +247,8 @@ pub fn train(mut cfg: TrainConfig, opts: &LaunchOptions) -> Result<RunEnd> {
     std::fs::create_dir_all(&run_dir)?;
     let cfg_file = run_dir.join("config.toml");
     std::fs::write(&cfg_file, toml::to_string(&cfg)?).context("writing the run's config")?;
+    // Before the endpoint file: whoever sees the new endpoint finds the new tokens too.
+    let credentials = RunCredentials::create(&run_dir, &cfg)?;
     let port = free_port()?;
     // Tools find the run's status endpoint here (`lunar-grasp status --run DIR`).
     std::fs::write(
@@ -186,7 +257,7 @@ pub fn train(mut cfg: TrainConfig, opts: &LaunchOptions) -> Result<RunEnd> {
     )?;
     let interrupt = Interrupt::global()?;
     let mut sup = Supervisor::new(&run_dir.join("logs"))?;
-    for spec in specs(&cfg_file, &cfg, opts, port)? {
+    for spec in specs(&cfg_file, &cfg, opts, port, &credentials)? {
         sup.start(spec)?;
     }
     let total = cfg.learner.total_timesteps;
@@ -212,10 +283,7 @@ pub fn train(mut cfg: TrainConfig, opts: &LaunchOptions) -> Result<RunEnd> {
         false => bar.println(line),
     };
     say(&header);
-    let client = transport::auth::ClientOptions::load(
-        &cfg.replay.auth,
-        Some(types::config::auth::Role::Operator),
-    )?;
+    let client = credentials.operator(&cfg)?;
     let mut status = GrpcStatusClient::connect_with(&format!("http://127.0.0.1:{port}"), &client)?;
     let mut last_poll = Instant::now() - Duration::from_secs(5);
     // Without a terminal (a pipe, nohup, CI) the bar is hidden: a progress line every 10 s.

@@ -108,7 +108,8 @@ enum Command {
         /// Directory to write into (created).
         #[arg(long, default_value = "secrets")]
         dir: PathBuf,
-        /// Roles, comma-separated: actor, evaluator, learner, operator.
+        /// Roles, comma-separated: actor, evaluator, learner, operator; `shm` adds the
+        /// shared-memory secret of an iceoryx2 run (`shm.secret`).
         #[arg(long, value_delimiter = ',', default_value = "actor,learner,operator")]
         roles: Vec<String>,
         /// Replace existing token files (the service takes a rotated file without a restart).
@@ -123,7 +124,8 @@ enum Command {
             env = "LUNAR_GRASP_ENDPOINT"
         )]
         endpoint: String,
-        /// A local run's directory (runs/<id>): its endpoint instead of --endpoint.
+        /// A local run's directory (runs/<id>): its endpoint instead of --endpoint, and its
+        /// operator token (secrets/operator.token) unless --token-file is given.
         #[arg(long)]
         run: Option<PathBuf>,
         #[arg(long)]
@@ -208,12 +210,17 @@ fn main() -> Result<()> {
             token_file,
             tls_ca,
         } => {
-            let endpoint = match run {
+            let endpoint = match &run {
                 Some(dir) => std::fs::read_to_string(dir.join("endpoint"))?
                     .trim()
                     .to_string(),
                 None => endpoint,
             };
+            // A local run's own operator token (`lunar-grasp train` writes it).
+            let run_token = run
+                .map(|dir| launch::secrets_dir(&dir).join("operator.token"))
+                .filter(|f| f.exists());
+            let token_file = token_file.or(run_token);
             let auth = AuthConfig {
                 token_file,
                 tls_ca,
@@ -269,37 +276,57 @@ fn main() -> Result<()> {
     Ok(())
 }
 
-/// `lunar-grasp tokens`: a token file per role; refuses to overwrite one without `force`.
+/// `lunar-grasp tokens`: a token file per role (and with `shm`, the shared-memory secret of
+/// an iceoryx2 run); refuses to overwrite one without `force`.
 fn write_tokens(dir: &std::path::Path, roles: &[String], force: bool) -> Result<()> {
     use transport::auth::Token;
+    use transport::shm::seal::SECRET_FILE_ENV;
     use types::config::auth::Role;
+    let shm = roles.iter().any(|r| r.trim() == "shm");
     let roles: Vec<Role> = roles
         .iter()
+        .filter(|r| r.trim() != "shm")
         .map(|name| {
             Role::ALL
                 .into_iter()
                 .find(|r| r.name() == name.trim())
                 .ok_or_else(|| {
                     anyhow::anyhow!(
-                        "--roles: unknown role `{name}` (actor, evaluator, learner, operator)"
+                        "--roles: unknown role `{name}` (actor, evaluator, learner, operator, shm)"
                     )
                 })
         })
         .collect::<Result<_>>()?;
     std::fs::create_dir_all(dir).map_err(|e| anyhow::anyhow!("--dir {}: {e}", dir.display()))?;
-    for role in &roles {
-        let file = dir.join(format!("{}.token", role.name()));
+    let fresh = |file: &std::path::Path| {
         anyhow::ensure!(
             force || !file.exists(),
             "{} exists (--force replaces it)",
             file.display()
         );
+        Ok(())
+    };
+    for role in &roles {
+        let file = dir.join(format!("{}.token", role.name()));
+        fresh(&file)?;
         Token::generate()?.write(&file)?;
     }
     println!("# the service (replay serve) accepts each token for its role only:");
     for role in &roles {
         let file = std::fs::canonicalize(dir.join(format!("{}.token", role.name())))?;
         println!("export {}={}", role.env().0, file.display());
+    }
+    if shm {
+        let file = dir.join("shm.secret");
+        fresh(&file)?;
+        transport::shm::RunSecret::generate()?.write(&file)?;
+        println!(
+            "# every process of an iceoryx2 run (replay, learner, actors) needs the same secret:"
+        );
+        println!(
+            "export {SECRET_FILE_ENV}={}",
+            std::fs::canonicalize(&file)?.display()
+        );
     }
     println!("# each client reads its own role's variable (or --token-file FILE)");
     Ok(())

@@ -21,6 +21,8 @@ pub struct ProcessSpec {
     pub name: String,
     pub program: PathBuf,
     pub args: Vec<String>,
+    /// Environment variables set for it (beside the launcher's own).
+    pub env: Vec<(String, String)>,
     pub restart: bool,
 }
 
@@ -60,6 +62,7 @@ fn spawn(spec: &ProcessSpec, log_dir: &Path) -> anyhow::Result<Child> {
         cmd.pre_exec(|| Ok(prctl::set_pdeathsig(Signal::SIGTERM)?));
     }
     cmd.args(&spec.args)
+        .envs(spec.env.iter().cloned())
         .process_group(0)
         .stdin(Stdio::null())
         .stdout(log.try_clone()?)
@@ -201,6 +204,7 @@ mod tests {
             name: name.into(),
             program: "/bin/sh".into(),
             args: vec!["-c".into(), script.into()],
+            env: Vec::new(),
             restart,
         }
     }

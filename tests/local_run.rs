@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command};
 use std::time::{Duration, Instant};
 
+use transport::auth::{ClientOptions, Token};
 use transport::grpc::GrpcStatusClient;
 
 const CONFIG: &str = r#"
@@ -64,6 +65,60 @@ fn launch(dir: &Path, run_id: &str, resume: bool) -> Child {
 fn endpoint(dir: &Path, run_id: &str) -> Option<String> {
     let text = std::fs::read_to_string(dir.join("runs").join(run_id).join("endpoint")).ok()?;
     Some(text.trim().to_string())
+}
+
+/// A status client holding the run's operator token (the launcher writes it).
+fn operator(dir: &Path, run_id: &str, ep: &str) -> GrpcStatusClient {
+    let file = dir.join("runs").join(run_id).join("secrets/operator.token");
+    let token = wait_for("the run's operator token", Duration::from_secs(30), || {
+        Token::read(&file, "operator token").ok()
+    });
+    GrpcStatusClient::connect_with(ep, &ClientOptions::with_token(token)).unwrap()
+}
+
+/// The launcher's credentials are its user's alone, and so is iceoryx2's shared memory: no file
+/// of theirs may be read by the group or others.
+fn credentials_and_shared_memory_are_private(run: &Path) {
+    use std::os::unix::fs::PermissionsExt;
+    let mode = |p: &Path| std::fs::metadata(p).unwrap().permissions().mode() & 0o777;
+    assert_eq!(mode(&run.join("secrets")), 0o700);
+    let mut files: Vec<PathBuf> = ["actor", "evaluator", "learner", "operator"]
+        .iter()
+        .map(|r| run.join(format!("secrets/{r}.token")))
+        .chain([run.join("secrets/shm.secret")])
+        .collect();
+    let shm: Vec<PathBuf> = std::fs::read_dir("/dev/shm")
+        .unwrap()
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.file_name()
+                .unwrap()
+                .to_string_lossy()
+                .starts_with("iox2_")
+        })
+        // iceoryx2's global node counter is world-writable by design (it numbers the nodes of
+        // every user); it holds that counter and nothing of any run.
+        .filter(|p| {
+            let global = p.to_string_lossy().ends_with(".global_mgmt");
+            assert!(
+                !global || std::fs::metadata(p).unwrap().len() <= 64,
+                "{}",
+                p.display()
+            );
+            !global
+        })
+        .collect();
+    assert!(!shm.is_empty(), "no iceoryx2 shared memory under /dev/shm");
+    files.extend(shm);
+    for f in files {
+        assert_eq!(
+            mode(&f) & 0o077,
+            0,
+            "{} is mode {:o}",
+            f.display(),
+            mode(&f)
+        );
+    }
 }
 
 fn wait_for<T>(what: &str, timeout: Duration, mut f: impl FnMut() -> Option<T>) -> T {
@@ -139,10 +194,36 @@ fn local_run_trains_evaluates_checkpoints_and_resumes() {
     let ep = wait_for("the replay service", Duration::from_secs(60), || {
         endpoint(&dir, "e2e")
     });
-    let mut status = GrpcStatusClient::connect(&ep).unwrap();
+    let mut status = operator(&dir, "e2e", &ep);
     let first = wait_for("env steps", Duration::from_secs(60), || {
         status.get().ok().filter(|s| s.global_env_steps > 0)
     });
+    // The run's endpoint serves its own processes only: no token, or a made-up one, is refused.
+    let made_up = ClientOptions::with_token(Token::generate().unwrap());
+    for (who, opts) in [
+        ("no token", ClientOptions::default()),
+        ("a made-up token", made_up),
+    ] {
+        let e = GrpcStatusClient::connect_with(&ep, &opts)
+            .unwrap()
+            .get()
+            .unwrap_err();
+        let code = e.downcast_ref::<tonic::Status>().map(|s| s.code());
+        assert_eq!(code, Some(tonic::Code::Unauthenticated), "{who}: {e:?}");
+    }
+    credentials_and_shared_memory_are_private(&dir.join("runs/e2e"));
+    let cli = Command::new(env!("CARGO_BIN_EXE_lunar-grasp"))
+        .current_dir(&dir)
+        .args(["status", "--run", "runs/e2e", "--json"])
+        .env_remove(transport::auth::TOKEN_ENV)
+        .env_remove(transport::auth::TOKEN_FILE_ENV)
+        .output()
+        .unwrap();
+    assert!(
+        cli.status.success(),
+        "{}",
+        String::from_utf8_lossy(&cli.stderr)
+    );
     // The first answer may already show a trained run: wait for the env steps to advance too.
     let trained = wait_for(
         "gradient steps, two actors and env steps advancing",
@@ -177,7 +258,7 @@ fn local_run_trains_evaluates_checkpoints_and_resumes() {
     let ep = wait_for("the restarted run", Duration::from_secs(60), || {
         endpoint(&dir, "e2e").filter(|e| *e != ep)
     });
-    let mut status = GrpcStatusClient::connect(&ep).unwrap();
+    let mut status = operator(&dir, "e2e", &ep);
     let resumed = wait_for("the resumed learner", Duration::from_secs(120), || {
         status.get().ok().filter(|s| s.gradient_steps > 0)
     });
@@ -309,7 +390,7 @@ fn ctrl_c_in_a_terminal_stops_the_run_in_order_with_status_130() {
     let ep = wait_for("the replay service", Duration::from_secs(60), || {
         endpoint(&dir, "pty")
     });
-    let mut status = GrpcStatusClient::connect(&ep).unwrap();
+    let mut status = operator(&dir, "pty", &ep);
     wait_for("gradient steps", Duration::from_secs(180), || {
         status.get().ok().filter(|s| s.gradient_steps > 0)
     });

@@ -237,12 +237,11 @@ fn main() -> anyhow::Result<()> {
             transport::auth::set_client_defaults(transport::auth::ClientOptions::load(
                 &auth, role,
             )?);
-            let conn = actor::run::Connection {
-                transport: transport.unwrap_or(train_cfg.replay.transport),
-                endpoint: endpoint.unwrap_or_else(|| train_cfg.replay.endpoint.clone()),
-                run_id: train_cfg.run.run_id.clone(),
-                max_actors: train_cfg.replay.max_actors,
-            };
+            let conn = actor::run::Connection::new(
+                &train_cfg,
+                transport.unwrap_or(train_cfg.replay.transport),
+                endpoint.unwrap_or_else(|| train_cfg.replay.endpoint.clone()),
+            )?;
             let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
             for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
                 signal_hook::flag::register(sig, stop.clone())?;
@@ -263,13 +262,12 @@ fn main() -> anyhow::Result<()> {
             json,
         } => {
             tch::set_num_threads(1);
-            let mut acting = match checkpoint.filter(|_| !random) {
-                Some(c) => actor::run::ActingPolicy::from_policy(
-                    nets::policy::Policy::load(&c, tch::Device::Cpu)?,
-                    seed,
-                ),
-                None => actor::run::ActingPolicy::new(seed, 0.0),
-            };
+            let mut acting = actor::run::ActingPolicy::for_run(&train_cfg, seed, 0.0)?;
+            if let Some(c) = checkpoint.filter(|_| !random) {
+                acting.load_file(&c).context(
+                    "--checkpoint (evaluate a run's policy with its own config: runs/ID/config.toml)",
+                )?;
+            }
             let mut env = GraspEnv::new(cfg, seed)?;
             let start = Instant::now();
             let report = actor::evaluate::evaluate(&mut env, protocol, episodes, seed, |env, _| {

@@ -8,13 +8,13 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use nets::extractor::ObsBatch;
-use nets::policy::Policy;
+use nets::policy::{Policy, PolicyMeta};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal, StandardNormal};
 use tch::{Device, Tensor};
 use transport::grpc::{GrpcTransitionSink, GrpcWeightsSubscriber};
-use transport::shm::{ShmOptions, ShmTransitionSink, ShmWeightsSubscriber};
+use transport::shm::{RunSecret, ShmOptions, ShmTransitionSink, ShmWeightsSubscriber};
 use transport::{TransitionSink, WeightsSubscriber};
 use types::backoff::Backoff;
 use types::config::replay::TransportKind;
@@ -32,28 +32,41 @@ pub struct Connection {
     pub transport: TransportKind,
     /// gRPC endpoint (`http://host:port`).
     pub endpoint: String,
-    pub run_id: String,
-    pub max_actors: usize,
+    /// iceoryx2: the run's services, sealed with its secret.
+    pub shm: Option<ShmOptions>,
 }
 
 impl Connection {
+    /// From the config; on iceoryx2 the run's secret must be in the environment
+    /// ([`RunSecret::required`]), so an actor without it fails at start.
+    pub fn new(cfg: &TrainConfig, transport: TransportKind, endpoint: String) -> Result<Self> {
+        let shm = match transport {
+            TransportKind::Grpc => None,
+            _ => {
+                let r = &cfg.replay;
+                let mut o = ShmOptions::new(&cfg.run.run_id, r.max_actors, RunSecret::required()?);
+                o.max_version_gap = r.max_version_gap;
+                Some(o)
+            }
+        };
+        Ok(Self {
+            transport,
+            endpoint,
+            shm,
+        })
+    }
+
     pub fn sink(&self, actor_id: u32) -> Result<Box<dyn TransitionSink>> {
-        Ok(match self.transport {
-            TransportKind::Grpc => Box::new(GrpcTransitionSink::connect(&self.endpoint)?),
-            _ => Box::new(ShmTransitionSink::connect(
-                &ShmOptions::new(&self.run_id, self.max_actors),
-                actor_id,
-            )?),
+        Ok(match &self.shm {
+            None => Box::new(GrpcTransitionSink::connect(&self.endpoint)?),
+            Some(o) => Box::new(ShmTransitionSink::connect(o, actor_id)?),
         })
     }
 
     pub fn weights(&self, actor_id: u32) -> Result<Box<dyn WeightsSubscriber>> {
-        Ok(match self.transport {
-            TransportKind::Grpc => Box::new(GrpcWeightsSubscriber::connect(&self.endpoint)?),
-            _ => Box::new(ShmWeightsSubscriber::connect(
-                &ShmOptions::new(&self.run_id, self.max_actors),
-                actor_id,
-            )?),
+        Ok(match &self.shm {
+            None => Box::new(GrpcWeightsSubscriber::connect(&self.endpoint)?),
+            Some(o) => Box::new(ShmWeightsSubscriber::connect(o, actor_id)?),
         })
     }
 
@@ -84,6 +97,10 @@ impl Connection {
 pub struct ActingPolicy {
     policy: Option<Policy>,
     pub version: u64,
+    /// The policy the actor's config implies: weights of any other are refused unbuilt.
+    expected: Option<PolicyMeta>,
+    /// Weights refused so far (another layout, or an export that does not load).
+    pub refused: u64,
     noise_rng: ChaCha8Rng,
     action_noise: Normal<f32>,
 }
@@ -93,22 +110,61 @@ impl ActingPolicy {
         Self {
             policy: None,
             version: 0,
+            expected: None,
+            refused: 0,
             noise_rng: ChaCha8Rng::seed_from_u64(seed),
             action_noise: Normal::new(0.0, action_noise_std.max(0.0) as f32).expect("finite std"),
         }
     }
 
-    /// Switches to `weights` (a policy export).
+    /// [`ActingPolicy::new`] that loads only the policy `cfg` implies ([`nets::configured`]).
+    pub fn for_run(cfg: &TrainConfig, seed: u64, action_noise_std: f64) -> Result<Self> {
+        let mut p = Self::new(seed, action_noise_std);
+        p.expected = Some(nets::configured::policy_meta(cfg)?);
+        Ok(p)
+    }
+
+    /// Switches to `weights` (a policy export); an export whose network is not the one the
+    /// config implies is refused before any network is built, and the current policy stays.
     pub fn load(&mut self, weights: &PolicyWeights) -> Result<()> {
-        self.policy = Some(Policy::from_safetensors(&weights.safetensors, Device::Cpu)?);
-        self.version = weights.version;
+        let built = self
+            .build(&weights.safetensors)
+            .with_context(|| format!("weights version {}", weights.version));
+        match built {
+            Ok(policy) => {
+                self.policy = Some(policy);
+                self.version = weights.version;
+                Ok(())
+            }
+            Err(e) => {
+                self.refused += 1;
+                Err(e)
+            }
+        }
+    }
+
+    /// Loads a policy export file, or the export of a learner checkpoint directory.
+    pub fn load_file(&mut self, path: &std::path::Path) -> Result<()> {
+        let file = match path.is_dir() {
+            true => path.join("policy.safetensors"),
+            false => path.to_path_buf(),
+        };
+        let bytes = std::fs::read(&file).with_context(|| format!("reading {}", file.display()))?;
+        self.policy = Some(
+            self.build(&bytes)
+                .with_context(|| file.display().to_string())?,
+        );
         Ok(())
     }
 
-    pub fn from_policy(policy: Policy, seed: u64) -> Self {
-        let mut p = Self::new(seed, 0.0);
-        p.policy = Some(policy);
-        p
+    fn build(&self, export: &[u8]) -> Result<Policy> {
+        if let Some(expected) = &self.expected {
+            let meta = PolicyMeta::of_export(export)?;
+            if let Some(e) = expected.mismatch(&meta) {
+                anyhow::bail!("not the policy this actor's config implies: {e}");
+            }
+        }
+        Policy::from_safetensors(export, Device::Cpu)
     }
 
     /// Exploration: the stochastic policy plus Gaussian action noise, clipped to [-1, 1];
@@ -223,7 +279,7 @@ pub fn run(
     let mut sink = conn.with_backoff("the replay service", deadline, &connect_sink)?;
     let mut weights =
         conn.with_backoff("the weights stream", deadline, || conn.weights(actor_id))?;
-    let mut policy = ActingPolicy::new(seed ^ 0xac70, cfg.learner.action_noise_std);
+    let mut policy = ActingPolicy::for_run(cfg, seed ^ 0xac70, cfg.learner.action_noise_std)?;
     let mut demos = Demonstrations::new(cfg, seed ^ 0xde70);
     let mut mean_episodes = mean_action_episodes(cfg, seed ^ 0x3ea7);
     let (mut steps, mut episode) = (0u64, 0u64);
@@ -237,7 +293,8 @@ pub fn run(
                     tracing::warn!(
                         version = w.version,
                         kept = policy.version,
-                        "published weights cannot be loaded, keeping the current policy: {e:#}"
+                        refused = policy.refused,
+                        "published weights refused, keeping the current policy: {e:#}"
                     );
                     continue 'episodes;
                 }
@@ -389,7 +446,7 @@ pub fn evaluate_loop(
             }
             cfg.run.eval_protocol
         };
-        let mut policy = ActingPolicy::new(0, 0.0);
+        let mut policy = ActingPolicy::for_run(cfg, 0, 0.0)?;
         if let Err(e) = policy.load(w) {
             tracing::warn!(
                 version = w.version,
@@ -523,5 +580,68 @@ mod tests {
             (0.005..0.02).contains(&spread),
             "variance {spread} of N(0, 0.1^2)"
         );
+    }
+
+    /// The export of a freshly initialised policy described by `meta`, as version `version`.
+    fn weights_of(meta: &PolicyMeta, version: u64) -> PolicyWeights {
+        let policy = Policy::new(meta.clone(), Device::Cpu).unwrap();
+        PolicyWeights {
+            version,
+            num_timesteps: 0,
+            safetensors: nets::policy::export_policy(policy.var_store(), meta).unwrap(),
+            curriculum: None,
+        }
+    }
+
+    #[test]
+    fn weights_of_another_layout_are_refused_before_any_network_is_built() {
+        let quick = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/quick.toml");
+        let mut cfg = TrainConfig::load(&quick).unwrap();
+        cfg.learner.net_arch = vec![16, 16];
+        let meta = nets::configured::policy_meta(&cfg).unwrap();
+        let mut acting = ActingPolicy::for_run(&cfg, 1, 0.0).unwrap();
+        acting.load(&weights_of(&meta, 1)).unwrap();
+        let obs = GraspEnv::new(cfg.env.clone(), 1).unwrap().reset(None);
+        let before = acting.act(&obs, true).unwrap();
+
+        // The panic this guards against: a network of another input width fed this actor's
+        // observations fails inside the forward pass.
+        let wider = PolicyMeta {
+            extractor: nets::policy::ExtractorSpec::flat(36),
+            ..meta.clone()
+        };
+        let e = format!("{:#}", acting.load(&weights_of(&wider, 2)).unwrap_err());
+        assert!(
+            e.contains("weights version 2")
+                && e.contains("extractor.config.dim is 36 in the export"),
+            "{e}"
+        );
+        let deeper = PolicyMeta {
+            net_arch: vec![32, 32],
+            ..meta.clone()
+        };
+        let e = format!("{:#}", acting.load(&weights_of(&deeper, 3)).unwrap_err());
+        assert!(
+            e.contains("net_arch is [32, 32] in the export, [16, 16]"),
+            "{e}"
+        );
+        let junk = PolicyWeights {
+            safetensors: b"junk".to_vec(),
+            ..weights_of(&meta, 4)
+        };
+        assert!(acting.load(&junk).is_err());
+        assert_eq!((acting.refused, acting.version), (3, 1));
+        assert_eq!(
+            acting.act(&obs, true).unwrap(),
+            before,
+            "the first policy acts on"
+        );
+        // The algorithm's name is informative only: the same network from SAC loads.
+        let sac = PolicyMeta {
+            algo: "sac".into(),
+            ..meta
+        };
+        acting.load(&weights_of(&sac, 5)).unwrap();
+        assert_eq!(acting.version, 5);
     }
 }

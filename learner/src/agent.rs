@@ -4,9 +4,7 @@
 
 use anyhow::{Context, Result};
 use nets::extractor::ObsBatch;
-use nets::policy::{
-    export_policy, Actor, ActorKind, ExtractorSpec, Policy, PolicyMeta, EXPORT_FORMAT,
-};
+use nets::policy::{export_policy, Actor, ActorKind, ExtractorSpec, Policy, PolicyMeta};
 use tch::{nn, Device, Kind, Tensor};
 use types::config::learner::{Algo, LearnerConfig};
 
@@ -94,18 +92,8 @@ impl Agent {
         // The networks' initial weights come from the seed alone (not from torch's process-wide
         // generator, which other threads may draw from meanwhile).
         let _init = nets::init::Seeded::new(cfg.seed);
-        let kind = match cfg.algo {
-            Algo::Td3 => ActorKind::Deterministic,
-            Algo::Tqc | Algo::Sac => ActorKind::SquashedGaussian,
-        };
-        let meta = PolicyMeta {
-            format: EXPORT_FORMAT,
-            algo: cfg.algo.name().into(),
-            kind,
-            action_dim,
-            net_arch: cfg.net_arch.clone(),
-            extractor: extractor.clone(),
-        };
+        let meta = nets::configured::meta(cfg.algo, &cfg.net_arch, extractor.clone(), action_dim);
+        let kind = meta.kind;
         let actor_vs = nn::VarStore::new(device);
         let mut actor = Actor::new(&actor_vs.root(), &meta)?;
         let features_dim = actor.extractor.features_dim();

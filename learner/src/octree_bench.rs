@@ -302,8 +302,8 @@ pub fn config_steps_per_sec(
     learner.learning_starts = 0;
     let mut agent = crate::agent::Agent::with_critic_extractor(
         learner,
-        crate::networks::extractor_spec(cfg)?,
-        crate::networks::critic_extractor_spec(cfg),
+        nets::configured::extractor_spec(cfg)?,
+        nets::configured::critic_extractor_spec(cfg),
         types::obs::ACTION_DIM as i64,
         device,
     )?;

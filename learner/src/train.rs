@@ -28,9 +28,10 @@ use types::policy_export::PolicyWeights;
 use crate::agent::Agent;
 use crate::checkpoint::{self, Progress};
 use crate::metrics::MetricsLogger;
-use crate::networks::{critic_extractor_spec, extractor_spec, teacher};
+use crate::networks::teacher;
 use crate::report::{log_evaluations, log_metrics, status_message, Window};
 use crate::round::TrainStats;
+use nets::configured::{critic_extractor_spec, extractor_spec};
 
 /// Longest time between two checks of the stop flag, statistics and status.
 const ROUND: Duration = Duration::from_millis(1000);
@@ -371,7 +372,15 @@ fn connect(
     if ready.is_none() {
         return Ok(None);
     }
-    let opts = ShmOptions::new(&cfg.run.run_id, cfg.replay.max_actors);
+    let shm_opts = || -> Result<ShmOptions> {
+        let mut o = ShmOptions::new(
+            &cfg.run.run_id,
+            cfg.replay.max_actors,
+            transport::shm::RunSecret::required()?,
+        );
+        o.max_version_gap = cfg.replay.max_version_gap;
+        Ok(o)
+    };
     let (mut source, publisher): (Box<dyn BatchSource>, Box<dyn WeightsPublisher>) = match transport
     {
         TransportKind::Grpc => (
@@ -383,13 +392,16 @@ fn connect(
             Box::new(GrpcWeightsPublisher::connect(endpoint)?),
         ),
         // Weights also go to replay's gRPC stream, for actors that run on gRPC.
-        _ => (
-            Box::new(ShmBatchSource::connect(&opts, cfg.replay.prefetch_depth)?),
-            Box::new(FanoutPublisher(vec![
-                Box::new(ShmWeightsPublisher::connect(&opts)?),
-                Box::new(GrpcWeightsPublisher::connect(endpoint)?),
-            ])),
-        ),
+        _ => {
+            let opts = shm_opts()?;
+            (
+                Box::new(ShmBatchSource::connect(&opts, cfg.replay.prefetch_depth)?),
+                Box::new(FanoutPublisher(vec![
+                    Box::new(ShmWeightsPublisher::connect(&opts)?),
+                    Box::new(GrpcWeightsPublisher::connect(endpoint)?),
+                ])),
+            )
+        }
     };
     source.set_stop(stop.clone());
     Ok(Some(Endpoints {

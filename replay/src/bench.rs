@@ -90,8 +90,9 @@ pub fn run(args: &BenchArgs) -> Result<BenchReport> {
         grpc_ingest_nice: args.grpc_ingest_nice,
         ..Default::default()
     };
-    let server = crate::serve::start(config.clone(), None)?;
-    let shm_opts = ShmOptions::new(&run_id, config.max_actors);
+    let secret = transport::shm::RunSecret::generate()?;
+    let server = crate::serve::start_with_secret(config.clone(), None, Some(secret.clone()))?;
+    let shm_opts = ShmOptions::new(&run_id, config.max_actors, secret);
     let stop = Arc::new(AtomicBool::new(false));
     let ep_len = args.episode_len;
     let sample_full = pool(0, args.leaves, ep_len);

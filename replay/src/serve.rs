@@ -9,6 +9,8 @@ use anyhow::{Context, Result};
 use types::config::replay::{ReplayConfig, TransportKind};
 use types::config::{ConfigError, Validate};
 
+use transport::shm::RunSecret;
+
 use crate::core::Core;
 
 /// Reads `[replay]` from a run's TOML file (or the whole file when it has no such table).
@@ -47,11 +49,30 @@ pub struct Running {
 }
 
 pub fn start(config: ReplayConfig, checkpoint_dir: Option<PathBuf>) -> Result<Running> {
+    start_with_secret(config, checkpoint_dir, None)
+}
+
+/// [`start`] with the run's shared-memory secret given (else, on iceoryx2, the environment's:
+/// [`RunSecret::required`]).
+pub fn start_with_secret(
+    config: ReplayConfig,
+    checkpoint_dir: Option<PathBuf>,
+    secret: Option<RunSecret>,
+) -> Result<Running> {
     config.validate("replay")?;
     let addr: std::net::SocketAddr = config.listen.parse().context("listen address")?;
     // Access control first: a bad token file, certificate or open bind fails start-up.
     let security = transport::grpc::server::Security::load(&config.auth)?;
     transport::auth::check_bind(&addr, &security.credentials)?;
+    let shm = matches!(
+        config.transport,
+        TransportKind::Iceoryx2 | TransportKind::Both
+    );
+    let secret = match (shm, secret) {
+        (false, _) => None,
+        (true, Some(s)) => Some(s),
+        (true, None) => Some(RunSecret::required()?),
+    };
     let core = Core::new(config.clone());
     if let Some(dir) = &checkpoint_dir {
         match crate::checkpoint::restore(&core, dir)? {
@@ -67,11 +88,8 @@ pub fn start(config: ReplayConfig, checkpoint_dir: Option<PathBuf>) -> Result<Ru
     if config.prefetch_depth > 0 {
         threads.push(core.spawn_prefetcher());
     }
-    if matches!(
-        config.transport,
-        TransportKind::Iceoryx2 | TransportKind::Both
-    ) {
-        threads.extend(transport::shm::server::spawn(backend.clone())?);
+    if let Some(secret) = secret {
+        threads.extend(transport::shm::server::spawn(backend.clone(), secret)?);
     }
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -190,9 +208,12 @@ mod tests {
     use super::*;
 
     /// A service that never has enough transitions to sample from: `sample` waits.
-    fn empty_service(transport: TransportKind) -> (Running, ReplayConfig) {
+    /// The service and the run secret its iceoryx2 end uses.
+    fn empty_service(transport: TransportKind) -> (Running, ReplayConfig, RunSecret) {
         let config = empty_service_config(transport);
-        (start(config.clone(), None).unwrap(), config)
+        let secret = RunSecret::generate().unwrap();
+        let running = start_with_secret(config.clone(), None, Some(secret.clone())).unwrap();
+        (running, config, secret)
     }
 
     fn empty_service_config(transport: TransportKind) -> ReplayConfig {
@@ -241,7 +262,7 @@ mod tests {
     fn sample_stream_batches_are_the_stored_transitions_for_every_client() {
         use types::synthetic::SyntheticActor;
         use types::wire::{decode_batch, TransitionEncoder};
-        let (running, config) = empty_service(TransportKind::Grpc);
+        let (running, config, _) = empty_service(TransportKind::Grpc);
         let mut actor = SyntheticActor::new(0, 3, 120, 50);
         let mut enc = TransitionEncoder::new();
         let mut stored = std::collections::HashMap::new();
@@ -424,7 +445,7 @@ mod tests {
 
     #[test]
     fn a_waiting_grpc_sample_gives_up_on_the_stop_flag() {
-        let (running, config) = empty_service(TransportKind::Grpc);
+        let (running, config, _) = empty_service(TransportKind::Grpc);
         gives_up_on_stop(Box::new(
             GrpcBatchSource::connect(&config.endpoint).unwrap(),
         ));
@@ -483,8 +504,8 @@ mod tests {
 
     #[test]
     fn a_waiting_iceoryx2_sample_gives_up_on_the_stop_flag() {
-        let (running, config) = empty_service(TransportKind::Iceoryx2);
-        let opts = ShmOptions::new(&config.run_id, config.max_actors);
+        let (running, config, secret) = empty_service(TransportKind::Iceoryx2);
+        let opts = ShmOptions::new(&config.run_id, config.max_actors, secret);
         gives_up_on_stop(Box::new(ShmBatchSource::connect(&opts, 2).unwrap()));
         running.shutdown().unwrap();
     }

@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 use proto::v1 as pb;
 use support::*;
 use transport::grpc::{GrpcReplayAdmin, GrpcTransitionSink};
-use transport::shm::{ShmOptions, ShmTransitionSink};
+use transport::shm::ShmTransitionSink;
 use transport::TransitionSink;
 
 const ACTOR: u32 = 5;
@@ -25,7 +25,7 @@ fn child_silent_actor() {
         Box::new(GrpcTransitionSink::connect(&child_env("LG_ENDPOINT")).unwrap())
     } else {
         let run_id = child_env("LG_RUN_ID");
-        Box::new(ShmTransitionSink::connect(&ShmOptions::new(&run_id, 8), ACTOR).unwrap())
+        Box::new(ShmTransitionSink::connect(&shm_options(&run_id, 8), ACTOR).unwrap())
     };
     for t in actor_transitions(ACTOR, SENT) {
         sink.send(&t).unwrap();

@@ -1,6 +1,7 @@
 //! The networks that actor inference and learner training share: feature extractors (octree
 //! CNN, PointNet, DP3, flat), the policy and its export, the perception network.
 
+pub mod configured;
 pub mod deferred;
 pub mod dp3;
 pub mod extractor;

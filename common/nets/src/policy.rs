@@ -140,6 +140,97 @@ pub struct PolicyMeta {
     pub extractor: ExtractorSpec,
 }
 
+impl PolicyMeta {
+    /// The metadata of an export, read from its header alone (no tensors are built).
+    pub fn of_export(bytes: &[u8]) -> Result<Self> {
+        let (_, header) = SafeTensors::read_metadata(bytes).context("not a safetensors file")?;
+        let json = header
+            .metadata()
+            .as_ref()
+            .and_then(|m| m.get(META_KEY))
+            .context("policy export lacks its `policy` metadata")?;
+        serde_json::from_str(json).context("bad policy metadata")
+    }
+
+    /// How `export` differs from this policy in what its network is built from (the name of
+    /// the algorithm that trained it aside), if it does: the first differing field, named.
+    pub fn mismatch(&self, export: &PolicyMeta) -> Option<String> {
+        let (mine, theirs) = (self.normalized(), export.normalized());
+        let field = |name: &str, a: String, b: String| {
+            (a != b).then(|| format!("{name} is {b} in the export, {a} in this config"))
+        };
+        field("format", mine.format.to_string(), theirs.format.to_string())
+            .or_else(|| {
+                field(
+                    "kind",
+                    format!("{:?}", mine.kind),
+                    format!("{:?}", theirs.kind),
+                )
+            })
+            .or_else(|| {
+                field(
+                    "action_dim",
+                    mine.action_dim.to_string(),
+                    theirs.action_dim.to_string(),
+                )
+            })
+            .or_else(|| {
+                field(
+                    "net_arch",
+                    format!("{:?}", mine.net_arch),
+                    format!("{:?}", theirs.net_arch),
+                )
+            })
+            .or_else(|| {
+                field(
+                    "extractor.kind",
+                    mine.extractor.kind.clone(),
+                    theirs.extractor.kind.clone(),
+                )
+            })
+            .or_else(|| {
+                first_difference(
+                    &mine.extractor.config,
+                    &theirs.extractor.config,
+                    "extractor.config",
+                )
+            })
+    }
+
+    /// The extractor's config as this build writes it (defaults filled in), so an export
+    /// written before a field existed compares equal to the same network.
+    fn normalized(&self) -> Self {
+        use types::config::extractor::ExtractorConfig;
+        let mut out = self.clone();
+        if let Some(cfg) = out.extractor.config.get_mut("extractor") {
+            if let Ok(parsed) = serde_json::from_value::<ExtractorConfig>(cfg.clone()) {
+                *cfg = serde_json::to_value(parsed).unwrap_or_default();
+            }
+        }
+        out
+    }
+}
+
+/// The first path under `at` where two JSON values differ, with both values.
+fn first_difference(
+    mine: &serde_json::Value,
+    theirs: &serde_json::Value,
+    at: &str,
+) -> Option<String> {
+    use serde_json::Value;
+    match (mine, theirs) {
+        (Value::Object(a), Value::Object(b)) => a.keys().chain(b.keys()).find_map(|k| {
+            let (x, y) = (
+                a.get(k).unwrap_or(&Value::Null),
+                b.get(k).unwrap_or(&Value::Null),
+            );
+            first_difference(x, y, &format!("{at}.{k}"))
+        }),
+        (a, b) if a == b => None,
+        (a, b) => Some(format!("{at} is {b} in the export, {a} in this config")),
+    }
+}
+
 /// The actor network. Variables: `extractor.*`, `latent.{i}.*`, `mu.*`, `log_std.*`.
 pub struct Actor {
     pub extractor: Box<dyn FeatureExtractor>,

@@ -2,7 +2,8 @@
 //! variables, each holding [`roles`] (the shared token of a local run holds all of them);
 //! the service checks them in constant time and by method ([`server`]), clients attach theirs
 //! ([`ClientAuth`]). Optional TLS (rustls) lives in [`tls`]. iceoryx2 needs neither: shared
-//! memory never leaves the host, and its files are protected by the file system.
+//! memory never leaves the host, its files are its user's alone, and every message is sealed
+//! with the run's secret ([`crate::shm::seal`]).
 
 use std::io::Write;
 use std::path::{Path, PathBuf};

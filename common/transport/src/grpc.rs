@@ -623,6 +623,7 @@ pub fn reason_code(reason: types::wire::RejectReason) -> tonic::Code {
         types::wire::RejectReason::MissingFrames => tonic::Code::FailedPrecondition,
         types::wire::RejectReason::ActorIdHeld => tonic::Code::AlreadyExists,
         types::wire::RejectReason::ForeignActor => tonic::Code::PermissionDenied,
+        types::wire::RejectReason::Unauthenticated => tonic::Code::Unauthenticated,
     }
 }
 
@@ -654,6 +655,10 @@ mod tests {
         assert_eq!(
             super::reason_code(RejectReason::ForeignActor),
             tonic::Code::PermissionDenied
+        );
+        assert_eq!(
+            super::reason_code(RejectReason::Unauthenticated),
+            tonic::Code::Unauthenticated
         );
     }
 

@@ -2,7 +2,8 @@
 //! (transitions in, batches out, weights back), both ends of gRPC ([`grpc`], across hosts;
 //! the service's in [`grpc::server`]) and of iceoryx2 shared memory ([`shm`], one host; the
 //! service's in [`shm::server`]), what those service ends need from the replay service
-//! ([`backend`]), and the API's access control ([`auth`]).
+//! ([`backend`]), the API's access control ([`auth`]) and what weights must be to reach the
+//! actors on either transport ([`weights_gate`]).
 //! All calls are blocking; the gRPC implementations drive their own tokio runtime, the
 //! iceoryx2 ones poll on a thread.
 
@@ -123,3 +124,4 @@ pub mod auth;
 pub mod backend;
 pub mod grpc;
 pub mod shm;
+pub mod weights_gate;

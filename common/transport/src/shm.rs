@@ -11,7 +11,10 @@
 //!   `SampleResponse`s tagged with the request id.
 //! - `weights`: the learner publishes `PolicyWeights` (history 1: a late joiner gets the latest).
 //!
-//! iceoryx2 has no background threads: receivers poll on their own thread.
+//! Every message is sealed with the run's secret ([`seal`]): receivers drop and count what a
+//! process without it publishes. iceoryx2 creates the run's shared memory and files for its
+//! user alone (mode 0600). iceoryx2 has no background threads: receivers poll on their own
+//! thread.
 
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::mpsc as std_mpsc;
@@ -28,6 +31,7 @@ use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFac
 use prost::Message;
 use proto::v1 as pb;
 
+use super::weights_gate::WeightsGate;
 use super::{
     Ahead, BatchSource, InsertAck, PolicyWeights, TransitionSink, WeightsPublisher,
     WeightsSubscriber,
@@ -36,8 +40,11 @@ use types::obs::Transition;
 use types::wire::{self, TransitionEncoder};
 
 mod learner;
+pub mod seal;
 pub mod server;
 pub use learner::{ShmBatchSource, ShmWeightsPublisher};
+pub use seal::{OpenError, RunSecret};
+use seal::{Opener, Sealer, TRAILER_LEN};
 
 /// The service type: thread-safe ports so sinks can move between threads.
 pub type Svc = ipc_threadsafe::Service;
@@ -56,7 +63,7 @@ pub enum Topic {
 }
 
 impl Topic {
-    fn name(self) -> &'static str {
+    pub(crate) fn name(self) -> &'static str {
         match self {
             Topic::Transitions => "transitions",
             Topic::Stats => "stats",
@@ -165,15 +172,69 @@ pub fn open(
     b.open_or_create().map_err(|e| anyhow!("iceoryx2 service {name}: {e:?} (stale resources? remove /tmp/iceoryx2 and /dev/shm/iox2_* of dead runs)"))
 }
 
+/// A run's publisher: an iceoryx2 port and the seal of its topic.
+pub struct Sender {
+    port: BytesPublisher,
+    sealer: Sealer,
+}
+
+impl Sender {
+    pub fn port(&self) -> &BytesPublisher {
+        &self.port
+    }
+}
+
+/// A run's subscriber: an iceoryx2 port, the opener of its topic and the messages it dropped.
+pub struct Receiver {
+    port: BytesSubscriber,
+    opener: Opener,
+    refused: u64,
+}
+
+impl Receiver {
+    /// Messages dropped so far: not sealed with the run's secret, or replayed.
+    pub fn refused(&self) -> u64 {
+        self.refused
+    }
+
+    /// Runs `f` on the next message's payload, verified, while the sample is held: `None` when
+    /// there is none, `Some(Err)` for a message dropped (and counted) by the seal.
+    pub fn with_next<R>(
+        &mut self,
+        f: impl FnOnce(&[u8]) -> R,
+    ) -> Result<Option<Result<R, OpenError>>> {
+        let Some(sample) = self
+            .port
+            .receive()
+            .map_err(|e| anyhow!("iceoryx2 receive: {e:?}"))?
+        else {
+            return Ok(None);
+        };
+        Ok(Some(match self.opener.open(sample.payload()) {
+            Ok(payload) => Ok(f(payload)),
+            Err(e) => {
+                self.refused += 1;
+                // The first of a kind and then every 1000th: a flood must not flood the log.
+                if self.refused == 1 || self.refused.is_multiple_of(1000) {
+                    tracing::warn!(refused = self.refused, "iceoryx2: dropped {e}");
+                }
+                Err(e)
+            }
+        }))
+    }
+}
+
 /// A `[u8]` publisher whose slices grow on demand; lossless topics retry up to `give_up`.
+/// Its messages are sealed with `secret` for `topic`.
 pub fn publisher(
     factory: &PubSubFactory<Svc, [u8], ()>,
+    (secret, topic): (&RunSecret, Topic),
     initial_len: usize,
     give_up: Duration,
-) -> Result<BytesPublisher> {
-    factory
+) -> Result<Sender> {
+    let port = factory
         .publisher_builder()
-        .initial_max_slice_len(initial_len.max(64))
+        .initial_max_slice_len((initial_len + TRAILER_LEN).max(64))
         .allocation_strategy(AllocationStrategy::PowerOfTwo)
         .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
         .set_backpressure_handler(move |info: &iceoryx2::port::BackpressureInfo| {
@@ -185,14 +246,27 @@ pub fn publisher(
             }
         })
         .create()
-        .map_err(|e| anyhow!("iceoryx2 publisher: {e:?}"))
+        .map_err(|e| anyhow!("iceoryx2 publisher: {e:?}"))?;
+    Ok(Sender {
+        port,
+        sealer: Sealer::new(secret, topic),
+    })
 }
 
-pub fn subscriber(factory: &PubSubFactory<Svc, [u8], ()>) -> Result<BytesSubscriber> {
-    factory
+/// A subscriber that accepts only messages sealed with `secret` for `topic`.
+pub fn subscriber(
+    factory: &PubSubFactory<Svc, [u8], ()>,
+    (secret, topic): (&RunSecret, Topic),
+) -> Result<Receiver> {
+    let port = factory
         .subscriber_builder()
         .create()
-        .map_err(|e| anyhow!("iceoryx2 subscriber: {e:?}"))
+        .map_err(|e| anyhow!("iceoryx2 subscriber: {e:?}"))?;
+    Ok(Receiver {
+        port,
+        opener: Opener::new(secret, topic),
+        refused: 0,
+    })
 }
 
 /// What a sample can carry: any prost message, or a sample reply encoded directly from the
@@ -226,21 +300,29 @@ impl Encode for Direct<'_, '_> {
     }
 }
 
-/// Encodes `msg` directly into a loaned sample and sends it; returns how many subscribers
-/// received it. The sample is loaned uninitialised: zero-filling it first would write every
-/// byte twice (a batch is ~1.7 MB).
-pub fn publish(publisher: &BytesPublisher, msg: &impl Encode) -> Result<usize> {
+/// Encodes `msg` directly into a loaned sample, seals it and sends it; returns how many
+/// subscribers received it. The sample is loaned uninitialised: zero-filling it first would
+/// write every byte twice (a batch is ~1.7 MB).
+pub fn publish(sender: &Sender, msg: &impl Encode) -> Result<usize> {
     let len = msg.payload_len();
-    let mut sample = publisher
-        .loan_slice_uninit(len)
+    let mut sample = sender
+        .port
+        .loan_slice_uninit(len + TRAILER_LEN)
         .map_err(|e| anyhow!("iceoryx2 loan {len} bytes: {e:?}"))?;
-    let mut buf: &mut [std::mem::MaybeUninit<u8>] = sample.payload_mut();
+    let mut buf: &mut [std::mem::MaybeUninit<u8>] = &mut sample.payload_mut()[..len];
     msg.write_payload(&mut buf)?;
     // The encoders write exactly `encoded_len` bytes; zero whatever they might have left.
     buf.iter_mut().for_each(|b| {
         b.write(0);
     });
-    // SAFETY: every byte of the payload has been written above.
+    let payload = sample.payload_mut();
+    // SAFETY: the first `len` bytes have been written above.
+    let written = unsafe { std::slice::from_raw_parts(payload.as_ptr().cast::<u8>(), len) };
+    let trailer = sender.sealer.trailer(written);
+    for (b, t) in payload[len..].iter_mut().zip(trailer) {
+        b.write(t);
+    }
+    // SAFETY: every byte of the sample has been written above.
     let sample = unsafe { sample.assume_init() };
     sample.send().map_err(|e| anyhow!("iceoryx2 send: {e:?}"))
 }
@@ -248,11 +330,7 @@ pub fn publish(publisher: &BytesPublisher, msg: &impl Encode) -> Result<usize> {
 /// Publishes until at least one subscriber received the message. iceoryx2 silently skips
 /// a subscriber whose buffer is full while it has not attached the publisher's channel yet
 /// (a new actor under load), so lossless topics check the delivery count.
-pub fn publish_delivered(
-    publisher: &BytesPublisher,
-    msg: &impl Encode,
-    timeout: Duration,
-) -> Result<()> {
+pub fn publish_delivered(publisher: &Sender, msg: &impl Encode, timeout: Duration) -> Result<()> {
     let start = Instant::now();
     loop {
         if publish(publisher, msg)? > 0 {
@@ -265,23 +343,21 @@ pub fn publish_delivered(
     }
 }
 
-/// The next message on `sub`, if any.
-pub fn receive<M: Message + Default>(sub: &BytesSubscriber) -> Result<Option<M>> {
-    match sub
-        .receive()
-        .map_err(|e| anyhow!("iceoryx2 receive: {e:?}"))?
-    {
-        None => Ok(None),
+/// The next message on `sub` sealed with the run's secret, if any (others are dropped).
+pub fn receive<M: Message + Default>(sub: &mut Receiver) -> Result<Option<M>> {
+    loop {
         // One copy into `Bytes`: the message's bytes fields become slices of it (decoding
         // from the sample itself would allocate and copy each of them apart).
-        Some(sample) => Ok(Some(
-            M::decode(bytes::Bytes::copy_from_slice(sample.payload())).context("decode message")?,
-        )),
+        match sub.with_next(|p| M::decode(bytes::Bytes::copy_from_slice(p)))? {
+            None => return Ok(None),
+            Some(Ok(m)) => return Ok(Some(m.context("decode message")?)),
+            Some(Err(_)) => continue,
+        }
     }
 }
 
 /// The newest message on `sub`, dropping older ones.
-pub fn receive_latest<M: Message + Default>(sub: &BytesSubscriber) -> Result<Option<M>> {
+pub fn receive_latest<M: Message + Default>(sub: &mut Receiver) -> Result<Option<M>> {
     let mut latest = None;
     while let Some(m) = receive(sub)? {
         latest = Some(m);
@@ -305,17 +381,27 @@ fn wait_until(timeout: Duration, what: &str, mut ready: impl FnMut() -> bool) ->
 pub struct ShmOptions {
     pub run_id: String,
     pub max_actors: usize,
+    /// The run's secret: every message is sealed and checked with it.
+    pub secret: RunSecret,
     /// How long to wait for the replay service at connect, and for a blocked send.
     pub timeout: Duration,
+    /// `replay.max_version_gap`: an actor refuses weights that jump further.
+    pub max_version_gap: u64,
 }
 
 impl ShmOptions {
-    pub fn new(run_id: &str, max_actors: usize) -> Self {
+    pub fn new(run_id: &str, max_actors: usize, secret: RunSecret) -> Self {
         Self {
             run_id: run_id.into(),
             max_actors,
+            secret,
             timeout: Duration::from_secs(30),
+            max_version_gap: types::config::replay::ReplayConfig::default().max_version_gap,
         }
+    }
+
+    fn seal(&self, topic: Topic) -> (&RunSecret, Topic) {
+        (&self.secret, topic)
     }
 }
 
@@ -323,8 +409,8 @@ impl ShmOptions {
 pub struct ShmTransitionSink {
     _node: Node<Svc>,
     _factories: (BytesService, BytesService),
-    publisher: BytesPublisher,
-    stats: BytesSubscriber,
+    publisher: Sender,
+    stats: Receiver,
     encoder: TransitionEncoder,
     actor_id: u32,
     seq: u64,
@@ -345,8 +431,13 @@ impl ShmTransitionSink {
         let node = node(&actor_node_name(&opts.run_id, actor_id))?;
         let tf = open(&node, &opts.run_id, Topic::Transitions, opts.max_actors)?;
         let sf = open(&node, &opts.run_id, Topic::Stats, opts.max_actors)?;
-        let publisher = publisher(&tf, 32 << 10, PUBLISH_ATTEMPT)?;
-        let stats = subscriber(&sf)?;
+        let publisher = publisher(
+            &tf,
+            opts.seal(Topic::Transitions),
+            32 << 10,
+            PUBLISH_ATTEMPT,
+        )?;
+        let stats = subscriber(&sf, opts.seal(Topic::Stats))?;
         wait_until(opts.timeout, "the replay service on iceoryx2", || {
             tf.dynamic_config().number_of_subscribers() > 0
         })?;
@@ -366,7 +457,7 @@ impl ShmTransitionSink {
     }
 
     fn refresh_ack(&mut self) -> Result<()> {
-        if let Some(s) = receive_latest::<pb::ReplayStats>(&self.stats)? {
+        if let Some(s) = receive_latest::<pb::ReplayStats>(&mut self.stats)? {
             self.last_stats = Instant::now();
             let should_wait = s.rate_limiter.as_ref().is_some_and(|r| !r.can_insert);
             let row = s.actors.iter().find(|a| a.actor_id == self.actor_id);
@@ -447,12 +538,14 @@ impl ShmTransitionSink {
 /// How often a held-back actor looks at the rate limiter again.
 const FAIR_WAIT_POLL: Duration = Duration::from_millis(1);
 
-/// An actor's weights subscriber (non-blocking: drains to the newest version).
+/// An actor's weights subscriber (non-blocking: drains to the newest version). Weights pass
+/// the same gate as a `Publish` over gRPC ([`WeightsGate`]) before the actor sees them.
 pub struct ShmWeightsSubscriber {
     _node: Node<Svc>,
     _factory: PubSubFactory<Svc, [u8], ()>,
-    sub: BytesSubscriber,
-    returned: u64,
+    sub: Receiver,
+    gate: WeightsGate,
+    refused: u64,
 }
 
 impl ShmWeightsSubscriber {
@@ -462,24 +555,41 @@ impl ShmWeightsSubscriber {
             actor_node_name(&opts.run_id, actor_id)
         ))?;
         let factory = open(&node, &opts.run_id, Topic::Weights, opts.max_actors)?;
-        let sub = subscriber(&factory)?;
+        let sub = subscriber(&factory, opts.seal(Topic::Weights))?;
         Ok(Self {
             _node: node,
             _factory: factory,
             sub,
-            returned: 0,
+            gate: WeightsGate::new(opts.max_version_gap),
+            refused: 0,
         })
+    }
+
+    /// Weights messages dropped so far: unsealed or replayed, or refused by the gate.
+    pub fn refused(&self) -> u64 {
+        self.sub.refused() + self.refused
     }
 }
 
 impl WeightsSubscriber for ShmWeightsSubscriber {
     fn poll_latest(&mut self) -> Result<Option<PolicyWeights>> {
-        match receive_latest::<pb::PolicyWeights>(&self.sub)? {
-            Some(w) if w.version > self.returned => {
-                self.returned = w.version;
-                Ok(Some(wire::weights_from_proto(&w)))
+        let mut latest = None;
+        while let Some(w) = receive::<pb::PolicyWeights>(&mut self.sub)? {
+            if w.version <= self.gate.last() {
+                continue; // history 1: a reconnected port sees the last one again
             }
-            _ => Ok(None),
+            match self.gate.admit(w.version, &w.safetensors) {
+                Ok(()) => latest = Some(w),
+                Err(r) => {
+                    self.refused += 1;
+                    tracing::warn!(
+                        refused = self.refused,
+                        "iceoryx2: refused weights: {}",
+                        r.why
+                    );
+                }
+            }
         }
+        Ok(latest.map(|w| wire::weights_from_proto(&w)))
     }
 }

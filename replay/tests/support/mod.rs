@@ -4,9 +4,12 @@
 #![allow(dead_code)]
 
 use std::collections::HashMap;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
+
+use transport::shm::seal::SECRET_FILE_ENV;
+use transport::shm::RunSecret;
 
 use types::obs::Transition;
 use types::synthetic::SyntheticActor;
@@ -45,6 +48,29 @@ pub fn temp_dir(name: &str) -> PathBuf {
     d
 }
 
+/// The shared-memory secret of every run these tests start: the test process makes it (a
+/// 0600 file), the replay binary and child roles get it through `$LUNAR_GRASP_SHM_SECRET_FILE`.
+pub fn secret_file() -> &'static Path {
+    static FILE: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    FILE.get_or_init(|| {
+        if let Some(p) = std::env::var_os(SECRET_FILE_ENV) {
+            return p.into();
+        }
+        let p = std::env::temp_dir().join(format!("lg_replay_tests_{}.secret", std::process::id()));
+        RunSecret::generate().unwrap().write(&p).unwrap();
+        p
+    })
+}
+
+pub fn secret() -> RunSecret {
+    RunSecret::read(secret_file(), "the tests' secret").unwrap()
+}
+
+/// [`ShmOptions`](transport::shm::ShmOptions) of `run_id` with the tests' secret.
+pub fn shm_options(run_id: &str, max_actors: usize) -> transport::shm::ShmOptions {
+    transport::shm::ShmOptions::new(run_id, max_actors, secret())
+}
+
 pub struct Server {
     pub child: Child,
     pub endpoint: String,
@@ -74,6 +100,7 @@ impl Server {
                 &["--samples-per-insert", "0"][..]
             })
             .args(extra)
+            .env(SECRET_FILE_ENV, secret_file())
             .env("RUST_LOG", "warn")
             .stdout(Stdio::null())
             .spawn()
@@ -144,6 +171,7 @@ pub fn spawn_child(test_name: &str, env: &[(&str, String)]) -> Child {
     for (k, v) in env {
         cmd.env(k, v);
     }
+    cmd.env(SECRET_FILE_ENV, secret_file());
     cmd.stdout(Stdio::piped())
         .spawn()
         .expect("spawn child actor")

@@ -84,8 +84,8 @@ fn batch_loop(
     let node = node("learner-batches")?;
     let rf = open(&node, &o.run_id, Topic::SampleRequests, o.max_actors)?;
     let bf = open(&node, &o.run_id, Topic::Batches, o.max_actors)?;
-    let requests = publisher(&rf, 64, o.timeout)?;
-    let batches = subscriber(&bf)?;
+    let requests = publisher(&rf, o.seal(Topic::SampleRequests), 64, o.timeout)?;
+    let mut batches = subscriber(&bf, o.seal(Topic::Batches))?;
     wait_until(o.timeout, "the replay service's sample subscriber", || {
         rf.dynamic_config().number_of_subscribers() > 0
     })?;
@@ -119,14 +119,12 @@ fn batch_loop(
             )?;
             outstanding.push((id, current));
         }
-        while let Some(sample) = batches
-            .receive()
-            .map_err(|e| anyhow!("iceoryx2 receive: {e:?}"))?
-        {
-            // Straight from shared memory into frames (no copy of the message in between).
-            let (request_id, result) =
-                wire::decode_sample_response(sample.payload()).context("decode batch")?;
-            drop(sample);
+        // Straight from shared memory into frames (no copy of the message in between).
+        while let Some(decoded) = batches.with_next(wire::decode_sample_response)? {
+            let Ok(decoded) = decoded else {
+                continue; // not sealed with the run's secret: dropped and counted
+            };
+            let (request_id, result) = decoded.context("decode batch")?;
             let Some(pos) = outstanding.iter().position(|(id, _)| *id == request_id) else {
                 continue;
             };
@@ -201,13 +199,18 @@ impl ShmWeightsPublisher {
             .spawn(move || -> Result<()> {
                 let node = node("learner-weights")?;
                 let wf = open(&node, &o.run_id, Topic::Weights, o.max_actors)?;
-                let mut publisher_port: Option<BytesPublisher> = None;
+                let mut publisher_port: Option<Sender> = None;
                 loop {
                     match rx.recv_timeout(Duration::from_millis(10)) {
                         Ok(w) => {
                             let p = match publisher_port.take() {
                                 Some(p) => p,
-                                None => publisher(&wf, w.encoded_len(), o.timeout)?,
+                                None => publisher(
+                                    &wf,
+                                    o.seal(Topic::Weights),
+                                    w.encoded_len(),
+                                    o.timeout,
+                                )?,
                             };
                             publish(&p, &w)?;
                             publisher_port = Some(p);
@@ -217,7 +220,7 @@ impl ShmWeightsPublisher {
                     }
                     if let Some(p) = &publisher_port {
                         use iceoryx2::port::update_connections::UpdateConnections;
-                        let _ = p.update_connections();
+                        let _ = p.port().update_connections();
                     }
                 }
             })?;

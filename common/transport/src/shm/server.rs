@@ -14,7 +14,7 @@ use proto::v1 as pb;
 use types::wire::{SampleReply, WireError};
 
 use crate::backend::{ReplayBackend, SampleError, Wait};
-use crate::shm::{self, Topic};
+use crate::shm::{self, RunSecret, Topic};
 
 const STATS_EVERY: Duration = Duration::from_millis(20);
 /// How often the actors' iceoryx2 nodes are checked for liveness.
@@ -73,22 +73,28 @@ fn watch_nodes(backend: Arc<dyn ReplayBackend>) {
 }
 
 /// Starts the two polling threads (and the node watcher) and waits until their ports are open.
-pub fn spawn(backend: Arc<dyn ReplayBackend>) -> Result<Vec<std::thread::JoinHandle<()>>> {
+/// Every message is sealed and checked with the run's `secret`.
+pub fn spawn(
+    backend: Arc<dyn ReplayBackend>,
+    secret: RunSecret,
+) -> Result<Vec<std::thread::JoinHandle<()>>> {
     let watched = backend.clone();
     std::thread::Builder::new()
         .name("iceoryx2-nodes".into())
         .spawn(move || watch_nodes(watched))?;
-    let ingest = spawn_polling("iceoryx2", backend.clone(), ingest)?;
-    let batches = spawn_polling("iceoryx2-batches", backend, serve_batches)?;
+    let ingest = spawn_polling("iceoryx2", backend.clone(), secret.clone(), ingest)?;
+    let batches = spawn_polling("iceoryx2-batches", backend, secret, serve_batches)?;
     Ok(vec![ingest, batches])
 }
 
-type Polling = fn(&dyn ReplayBackend, &std::sync::mpsc::Sender<Result<(), String>>) -> Result<()>;
+type Polling =
+    fn(&dyn ReplayBackend, &RunSecret, &std::sync::mpsc::Sender<Result<(), String>>) -> Result<()>;
 
 /// Starts one polling thread and waits until its ports are open.
 fn spawn_polling(
     name: &str,
     backend: Arc<dyn ReplayBackend>,
+    secret: RunSecret,
     body: Polling,
 ) -> Result<std::thread::JoinHandle<()>> {
     let (ready_tx, ready_rx) = std::sync::mpsc::channel();
@@ -96,7 +102,7 @@ fn spawn_polling(
     let handle = std::thread::Builder::new()
         .name(thread.clone())
         .spawn(move || {
-            if let Err(e) = body(backend.as_ref(), &ready_tx) {
+            if let Err(e) = body(backend.as_ref(), &secret, &ready_tx) {
                 tracing::error!("{thread} transport stopped: {e:#}");
                 let _ = ready_tx.send(Err(format!("{e:#}")));
             }
@@ -110,6 +116,7 @@ fn spawn_polling(
 
 fn ingest(
     backend: &dyn ReplayBackend,
+    secret: &RunSecret,
     ready: &std::sync::mpsc::Sender<Result<(), String>>,
 ) -> Result<()> {
     let c = backend.config();
@@ -117,8 +124,8 @@ fn ingest(
     let give_up = Duration::from_secs(5);
     let tf = shm::open(&node, &c.run_id, Topic::Transitions, c.max_actors)?;
     let sf = shm::open(&node, &c.run_id, Topic::Stats, c.max_actors)?;
-    let transitions = shm::subscriber(&tf)?;
-    let stats_pub = shm::publisher(&sf, 4096, give_up)?;
+    let mut transitions = shm::subscriber(&tf, (secret, Topic::Transitions))?;
+    let stats_pub = shm::publisher(&sf, (secret, Topic::Stats), 4096, give_up)?;
     let _ = ready.send(Ok(()));
     tracing::info!(
         "iceoryx2 services under lunar_grasp/{}/ (max {} actors)",
@@ -138,27 +145,34 @@ fn ingest(
             if !backend.can_insert() {
                 break;
             }
-            let Some(sample) = transitions
-                .receive()
-                .map_err(|e| anyhow::anyhow!("receive: {e:?}"))?
-            else {
+            // One copy into `Bytes`: the frames' bytes fields become slices of it.
+            let received = transitions.with_next(|bytes| {
+                (bytes.len() <= max_bytes)
+                    .then(|| pb::InsertRequest::decode(bytes::Bytes::copy_from_slice(bytes)))
+                    .ok_or(bytes.len())
+            })?;
+            let Some(received) = received else {
                 break;
             };
             busy = true;
-            let bytes = sample.payload();
-            if bytes.len() > max_bytes {
-                count_bad(
-                    backend,
-                    0,
-                    &WireError::new(
+            let decoded = match received {
+                Ok(Ok(decoded)) => decoded,
+                Ok(Err(len)) => {
+                    let e = WireError::new(
                         types::wire::RejectReason::Oversized,
-                        format!("{} bytes > {max_bytes}", bytes.len()),
-                    ),
-                );
-                continue;
-            }
-            // One copy into `Bytes`: the frames' bytes fields become slices of it.
-            match pb::InsertRequest::decode(bytes::Bytes::copy_from_slice(bytes)) {
+                        format!("{len} bytes > {max_bytes}"),
+                    );
+                    count_bad(backend, 0, &e);
+                    continue;
+                }
+                Err(e) => {
+                    let e =
+                        WireError::new(types::wire::RejectReason::Unauthenticated, e.to_string());
+                    count_bad(backend, 0, &e);
+                    continue;
+                }
+            };
+            match decoded {
                 Ok(req) => {
                     // A message is one actor's (its sink's): one that mixes actor ids is refused.
                     let first = req.transitions.first().map(|t| t.actor_id);
@@ -213,21 +227,35 @@ fn ingest(
 /// is ready there.
 fn serve_batches(
     backend: &dyn ReplayBackend,
+    secret: &RunSecret,
     ready: &std::sync::mpsc::Sender<Result<(), String>>,
 ) -> Result<()> {
     let c = backend.config();
     let node = shm::node("replay-batches")?;
     let rf = shm::open(&node, &c.run_id, Topic::SampleRequests, c.max_actors)?;
     let bf = shm::open(&node, &c.run_id, Topic::Batches, c.max_actors)?;
-    let requests = shm::subscriber(&rf)?;
-    let batches = shm::publisher(&bf, 2 << 20, Duration::from_secs(5))?;
+    let mut requests = shm::subscriber(&rf, (secret, Topic::SampleRequests))?;
+    let batches = shm::publisher(
+        &bf,
+        (secret, Topic::Batches),
+        2 << 20,
+        Duration::from_secs(5),
+    )?;
     let _ = ready.send(Ok(()));
     let mut pending: VecDeque<pb::SampleRequest> = VecDeque::new();
     let mut pacer = PollPacer::new();
     while !backend.is_shutdown() {
-        while let Some(req) = shm::receive::<pb::SampleRequest>(&requests)? {
+        let refused = requests.refused();
+        while let Some(req) = shm::receive::<pb::SampleRequest>(&mut requests)? {
             pending.push_back(req);
             pacer.busy();
+        }
+        for _ in refused..requests.refused() {
+            let e = WireError::new(
+                types::wire::RejectReason::Unauthenticated,
+                "a sample request not sealed with the run's secret",
+            );
+            backend.count_rejection(0, &e);
         }
         let Some(req) = pending.front() else {
             pacer.idle();

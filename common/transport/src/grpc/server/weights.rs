@@ -8,18 +8,17 @@ use proto::v1 as pb;
 use tokio::sync::{mpsc, watch};
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status};
-use types::policy_export::PolicyLayout;
 
 use super::replay::BoxStream;
 use super::Counters;
+use crate::weights_gate::WeightsGate;
 
-/// Latest weights; subscribers watch it. Only a policy export with the tensors of the run's
-/// policy (fixed by the first one accepted) and a newer version, at most `max_gap` above the
-/// last (0 at start), is published.
+/// Latest weights; subscribers watch it. Only weights the [`WeightsGate`] lets through (a
+/// policy export of the run's layout, a newer version at most `max_gap` above the last) are
+/// published.
 pub struct WeightsService {
     latest: watch::Sender<Option<Arc<pb::PolicyWeights>>>,
-    layout: Mutex<Option<PolicyLayout>>,
-    max_gap: u64,
+    gate: Mutex<WeightsGate>,
     counters: Arc<Counters>,
 }
 
@@ -28,43 +27,21 @@ impl WeightsService {
     pub fn new(max_gap: u64, counters: Arc<Counters>) -> Self {
         Self {
             latest: watch::channel(None).0,
-            layout: Mutex::new(None),
-            max_gap,
+            gate: Mutex::new(WeightsGate::new(max_gap)),
             counters,
         }
     }
 
     /// Why `w` must not reach the actors, if it must not.
     fn refusal(&self, w: &pb::PolicyWeights) -> Option<String> {
-        let current = self.latest.borrow().as_ref().map_or(0, |w| w.version);
-        if w.version <= current {
-            return Some(format!(
-                "weights version {} is not newer than the last published, {current}",
-                w.version
-            ));
-        }
-        if w.version - current > self.max_gap {
+        let mut gate = self.gate.lock().unwrap_or_else(|p| p.into_inner());
+        let refusal = gate.admit(w.version, &w.safetensors).err()?;
+        if refusal.version_gap {
             self.counters
                 .weights_version_gap
                 .fetch_add(1, Ordering::Relaxed);
-            return Some(format!(
-                "weights version {} is more than replay.max_version_gap = {} above the last \
-                 published, {current}",
-                w.version, self.max_gap
-            ));
         }
-        let layout = match PolicyLayout::of_export(&w.safetensors) {
-            Ok(l) => l,
-            Err(e) => return Some(format!("weights version {}: {e}", w.version)),
-        };
-        let mut run = self.layout.lock().unwrap_or_else(|p| p.into_inner());
-        match run.as_ref().and_then(|r| r.mismatch(&layout)) {
-            Some(e) => Some(format!("weights version {}: {e}", w.version)),
-            None => {
-                run.get_or_insert(layout);
-                None
-            }
-        }
+        Some(refusal.why)
     }
 }
 
