@@ -237,19 +237,19 @@ fn main() -> anyhow::Result<()> {
             transport::auth::set_client_defaults(transport::auth::ClientOptions::load(
                 &auth, role,
             )?);
-            let conn = actor::run::Connection::new(
-                &train_cfg,
+            let endpoint = endpoint.unwrap_or_else(|| train_cfg.replay.endpoint.clone());
+            let route = (
                 transport.unwrap_or(train_cfg.replay.transport),
-                endpoint.unwrap_or_else(|| train_cfg.replay.endpoint.clone()),
-            )?;
+                endpoint.as_str(),
+            );
             let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
             for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
                 signal_hook::flag::register(sig, stop.clone())?;
             }
             if evaluator {
-                actor::run::evaluate_loop(&train_cfg, &conn, &stop)?;
+                actor::run::evaluate_loop(&train_cfg, route, &stop)?;
             } else {
-                actor::run::run(&train_cfg, &conn, actor_id, max_steps, &stop)?;
+                actor::run::run(&train_cfg, route, actor_id, max_steps, &stop)?;
             }
         }
         Command::Eval {

@@ -260,9 +260,10 @@ fn mean_action_episodes(cfg: &TrainConfig, seed: u64) -> NoisyEpisodes {
 }
 
 /// Runs actor `actor_id` until `stop` is set (SIGTERM) or `max_steps` env steps are done.
+/// The environment is built before the connection: a config error is named first.
 pub fn run(
     cfg: &TrainConfig,
-    conn: &Connection,
+    (transport, endpoint): (TransportKind, &str),
     actor_id: u32,
     max_steps: Option<u64>,
     stop: &std::sync::Arc<std::sync::atomic::AtomicBool>,
@@ -270,6 +271,7 @@ pub fn run(
     tch::set_num_threads(1);
     let seed = cfg.run.seed * 1000 + actor_id as u64;
     let mut env = GraspEnv::new(cfg.env.clone(), seed).context("environment config")?;
+    let conn = &Connection::new(cfg, transport, endpoint.to_string())?;
     let deadline = Duration::from_secs(120);
     let connect_sink = || -> Result<Box<dyn TransitionSink>> {
         let mut sink = conn.sink(actor_id)?;
@@ -404,7 +406,7 @@ pub fn run(
 /// weights ([`BestPolicy`]); `run.save_evaluated` keeps every evaluated one.
 pub fn evaluate_loop(
     cfg: &TrainConfig,
-    conn: &Connection,
+    (transport, endpoint): (TransportKind, &str),
     stop: &std::sync::atomic::AtomicBool,
 ) -> Result<()> {
     use proto::v1 as pb;
@@ -413,6 +415,7 @@ pub fn evaluate_loop(
     let id = u32::MAX;
     let mut env =
         GraspEnv::new(cfg.env.clone(), cfg.run.eval_seed).context("environment config")?;
+    let conn = &Connection::new(cfg, transport, endpoint.to_string())?;
     let mut weights = conn.with_backoff("the weights stream", Duration::from_secs(120), || {
         conn.weights(id)
     })?;
