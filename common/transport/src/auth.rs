@@ -106,16 +106,7 @@ impl Token {
 
     /// Writes the token to `path`, readable by its owner only (mode 0600).
     pub fn write(&self, path: &Path) -> anyhow::Result<()> {
-        use std::os::unix::fs::OpenOptionsExt;
-        let _ = std::fs::remove_file(path);
-        let mut f = std::fs::OpenOptions::new()
-            .write(true)
-            .create_new(true)
-            .mode(0o600)
-            .open(path)
-            .map_err(|e| anyhow::anyhow!("writing token file {}: {e}", path.display()))?;
-        writeln!(f, "{}", self.0)?;
-        Ok(())
+        write_private(path, &self.0, "token file")
     }
 
     fn header(&self) -> MetadataValue<tonic::metadata::Ascii> {
@@ -123,6 +114,21 @@ impl Token {
             .parse()
             .expect("token is printable ASCII")
     }
+}
+
+/// Replaces `path` by a file holding `secret` and a newline, created readable by its owner
+/// only (mode 0600: never briefly readable by others); errors name `what`.
+pub(crate) fn write_private(path: &Path, secret: &str, what: &str) -> anyhow::Result<()> {
+    use std::os::unix::fs::OpenOptionsExt;
+    let _ = std::fs::remove_file(path);
+    let mut f = std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .mode(0o600)
+        .open(path)
+        .map_err(|e| anyhow::anyhow!("writing {what} {}: {e}", path.display()))?;
+    writeln!(f, "{secret}")?;
+    Ok(())
 }
 
 /// Constant-time comparison (no early exit on the first differing byte).

@@ -68,17 +68,7 @@ impl RunSecret {
 
     /// Writes the secret to `path`, readable by its owner only (mode 0600).
     pub fn write(&self, path: &Path) -> Result<()> {
-        use std::io::Write;
-        use std::os::unix::fs::OpenOptionsExt;
-        let _ = std::fs::remove_file(path);
-        let mut f = std::fs::OpenOptions::new()
-            .write(true)
-            .create_new(true)
-            .mode(0o600)
-            .open(path)
-            .with_context(|| format!("writing the shared-memory secret {}", path.display()))?;
-        writeln!(f, "{}", self.to_hex())?;
-        Ok(())
+        crate::auth::write_private(path, &self.to_hex(), "the shared-memory secret")
     }
 
     /// Reads a secret file, refusing one that its group or others may read (errors name `field`).
