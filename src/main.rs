@@ -237,19 +237,21 @@ fn main() -> Result<()> {
             loop {
                 let s = client.get()?;
                 // The replay service's own counters (not part of the learner's status).
-                let refused = replay.info().ok().map(|r| {
-                    let mut denied: Vec<_> = r.permission_denied.into_iter().collect();
-                    denied.sort();
-                    (r.auth_refused, denied)
-                });
+                let replay_stats = replay.info().ok();
                 if json {
                     let mut v = status::to_json(&s);
-                    if let Some((n, denied)) = refused {
-                        v["auth_refused"] = n.into();
-                        v["permission_denied"] =
-                            serde_json::json!(denied
+                    if let Some(r) = replay_stats {
+                        let sorted = |m: std::collections::HashMap<String, u64>| {
+                            serde_json::json!(m
                                 .into_iter()
-                                .collect::<std::collections::BTreeMap<_, _>>());
+                                .collect::<std::collections::BTreeMap<_, _>>())
+                        };
+                        v["auth_refused"] = r.auth_refused.into();
+                        v["permission_denied"] = sorted(r.permission_denied);
+                        v["refused_by_limit"] = sorted(r.refused_by_limit);
+                        v["replay_frame_bytes"] = r.frame_bytes.into();
+                        v["replay_max_bytes"] = r.max_bytes.into();
+                        v["open_insert_streams"] = r.open_insert_streams.into();
                     }
                     println!("{v}");
                 } else {
@@ -257,13 +259,8 @@ fn main() -> Result<()> {
                         print!("\x1b[2J\x1b[H");
                     }
                     print!("{}", status::to_table(&s));
-                    if let Some((n, denied)) = refused {
-                        println!("  {:<22} {n}", "auth refused");
-                        let denied: Vec<_> = denied
-                            .iter()
-                            .map(|(role, n)| format!("{role} {n}"))
-                            .collect();
-                        println!("  {:<22} {}", "permission denied", denied.join(", "));
+                    if let Some(r) = replay_stats {
+                        print!("{}", status::replay_counters_table(&r));
                     }
                 }
                 if !watch {

@@ -155,6 +155,36 @@ pub fn to_table(s: &pb::TrainingStatus) -> String {
     out
 }
 
+/// The replay service's own counters (not part of the learner's status): memory against its
+/// budget, refusals by token, role and limit.
+pub fn replay_counters_table(r: &pb::ReplayStats) -> String {
+    let sorted = |m: &std::collections::HashMap<String, u64>| {
+        let mut v: Vec<_> = m.iter().map(|(k, n)| format!("{k} {n}")).collect();
+        v.sort();
+        if v.is_empty() {
+            "none".to_string()
+        } else {
+            v.join(", ")
+        }
+    };
+    let mib = |b: u64| b as f64 / (1u64 << 20) as f64;
+    let mut out = String::new();
+    let mut row = |k: &str, v: String| out.push_str(&format!("  {k:<22} {v}\n"));
+    row(
+        "replay memory",
+        format!(
+            "{:.1} of {:.0} MiB of frames, {} insert streams open",
+            mib(r.frame_bytes),
+            mib(r.max_bytes),
+            r.open_insert_streams
+        ),
+    );
+    row("auth refused", r.auth_refused.to_string());
+    row("permission denied", sorted(&r.permission_denied));
+    row("refused by limit", sorted(&r.refused_by_limit));
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -47,12 +47,18 @@ impl ReplayBackend for Backend {
     fn count_rejection(&self, actor_id: u32, e: &WireError) {
         self.core.count_rejection(actor_id, e)
     }
+    fn count_limit_refusal(&self, limit: &'static str) {
+        self.core.count_limit_refusal(limit)
+    }
+    fn set_open_insert_streams(&self, open: u32) {
+        self.core.set_open_insert_streams(open)
+    }
 
     fn sample(&self, n: usize, timeout: Option<Duration>) -> Result<Cut, SampleError> {
         self.core.sample(n, timeout)
     }
-    fn stats(&self, fresh_census: bool) -> pb::ReplayStats {
-        self.core.stats(fresh_census)
+    fn stats(&self) -> pb::ReplayStats {
+        self.core.stats()
     }
     fn checkpoint(&self, dir: &str) -> Result<pb::CheckpointResponse, CheckpointError> {
         let root = self.checkpoint_dir.as_ref().ok_or(CheckpointError::Off)?;
@@ -77,7 +83,7 @@ impl ReplayBackend for Backend {
     fn heard_from(&self, actor_id: u32) {
         self.core.heard_from(actor_id)
     }
-    fn claim_actor(&self, actor_id: u32, stream: u64) -> Result<(), String> {
+    fn claim_actor(&self, actor_id: u32, stream: u64) -> Result<(), WireError> {
         self.core.claim_actor(actor_id, stream)
     }
     fn holds_actor(&self, actor_id: u32, stream: u64) -> bool {

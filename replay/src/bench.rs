@@ -216,7 +216,7 @@ pub fn run(args: &BenchArgs) -> Result<BenchReport> {
         .join()
         .map_err(|_| anyhow::anyhow!("learner panicked"))??;
     lat.sort_by(|a, b| a.total_cmp(b));
-    let end = server.core.stats(false);
+    let end = server.core.stats();
     server.shutdown()?;
     Ok(BenchReport {
         transport: format!("{:?}", args.transport).to_lowercase(),
@@ -284,7 +284,7 @@ pub fn memory(
             resp.rejections
         );
     }
-    let stats = core.stats(true);
+    let stats = core.stats();
     let rss_full_mb = rss_mb();
     let (mut w_s, mut r_s, mut mb) = (None, None, None);
     if let Some(dir) = checkpoint_dir {

@@ -6,7 +6,7 @@
 
 use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
 use std::path::Path;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
@@ -16,13 +16,17 @@ use transport::backend::{Cut, SampleError, Wait, MAX_BATCH};
 use types::clock::unix_ms;
 use types::config::replay::ReplayConfig;
 use types::obs::Transition;
-use types::wire::{self, TransitionHeader, WireError};
+use types::obs::Visual;
+use types::wire::{self, TransitionHeader, WireError, WireTransition};
 
 use crate::episodes::Episodes;
 use crate::frame_refs::FrameRefs;
 use crate::limiter::RateLimiter;
 use crate::recent::RecentKeys;
-use crate::table::Table;
+use crate::table::{Limits, Table};
+
+/// The service keeps the state of at most this many times `replay.max_actors` actor ids.
+pub const KEPT_ACTORS_PER_MAX_ACTORS: usize = 4;
 
 /// How often a waiting insert re-checks the limiter, shutdown and its cancel flag.
 const INSERT_POLL: Duration = Duration::from_millis(50);
@@ -94,7 +98,8 @@ struct Inner {
     blocked_samples: u32,
     duplicates: u64,
     last_checkpoint: String,
-    census: Option<(Instant, (usize, usize))>,
+    /// Refusals by the `replay.*` limit that refused them.
+    refused_by_limit: HashMap<&'static str, u64>,
     rates: Rates,
 }
 
@@ -133,6 +138,32 @@ impl Inner {
         if self.episodes.record(h) {
             self.actors.entry(h.actor_id).or_default().episodes += 1;
         }
+    }
+
+    /// Room for the state of one more actor id: beyond [`KEPT_ACTORS_PER_MAX_ACTORS`] ×
+    /// `max_actors` known ids the longest-silent actor without a lease or live node is
+    /// forgotten (stats, frame references, recent keys, episodes); `false` when every known
+    /// actor is connected.
+    fn make_room_for_actor(&mut self, max_actors: usize) -> bool {
+        if self.actors.len() < KEPT_ACTORS_PER_MAX_ACTORS * max_actors {
+            return true;
+        }
+        let idle = self
+            .actors
+            .iter()
+            .filter(|(id, a)| {
+                !self.leases.contains_key(id) && a.open_streams == 0 && !a.shm_node_alive
+            })
+            .min_by_key(|(_, a)| a.last_seen_unix_ms)
+            .map(|(&id, _)| id);
+        let Some(id) = idle else {
+            return false;
+        };
+        self.actors.remove(&id);
+        self.frames.forget(id);
+        self.recent.forget(id);
+        self.episodes.forget(id);
+        true
     }
 
     /// Counts a refused transition or message by reason and against its actor.
@@ -183,6 +214,8 @@ pub struct Core {
     shutdown: AtomicBool,
     /// Requests the access control refused (counted by `transport::auth::ServerAuth`).
     pub auth_refusals: Arc<transport::auth::server::Refusals>,
+    /// gRPC insert streams open now (the transport keeps the count).
+    open_insert_streams: AtomicU32,
 }
 
 /// The one wait of the service: holds `guard`'s lock except while waiting on `cv`, until
@@ -210,7 +243,13 @@ fn passed(deadline: Option<Instant>) -> bool {
 impl Core {
     pub fn new(config: ReplayConfig) -> Arc<Self> {
         let inner = Inner {
-            table: Table::uniform_fifo(config.capacity, config.seed),
+            table: Table::uniform_fifo(
+                Limits {
+                    items: config.capacity,
+                    bytes: config.max_bytes,
+                },
+                config.seed,
+            ),
             limiter: RateLimiter::from_config(&config),
             frames: FrameRefs::default(),
             recent: RecentKeys::default(),
@@ -225,7 +264,7 @@ impl Core {
             blocked_samples: 0,
             duplicates: 0,
             last_checkpoint: String::new(),
-            census: None,
+            refused_by_limit: HashMap::new(),
             rates: Rates::default(),
         };
         Arc::new(Self {
@@ -236,6 +275,7 @@ impl Core {
             prefetch_changed: Condvar::new(),
             shutdown: AtomicBool::new(false),
             auth_refusals: Arc::default(),
+            open_insert_streams: AtomicU32::new(0),
         })
     }
 
@@ -281,19 +321,30 @@ impl Core {
     /// `--actor-id`, or one token holder claiming another's id); taken over from a stream
     /// whose actor fell silent that long (a peer cut off and reconnecting before keepalive
     /// found its old stream dead).
-    pub fn claim_actor(&self, actor_id: u32, stream: u64) -> Result<(), String> {
+    pub fn claim_actor(&self, actor_id: u32, stream: u64) -> Result<(), WireError> {
         let mut inner = self.lock();
         let timeout_ms = self.config.actor_timeout_s * 1000;
+        let max_actors = self.config.max_actors;
+        if !inner.actors.contains_key(&actor_id) && !inner.make_room_for_actor(max_actors) {
+            *inner.refused_by_limit.entry("max_actors").or_default() += 1;
+            let why = format!(
+                "actor id {actor_id} is new, and the {} actor ids the service keeps state for \
+                 (replay.max_actors × {KEPT_ACTORS_PER_MAX_ACTORS}) are all connected",
+                inner.actors.len()
+            );
+            return Err(WireError::new(wire::RejectReason::StreamLimit, why));
+        }
         if let Some(&holder) = inner.leases.get(&actor_id) {
             let silent_ms = inner
                 .actors
                 .get(&actor_id)
                 .map_or(u64::MAX, |a| unix_ms().saturating_sub(a.last_seen_unix_ms));
             if holder != stream && silent_ms < timeout_ms {
-                return Err(format!(
+                let why = format!(
                     "actor id {actor_id} is held by another live insert stream (heard from \
                      {silent_ms} ms ago): is a second actor running with --actor-id {actor_id}?"
-                ));
+                );
+                return Err(WireError::new(wire::RejectReason::ActorIdHeld, why));
             }
             if holder != stream {
                 tracing::warn!(
@@ -366,6 +417,14 @@ impl Core {
         self.lock().reject(actor_id, e);
     }
 
+    pub fn count_limit_refusal(&self, limit: &'static str) {
+        *self.lock().refused_by_limit.entry(limit).or_default() += 1;
+    }
+
+    pub fn set_open_insert_streams(&self, open: u32) {
+        self.open_insert_streams.store(open, Ordering::Relaxed);
+    }
+
     /// Validates and stores the transitions of one request from `host` (shown in the
     /// per-actor stats; may be empty), meeting the rate limiter as `wait` says. A transition
     /// already stored (a resend) is acknowledged without being stored twice. Returns the
@@ -391,7 +450,7 @@ impl Core {
         let mut actor_id = req.transitions.first().map_or(0, |t| t.actor_id);
         for (i, d) in decoded.into_iter().enumerate() {
             actor_id = req.transitions[i].actor_id;
-            let stored = match d {
+            let stored = match d.and_then(|w| self.within_frame_limits(w, &mut inner)) {
                 Ok(w) => {
                     let h = w.header;
                     if inner.recent.contains(actor_id, h.episode_id, h.step) {
@@ -439,6 +498,31 @@ impl Core {
             should_wait,
             rejections,
         }
+    }
+
+    /// `w`, or OVERSIZED when a frame is larger than the run's frames can be
+    /// (`replay.max_frame_points`), counted by that limit.
+    fn within_frame_limits(
+        &self,
+        w: WireTransition,
+        inner: &mut Inner,
+    ) -> Result<WireTransition, WireError> {
+        let max = self.config.max_frame_points;
+        let too_large = w.frames().find_map(|(field, f)| match &f.visual {
+            Visual::Points(p) if p.len() > max => Some((field, p.len())),
+            _ => None,
+        });
+        let Some((field, n)) = too_large else {
+            return Ok(w);
+        };
+        *inner
+            .refused_by_limit
+            .entry("max_frame_points")
+            .or_default() += 1;
+        Err(WireError::new(
+            wire::RejectReason::Oversized,
+            format!("{field}: a point cloud of {n} points, above replay.max_frame_points = {max}"),
+        ))
     }
 
     /// [`wait_while`] on the state, counted in the stats' blocked inserts or samples
@@ -591,19 +675,9 @@ impl Core {
         inner.last_checkpoint = from.display().to_string();
     }
 
-    /// Stats. The frame census walks the table (a few ms at 50k items): `fresh_census`
-    /// forces it, otherwise it is recomputed at most once a second.
-    pub fn stats(&self, fresh_census: bool) -> pb::ReplayStats {
+    pub fn stats(&self) -> pb::ReplayStats {
         let prefetched = self.prefetched_len() as u32;
         let mut inner = self.lock();
-        let census = match inner.census {
-            Some((t, c)) if !fresh_census && t.elapsed() < Duration::from_secs(1) => c,
-            _ => {
-                let c = inner.table.frame_census();
-                inner.census = Some((Instant::now(), c));
-                c
-            }
-        };
         let sampled = inner.limiter.state(0, 0, 0).samples;
         let (insert_rate, sample_rate) = {
             let total = inner.total_inserted;
@@ -614,8 +688,14 @@ impl Core {
         pb::ReplayStats {
             size: inner.table.len() as u64,
             capacity: inner.table.capacity() as u64,
-            frames: census.0 as u64,
-            frame_bytes: census.1 as u64,
+            frames: inner.table.frames() as u64,
+            frame_bytes: inner.table.bytes(),
+            max_bytes: inner.table.max_bytes(),
+            evicted_for_bytes: inner.table.evicted_for_bytes(),
+            refused_by_limit: (inner.refused_by_limit.iter())
+                .map(|(k, v)| (k.to_string(), *v))
+                .collect(),
+            open_insert_streams: self.open_insert_streams.load(Ordering::Relaxed),
             total_inserted: inner.total_inserted,
             total_rejected: inner.total_rejected,
             total_sampled_batches: inner.sampled_batches,

@@ -16,6 +16,9 @@ pub const WINDOW: usize = 100;
 /// this many episodes (an actor that stopped does not hold the curriculum back).
 pub const ACTIVE_EPISODES: u64 = 200;
 
+/// Unfinished episodes kept per actor.
+pub const OPEN_PER_ACTOR: usize = 4;
+
 /// One actor's curriculum success rate and the run's episode count at its last episode.
 #[derive(Clone, Copy, Debug, Default)]
 struct ActorRate {
@@ -62,6 +65,9 @@ impl Episodes {
     /// Adds a stored transition; returns true when it finished an episode.
     pub fn record(&mut self, h: &TransitionHeader) -> bool {
         let key = (h.actor_id, h.episode_id);
+        if !self.open.contains_key(&key) {
+            self.bound_open(h.actor_id);
+        }
         let entry = self.open.entry(key).or_insert((0.0, 0));
         entry.0 += h.reward as f64;
         entry.1 += 1;
@@ -115,6 +121,28 @@ impl Episodes {
         self.success_rate = rate;
         self.prior = Some(rate);
         self.actors.clear();
+    }
+
+    /// Makes room for one more open episode of `actor_id`: an actor runs one episode at a
+    /// time, so beyond [`OPEN_PER_ACTOR`] (resends of older ones) its oldest is forgotten, and
+    /// transitions of ever new episode ids cannot grow this without bound.
+    fn bound_open(&mut self, actor_id: u32) {
+        let mut own: Vec<u64> = (self.open.keys())
+            .filter(|(a, _)| *a == actor_id)
+            .map(|(_, e)| *e)
+            .collect();
+        if own.len() >= OPEN_PER_ACTOR {
+            own.sort_unstable();
+            for e in &own[..=own.len() - OPEN_PER_ACTOR] {
+                self.open.remove(&(actor_id, *e));
+            }
+        }
+    }
+
+    /// Forgets everything of `actor_id` (the service no longer keeps its state).
+    pub fn forget(&mut self, actor_id: u32) {
+        self.open.retain(|&(a, _), _| a != actor_id);
+        self.actors.remove(&actor_id);
     }
 
     /// Forgets the episodes an actor left unfinished (it crashed or restarted).
@@ -187,6 +215,22 @@ mod tests {
         let r = s.stage_rates.unwrap();
         assert_eq!((r.reach, r.touch, r.grasp), (0.5, 0.5, 0.0));
         assert_eq!(s.success_rate, 0.0);
+    }
+
+    /// Transitions of ever new episode ids (never finished) keep at most `OPEN_PER_ACTOR` open
+    /// episodes of that actor; the newest are kept and still sum their returns.
+    #[test]
+    fn unfinished_episodes_are_bounded_per_actor() {
+        let mut e = Episodes::new(100, 0.01);
+        e.record(&h(1, 0, 0, 1.0, false, 0));
+        for episode in 1..10_000 {
+            e.record(&h(0, episode, 3, 1.0, false, 0));
+        }
+        assert_eq!(e.open.len(), OPEN_PER_ACTOR + 1);
+        assert!(e.record(&h(0, 9_999, 4, 2.0, true, 0)));
+        assert!(e.record(&h(1, 0, 1, 1.0, true, 0)));
+        let s = e.summary();
+        assert_eq!(s.ep_rew_mean, (3.0 + 2.0) / 2.0);
     }
 
     #[test]

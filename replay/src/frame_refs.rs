@@ -76,22 +76,15 @@ impl FrameRefs {
         }
     }
 
+    /// Forgets an actor's last stored transition (its next one must bring its frames).
+    pub fn forget(&mut self, actor_id: u32) {
+        self.tails.remove(&actor_id);
+    }
+
     /// Every frame the transition brings has the schema of the stored ones.
     fn check_schema(&self, w: &WireTransition) -> Result<(), WireError> {
-        let obs = match &w.obs {
-            ObsFrames::Stack(frames) => frames.as_slice(),
-            ObsFrames::FromPrevious => &[],
-        };
-        let next = match &w.next {
-            NextFrames::Newest(f) => std::slice::from_ref(f),
-            NextFrames::Stack(frames) => frames.as_slice(),
-        };
-        let frames = obs
-            .iter()
-            .map(|f| ("obs", f))
-            .chain(next.iter().map(|f| ("next_obs", f)));
         let mut expected = self.schema;
-        for (field, frame) in frames {
+        for (field, frame) in w.frames() {
             let got = frame.schema();
             match expected {
                 Some(want) if want != got => {

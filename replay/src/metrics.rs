@@ -45,7 +45,7 @@ pub async fn serve(listener: tokio::net::TcpListener, sources: Sources) -> anyho
 }
 
 async fn scrape(State(s): State<Sources>) -> impl IntoResponse {
-    let stats = s.core.stats(false);
+    let stats = s.core.stats();
     let training = s.training.lock().unwrap_or_else(|p| p.into_inner()).clone();
     (
         [(header::CONTENT_TYPE, CONTENT_TYPE)],
@@ -80,8 +80,18 @@ pub fn render(
     );
     gauge(
         "replay_frame_bytes",
-        "Payload bytes of the frames held.",
+        "Bytes of the frames held (payload and overhead; bounded by replay.max_bytes).",
         stats.frame_bytes as f64,
+    );
+    gauge(
+        "replay_max_bytes",
+        "The table's byte budget (replay.max_bytes).",
+        stats.max_bytes as f64,
+    );
+    gauge(
+        "replay_open_insert_streams",
+        "gRPC insert streams open now.",
+        stats.open_insert_streams as f64,
     );
     gauge(
         "replay_insert_rate",
@@ -169,6 +179,11 @@ pub fn render(
         stats.total_sampled_batches,
     );
     counter(
+        "replay_evicted_for_bytes",
+        "Items removed to keep replay.max_bytes.",
+        stats.evicted_for_bytes,
+    );
+    counter(
         "replay_duplicates",
         "Resent transitions already stored (not stored twice).",
         stats.duplicates,
@@ -224,6 +239,12 @@ pub fn render(
         "Transitions rejected, by reason.",
         "reason",
         &stats.rejected_by_reason,
+    );
+    by(
+        "replay_limit_refused",
+        "Streams, actors, messages and frames refused by a replay.* limit, by its name.",
+        "limit",
+        &stats.refused_by_limit,
     );
     by(
         "replay_permission_denied",

@@ -23,6 +23,10 @@ impl RecentKeys {
             .is_some_and(|(set, _)| set.contains(&(episode_id, step)))
     }
 
+    pub fn forget(&mut self, actor_id: u32) {
+        self.per_actor.remove(&actor_id);
+    }
+
     /// Remembers a stored key, forgetting the actor's oldest beyond [`WINDOW`].
     pub fn insert(&mut self, actor_id: u32, episode_id: u64, step: u32) {
         let (set, order) = self.per_actor.entry(actor_id).or_default();

@@ -5,7 +5,7 @@
 //! how received frames come to be shared), and removing the last item that refers to a frame
 //! frees it.
 
-use std::collections::{HashSet, VecDeque};
+use std::collections::{HashMap, VecDeque};
 use std::sync::Arc;
 
 use rand::{Rng, SeedableRng};
@@ -21,6 +21,14 @@ pub fn frame_bytes(f: &Frame) -> usize {
     };
     visual + f.vector.len() * 4
 }
+
+/// Bytes a held frame takes: its payload and the frame's own allocation.
+pub fn frame_footprint(f: &Frame) -> usize {
+    frame_bytes(f) + std::mem::size_of::<Frame>() + FRAME_ALLOCATIONS_OVERHEAD
+}
+
+/// The `Arc`'s counts and the allocator's headers of a frame's three allocations.
+const FRAME_ALLOCATIONS_OVERHEAD: usize = 64;
 
 /// Which item a sample draws (Reverb's selector). `select(len)` is called once per sampled
 /// item, with `len >= 1` the number of items held, oldest first, and returns an index in
@@ -61,27 +69,94 @@ impl Remover for Fifo {
     }
 }
 
+/// The table's limits: items, and bytes of the distinct frames they hold.
+#[derive(Clone, Copy, Debug)]
+pub struct Limits {
+    pub items: usize,
+    pub bytes: u64,
+}
+
 pub struct Table<S = Uniform, R = Fifo> {
-    capacity: usize,
+    limits: Limits,
     items: VecDeque<Transition>,
     selector: S,
     remover: R,
+    /// Each distinct frame held (by address) and how many of its items' slots refer to it.
+    frames: HashMap<usize, u32>,
+    /// [`frame_footprint`]s of those frames.
+    bytes: u64,
+    /// Items removed to keep `limits.bytes` (not counting those for `limits.items`).
+    evicted_for_bytes: u64,
 }
 
 impl Table {
     /// SB3's and the service's buffer: uniform sampling, FIFO removal.
-    pub fn uniform_fifo(capacity: usize, seed: u64) -> Self {
-        Self::new(capacity, Uniform::new(seed), Fifo)
+    pub fn uniform_fifo(limits: Limits, seed: u64) -> Self {
+        Self::new(limits, Uniform::new(seed), Fifo)
     }
 }
 
+fn address(f: &Arc<Frame>) -> usize {
+    Arc::as_ptr(f) as usize
+}
+
 impl<S: Selector, R: Remover> Table<S, R> {
-    pub fn new(capacity: usize, selector: S, remover: R) -> Self {
+    pub fn new(limits: Limits, selector: S, remover: R) -> Self {
         Self {
-            capacity,
-            items: VecDeque::with_capacity(capacity.min(1 << 20)),
+            limits,
+            items: VecDeque::with_capacity(limits.items.min(1 << 20)),
             selector,
             remover,
+            frames: HashMap::new(),
+            bytes: 0,
+            evicted_for_bytes: 0,
+        }
+    }
+
+    /// Distinct frames held.
+    pub fn frames(&self) -> usize {
+        self.frames.len()
+    }
+    /// Bytes of the distinct frames held ([`frame_footprint`]); at most `limits.bytes` but
+    /// for the newest item.
+    pub fn bytes(&self) -> u64 {
+        self.bytes
+    }
+    pub fn max_bytes(&self) -> u64 {
+        self.limits.bytes
+    }
+    pub fn evicted_for_bytes(&self) -> u64 {
+        self.evicted_for_bytes
+    }
+
+    fn hold(&mut self, t: &Transition) {
+        for f in t.obs.frames.iter().chain(&t.next_obs.frames) {
+            let n = self.frames.entry(address(f)).or_insert(0);
+            if *n == 0 {
+                self.bytes += frame_footprint(f) as u64;
+            }
+            *n += 1;
+        }
+    }
+
+    fn release(&mut self, t: &Transition) {
+        for f in t.obs.frames.iter().chain(&t.next_obs.frames) {
+            let key = address(f);
+            let Some(n) = self.frames.get_mut(&key) else {
+                continue;
+            };
+            *n -= 1;
+            if *n == 0 {
+                self.frames.remove(&key);
+                self.bytes -= frame_footprint(f) as u64;
+            }
+        }
+    }
+
+    fn remove_one(&mut self) {
+        let i = self.remover.remove(self.items.len());
+        if let Some(t) = self.items.remove(i) {
+            self.release(&t);
         }
     }
 
@@ -92,19 +167,30 @@ impl<S: Selector, R: Remover> Table<S, R> {
         self.items.is_empty()
     }
     pub fn capacity(&self) -> usize {
-        self.capacity
+        self.limits.items
     }
 
-    /// Stores a transition, first removing what the remover picks while the table is full.
-    /// Returns the number of removed items (0 or 1).
+    /// Stores a transition, first removing what the remover picks while the table is full,
+    /// then while its frames take more than the byte budget (never the new item itself).
+    /// Returns the number of removed items.
     pub fn insert(&mut self, t: Transition) -> usize {
         let mut removed = 0;
-        while !self.items.is_empty() && self.items.len() >= self.capacity {
-            let i = self.remover.remove(self.items.len());
-            self.items.remove(i);
+        while !self.items.is_empty() && self.items.len() >= self.limits.items {
+            self.remove_one();
             removed += 1;
         }
+        self.hold(&t);
         self.items.push_back(t);
+        while self.bytes > self.limits.bytes && self.items.len() > 1 {
+            // The newest item is last; a FIFO remover never picks it.
+            let len = self.items.len();
+            let i = self.remover.remove(len - 1);
+            if let Some(old) = self.items.remove(i) {
+                self.release(&old);
+            }
+            removed += 1;
+            self.evicted_for_bytes += 1;
+        }
         removed
     }
 
@@ -122,29 +208,22 @@ impl<S: Selector, R: Remover> Table<S, R> {
     pub fn iter(&self) -> impl Iterator<Item = &Transition> {
         self.items.iter()
     }
-
-    /// Distinct frames held and their payload bytes (O(size): call sparingly).
-    pub fn frame_census(&self) -> (usize, usize) {
-        let mut seen: HashSet<*const Frame> = HashSet::with_capacity(self.items.len() * 2);
-        let mut bytes = 0;
-        for t in &self.items {
-            for f in t.obs.frames.iter().chain(&t.next_obs.frames) {
-                if seen.insert(Arc::as_ptr(f)) {
-                    bytes += frame_bytes(f);
-                }
-            }
-        }
-        (seen.len(), bytes)
-    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::frame_refs::FrameRefs;
-    use std::collections::HashMap;
+    use std::collections::{HashMap, HashSet};
     use types::synthetic::SyntheticActor;
     use types::wire::{transition_from_proto, TransitionEncoder};
+
+    fn limits(items: usize) -> Limits {
+        Limits {
+            items,
+            bytes: u64::MAX,
+        }
+    }
 
     /// Sends `n` transitions of `actor` through the wire encoding into `table`.
     fn feed(
@@ -169,7 +248,7 @@ mod tests {
 
     #[test]
     fn fifo_evicts_oldest_and_frees_frames() {
-        let mut table = Table::uniform_fifo(10, 0);
+        let mut table = Table::uniform_fifo(limits(10), 0);
         let mut actor = SyntheticActor::new(0, 1, 8, 1000);
         let mut refs = FrameRefs::default();
         let sent = feed(
@@ -186,12 +265,12 @@ mod tests {
             assert_eq!(stored, sent);
         }
         // Steps 15..24 refer to frames 14..=25 only: evicted items freed the older ones.
-        assert_eq!(table.frame_census().0, 12);
+        assert_eq!(table.frames(), 12);
     }
 
     #[test]
     fn dedup_every_sample_equals_what_was_sent() {
-        let mut table = Table::uniform_fifo(1000, 3);
+        let mut table = Table::uniform_fifo(limits(1000), 3);
         let mut refs = FrameRefs::default();
         let mut sent = HashMap::new();
         let mut enc = TransitionEncoder::new();
@@ -202,16 +281,52 @@ mod tests {
             }
         }
         // Per actor: one new frame per step plus one reset frame for each of 6 episodes.
-        assert_eq!(table.frame_census().0, 3 * (40 + 6));
+        assert_eq!(table.frames(), 3 * (40 + 6));
         for s in table.sample(500) {
             assert_eq!(&s, &sent[&(s.actor_id, s.episode_id, s.step)]);
         }
     }
 
+    /// The byte budget removes the oldest items until the distinct frames fit, and the
+    /// held bytes are exactly those of the frames the remaining items refer to.
+    #[test]
+    fn the_byte_budget_evicts_oldest_and_counts_shared_frames_once() {
+        let mut actor = SyntheticActor::new(0, 1, 8, 1000);
+        let (mut refs, mut enc) = (FrameRefs::default(), TransitionEncoder::new());
+        let mut probe = Table::uniform_fifo(limits(100), 0);
+        feed(&mut probe, &mut refs, &mut actor, &mut enc, 1);
+        // The first item holds 2 distinct frames (the reset frame repeated, the next one).
+        let frame = probe.bytes() / 2;
+        assert_eq!(probe.frames(), 2);
+        let mut table = Table::uniform_fifo(
+            Limits {
+                items: 100,
+                bytes: 10 * frame,
+            },
+            0,
+        );
+        let (mut refs, mut enc) = (FrameRefs::default(), TransitionEncoder::new());
+        let mut actor = SyntheticActor::new(0, 1, 8, 1000);
+        feed(&mut table, &mut refs, &mut actor, &mut enc, 30);
+        // Item `s` refers to frames s - 1, s and s + 1: 10 frames hold the 8 newest items.
+        assert_eq!(table.frames(), 10);
+        assert_eq!(table.bytes(), 10 * frame);
+        assert_eq!(table.len(), 8);
+        assert_eq!(table.evicted_for_bytes(), 22);
+        let kept: Vec<_> = table.iter().map(|t| t.step).collect();
+        assert_eq!(kept, (22..30).collect::<Vec<_>>());
+        let distinct: HashSet<_> = table
+            .iter()
+            .flat_map(|t| t.obs.frames.iter().chain(&t.next_obs.frames))
+            .map(address)
+            .collect();
+        assert_eq!(distinct.len(), table.frames());
+    }
+
     #[test]
     fn sampling_is_seeded() {
         let mk = || {
-            let mut table = Table::uniform_fifo(100, 42);
+            let mut table = Table::uniform_fifo(limits(100), 42);
             let mut actor = SyntheticActor::new(0, 1, 4, 10);
             let (mut refs, mut enc) = (FrameRefs::default(), TransitionEncoder::new());
             feed(&mut table, &mut refs, &mut actor, &mut enc, 50);

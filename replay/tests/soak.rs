@@ -70,6 +70,8 @@ fn soak_runs_end_to_end_and_reports() {
         weights_kib: 64,
         port: 0,
         replay_bin: Some(env!("CARGO_BIN_EXE_replay").into()),
+        flood: 0,
+        max_bytes_mib: 4096,
     };
     // 3 + 6 + 12 + 24 + 48 s at most.
     let mut last = None;

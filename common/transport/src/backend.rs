@@ -34,11 +34,14 @@ pub trait ReplayBackend: Send + Sync + 'static {
     fn can_insert(&self) -> bool;
     /// Counts a message that never became a request (it did not decode) against `actor_id`.
     fn count_rejection(&self, actor_id: u32, e: &WireError);
+    /// Counts a refusal by the configured limit `limit` (a `replay.*` field's name).
+    fn count_limit_refusal(&self, limit: &'static str);
+    /// gRPC insert streams open now (kept by the transport, shown in the stats).
+    fn set_open_insert_streams(&self, open: u32);
 
     /// A batch of `n` items as soon as the rate limiter allows, or an error after `timeout`.
     fn sample(&self, n: usize, timeout: Option<Duration>) -> Result<Cut, SampleError>;
-    /// The stats; `fresh_census` recounts the stored frames now (else at most once a second).
-    fn stats(&self, fresh_census: bool) -> pb::ReplayStats;
+    fn stats(&self) -> pb::ReplayStats;
     /// Writes a checkpoint into `dir`, a client's name below the checkpoint root.
     fn checkpoint(&self, dir: &str) -> Result<pb::CheckpointResponse, CheckpointError>;
 
@@ -48,7 +51,9 @@ pub trait ReplayBackend: Send + Sync + 'static {
     /// Leases `actor_id` to insert stream `stream`: refused (the reason) while another stream
     /// holds it and its actor was heard from within `replay.actor_timeout_s`; a lease whose
     /// actor fell silent that long (a peer cut off, not yet found dead) is taken over.
-    fn claim_actor(&self, actor_id: u32, stream: u64) -> Result<(), String>;
+    /// A new actor id is refused (STREAM_LIMIT) when the service keeps state for as many
+    /// actors as it may and all are connected.
+    fn claim_actor(&self, actor_id: u32, stream: u64) -> Result<(), WireError>;
     /// Whether `stream` still holds `actor_id`'s lease (a takeover ends the old stream).
     fn holds_actor(&self, actor_id: u32, stream: u64) -> bool;
     /// Ends `stream`'s lease of `actor_id`, if it still holds it.
@@ -95,7 +100,7 @@ pub struct OpenStream {
 
 impl OpenStream {
     /// Opens a stream for `actor_id` if its lease is free (see [`ReplayBackend::claim_actor`]).
-    pub fn claim(backend: Arc<dyn ReplayBackend>, actor_id: u32) -> Result<Self, String> {
+    pub fn claim(backend: Arc<dyn ReplayBackend>, actor_id: u32) -> Result<Self, WireError> {
         static NEXT: AtomicU64 = AtomicU64::new(1);
         let stream = NEXT.fetch_add(1, Ordering::Relaxed);
         backend.claim_actor(actor_id, stream)?;

@@ -41,6 +41,9 @@ pub const MAX_FRAME_BYTES: u32 = 1 << 20;
 pub const INSERT_WINDOW: usize = 256;
 /// Most transitions coalesced into one insert request.
 const MAX_PER_REQUEST: usize = 64;
+/// Coalescing stops before a request passes this size (the least `replay.max_insert_message_mib`
+/// a service may have); a single larger transition travels alone.
+const MAX_REQUEST_BYTES: usize = 1 << 20;
 
 fn runtime(name: &str) -> Result<Runtime> {
     tokio::runtime::Builder::new_multi_thread()
@@ -619,7 +622,9 @@ pub fn reason_code(reason: types::wire::RejectReason) -> tonic::Code {
         | types::wire::RejectReason::SchemaMismatch
         | types::wire::RejectReason::Unspecified => tonic::Code::InvalidArgument,
         types::wire::RejectReason::UnknownVersion => tonic::Code::Unimplemented,
-        types::wire::RejectReason::Oversized => tonic::Code::ResourceExhausted,
+        types::wire::RejectReason::Oversized | types::wire::RejectReason::StreamLimit => {
+            tonic::Code::ResourceExhausted
+        }
         types::wire::RejectReason::MissingFrames => tonic::Code::FailedPrecondition,
         types::wire::RejectReason::ActorIdHeld => tonic::Code::AlreadyExists,
         types::wire::RejectReason::ForeignActor => tonic::Code::PermissionDenied,

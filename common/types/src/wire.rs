@@ -117,6 +117,22 @@ pub struct WireTransition {
     pub next: NextFrames,
 }
 
+impl WireTransition {
+    /// The frames it brings, with the field each is in (`obs`, `next_obs`).
+    pub fn frames(&self) -> impl Iterator<Item = (&'static str, &Frame)> {
+        let obs = match &self.obs {
+            ObsFrames::Stack(frames) => frames.as_slice(),
+            ObsFrames::FromPrevious => &[],
+        };
+        let next = match &self.next {
+            NextFrames::Newest(f) => std::slice::from_ref(f),
+            NextFrames::Stack(frames) => frames.as_slice(),
+        };
+        let obs = obs.iter().map(|f| ("obs", f));
+        obs.chain(next.iter().map(|f| ("next_obs", f)))
+    }
+}
+
 fn decode_stack(field: &str, frames: &[pb::Frame]) -> Result<Vec<Frame>, WireError> {
     if frames.len() != STACK {
         return Err(WireError::shape(format!(

@@ -262,7 +262,7 @@ mod tests {
         let after = restored.snapshot();
         assert!(before.items == after.items);
         assert_eq!(before.counters, after.counters);
-        assert_eq!(core.stats(true).frames, restored.stats(true).frames);
+        assert_eq!(core.stats().frames, restored.stats().frames);
         // A format this build does not know is refused, naming it.
         let meta = dir.join(NAME).join("meta.json");
         let json = std::fs::read_to_string(&meta).unwrap();

@@ -24,7 +24,7 @@ fn wait_until(what: &str, mut done: impl FnMut() -> bool) {
 }
 
 fn blocked_inserts(core: &Core) -> u32 {
-    core.stats(false).rate_limiter.unwrap().blocked_inserts
+    core.stats().rate_limiter.unwrap().blocked_inserts
 }
 
 fn request(actor: &mut SyntheticActor, enc: &mut TransitionEncoder, seq: u64) -> pb::InsertRequest {
@@ -50,7 +50,7 @@ fn insert_blocks_until_the_learner_samples() {
     let waiter = std::thread::spawn(move || c.insert(&blocked, Wait::UntilAdmitted, ""));
     wait_until("the insert to block", || blocked_inserts(&core) == 1);
     assert_eq!(core.size(), 6);
-    assert!(core.stats(true).rate_limiter.is_some_and(|r| !r.can_insert));
+    assert!(core.stats().rate_limiter.is_some_and(|r| !r.can_insert));
     core.sample(2, Some(Duration::from_secs(60))).unwrap();
     let resp = waiter.join().unwrap();
     assert_eq!(resp.accepted, 7);
@@ -95,7 +95,10 @@ fn checkpoint_round_trip_restores_items_frames_and_counters() {
     {
         let (a, b) = (core.lock(), restored.lock());
         assert!(a.table.iter().eq(b.table.iter()));
-        assert_eq!(a.table.frame_census(), b.table.frame_census());
+        assert_eq!(
+            (a.table.frames(), a.table.bytes()),
+            (b.table.frames(), b.table.bytes())
+        );
         assert_eq!(a.limiter, b.limiter);
         assert_eq!(a.episodes.success_rate, b.episodes.success_rate);
         assert!(
@@ -195,7 +198,7 @@ fn resent_transitions_are_acknowledged_once_stored_even_across_a_restore() {
     let resp = core.insert(&full(&sent[4..], 2), Wait::UntilAdmitted, "");
     assert!(resp.rejections.is_empty(), "{:?}", resp.rejections);
     assert_eq!(resp.accepted, 10);
-    assert_eq!(core.stats(true).duplicates, 2);
+    assert_eq!(core.stats().duplicates, 2);
     assert_eq!(core.size(), 10);
     // After a restart from a checkpoint the stored keys are known again.
     let dir = std::env::temp_dir().join(format!("replay-dup-unit-{}", std::process::id()));
@@ -205,7 +208,7 @@ fn resent_transitions_are_acknowledged_once_stored_even_across_a_restore() {
         .unwrap()
         .unwrap();
     restored.insert(&full(&sent[7..], 3), Wait::UntilAdmitted, "");
-    assert_eq!(restored.stats(true).duplicates, 3);
+    assert_eq!(restored.stats().duplicates, 3);
     assert_eq!(restored.size(), 10);
     let _ = std::fs::remove_dir_all(dir);
 }
@@ -227,5 +230,81 @@ fn a_cancelled_waiting_insert_stores_nothing_more() {
     cancelled.store(true, Ordering::Release);
     waiter.join().unwrap();
     assert_eq!(core.size(), 6);
-    assert_eq!(core.stats(true).rate_limiter.unwrap().blocked_inserts, 0);
+    assert_eq!(core.stats().rate_limiter.unwrap().blocked_inserts, 0);
+}
+
+/// A point cloud above `replay.max_frame_points` is refused (OVERSIZED, naming the limit) and
+/// counted by that limit; one at the limit is stored.
+#[test]
+fn a_frame_above_the_configured_points_is_refused_and_counted_by_its_limit() {
+    use types::obs::{Frame, Observation, PointCloud, Visual};
+    let core = Core::new(ReplayConfig {
+        max_frame_points: 100,
+        ..config(1, 0.0, 0.0)
+    });
+    let cloud = |n: usize| {
+        Arc::new(Frame {
+            visual: Visual::Points(PointCloud {
+                xyz: vec![0.5; 3 * n],
+                rgb: vec![],
+            }),
+            vector: vec![0.0; 4],
+        })
+    };
+    let transition = |actor_id: u32, points: usize| Transition {
+        actor_id,
+        obs: Observation::after_reset(cloud(points), types::obs::STACK),
+        next_obs: Observation::after_reset(cloud(points), types::obs::STACK),
+        ..SyntheticActor::new(actor_id, 1, 4, 100).next_transition()
+    };
+    let send = |t: &Transition| {
+        let req = pb::InsertRequest {
+            seq: 0,
+            transitions: vec![wire::encode_transition(t, false)],
+        };
+        core.insert(&req, Wait::Never, "")
+    };
+    assert!(send(&transition(1, 100)).rejections.is_empty());
+    let r = send(&transition(2, 101));
+    assert_eq!(r.rejections.len(), 1);
+    assert_eq!(r.rejections[0].reason, wire::RejectReason::Oversized as i32);
+    assert!(
+        r.rejections[0].message.contains("101 points")
+            && r.rejections[0]
+                .message
+                .contains("replay.max_frame_points = 100"),
+        "{}",
+        r.rejections[0].message
+    );
+    let stats = core.stats();
+    assert_eq!(stats.size, 1);
+    assert_eq!(stats.refused_by_limit.get("max_frame_points"), Some(&1));
+    assert_eq!(stats.rejected_by_reason.get("OVERSIZED"), Some(&1));
+}
+
+/// The service keeps state for at most 4 × `max_actors` actor ids: a new id then forgets the
+/// longest-silent unconnected actor, and is refused (STREAM_LIMIT, counted) while every known
+/// actor holds a lease.
+#[test]
+fn new_actor_ids_beyond_what_the_service_keeps_forget_idle_ones_or_are_refused() {
+    let core = Core::new(ReplayConfig {
+        max_actors: 1,
+        ..config(1, 0.0, 0.0)
+    });
+    let kept = KEPT_ACTORS_PER_MAX_ACTORS as u32;
+    for id in 0..kept {
+        core.claim_actor(id, 100 + id as u64).unwrap();
+        core.stream_opened(id);
+    }
+    let e = core.claim_actor(kept, 999).unwrap_err();
+    assert_eq!(e.reason, wire::RejectReason::StreamLimit);
+    assert!(e.message.contains("replay.max_actors"), "{e}");
+    assert_eq!(core.stats().refused_by_limit.get("max_actors"), Some(&1));
+    // Actor 0 disconnects: the new id takes its place, and actor 0's state is gone.
+    core.release_actor(0, 100);
+    core.stream_closed(0);
+    core.claim_actor(kept, 999).unwrap();
+    core.stream_opened(kept);
+    let ids: Vec<u32> = core.stats().actors.iter().map(|a| a.actor_id).collect();
+    assert_eq!(ids, (1..=kept).collect::<Vec<_>>());
 }

@@ -5,6 +5,7 @@
 //! and the clients' queues are recorded; the report holds the rows and their summary.
 
 mod clients;
+pub mod flood;
 mod poll;
 pub mod report;
 mod service;
@@ -70,6 +71,14 @@ pub struct SoakArgs {
     /// The `replay` binary to start as the service (default: this one).
     #[arg(long)]
     pub replay_bin: Option<PathBuf>,
+    /// Also flood the service with this many insert streams sending the largest requests it
+    /// admits, never waiting for acknowledgements (`soak::flood`); the report then holds the
+    /// service's resident memory beside its bound.
+    #[arg(long, default_value_t = 0)]
+    pub flood: usize,
+    /// The table's byte budget, `replay.max_bytes`, in MiB.
+    #[arg(long, default_value_t = 4096)]
+    pub max_bytes_mib: u64,
 }
 
 #[derive(Debug, Serialize)]
@@ -80,7 +89,23 @@ pub struct SoakReport {
     pub service_exit: Option<String>,
     pub last_error: Option<String>,
     pub summary: Summary,
+    /// With `--flood`: what it sent and the memory bound the service's RSS is held to.
+    pub flood: Option<FloodReport>,
     pub rows: Vec<Row>,
+}
+
+#[derive(Debug, Serialize)]
+pub struct FloodReport {
+    pub streams: usize,
+    pub sent_mib: f64,
+    pub refused_streams: u64,
+    pub acknowledged_requests: u64,
+    /// `transport::grpc::server::memory_bound` of the service's config, beside its RSS before
+    /// the flood began.
+    pub memory_bound_mib: f64,
+    pub rss_before_mib: f64,
+    /// The service's `refused_by_limit` at the end.
+    pub refused_by_limit: std::collections::BTreeMap<String, u64>,
 }
 
 fn check(a: &SoakArgs) -> Result<()> {
@@ -140,7 +165,14 @@ fn join_within(threads: Vec<JoinHandle<()>>, timeout: Duration) -> usize {
 
 pub fn run(args: &SoakArgs) -> Result<SoakReport> {
     check(args)?;
+    let limits = types::config::replay::ReplayConfig {
+        max_bytes: args.max_bytes_mib << 20,
+        max_insert_streams: (args.actors + args.flood).clamp(96, 4096),
+        max_insert_streams_per_credential: (args.actors + args.flood).clamp(96, 4096),
+        ..Default::default()
+    };
     let mut svc = Service::start(&ServiceConfig {
+        limits: limits.clone(),
         binary: args.replay_bin.clone(),
         port: args.port,
         capacity: args.capacity,
@@ -176,6 +208,17 @@ pub fn run(args: &SoakArgs) -> Result<SoakReport> {
         "soak clients started"
     );
 
+    let rss_before_mib = procfs::sample(Some(svc.pid())).map_or(0.0, |s| s.rss_mb);
+    let flood = match args.flood {
+        0 => None,
+        streams => Some(flood::Flood::start(flood::FloodConfig {
+            endpoint: svc.endpoint.clone(),
+            client: transport::auth::ClientOptions::default(),
+            streams,
+            first_actor_id: args.actors as u32 + 1000,
+            request_bytes: limits.insert_message_bytes() - (64 << 10),
+        })?),
+    };
     let start = Instant::now();
     let mut prev = Prev {
         t: 0.0,
@@ -229,6 +272,24 @@ pub fn run(args: &SoakArgs) -> Result<SoakReport> {
         }
     }
 
+    let flood = flood.map(|f| {
+        let c = &f.counters;
+        let report = FloodReport {
+            streams: args.flood,
+            sent_mib: f.sent_bytes() as f64 / (1u64 << 20) as f64,
+            refused_streams: c.refused.load(Ordering::Relaxed),
+            acknowledged_requests: c.acknowledged.load(Ordering::Relaxed),
+            memory_bound_mib: transport::grpc::server::memory_bound(&limits) as f64
+                / (1u64 << 20) as f64,
+            rss_before_mib,
+            refused_by_limit: svc
+                .stats()
+                .map(|s| s.refused_by_limit.into_iter().collect())
+                .unwrap_or_default(),
+        };
+        f.stop();
+        report
+    });
     // Actors first, while the learner still drains the rate limiter (their sinks flush).
     shared.stop_actors.store(true, Ordering::Relaxed);
     let stuck_actors = join_within(actors, Duration::from_secs(10));
@@ -250,6 +311,7 @@ pub fn run(args: &SoakArgs) -> Result<SoakReport> {
         offered_inserts_per_sec: args.actors as f64 * args.rate,
         service_exit,
         last_error,
+        flood,
         rows,
     })
 }

@@ -14,6 +14,8 @@ use transport::grpc::GrpcReplayAdmin;
 /// How to start the service.
 #[derive(Clone, Debug)]
 pub struct ServiceConfig {
+    /// `[replay]` limits written to the service's config file (the fields below override).
+    pub limits: types::config::replay::ReplayConfig,
     /// The `replay` binary (None: this executable).
     pub binary: Option<PathBuf>,
     /// Loopback port (0: a free one).
@@ -42,8 +44,15 @@ impl Service {
             None => std::env::current_exe().context("path of this executable")?,
         };
         let port = if c.port == 0 { free_port()? } else { c.port };
+        let config =
+            std::env::temp_dir().join(format!("lunar_grasp_soak_{}.toml", std::process::id()));
+        let limits = toml::to_string(&c.limits).context("the service's limits")?;
+        std::fs::write(&config, limits).with_context(|| format!("write {}", config.display()))?;
         let mut child = Command::new(&bin)
-            .args(["serve", "--transport", "grpc", "--listen"])
+            .arg("serve")
+            .arg("--config")
+            .arg(&config)
+            .args(["--transport", "grpc", "--listen"])
             .arg(format!("127.0.0.1:{port}"))
             .arg("--run-id")
             .arg(format!("soak-{}", std::process::id()))

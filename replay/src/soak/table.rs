@@ -95,6 +95,21 @@ pub fn render(r: &SoakReport) -> String {
         "errors {}; min actors active after fill {}",
         s.errors, s.min_actors_active
     );
+    if let Some(fl) = &r.flood {
+        let _ = writeln!(
+            o,
+            "flood: {} streams sent {} MiB ({} streams refused, {} requests acknowledged); \
+             replay RSS max {} MiB against {} before + {} bound; refused by limit {:?}",
+            fl.streams,
+            f(fl.sent_mib, 0),
+            fl.refused_streams,
+            fl.acknowledged_requests,
+            f(s.rss_max_mib, 1),
+            f(fl.rss_before_mib, 1),
+            f(fl.memory_bound_mib, 0),
+            fl.refused_by_limit
+        );
+    }
     if let Some(e) = &r.service_exit {
         let _ = writeln!(o, "ended early: {e}");
     }

@@ -79,7 +79,18 @@ pub struct Server {
 
 impl Server {
     pub fn start(transport: &str, run_id: &str, port: u16, extra: &[&str]) -> Self {
-        let child = Command::new(env!("CARGO_BIN_EXE_replay"))
+        Self::start_as(transport, run_id, port, extra, &Default::default())
+    }
+
+    /// [`Server::start`] for a service with tokens: its readiness is asked with `client`'s.
+    pub fn start_as(
+        transport: &str,
+        run_id: &str,
+        port: u16,
+        extra: &[&str],
+        client: &transport::auth::ClientOptions,
+    ) -> Self {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_replay"))
             .args([
                 "serve",
                 "--transport",
@@ -106,10 +117,12 @@ impl Server {
             .spawn()
             .expect("start replay serve");
         let endpoint = format!("http://127.0.0.1:{port}");
-        let mut admin = transport::grpc::GrpcReplayAdmin::connect(&endpoint).unwrap();
-        admin
-            .wait_ready(Duration::from_secs(20))
-            .expect("replay serve did not come up");
+        let mut admin = transport::grpc::GrpcReplayAdmin::connect_with(&endpoint, client).unwrap();
+        if let Err(e) = admin.wait_ready(Duration::from_secs(20)) {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("replay serve did not come up: {e:#}");
+        }
         Self {
             child,
             endpoint,

@@ -73,6 +73,23 @@ impl Credential {
     }
 }
 
+/// The credential a request was accepted under ([`Credential::name`], or `anyone` where the
+/// service checks no token), in the request's extensions for the services behind the layer
+/// (the insert streams are limited per credential).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Caller(pub &'static str);
+
+impl Caller {
+    pub const ANYONE: Caller = Caller("anyone");
+
+    pub fn of<T>(req: &tonic::Request<T>) -> Caller {
+        req.extensions()
+            .get::<Caller>()
+            .copied()
+            .unwrap_or(Caller::ANYONE)
+    }
+}
+
 /// Requests refused since start.
 #[derive(Debug, Default)]
 pub struct Refusals {
@@ -188,21 +205,23 @@ impl ServerAuth {
         self.slots.read().unwrap_or_else(|p| p.into_inner())
     }
 
-    /// Whether the request to `path` with `authorization` (the header's bytes) may go on.
+    /// Whether the request to `path` with `authorization` (the header's bytes) may go on, and
+    /// under which credential.
     pub fn check(
         &self,
         path: &str,
         authorization: Option<&[u8]>,
         peer: Option<SocketAddr>,
-    ) -> Result<(), Status> {
+    ) -> Result<Caller, Status> {
         let slots = self.read();
         if slots.is_empty() {
-            return Ok(());
+            return Ok(Caller::ANYONE);
         }
         let credential = authorization
             .and_then(|h| h.strip_prefix(b"Bearer "))
             .and_then(|secret| slots.iter().find(|s| s.accepts(secret)))
             .map(|s| (s.credential.role, s.credential.roles()));
+        let caller = Caller(credential.map_or("", |(role, _)| role.map_or("shared", Role::name)));
         drop(slots);
         let peer = || peer.map_or_else(|| "unknown".into(), |a| a.to_string());
         let Some((role, held)) = credential else {
@@ -236,7 +255,7 @@ impl ServerAuth {
                 tracing::warn!(%peer, role = role.name(), method = path, denied_total = n, "permission denied: {why}");
                 Err(Status::permission_denied(why))
             }
-            _ => Ok(()),
+            _ => Ok(caller),
         }
     }
 }
@@ -286,12 +305,15 @@ where
         self.inner.poll_ready(cx)
     }
 
-    fn call(&mut self, req: http::Request<B>) -> Self::Future {
+    fn call(&mut self, mut req: http::Request<B>) -> Self::Future {
         let path = req.uri().path();
         if !path.starts_with(HEALTH_PREFIX) {
             let authorization = req.headers().get("authorization").map(|v| v.as_bytes());
-            if let Err(status) = self.auth.check(path, authorization, peer_of(&req)) {
-                return Box::pin(async move { Ok(status.into_http()) });
+            match self.auth.check(path, authorization, peer_of(&req)) {
+                Ok(caller) => {
+                    req.extensions_mut().insert(caller);
+                }
+                Err(status) => return Box::pin(async move { Ok(status.into_http()) }),
             }
         }
         Box::pin(self.inner.call(req))
@@ -323,6 +345,16 @@ mod tests {
             ],
             Arc::default(),
         )
+    }
+
+    #[test]
+    fn an_accepted_request_names_its_credential() {
+        let path = format!("/{}/Insert", "lunar_grasp.v1.Replay");
+        let caller = |t: &str| auth().check(&path, Some(&header(t)), None).unwrap();
+        assert_eq!(caller(ACTOR), Caller("actor"));
+        assert_eq!(caller(SHARED), Caller("shared"));
+        let open = ServerAuth::new(vec![], Arc::default());
+        assert_eq!(open.check(&path, None, None).unwrap(), Caller::ANYONE);
     }
 
     #[test]

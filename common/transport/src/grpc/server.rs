@@ -9,6 +9,7 @@ use std::time::Duration;
 
 use proto::v1 as pb;
 use types::config::auth::AuthConfig;
+use types::config::replay::ReplayConfig;
 
 use crate::auth::{Credential, ServerAuth};
 use crate::backend::ReplayBackend;
@@ -93,6 +94,20 @@ impl Health {
     }
 }
 
+/// The most bytes one open insert stream makes the service hold: HTTP/2's receive window, the
+/// message being decoded, its queue of received requests and the request being stored.
+pub fn insert_stream_bound(config: &ReplayConfig) -> u64 {
+    let message = config.insert_message_bytes() as u64;
+    super::STREAM_WINDOW as u64 + 2 * message + ((config.max_stream_queue_mib as u64) << 20)
+}
+
+/// The most bytes the table and the insert streams may hold together, whatever clients send:
+/// `replay.max_bytes` and `max_insert_streams` × [`insert_stream_bound`]. Beside it the process
+/// holds its base (code, threads, the learner's prefetched batches and sample streams).
+pub fn memory_bound(config: &ReplayConfig) -> u64 {
+    config.max_bytes + config.max_insert_streams as u64 * insert_stream_bound(config)
+}
+
 /// The gRPC health service's name of the replay service (`grpc.health.v1`).
 pub const HEALTH_SERVICE: &str = "lunar_grasp.v1.Replay";
 
@@ -123,10 +138,13 @@ pub async fn router(backend: Arc<dyn ReplayBackend>, security: Security) -> anyh
             watched.is_shutdown()
         })?;
     }
+    // What clients send the Replay service are insert requests (and small ones): a larger
+    // message ends its stream before it is buffered (OUT_OF_RANGE, counted).
     let replay = pb::replay_server::ReplayServer::new(replay::ReplayService {
         backend: backend.clone(),
+        insert_streams: Arc::default(),
     })
-    .max_decoding_message_size(max)
+    .max_decoding_message_size(config.insert_message_bytes())
     .max_encoding_message_size(max);
     let replay = sample_stream::SampleStreamRoute::new(replay, backend, max);
     let weights = pb::weights_server::WeightsServer::new(weights)

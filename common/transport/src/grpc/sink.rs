@@ -2,6 +2,7 @@
 
 use super::*;
 use crate::{stopping, Stopped, STOP_POLL};
+use prost::Message;
 
 #[derive(Default)]
 struct SinkShared {
@@ -198,6 +199,20 @@ impl InsertSession {
     }
 }
 
+/// How many of `queued` (at least one) the next request carries: at most `MAX_PER_REQUEST`,
+/// and no more than `MAX_REQUEST_BYTES` unless the first alone is larger.
+fn fitting<'a>(queued: impl Iterator<Item = &'a pb::Transition>) -> usize {
+    let mut bytes = 0;
+    let n = queued
+        .take(MAX_PER_REQUEST)
+        .take_while(|m| {
+            bytes += m.encoded_len();
+            bytes <= MAX_REQUEST_BYTES
+        })
+        .count();
+    n.max(1)
+}
+
 /// One request of `items`, numbered and kept in flight until acknowledged.
 fn request(
     seq: &mut u64,
@@ -254,8 +269,8 @@ impl reconnect::Session for InsertSession {
         loop {
             let want_more = !*closed && window_items < INSERT_WINDOW;
             if !resend.is_empty() && window_items < INSERT_WINDOW {
-                let items: Vec<Queued> =
-                    resend.drain(..resend.len().min(MAX_PER_REQUEST)).collect();
+                let n = fitting(resend.iter().map(|(_, m)| m));
+                let items: Vec<Queued> = resend.drain(..n).collect();
                 window_items += items.len();
                 if req_tx.send(request(seq, in_flight, items)).await.is_err() {
                     break;
@@ -266,9 +281,16 @@ impl reconnect::Session for InsertSession {
                 item = rx.recv(), if want_more => match item {
                     None => { *closed = true; if in_flight.is_empty() { return Ended::Finished; } }
                     Some(first) => {
+                        let mut bytes = first.1.encoded_len();
                         let mut items = vec![first];
                         while items.len() < MAX_PER_REQUEST {
-                            match rx.try_recv() { Ok(i) => items.push(i), Err(_) => break }
+                            let Ok(next) = rx.try_recv() else { break };
+                            bytes += next.1.encoded_len();
+                            if bytes > MAX_REQUEST_BYTES {
+                                resend.push(next); // first in the next request
+                                break;
+                            }
+                            items.push(next);
                         }
                         window_items += items.len();
                         if req_tx.send(request(seq, in_flight, items)).await.is_err() { break; }

@@ -211,7 +211,7 @@ fn ingest(
             }
         }
         if last_stats.elapsed() >= STATS_EVERY {
-            let _ = shm::publish(&stats_pub, &backend.stats(false))?;
+            let _ = shm::publish(&stats_pub, &backend.stats())?;
             last_stats = Instant::now();
         }
         if busy {

@@ -61,8 +61,27 @@ pub struct ReplayConfig {
     pub run_id: String,
     /// Most actors (iceoryx2 publishers) a service accepts.
     pub max_actors: usize,
-    /// Largest accepted gRPC / iceoryx2 message in MiB.
+    /// Largest accepted gRPC / iceoryx2 message in MiB (weights, batches).
     pub max_message_mib: usize,
+    /// The table's byte budget: beyond it the oldest items leave (as beyond `capacity`), so
+    /// frames of any size cannot take more memory than this (payload and per-frame overhead).
+    pub max_bytes: u64,
+    /// Largest accepted insert request (gRPC) in MiB, at most `max_message_mib`; clients
+    /// coalesce below 1 MiB.
+    pub max_insert_message_mib: usize,
+    /// gRPC: bytes of received requests one insert stream may hold unstored (waiting for the
+    /// rate limiter or its storing thread), in MiB; beyond it the stream stops reading and HTTP/2
+    /// flow control holds its sender back.
+    pub max_stream_queue_mib: usize,
+    /// gRPC: insert streams open at once, of all credentials; one more is refused
+    /// (RESOURCE_EXHAUSTED, reason STREAM_LIMIT).
+    pub max_insert_streams: usize,
+    /// gRPC: insert streams open at once under one credential (every actor shares the actor
+    /// token, so at least `max_actors`).
+    pub max_insert_streams_per_credential: usize,
+    /// Most points a point-cloud frame may carry (a run config sets it to `env.vision.points`);
+    /// a larger frame is refused (OVERSIZED). Octree frames are bounded by their 4096 leaves.
+    pub max_frame_points: usize,
     /// gRPC: each insert stream stores on its own thread at this `nice` (0–19; 0 = the
     /// process's priority), so a learner waiting for a batch is served before actors that
     /// send as fast as they can (their inserts wait in the stream's window meanwhile). The
@@ -111,6 +130,12 @@ impl Default for ReplayConfig {
             run_id: "default".into(),
             max_actors: 64,
             max_message_mib: 64,
+            max_bytes: 4 << 30,
+            max_insert_message_mib: 4,
+            max_stream_queue_mib: 8,
+            max_insert_streams: 128,
+            max_insert_streams_per_credential: 96,
+            max_frame_points: 4_096,
             grpc_ingest_nice: 10,
             checkpoint_dir: String::new(),
             checkpoint_every_s: 60,
@@ -180,6 +205,62 @@ impl Validate for ReplayConfig {
         check_range(prefix, "prefetch_depth", self.prefetch_depth, 0, 1024)?;
         check_range(prefix, "max_actors", self.max_actors, 1, 1024)?;
         check_range(prefix, "max_message_mib", self.max_message_mib, 1, 2047)?;
+        check_range(prefix, "max_bytes", self.max_bytes, 16 << 20, 1 << 40)?;
+        check_range(
+            prefix,
+            "max_insert_message_mib",
+            self.max_insert_message_mib,
+            1,
+            2047,
+        )?;
+        check_range(
+            prefix,
+            "max_stream_queue_mib",
+            self.max_stream_queue_mib,
+            1,
+            1024,
+        )?;
+        check_range(
+            prefix,
+            "max_insert_streams",
+            self.max_insert_streams,
+            1,
+            4096,
+        )?;
+        let per_credential = self.max_insert_streams_per_credential;
+        if per_credential < self.max_actors || per_credential > self.max_insert_streams {
+            return Err(ConfigError::invalid(
+                join(prefix, "max_insert_streams_per_credential"),
+                per_credential,
+                format!(
+                    "must be at least max_actors ({}: every actor shares the actor credential) \
+                     and at most max_insert_streams ({})",
+                    self.max_actors, self.max_insert_streams
+                ),
+            ));
+        }
+        check_range(
+            prefix,
+            "max_frame_points",
+            self.max_frame_points,
+            1,
+            crate::wire::MAX_POINTS,
+        )?;
+        // One transition (two stacks of frames) must fit an insert request.
+        let largest_transition = 2 * crate::obs::STACK * self.largest_frame_bytes();
+        if largest_transition > self.insert_message_bytes() {
+            return Err(ConfigError::invalid(
+                join(prefix, "max_insert_message_mib"),
+                self.max_insert_message_mib,
+                format!(
+                    "a transition of max_frame_points = {} takes up to {largest_transition} \
+                     bytes, above the insert limit of {} bytes (it and max_message_mib); raise \
+                     them or lower max_frame_points",
+                    self.max_frame_points,
+                    self.insert_message_bytes()
+                ),
+            ));
+        }
         check_range(prefix, "grpc_ingest_nice", self.grpc_ingest_nice, 0, 19)?;
         check_range(
             prefix,
@@ -253,6 +334,21 @@ impl Validate for ReplayConfig {
             ));
         }
         Ok(())
+    }
+}
+
+impl ReplayConfig {
+    /// The largest insert request the service decodes: `max_insert_message_mib`, at most
+    /// `max_message_mib`.
+    pub fn insert_message_bytes(&self) -> usize {
+        self.max_insert_message_mib.min(self.max_message_mib) << 20
+    }
+
+    /// Wire bytes of the largest frame these limits admit (a full octree, or a point cloud of
+    /// `max_frame_points` with colour) with the longest proprioception.
+    pub fn largest_frame_bytes(&self) -> usize {
+        let octree = crate::wire::MAX_LEAVES * (2 + 4 * crate::octree::CHANNELS);
+        octree.max(self.max_frame_points * 24) + crate::wire::MAX_VECTOR * 4
     }
 }
 
@@ -340,6 +436,42 @@ mod tests {
                     ..Default::default()
                 },
                 "replay.max_evaluations",
+            ),
+        ] {
+            let e = c.validate("replay").unwrap_err().to_string();
+            assert!(e.contains(field), "{e}");
+        }
+        // The stream limits: all actors share the actor credential.
+        let c = ReplayConfig {
+            max_actors: 100,
+            ..Default::default()
+        };
+        let e = c.validate("replay").unwrap_err().to_string();
+        assert!(
+            e.contains("replay.max_insert_streams_per_credential") && e.contains("max_actors (100"),
+            "{e}"
+        );
+        // One transition of the largest frames must fit a request.
+        let c = ReplayConfig {
+            max_frame_points: 65_536,
+            ..Default::default()
+        };
+        let e = c.validate("replay").unwrap_err().to_string();
+        assert!(e.contains("replay.max_insert_message_mib"), "{e}");
+        for (c, field) in [
+            (
+                ReplayConfig {
+                    max_bytes: 1 << 20,
+                    ..Default::default()
+                },
+                "replay.max_bytes",
+            ),
+            (
+                ReplayConfig {
+                    max_insert_message_mib: 0,
+                    ..Default::default()
+                },
+                "replay.max_insert_message_mib",
             ),
         ] {
             let e = c.validate("replay").unwrap_err().to_string();

@@ -230,6 +230,8 @@ impl TrainConfig {
             self.replay.success_rate_ema,
         ) = (c.success_rate_warmup, c.success_rate_ema);
         self.replay.seed = self.run.seed;
+        // No frame of the run's cameras carries more points than its pipeline samples.
+        self.replay.max_frame_points = self.env.vision.points;
     }
 
     /// The directory of this run.

@@ -1,17 +1,20 @@
 //! `Replay`: the actors' insert stream, sampling, stats and checkpoints, served from a
 //! [`ReplayBackend`] (the bulk `SampleStream` is answered by [`super::sample_stream`]).
 
+use std::collections::HashMap;
 use std::pin::Pin;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
+use prost::Message;
 use proto::v1 as pb;
-use tokio::sync::mpsc;
+use tokio::sync::{mpsc, OwnedSemaphorePermit, Semaphore};
 use tokio_stream::wrappers::ReceiverStream;
 use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status, Streaming};
 
+use crate::auth::server::Caller;
 use crate::backend::{
     lower_ingest_priority, CheckpointError, Cut, OpenStream, ReplayBackend, Wait,
 };
@@ -20,27 +23,116 @@ pub(super) type BoxStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Se
 
 pub struct ReplayService {
     pub backend: Arc<dyn ReplayBackend>,
+    pub insert_streams: Arc<InsertStreams>,
 }
 
 fn timeout_of(ms: u32) -> Option<Duration> {
     (ms > 0).then(|| Duration::from_millis(ms as u64))
 }
 
-/// Requests a stream holds received and not stored yet (our clients keep at most
-/// `INSERT_WINDOW` transitions, so at most as many requests, unacknowledged).
-const MAX_QUEUED_REQUESTS: usize = crate::grpc::INSERT_WINDOW;
+/// The insert streams open now, in all and per credential, held against
+/// `replay.max_insert_streams` and `max_insert_streams_per_credential`.
+#[derive(Default)]
+pub struct InsertStreams {
+    open: Mutex<HashMap<&'static str, usize>>,
+    refused: std::sync::atomic::AtomicU64,
+}
+
+/// An open insert stream's place; dropping it frees the place.
+struct StreamSlot {
+    streams: Arc<InsertStreams>,
+    caller: &'static str,
+    backend: Arc<dyn ReplayBackend>,
+}
+
+impl InsertStreams {
+    fn lock(&self) -> std::sync::MutexGuard<'_, HashMap<&'static str, usize>> {
+        self.open.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// A place for one more stream of `caller`, or RESOURCE_EXHAUSTED naming the limit (counted).
+    #[allow(clippy::manual_is_multiple_of)] // the workspace supports Rust 1.86
+    fn admit(
+        self: &Arc<Self>,
+        caller: Caller,
+        backend: &Arc<dyn ReplayBackend>,
+    ) -> Result<StreamSlot, Status> {
+        let c = backend.config();
+        let mut open = self.lock();
+        let total: usize = open.values().sum();
+        let own = open.get(caller.0).copied().unwrap_or(0);
+        let full = if total >= c.max_insert_streams {
+            Some((
+                "max_insert_streams",
+                c.max_insert_streams,
+                "in all".to_string(),
+            ))
+        } else if own >= c.max_insert_streams_per_credential {
+            let scope = format!("under the {} credential", caller.0);
+            let limit = c.max_insert_streams_per_credential;
+            Some(("max_insert_streams_per_credential", limit, scope))
+        } else {
+            None
+        };
+        if let Some((name, limit, scope)) = full {
+            drop(open);
+            backend.count_limit_refusal(name);
+            let why = format!("{limit} insert streams are open {scope} (replay.{name})");
+            let n = self.refused.fetch_add(1, Ordering::Relaxed) + 1;
+            if n == 1 || n % 1000 == 0 {
+                tracing::warn!(
+                    caller = caller.0,
+                    refused_total = n,
+                    "insert stream refused: {why}"
+                );
+            }
+            return Err(Status::resource_exhausted(why));
+        }
+        *open.entry(caller.0).or_default() += 1;
+        backend.set_open_insert_streams(total as u32 + 1);
+        Ok(StreamSlot {
+            streams: self.clone(),
+            caller: caller.0,
+            backend: backend.clone(),
+        })
+    }
+}
+
+impl Drop for StreamSlot {
+    fn drop(&mut self) {
+        let mut open = self.streams.lock();
+        if let Some(n) = open.get_mut(self.caller) {
+            *n = n.saturating_sub(1);
+        }
+        let total: usize = open.values().sum();
+        self.backend.set_open_insert_streams(total as u32);
+    }
+}
+
+/// Bytes a queued request is counted as: its encoding and the request's own allocation (so
+/// empty requests cannot queue without bound either).
+fn queued_bytes(req: &pb::InsertRequest, budget: u32) -> u32 {
+    let overhead = std::mem::size_of::<pb::InsertRequest>() + 64;
+    (req.encoded_len() + overhead).min(budget as usize) as u32
+}
 
 /// One insert stream. The reader keeps polling the connection while requests wait for the rate
 /// limiter, so a peer that goes away, or is found cut off by keepalive, closes its stream (and
 /// counts as gone) at once; what it sent and was not stored yet is dropped: the client resends
-/// every unacknowledged transition on its next stream.
+/// every unacknowledged transition on its next stream. What the stream holds unstored is
+/// bounded by `replay.max_stream_queue_mib`: beyond it the reader waits, and HTTP/2 flow
+/// control holds the sender back.
 async fn insert_stream(
     backend: Arc<dyn ReplayBackend>,
     mut incoming: Streaming<pb::InsertRequest>,
     host: String,
     tx: mpsc::Sender<Result<pb::InsertResponse, Status>>,
+    slot: StreamSlot,
 ) {
-    let (queue_tx, mut queue_rx) = mpsc::channel::<pb::InsertRequest>(MAX_QUEUED_REQUESTS);
+    let budget = (backend.config().max_stream_queue_mib << 20) as u32;
+    let queue_bytes = Arc::new(Semaphore::new(budget as usize));
+    let (queue_tx, mut queue_rx) =
+        mpsc::unbounded_channel::<(pb::InsertRequest, OwnedSemaphorePermit)>();
     let broken = Arc::new(AtomicBool::new(false));
     // Validation, storage and rate-limiter waits block: on the stream's own thread, at the
     // ingest priority, so the learner's batches are served first.
@@ -50,8 +142,9 @@ async fn insert_stream(
             .name("ingest".into())
             .spawn(move || {
                 lower_ingest_priority(backend.config().grpc_ingest_nice);
-                while let Some(req) = queue_rx.blocking_recv() {
+                while let Some((req, held)) = queue_rx.blocking_recv() {
                     let resp = backend.insert(&req, Wait::Cancellable(&broken), &host);
+                    drop((req, held));
                     if broken.load(Ordering::Acquire) || tx.blocking_send(Ok(resp)).is_err() {
                         break;
                     }
@@ -77,26 +170,32 @@ async fn insert_stream(
                     if open.is_none() {
                         match OpenStream::claim(backend.clone(), actor_id) {
                             Ok(stream) => open = Some(stream),
-                            Err(why) => {
-                                let e = types::wire::WireError::new(
-                                    types::wire::RejectReason::ActorIdHeld,
-                                    why,
-                                );
-                                refuse(&backend, actor_id, &e, &broken, &tx).await;
+                            Err(e) => {
+                                // A refusal by a limit is counted by the limit, not the actor.
+                                if e.reason != types::wire::RejectReason::StreamLimit {
+                                    backend.count_rejection(actor_id, &e);
+                                }
+                                end(&e, &broken, &tx).await;
                                 break;
                             }
                         }
                     }
                     let stream = open.as_ref().expect("claimed above");
                     if let Some(e) = stream.refusal(&req) {
-                        refuse(&backend, stream.actor_id, &e, &broken, &tx).await;
+                        backend.count_rejection(stream.actor_id, &e);
+                        end(&e, &broken, &tx).await;
                         break;
                     }
                     backend.heard_from(actor_id);
                 }
-                // Beyond the window (a client that ignores acknowledgements) HTTP/2 flow control
-                // holds it back; our clients never get here, so their streams stay watched.
-                if queue_tx.send(req).await.is_err() {
+                let n = queued_bytes(&req, budget);
+                let held = tokio::select! {
+                    held = queue_bytes.clone().acquire_many_owned(n) => held,
+                    // The peer went away while this stream's queue was full.
+                    _ = tx.closed() => break,
+                };
+                let Ok(held) = held else { break };
+                if queue_tx.send((req, held)).is_err() {
                     break;
                 }
             }
@@ -108,6 +207,11 @@ async fn insert_stream(
                 } else {
                     tracing::warn!("insert stream: {status}");
                 }
+                if status.code() == tonic::Code::OutOfRange
+                    && status.message().contains("too large")
+                {
+                    backend.count_limit_refusal("max_insert_message_mib");
+                }
                 broken.store(true, Ordering::Release);
                 let _ = tx.send(Err(status)).await;
                 break;
@@ -115,21 +219,19 @@ async fn insert_stream(
         }
     }
     drop(open);
+    drop(slot);
     // A clean end of the client's side: the storer still stores and acknowledges its last
     // requests, and the response stream ends when it does.
     drop(queue_tx);
 }
 
-/// Ends an insert stream with `e` as its status, counted against `actor_id`.
-async fn refuse(
-    backend: &Arc<dyn ReplayBackend>,
-    actor_id: u32,
+/// Ends an insert stream with `e` as its status.
+async fn end(
     e: &types::wire::WireError,
     broken: &AtomicBool,
     tx: &mpsc::Sender<Result<pb::InsertResponse, Status>>,
 ) {
     tracing::warn!("insert stream refused: {e}");
-    backend.count_rejection(actor_id, e);
     broken.store(true, Ordering::Release);
     let code = crate::grpc::reason_code(e.reason);
     let _ = tx.send(Err(Status::new(code, e.to_string()))).await;
@@ -147,12 +249,16 @@ impl pb::replay_server::Replay for ReplayService {
             .remote_addr()
             .map(|a| a.ip().to_string())
             .unwrap_or_default();
+        let slot = self
+            .insert_streams
+            .admit(Caller::of(&request), &self.backend)?;
         let (tx, rx) = mpsc::channel(64);
         tokio::spawn(insert_stream(
             self.backend.clone(),
             request.into_inner(),
             host,
             tx,
+            slot,
         ));
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
     }
@@ -205,7 +311,7 @@ impl pb::replay_server::Replay for ReplayService {
 
     async fn info(&self, _: Request<pb::InfoRequest>) -> Result<Response<pb::ReplayStats>, Status> {
         let backend = self.backend.clone();
-        let stats = tokio::task::spawn_blocking(move || backend.stats(true))
+        let stats = tokio::task::spawn_blocking(move || backend.stats())
             .await
             .map_err(|e| Status::internal(e.to_string()))?;
         Ok(Response::new(stats))
