@@ -140,6 +140,11 @@ impl Inner {
         }
     }
 
+    /// Counts a refusal by the `replay.*` limit `limit`.
+    fn count_limit(&mut self, limit: &'static str) {
+        *self.refused_by_limit.entry(limit).or_default() += 1;
+    }
+
     /// Room for the state of one more actor id: beyond [`KEPT_ACTORS_PER_MAX_ACTORS`] ×
     /// `max_actors` known ids the longest-silent actor without a lease or live node is
     /// forgotten (stats, frame references, recent keys, episodes); `false` when every known
@@ -326,7 +331,7 @@ impl Core {
         let timeout_ms = self.config.actor_timeout_s * 1000;
         let max_actors = self.config.max_actors;
         if !inner.actors.contains_key(&actor_id) && !inner.make_room_for_actor(max_actors) {
-            *inner.refused_by_limit.entry("max_actors").or_default() += 1;
+            inner.count_limit("max_actors");
             let why = format!(
                 "actor id {actor_id} is new, and the {} actor ids the service keeps state for \
                  (replay.max_actors × {KEPT_ACTORS_PER_MAX_ACTORS}) are all connected",
@@ -418,7 +423,7 @@ impl Core {
     }
 
     pub fn count_limit_refusal(&self, limit: &'static str) {
-        *self.lock().refused_by_limit.entry(limit).or_default() += 1;
+        self.lock().count_limit(limit);
     }
 
     pub fn set_open_insert_streams(&self, open: u32) {
@@ -515,10 +520,7 @@ impl Core {
         let Some((field, n)) = too_large else {
             return Ok(w);
         };
-        *inner
-            .refused_by_limit
-            .entry("max_frame_points")
-            .or_default() += 1;
+        inner.count_limit("max_frame_points");
         Err(WireError::new(
             wire::RejectReason::Oversized,
             format!("{field}: a point cloud of {n} points, above replay.max_frame_points = {max}"),

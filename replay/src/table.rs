@@ -153,8 +153,9 @@ impl<S: Selector, R: Remover> Table<S, R> {
         }
     }
 
-    fn remove_one(&mut self) {
-        let i = self.remover.remove(self.items.len());
+    /// Removes the item the remover picks among the oldest `candidates`.
+    fn remove_one(&mut self, candidates: usize) {
+        let i = self.remover.remove(candidates);
         if let Some(t) = self.items.remove(i) {
             self.release(&t);
         }
@@ -176,18 +177,14 @@ impl<S: Selector, R: Remover> Table<S, R> {
     pub fn insert(&mut self, t: Transition) -> usize {
         let mut removed = 0;
         while !self.items.is_empty() && self.items.len() >= self.limits.items {
-            self.remove_one();
+            self.remove_one(self.items.len());
             removed += 1;
         }
         self.hold(&t);
         self.items.push_back(t);
         while self.bytes > self.limits.bytes && self.items.len() > 1 {
-            // The newest item is last; a FIFO remover never picks it.
-            let len = self.items.len();
-            let i = self.remover.remove(len - 1);
-            if let Some(old) = self.items.remove(i) {
-                self.release(&old);
-            }
+            // Never the newest item (the last).
+            self.remove_one(self.items.len() - 1);
             removed += 1;
             self.evicted_for_bytes += 1;
         }

@@ -4,7 +4,7 @@
 //! control lets it, never waiting for an acknowledgement. A refused or ended stream is opened
 //! again after a pause, so the flood keeps every place the limits leave it.
 
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -54,23 +54,20 @@ pub struct Flood {
     rt: Option<tokio::runtime::Runtime>,
 }
 
-/// A stream's requests: `per_request` copies of a full transition, numbered from `step`.
-fn request(
-    template: &pb::Transition,
-    per_request: usize,
-    seq: u64,
-    step: &mut u32,
-) -> pb::InsertRequest {
-    let transitions = (0..per_request)
-        .map(|_| {
-            *step += 1;
-            pb::Transition {
-                step: *step,
-                ..template.clone()
-            }
+/// An actor's next request: `per_request` copies of a full transition, at the steps after the
+/// last it sent (on any of its streams, so none is a duplicate), numbered by its first step.
+fn request(template: &pb::Transition, per_request: usize, steps: &AtomicU32) -> pb::InsertRequest {
+    let first = steps.fetch_add(per_request as u32, Ordering::Relaxed) + 1;
+    let transitions = (first..first + per_request as u32)
+        .map(|step| pb::Transition {
+            step,
+            ..template.clone()
         })
         .collect();
-    pb::InsertRequest { seq, transitions }
+    pb::InsertRequest {
+        seq: first as u64,
+        transitions,
+    }
 }
 
 impl Flood {
@@ -95,27 +92,27 @@ impl Flood {
             };
             let (stop, counters) = (stop.clone(), counters.clone());
             rt.spawn(async move {
-                let mut step = 0;
-                let mut seq = 0;
+                let steps = Arc::new(AtomicU32::new(0));
                 while !stop.load(Ordering::Relaxed) {
                     let mut client = pb::replay_client::ReplayClient::new(channel.clone())
                         .max_encoding_message_size(usize::MAX);
                     let (tx, rx) = mpsc::channel(1);
                     let requests = {
-                        let (template, stop, counters) =
-                            (template.clone(), stop.clone(), counters.clone());
-                        let mut step = step;
+                        let (template, stop, counters, steps) = (
+                            template.clone(),
+                            stop.clone(),
+                            counters.clone(),
+                            steps.clone(),
+                        );
                         tokio::spawn(async move {
                             while !stop.load(Ordering::Relaxed) {
-                                seq += 1;
-                                let req = request(&template, per_request, seq, &mut step);
+                                let req = request(&template, per_request, &steps);
                                 let bytes = req.encoded_len() as u64;
                                 if tx.send(req).await.is_err() {
                                     break;
                                 }
                                 counters.sent_bytes.fetch_add(bytes, Ordering::Relaxed);
                             }
-                            step
                         })
                     };
                     match client.insert(ReceiverStream::new(rx)).await {
@@ -136,9 +133,6 @@ impl Flood {
                         }
                     }
                     requests.abort();
-                    // Later streams go on numbering (their steps are not duplicates).
-                    step += 1_000_000;
-                    seq += 1_000_000;
                     tokio::time::sleep(Duration::from_millis(200)).await;
                 }
             });

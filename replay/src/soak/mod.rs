@@ -165,10 +165,12 @@ fn join_within(threads: Vec<JoinHandle<()>>, timeout: Duration) -> usize {
 
 pub fn run(args: &SoakArgs) -> Result<SoakReport> {
     check(args)?;
+    // Every client uses the same (absent) credential: room for all of them.
+    let streams = (args.actors + args.flood).clamp(96, 4096);
     let limits = types::config::replay::ReplayConfig {
         max_bytes: args.max_bytes_mib << 20,
-        max_insert_streams: (args.actors + args.flood).clamp(96, 4096),
-        max_insert_streams_per_credential: (args.actors + args.flood).clamp(96, 4096),
+        max_insert_streams: streams,
+        max_insert_streams_per_credential: streams,
         ..Default::default()
     };
     let mut svc = Service::start(&ServiceConfig {
