@@ -6,6 +6,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "v1/replay.proto",
         "v1/weights.proto",
         "v1/status.proto",
+        "v1/policy.proto",
     ];
     for f in &files {
         println!("cargo:rerun-if-changed={f}");

@@ -108,7 +108,7 @@ enum Command {
         /// Directory to write into (created).
         #[arg(long, default_value = "secrets")]
         dir: PathBuf,
-        /// Roles, comma-separated: actor, evaluator, learner, operator; `shm` adds the
+        /// Roles, comma-separated: actor, evaluator, learner, operator, robot; `shm` adds the
         /// shared-memory secret of an iceoryx2 run (`shm.secret`).
         #[arg(long, value_delimiter = ',', default_value = "actor,learner,operator")]
         roles: Vec<String>,
@@ -289,7 +289,7 @@ fn write_tokens(dir: &std::path::Path, roles: &[String], force: bool) -> Result<
                 .find(|r| r.name() == name.trim())
                 .ok_or_else(|| {
                     anyhow::anyhow!(
-                        "--roles: unknown role `{name}` (actor, evaluator, learner, operator, shm)"
+                        "--roles: unknown role `{name}` (actor, evaluator, learner, operator, robot, shm)"
                     )
                 })
         })

@@ -6,12 +6,12 @@
 use std::sync::Arc;
 use std::time::Instant;
 
-use nalgebra::Vector3;
+use nalgebra::{Isometry3, Vector3};
 use nets::perception::ObjectEstimator;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
-use types::config::env::EnvConfig;
+use types::config::env::{ActionConfig, EnvConfig};
 use types::config::vision::ObservationKind;
 use types::config::{ConfigError, Validate};
 use types::obs::{
@@ -256,25 +256,9 @@ impl GraspEnv {
         }
     }
 
-    /// Proprioception: gripper (+1 open, -1 closed), TCP xyz, first two rotation columns.
+    /// Proprioception of the current state ([`proprioception`]).
     pub fn proprioception(&self) -> [f32; PROPRIO_DIM] {
-        let tcp = self.sim.robot.tcp();
-        let p = tcp.translation.vector;
-        let r = tcp.rotation.to_rotation_matrix();
-        let m = r.matrix();
-        let g = if self.gripper_closed { -1.0 } else { 1.0 };
-        [
-            g,
-            p.x as f32,
-            p.y as f32,
-            p.z as f32,
-            m[(0, 0)] as f32,
-            m[(1, 0)] as f32,
-            m[(2, 0)] as f32,
-            m[(0, 1)] as f32,
-            m[(1, 1)] as f32,
-            m[(2, 1)] as f32,
-        ]
+        proprioception(&self.sim.robot.tcp(), self.gripper_closed)
     }
 
     fn frame(&mut self) -> Arc<Frame> {
@@ -287,7 +271,7 @@ impl GraspEnv {
         let (visual, t) = self.vision.observe(&scene, &self.camera, &mut self.rng);
         self.scene = scene.objects;
         self.timings.render_ms += t.render_ms;
-        self.timings.pointcloud_ms += t.pointcloud_ms;
+        self.timings.pointcloud_ms += t.pointcloud_ms + t.normals_ms;
         self.timings.octree_ms += t.octree_ms;
         let mut vector = self.proprioception().to_vec();
         let visual = match (self.cfg.vision.observation, &self.perception, visual) {
@@ -303,24 +287,19 @@ impl GraspEnv {
                 vector.extend(state);
                 visual
             }
-            // The octree becomes the estimate: replay stores and the learner sees only that.
-            (ObservationKind::EstimatedState, Some(net), Visual::Octree(tree)) => {
+            (_, perception, visual) => {
                 let start = Instant::now();
-                // A frame the network cannot read (it validated when built) estimates zeros.
-                let estimate = net.estimate(&tree, &vector).unwrap_or_else(|e| {
-                    tracing::warn!("perception: {e:#}");
-                    [0.0; OBJECT_STATE_DIM]
-                });
-                self.timings.perception_ms += start.elapsed().as_secs_f64() * 1e3;
-                self.perceived_octree = Some(tree);
-                vector.extend(estimate.map(|v| v.clamp(-OBJECT_STATE_RANGE, OBJECT_STATE_RANGE)));
-                Visual::None
+                let (visual, perceived) = perceive(perception.as_ref(), visual, &mut vector);
+                if perceived.is_some() {
+                    self.timings.perception_ms += start.elapsed().as_secs_f64() * 1e3;
+                    self.perceived_octree = perceived;
+                }
+                visual
             }
-            (_, _, visual) => visual,
         };
         if self.cfg.vision.privileged_critic {
             vector.extend(if self.hide_privileged {
-                [f32::NAN; OBJECT_STATE_DIM]
+                HIDDEN_PRIVILEGED_STATE
             } else {
                 self.object_state()
             });
@@ -358,14 +337,11 @@ impl GraspEnv {
     /// The TCP goal of an action: the position after the relative translation, clipped to
     /// the workspace, and the yaw turn.
     fn goal(&self, action: &[f32; ACTION_DIM]) -> (Vector3<f64>, f64) {
-        let a = &self.cfg.action;
-        let mut p = self.sim.robot.tcp().translation.vector;
-        for i in 0..3 {
-            let lo = (a.workspace_center[i] - a.workspace_size[i] / 2.0) as f64;
-            let hi = (a.workspace_center[i] + a.workspace_size[i] / 2.0) as f64;
-            p[i] = (p[i] + (action[i + 1] * a.translation_scale) as f64).clamp(lo, hi);
-        }
-        (p, (action[4] * a.yaw_scale) as f64)
+        tcp_goal(
+            &self.cfg.action,
+            &self.sim.robot.tcp().translation.vector,
+            action,
+        )
     }
 
     /// Applies an action in Box[-1, 1]^5 ([`clip_action`]).
@@ -386,10 +362,8 @@ impl GraspEnv {
             };
         }
         let t0 = Instant::now();
-        if action[0] < 0.0 {
-            self.gripper_closed = true;
-        } else if action[0] > 0.0 {
-            self.gripper_closed = false;
+        if let Some(closed) = gripper_closes(action[0]) {
+            self.gripper_closed = closed;
         }
         self.sim.robot.command_gripper(self.gripper_closed);
         let (position, yaw_delta) = self.goal(&action);
@@ -489,6 +463,73 @@ impl GraspEnv {
                 }
             })
             .collect()
+    }
+}
+
+/// The TCP goal of an (already clipped) action from the TCP at `tcp`: the position after the
+/// relative translation (`action[1..4]` × `translation_scale`), clipped to the workspace, and
+/// the yaw turn (`action[4]` × `yaw_scale`).
+pub fn tcp_goal(
+    a: &ActionConfig,
+    tcp: &Vector3<f64>,
+    action: &[f32; ACTION_DIM],
+) -> (Vector3<f64>, f64) {
+    let mut p = *tcp;
+    for i in 0..3 {
+        let lo = (a.workspace_center[i] - a.workspace_size[i] / 2.0) as f64;
+        let hi = (a.workspace_center[i] + a.workspace_size[i] / 2.0) as f64;
+        p[i] = (p[i] + (action[i + 1] * a.translation_scale) as f64).clamp(lo, hi);
+    }
+    (p, (action[4] * a.yaw_scale) as f64)
+}
+
+/// The gripper command of an action's first value: close below 0, open above, keep at 0.
+pub fn gripper_closes(value: f32) -> Option<bool> {
+    (value != 0.0).then_some(value < 0.0)
+}
+
+/// Proprioception: gripper (+1 open, -1 closed), TCP xyz, first two rotation columns.
+pub fn proprioception(tcp: &Isometry3<f64>, gripper_closed: bool) -> [f32; PROPRIO_DIM] {
+    let p = tcp.translation.vector;
+    let m = tcp.rotation.to_rotation_matrix().into_inner();
+    let g = if gripper_closed { -1.0 } else { 1.0 };
+    [
+        g,
+        p.x as f32,
+        p.y as f32,
+        p.z as f32,
+        m[(0, 0)] as f32,
+        m[(1, 0)] as f32,
+        m[(2, 0)] as f32,
+        m[(0, 1)] as f32,
+        m[(1, 1)] as f32,
+        m[(2, 1)] as f32,
+    ]
+}
+
+/// What a frame carries in place of the true object state outside training
+/// (`privileged_critic`): a policy that read it would fail visibly.
+pub const HIDDEN_PRIVILEGED_STATE: [f32; OBJECT_STATE_DIM] = [f32::NAN; OBJECT_STATE_DIM];
+
+/// With a perception network (`observation = "estimated_state"`) the octree becomes its
+/// estimate, appended to `vector` (proprioception first): replay stores and the learner sees
+/// only that; the octree is returned beside. Without one the visual is the observation.
+pub fn perceive(
+    perception: Option<&ObjectEstimator>,
+    visual: Visual,
+    vector: &mut Vec<f32>,
+) -> (Visual, Option<Octree>) {
+    match (perception, visual) {
+        (Some(net), Visual::Octree(tree)) => {
+            // A frame the network cannot read (it validated when built) estimates zeros.
+            let estimate = net.estimate(&tree, vector).unwrap_or_else(|e| {
+                tracing::warn!("perception: {e:#}");
+                [0.0; OBJECT_STATE_DIM]
+            });
+            vector.extend(estimate.map(|v| v.clamp(-OBJECT_STATE_RANGE, OBJECT_STATE_RANGE)));
+            (Visual::None, Some(tree))
+        }
+        (_, visual) => (visual, None),
     }
 }
 

@@ -121,6 +121,65 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Serve a trained policy over gRPC (`lunar_grasp.v1.Policy`): a robot's RGB-D frame, camera
+    /// pose and joint state in, the simulator actor's action out (docs/wire.md). Tokens as for
+    /// the replay service (`[replay.auth]`; the `robot` role, $LUNAR_GRASP_ROBOT_TOKEN_FILE).
+    ServePolicy {
+        /// A policy export, or a learner checkpoint directory; `--config` must be its run's.
+        #[arg(long)]
+        checkpoint: PathBuf,
+        #[arg(long, default_value = "127.0.0.1:50061")]
+        listen: std::net::SocketAddr,
+        /// Prometheus `/metrics` on this address (no token: loopback unless
+        /// --metrics-allow-remote).
+        #[arg(long)]
+        metrics_listen: Option<std::net::SocketAddr>,
+        #[arg(long)]
+        metrics_allow_remote: bool,
+        /// Sessions held at once; a new one beyond forgets the least recently used.
+        #[arg(long, default_value_t = 64)]
+        max_sessions: usize,
+        /// A session's previous frame older than this (ms) is not stacked with the next:
+        /// the stack restarts as after a reset.
+        #[arg(long, default_value_t = 2000)]
+        max_frame_age_ms: u64,
+        /// File holding the token robots present (else `[replay.auth]` and the environment).
+        #[arg(long)]
+        token_file: Option<PathBuf>,
+    },
+    /// Latency of `serve-policy` per Act (p50 / p99, stages broken down): the server on
+    /// loopback, the simulator's frames sent one after another. One core: `taskset -c 0`.
+    BenchServe {
+        #[arg(long)]
+        checkpoint: PathBuf,
+        #[arg(long, default_value_t = 500)]
+        requests: usize,
+        #[arg(long, default_value_t = 20)]
+        warmup: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Frames of another camera resolution, WIDTHxHEIGHT (same field of view): the server
+        /// resamples them to the training camera's.
+        #[arg(long, value_parser = parse_size)]
+        camera: Option<(usize, usize)>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// A policy's episodes written as a robot would send them to `serve-policy` (depth,
+    /// colour, intrinsics, camera pose, joints, gripper) beside the simulator actor's actions.
+    Record {
+        #[arg(long)]
+        checkpoint: PathBuf,
+        #[arg(long, default_value_t = 2)]
+        episodes: u32,
+        /// Steps recorded per episode at most.
+        #[arg(long, default_value_t = 20)]
+        steps: u32,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// PNG pictures of what the agent sees after a reset.
     Render {
         #[arg(long, default_value_t = 0)]
@@ -323,6 +382,72 @@ fn main() -> anyhow::Result<()> {
                 false,
             )?;
         }
+        Command::ServePolicy {
+            checkpoint,
+            listen,
+            metrics_listen,
+            metrics_allow_remote,
+            max_sessions,
+            max_frame_age_ms,
+            token_file,
+        } => {
+            if let Some(addr) = metrics_listen.filter(|a| !a.ip().is_loopback()) {
+                if !metrics_allow_remote {
+                    anyhow::bail!(
+                        "--metrics-listen {addr}: /metrics asks no token; listen on loopback or \
+                         pass --metrics-allow-remote"
+                    );
+                }
+            }
+            let mut train_cfg = train_cfg;
+            if token_file.is_some() {
+                train_cfg.replay.auth.token_file = token_file;
+            }
+            actor::serve::serve(
+                &train_cfg,
+                actor::serve::ServeOptions {
+                    checkpoint,
+                    listen,
+                    metrics_listen,
+                    limits: actor::serve::engine::SessionLimits {
+                        max_sessions,
+                        max_frame_age: std::time::Duration::from_millis(max_frame_age_ms),
+                    },
+                },
+            )?;
+        }
+        Command::BenchServe {
+            checkpoint,
+            requests,
+            warmup,
+            seed,
+            camera,
+            json,
+        } => {
+            let v = actor::serve::bench::bench(
+                &train_cfg,
+                &checkpoint,
+                requests,
+                warmup,
+                seed,
+                camera,
+            )?;
+            print_report(&v, json)?;
+        }
+        Command::Record {
+            checkpoint,
+            episodes,
+            steps,
+            seed,
+            out,
+        } => {
+            tch::set_num_threads(1);
+            let mut acting = actor::run::ActingPolicy::for_run(&train_cfg, seed, 0.0)?;
+            acting.load_file(&checkpoint).context("--checkpoint")?;
+            let mut env = GraspEnv::new(cfg, seed)?;
+            let frames = actor::record::record(&mut env, &mut acting, episodes, steps, seed, &out)?;
+            print_report(&serde_json::json!({ "frames": frames, "out": out }), false)?;
+        }
         Command::Render { seed, out } => {
             std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
             let mut env = GraspEnv::new(cfg, seed)?;
@@ -339,6 +464,15 @@ fn main() -> anyhow::Result<()> {
         }
     }
     Ok(())
+}
+
+/// `640x480` -> (640, 480).
+fn parse_size(s: &str) -> Result<(usize, usize), String> {
+    let (w, h) = s
+        .split_once('x')
+        .ok_or_else(|| format!("{s}: expected WIDTHxHEIGHT"))?;
+    let parse = |v: &str| v.parse::<usize>().map_err(|e| format!("{s}: {e}"));
+    Ok((parse(w)?, parse(h)?))
 }
 
 /// One JSON line with `--json`, indented JSON for a reader otherwise.

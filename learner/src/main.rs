@@ -1,4 +1,4 @@
-//! `learner train | pendulum | bench | plot | summary`.
+//! `learner train | pendulum | bench | plot | summary | init-policy | …`.
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -137,6 +137,17 @@ enum Command {
         #[arg(required = true)]
         runs: Vec<PathBuf>,
         #[arg(long, default_value = "plots")]
+        out: PathBuf,
+    },
+    /// A freshly initialised policy export of the config's network (torch seeded by --seed):
+    /// what `actor eval`, `actor record` and `actor serve-policy` load, before any training
+    /// (smoke tests of the serving path).
+    InitPolicy {
+        #[arg(long)]
+        config: PathBuf,
+        #[arg(long, default_value_t = 0)]
+        seed: i64,
+        #[arg(long)]
         out: PathBuf,
     },
     /// Final evaluation figures of several runs (seeds) of one config: per run, mean ± std.
@@ -286,6 +297,16 @@ fn main() -> Result<()> {
             for f in learner::plot::plot_runs(&runs, &out)? {
                 println!("{}", f.display());
             }
+        }
+        Command::InitPolicy { config, seed, out } => {
+            tch::manual_seed(seed);
+            let cfg = TrainConfig::load(&config)?;
+            let meta = nets::configured::policy_meta(&cfg)?;
+            let policy = nets::policy::Policy::new(meta.clone(), tch::Device::Cpu)?;
+            let bytes = nets::policy::export_policy(policy.var_store(), &meta)?;
+            std::fs::write(&out, bytes)
+                .map_err(|e| anyhow::anyhow!("--out {}: {e}", out.display()))?;
+            println!("{}", out.display());
         }
         Command::Summary { runs, json } => {
             let summary = learner::summary::summarize(&runs)?;

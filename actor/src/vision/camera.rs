@@ -70,12 +70,12 @@ impl Camera {
             pose,
             width,
             height,
-            fov_deg,
+            intrinsics: Intrinsics::from_fov(width, height, fov_deg),
         }
     }
 
     pub fn intrinsics(&self) -> Intrinsics {
-        Intrinsics::from_fov(self.width, self.height, self.fov_deg)
+        self.intrinsics
     }
 
     /// Position of the optical centre in the base frame.

@@ -41,14 +41,16 @@ pub struct Camera {
     pub pose: Isometry3<f32>,
     pub width: usize,
     pub height: usize,
-    pub fov_deg: f32,
+    pub intrinsics: camera::Intrinsics,
 }
 
 /// Milliseconds spent in each part of one observation.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct Timings {
     pub render_ms: f64,
+    /// Back-projection and crop (and the point sampling of a point-cloud observation).
     pub pointcloud_ms: f64,
+    pub normals_ms: f64,
     pub octree_ms: f64,
 }
 
@@ -131,11 +133,53 @@ impl VisionPipeline {
         let start = Instant::now();
         self.render(scene, camera, &mut noise);
         t.render_ms = ms_since(start);
-        let visual = match self.cfg.observation {
+        let visual = if let (ObservationKind::PointCloud, Acquisition::Surface) =
+            (self.cfg.observation, self.cfg.acquisition)
+        {
+            let start = Instant::now();
+            let pc = self.point_cloud(scene, camera, &mut noise);
+            t.pointcloud_ms = ms_since(start);
+            Visual::Points(pc)
+        } else {
+            let start = Instant::now();
+            self.crop_own_render(camera, &mut noise);
+            t.pointcloud_ms = ms_since(start);
+            self.visual_of_cloud(camera, &mut noise, &mut t)
+        };
+        (visual, t)
+    }
+
+    /// The configured visual observation of a depth image (m along the optical axis; no
+    /// return: any value outside [near, far]) and its colours, seen by `camera`: what a real
+    /// camera's frame gives (the policy server). No noise is added: the sensor has its own.
+    /// Surface sampling needs the scene's meshes: with `acquisition = "surface"` it is `None`.
+    pub fn observe_images<R: Rng>(
+        &mut self,
+        depth: &[f32],
+        color: &[[f32; 3]],
+        camera: &Camera,
+        rng: &mut R,
+    ) -> Option<(Visual, Timings)> {
+        let mut t = Timings::default();
+        if let (ObservationKind::PointCloud, Acquisition::Surface) =
+            (self.cfg.observation, self.cfg.acquisition)
+        {
+            return None;
+        }
+        let start = Instant::now();
+        self.cropped_cloud(depth, color, camera, false, rng);
+        t.pointcloud_ms = ms_since(start);
+        let visual = self.visual_of_cloud(camera, rng, &mut t);
+        Some((visual, t))
+    }
+
+    /// The configured visual observation of the cropped cloud.
+    fn visual_of_cloud<R: Rng>(&mut self, camera: &Camera, rng: &mut R, t: &mut Timings) -> Visual {
+        match self.cfg.observation {
             ObservationKind::Octree | ObservationKind::EstimatedState => {
                 let start = Instant::now();
-                self.oriented_cloud(camera, &mut noise);
-                t.pointcloud_ms = ms_since(start);
+                self.orient_normals(camera);
+                t.normals_ms = ms_since(start);
                 let start = Instant::now();
                 let tree = self.octree_of_cloud();
                 t.octree_ms = ms_since(start);
@@ -143,13 +187,12 @@ impl VisionPipeline {
             }
             ObservationKind::PointCloud => {
                 let start = Instant::now();
-                let pc = self.point_cloud(scene, camera, &mut noise);
-                t.pointcloud_ms = ms_since(start);
+                let pc = self.sampled_cloud(rng);
+                t.pointcloud_ms += ms_since(start);
                 Visual::Points(pc)
             }
             ObservationKind::None | ObservationKind::State => Visual::None,
-        };
-        (visual, t)
+        }
     }
 
     /// Rasterises the scene and adds depth noise; fills [`Self::rgb`] and [`Self::depth`].
@@ -187,7 +230,19 @@ impl VisionPipeline {
 
     /// Depth -> cropped cloud with colour noise and (for the octree) camera-facing normals.
     pub fn oriented_cloud<R: Rng>(&mut self, camera: &Camera, rng: &mut R) {
-        self.cropped_cloud(camera, rng);
+        self.crop_own_render(camera, rng);
+        self.orient_normals(camera);
+    }
+
+    /// The cropped cloud of the last render, with colour noise.
+    fn crop_own_render<R: Rng>(&mut self, camera: &Camera, rng: &mut R) {
+        let depth = std::mem::take(&mut self.depth);
+        let color = std::mem::take(&mut self.raster.color);
+        self.cropped_cloud(&depth, &color, camera, true, rng);
+        (self.depth, self.raster.color) = (depth, color);
+    }
+
+    fn orient_normals(&mut self, camera: &Camera) {
         let eye = camera.position();
         match self.cfg.normals {
             NormalMethod::Image => {
@@ -213,17 +268,18 @@ impl VisionPipeline {
         )
     }
 
-    fn cropped_cloud<R: Rng>(&mut self, camera: &Camera, rng: &mut R) {
+    fn cropped_cloud<R: Rng>(
+        &mut self,
+        depth: &[f32],
+        color: &[[f32; 3]],
+        camera: &Camera,
+        color_noise: bool,
+        rng: &mut R,
+    ) {
         let c = &self.cfg;
-        self.cloud.from_depth(
-            &self.depth,
-            &self.raster.color,
-            camera,
-            c.near,
-            c.far,
-            &self.volume,
-        );
-        if c.noise && c.color_noise_std > 0.0 {
+        self.cloud
+            .from_depth(depth, color, camera, c.near, c.far, &self.volume);
+        if color_noise && c.noise && c.color_noise_std > 0.0 {
             add_color_noise(&mut self.cloud.colors, c.color_noise_std, rng);
         }
     }
@@ -236,64 +292,65 @@ impl VisionPipeline {
         camera: &Camera,
         rng: &mut R,
     ) -> PointCloud {
+        let c = &self.cfg;
+        if c.acquisition != Acquisition::Surface {
+            self.crop_own_render(camera, rng);
+            return self.sampled_cloud(rng);
+        }
+        let (n, depth_std, color_std) = (c.points, c.depth_noise_std, c.color_noise_std);
+        let noise = c.noise;
+        sampling::surface_samples(
+            scene,
+            camera,
+            &self.raster.depth,
+            &self.volume,
+            n,
+            SURFACE_VISIBILITY_TOLERANCE,
+            rng,
+            &mut self.scratch,
+            &mut self.scratch_colors,
+        );
+        if noise && depth_std > 0.0 {
+            for p in self.scratch.iter_mut() {
+                p.iter_mut()
+                    .for_each(|v| *v += depth_std * rng.sample::<f32, _>(StandardNormal));
+            }
+        }
+        if noise && color_std > 0.0 {
+            add_color_noise(&mut self.scratch_colors, color_std, rng);
+        }
+        sampling::random_subset(self.scratch.len(), n, rng, &mut self.indices);
+        self.gather(&self.scratch, &self.scratch_colors)
+    }
+
+    /// `cfg.points` points of the cropped cloud, by random subset or farthest point sampling.
+    fn sampled_cloud<R: Rng>(&mut self, rng: &mut R) -> PointCloud {
         let n = self.cfg.points;
-        let c = self.cfg.clone();
-        let (points, colors): (&[[f32; 3]], &[[f32; 3]]) = match c.acquisition {
-            Acquisition::Surface => {
-                sampling::surface_samples(
-                    scene,
-                    camera,
-                    &self.raster.depth,
-                    &self.volume,
-                    n,
-                    SURFACE_VISIBILITY_TOLERANCE,
-                    rng,
-                    &mut self.scratch,
-                    &mut self.scratch_colors,
-                );
-                if c.noise && c.depth_noise_std > 0.0 {
-                    for p in self.scratch.iter_mut() {
-                        p.iter_mut().for_each(|v| {
-                            *v += c.depth_noise_std * rng.sample::<f32, _>(StandardNormal)
-                        });
-                    }
-                }
-                if c.noise && c.color_noise_std > 0.0 {
-                    add_color_noise(&mut self.scratch_colors, c.color_noise_std, rng);
-                }
-                sampling::random_subset(self.scratch.len(), n, rng, &mut self.indices);
-                (&self.scratch, &self.scratch_colors)
+        if self.cfg.acquisition == Acquisition::DepthRandom {
+            sampling::random_subset(self.cloud.len(), n, rng, &mut self.indices);
+            return self.gather(&self.cloud.points, &self.cloud.colors);
+        }
+        // Optional random pre-selection bounds the O(n K) cost of FPS.
+        let cap = self.cfg.fps_max_candidates;
+        if cap > 0 && self.cloud.len() > cap {
+            sampling::random_subset(self.cloud.len(), cap, rng, &mut self.indices);
+            self.scratch.clear();
+            self.scratch_colors.clear();
+            for &i in &self.indices {
+                self.scratch.push(self.cloud.points[i as usize]);
+                self.scratch_colors.push(self.cloud.colors[i as usize]);
             }
-            Acquisition::DepthRandom => {
-                self.cropped_cloud(camera, rng);
-                sampling::random_subset(self.cloud.len(), n, rng, &mut self.indices);
-                (&self.cloud.points, &self.cloud.colors)
-            }
-            Acquisition::DepthFps => {
-                self.cropped_cloud(camera, rng);
-                // Optional random pre-selection bounds the O(n K) cost of FPS.
-                let cap = c.fps_max_candidates;
-                if cap > 0 && self.cloud.len() > cap {
-                    sampling::random_subset(self.cloud.len(), cap, rng, &mut self.indices);
-                    self.scratch.clear();
-                    self.scratch_colors.clear();
-                    for &i in &self.indices {
-                        self.scratch.push(self.cloud.points[i as usize]);
-                        self.scratch_colors.push(self.cloud.colors[i as usize]);
-                    }
-                    sampling::farthest_point_sampling(&self.scratch, n, rng, &mut self.indices);
-                    (&self.scratch, &self.scratch_colors)
-                } else {
-                    sampling::farthest_point_sampling(
-                        &self.cloud.points,
-                        n,
-                        rng,
-                        &mut self.indices,
-                    );
-                    (&self.cloud.points, &self.cloud.colors)
-                }
-            }
-        };
+            sampling::farthest_point_sampling(&self.scratch, n, rng, &mut self.indices);
+            self.gather(&self.scratch, &self.scratch_colors)
+        } else {
+            sampling::farthest_point_sampling(&self.cloud.points, n, rng, &mut self.indices);
+            self.gather(&self.cloud.points, &self.cloud.colors)
+        }
+    }
+
+    /// The points (and colours) at `self.indices`; none: `cfg.points` copies of the cube centre.
+    fn gather(&self, points: &[[f32; 3]], colors: &[[f32; 3]]) -> PointCloud {
+        let (n, color) = (self.cfg.points, self.cfg.color);
         let mut pc = PointCloud {
             xyz: Vec::with_capacity(3 * n),
             rgb: Vec::new(),
@@ -301,7 +358,7 @@ impl VisionPipeline {
         if self.indices.is_empty() {
             let centre = self.volume.center();
             (0..n).for_each(|_| pc.xyz.extend_from_slice(&centre));
-            if c.color {
+            if color {
                 pc.rgb = vec![0.0; 3 * n];
             }
             return pc;
@@ -309,7 +366,7 @@ impl VisionPipeline {
         for &i in &self.indices {
             pc.xyz.extend_from_slice(&points[i as usize]);
         }
-        if c.color {
+        if color {
             pc.rgb.reserve(3 * n);
             for &i in &self.indices {
                 pc.rgb.extend_from_slice(&colors[i as usize]);

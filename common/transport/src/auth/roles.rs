@@ -1,7 +1,8 @@
 //! Roles: what each credential may call. Actors insert transitions and read weights; the
 //! evaluator reads weights and reports evaluations; the learner samples, publishes weights,
 //! updates the status and writes checkpoints; operators read stats and the status and write
-//! checkpoints. The shared token of a local run holds every role. A method missing from
+//! checkpoints; robots ask a served policy for actions. The shared token of a local run holds
+//! every role. A method missing from
 //! [`TABLE`] is denied to every credential (the standard health service never gets here: it
 //! answers everyone).
 
@@ -14,6 +15,7 @@ use Role::*;
 const REPLAY: &str = pb::replay_server::SERVICE_NAME;
 const WEIGHTS: &str = pb::weights_server::SERVICE_NAME;
 const STATUS: &str = pb::training_status_service_server::SERVICE_NAME;
+const POLICY: &str = pb::policy_server::SERVICE_NAME;
 const ALL: &[Role] = &Role::ALL;
 
 /// Every method served behind the access control, `(service, method, roles)`: server
@@ -29,6 +31,10 @@ pub const TABLE: &[(&str, &str, &[Role])] = &[
     (STATUS, "Get", &[Learner, Operator]),
     (STATUS, "Update", &[Learner]),
     (STATUS, "ReportEvaluation", &[Evaluator, Learner]),
+    // `actor serve-policy`.
+    (POLICY, "Act", &[Robot]),
+    (POLICY, "Reset", &[Robot]),
+    (POLICY, "Describe", &[Robot, Operator]),
     (
         reflection_v1::server_reflection_server::SERVICE_NAME,
         "ServerReflectionInfo",
@@ -70,6 +76,11 @@ mod tests {
         assert!(!can(format!("/{STATUS}/ReportEvaluation"), Actor));
         assert!(can(format!("/{REPLAY}/Checkpoint"), Operator));
         assert!(!can(format!("/{REPLAY}/Info"), Actor));
+        assert!(can(format!("/{POLICY}/Act"), Robot));
+        assert!(!can(format!("/{POLICY}/Act"), Actor));
+        assert!(!can(format!("/{POLICY}/Act"), Operator));
+        assert!(can(format!("/{POLICY}/Describe"), Operator));
+        assert!(!can(format!("/{REPLAY}/Insert"), Robot));
         for v in ["v1", "v1alpha"] {
             let path = format!("/grpc.reflection.{v}.ServerReflection/ServerReflectionInfo");
             assert_eq!(allowed(&path), Some(Roles::ALL), "{path}");

@@ -96,7 +96,7 @@ pub struct Refusals {
     /// A missing or wrong token.
     pub unauthenticated: AtomicU64,
     /// A method outside the credential's role, by [`Role::index`].
-    denied: [AtomicU64; 4],
+    denied: [AtomicU64; Role::ALL.len()],
     /// A method in no role's table, whatever the credential.
     pub unlisted: AtomicU64,
 }

@@ -11,6 +11,7 @@ use proto::v1 as pb;
 use types::config::auth::AuthConfig;
 use types::config::replay::ReplayConfig;
 
+use crate::auth::server::Refusals;
 use crate::auth::{Credential, ServerAuth};
 use crate::backend::ReplayBackend;
 
@@ -80,13 +81,14 @@ pub struct Counters {
     pub evaluations_dropped: AtomicU64,
 }
 
-/// The server's `grpc.health.v1` status: SERVING from the start.
-pub struct Health(tonic_health::server::HealthReporter);
+/// The server's `grpc.health.v1` status: SERVING from the start, for the server and its
+/// named service.
+pub struct Health(tonic_health::server::HealthReporter, &'static str);
 
 impl Health {
-    /// NOT_SERVING for the server and the replay service: probes see a stopping service.
+    /// NOT_SERVING for the server and its service: probes see a stopping service.
     pub async fn stopping(&self) {
-        for service in ["", HEALTH_SERVICE] {
+        for service in ["", self.1] {
             self.0
                 .set_service_status(service, tonic_health::ServingStatus::NotServing)
                 .await;
@@ -117,27 +119,19 @@ pub const HEALTH_SERVICE: &str = "lunar_grasp.v1.Replay";
 /// reflection, v1 and v1alpha (any credential). Fails on a bad certificate or key, before
 /// anything listens.
 pub async fn router(backend: Arc<dyn ReplayBackend>, security: Security) -> anyhow::Result<Served> {
-    use super::{CONNECTION_WINDOW, MAX_FRAME_BYTES, STREAM_WINDOW};
     let config = backend.config();
     let max = config.max_message_mib << 20;
     let counters = Arc::new(Counters::default());
     let weights = weights::WeightsService::new(config.max_version_gap, counters.clone());
     let status_service = status::StatusService::new(config.max_evaluations, counters.clone());
-    if security.credentials.is_empty() {
-        tracing::info!("no auth token configured: every client is accepted (loopback only)");
-    }
-    let files: Vec<_> = security
-        .credentials
-        .iter()
-        .filter_map(|c| Some((c.name(), c.file.clone()?)))
-        .collect();
-    let auth = ServerAuth::new(security.credentials, backend.auth_refusals());
-    if !files.is_empty() {
-        let watched = backend.clone();
-        crate::auth::rotation::watch(auth.clone(), files, security.rotation_overlap, move || {
-            watched.is_shutdown()
-        })?;
-    }
+    let watched = backend.clone();
+    let (router, health) = base_router(
+        security,
+        backend.auth_refusals(),
+        HEALTH_SERVICE,
+        move || watched.is_shutdown(),
+    )
+    .await?;
     // What clients send the Replay service are insert requests (and small ones): a larger
     // message ends its stream before it is buffered (OUT_OF_RANGE, counted).
     let replay = pb::replay_server::ReplayServer::new(replay::ReplayService {
@@ -153,6 +147,42 @@ pub async fn router(backend: Arc<dyn ReplayBackend>, security: Security) -> anyh
     let training = status_service.status();
     let status =
         pb::training_status_service_server::TrainingStatusServiceServer::new(status_service);
+    let router = router
+        .add_service(replay)
+        .add_service(weights)
+        .add_service(status);
+    Ok(Served {
+        router,
+        health,
+        training,
+        counters,
+    })
+}
+
+/// A server with this project's HTTP/2 settings, TLS when configured and the access control
+/// ([`ServerAuth`], token files watched for rotation until `stopped`), serving the standard
+/// health service (`grpc.health.v1`, open: Kubernetes' gRPC probes send no token; SERVING for
+/// the server "" and `health_service`) and server reflection, v1 and v1alpha (any credential):
+/// the services of a process are added to it. Fails on a bad certificate or key.
+pub async fn base_router(
+    security: Security,
+    refusals: Arc<Refusals>,
+    health_service: &'static str,
+    stopped: impl Fn() -> bool + Send + 'static,
+) -> anyhow::Result<(Router, Health)> {
+    use super::{CONNECTION_WINDOW, MAX_FRAME_BYTES, STREAM_WINDOW};
+    if security.credentials.is_empty() {
+        tracing::info!("no auth token configured: every client is accepted (loopback only)");
+    }
+    let files: Vec<_> = security
+        .credentials
+        .iter()
+        .filter_map(|c| Some((c.name(), c.file.clone()?)))
+        .collect();
+    let auth = ServerAuth::new(security.credentials, refusals);
+    if !files.is_empty() {
+        crate::auth::rotation::watch(auth.clone(), files, security.rotation_overlap, stopped)?;
+    }
     let builder = tonic::transport::Server::builder()
         .initial_stream_window_size(STREAM_WINDOW)
         .initial_connection_window_size(CONNECTION_WINDOW)
@@ -168,9 +198,9 @@ pub async fn router(backend: Arc<dyn ReplayBackend>, security: Security) -> anyh
         None => builder,
     }
     .layer(auth);
-    let (health, health_service) = tonic_health::server::health_reporter();
+    let (health, health_reporter) = tonic_health::server::health_reporter();
     health
-        .set_service_status(HEALTH_SERVICE, tonic_health::ServingStatus::Serving)
+        .set_service_status(health_service, tonic_health::ServingStatus::Serving)
         .await;
     // Both versions: grpcurl asks v1, Python's grpcio-reflection v1alpha.
     let reflection = || {
@@ -179,18 +209,10 @@ pub async fn router(backend: Arc<dyn ReplayBackend>, security: Security) -> anyh
             .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
     };
     let router = builder
-        .add_service(health_service)
+        .add_service(health_reporter)
         .add_service(reflection().build_v1()?)
-        .add_service(reflection().build_v1alpha()?)
-        .add_service(replay)
-        .add_service(weights)
-        .add_service(status);
-    Ok(Served {
-        router,
-        health: Health(health),
-        training,
-        counters,
-    })
+        .add_service(reflection().build_v1alpha()?);
+    Ok((router, Health(health, health_service)))
 }
 
 /// Runs `server` on `listener` until `shutdown` resolves.

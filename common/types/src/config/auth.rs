@@ -80,10 +80,18 @@ pub enum Role {
     Evaluator,
     Learner,
     Operator,
+    /// A robot controller asking a served policy for actions (`actor serve-policy`).
+    Robot,
 }
 
 impl Role {
-    pub const ALL: [Role; 4] = [Role::Actor, Role::Evaluator, Role::Learner, Role::Operator];
+    pub const ALL: [Role; 5] = [
+        Role::Actor,
+        Role::Evaluator,
+        Role::Learner,
+        Role::Operator,
+        Role::Robot,
+    ];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -91,6 +99,7 @@ impl Role {
             Role::Evaluator => "evaluator",
             Role::Learner => "learner",
             Role::Operator => "operator",
+            Role::Robot => "robot",
         }
     }
 
@@ -115,7 +124,7 @@ impl Role {
 pub struct Roles(u8);
 
 impl Roles {
-    pub const ALL: Roles = Roles(0b1111);
+    pub const ALL: Roles = Roles(0b11111);
 
     pub const fn of(roles: &[Role]) -> Roles {
         let mut bits = 0;
@@ -159,6 +168,7 @@ pub struct RoleTokens {
     pub evaluator: Option<PathBuf>,
     pub learner: Option<PathBuf>,
     pub operator: Option<PathBuf>,
+    pub robot: Option<PathBuf>,
 }
 
 impl RoleTokens {
@@ -168,6 +178,7 @@ impl RoleTokens {
             Role::Evaluator => self.evaluator.as_ref(),
             Role::Learner => self.learner.as_ref(),
             Role::Operator => self.operator.as_ref(),
+            Role::Robot => self.robot.as_ref(),
         }
     }
 
