@@ -93,6 +93,14 @@ impl Connection {
     }
 }
 
+/// The export file of `path`: itself, or a learner checkpoint directory's `policy.safetensors`.
+pub fn export_file(path: &std::path::Path) -> std::path::PathBuf {
+    match path.is_dir() {
+        true => path.join("policy.safetensors"),
+        false => path.to_path_buf(),
+    }
+}
+
 /// The policy currently acting, with its version (0 before the first weights).
 pub struct ActingPolicy {
     policy: Option<Policy>,
@@ -145,15 +153,15 @@ impl ActingPolicy {
 
     /// Loads a policy export file, or the export of a learner checkpoint directory.
     pub fn load_file(&mut self, path: &std::path::Path) -> Result<()> {
-        let file = match path.is_dir() {
-            true => path.join("policy.safetensors"),
-            false => path.to_path_buf(),
-        };
+        let file = export_file(path);
         let bytes = std::fs::read(&file).with_context(|| format!("reading {}", file.display()))?;
-        self.policy = Some(
-            self.build(&bytes)
-                .with_context(|| file.display().to_string())?,
-        );
+        self.load_export(&bytes)
+            .with_context(|| file.display().to_string())
+    }
+
+    /// Loads the policy export `bytes` (checked against the config's network).
+    pub fn load_export(&mut self, bytes: &[u8]) -> Result<()> {
+        self.policy = Some(self.build(bytes)?);
         Ok(())
     }
 

@@ -12,6 +12,7 @@ use serde_json::json;
 use transport::grpc::server::Security;
 use types::config::env::EvalProtocol;
 use types::config::train::TrainConfig;
+use types::stats::{mean, percentile};
 
 use super::engine::{PolicyEngine, SessionLimits};
 use crate::env::{clip_action, GraspEnv};
@@ -83,8 +84,8 @@ pub fn bench(
         let _ = stop_tx.send(());
         server.await??;
         let stage = |f: fn(&pb::StageTimings) -> f64| {
-            let mut v: Vec<f64> = stages.iter().map(f).collect();
-            json!({ "p50": percentile(&mut v, 0.50), "p99": percentile(&mut v, 0.99), "mean": mean(&v) })
+            let v: Vec<f64> = stages.iter().map(f).collect();
+            json!({ "p50": percentile(&v, 50.0), "p99": percentile(&v, 99.0), "mean": mean(&v) })
         };
         Ok(json!({
             "observation": format!("{:?}", cfg.env.vision.observation).to_lowercase(),
@@ -93,11 +94,11 @@ pub fn bench(
             "distinct_frames": frames.len(),
             "request_bytes": bytes,
             "round_trip_ms": {
-                "p50": percentile(&mut round_trip, 0.50),
-                "p99": percentile(&mut round_trip, 0.99),
+                "p50": percentile(&round_trip, 50.0),
+                "p99": percentile(&round_trip, 99.0),
                 "mean": mean(&round_trip),
             },
-            "server_ms": { "p50": percentile(&mut server_ms, 0.50), "p99": percentile(&mut server_ms, 0.99) },
+            "server_ms": { "p50": percentile(&server_ms, 50.0), "p99": percentile(&server_ms, 99.0) },
             "stages_ms": {
                 "decode": stage(|t| t.decode_ms),
                 "resample": stage(|t| t.resample_ms),
@@ -143,16 +144,4 @@ fn render_requests(
         }
     }
     Ok(out)
-}
-
-fn percentile(v: &mut [f64], q: f64) -> f64 {
-    if v.is_empty() {
-        return 0.0;
-    }
-    v.sort_by(f64::total_cmp);
-    v[((v.len() - 1) as f64 * q).round() as usize]
-}
-
-fn mean(v: &[f64]) -> f64 {
-    v.iter().sum::<f64>() / v.len().max(1) as f64
 }

@@ -22,7 +22,7 @@ use crate::env::{
     clip_action, gripper_closes, perceive, proprioception, tcp_goal, HIDDEN_PRIVILEGED_STATE,
 };
 use crate::robot::kinematics::ArmKinematics;
-use crate::run::ActingPolicy;
+use crate::run::{export_file, ActingPolicy};
 use crate::vision::{Camera, VisionPipeline};
 
 /// Limits of the sessions the server keeps.
@@ -118,15 +118,16 @@ impl PolicyEngine {
             }
             _ => None,
         };
+        let file = export_file(checkpoint);
+        let bytes = std::fs::read(&file)
+            .with_context(|| format!("--checkpoint: reading {}", file.display()))?;
         let mut policy = ActingPolicy::for_run(cfg, 0, 0.0)?;
-        policy.load_file(checkpoint).context(
-            "--checkpoint (serve a run's policy with its own config: runs/ID/config.toml)",
-        )?;
-        let file = match checkpoint.is_dir() {
-            true => checkpoint.join("policy.safetensors"),
-            false => checkpoint.to_path_buf(),
-        };
-        let bytes = std::fs::read(&file).with_context(|| format!("reading {}", file.display()))?;
+        policy.load_export(&bytes).with_context(|| {
+            format!(
+                "--checkpoint {} (serve a run's policy with its own config: runs/ID/config.toml)",
+                file.display()
+            )
+        })?;
         let digest = Sha256::digest(&bytes)
             .iter()
             .take(8)

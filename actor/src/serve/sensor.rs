@@ -47,7 +47,7 @@ pub struct SensorFrame {
 /// Decodes `req` (all but the session); `needs_color`: the policy reads colour.
 pub fn decode(req: &pb::ActRequest, needs_color: bool) -> Result<SensorFrame, BadField> {
     let d = req.depth.as_ref().ok_or_else(|| bad("depth", "missing"))?;
-    let (width, height) = image_size("depth", d.width, d.height)?;
+    let (width, height) = image_size(d.width, d.height)?;
     let pixels = width * height;
     let depth = match &d.data {
         Some(pb::depth_image::Data::U16Mm(b)) => {
@@ -133,16 +133,12 @@ pub fn decode(req: &pb::ActRequest, needs_color: bool) -> Result<SensorFrame, Ba
     })
 }
 
-fn image_size(what: &'static str, width: u32, height: u32) -> Result<(usize, usize), BadField> {
+/// The depth image's size (the colour image must have the same).
+fn image_size(width: u32, height: u32) -> Result<(usize, usize), BadField> {
     let (w, h) = (width as usize, height as usize);
     if w == 0 || h == 0 || w * h > MAX_PIXELS {
-        let field = if what == "depth" {
-            "depth.width"
-        } else {
-            "color.width"
-        };
         return Err(bad(
-            field,
+            "depth.width",
             format!("{w} x {h} pixels (must be 1 to {MAX_PIXELS} pixels)"),
         ));
     }
