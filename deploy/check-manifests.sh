@@ -40,7 +40,7 @@ if command -v kubectl >/dev/null; then
 fi
 
 if command -v shellcheck >/dev/null; then
-  shellcheck deploy/*.sh scripts/stack.sh .ci/run
+  shellcheck deploy/*.sh scripts/stack.sh scripts/learning_gate.sh scripts/scaling.sh .ci/run
   log "shellcheck: ok"
 else
   log "shellcheck not installed: scripts not linted"

@@ -224,6 +224,7 @@ fn run_all(runs: &[PlannedRun], parallel: usize, opts: &ExperimentOptions) -> Re
                     device: opts.device.clone(),
                     quiet: true,
                     summary: false,
+                    build_perception: false,
                 };
                 let started = Instant::now();
                 match launch::train(r.cfg.clone(), &launch) {

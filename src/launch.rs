@@ -28,6 +28,8 @@ pub struct LaunchOptions {
     pub quiet: bool,
     /// Print the end-of-run summary (`lunar-grasp experiment` prints its own table instead).
     pub summary: bool,
+    /// Build the perception network first (`--build-perception`, [`crate::perception_build`]).
+    pub build_perception: bool,
 }
 
 /// The `actor`, `learner` and `replay` binaries next to this one.
@@ -213,6 +215,32 @@ fn specs(
     Ok(out)
 }
 
+/// Fails when a weight file the config names is missing, naming the field: before any
+/// process starts, rather than as an actor that exits at start again and again.
+fn check_weight_files(cfg: &TrainConfig, built_perception: bool) -> Result<()> {
+    let files = [
+        ("extractor.pretrained", &cfg.extractor.pretrained),
+        ("env.vision.perception", &cfg.env.vision.perception),
+        ("learner.teacher", &cfg.learner.teacher),
+        ("learner.init_policy", &cfg.learner.init_policy),
+    ];
+    for (field, file) in files {
+        if built_perception && field == "env.vision.perception" {
+            continue;
+        }
+        if let Some(file) = file.as_ref().filter(|f| !f.is_file()) {
+            let hint = match field {
+                "env.vision.perception" => {
+                    " (`lunar-grasp train --build-perception` builds one; docs/operations.md)"
+                }
+                _ => "",
+            };
+            bail!("{field} = {}: no such file{hint}", file.display());
+        }
+    }
+    Ok(())
+}
+
 /// How a run ended.
 pub struct RunEnd {
     /// The status to exit with when a signal stopped the run (130 after Ctrl-C).
@@ -244,7 +272,36 @@ pub fn train(mut cfg: TrainConfig, opts: &LaunchOptions) -> Result<RunEnd> {
             checkpoints.display()
         );
     }
+    let built = run_dir
+        .join("perception")
+        .join(crate::perception_build::PERCEPTION_FILE);
+    let canonical = |p: &Path| std::fs::canonicalize(p).ok();
+    let names_built = cfg.env.vision.perception.as_deref().and_then(canonical) == canonical(&built);
+    if opts.resume && !opts.build_perception && built.exists() && !names_built {
+        bail!(
+            "run `{}` trained on the perception network it built ({}): resume it with --build-perception (its finished stages are kept) or with --config {}",
+            cfg.run.run_id,
+            built.display(),
+            run_dir.join("config.toml").display()
+        );
+    }
+    // The perception file of a build is checked once it is built.
+    check_weight_files(&cfg, opts.build_perception)?;
     std::fs::create_dir_all(&run_dir)?;
+    let interrupt = Interrupt::global()?;
+    if opts.build_perception {
+        let built =
+            crate::perception_build::build(&cfg, &run_dir, sibling, &interrupt, opts.quiet)?;
+        match built {
+            Some(file) => cfg.env.vision.perception = Some(file),
+            None => {
+                return Ok(RunEnd {
+                    exit_code: interrupt.exit_code(),
+                    killed: vec![],
+                })
+            }
+        }
+    }
     let cfg_file = run_dir.join("config.toml");
     std::fs::write(&cfg_file, toml::to_string(&cfg)?).context("writing the run's config")?;
     // Before the endpoint file: whoever sees the new endpoint finds the new tokens too.
@@ -255,7 +312,6 @@ pub fn train(mut cfg: TrainConfig, opts: &LaunchOptions) -> Result<RunEnd> {
         run_dir.join("endpoint"),
         format!("http://127.0.0.1:{port}\n"),
     )?;
-    let interrupt = Interrupt::global()?;
     let mut sup = Supervisor::new(&run_dir.join("logs"))?;
     for spec in specs(&cfg_file, &cfg, opts, port, &credentials)? {
         sup.start(spec)?;

@@ -4,6 +4,7 @@
 mod experiment;
 mod interrupt;
 mod launch;
+mod perception_build;
 mod run_summary;
 mod status;
 mod supervisor;
@@ -60,6 +61,13 @@ enum Command {
         /// No progress bar.
         #[arg(long)]
         quiet: bool,
+        /// Build the perception network of an `estimated_state` config from scratch first
+        /// (datasets, pre-training, the aggregation round; `[perception_build]`) into
+        /// runs/<id>/perception/, then train the policy on it instead of the config's
+        /// `env.vision.perception` file. Finished stages are kept: the same command continues
+        /// an interrupted build.
+        #[arg(long)]
+        build_perception: bool,
     },
     #[cfg(feature = "experiment")]
     /// Every config × seed as a local run (a few at a time; a second call resumes), then a
@@ -156,6 +164,7 @@ fn main() -> Result<()> {
             transport,
             device,
             quiet,
+            build_perception,
         } => {
             let cfg = match config {
                 Some(p) => TrainConfig::load(&p)?,
@@ -170,6 +179,7 @@ fn main() -> Result<()> {
                 device,
                 quiet,
                 summary: true,
+                build_perception,
             };
             let end = launch::train(cfg, &opts)?;
             if let Some(code) = end.exit_code {

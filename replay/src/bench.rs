@@ -1,5 +1,6 @@
 //! `replay bench`: end-to-end throughput through the real clients and servers, with actor
-//! threads inserting synthetic octree transitions and one learner thread sampling batches.
+//! threads inserting synthetic transitions (octree, point-cloud or flat state frames) and one
+//! learner thread sampling batches.
 //! `replay memory`: resident memory of a full table, and checkpoint write/restore times.
 
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -15,7 +16,7 @@ use transport::{BatchSource, TransitionSink};
 use types::config::replay::{ReplayConfig, TransportKind};
 use types::obs::Transition;
 use types::stats::percentile;
-use types::synthetic::SyntheticActor;
+use types::synthetic::{FrameKind, SyntheticActor};
 use types::wire::{encode_transition, TransitionEncoder};
 
 use crate::procfs::rss_mb;
@@ -25,7 +26,7 @@ pub struct BenchArgs {
     pub transport: TransportKind,
     pub actors: usize,
     pub seconds: f64,
-    pub leaves: usize,
+    pub frames: FrameKind,
     pub episode_len: u32,
     pub batch_size: usize,
     pub port: u16,
@@ -44,6 +45,9 @@ pub struct BenchReport {
     pub transport: String,
     pub actors: usize,
     pub seconds: f64,
+    /// What each frame carries, e.g. `octree, 300 leaves`.
+    pub frame: String,
+    /// Octree frames: occupied leaves per frame (0 for the other kinds).
     pub leaves_per_frame: usize,
     /// Encoded size of one transition with all its frames (obs stack + next frame).
     pub transition_bytes_full: usize,
@@ -70,8 +74,8 @@ pub struct BenchReport {
 }
 
 /// A pool of one actor's transitions, replayed with fresh episode ids (cheap `Arc` clones).
-fn pool(actor: u32, leaves: usize, episode_len: u32) -> Vec<Transition> {
-    let mut a = SyntheticActor::new(actor, 11, leaves, episode_len);
+fn pool(actor: u32, frames: FrameKind, episode_len: u32) -> Vec<Transition> {
+    let mut a = SyntheticActor::with_frames(actor, 11, frames, episode_len);
     (0..2 * episode_len).map(|_| a.next_transition()).collect()
 }
 
@@ -95,7 +99,7 @@ pub fn run(args: &BenchArgs) -> Result<BenchReport> {
     let shm_opts = ShmOptions::new(&run_id, config.max_actors, secret);
     let stop = Arc::new(AtomicBool::new(false));
     let ep_len = args.episode_len;
-    let sample_full = pool(0, args.leaves, ep_len);
+    let sample_full = pool(0, args.frames, ep_len);
     let transition_bytes_full = encode_transition(&sample_full[1], false).encoded_len();
     let mut enc = TransitionEncoder::new();
     let wire_total: usize = sample_full
@@ -106,16 +110,16 @@ pub fn run(args: &BenchArgs) -> Result<BenchReport> {
 
     let mut actors = Vec::new();
     for a in 0..args.actors {
-        let (stop, transport, endpoint, opts, leaves, rate) = (
+        let (stop, transport, endpoint, opts, frames, rate) = (
             stop.clone(),
             args.transport,
             config.endpoint.clone(),
             shm_opts.clone(),
-            args.leaves,
+            args.frames,
             args.actor_rate,
         );
         actors.push(std::thread::spawn(move || -> Result<u64> {
-            let transitions = pool(a as u32, leaves, ep_len);
+            let transitions = pool(a as u32, frames, ep_len);
             let mut sink: Box<dyn TransitionSink> = match transport {
                 TransportKind::Grpc => Box::new(GrpcTransitionSink::connect(&endpoint)?),
                 _ => Box::new(ShmTransitionSink::connect(&opts, a as u32)?),
@@ -222,7 +226,11 @@ pub fn run(args: &BenchArgs) -> Result<BenchReport> {
         transport: format!("{:?}", args.transport).to_lowercase(),
         actors: args.actors,
         seconds: elapsed,
-        leaves_per_frame: args.leaves,
+        frame: describe(args.frames),
+        leaves_per_frame: match args.frames {
+            FrameKind::Octree { leaves } => leaves,
+            _ => 0,
+        },
         transition_bytes_full,
         transition_bytes_wire,
         inserts_per_sec: inserted as f64 / elapsed,
@@ -239,6 +247,38 @@ pub fn run(args: &BenchArgs) -> Result<BenchReport> {
         rejected_by_reason: end.rejected_by_reason,
         rss_mb: rss,
     })
+}
+
+/// `--frame` of `replay bench` and `replay soak`: what a synthetic transition's frames carry.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum FrameChoice {
+    /// An octree of `--leaves` occupied leaves.
+    Octree,
+    /// A coloured point cloud of `--points` points.
+    Points,
+    /// Flat state: `vision_fast`'s 18 values (proprioception, the perception's estimate, the
+    /// privileged state).
+    State,
+}
+
+impl FrameChoice {
+    pub fn kind(self, leaves: usize, points: usize) -> FrameKind {
+        match self {
+            Self::Octree => FrameKind::Octree { leaves },
+            Self::Points => FrameKind::Points { points },
+            Self::State => FrameKind::ESTIMATED_STATE,
+        }
+    }
+}
+
+/// `octree, 300 leaves`, `point cloud, 1024 points`, `flat, 18 values`.
+pub fn describe(frames: FrameKind) -> String {
+    match frames {
+        FrameKind::Octree { leaves } => format!("octree, {leaves} leaves"),
+        FrameKind::Points { points } => format!("point cloud, {points} points (xyz + rgb)"),
+        FrameKind::Flat { extra } => format!("flat, {} values", types::obs::PROPRIO_DIM + extra),
+    }
 }
 
 #[derive(Debug, Serialize)]

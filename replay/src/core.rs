@@ -129,7 +129,8 @@ impl Inner {
         if h.policy_version != types::obs::DEMO_POLICY_VERSION {
             a.last_policy_version = h.policy_version;
         }
-        if a.host.is_empty() && !host.is_empty() {
+        // The latest address: an actor rescheduled onto another node shows where it runs now.
+        if !host.is_empty() && a.host != host {
             a.host = host.to_string();
         }
         if h.step == 0 {

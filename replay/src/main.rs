@@ -4,6 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand, ValueEnum};
+use replay::bench::FrameChoice;
 use types::config::replay::TransportKind;
 
 #[derive(Parser)]
@@ -103,9 +104,17 @@ enum Command {
         actors: usize,
         #[arg(long, default_value_t = 3.0)]
         seconds: f64,
+        /// What each frame carries: an octree (`--leaves`), a coloured point cloud
+        /// (`--points`), or flat state (`vision_fast`'s 18 values: proprioception, the
+        /// perception's estimate, the privileged state).
+        #[arg(long, value_enum, default_value = "octree")]
+        frame: FrameChoice,
         /// Occupied octree leaves per frame (~300 for the default observation).
         #[arg(long, default_value_t = 300)]
         leaves: usize,
+        /// Points per point-cloud frame (`env.vision.points`).
+        #[arg(long, default_value_t = 1024)]
+        points: usize,
         #[arg(long, default_value_t = 100)]
         episode_len: u32,
         #[arg(long, default_value_t = 64)]
@@ -228,7 +237,9 @@ fn main() -> Result<()> {
             transport,
             actors,
             seconds,
+            frame,
             leaves,
+            points,
             episode_len,
             batch_size,
             port,
@@ -242,7 +253,7 @@ fn main() -> Result<()> {
                 transport: transport.into(),
                 actors,
                 seconds,
-                leaves,
+                frames: frame.kind(leaves, points),
                 episode_len,
                 batch_size,
                 port,

@@ -1,12 +1,16 @@
-//! Seeded synthetic episodes with realistic octree frames, for benchmarks and tests of the
-//! transports and the replay service (no simulator needed).
+//! Seeded synthetic episodes with realistic frames (octrees, point clouds or flat state
+//! vectors), for benchmarks and tests of the transports and the replay service (no simulator
+//! needed).
 
 use std::sync::Arc;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::obs::{Frame, Observation, Stages, Transition, Visual, ACTION_DIM, PROPRIO_DIM, STACK};
+use crate::obs::{
+    Frame, Observation, PointCloud, Stages, Transition, Visual, ACTION_DIM, OBJECT_STATE_DIM,
+    PROPRIO_DIM, STACK,
+};
 use crate::octree::{Octree, CHANNELS, RESOLUTION};
 
 /// A random octree frame with `leaves` occupied leaves (distinct sorted keys).
@@ -35,12 +39,52 @@ pub fn octree_frame(rng: &mut impl Rng, leaves: usize) -> Frame {
     }
 }
 
+/// What a synthetic frame carries: the observation kinds the presets send.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum FrameKind {
+    /// An octree with this many occupied leaves (about 300 for the default camera).
+    Octree { leaves: usize },
+    /// A coloured point cloud (xyz and rgb) of this many points (`env.vision.points`).
+    Points { points: usize },
+    /// No visual input: proprioception and this many more values (the object state of
+    /// `state`; the estimate and the privileged state of `estimated_state`).
+    Flat { extra: usize },
+}
+
+impl FrameKind {
+    /// `vision_fast`'s frame: proprioception, the perception estimate and the privileged state.
+    pub const ESTIMATED_STATE: Self = Self::Flat {
+        extra: 2 * OBJECT_STATE_DIM,
+    };
+}
+
+/// A random frame of `kind`.
+pub fn frame(rng: &mut impl Rng, kind: FrameKind) -> Frame {
+    fn uniform(rng: &mut impl Rng, n: usize) -> Vec<f32> {
+        (0..n).map(|_| rng.random_range(-1.0..1.0)).collect()
+    }
+    match kind {
+        FrameKind::Octree { leaves } => octree_frame(rng, leaves),
+        FrameKind::Points { points } => Frame {
+            visual: Visual::Points(PointCloud {
+                xyz: uniform(rng, 3 * points),
+                rgb: uniform(rng, 3 * points),
+            }),
+            vector: uniform(rng, PROPRIO_DIM),
+        },
+        FrameKind::Flat { extra } => Frame {
+            visual: Visual::None,
+            vector: uniform(rng, PROPRIO_DIM + extra),
+        },
+    }
+}
+
 /// Generates the transitions of successive episodes of one actor, sharing frames the way
 /// the environment does (`next_obs` of step t is `obs` of step t + 1).
 pub struct SyntheticActor {
     rng: ChaCha8Rng,
     pub actor_id: u32,
-    pub leaves: usize,
+    pub frames: FrameKind,
     pub episode_len: u32,
     episode: u64,
     step: u32,
@@ -48,13 +92,18 @@ pub struct SyntheticActor {
 }
 
 impl SyntheticActor {
+    /// An actor sending octree frames of `leaves` occupied leaves.
     pub fn new(actor_id: u32, seed: u64, leaves: usize, episode_len: u32) -> Self {
+        Self::with_frames(actor_id, seed, FrameKind::Octree { leaves }, episode_len)
+    }
+
+    pub fn with_frames(actor_id: u32, seed: u64, frames: FrameKind, episode_len: u32) -> Self {
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ ((actor_id as u64) << 32));
-        let first = Arc::new(octree_frame(&mut rng, leaves));
+        let first = Arc::new(frame(&mut rng, frames));
         Self {
             rng,
             actor_id,
-            leaves,
+            frames,
             episode_len: episode_len.max(1),
             episode: 0,
             step: 0,
@@ -64,7 +113,7 @@ impl SyntheticActor {
 
     /// The next transition; starts a new episode after `episode_len` steps.
     pub fn next_transition(&mut self) -> Transition {
-        let newest = Arc::new(octree_frame(&mut self.rng, self.leaves));
+        let newest = Arc::new(frame(&mut self.rng, self.frames));
         let next_obs = self.obs.push(newest);
         let truncated = self.step + 1 == self.episode_len;
         let action =
@@ -85,7 +134,7 @@ impl SyntheticActor {
         if truncated {
             self.episode += 1;
             self.step = 0;
-            let first = Arc::new(octree_frame(&mut self.rng, self.leaves));
+            let first = Arc::new(frame(&mut self.rng, self.frames));
             self.obs = Observation::after_reset(first, STACK);
         } else {
             self.step += 1;
@@ -123,6 +172,22 @@ pub fn export_stamp(bytes: &[u8]) -> Option<u64> {
 
 #[cfg(test)]
 mod tests {
+    use super::*;
+
+    #[test]
+    fn each_frame_kind_has_its_shape() {
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let f = frame(&mut rng, FrameKind::Points { points: 7 });
+        match &f.visual {
+            Visual::Points(p) => assert_eq!((p.xyz.len(), p.rgb.len()), (21, 21)),
+            v => panic!("{v:?}"),
+        }
+        let f = frame(&mut rng, FrameKind::ESTIMATED_STATE);
+        assert_eq!((&f.visual, f.vector.len()), (&Visual::None, 18));
+        let mut a = SyntheticActor::with_frames(0, 1, FrameKind::Flat { extra: 4 }, 3);
+        assert_eq!(a.next_transition().obs.newest().vector.len(), 14);
+    }
+
     #[test]
     fn synthetic_exports_are_policy_exports_with_their_stamp() {
         let bytes = super::policy_export(1000, 42);

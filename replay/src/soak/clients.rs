@@ -14,7 +14,7 @@ use transport::grpc::{
 };
 use transport::{BatchSource, TransitionSink, WeightsPublisher, WeightsSubscriber};
 use types::policy_export::PolicyWeights;
-use types::synthetic::SyntheticActor;
+use types::synthetic::{FrameKind, SyntheticActor};
 
 /// What every client needs to connect and what it sends.
 #[derive(Clone, Debug)]
@@ -22,7 +22,7 @@ pub struct ClientConfig {
     pub endpoint: String,
     /// Transitions per second per actor.
     pub rate: f64,
-    pub leaves: usize,
+    pub frames: FrameKind,
     pub episode_len: u32,
     pub batch_size: usize,
     /// Simulated gradient-step time per batch.
@@ -140,7 +140,7 @@ pub fn spawn_actor(
             let me = &shared.actors[id as usize];
             let stop = &shared.stop_actors;
             let period = Duration::from_secs_f64(1.0 / c.rate);
-            let mut synthetic = SyntheticActor::new(id, 29, c.leaves, c.episode_len);
+            let mut synthetic = SyntheticActor::with_frames(id, 29, c.frames, c.episode_len);
             let mut next = Instant::now() + period.mul_f64(id as f64 / n as f64);
             while !stop.load(Ordering::Relaxed) {
                 let connected = GrpcTransitionSink::connect(&c.endpoint)

@@ -41,8 +41,15 @@ pub struct SoakArgs {
     /// Transitions per second per actor.
     #[arg(long, default_value_t = 20.0)]
     pub rate: f64,
+    /// What each frame carries (as `replay bench --frame`).
+    #[arg(long, value_enum, default_value = "octree")]
+    pub frame: crate::bench::FrameChoice,
+    /// Occupied octree leaves per frame.
     #[arg(long, default_value_t = 300)]
     pub leaves: usize,
+    /// Points per point-cloud frame.
+    #[arg(long, default_value_t = 1024)]
+    pub points: usize,
     #[arg(long, default_value_t = 100)]
     pub episode_len: u32,
     #[arg(long, default_value_t = 64)]
@@ -185,7 +192,7 @@ pub fn run(args: &SoakArgs) -> Result<SoakReport> {
     let config = Arc::new(ClientConfig {
         endpoint: svc.endpoint.clone(),
         rate: args.rate,
-        leaves: args.leaves,
+        frames: args.frame.kind(args.leaves, args.points),
         episode_len: args.episode_len,
         batch_size: args.batch_size,
         learner_step: Duration::from_secs_f64(args.learner_step_ms / 1e3),

@@ -90,6 +90,7 @@ pub mod auth;
 pub mod env;
 pub mod extractor;
 pub mod learner;
+pub mod perception_build;
 pub mod replay;
 pub mod train;
 pub mod vision;

@@ -1,5 +1,5 @@
 //! One file configures a whole training run: every process reads the same TOML and takes its
-//! sections (`[run]`, `[env.*]`, `[learner]`, `[extractor]`, `[replay]`).
+//! sections (`[run]`, `[env.*]`, `[learner]`, `[extractor]`, `[replay]`, `[perception_build]`).
 //!
 //! The replay table's parameters follow from `[learner]` (one source of truth): capacity =
 //! `buffer_size`, sampling starts at `learning_starts`, and the samples-per-insert ratio is
@@ -10,6 +10,7 @@ use serde::{Deserialize, Serialize};
 use super::env::{EnvConfig, EvalProtocol};
 use super::extractor::{ExtractorConfig, ExtractorKind};
 use super::learner::{LearnerConfig, TrainFreqUnit};
+use super::perception_build::PerceptionBuildConfig;
 use super::replay::ReplayConfig;
 use super::vision::ObservationKind;
 use super::{check_range, join, ConfigError, Validate};
@@ -157,6 +158,8 @@ pub struct TrainConfig {
     pub learner: LearnerConfig,
     pub extractor: ExtractorConfig,
     pub replay: ReplayConfig,
+    /// How `lunar-grasp train --build-perception` builds the perception network.
+    pub perception_build: PerceptionBuildConfig,
 }
 
 impl TrainConfig {
@@ -261,6 +264,8 @@ impl Validate for TrainConfig {
         self.learner.validate(&join(prefix, "learner"))?;
         self.extractor.validate(&join(prefix, "extractor"))?;
         self.replay.validate(&join(prefix, "replay"))?;
+        self.perception_build
+            .validate(&join(prefix, "perception_build"))?;
         let wants = match self.env.vision.observation {
             ObservationKind::Octree => "octree",
             ObservationKind::PointCloud => "pointnet1, pointnet2 or dp3",
