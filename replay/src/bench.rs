@@ -226,7 +226,7 @@ pub fn run(args: &BenchArgs) -> Result<BenchReport> {
         transport: format!("{:?}", args.transport).to_lowercase(),
         actors: args.actors,
         seconds: elapsed,
-        frame: describe(args.frames),
+        frame: args.frames.to_string(),
         leaves_per_frame: match args.frames {
             FrameKind::Octree { leaves } => leaves,
             _ => 0,
@@ -269,15 +269,6 @@ impl FrameChoice {
             Self::Points => FrameKind::Points { points },
             Self::State => FrameKind::ESTIMATED_STATE,
         }
-    }
-}
-
-/// `octree, 300 leaves`, `point cloud, 1024 points`, `flat, 18 values`.
-pub fn describe(frames: FrameKind) -> String {
-    match frames {
-        FrameKind::Octree { leaves } => format!("octree, {leaves} leaves"),
-        FrameKind::Points { points } => format!("point cloud, {points} points (xyz + rgb)"),
-        FrameKind::Flat { extra } => format!("flat, {} values", types::obs::PROPRIO_DIM + extra),
     }
 }
 

@@ -58,6 +58,17 @@ impl FrameKind {
     };
 }
 
+/// `octree, 300 leaves`, `point cloud, 1024 points (xyz + rgb)`, `flat, 18 values`.
+impl std::fmt::Display for FrameKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Octree { leaves } => write!(f, "octree, {leaves} leaves"),
+            Self::Points { points } => write!(f, "point cloud, {points} points (xyz + rgb)"),
+            Self::Flat { extra } => write!(f, "flat, {} values", PROPRIO_DIM + extra),
+        }
+    }
+}
+
 /// A random frame of `kind`.
 pub fn frame(rng: &mut impl Rng, kind: FrameKind) -> Frame {
     fn uniform(rng: &mut impl Rng, n: usize) -> Vec<f32> {
