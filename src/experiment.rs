@@ -15,7 +15,9 @@ use learner::stats;
 use serde::Serialize;
 use types::config::train::TrainConfig;
 
+use crate::final_eval::{self, FinalEval};
 use crate::launch::{self, LaunchOptions};
+use types::config::vision::ObservationKind;
 
 /// Resamples and seed of the bootstrap of the pairwise differences (fixed: the same table on
 /// every call).
@@ -33,6 +35,12 @@ pub struct ExperimentOptions {
     pub dry_run: bool,
     pub transport: String,
     pub device: String,
+    /// `estimated_state` configs build each run's perception network first (`train
+    /// --build-perception`, seeded by the run's seed).
+    pub build_perception: bool,
+    /// Each run's final evaluation (`actor eval`), which the table reads; `None`: the runs'
+    /// last in-training evaluation.
+    pub final_eval: Option<FinalEval>,
 }
 
 /// Where a run stands on disk.
@@ -53,9 +61,15 @@ pub struct PlannedRun {
     /// The config's name (its file stem).
     pub config: String,
     pub seed: u64,
+    /// Which of the config's seeds (0 for `run.seed`, 1 for the next, ...).
+    pub replicate: u64,
     pub run_id: String,
     pub dir: PathBuf,
     pub state: RunState,
+    /// Its final evaluation is on disk (always false without one).
+    pub evaluated: bool,
+    /// Builds its perception network (`--build-perception` and an `estimated_state` config).
+    pub builds_perception: bool,
     pub total_timesteps: u64,
     pub learning_starts: u64,
     pub eval_every: u64,
@@ -132,13 +146,21 @@ pub fn run_state(dir: &Path, cfg: &TrainConfig) -> RunState {
     }
 }
 
+/// How runs are made and judged beyond their configs.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct RunRules {
+    pub steps: Option<u64>,
+    pub build_perception: bool,
+    pub final_eval: Option<FinalEval>,
+}
+
 /// Every config × seed: seeds `run.seed + i` (and `learner.seed + i`) for i < `seeds`, run id
 /// `<config>-s<seed>` under `out`, `--steps` applied, an evaluation at the end of every run
 /// (`eval_every` 0 or beyond the run becomes `total_timesteps`), and each run's state.
 pub fn plan(
     configs: &[(String, TrainConfig)],
     seeds: u64,
-    steps: Option<u64>,
+    rules: RunRules,
     out: &Path,
 ) -> Result<Vec<PlannedRun>> {
     if seeds == 0 || configs.is_empty() {
@@ -148,7 +170,7 @@ pub fn plan(
     for (name, base) in configs {
         for i in 0..seeds {
             let mut cfg = base.clone();
-            if let Some(k) = steps {
+            if let Some(k) = rules.steps {
                 scale_steps(&mut cfg, k)?;
             }
             let total = cfg.learner.total_timesteps;
@@ -166,11 +188,19 @@ pub fn plan(
             types::config::Validate::validate(&cfg, "")
                 .map_err(|e| anyhow::anyhow!("config {name}: {e}"))?;
             let dir = cfg.run_dir();
+            let state = run_state(&dir, &cfg);
             runs.push(PlannedRun {
                 config: name.clone(),
                 seed: cfg.run.seed,
+                replicate: i,
                 run_id: cfg.run.run_id.clone(),
-                state: run_state(&dir, &cfg),
+                state,
+                evaluated: state == RunState::Finished
+                    && rules
+                        .final_eval
+                        .is_some_and(|spec| final_eval::read(&dir, spec).is_some()),
+                builds_perception: rules.build_perception
+                    && cfg.env.vision.observation == ObservationKind::EstimatedState,
                 dir,
                 total_timesteps: total,
                 learning_starts: cfg.learner.learning_starts,
@@ -182,13 +212,21 @@ pub fn plan(
     Ok(runs)
 }
 
-/// Runs the unfinished runs, `parallel` at a time; Ctrl-C stops the running ones (they keep
-/// their checkpoints) and starts no more. Returns the ids of the runs that failed.
+/// Whether `r` still has work: training, or its final evaluation.
+fn unfinished(r: &PlannedRun, final_eval: Option<FinalEval>) -> bool {
+    r.state != RunState::Finished || (final_eval.is_some() && !r.evaluated)
+}
+
+/// Trains the unfinished runs and evaluates them, `parallel` at a time, seed by seed across
+/// the configs (every config's first seed, then every config's second, ...: an experiment
+/// stopped part-way compares every config); Ctrl-C stops the running ones (they keep their
+/// checkpoints) and starts no more. Returns the ids of the runs that failed.
 fn run_all(runs: &[PlannedRun], parallel: usize, opts: &ExperimentOptions) -> Result<Vec<String>> {
-    let todo: Vec<&PlannedRun> = runs
+    let mut todo: Vec<&PlannedRun> = runs
         .iter()
-        .filter(|r| r.state != RunState::Finished)
+        .filter(|r| unfinished(r, opts.final_eval))
         .collect();
+    todo.sort_by_key(|r| r.replicate);
     let interrupt = crate::interrupt::Interrupt::global()?;
     let (next, failed) = (AtomicUsize::new(0), Mutex::new(Vec::new()));
     std::thread::scope(|s| {
@@ -200,48 +238,78 @@ fn run_all(runs: &[PlannedRun], parallel: usize, opts: &ExperimentOptions) -> Re
                 }
                 let r = todo[i];
                 eprintln!(
-                    "[{}/{}] {} run {} ({} steps)",
+                    "[{}/{}] {} run {} ({} steps{})",
                     i + 1,
                     todo.len(),
-                    if r.state == RunState::Resume {
-                        "resuming"
-                    } else {
-                        "starting"
+                    match r.state {
+                        RunState::Resume => "resuming",
+                        RunState::New => "starting",
+                        RunState::Finished => "evaluating",
                     },
                     r.run_id,
-                    r.total_timesteps
-                );
-                // Metrics of an attempt that left no checkpoint would precede the new run's.
-                if r.state == RunState::New {
-                    let _ = std::fs::remove_dir_all(r.dir.join("tb"));
-                }
-                let launch = LaunchOptions {
-                    actors: None,
-                    run_id: None,
-                    seed: None,
-                    resume: r.state == RunState::Resume,
-                    transport: opts.transport.clone(),
-                    device: opts.device.clone(),
-                    quiet: true,
-                    summary: false,
-                    build_perception: false,
-                };
-                let started = Instant::now();
-                match launch::train(r.cfg.clone(), &launch) {
-                    Ok(_) => eprintln!(
-                        "run {} ended after {:.0} s",
-                        r.run_id,
-                        started.elapsed().as_secs_f64()
-                    ),
-                    Err(e) => {
-                        eprintln!("run {} failed: {e:#}", r.run_id);
-                        failed.lock().unwrap().push(r.run_id.clone());
+                    r.total_timesteps,
+                    if r.builds_perception && r.state == RunState::New {
+                        ", its perception network first"
+                    } else {
+                        ""
                     }
+                );
+                if let Err(e) = run_one(r, opts) {
+                    eprintln!("run {} failed: {e:#}", r.run_id);
+                    failed.lock().unwrap().push(r.run_id.clone());
                 }
             });
         }
     });
     Ok(failed.into_inner().unwrap())
+}
+
+/// Trains `r` unless it is finished, then evaluates it when the experiment asks for a final
+/// evaluation and training reached its end (not when Ctrl-C stopped it).
+fn run_one(r: &PlannedRun, opts: &ExperimentOptions) -> Result<()> {
+    if r.state != RunState::Finished {
+        // Metrics of an attempt that left no checkpoint would precede the new run's.
+        if r.state == RunState::New {
+            let _ = std::fs::remove_dir_all(r.dir.join("tb"));
+        }
+        let launch = LaunchOptions {
+            actors: None,
+            run_id: None,
+            seed: None,
+            resume: r.state == RunState::Resume,
+            transport: opts.transport.clone(),
+            device: opts.device.clone(),
+            quiet: true,
+            summary: false,
+            build_perception: r.builds_perception,
+        };
+        let started = Instant::now();
+        launch::train(r.cfg.clone(), &launch)?;
+        eprintln!(
+            "run {} ended after {:.0} s",
+            r.run_id,
+            started.elapsed().as_secs_f64()
+        );
+    }
+    let Some(spec) = opts.final_eval else {
+        return Ok(());
+    };
+    if run_state(&r.dir, &r.cfg) != RunState::Finished
+        || crate::interrupt::Interrupt::global()?.requested()
+    {
+        return Ok(());
+    }
+    let started = Instant::now();
+    let o = final_eval::evaluate(&r.dir, spec)?;
+    eprintln!(
+        "run {}: final evaluation, {} episodes: success {:.3}, mean reward {:.2} ({:.0} s)",
+        r.run_id,
+        o.episodes,
+        o.success_rate,
+        o.mean_reward,
+        started.elapsed().as_secs_f64()
+    );
+    Ok(())
 }
 
 /// Mean, sample standard deviation and 95% confidence interval of per-seed values.
@@ -377,8 +445,9 @@ pub fn table(results: Vec<ConfigResult>) -> Table {
     }
 }
 
-/// The final evaluation of each run (as `learner summary` reads it) and the curve variances.
-fn collect(runs: &[PlannedRun]) -> Result<Vec<ConfigResult>> {
+/// Each run's final evaluation (its report with `final_eval`, else its last in-training
+/// evaluation as `learner summary` reads it) and the curve variances.
+fn collect(runs: &[PlannedRun], final_eval: Option<FinalEval>) -> Result<Vec<ConfigResult>> {
     let mut names: Vec<&str> = runs.iter().map(|r| r.config.as_str()).collect();
     names.dedup();
     names
@@ -407,12 +476,33 @@ fn collect(runs: &[PlannedRun]) -> Result<Vec<ConfigResult>> {
                     &band.iter().map(|p| p.2 * p.2).collect::<Vec<_>>(),
                 ))
             };
+            let (episodes_per_seed, success_per_seed, reward_per_seed) = match final_eval {
+                Some(spec) => {
+                    let outcomes = mine
+                        .iter()
+                        .map(|r| {
+                            final_eval::read(&r.dir, spec)
+                                .with_context(|| format!("run {}: no final evaluation", r.run_id))
+                        })
+                        .collect::<Result<Vec<_>>>()?;
+                    (
+                        outcomes.iter().map(|o| o.episodes).collect(),
+                        outcomes.iter().map(|o| o.success_rate).collect(),
+                        outcomes.iter().map(|o| o.mean_reward).collect(),
+                    )
+                }
+                None => (
+                    mine.iter().map(|r| r.cfg.run.eval_episodes).collect(),
+                    finals("eval/success_rate")?,
+                    finals("eval/mean_reward")?,
+                ),
+            };
             Ok(ConfigResult {
                 config: name.to_string(),
                 seeds: mine.iter().map(|r| r.seed).collect(),
-                episodes_per_seed: mine.iter().map(|r| r.cfg.run.eval_episodes).collect(),
-                success_per_seed: finals("eval/success_rate")?,
-                reward_per_seed: finals("eval/mean_reward")?,
+                episodes_per_seed,
+                success_per_seed,
+                reward_per_seed,
                 curve_variance: [
                     variance("eval/success_rate")?,
                     variance("eval/mean_reward")?,
@@ -509,7 +599,8 @@ pub fn render(t: &Table) -> String {
     out
 }
 
-fn render_plan(runs: &[PlannedRun], parallel: usize, out: &Path) -> String {
+fn render_plan(runs: &[PlannedRun], parallel: usize, opts: &ExperimentOptions) -> String {
+    let out = &opts.out;
     let configs = {
         let mut c: Vec<&str> = runs.iter().map(|r| r.config.as_str()).collect();
         c.dedup();
@@ -517,7 +608,7 @@ fn render_plan(runs: &[PlannedRun], parallel: usize, out: &Path) -> String {
     };
     let todo = runs
         .iter()
-        .filter(|r| r.state != RunState::Finished)
+        .filter(|r| unfinished(r, opts.final_eval))
         .count();
     let w = runs
         .iter()
@@ -545,7 +636,16 @@ fn render_plan(runs: &[PlannedRun], parallel: usize, out: &Path) -> String {
             r.total_timesteps,
             r.learning_starts,
             r.eval_every,
-            format!("{:?}", r.state).to_lowercase()
+            format!(
+                "{}{}{}",
+                format!("{:?}", r.state).to_lowercase(),
+                if r.evaluated { ", evaluated" } else { "" },
+                if r.builds_perception {
+                    ", builds its perception"
+                } else {
+                    ""
+                }
+            )
         );
     }
     s
@@ -567,22 +667,27 @@ pub fn run(opts: &ExperimentOptions) -> Result<()> {
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
         (cores / 2).max(1)
     });
-    let runs = plan(&configs, opts.seeds, opts.steps, &opts.out)?;
+    let rules = RunRules {
+        steps: opts.steps,
+        build_perception: opts.build_perception,
+        final_eval: opts.final_eval,
+    };
+    let runs = plan(&configs, opts.seeds, rules, &opts.out)?;
     if opts.dry_run {
         if opts.json {
             let v = serde_json::json!({ "parallel": parallel, "out": opts.out, "runs": runs });
             println!("{v}");
         } else {
-            print!("{}", render_plan(&runs, parallel, &opts.out));
+            print!("{}", render_plan(&runs, parallel, opts));
         }
         return Ok(());
     }
-    eprint!("{}", render_plan(&runs, parallel, &opts.out));
+    eprint!("{}", render_plan(&runs, parallel, opts));
     let failed = run_all(&runs, parallel.max(1), opts)?;
-    let runs = plan(&configs, opts.seeds, opts.steps, &opts.out)?;
+    let runs = plan(&configs, opts.seeds, rules, &opts.out)?;
     let unfinished: Vec<&str> = runs
         .iter()
-        .filter(|r| r.state != RunState::Finished)
+        .filter(|r| unfinished(r, opts.final_eval))
         .map(|r| r.run_id.as_str())
         .collect();
     if !unfinished.is_empty() {
@@ -592,7 +697,7 @@ pub fn run(opts: &ExperimentOptions) -> Result<()> {
             unfinished.join(", ")
         );
     }
-    let table = table(collect(&runs)?);
+    let table = table(collect(&runs, opts.final_eval)?);
     let groups: Vec<(String, Vec<PathBuf>)> = table
         .configs
         .iter()
@@ -609,11 +714,23 @@ pub fn run(opts: &ExperimentOptions) -> Result<()> {
         eprintln!("no learning-curve plots: {e:#}");
         Vec::new()
     });
-    let text = render(&table);
+    let text = format!(
+        "{}\n{}",
+        match opts.final_eval {
+            Some(f) => format!(
+                "final evaluation: each run's last policy by `actor eval`, {} episodes from seed {}, the thesis' rules (final protocol)",
+                f.episodes, f.seed
+            ),
+            None => "final evaluation: each run's last in-training evaluation (run.eval_episodes episodes)".into(),
+        },
+        render(&table)
+    );
     let json = serde_json::json!({
         "out": opts.out,
         "steps": opts.steps,
         "seeds": opts.seeds,
+        "final_eval": opts.final_eval,
+        "build_perception": opts.build_perception,
         "runs": runs,
         "configs": table.configs,
         "comparisons": table.comparisons,
@@ -689,10 +806,33 @@ mod tests {
         assert_eq!(longer.run.eval_every, 2000);
     }
 
+    fn scaled(steps: u64) -> RunRules {
+        RunRules {
+            steps: Some(steps),
+            ..Default::default()
+        }
+    }
+
+    fn options(out: &Path, final_eval: Option<FinalEval>) -> ExperimentOptions {
+        ExperimentOptions {
+            configs: vec![],
+            seeds: 2,
+            steps: Some(3000),
+            parallel: Some(1),
+            out: out.to_path_buf(),
+            json: false,
+            dry_run: true,
+            transport: "iceoryx2".into(),
+            device: "cpu".into(),
+            build_perception: false,
+            final_eval,
+        }
+    }
+
     #[test]
     fn plan_is_configs_times_seeds_and_skips_finished_runs() {
         let out = temp_dir("plan");
-        let runs = plan(&configs(), 2, Some(3000), &out).unwrap();
+        let runs = plan(&configs(), 2, scaled(3000), &out).unwrap();
         let ids: Vec<&str> = runs.iter().map(|r| r.run_id.as_str()).collect();
         assert_eq!(
             ids,
@@ -716,17 +856,17 @@ mod tests {
         );
         fake_run(&out.join("quick-s1"), 1400, &[]);
         fake_run(&out.join("other_v2-s10"), 3005, &[(1500, 0.1, -5.0)]);
-        let runs = plan(&configs(), 2, Some(3000), &out).unwrap();
+        let runs = plan(&configs(), 2, scaled(3000), &out).unwrap();
         let states: Vec<RunState> = runs.iter().map(|r| r.state).collect();
         use RunState::*;
         assert_eq!(states, [Finished, Resume, Resume, New]);
-        let text = render_plan(&runs, 1, &out);
+        let text = render_plan(&runs, 1, &options(&out, None));
         assert!(
             text.contains("4 runs") && text.contains("3 to run"),
             "{text}"
         );
         // Without --steps the same files are a half-done 20k-step run.
-        let full = plan(&configs(), 1, None, &out).unwrap();
+        let full = plan(&configs(), 1, RunRules::default(), &out).unwrap();
         assert_eq!(full[0].state, Resume);
 
         // Once every run is finished, the table reads their final evaluations.
@@ -745,14 +885,49 @@ mod tests {
             3005,
             &[(1500, 0.3, -1.0), (3000, 0.5, -1.0)],
         );
-        let runs = plan(&configs(), 2, Some(3000), &out).unwrap();
+        let runs = plan(&configs(), 2, scaled(3000), &out).unwrap();
         assert!(runs.iter().all(|r| r.state == Finished));
-        let results = collect(&runs).unwrap();
+        let results = collect(&runs, None).unwrap();
         assert_eq!(results[0].success_per_seed, [0.2, 0.4]);
         assert_eq!(results[0].reward_per_seed, [-4.0, -2.0]);
         assert_eq!(results[1].seeds, [10, 11]);
         // Variances across the two seeds at 1500 and 3000: success (0.005 + 0.02) / 2.
         assert!((results[0].curve_variance[0] - 0.0125).abs() < 1e-12);
+
+        // With a final evaluation, a trained run still has it to do until its report is there;
+        // the table then reads the reports.
+        let spec = FinalEval {
+            episodes: 50,
+            seed: 7_000_000,
+        };
+        let rules = RunRules {
+            final_eval: Some(spec),
+            ..scaled(3000)
+        };
+        let runs = plan(&configs(), 2, rules, &out).unwrap();
+        assert!(runs.iter().all(|r| r.state == Finished && !r.evaluated));
+        let text = render_plan(&runs, 1, &options(&out, Some(spec)));
+        assert!(text.contains("4 to run"), "{text}");
+        assert!(collect(&runs, Some(spec)).is_err());
+        for (i, r) in runs.iter().enumerate() {
+            let report = serde_json::json!({
+                "protocol": "final", "episodes": 50, "seed": 7_000_000,
+                "success_rate": {"value": 0.1 * i as f64, "ci95": [0.0, 1.0]},
+                "mean_reward": {"value": i as f64, "ci95": [0.0, 9.0]},
+            });
+            std::fs::write(r.dir.join(final_eval::FILE), report.to_string()).unwrap();
+        }
+        let runs = plan(&configs(), 2, rules, &out).unwrap();
+        assert!(runs.iter().all(|r| r.evaluated));
+        let text = render_plan(&runs, 1, &options(&out, Some(spec)));
+        assert!(
+            text.contains("0 to run") && text.contains("finished, evaluated"),
+            "{text}"
+        );
+        let results = collect(&runs, Some(spec)).unwrap();
+        assert_eq!(results[1].success_per_seed, [0.2, 0.30000000000000004]);
+        assert_eq!(results[1].reward_per_seed, [2.0, 3.0]);
+        assert_eq!(results[1].episodes_per_seed, [50, 50]);
         let _ = std::fs::remove_dir_all(&out);
     }
 

@@ -33,7 +33,7 @@ pub struct LaunchOptions {
 }
 
 /// The `actor`, `learner` and `replay` binaries next to this one.
-fn sibling(name: &str) -> Result<PathBuf> {
+pub(crate) fn sibling(name: &str) -> Result<PathBuf> {
     let exe = std::env::current_exe()?;
     let path = exe.parent().context("binary has no directory")?.join(name);
     if !path.exists() {

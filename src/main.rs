@@ -2,6 +2,8 @@
 
 #[cfg(feature = "experiment")]
 mod experiment;
+#[cfg(feature = "experiment")]
+mod final_eval;
 mod interrupt;
 mod launch;
 mod perception_build;
@@ -108,6 +110,18 @@ enum Command {
         /// Learner device: cpu or cuda.
         #[arg(long, default_value = "cpu")]
         device: String,
+        /// `estimated_state` configs build each run's perception network from scratch first
+        /// (`train --build-perception`, seeded by the run's seed; `[perception_build]`).
+        #[arg(long)]
+        build_perception: bool,
+        /// Evaluate each trained run's last policy with `actor eval` (final protocol, the
+        /// thesis' rules) on this many episodes, and compare those; 0: compare the runs' last
+        /// in-training evaluations (`run.eval_episodes` each).
+        #[arg(long, default_value_t = 200)]
+        eval_episodes: u32,
+        /// First episode seed of the final evaluation (the same episodes for every run).
+        #[arg(long, default_value_t = 7_000_000)]
+        eval_seed: u64,
     },
     /// Fresh bearer tokens, one file per role (`<role>.token`, mode 0600, 64 hex characters
     /// from the operating system's generator), and the variables that hand them to the
@@ -200,6 +214,9 @@ fn main() -> Result<()> {
             dry_run,
             transport,
             device,
+            build_perception,
+            eval_episodes,
+            eval_seed,
         } => experiment::run(&experiment::ExperimentOptions {
             configs,
             seeds,
@@ -210,6 +227,11 @@ fn main() -> Result<()> {
             dry_run,
             transport,
             device,
+            build_perception,
+            final_eval: (eval_episodes > 0).then_some(final_eval::FinalEval {
+                episodes: eval_episodes,
+                seed: eval_seed,
+            }),
         })?,
         Command::Tokens { dir, roles, force } => write_tokens(&dir, &roles, force)?,
         Command::Status {

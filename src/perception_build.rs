@@ -141,6 +141,8 @@ fn stages(cfg: &TrainConfig, dir: &Path, dataset_config: &Path) -> Vec<Stage> {
             steps.to_string(),
             "--seed".into(),
             seed.to_string(),
+            "--extractor".into(),
+            cfg.env.vision.perception_extractor.to_string(),
             "--out".into(),
             s(&out),
         ];

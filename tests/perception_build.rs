@@ -6,34 +6,9 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-const CONFIG: &str = r#"
-[run]
-actors = 1
-eval_every = 0
-checkpoint_every = 20
-log_every = 100
+mod support;
 
-[learner]
-total_timesteps = 150
-learning_starts = 60
-buffer_size = 500
-batch_size = 8
-gradient_steps = 2
-net_arch = [16, 16]
-
-[extractor]
-kind = "flat"
-
-[env.physics]
-max_episode_steps = 15
-
-[env.rocks]
-count = 1
-
-[env.vision]
-observation = "estimated_state"
-perception = "missing/perception.safetensors"
-
+const BUILD: &str = r#"
 [perception_build]
 first_frames = 150
 first_steps = 4
@@ -47,7 +22,11 @@ fn scratch() -> PathBuf {
     let dir = std::env::temp_dir().join(format!("lg-perception-build-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
-    std::fs::write(dir.join("run.toml"), CONFIG).unwrap();
+    std::fs::write(
+        dir.join("run.toml"),
+        format!("{}{BUILD}", support::tiny::ESTIMATED_STATE_RUN),
+    )
+    .unwrap();
     dir
 }
 

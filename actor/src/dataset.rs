@@ -1,5 +1,6 @@
 //! `actor dataset`: frames labelled with the privileged object state, for pre-training the
-//! perception network ([`nets::perception`]). The behaviour mixes the scripted oracle
+//! perception network ([`nets::perception`]): octrees, or point clouds for a PointNet or DP3
+//! network (`env.vision.perception_extractor`). The behaviour mixes the scripted oracle
 //! with action noise of a per-episode scale (approach, descent, grasp and lift states, near
 //! and far from the rocks) and uniform random actions, so the labels cover what a learning
 //! policy visits. With a perception network configured (`observation = "estimated_state"`), a
@@ -14,7 +15,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 use types::config::env::EnvConfig;
-use types::config::vision::ObservationKind;
+use types::config::vision::{ObservationKind, PerceptionExtractor};
 use types::obs::{Visual, ACTION_DIM, PROPRIO_DIM};
 
 use crate::env::GraspEnv;
@@ -47,7 +48,8 @@ pub fn collect(
             bail!("--perceived-fraction needs env.vision.observation = \"estimated_state\" and env.vision.perception");
         }
     } else {
-        cfg.vision.observation = ObservationKind::Octree;
+        cfg.vision.observation = cfg.vision.perception_extractor.input();
+        cfg.vision.perception_extractor = PerceptionExtractor::Octree;
         cfg.vision.perception = None;
     }
     let workers = workers.max(1);
@@ -69,10 +71,7 @@ pub fn collect(
     });
     let mut all = PerceptionDataset::default();
     for p in parts {
-        let p = p?;
-        all.octrees.extend(p.octrees);
-        all.proprio.extend(p.proprio);
-        all.labels.extend(p.labels);
+        all.append(p?);
     }
     Ok(all)
 }
@@ -89,13 +88,13 @@ fn collect_one(
     let mut data = PerceptionDataset::default();
     let record = |env: &GraspEnv, data: &mut PerceptionDataset| {
         let frame = env.observation().newest();
-        let tree = match &frame.visual {
-            Visual::Octree(tree) => Some(tree),
-            _ => env.perceived_octree(),
+        let visual = match &frame.visual {
+            Visual::None => env.perceived_visual(),
+            visual => Some(visual),
         };
-        if let Some(tree) = tree {
+        if let Some(visual) = visual {
             let proprio = &frame.vector[..PROPRIO_DIM];
-            data.push(tree.clone(), proprio, &env.object_state());
+            data.push(visual.clone(), proprio, &env.object_state());
         }
     };
     while data.len() < frames {
@@ -137,6 +136,22 @@ mod tests {
         assert_ne!(a, collect(&cfg, 24, 4, 2, 0.0).unwrap());
     }
 
+    /// Point clouds for a point-cloud perception network, of `points` coloured points.
+    #[test]
+    fn a_point_cloud_network_gets_point_cloud_frames() {
+        let mut cfg = EnvConfig::default();
+        cfg.vision.observation = ObservationKind::EstimatedState;
+        cfg.vision.perception = Some("unused-without-perceived-episodes.safetensors".into());
+        cfg.vision.perception_extractor = PerceptionExtractor::Dp3;
+        cfg.vision.points = 64;
+        let d = collect(&cfg, 6, 3, 1, 0.0).unwrap();
+        assert_eq!(d.visual_kind(), Some(ObservationKind::PointCloud));
+        for v in &d.visuals {
+            let Visual::Points(c) = v else { unreachable!() };
+            assert_eq!((c.len(), c.rgb.len()), (64, 64 * 3));
+        }
+    }
+
     /// Perceived episodes record the octree the perception read, with the proprioception
     /// alone (not the estimate) beside it.
     #[test]
@@ -147,7 +162,10 @@ mod tests {
         cfg.vision.privileged_critic = true;
         let d = collect(&cfg, 12, 5, 1, 1.0).unwrap();
         assert_eq!((d.len(), d.proprio.len()), (12, 12 * PROPRIO_DIM));
-        assert!(d.octrees.iter().all(|o| o.validate().is_ok()));
+        assert!(d
+            .visuals
+            .iter()
+            .all(|v| matches!(v, Visual::Octree(o) if o.validate().is_ok())));
         let mut octree_cfg = cfg.clone();
         octree_cfg.vision.perception = None;
         octree_cfg.vision.observation = ObservationKind::Octree;

@@ -18,7 +18,6 @@ use types::obs::{
     Frame, Observation, Stages, Visual, ACTION_DIM, OBJECT_STATE_DIM, OBJECT_STATE_RANGE,
     PROPRIO_DIM, STACK,
 };
-use types::octree::Octree;
 
 use crate::curriculum::{Curriculum, EvalProtocol, ObjectState};
 use crate::robot::kinematics::{Joints, DOF};
@@ -86,8 +85,8 @@ pub struct GraspEnv {
     scene: Vec<SceneObject>,
     /// The frozen perception network of `observation = "estimated_state"`.
     perception: Option<ObjectEstimator>,
-    /// The octree the perception network read for the newest frame.
-    perceived_octree: Option<Octree>,
+    /// The visual part (octree or point cloud) the perception network read for the newest frame.
+    perceived_visual: Option<Visual>,
     /// Evaluation: frames carry NaN where `privileged_critic` puts the true object state, so
     /// a policy that read it would fail visibly.
     hide_privileged: bool,
@@ -107,9 +106,16 @@ impl GraspEnv {
         let camera = vision.random_camera(&mut rng);
         let perception = match (&cfg.vision.observation, &cfg.vision.perception) {
             (ObservationKind::EstimatedState, Some(file)) => {
-                Some(ObjectEstimator::load(file, tch::Device::Cpu).map_err(|e| {
-                    ConfigError::invalid("env.vision.perception", file.display(), format!("{e:#}"))
-                })?)
+                let kind = cfg.vision.perception_extractor;
+                Some(
+                    ObjectEstimator::load_expecting(file, kind, tch::Device::Cpu).map_err(|e| {
+                        ConfigError::invalid(
+                            "env.vision.perception",
+                            file.display(),
+                            format!("{e:#}"),
+                        )
+                    })?,
+                )
             }
             _ => None,
         };
@@ -132,7 +138,7 @@ impl GraspEnv {
             scene: Vec::new(),
             timings: EnvTimings::default(),
             perception,
-            perceived_octree: None,
+            perceived_visual: None,
             hide_privileged: false,
         };
         env.start_episode(first, false);
@@ -292,7 +298,7 @@ impl GraspEnv {
                 let (visual, perceived) = perceive(perception.as_ref(), visual, &mut vector);
                 if perceived.is_some() {
                     self.timings.perception_ms += start.elapsed().as_secs_f64() * 1e3;
-                    self.perceived_octree = perceived;
+                    self.perceived_visual = perceived;
                 }
                 visual
             }
@@ -307,10 +313,10 @@ impl GraspEnv {
         Arc::new(Frame { visual, vector })
     }
 
-    /// With `observation = "estimated_state"`: the octree the perception network turned into
-    /// the newest frame's estimate (the frame itself carries only the estimate).
-    pub fn perceived_octree(&self) -> Option<&Octree> {
-        self.perceived_octree.as_ref()
+    /// With `observation = "estimated_state"`: the octree or point cloud the perception network
+    /// turned into the newest frame's estimate (the frame itself carries only the estimate).
+    pub fn perceived_visual(&self) -> Option<&Visual> {
+        self.perceived_visual.as_ref()
     }
 
     /// Privileged state of the rock nearest to the TCP (each value within
@@ -511,23 +517,24 @@ pub fn proprioception(tcp: &Isometry3<f64>, gripper_closed: bool) -> [f32; PROPR
 /// (`privileged_critic`): a policy that read it would fail visibly.
 pub const HIDDEN_PRIVILEGED_STATE: [f32; OBJECT_STATE_DIM] = [f32::NAN; OBJECT_STATE_DIM];
 
-/// With a perception network (`observation = "estimated_state"`) the octree becomes its
-/// estimate, appended to `vector` (proprioception first): replay stores and the learner sees
-/// only that; the octree is returned beside. Without one the visual is the observation.
+/// With a perception network (`observation = "estimated_state"`) the octree or point cloud
+/// becomes its estimate, appended to `vector` (proprioception first): replay stores and the
+/// learner sees only that; the visual part read is returned beside. Without one the visual is
+/// the observation.
 pub fn perceive(
     perception: Option<&ObjectEstimator>,
     visual: Visual,
     vector: &mut Vec<f32>,
-) -> (Visual, Option<Octree>) {
+) -> (Visual, Option<Visual>) {
     match (perception, visual) {
-        (Some(net), Visual::Octree(tree)) => {
+        (Some(net), visual @ (Visual::Octree(_) | Visual::Points(_))) => {
             // A frame the network cannot read (it validated when built) estimates zeros.
-            let estimate = net.estimate(&tree, vector).unwrap_or_else(|e| {
+            let estimate = net.estimate(&visual, vector).unwrap_or_else(|e| {
                 tracing::warn!("perception: {e:#}");
                 [0.0; OBJECT_STATE_DIM]
             });
             vector.extend(estimate.map(|v| v.clamp(-OBJECT_STATE_RANGE, OBJECT_STATE_RANGE)));
-            (Visual::None, Some(tree))
+            (Visual::None, Some(visual))
         }
         (_, visual) => (visual, None),
     }

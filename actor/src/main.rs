@@ -104,7 +104,8 @@ enum Command {
         json: bool,
     },
     /// Frames labelled with the privileged object state (oracle and random behaviour, the
-    /// config's task and randomisation, octree observations) for `learner pretrain-perception`.
+    /// config's task and randomisation, octrees or, for a point-cloud perception network, point
+    /// clouds) for `learner pretrain-perception`.
     Dataset {
         #[arg(long, default_value_t = 20000)]
         frames: usize,
@@ -371,16 +372,27 @@ fn main() -> anyhow::Result<()> {
             let start = Instant::now();
             let data = actor::dataset::collect(&cfg, frames, seed, workers, perceived_fraction)?;
             data.save(&out)?;
-            let leaves: usize = data.octrees.iter().map(|o| o.keys.len()).sum();
-            print_report(
-                &serde_json::json!({
-                    "frames": data.len(),
-                    "mean_leaves": leaves as f64 / data.len().max(1) as f64,
-                    "out": out,
-                    "wall_s": start.elapsed().as_secs_f64(),
-                }),
-                false,
-            )?;
+            // Leaves per octree, or points per cloud.
+            let elements: usize = data
+                .visuals
+                .iter()
+                .map(|v| match v {
+                    types::obs::Visual::Octree(o) => o.keys.len(),
+                    types::obs::Visual::Points(c) => c.len(),
+                    types::obs::Visual::None => 0,
+                })
+                .sum();
+            let size_name = match data.visual_kind() {
+                Some(types::config::vision::ObservationKind::PointCloud) => "mean_points",
+                _ => "mean_leaves",
+            };
+            let mut report = serde_json::json!({
+                "frames": data.len(),
+                "out": out,
+                "wall_s": start.elapsed().as_secs_f64(),
+            });
+            report[size_name] = (elements as f64 / data.len().max(1) as f64).into();
+            print_report(&report, false)?;
         }
         Command::ServePolicy {
             checkpoint,

@@ -122,6 +122,10 @@ enum Command {
         lr: f64,
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// The network's visual encoder: octree, pointnet or dp3 (point-cloud frames); the
+        /// dataset's frames must be its input (`env.vision.perception_extractor` of `actor dataset`).
+        #[arg(long, default_value = "octree")]
+        extractor: types::config::vision::PerceptionExtractor,
     },
     /// Errors of trained perception weights on labelled frames they were not trained on.
     EvalPerception {
@@ -271,6 +275,7 @@ fn main() -> Result<()> {
             batch,
             lr,
             seed,
+            extractor,
         } => {
             let t = std::time::Instant::now();
             let frames = nets::perception::PerceptionDataset::load(&data)?;
@@ -279,6 +284,7 @@ fn main() -> Result<()> {
                 batch,
                 lr,
                 seed,
+                extractor,
             };
             let report = learner::perception::pretrain(&frames, &cfg, &out)?;
             let mut v = serde_json::to_value(&report)?;

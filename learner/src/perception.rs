@@ -13,6 +13,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 use tch::nn::OptimizerConfig;
 use tch::{Device, Kind, Reduction, Tensor};
+use types::config::vision::PerceptionExtractor;
 use types::obs::{OBJECT_STATE_DIM, PROPRIO_DIM};
 
 #[derive(Clone, Debug)]
@@ -21,6 +22,8 @@ pub struct PerceptionTraining {
     pub batch: usize,
     pub lr: f64,
     pub seed: u64,
+    /// The network's visual encoder; the dataset's frames must be its input.
+    pub extractor: PerceptionExtractor,
 }
 
 impl Default for PerceptionTraining {
@@ -30,6 +33,7 @@ impl Default for PerceptionTraining {
             batch: 64,
             lr: 1e-3,
             seed: 0,
+            extractor: PerceptionExtractor::Octree,
         }
     }
 }
@@ -53,18 +57,19 @@ pub struct PerceptionReport {
 }
 
 fn batch_of(
+    net: &ObjectEstimator,
     data: &PerceptionDataset,
     idx: &[usize],
     device: Device,
 ) -> Result<(PerceptionBatch, Tensor)> {
-    let octrees: Vec<_> = idx.iter().map(|&i| &data.octrees[i]).collect();
+    let visuals: Vec<_> = idx.iter().map(|&i| &data.visuals[i]).collect();
     let mut proprio = Vec::with_capacity(idx.len() * PROPRIO_DIM);
     let mut labels = Vec::with_capacity(idx.len() * OBJECT_STATE_DIM);
     for &i in idx {
         proprio.extend_from_slice(&data.proprio[i * PROPRIO_DIM..(i + 1) * PROPRIO_DIM]);
         labels.extend_from_slice(&data.labels[i * OBJECT_STATE_DIM..(i + 1) * OBJECT_STATE_DIM]);
     }
-    let batch = PerceptionBatch::new(&octrees, &proprio, device)?;
+    let batch = net.batch(&visuals, &proprio)?;
     let labels = Tensor::from_slice(&labels)
         .view([idx.len() as i64, OBJECT_STATE_DIM as i64])
         .to_device(device);
@@ -82,6 +87,14 @@ pub fn pretrain(
         "{} frames: too few to train and test on",
         data.len()
     );
+    ensure!(
+        data.visual_kind() == Some(cfg.extractor.input()),
+        "--extractor {}: the dataset's frames are {:?}, not its input (`actor dataset` with \
+         env.vision.perception_extractor = \"{}\")",
+        cfg.extractor,
+        data.visual_kind().unwrap_or_default(),
+        cfg.extractor
+    );
     let _init = nets::init::Seeded::new(cfg.seed);
     let device = Device::Cpu;
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
@@ -91,7 +104,7 @@ pub fn pretrain(
     let test_n = (data.len() / 10).max(1);
     let order: Vec<usize> = (0..data.len()).collect();
     let (train, test) = order.split_at(data.len() - test_n);
-    let net = ObjectEstimator::new(device);
+    let net = ObjectEstimator::new(cfg.extractor, device);
     let mut opt = tch::nn::Adam::default().build(net.var_store(), cfg.lr)?;
     let tenth = (cfg.steps / 10).max(1);
     let (mut first, mut last) = (0.0, 0.0);
@@ -102,7 +115,7 @@ pub fn pretrain(
             pool.shuffle(&mut rng);
         }
         let idx: Vec<usize> = pool.split_off(pool.len() - cfg.batch.min(train.len()));
-        let (batch, labels) = batch_of(data, &idx, device)?;
+        let (batch, labels) = batch_of(&net, data, &idx, device)?;
         // Cosine decay to a tenth of the rate.
         let progress = step as f64 / cfg.steps as f64;
         opt.set_lr(cfg.lr * (0.1 + 0.9 * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos())));
@@ -153,7 +166,7 @@ fn evaluate(
     let mut base = [0.0; OBJECT_STATE_DIM];
     let mut offset_errors = Vec::with_capacity(test.len());
     for chunk in test.chunks(128) {
-        let (batch, _) = batch_of(data, chunk, Device::Cpu)?;
+        let (batch, _) = batch_of(net, data, chunk, Device::Cpu)?;
         let y = tch::no_grad(|| net.forward(&batch)).to_kind(Kind::Double);
         let y = Vec::<f64>::try_from(y.view([-1]))?;
         for (j, &i) in chunk.iter().enumerate() {
@@ -185,27 +198,44 @@ fn evaluate(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use types::obs::{PointCloud, Visual};
     use types::octree::Octree;
 
-    /// A single-voxel "rock" at key `k` on a fixed floor; the label is a function of `k`,
-    /// so a working loop must fit it far better than the mean.
-    fn toy(n: usize) -> PerceptionDataset {
+    /// A small "rock" at a place that follows from frame `i`, as an octree (one voxel at key
+    /// `k` on a fixed floor) or as a coloured point cloud (8 points around the voxel's centre);
+    /// the label is that place, so a working loop must fit it far better than the mean.
+    fn toy(kind: PerceptionExtractor, n: usize) -> PerceptionDataset {
         let mut d = PerceptionDataset::default();
         let unit = 1.0 / 3f32.sqrt();
         for i in 0..n {
             let k = (i * 37 % 4096) as u16;
-            let mut keys: Vec<u16> = (0..16).map(|j| j * 256).collect();
-            if !keys.contains(&k) {
-                keys.push(k);
-            }
-            keys.sort_unstable();
-            let features = keys
-                .iter()
-                .map(|_| [unit, unit, unit, 0.0, 0.5, 0.5, 0.5])
-                .collect();
             let c = nets::perception::voxel_centre(k);
+            let visual = if kind == PerceptionExtractor::Octree {
+                let mut keys: Vec<u16> = (0..16).map(|j| j * 256).collect();
+                if !keys.contains(&k) {
+                    keys.push(k);
+                }
+                keys.sort_unstable();
+                let features = keys
+                    .iter()
+                    .map(|_| [unit, unit, unit, 0.0, 0.5, 0.5, 0.5])
+                    .collect();
+                Visual::Octree(Octree { keys, features })
+            } else {
+                // The rock alone: a floor would leave max pooling to learn colour gating
+                // first, more than this test's few steps teach.
+                let centre = nets::visual::OBS_CENTRE;
+                let half = nets::visual::OBS_HALF_EXTENT as f32;
+                let mut xyz = Vec::new();
+                for j in 0..8 {
+                    let o = |b: usize| if j >> b & 1 == 1 { 0.01 } else { -0.01 };
+                    xyz.extend((0..3).map(|a| centre[a] + c[a] * half + o(a)));
+                }
+                let rgb = vec![0.8; xyz.len()];
+                Visual::Points(PointCloud { xyz, rgb })
+            };
             d.push(
-                Octree { keys, features },
+                visual,
                 &[0.0; PROPRIO_DIM],
                 &[c[0] * 0.2, c[1] * 0.2, c[2] * 0.2, 0.0],
             );
@@ -214,31 +244,57 @@ mod tests {
     }
 
     #[test]
-    fn regression_beats_the_mean_on_a_toy_task() {
-        let data = toy(400);
-        let out =
-            std::env::temp_dir().join(format!("perception_toy_{}.safetensors", std::process::id()));
-        let cfg = PerceptionTraining {
-            steps: 300,
-            batch: 32,
-            lr: 3e-3,
-            seed: 1,
-        };
-        let r = pretrain(&data, &cfg, &out).unwrap();
-        let net = ObjectEstimator::load(&out, Device::Cpu).unwrap();
-        // The written weights, on the training frames and 50 more: they beat the mean there.
-        let unseen = evaluate_weights(&out, &toy(450)).unwrap();
-        std::fs::remove_file(&out).ok();
-        assert_eq!(unseen.test_frames, 450);
-        assert!(unseen.rmse[0] < 0.5 * unseen.baseline_rmse[0], "{unseen:?}");
-        assert!(r.final_loss < r.initial_loss, "{r:?}");
-        for k in 0..3 {
-            assert!(r.rmse[k] < 0.5 * r.baseline_rmse[k], "{r:?}");
+    fn regression_beats_the_mean_on_a_toy_task_with_every_encoder() {
+        for extractor in [
+            PerceptionExtractor::Octree,
+            PerceptionExtractor::Pointnet,
+            PerceptionExtractor::Dp3,
+        ] {
+            let data = toy(extractor, 400);
+            let out = std::env::temp_dir().join(format!(
+                "perception_toy_{extractor}_{}.safetensors",
+                std::process::id()
+            ));
+            let cfg = PerceptionTraining {
+                steps: 300,
+                batch: 32,
+                lr: 3e-3,
+                seed: 1,
+                extractor,
+            };
+            let r = pretrain(&data, &cfg, &out).unwrap();
+            let net = ObjectEstimator::load(&out, Device::Cpu).unwrap();
+            assert_eq!(net.kind(), extractor);
+            // The written weights, on the training frames and 50 more: they beat the mean there.
+            let unseen = evaluate_weights(&out, &toy(extractor, 450)).unwrap();
+            std::fs::remove_file(&out).ok();
+            assert_eq!(unseen.test_frames, 450);
+            assert!(
+                unseen.rmse[0] < 0.5 * unseen.baseline_rmse[0],
+                "{extractor}: {unseen:?}"
+            );
+            assert!(r.final_loss < r.initial_loss, "{extractor}: {r:?}");
+            for k in 0..3 {
+                assert!(r.rmse[k] < 0.5 * r.baseline_rmse[k], "{extractor}: {r:?}");
+            }
+            // The written file is the trained network.
+            let e = net
+                .estimate(&data.visuals[0], &data.proprio[..PROPRIO_DIM])
+                .unwrap();
+            assert!(e.iter().all(|v| v.is_finite()));
         }
-        // The written file is the trained network.
-        let e = net
-            .estimate(&data.octrees[0], &data.proprio[..PROPRIO_DIM])
-            .unwrap();
-        assert!(e.iter().all(|v| v.is_finite()));
+    }
+
+    #[test]
+    fn the_extractor_must_read_the_datasets_frames() {
+        let data = toy(PerceptionExtractor::Octree, 40);
+        let cfg = PerceptionTraining {
+            extractor: PerceptionExtractor::Dp3,
+            ..Default::default()
+        };
+        let out = std::env::temp_dir().join("never_written.safetensors");
+        let e = pretrain(&data, &cfg, &out).unwrap_err().to_string();
+        assert!(e.contains("--extractor dp3"), "{e}");
+        assert!(!out.exists());
     }
 }

@@ -4,6 +4,7 @@
 #![allow(dead_code)]
 
 pub mod cases;
+pub mod tiny;
 
 use std::net::SocketAddr;
 use std::path::PathBuf;

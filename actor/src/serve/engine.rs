@@ -108,7 +108,7 @@ impl PolicyEngine {
         }
         let perception = match (&v.observation, &v.perception) {
             (ObservationKind::EstimatedState, Some(file)) => Some(
-                ObjectEstimator::load(file, tch::Device::Cpu)
+                ObjectEstimator::load_expecting(file, v.perception_extractor, tch::Device::Cpu)
                     .with_context(|| format!("env.vision.perception = {}", file.display()))?,
             ),
             (ObservationKind::EstimatedState, None) => {

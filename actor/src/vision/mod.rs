@@ -134,7 +134,7 @@ impl VisionPipeline {
         self.render(scene, camera, &mut noise);
         t.render_ms = ms_since(start);
         let visual = if let (ObservationKind::PointCloud, Acquisition::Surface) =
-            (self.cfg.observation, self.cfg.acquisition)
+            (self.cfg.rendered_visual(), self.cfg.acquisition)
         {
             let start = Instant::now();
             let pc = self.point_cloud(scene, camera, &mut noise);
@@ -162,7 +162,7 @@ impl VisionPipeline {
     ) -> Option<(Visual, Timings)> {
         let mut t = Timings::default();
         if let (ObservationKind::PointCloud, Acquisition::Surface) =
-            (self.cfg.observation, self.cfg.acquisition)
+            (self.cfg.rendered_visual(), self.cfg.acquisition)
         {
             return None;
         }
@@ -175,8 +175,8 @@ impl VisionPipeline {
 
     /// The configured visual observation of the cropped cloud.
     fn visual_of_cloud<R: Rng>(&mut self, camera: &Camera, rng: &mut R, t: &mut Timings) -> Visual {
-        match self.cfg.observation {
-            ObservationKind::Octree | ObservationKind::EstimatedState => {
+        match self.cfg.rendered_visual() {
+            ObservationKind::Octree => {
                 let start = Instant::now();
                 self.orient_normals(camera);
                 t.normals_ms = ms_since(start);
@@ -191,7 +191,9 @@ impl VisionPipeline {
                 t.pointcloud_ms += ms_since(start);
                 Visual::Points(pc)
             }
-            ObservationKind::None | ObservationKind::State => Visual::None,
+            ObservationKind::None | ObservationKind::State | ObservationKind::EstimatedState => {
+                Visual::None
+            }
         }
     }
 

@@ -57,6 +57,52 @@ pub enum Acquisition {
     DepthFps,
 }
 
+/// The visual representation a perception network (`observation = "estimated_state"`) reads
+/// beside the proprioception: the thesis' three (Table 5.7).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PerceptionExtractor {
+    /// The octree CNN (Table 4.1) with voxel-centre channels.
+    #[default]
+    Octree,
+    /// PointNet's encoder (approach 1: global feature, two layers) on `points` XYZRGB points.
+    Pointnet,
+    /// The 3D Diffusion Policy encoder on `points` XYZRGB points.
+    Dp3,
+}
+
+impl PerceptionExtractor {
+    /// The visual part the simulator renders for it: an octree or a point cloud.
+    pub fn input(self) -> ObservationKind {
+        match self {
+            Self::Octree => ObservationKind::Octree,
+            Self::Pointnet | Self::Dp3 => ObservationKind::PointCloud,
+        }
+    }
+}
+
+impl std::str::FromStr for PerceptionExtractor {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "octree" => Ok(Self::Octree),
+            "pointnet" => Ok(Self::Pointnet),
+            "dp3" => Ok(Self::Dp3),
+            other => Err(format!("{other:?}: one of octree, pointnet, dp3")),
+        }
+    }
+}
+
+impl std::fmt::Display for PerceptionExtractor {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::Octree => "octree",
+            Self::Pointnet => "pointnet",
+            Self::Dp3 => "dp3",
+        })
+    }
+}
+
 /// How point normals are estimated for the octree.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -111,6 +157,9 @@ pub struct VisionConfig {
     /// Perception network weights (`learner pretrain-perception`) for
     /// `observation = "estimated_state"`; never downloaded.
     pub perception: Option<std::path::PathBuf>,
+    /// What the perception network reads (with `estimated_state`): `octree`, or a point cloud
+    /// of `points` points for `pointnet` and `dp3`; its weights file must be of that kind.
+    pub perception_extractor: PerceptionExtractor,
     /// With a rendered observation (`octree`, `point_cloud`, `estimated_state`): each frame's
     /// vector also carries the true object state at its end, for an asymmetric actor-critic
     /// (Pinto et al. 2018) and a privileged teacher: the learner's critics and teacher read it,
@@ -128,6 +177,15 @@ impl VisionConfig {
     /// object state with `privileged_critic`.
     pub fn frame_vector_dim(&self) -> usize {
         self.observation.frame_vector_dim() + self.privileged_dim()
+    }
+
+    /// The visual part the simulator builds from each render: the observation's own, or the
+    /// perception network's input with `estimated_state` (an octree or a point cloud).
+    pub fn rendered_visual(&self) -> ObservationKind {
+        match self.observation {
+            ObservationKind::EstimatedState => self.perception_extractor.input(),
+            o => o,
+        }
     }
 
     /// Values at the end of each frame's vector that only the critics read.
@@ -172,6 +230,7 @@ impl Default for VisionConfig {
             normal_radius: 0.05,
             normal_max_neighbours: 10,
             perception: None,
+            perception_extractor: PerceptionExtractor::Octree,
             privileged_critic: false,
             state_noise_std: 0.0,
         }
@@ -243,6 +302,22 @@ impl Validate for VisionConfig {
                     p.display(),
                     "is only used with observation = \"estimated_state\"",
                 ))
+            }
+        }
+        if self.perception_extractor != PerceptionExtractor::Octree {
+            if self.observation != ObservationKind::EstimatedState {
+                return Err(ConfigError::invalid(
+                    join(prefix, "perception_extractor"),
+                    self.perception_extractor,
+                    "is only used with observation = \"estimated_state\"",
+                ));
+            }
+            if self.acquisition == Acquisition::Surface {
+                return Err(ConfigError::invalid(
+                    join(prefix, "acquisition"),
+                    "surface",
+                    "a point-cloud perception network reads depth-image clouds (depth_fps or depth_random)",
+                ));
             }
         }
         if self.privileged_critic && !self.observation.renders() {
@@ -341,6 +416,32 @@ mod tests {
         );
         let e = from_toml::<VisionConfig>("perception = \"p.safetensors\"").unwrap_err();
         assert!(e.to_string().contains("only used with"), "{e}");
+    }
+
+    #[test]
+    fn a_point_cloud_perception_network_renders_depth_clouds() {
+        let est = "observation = \"estimated_state\"\nperception = \"p.safetensors\"\n";
+        let c: VisionConfig = from_toml(est).unwrap();
+        assert_eq!(c.rendered_visual(), ObservationKind::Octree);
+        let c: VisionConfig = from_toml(&format!("{est}perception_extractor = \"dp3\"")).unwrap();
+        assert_eq!(c.rendered_visual(), ObservationKind::PointCloud);
+        assert_eq!(
+            c.frame_vector_dim(),
+            ObservationKind::State.frame_vector_dim()
+        );
+        let e = from_toml::<VisionConfig>(&format!(
+            "{est}perception_extractor = \"pointnet\"\nacquisition = \"surface\""
+        ))
+        .unwrap_err();
+        assert!(e.to_string().contains("acquisition"), "{e}");
+        let e = from_toml::<VisionConfig>("perception_extractor = \"pointnet\"").unwrap_err();
+        assert!(e.to_string().contains("perception_extractor"), "{e}");
+        assert_eq!(
+            from_toml::<VisionConfig>("observation = \"point_cloud\"")
+                .unwrap()
+                .rendered_visual(),
+            ObservationKind::PointCloud
+        );
     }
 
     #[test]
