@@ -628,24 +628,21 @@ fn render_plan(runs: &[PlannedRun], parallel: usize, opts: &ExperimentOptions) -
         "run id", "config", "seed", "steps", "learning_starts", "eval_every"
     );
     for r in runs {
+        let evaluated = if r.evaluated { ", evaluated" } else { "" };
+        let builds = if r.builds_perception {
+            ", builds its perception"
+        } else {
+            ""
+        };
         s += &format!(
-            "{:<w$}  {:<20}  {:>6}  {:>10}  {:>15}  {:>10}  {}\n",
+            "{:<w$}  {:<20}  {:>6}  {:>10}  {:>15}  {:>10}  {}{evaluated}{builds}\n",
             r.run_id,
             r.config,
             r.seed,
             r.total_timesteps,
             r.learning_starts,
             r.eval_every,
-            format!(
-                "{}{}{}",
-                format!("{:?}", r.state).to_lowercase(),
-                if r.evaluated { ", evaluated" } else { "" },
-                if r.builds_perception {
-                    ", builds its perception"
-                } else {
-                    ""
-                }
-            )
+            format!("{:?}", r.state).to_lowercase(),
         );
     }
     s
