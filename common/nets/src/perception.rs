@@ -130,7 +130,11 @@ impl ObjectEstimator {
     /// Loads weights written by [`Self::save`], of the encoder the file holds; every tensor
     /// must be there with its shape.
     pub fn load(file: &Path, device: Device) -> Result<Self> {
-        let mut e = Self::new(Self::stored_kind(file)?, device);
+        Self::load_as(file, Self::stored_kind(file)?, device)
+    }
+
+    fn load_as(file: &Path, kind: PerceptionExtractor, device: Device) -> Result<Self> {
+        let mut e = Self::new(kind, device);
         e.vs.load(file)
             .with_context(|| format!("loading perception weights {}", file.display()))?;
         e.vs.freeze();
@@ -151,7 +155,7 @@ impl ObjectEstimator {
                 file.display()
             );
         }
-        Self::load(file, device)
+        Self::load_as(file, found, device)
     }
 
     pub fn save(&self, file: &Path) -> Result<()> {
