@@ -122,14 +122,7 @@ fn run_id(config: &str, seed: u64) -> String {
 /// `total_timesteps` and `tb/progress.csv` holds the evaluation due then (as the learner
 /// awaits it); else resumable when it has checkpoints; else new.
 pub fn run_state(dir: &Path, cfg: &TrainConfig) -> RunState {
-    let manifest = dir
-        .join("checkpoints")
-        .join("learner")
-        .join(learner::checkpoint::MANIFEST_FILE);
-    let trained = std::fs::read_to_string(manifest)
-        .ok()
-        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
-        .and_then(|v| v["progress"]["num_timesteps"].as_u64())
+    let trained = learner::checkpoint::trained_timesteps(&dir.join("checkpoints").join("learner"))
         .filter(|&n| n >= cfg.learner.total_timesteps);
     if let Some(n) = trained {
         let every = cfg.run.eval_every.max(1);
@@ -188,17 +181,24 @@ pub fn plan(
             types::config::Validate::validate(&cfg, "")
                 .map_err(|e| anyhow::anyhow!("config {name}: {e}"))?;
             let dir = cfg.run_dir();
-            let state = run_state(&dir, &cfg);
+            // A final evaluation of the fully trained policy is the run's result, with or
+            // without its checkpoints.
+            let evaluated = rules
+                .final_eval
+                .and_then(|spec| final_eval::read(&dir, spec))
+                .is_some_and(|o| o.num_timesteps >= total);
+            let state = if evaluated {
+                RunState::Finished
+            } else {
+                run_state(&dir, &cfg)
+            };
             runs.push(PlannedRun {
                 config: name.clone(),
                 seed: cfg.run.seed,
                 replicate: i,
                 run_id: cfg.run.run_id.clone(),
                 state,
-                evaluated: state == RunState::Finished
-                    && rules
-                        .final_eval
-                        .is_some_and(|spec| final_eval::read(&dir, spec).is_some()),
+                evaluated,
                 builds_perception: rules.build_perception
                     && cfg.env.vision.observation == ObservationKind::EstimatedState,
                 dir,
@@ -649,8 +649,9 @@ fn render_plan(runs: &[PlannedRun], parallel: usize, opts: &ExperimentOptions) -
 }
 
 /// `lunar-grasp experiment`: plans, runs what is unfinished, and writes `experiment.json`,
-/// `experiment.txt` and `plots/` into the output directory.
-pub fn run(opts: &ExperimentOptions) -> Result<()> {
+/// `experiment.txt` and `plots/` into the output directory. Returns the exit status of a
+/// signal that stopped it (130 for Ctrl-C), after saying what is left.
+pub fn run(opts: &ExperimentOptions) -> Result<Option<i32>> {
     let mut configs = Vec::new();
     for path in &opts.configs {
         let name = path
@@ -677,16 +678,34 @@ pub fn run(opts: &ExperimentOptions) -> Result<()> {
         } else {
             print!("{}", render_plan(&runs, parallel, opts));
         }
-        return Ok(());
+        return Ok(None);
     }
     eprint!("{}", render_plan(&runs, parallel, opts));
     let failed = run_all(&runs, parallel.max(1), opts)?;
     let runs = plan(&configs, opts.seeds, rules, &opts.out)?;
+    let finished: Vec<PlannedRun> = runs
+        .iter()
+        .filter(|r| !unfinished(r, opts.final_eval))
+        .cloned()
+        .collect();
+    if !finished.is_empty() {
+        write_results(&finished, &runs, opts)?;
+    }
     let unfinished: Vec<&str> = runs
         .iter()
         .filter(|r| unfinished(r, opts.final_eval))
         .map(|r| r.run_id.as_str())
         .collect();
+    let interrupt = crate::interrupt::Interrupt::global()?;
+    if let (Some(code), false) = (interrupt.exit_code(), unfinished.is_empty()) {
+        eprintln!(
+            "stopped by {}: {} run(s) not finished ({}); they keep their checkpoints: run the same command again to resume",
+            interrupt.name(),
+            unfinished.len(),
+            unfinished.join(", ")
+        );
+        return Ok(Some(code));
+    }
     if !unfinished.is_empty() {
         bail!(
             "{} run(s) not finished ({}; failed: {failed:?}; logs in <run>/logs): run the same command again to resume them",
@@ -694,12 +713,23 @@ pub fn run(opts: &ExperimentOptions) -> Result<()> {
             unfinished.join(", ")
         );
     }
-    let table = table(collect(&runs, opts.final_eval)?);
+    Ok(interrupt.exit_code())
+}
+
+/// The table of the `finished` runs of the experiment's `all` runs into `experiment.txt`,
+/// `experiment.json` and `plots/`, and onto stdout. With runs still to do it is marked
+/// partial: seed by seed, a stopped experiment still compares every config it reached.
+fn write_results(
+    finished: &[PlannedRun],
+    all: &[PlannedRun],
+    opts: &ExperimentOptions,
+) -> Result<()> {
+    let table = table(collect(finished, opts.final_eval)?);
     let groups: Vec<(String, Vec<PathBuf>)> = table
         .configs
         .iter()
         .map(|c| {
-            let dirs = runs
+            let dirs = finished
                 .iter()
                 .filter(|r| r.config == c.result.config)
                 .map(|r| r.dir.join("tb"))
@@ -711,24 +741,37 @@ pub fn run(opts: &ExperimentOptions) -> Result<()> {
         eprintln!("no learning-curve plots: {e:#}");
         Vec::new()
     });
-    let text = format!(
-        "{}\n{}",
-        match opts.final_eval {
-            Some(f) => format!(
-                "final evaluation: each run's last policy by `actor eval`, {} episodes from seed {}, the thesis' rules (final protocol)",
-                f.episodes, f.seed
-            ),
-            None => "final evaluation: each run's last in-training evaluation (run.eval_episodes episodes)".into(),
-        },
-        render(&table)
-    );
+    let complete = finished.len() == all.len();
+    let mut text = String::new();
+    if !complete {
+        let todo: Vec<&str> = all
+            .iter()
+            .filter(|r| !finished.iter().any(|f| f.run_id == r.run_id))
+            .map(|r| r.run_id.as_str())
+            .collect();
+        text += &format!(
+            "partial: {} of {} runs finished, the figures are theirs only (to do: {}; run the same command again)\n",
+            finished.len(),
+            all.len(),
+            todo.join(", ")
+        );
+    }
+    text += &match opts.final_eval {
+        Some(f) => format!(
+            "final evaluation: each run's last policy by `actor eval`, {} episodes from seed {}, the thesis' rules (final protocol)",
+            f.episodes, f.seed
+        ),
+        None => "final evaluation: each run's last in-training evaluation (run.eval_episodes episodes)".into(),
+    };
+    text += &format!("\n{}", render(&table));
     let json = serde_json::json!({
         "out": opts.out,
         "steps": opts.steps,
         "seeds": opts.seeds,
         "final_eval": opts.final_eval,
         "build_perception": opts.build_perception,
-        "runs": runs,
+        "complete": complete,
+        "runs": all,
         "configs": table.configs,
         "comparisons": table.comparisons,
         "plots": plots,
@@ -908,7 +951,7 @@ mod tests {
         assert!(collect(&runs, Some(spec)).is_err());
         for (i, r) in runs.iter().enumerate() {
             let report = serde_json::json!({
-                "protocol": "final", "episodes": 50, "seed": 7_000_000,
+                "protocol": "final", "episodes": 50, "seed": 7_000_000, "num_timesteps": 3001,
                 "success_rate": {"value": 0.1 * i as f64, "ci95": [0.0, 1.0]},
                 "mean_reward": {"value": i as f64, "ci95": [0.0, 9.0]},
             });
@@ -925,6 +968,78 @@ mod tests {
         assert_eq!(results[1].success_per_seed, [0.2, 0.30000000000000004]);
         assert_eq!(results[1].reward_per_seed, [2.0, 3.0]);
         assert_eq!(results[1].episodes_per_seed, [50, 50]);
+
+        // The reports and the curves are the results: without its checkpoints a run stays
+        // finished and evaluated; a report of a shorter training does not count.
+        std::fs::remove_dir_all(out.join("quick-s0").join("checkpoints")).unwrap();
+        let runs = plan(&configs(), 2, rules, &out).unwrap();
+        assert!(runs.iter().all(|r| r.state == Finished && r.evaluated));
+        assert_eq!(
+            collect(&runs, Some(spec)).unwrap()[0].success_per_seed,
+            [0.0, 0.1]
+        );
+        let longer = RunRules {
+            final_eval: Some(spec),
+            ..scaled(3003)
+        };
+        let runs = plan(&configs(), 2, longer, &out).unwrap();
+        let states: Vec<(RunState, bool)> = runs.iter().map(|r| (r.state, r.evaluated)).collect();
+        assert_eq!(
+            states,
+            [
+                (New, false),
+                (Resume, false),
+                (Finished, false),
+                (Finished, false)
+            ]
+        );
+        let _ = std::fs::remove_dir_all(&out);
+    }
+
+    #[test]
+    fn a_stopped_experiment_tables_its_finished_runs_as_partial() {
+        let out = temp_dir("partial");
+        let spec = FinalEval {
+            episodes: 20,
+            seed: 7_000_000,
+        };
+        let rules = RunRules {
+            final_eval: Some(spec),
+            ..scaled(3000)
+        };
+        // Seed by seed: both configs' first seeds finished and evaluated, quick-s1 too.
+        for (i, id) in ["quick-s0", "other_v2-s10", "quick-s1"].iter().enumerate() {
+            let dir = out.join(id);
+            fake_run(&dir, 3000, &[(1500, 0.1, -5.0), (3000, 0.2, -4.0)]);
+            let report = serde_json::json!({
+                "protocol": "final", "episodes": 20, "seed": 7_000_000, "num_timesteps": 3000,
+                "success_rate": {"value": 0.25 * (i + 1) as f64, "ci95": [0.0, 1.0]},
+                "mean_reward": {"value": 1.0, "ci95": [0.0, 2.0]},
+            });
+            std::fs::write(dir.join(final_eval::FILE), report.to_string()).unwrap();
+        }
+        let all = plan(&configs(), 2, rules, &out).unwrap();
+        let finished: Vec<PlannedRun> = all.iter().filter(|r| r.evaluated).cloned().collect();
+        assert_eq!(finished.len(), 3);
+        write_results(&finished, &all, &options(&out, Some(spec))).unwrap();
+        let text = std::fs::read_to_string(out.join("experiment.txt")).unwrap();
+        assert!(
+            text.starts_with("partial: 3 of 4 runs finished")
+                && text.contains("to do: other_v2-s11;"),
+            "{text}"
+        );
+        // quick: 5 + 15 of 40 episodes; other_v2: 10 of 20.
+        assert!(
+            text.contains("s0 25.0%") && text.contains("s1 75.0%"),
+            "{text}"
+        );
+        let json: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("experiment.json")).unwrap())
+                .unwrap();
+        assert_eq!(json["complete"], false);
+        assert_eq!(json["configs"][0]["success_pooled"]["successes"], 20);
+        assert_eq!(json["configs"][1]["success_pooled"]["episodes"], 20);
+        assert_eq!(json["runs"].as_array().unwrap().len(), 4);
         let _ = std::fs::remove_dir_all(&out);
     }
 

@@ -3,6 +3,8 @@
 //! run's own config on `episodes` unseen episode seeds from `seed`, under the final protocol
 //! (the thesis' rules, whatever training relaxed). Written to `<run>/final-evaluation.json`
 //! and kept: a later call with the same episodes and seed reads it instead of evaluating again.
+//! The report names the steps the policy was trained for (`num_timesteps`), so it stands for
+//! the finished run on its own: with it and `tb/`, a run's `checkpoints/` may be deleted.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -28,6 +30,8 @@ pub struct Outcome {
     pub success_rate: f64,
     pub mean_reward: f64,
     pub episodes: u32,
+    /// The environment steps the evaluated policy had been trained for.
+    pub num_timesteps: u64,
 }
 
 fn file(dir: &Path) -> PathBuf {
@@ -48,6 +52,7 @@ fn outcome(report: &Value, spec: FinalEval) -> Option<Outcome> {
         success_rate: report["success_rate"]["value"].as_f64()?,
         mean_reward: report["mean_reward"]["value"].as_f64()?,
         episodes: spec.episodes,
+        num_timesteps: report["num_timesteps"].as_u64()?,
     })
 }
 
@@ -55,6 +60,12 @@ fn outcome(report: &Value, spec: FinalEval) -> Option<Outcome> {
 pub fn evaluate(dir: &Path, spec: FinalEval) -> Result<Outcome> {
     let config = dir.join("config.toml");
     let checkpoint = dir.join("checkpoints").join("learner");
+    let trained = learner::checkpoint::trained_timesteps(&checkpoint).with_context(|| {
+        format!(
+            "{}: no learner checkpoint to evaluate",
+            checkpoint.display()
+        )
+    })?;
     let out = Command::new(crate::launch::sibling("actor")?)
         .arg("--config")
         .arg(&config)
@@ -75,8 +86,9 @@ pub fn evaluate(dir: &Path, spec: FinalEval) -> Result<Outcome> {
             tail.into_iter().rev().collect::<Vec<_>>().join(" | ")
         );
     }
-    let report: Value = serde_json::from_slice(&out.stdout)
+    let mut report: Value = serde_json::from_slice(&out.stdout)
         .with_context(|| format!("actor eval of {}: not a JSON report", dir.display()))?;
+    report["num_timesteps"] = trained.into();
     let found = outcome(&report, spec).with_context(|| {
         format!(
             "actor eval of {}: a report without the run's episodes, seed or final protocol",
@@ -99,7 +111,7 @@ mod tests {
             seed: 7_000_000,
         };
         let report = serde_json::json!({
-            "protocol": "final", "episodes": 200, "seed": 7_000_000,
+            "protocol": "final", "episodes": 200, "seed": 7_000_000, "num_timesteps": 60_000,
             "success_rate": {"value": 0.52, "ci95": [0.45, 0.59]},
             "mean_reward": {"value": 61.5, "ci95": [55.0, 68.0]},
         });
@@ -108,7 +120,8 @@ mod tests {
             Some(Outcome {
                 success_rate: 0.52,
                 mean_reward: 61.5,
-                episodes: 200
+                episodes: 200,
+                num_timesteps: 60_000,
             })
         );
         let other_seed = FinalEval { seed: 1, ..spec };
@@ -116,6 +129,12 @@ mod tests {
         let mut periodic = report.clone();
         periodic["protocol"] = "periodic".into();
         assert_eq!(outcome(&periodic, spec), None);
+        let mut unknown_training = report.clone();
+        unknown_training
+            .as_object_mut()
+            .unwrap()
+            .remove("num_timesteps");
+        assert_eq!(outcome(&unknown_training, spec), None);
         let dir = std::env::temp_dir().join(format!("lg-final-eval-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         assert_eq!(read(&dir, spec), None);

@@ -217,22 +217,27 @@ fn main() -> Result<()> {
             build_perception,
             eval_episodes,
             eval_seed,
-        } => experiment::run(&experiment::ExperimentOptions {
-            configs,
-            seeds,
-            steps,
-            parallel,
-            out,
-            json,
-            dry_run,
-            transport,
-            device,
-            build_perception,
-            final_eval: (eval_episodes > 0).then_some(final_eval::FinalEval {
-                episodes: eval_episodes,
-                seed: eval_seed,
-            }),
-        })?,
+        } => {
+            let stopped = experiment::run(&experiment::ExperimentOptions {
+                configs,
+                seeds,
+                steps,
+                parallel,
+                out,
+                json,
+                dry_run,
+                transport,
+                device,
+                build_perception,
+                final_eval: (eval_episodes > 0).then_some(final_eval::FinalEval {
+                    episodes: eval_episodes,
+                    seed: eval_seed,
+                }),
+            })?;
+            if let Some(code) = stopped {
+                std::process::exit(code);
+            }
+        }
         Command::Tokens { dir, roles, force } => write_tokens(&dir, &roles, force)?,
         Command::Status {
             endpoint,

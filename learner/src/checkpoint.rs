@@ -92,6 +92,14 @@ pub fn save(agent: &Agent, progress: &Progress, dir: &Path) -> Result<()> {
     )
 }
 
+/// The environment steps a checkpoint in `dir` has seen (its manifest's `progress`), read
+/// without loading the networks; `None` without a readable manifest.
+pub fn trained_timesteps(dir: &Path) -> Option<u64> {
+    let text = std::fs::read_to_string(dir.join(MANIFEST_FILE)).ok()?;
+    let v: serde_json::Value = serde_json::from_str(&text).ok()?;
+    v["progress"]["num_timesteps"].as_u64()
+}
+
 /// Rebuilds the agent of a checkpoint on `device`.
 pub fn load(dir: &Path, device: Device) -> Result<(Agent, Manifest)> {
     let text = std::fs::read_to_string(dir.join(MANIFEST_FILE))

@@ -143,6 +143,7 @@ fn checkpoint_resume_gives_identical_next_updates() {
 
         let (mut b, manifest) = checkpoint::load(&dir, Device::Cpu).unwrap();
         assert_eq!(manifest.progress, progress);
+        assert_eq!(checkpoint::trained_timesteps(&dir), Some(10));
         assert_eq!(b.n_updates, 3);
         let next_b = b.train(&mut buf_b, 3, 20).unwrap();
         assert_eq!(next_a, next_b, "{algo:?}");
