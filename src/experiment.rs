@@ -683,14 +683,7 @@ pub fn run(opts: &ExperimentOptions) -> Result<Option<i32>> {
     eprint!("{}", render_plan(&runs, parallel, opts));
     let failed = run_all(&runs, parallel.max(1), opts)?;
     let runs = plan(&configs, opts.seeds, rules, &opts.out)?;
-    let finished: Vec<PlannedRun> = runs
-        .iter()
-        .filter(|r| !unfinished(r, opts.final_eval))
-        .cloned()
-        .collect();
-    if !finished.is_empty() {
-        write_results(&finished, &runs, opts)?;
-    }
+    write_results(&runs, opts)?;
     let unfinished: Vec<&str> = runs
         .iter()
         .filter(|r| unfinished(r, opts.final_eval))
@@ -716,15 +709,18 @@ pub fn run(opts: &ExperimentOptions) -> Result<Option<i32>> {
     Ok(interrupt.exit_code())
 }
 
-/// The table of the `finished` runs of the experiment's `all` runs into `experiment.txt`,
-/// `experiment.json` and `plots/`, and onto stdout. With runs still to do it is marked
+/// The table of the experiment's finished runs into `experiment.txt`, `experiment.json` and
+/// `plots/`, and onto stdout; nothing without any. With runs still to do it is marked
 /// partial: seed by seed, a stopped experiment still compares every config it reached.
-fn write_results(
-    finished: &[PlannedRun],
-    all: &[PlannedRun],
-    opts: &ExperimentOptions,
-) -> Result<()> {
-    let table = table(collect(finished, opts.final_eval)?);
+fn write_results(all: &[PlannedRun], opts: &ExperimentOptions) -> Result<()> {
+    let (finished, todo): (Vec<PlannedRun>, Vec<PlannedRun>) = all
+        .iter()
+        .cloned()
+        .partition(|r| !unfinished(r, opts.final_eval));
+    if finished.is_empty() {
+        return Ok(());
+    }
+    let table = table(collect(&finished, opts.final_eval)?);
     let groups: Vec<(String, Vec<PathBuf>)> = table
         .configs
         .iter()
@@ -741,14 +737,10 @@ fn write_results(
         eprintln!("no learning-curve plots: {e:#}");
         Vec::new()
     });
-    let complete = finished.len() == all.len();
+    let complete = todo.is_empty();
     let mut text = String::new();
     if !complete {
-        let todo: Vec<&str> = all
-            .iter()
-            .filter(|r| !finished.iter().any(|f| f.run_id == r.run_id))
-            .map(|r| r.run_id.as_str())
-            .collect();
+        let todo: Vec<&str> = todo.iter().map(|r| r.run_id.as_str()).collect();
         text += &format!(
             "partial: {} of {} runs finished, the figures are theirs only (to do: {}; run the same command again)\n",
             finished.len(),
@@ -1021,7 +1013,7 @@ mod tests {
         let all = plan(&configs(), 2, rules, &out).unwrap();
         let finished: Vec<PlannedRun> = all.iter().filter(|r| r.evaluated).cloned().collect();
         assert_eq!(finished.len(), 3);
-        write_results(&finished, &all, &options(&out, Some(spec))).unwrap();
+        write_results(&all, &options(&out, Some(spec))).unwrap();
         let text = std::fs::read_to_string(out.join("experiment.txt")).unwrap();
         assert!(
             text.starts_with("partial: 3 of 4 runs finished")
