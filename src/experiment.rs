@@ -845,6 +845,19 @@ mod tests {
         }
     }
 
+    /// Runs of `steps` with a final evaluation of `episodes` from seed 7,000,000.
+    fn with_final_eval(episodes: u32, steps: u64) -> (FinalEval, RunRules) {
+        let spec = FinalEval {
+            episodes,
+            seed: 7_000_000,
+        };
+        let rules = RunRules {
+            final_eval: Some(spec),
+            ..scaled(steps)
+        };
+        (spec, rules)
+    }
+
     fn options(out: &Path, final_eval: Option<FinalEval>) -> ExperimentOptions {
         ExperimentOptions {
             configs: vec![],
@@ -928,14 +941,7 @@ mod tests {
 
         // With a final evaluation, a trained run still has it to do until its report is there;
         // the table then reads the reports.
-        let spec = FinalEval {
-            episodes: 50,
-            seed: 7_000_000,
-        };
-        let rules = RunRules {
-            final_eval: Some(spec),
-            ..scaled(3000)
-        };
+        let (spec, rules) = with_final_eval(50, 3000);
         let runs = plan(&configs(), 2, rules, &out).unwrap();
         assert!(runs.iter().all(|r| r.state == Finished && !r.evaluated));
         let text = render_plan(&runs, 1, &options(&out, Some(spec)));
@@ -970,10 +976,7 @@ mod tests {
             collect(&runs, Some(spec)).unwrap()[0].success_per_seed,
             [0.0, 0.1]
         );
-        let longer = RunRules {
-            final_eval: Some(spec),
-            ..scaled(3003)
-        };
+        let (_, longer) = with_final_eval(50, 3003);
         let runs = plan(&configs(), 2, longer, &out).unwrap();
         let states: Vec<(RunState, bool)> = runs.iter().map(|r| (r.state, r.evaluated)).collect();
         assert_eq!(
@@ -991,14 +994,7 @@ mod tests {
     #[test]
     fn a_stopped_experiment_tables_its_finished_runs_as_partial() {
         let out = temp_dir("partial");
-        let spec = FinalEval {
-            episodes: 20,
-            seed: 7_000_000,
-        };
-        let rules = RunRules {
-            final_eval: Some(spec),
-            ..scaled(3000)
-        };
+        let (spec, rules) = with_final_eval(20, 3000);
         // Seed by seed: both configs' first seeds finished and evaluated, quick-s1 too.
         for (i, id) in ["quick-s0", "other_v2-s10", "quick-s1"].iter().enumerate() {
             let dir = out.join(id);

@@ -218,25 +218,18 @@ fn specs(
 /// Fails when a weight file the config names is missing, naming the field: before any
 /// process starts, rather than as an actor that exits at start again and again.
 fn check_weight_files(cfg: &TrainConfig, built_perception: bool) -> Result<()> {
-    let files = [
-        ("extractor.pretrained", &cfg.extractor.pretrained),
-        ("env.vision.perception", &cfg.env.vision.perception),
-        ("learner.teacher", &cfg.learner.teacher),
-        ("learner.init_policy", &cfg.learner.init_policy),
-    ];
-    for (field, file) in files {
-        if built_perception && field == "env.vision.perception" {
+    for (field, file) in cfg.weight_files() {
+        let built_later = built_perception && field == "env.vision.perception";
+        if built_later || file.is_file() {
             continue;
         }
-        if let Some(file) = file.as_ref().filter(|f| !f.is_file()) {
-            let hint = match field {
-                "env.vision.perception" => {
-                    " (`lunar-grasp train --build-perception` builds one; docs/operations.md)"
-                }
-                _ => "",
-            };
-            bail!("{field} = {}: no such file{hint}", file.display());
-        }
+        let hint = match field {
+            "env.vision.perception" => {
+                " (`lunar-grasp train --build-perception` builds one; docs/operations.md)"
+            }
+            _ => "",
+        };
+        bail!("{field} = {}: no such file{hint}", file.display());
     }
     Ok(())
 }

@@ -169,28 +169,38 @@ impl TrainConfig {
             .map_err(|e| anyhow::anyhow!("reading {}: {e}", path.display()))?;
         let mut cfg =
             Self::parse(&text).map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))?;
-        // Relative weight files (`extractor.pretrained`, `env.vision.perception`,
-        // `learner.teacher`, `learner.init_policy`) are relative to the config file's directory; made absolute, so a
+        // Relative weight files are relative to the config file's directory; made absolute, so a
         // copy of the config elsewhere (a run directory's config.toml) names the same files.
         let dir = match path.parent() {
             Some(d) if !d.as_os_str().is_empty() => d,
             _ => std::path::Path::new("."),
         };
         let dir = std::fs::canonicalize(dir).unwrap_or_else(|_| dir.to_path_buf());
-        for file in [
-            &mut cfg.extractor.pretrained,
-            &mut cfg.env.vision.perception,
-            &mut cfg.learner.teacher,
-            &mut cfg.learner.init_policy,
-        ]
-        .into_iter()
-        .flatten()
-        {
-            if file.is_relative() {
+        for (_, file) in cfg.weight_files_mut() {
+            if let Some(file) = file.as_mut().filter(|f| f.is_relative()) {
                 *file = dir.join(&*file);
             }
         }
         Ok(cfg)
+    }
+
+    /// The weight files a config may name, with their fields.
+    pub fn weight_files_mut(&mut self) -> [(&'static str, &mut Option<std::path::PathBuf>); 4] {
+        [
+            ("extractor.pretrained", &mut self.extractor.pretrained),
+            ("env.vision.perception", &mut self.env.vision.perception),
+            ("learner.teacher", &mut self.learner.teacher),
+            ("learner.init_policy", &mut self.learner.init_policy),
+        ]
+    }
+
+    /// The weight files this config names, with their fields.
+    pub fn weight_files(&self) -> Vec<(&'static str, std::path::PathBuf)> {
+        let mut cfg = self.clone();
+        cfg.weight_files_mut()
+            .into_iter()
+            .filter_map(|(field, file)| Some((field, file.take()?)))
+            .collect()
     }
 
     pub fn parse(text: &str) -> Result<Self, ConfigError> {

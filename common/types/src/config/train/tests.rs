@@ -61,6 +61,31 @@ fn every_shipped_experiment_config_is_valid() {
     );
 }
 
+#[test]
+fn relative_weight_files_resolve_against_the_config_directory_with_their_fields() {
+    let configs = std::fs::canonicalize(
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs"),
+    )
+    .unwrap();
+    let files = load("vision_fast").weight_files();
+    assert_eq!(
+        files,
+        [(
+            "env.vision.perception",
+            configs.join("weights/perception.safetensors")
+        )]
+    );
+    let files = load("pointnet_e2e").weight_files();
+    assert_eq!(
+        files,
+        [(
+            "learner.teacher",
+            configs.join("weights/state_teacher.safetensors")
+        )]
+    );
+    assert!(TrainConfig::parse("").unwrap().weight_files().is_empty());
+}
+
 fn load(name: &str) -> TrainConfig {
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("../../configs")
